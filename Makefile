@@ -1,0 +1,28 @@
+# Two set-up commands on a fresh machine (see README):
+#   make demo   creates .venv, installs ecopilot, runs the distributed demo
+#   make test   creates .venv, installs ecopilot with test extras, runs the test suite
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+$(STAMP): pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e ".[test]"
+	touch $(STAMP)
+
+.PHONY: install demo simulate test bench
+install: $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/ecopilot demo --out out/demo
+
+simulate: $(STAMP)
+	$(BIN)/ecopilot simulate --track circuit --speed 18 --assist none --json out/simulate.json
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+bench: $(STAMP)
+	$(BIN)/ecopilot bench --json out/bench.json

@@ -1,0 +1,59 @@
+"""``ecopilot`` command line.
+
+Each room that offers commands has a module ``services/<room>/commands.py`` with a
+function ``register(subparsers)`` that adds its sub-commands (each sets
+``func=callable(args) -> int``). This module only collects them, so a room adds a
+command without touching this file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from .errors import EcopilotError
+
+#: Rooms searched for a ``commands`` module, in help order.
+ROOMS = (
+    "simulation", "identification", "assistance", "bus", "recorder", "metrics",
+    "adapters", "session", "bench",
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="ecopilot", description="Haptic shared steering platform for driving research labs."
+    )
+    from . import __version__
+    parser.add_argument("--version", action="version", version=f"ecopilot {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for room in ROOMS:
+        name = f"services.{room}.commands"
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name in (name, f"services.{room}"):
+                continue
+            raise
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except EcopilotError as exc:
+        print(f"ecopilot {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
