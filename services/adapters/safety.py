@@ -1,0 +1,599 @@
+"""Safety supervisor: the last stage before the wheel (pure core, no zenoh).
+
+Every torque an adapter sends to a wheel or a simulator passes through
+:class:`SafetySupervisor`. It takes timestamped input samples (assistance
+command, driver input, vehicle lateral acceleration, emergency-stop commands)
+and, at each control step, returns the bounded torque to apply and the list of
+interventions (:class:`SafetyEvent`) that happened since the previous step.
+
+Guarantees (whatever the inputs: NaN, inf, huge, stale, reordered, duplicated):
+
+* ``|torque| <= effective_cap`` where the effective cap is
+  ``min(torque_cap, device_hard_cap, max_lateral_accel / accel_per_torque)``;
+* ``|torque[k] - torque[k-1]| <= slew_rate * (now[k] - now[k-1])``; a clock that
+  does not advance (or is not finite) freezes the torque;
+* the assistance silent for more than ``assist_timeout`` (default 20 ms) fades
+  the torque linearly to zero in at most ``fade_time`` (default 60 ms, so zero
+  at the latest 80 ms after the last command);
+* the driver/simulator input silent for more than ``input_timeout`` (or never
+  received) brings the torque to zero at the full slew rate;
+* the driver pushing against the assistance by more than ``override_torque``
+  for ``override_time`` fades the assistance out until the driver lets go;
+* an emergency stop is latched until :meth:`SafetySupervisor.clear_emergency_stop`;
+* ISO 11270: the torque the assistance may apply is bounded so that the
+  lateral acceleration it induces (``accel_per_torque * torque``, a steady-state
+  gain from torque to a_y) stays within ``max_lateral_accel`` (3 m/s^2) and the
+  rate at which it raises it within ``max_lateral_jerk`` (5 m/s^3); the measured
+  lateral acceleration and jerk are monitored too, and the assistance fades out
+  while a measured limit is exceeded in the direction the assistance pushes.
+
+Time is the supervisor's own clock in seconds (the adapter's
+``time.monotonic()``); sample stamps are on the same clock (the adapter stamps
+on receipt). Torques in N m, left positive.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+from ..errors import InputError
+
+#: Event kinds. The first nine are the names of ``ecopilot.v1.SafetyEvent.Kind``;
+#: the ISO 11270 monitors add two more (published with kind KIND_UNSPECIFIED
+#: and the name in the reason when the schema lacks them).
+EVENT_KINDS = (
+    "TORQUE_LIMIT", "RATE_LIMIT", "DRIVER_OVERRIDE", "STALE_INPUT", "NON_FINITE_INPUT",
+    "BAD_MESSAGE", "SERVICE_RESTART", "EMERGENCY_STOP", "RESUMED",
+    "LATERAL_ACCELERATION", "LATERAL_JERK",
+)
+
+#: Supervisor modes, in decreasing priority.
+MODES = ("estop", "input_stale", "assist_stale", "override", "lateral", "active")
+
+
+@dataclass(frozen=True)
+class SafetyEvent:
+    """One intervention of the supervisor.
+
+    Attributes
+    ----------
+    t : float
+        Supervisor time of the event [s].
+    kind : str
+        One of :data:`EVENT_KINDS`.
+    reason : str
+        One line for the operator and the recording.
+    value, limit : float
+        The value that triggered the event and the limit it was compared with
+        (unit by kind: N m, N m/s, s, m/s^2, m/s^3); NaN when not applicable.
+    source : str
+        The input stream concerned (``"assist"``, ``"driver"``, ``"vehicle"``,
+        ``"command"``) or ``""``.
+    """
+
+    t: float
+    kind: str
+    reason: str
+    value: float = math.nan
+    limit: float = math.nan
+    source: str = ""
+
+
+@dataclass(frozen=True)
+class SafetyOutput:
+    """Result of one :meth:`SafetySupervisor.step`.
+
+    Attributes
+    ----------
+    torque : float
+        Torque to apply [N m], bounded.
+    requested : float
+        Assistance torque requested (last fresh command, 0 when none) [N m].
+    magnitude_limited, rate_limited : bool
+        Whether the cap / the rate limit clipped the torque this step.
+    cut : bool
+        True when the supervisor is fading or holding the assistance at zero.
+    mode : str
+        One of :data:`MODES`.
+    events : list of SafetyEvent
+        Interventions since the previous step (including input rejections).
+    """
+
+    torque: float
+    requested: float
+    magnitude_limited: bool
+    rate_limited: bool
+    cut: bool
+    mode: str
+    events: list[SafetyEvent] = field(default_factory=list)
+
+
+def _num(name: str, value: Any, *, positive: bool = True, allow_zero: bool = False) -> float:
+    if isinstance(value, bool):
+        raise InputError(f"safety.{name} must be a number, got {value!r}")
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise InputError(f"safety.{name} must be a number, got {value!r}") from None
+    if not math.isfinite(v):
+        raise InputError(f"safety.{name} must be finite, got {value!r}")
+    if positive and (v < 0.0 or (v == 0.0 and not allow_zero)):
+        raise InputError(f"safety.{name} must be {'>= 0' if allow_zero else '> 0'}, got {value!r}")
+    return v
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """Limits of the safety supervisor (SI units).
+
+    Attributes
+    ----------
+    torque_cap : float
+        Largest assistance torque magnitude [N m] (default 3).
+    device_hard_cap : float
+        The device's own hard cap [N m]; ``torque_cap`` may not exceed it.
+    slew_rate : float
+        Largest torque rate [N m/s]; must allow the fade (``slew_rate * fade_time >= torque_cap``).
+    assist_timeout : float
+        Assistance silent for longer than this starts the fade [s] (default 0.020).
+    fade_time : float
+        Time to fade from ``torque_cap`` to zero [s] (default 0.060).
+    input_timeout : float
+        Driver/simulator input silent for longer than this: zero torque [s] (default 0.050).
+    override_torque : float
+        Driver torque against the assistance that counts as an override [N m].
+    override_time : float
+        How long the driver must push against it before the fade-out [s].
+    release_torque : float
+        Driver torque below which an override ends [N m].
+    release_time : float
+        How long the driver must stay below ``release_torque`` before re-engaging [s].
+    max_lateral_accel : float
+        ISO 11270 induced lateral acceleration limit [m/s^2] (default 3).
+    max_lateral_jerk : float
+        ISO 11270 lateral jerk limit [m/s^3] (default 5).
+    accel_per_torque : float
+        Steady-state lateral acceleration per N m of column torque [m/s^2 / N m]
+        used to bound the induced acceleration and jerk; 0 disables the model bound
+        (see :func:`accel_per_torque_from_vehicle`).
+    jerk_filter_time : float
+        Time constant of the low-pass filter on the measured a_y before it is
+        differentiated [s].
+    lateral_hold_time : float
+        After a measured ISO limit exceedance, how long the measurements must stay
+        within the limits before the assistance re-engages [s].
+    max_future : float
+        Largest tolerated lead of a sample stamp over the supervisor clock [s].
+    """
+
+    torque_cap: float = 3.0
+    device_hard_cap: float = 10.0
+    slew_rate: float = 60.0
+    assist_timeout: float = 0.020
+    fade_time: float = 0.060
+    input_timeout: float = 0.050
+    override_torque: float = 3.0
+    override_time: float = 0.20
+    release_torque: float = 1.0
+    release_time: float = 0.50
+    max_lateral_accel: float = 3.0
+    max_lateral_jerk: float = 5.0
+    accel_per_torque: float = 0.0
+    jerk_filter_time: float = 0.05
+    lateral_hold_time: float = 0.50
+    max_future: float = 0.005
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            zero_ok = f.name in ("accel_per_torque", "max_future", "release_torque")
+            object.__setattr__(self, f.name, _num(f.name, getattr(self, f.name), allow_zero=zero_ok))
+        if self.torque_cap > self.device_hard_cap:
+            raise InputError(
+                f"safety.torque_cap = {self.torque_cap} N m exceeds safety.device_hard_cap = "
+                f"{self.device_hard_cap} N m"
+            )
+        if self.slew_rate * self.fade_time < self.torque_cap * (1.0 - 1e-12):
+            raise InputError(
+                f"safety.slew_rate = {self.slew_rate} N m/s cannot fade safety.torque_cap = "
+                f"{self.torque_cap} N m within safety.fade_time = {self.fade_time} s "
+                f"(needs >= {self.torque_cap / self.fade_time:g} N m/s)"
+            )
+        if self.release_torque > self.override_torque:
+            raise InputError(
+                f"safety.release_torque = {self.release_torque} N m exceeds "
+                f"safety.override_torque = {self.override_torque} N m"
+            )
+
+    @property
+    def effective_cap(self) -> float:
+        """Largest torque magnitude the supervisor ever outputs [N m]."""
+        cap = min(self.torque_cap, self.device_hard_cap)
+        if self.accel_per_torque > 0.0:
+            cap = min(cap, self.max_lateral_accel / self.accel_per_torque)
+        return cap
+
+    @property
+    def rise_rate(self) -> float:
+        """Largest rate of a torque magnitude increase [N m/s] (slew and ISO jerk bound)."""
+        rate = self.slew_rate
+        if self.accel_per_torque > 0.0:
+            rate = min(rate, self.max_lateral_jerk / self.accel_per_torque)
+        return rate
+
+    @property
+    def fade_rate(self) -> float:
+        """Rate of a fade-out [N m/s]: ``torque_cap / fade_time`` (<= slew_rate)."""
+        return min(self.slew_rate, self.torque_cap / self.fade_time)
+
+    def replace(self, **changes: Any) -> "SafetyConfig":
+        """A copy with some fields changed (names checked)."""
+        return SafetyConfig.from_mapping({**dataclasses.asdict(self), **changes})
+
+    @classmethod
+    def from_mapping(cls, data: Mapping[str, Any], where: str = "safety") -> "SafetyConfig":
+        """Build from a mapping (e.g. the ``[safety]`` table of a profile); unknown keys rejected."""
+        if not isinstance(data, Mapping):
+            raise InputError(f"{where} must be a table, got {data!r}")
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise InputError(
+                f"unknown {where} key(s) {', '.join(map(repr, unknown))}; known: {', '.join(sorted(names))}"
+            )
+        return cls(**dict(data))
+
+
+def accel_per_torque_from_vehicle(vp: Any = None, speed: float = 18.0) -> float:
+    """Steady-state lateral acceleration per N m of column torque, hands off the wheel.
+
+    Computed from the vehicle-road model (``services.vehicle.model``) without the
+    road-relative states: ``a_y / T`` at equilibrium of (beta, r, delta, delta').
+    It is the largest quasi-static gain (a driver holding the wheel lowers it),
+    hence a conservative bound for the ISO 11270 induced-acceleration check.
+
+    Parameters
+    ----------
+    vp : VehicleParams, optional
+        Vehicle parameter set (default LS2N).
+    speed : float
+        Longitudinal speed [m/s].
+
+    Returns
+    -------
+    float
+        Gain [m/s^2 per N m] (absolute value).
+    """
+    import numpy as np
+
+    from ..vehicle.model import vehicle_road_matrices
+    from ..vehicle.params import LS2N
+
+    m = vehicle_road_matrices(vp if vp is not None else LS2N, speed)
+    idx = [0, 1, 4, 5]
+    a = m.A[np.ix_(idx, idx)]
+    x = -np.linalg.solve(a, m.B_t[idx])
+    return float(abs(m.C_ay[idx] @ x))
+
+
+@dataclass
+class _Stream:
+    """Last accepted sample of one input stream."""
+
+    t: float = -math.inf
+    seq: int | None = None
+    value: float = 0.0
+    received: int = 0
+    rejected: int = 0
+    stale: bool = True
+    reported: bool = False
+
+
+class SafetySupervisor:
+    """Bounds the assistance torque; see the module docstring for the guarantees.
+
+    Typical use in an adapter loop::
+
+        sup = SafetySupervisor(SafetyConfig())
+        ...  # on receipt: sup.on_assist(cmd.torque, time.monotonic(), cmd.header.seq)
+        out = sup.step(time.monotonic())
+        device.set_torque(out.torque); publish(out.events)
+
+    Parameters
+    ----------
+    config : SafetyConfig
+        Limits.
+    """
+
+    def __init__(self, config: SafetyConfig | None = None) -> None:
+        self.config = config if config is not None else SafetyConfig()
+        self._now: float | None = None
+        self._torque = 0.0
+        self._assist = _Stream()
+        self._driver = _Stream()
+        self._vehicle = _Stream()
+        self._ay_filt: float | None = None
+        self._jerk = 0.0
+        self._estop = False
+        self._estop_reason = ""
+        self._override_since: float | None = None
+        self._override = False
+        self._release_since: float | None = None
+        self._lateral = False
+        self._lateral_ok_since: float | None = None
+        self._mode = "input_stale"
+        self._mag_limited = False
+        self._rate_limited = False
+        self._pending: list[SafetyEvent] = []
+        self.counters: dict[str, int] = {k: 0 for k in EVENT_KINDS}
+
+    # ------------------------------------------------------------------ state
+    @property
+    def torque(self) -> float:
+        """Last torque output [N m]."""
+        return self._torque
+
+    @property
+    def mode(self) -> str:
+        """Current mode (one of :data:`MODES`)."""
+        return self._mode
+
+    @property
+    def estopped(self) -> bool:
+        """True while an emergency stop is latched."""
+        return self._estop
+
+    # ------------------------------------------------------------------ inputs
+    def _event(self, t: float, kind: str, reason: str, value: float = math.nan,
+               limit: float = math.nan, source: str = "") -> None:
+        self.counters[kind] = self.counters.get(kind, 0) + 1
+        self._pending.append(SafetyEvent(t, kind, reason, float(value), float(limit), source))
+
+    def _accept(self, stream: _Stream, name: str, value: Any, t: Any, seq: Any) -> bool:
+        ref = self._now if self._now is not None else math.nan
+        try:
+            tv = float(t)
+            v = float(value)
+        except (TypeError, ValueError, OverflowError):
+            stream.rejected += 1
+            self._event(ref, "BAD_MESSAGE", f"{name} sample not a number: value={value!r} t={t!r}",
+                        source=name)
+            return False
+        if not math.isfinite(tv) or not math.isfinite(v):
+            stream.rejected += 1
+            self._event(ref, "NON_FINITE_INPUT", f"{name} sample not finite: value={v!r} t={tv!r}",
+                        value=v if math.isfinite(v) else math.nan, source=name)
+            return False
+        if self._now is not None and tv > self._now + self.config.max_future:
+            stream.rejected += 1
+            self._event(ref, "BAD_MESSAGE", f"{name} sample stamped {tv - self._now:.6g} s in the future",
+                        value=tv - self._now, limit=self.config.max_future, source=name)
+            return False
+        if seq is not None:
+            try:
+                sq = int(seq)
+            except (TypeError, ValueError, OverflowError):
+                sq = None
+            if sq is not None and stream.seq is not None and sq <= stream.seq:
+                stream.rejected += 1  # duplicate or reordered: silently counted
+                return False
+            stream.seq = sq
+        if tv <= stream.t and seq is None:
+            stream.rejected += 1  # duplicate or reordered stamp
+            return False
+        if tv < stream.t:
+            stream.rejected += 1  # older than what we hold (reordered with a newer seq)
+            return False
+        stream.t = tv
+        stream.value = v
+        stream.received += 1
+        return True
+
+    def on_assist(self, torque: Any, t: Any, seq: Any = None) -> bool:
+        """Assistance torque command [N m] stamped ``t`` [s]. Returns True when accepted."""
+        return self._accept(self._assist, "assist", torque, t, seq)
+
+    def on_driver(self, torque: Any, t: Any, seq: Any = None) -> bool:
+        """Driver/simulator input: driver torque [N m] stamped ``t`` [s] (also the liveness of the input)."""
+        return self._accept(self._driver, "driver", torque, t, seq)
+
+    def on_vehicle(self, lateral_acceleration: Any, t: Any, seq: Any = None) -> bool:
+        """Measured lateral acceleration a_y [m/s^2] stamped ``t`` [s] (updates the jerk estimate)."""
+        prev_t = self._vehicle.t
+        if not self._accept(self._vehicle, "vehicle", lateral_acceleration, t, seq):
+            return False
+        a = self._vehicle.value
+        if self._ay_filt is None or not math.isfinite(prev_t):
+            self._ay_filt, self._jerk = a, 0.0
+            return True
+        dt = self._vehicle.t - prev_t
+        if dt <= 0.0:
+            return True
+        alpha = dt / (self.config.jerk_filter_time + dt)
+        new = self._ay_filt + alpha * (a - self._ay_filt)
+        self._jerk = (new - self._ay_filt) / dt
+        self._ay_filt = new
+        return True
+
+    def assist_lost(self, t: Any, reason: str = "assistance liveliness lost") -> None:
+        """The assistance process is known dead (liveliness): start the fade now, not at the timeout."""
+        self._assist.t = -math.inf
+        self._event(self._now if self._now is not None else math.nan, "SERVICE_RESTART", reason,
+                    source="assist")
+
+    def emergency_stop(self, t: Any = None, reason: str = "emergency stop") -> None:
+        """Latch an emergency stop: torque to zero at the full slew rate, held until cleared."""
+        if not self._estop:
+            self._estop = True
+            self._estop_reason = str(reason)
+            self._event(self._now if self._now is not None else math.nan, "EMERGENCY_STOP",
+                        str(reason), source="command")
+
+    def clear_emergency_stop(self, t: Any = None, reason: str = "emergency stop cleared") -> None:
+        """Release a latched emergency stop (operator action)."""
+        if self._estop:
+            self._estop = False
+            self._event(self._now if self._now is not None else math.nan, "RESUMED", str(reason),
+                        source="command")
+
+    # ------------------------------------------------------------------ step
+    def _fresh(self, s: _Stream, now: float, timeout: float) -> bool:
+        return math.isfinite(s.t) and (now - s.t) <= timeout and s.t <= now + self.config.max_future
+
+    def step(self, now: Any) -> SafetyOutput:
+        """Advance to time ``now`` [s] and return the torque to apply.
+
+        A ``now`` that is not finite or earlier than the previous one does not
+        advance the clock: the torque is held (it cannot move without time).
+        """
+        c = self.config
+        try:
+            nv = float(now)
+        except (TypeError, ValueError, OverflowError):
+            nv = math.nan
+        if not math.isfinite(nv) or (self._now is not None and nv < self._now):
+            self._event(self._now if self._now is not None else math.nan, "BAD_MESSAGE",
+                        f"supervisor clock not advancing: now={now!r}", source="clock")
+            return self._output(self._assist_request(), False, False)
+        dt = 0.0 if self._now is None else nv - self._now
+        self._now = nv
+
+        assist_fresh = self._fresh(self._assist, nv, c.assist_timeout)
+        driver_fresh = self._fresh(self._driver, nv, c.input_timeout)
+        request = self._assist.value if assist_fresh else 0.0
+
+        # staleness transitions (events once per transition)
+        for s, fresh, name, to in ((self._assist, assist_fresh, "assist", c.assist_timeout),
+                                   (self._driver, driver_fresh, "driver", c.input_timeout)):
+            if fresh and s.stale:
+                s.stale = False
+                if s.reported:
+                    s.reported = False
+                    self._event(nv, "RESUMED", f"{name} input fresh again", source=name)
+            elif not fresh and not s.stale:
+                s.stale = True
+                s.reported = True
+                age = nv - s.t if math.isfinite(s.t) else math.inf
+                self._event(nv, "STALE_INPUT", f"{name} input silent for more than {to * 1e3:g} ms",
+                            value=age if math.isfinite(age) else math.nan, limit=to, source=name)
+
+        self._update_override(nv, request, driver_fresh)
+        self._update_lateral(nv)
+
+        if self._estop:
+            mode, target, rate = "estop", 0.0, c.slew_rate
+        elif not driver_fresh:
+            mode, target, rate = "input_stale", 0.0, c.slew_rate
+        elif not assist_fresh:
+            mode, target, rate = "assist_stale", 0.0, c.fade_rate
+        elif self._override:
+            mode, target, rate = "override", 0.0, c.fade_rate
+        elif self._lateral:
+            mode, target, rate = "lateral", 0.0, c.fade_rate
+        else:
+            mode, target, rate = "active", request, c.slew_rate
+        self._mode = mode
+
+        cap = c.effective_cap
+        mag_limited = abs(target) > cap
+        target = max(-cap, min(cap, target))
+        prev = self._torque
+        shrinking = abs(target) <= abs(prev) and target * prev >= 0.0
+        if not shrinking:
+            rate = min(rate, c.rise_rate)
+        step_max = rate * dt
+        delta = target - prev
+        rate_limited = abs(delta) > step_max + 1e-12
+        if rate_limited:
+            delta = step_max if delta > 0 else -step_max
+        new = prev + delta
+        if not math.isfinite(new):  # cannot happen with finite inputs; belt and braces
+            new = prev
+        self._torque = max(-cap, min(cap, new))
+
+        if mode == "active":
+            if mag_limited and not self._mag_limited:
+                self._event(nv, "TORQUE_LIMIT", "assistance torque clipped to the cap",
+                            value=request, limit=cap, source="assist")
+            if rate_limited and not self._rate_limited:
+                self._event(nv, "RATE_LIMIT", "assistance torque rate clipped",
+                            value=(target - prev) / dt if dt > 0 else math.inf,
+                            limit=c.rise_rate if not shrinking else c.slew_rate, source="assist")
+        self._mag_limited = mag_limited and mode == "active"
+        self._rate_limited = rate_limited and mode == "active"
+        return self._output(request, mag_limited, rate_limited)
+
+    def _assist_request(self) -> float:
+        if self._now is not None and self._fresh(self._assist, self._now, self.config.assist_timeout):
+            return self._assist.value
+        return 0.0
+
+    def _output(self, request: float, mag: bool, rate: bool) -> SafetyOutput:
+        events, self._pending = self._pending, []
+        return SafetyOutput(
+            torque=self._torque, requested=request, magnitude_limited=mag, rate_limited=rate,
+            cut=self._mode != "active", mode=self._mode, events=events,
+        )
+
+    def _update_override(self, now: float, request: float, driver_fresh: bool) -> None:
+        c = self.config
+        drv = self._driver.value if driver_fresh else 0.0
+        if not self._override:
+            opposing = request * drv < 0.0 and abs(drv) >= c.override_torque
+            if opposing:
+                if self._override_since is None:
+                    self._override_since = now
+                if now - self._override_since >= c.override_time:
+                    self._override = True
+                    self._release_since = None
+                    self._event(now, "DRIVER_OVERRIDE",
+                                f"driver torque against the assistance for {c.override_time:g} s",
+                                value=drv, limit=c.override_torque, source="driver")
+            else:
+                self._override_since = None
+        else:
+            if abs(drv) < c.release_torque or request * drv >= 0.0:
+                if self._release_since is None:
+                    self._release_since = now
+                if now - self._release_since >= c.release_time:
+                    self._override = False
+                    self._override_since = None
+                    self._event(now, "RESUMED", "driver released: assistance re-engages",
+                                value=drv, limit=c.release_torque, source="driver")
+            else:
+                self._release_since = None
+
+    def _update_lateral(self, now: float) -> None:
+        c = self.config
+        if not self._fresh(self._vehicle, now, max(c.input_timeout, 0.1)) or self._ay_filt is None:
+            ay, jerk = 0.0, 0.0
+        else:
+            ay, jerk = self._vehicle.value, self._jerk
+        push = self._torque
+        over_a = abs(ay) > c.max_lateral_accel and ay * push > 0.0
+        over_j = abs(jerk) > c.max_lateral_jerk and jerk * push > 0.0
+        if over_a or over_j:
+            self._lateral_ok_since = None
+            if not self._lateral:
+                self._lateral = True
+                if over_a:
+                    self._event(now, "LATERAL_ACCELERATION",
+                                "ISO 11270: lateral acceleration over the limit in the assistance's direction",
+                                value=ay, limit=c.max_lateral_accel, source="vehicle")
+                else:
+                    self._event(now, "LATERAL_JERK",
+                                "ISO 11270: lateral jerk over the limit in the assistance's direction",
+                                value=jerk, limit=c.max_lateral_jerk, source="vehicle")
+        elif self._lateral:
+            within = abs(ay) <= c.max_lateral_accel and abs(jerk) <= c.max_lateral_jerk
+            if within:
+                if self._lateral_ok_since is None:
+                    self._lateral_ok_since = now
+                if now - self._lateral_ok_since >= c.lateral_hold_time:
+                    self._lateral = False
+                    self._event(now, "RESUMED", "lateral acceleration and jerk within ISO 11270 limits",
+                                value=ay, limit=c.max_lateral_accel, source="vehicle")
+            else:
+                self._lateral_ok_since = None
