@@ -1,0 +1,96 @@
+"""The driver model as a discrete-time stepper (the virtual participant of the runtime).
+
+Inputs are sampled and held (zero-order) over each step, as a service receiving them
+over the bus sees them: ``u = [theta_far, theta_near, delta_d, Gamma_s - Gamma_a]``.
+With ``delay="exact"`` the visual delay is a delay line of the sampled command (linearly
+interpolated for a fractional number of samples), first-order held into the
+neuromuscular part; with ``delay="pade"`` the design model's Pade state is used.
+
+The in-process co-simulation (:mod:`services.simulation.core`, scheme ``cosim``) uses the
+same matrices, so a distributed lockstep run reproduces it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..errors import InputError
+from ..simulation.discrete import c2d_foh, c2d_zoh
+from .model import driver_matrices
+from .params import DriverParams
+
+
+class DriverStepper:
+    """``x[k+1] = Phi x[k] + Gu u[k]``, driver torque ``C_torque @ x[k]`` (no feedthrough).
+
+    Parameters
+    ----------
+    dp : driver parameters; ``speed`` [m/s]; ``dt`` [s]; ``delay`` ``"pade"`` or ``"exact"``.
+
+    Attributes
+    ----------
+    Phi : (n, n); Gu : (n, 4); C_torque : (n,); n : state dimension (with the delay line).
+    """
+
+    def __init__(self, dp: DriverParams, speed: float, dt: float, delay: str = "exact") -> None:
+        if delay not in ("pade", "exact"):
+            raise InputError(f"delay must be 'pade' or 'exact', got {delay!r}")
+        if not (dt > 0 and math.isfinite(dt)):
+            raise InputError(f"dt must be > 0, got {dt!r}")
+        self.params, self.speed, self.dt, self.delay = dp, float(speed), float(dt), delay
+        if delay == "pade":
+            dm = driver_matrices(dp, speed, "pade")
+            self.Phi, self.Gu = c2d_zoh(dm.A, dm.B, dt)
+            self.C_torque = dm.C[0].copy()
+        else:
+            if dt > dp.tau_p + 1e-12:
+                raise InputError(f"dt = {dt} s exceeds tau_p = {dp.tau_p} s: the exact delay needs dt <= tau_p")
+            dm = driver_matrices(dp, speed, "split")
+            nd = dm.A.shape[0]
+            Phi_x, Gx = c2d_zoh(dm.A, dm.B[:, :4], dt)
+            _, h0, h1 = c2d_foh(dm.A, dm.B[:, 4:5], dt)
+            h0, h1 = h0[:, 0], h1[:, 0]
+            ratio = dp.tau_p / dt
+            m = int(math.floor(ratio + 1e-9))
+            f = ratio - m
+            if f < 1e-9:
+                f = 0.0
+            L = m + 1
+            n = nd + L
+            Cu, Du = dm.C[1], dm.D[1, :4]     # command u_v = Cu x + Du u
+            Phi = np.zeros((n, n))
+            Gu = np.zeros((n, 4))
+            Phi[:nd, :nd] = Phi_x
+            Gu[:nd] = Gx
+            Phi[:nd, nd + m - 1] += h0 * (1 - f)
+            Phi[:nd, nd + m] += h0 * f
+            if m >= 2:
+                Phi[:nd, nd + m - 2] += h1 * (1 - f)
+            else:
+                Phi[:nd, :nd] += np.outer(h1 * (1 - f), Cu)
+                Gu[:nd] += np.outer(h1 * (1 - f), Du)
+            Phi[:nd, nd + m - 1] += h1 * f
+            Phi[nd, :nd] = Cu
+            Gu[nd] = Du
+            for i in range(1, L):
+                Phi[nd + i, nd + i - 1] = 1.0
+            self.Phi, self.Gu = Phi, Gu
+            self.C_torque = np.concatenate([dm.C[0], np.zeros(L)])
+        self.n = self.Phi.shape[0]
+        self.x = np.zeros(self.n)
+
+    @property
+    def torque(self) -> float:
+        """Driver torque at the current sample [N m] (before any remnant)."""
+        return float(self.C_torque @ self.x)
+
+    def step(self, theta_far: float, theta_near: float, steering_angle: float, aligning_minus_assist: float) -> float:
+        """Advance one sample with the inputs held; returns the torque at the new sample [N m]."""
+        u = np.array([theta_far, theta_near, steering_angle, aligning_minus_assist], dtype=float)
+        self.x = self.Phi @ self.x + self.Gu @ u
+        return self.torque
+
+    def reset(self) -> None:
+        self.x = np.zeros(self.n)
