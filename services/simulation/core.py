@@ -146,19 +146,40 @@ class SimResult:
         return run_indicators(self.signals, self.scenario.dt, deadband=deadband)
 
 
+class RemnantGenerator:
+    """Seeded driver remnant [N m], sample by sample: white noise through a first-order
+    low-pass at ``cutoff_hz``, stationary from the first sample, rms ``rms``.
+
+    :func:`remnant` gives the same sequence in one call (the driver service streams it).
+    """
+
+    def __init__(self, dt: float, rms: float, cutoff_hz: float, seed: int) -> None:
+        self.a = math.exp(-2.0 * math.pi * cutoff_hz * dt)
+        self.rms = float(rms)
+        self.gain = math.sqrt((1.0 + self.a) / (1.0 - self.a)) * (1.0 - self.a)
+        self.rng = np.random.default_rng(seed)
+        self.y = self.rng.standard_normal()   # stationary start (unit variance)
+
+    def next(self) -> float:
+        """The remnant at the current sample, then advance."""
+        out = self.rms * self.y
+        self.y = self.a * self.y + self.gain * self.rng.standard_normal()
+        return out
+
+
 def remnant(n: int, dt: float, rms: float, cutoff_hz: float, seed: int) -> np.ndarray:
-    """Seeded driver remnant [N m]: white noise through a first-order low-pass, stationary from
-    the first sample, scaled so its rms is ``rms``."""
+    """``n`` samples of :class:`RemnantGenerator` (vectorised; zeros when ``rms`` is 0)."""
     if rms == 0.0:
         return np.zeros(n)
-    rng = np.random.default_rng(seed)
-    a = math.exp(-2.0 * math.pi * cutoff_hz * dt)
-    w = rng.standard_normal(n) * math.sqrt((1.0 + a) / (1.0 - a)) * (1.0 - a)
+    gen = RemnantGenerator(dt, rms, cutoff_hz, seed)
+    w = gen.rng.standard_normal(n - 1) * gen.gain
     from scipy.signal import lfilter
 
-    y0 = rng.standard_normal()
-    y = lfilter([1.0 - a], [1.0, -a], w, zi=[a * y0])[0]
-    return rms * y
+    y = np.empty(n)
+    y[0] = gen.y
+    if n > 1:
+        y[1:] = lfilter([1.0], [1.0, -gen.a], w, zi=[gen.a * gen.y])[0]
+    return gen.rms * y
 
 
 @dataclass(frozen=True)
@@ -230,12 +251,12 @@ def _monolithic(sc: Scenario) -> _Loop:
 def _cosim(sc: Scenario) -> _Loop:
     """Vehicle and driver discretised separately, coupled by samples (see module doc)."""
     vp, dp, v, dt = sc.vehicle, sc.driver, sc.speed, sc.dt
-    vm = vehicle_road_matrices(vp, v)
-    # vehicle: column torque ZOH; wind and curvature FOH
-    Phi_v, Gt = c2d_zoh(vm.A, vm.B_t[:, None], dt)
-    _, Gv0, Gv1 = c2d_foh(vm.A, np.column_stack([vm.B_w, vm.B_rho]), dt)
     from ..driver.stepper import DriverStepper
+    from ..vehicle.stepper import VehicleStepper
 
+    veh = VehicleStepper(vp, v, dt)
+    vm = veh.m
+    Phi_v, Gt, Gv0, Gv1 = veh.Phi, veh.Gt[:, None], veh.G0, veh.G1
     drv = DriverStepper(dp, v, dt, delay=sc.delay)
     nd = drv.n
     N = 6 + nd
