@@ -1,0 +1,97 @@
+"""Latency probe (pure core): round trip from an adapter's publication to the torque coming back.
+
+The adapter calls :meth:`LatencyProbe.sent` with a key when it publishes a
+sample (the vehicle step, or the driver-input sequence number) and
+:meth:`LatencyProbe.received` when an assistance command answers it. When the
+command carries the key it answers (``AssistCommand.step``), the match is
+exact; otherwise ``received(None, t)`` pairs the command with the oldest
+publication not yet answered (an upper bound of the round trip).
+Statistics (p50, p99, max) are over the last ``window`` round trips.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict, deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import InputError
+
+
+@dataclass(frozen=True)
+class LatencyStats:
+    """Round-trip statistics over the window [s]; NaN when empty."""
+
+    count: int
+    p50: float
+    p99: float
+    max: float
+    unanswered: int
+
+    def line(self) -> str:
+        """One line for logs and ``ServiceHealth.detail`` (milliseconds)."""
+        return (f"rtt_ms p50={self.p50 * 1e3:.3f} p99={self.p99 * 1e3:.3f} max={self.max * 1e3:.3f} "
+                f"n={self.count} unanswered={self.unanswered}")
+
+
+class LatencyProbe:
+    """Continuous round-trip measurement.
+
+    Parameters
+    ----------
+    window : int
+        Number of most recent round trips kept for the statistics.
+    max_pending : int
+        Publications kept waiting for an answer; older ones count as unanswered.
+    """
+
+    def __init__(self, window: int = 2000, max_pending: int = 1000) -> None:
+        if not isinstance(window, int) or window < 1:
+            raise InputError(f"latency window must be an integer >= 1, got {window!r}")
+        if not isinstance(max_pending, int) or max_pending < 1:
+            raise InputError(f"latency max_pending must be an integer >= 1, got {max_pending!r}")
+        self._rtts: deque[float] = deque(maxlen=window)
+        self._pending: OrderedDict[int, float] = OrderedDict()
+        self._max_pending = max_pending
+        self.unanswered = 0
+
+    def sent(self, key: int, t: float) -> None:
+        """A publication identified by ``key`` left at time ``t`` [s]."""
+        if key in self._pending:
+            return
+        self._pending[key] = t
+        while len(self._pending) > self._max_pending:
+            self._pending.popitem(last=False)
+            self.unanswered += 1
+
+    def received(self, key: int | None, t: float) -> float | None:
+        """An answer to ``key`` (None: to the oldest pending) arrived at ``t``; returns the RTT [s]."""
+        if key is None:
+            if not self._pending:
+                return None
+            k0, t0 = self._pending.popitem(last=False)
+            # the answer covers every publication up to now; drop them without counting loss
+            self._pending.clear()
+        else:
+            t0 = self._pending.pop(key, None)
+            if t0 is None:
+                return None
+            # older publications were answered by a newer one or lost
+            for k in [k for k in self._pending if k < key]:
+                del self._pending[k]
+                self.unanswered += 1
+        rtt = t - t0
+        if not math.isfinite(rtt) or rtt < 0:
+            return None
+        self._rtts.append(rtt)
+        return rtt
+
+    def stats(self) -> LatencyStats:
+        """p50, p99 and max of the round trips in the window."""
+        if not self._rtts:
+            return LatencyStats(0, math.nan, math.nan, math.nan, self.unanswered)
+        a = np.fromiter(self._rtts, float)
+        return LatencyStats(len(a), float(np.percentile(a, 50)), float(np.percentile(a, 99)),
+                            float(a.max()), self.unanswered)
