@@ -1,0 +1,348 @@
+"""Force-feedback wheel adapter (Linux evdev): wheel angle in, constant-force torque out.
+
+The adapter talks to the device through the small subset of
+``evdev.InputDevice`` it needs (the *evdev boundary*, :class:`EvdevLike`):
+``absinfo(code)``, ``write(type, code, value)``, ``upload_effect(effect)``,
+``erase_effect(id)``, ``close()``. A real wheel is opened with
+:func:`open_evdev` (python-evdev, optional extra ``ecopilot[wheel]``); tests
+pass an equivalent fake.
+
+What it does with the device:
+
+* turns autocentre off (``EV_FF/FF_AUTOCENTER = 0``) and sets the FF gain to full scale,
+  so that the only torque on the wheel is the one ecopilot commands;
+* uploads one ``FF_CONSTANT`` effect and, for every new torque, re-uploads it *under the
+  same id* (no effect leak, no gap); at most ``max_update_hz`` uploads per second
+  (wheels take ~500 Hz), a zero torque is always sent at once;
+* keeps the effect from expiring: the replay length is 0xFFFF ms (~65 s), so the effect is
+  re-uploaded and re-played at least every ``keepalive`` seconds (default 10 s) even when the
+  torque does not change;
+* calibration: N m -> device level ``level = round(32767 * sign * T / full_scale_torque)``,
+  clipped to ``device_hard_cap`` [N m] and to the int16 range; raw axis -> rad with the
+  lock-to-lock range and the sign of the angle;
+* zero torque on exit, signal or crash: :meth:`WheelSource.close` uploads a zero level,
+  stops and erases the effect; :func:`install_exit_guards` calls it from ``atexit`` and from
+  SIGTERM/SIGINT/SIGHUP/SIGQUIT handlers. SIGKILL cannot be caught: the kernel erases the
+  effects of a closed event file (process death closes it), which stops them.
+"""
+
+from __future__ import annotations
+
+import atexit
+import logging
+import math
+import signal
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, Protocol
+
+from ..errors import InputError
+from .contract import InputFrame, OutputFrame
+
+log = logging.getLogger(__name__)
+
+# Linux input event codes (linux/input-event-codes.h), so the module works without evdev.
+EV_FF = 0x15
+FF_CONSTANT = 0x52
+FF_GAIN = 0x60
+FF_AUTOCENTER = 0x61
+ABS_X = 0x00
+#: Longest replay length the kernel accepts [ms] (~65 s); the adapter refreshes before that.
+MAX_LENGTH_MS = 0xFFFF
+#: Effect direction for a wheel: 0x4000 (the "left" direction of the Linux FF API).
+WHEEL_DIRECTION = 0x4000
+LEVEL_MAX = 32767
+
+
+class EvdevLike(Protocol):
+    """The part of ``evdev.InputDevice`` the wheel adapter uses."""
+
+    def absinfo(self, axis_num: int) -> Any: ...  # .value, .min, .max
+
+    def write(self, etype: int, code: int, value: int) -> None: ...
+
+    def upload_effect(self, effect: Any) -> int: ...
+
+    def erase_effect(self, ff_id: int) -> None: ...
+
+    def close(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class WheelCalibration:
+    """Device calibration (SI, left positive).
+
+    Attributes
+    ----------
+    full_scale_torque : float
+        Torque at level 32767 [N m] (e.g. ~2.3 N m for a Logitech G29; measure it on the rig).
+    torque_sign : int
+        +1 if a positive level turns the wheel to the left, else -1.
+    device_hard_cap : float
+        Torque never exceeded at the device, whatever the supervisor asks [N m].
+    lock_to_lock : float
+        Wheel angle range over the whole axis [rad] (900 deg = 15.708 rad).
+    angle_sign : int
+        +1 if the axis value grows when turning left, else -1.
+    axis : int
+        Absolute axis code of the wheel angle (ABS_X = 0).
+    max_update_hz : float
+        Largest effect upload rate [Hz].
+    keepalive : float
+        Longest time between two uploads/plays of the effect [s] (< 65 s).
+    rate_filter_time : float
+        Time constant of the low-pass filter on the differentiated angle [s].
+    """
+
+    full_scale_torque: float = 2.5
+    torque_sign: int = 1
+    device_hard_cap: float = 2.5
+    lock_to_lock: float = 900.0 * math.pi / 180.0
+    angle_sign: int = 1
+    axis: int = ABS_X
+    max_update_hz: float = 500.0
+    keepalive: float = 10.0
+    rate_filter_time: float = 0.01
+
+    def __post_init__(self) -> None:
+        for name in ("full_scale_torque", "device_hard_cap", "lock_to_lock", "max_update_hz", "keepalive",
+                     "rate_filter_time"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise InputError(f"wheel.{name} must be a finite number > 0, got {v!r}")
+            object.__setattr__(self, name, float(v))
+        for name in ("torque_sign", "angle_sign"):
+            if getattr(self, name) not in (1, -1):
+                raise InputError(f"wheel.{name} must be 1 or -1, got {getattr(self, name)!r}")
+        if self.keepalive >= MAX_LENGTH_MS / 1000.0:
+            raise InputError(f"wheel.keepalive must be < {MAX_LENGTH_MS / 1000:g} s, got {self.keepalive!r}")
+
+    @classmethod
+    def from_mapping(cls, data: dict, where: str = "wheel") -> "WheelCalibration":
+        """Build from a profile table; unknown keys rejected by name."""
+        import dataclasses
+        names = {f.name for f in dataclasses.fields(cls)}
+        bad = sorted(set(data) - names - {"device"})
+        if bad:
+            raise InputError(f"unknown {where} key(s) {', '.join(map(repr, bad))}; known: {', '.join(sorted(names))}")
+        return cls(**{k: v for k, v in data.items() if k != "device"})
+
+    def level(self, torque: float) -> int:
+        """Device level (int16) for a torque [N m]; NaN -> 0, always within the hard cap."""
+        if not math.isfinite(torque):
+            return 0
+        t = max(-self.device_hard_cap, min(self.device_hard_cap, torque))
+        lvl = round(LEVEL_MAX * self.torque_sign * t / self.full_scale_torque)
+        return int(max(-LEVEL_MAX, min(LEVEL_MAX, lvl)))
+
+    def torque(self, level: int) -> float:
+        """Torque [N m] of a device level (inverse of :meth:`level`)."""
+        return self.torque_sign * level * self.full_scale_torque / LEVEL_MAX
+
+    def angle(self, raw: int, lo: int, hi: int) -> float:
+        """Wheel angle [rad], left positive, of an axis value in [lo, hi]."""
+        if hi <= lo:
+            raise InputError(f"wheel axis range [{lo}, {hi}] is empty")
+        centre = 0.5 * (lo + hi)
+        return self.angle_sign * (raw - centre) / (hi - lo) * self.lock_to_lock
+
+
+@dataclass
+class _Replay:
+    length: int
+    delay: int = 0
+
+
+@dataclass
+class _Constant:
+    level: int
+    ff_envelope: Any = None
+
+
+@dataclass
+class _U:
+    ff_constant_effect: _Constant
+
+
+@dataclass
+class _Effect:
+    """Same attribute paths as ``evdev.ff.Effect`` for a constant effect (used without evdev)."""
+
+    type: int
+    id: int
+    direction: int
+    ff_trigger: Any
+    ff_replay: _Replay
+    u: _U
+
+
+def make_constant_effect(effect_id: int, level: int, length_ms: int = MAX_LENGTH_MS,
+                         direction: int = WHEEL_DIRECTION) -> Any:
+    """An ``FF_CONSTANT`` effect (``evdev.ff.Effect`` when python-evdev is installed)."""
+    try:
+        from evdev import ff
+    except ImportError:
+        return _Effect(FF_CONSTANT, effect_id, direction, None, _Replay(length_ms), _U(_Constant(level)))
+    return ff.Effect(
+        FF_CONSTANT, effect_id, direction, ff.Trigger(0, 0), ff.Replay(length_ms, 0),
+        ff.EffectType(ff_constant_effect=ff.Constant(level, ff.Envelope(0, 0, 0, 0))),
+    )
+
+
+def open_evdev(path: str) -> EvdevLike:
+    """Open a real wheel (``/dev/input/eventN``) with python-evdev; InputError when unavailable."""
+    try:
+        import evdev
+    except ImportError:
+        raise InputError("wheel.device needs python-evdev: pip install 'ecopilot[wheel]'") from None
+    try:
+        dev = evdev.InputDevice(path)
+    except OSError as exc:
+        raise InputError(f"wheel.device {path!r} cannot be opened: {exc}") from None
+    caps = dev.capabilities()
+    if EV_FF not in caps or FF_CONSTANT not in caps.get(EV_FF, []):
+        dev.close()
+        raise InputError(f"wheel.device {path!r} has no constant force feedback (FF_CONSTANT)")
+    return dev
+
+
+class WheelSource:
+    """A force-feedback wheel; implements :class:`~services.adapters.contract.Source`.
+
+    Parameters
+    ----------
+    device : EvdevLike
+        The opened device (real evdev device or an equivalent fake).
+    calibration : WheelCalibration
+        Torque and angle calibration.
+    clock : callable
+        Monotonic clock [s] (``time.monotonic``).
+    """
+
+    name = "wheel"
+    has_vehicle = False
+    has_road = False
+
+    def __init__(self, device: EvdevLike, calibration: WheelCalibration | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.dev = device
+        self.cal = calibration if calibration is not None else WheelCalibration()
+        self.clock = clock
+        self.effect_id = -1
+        self._level: int | None = None
+        self._last_upload = -math.inf
+        self._last_angle: float | None = None
+        self._last_t: float | None = None
+        self._rate = 0.0
+        self._seq = 0
+        self._lock = threading.Lock()
+        self._open = False
+        self.uploads = 0
+
+    def open(self) -> None:
+        """Autocentre off, full gain, upload the (zero) constant effect and play it."""
+        info = self.dev.absinfo(self.cal.axis)
+        self._range = (int(info.min), int(info.max))
+        if self._range[1] <= self._range[0]:
+            raise InputError(f"wheel axis {self.cal.axis} range [{info.min}, {info.max}] is empty")
+        self.dev.write(EV_FF, FF_AUTOCENTER, 0)
+        self.dev.write(EV_FF, FF_GAIN, 0xFFFF)
+        self._open = True
+        self._upload(0, self.clock())
+
+    def _upload(self, level: int, now: float) -> None:
+        eff = make_constant_effect(self.effect_id, level)
+        new_id = self.dev.upload_effect(eff)
+        if self.effect_id < 0:
+            self.effect_id = int(new_id)
+        self.dev.write(EV_FF, self.effect_id, 1)  # (re)play: restarts the 65 s replay length
+        self._level = level
+        self._last_upload = now
+        self.uploads += 1
+
+    def read(self, timeout: float = 0.0) -> InputFrame | None:
+        """Current wheel angle [rad] and rate [rad/s]; the driver torque is not measured (0)."""
+        now = self.clock()
+        raw = self.dev.absinfo(self.cal.axis).value
+        ang = self.cal.angle(int(raw), *self._range)
+        if self._last_angle is not None and self._last_t is not None and now > self._last_t:
+            dt = now - self._last_t
+            a = dt / (self.cal.rate_filter_time + dt)
+            self._rate += a * ((ang - self._last_angle) / dt - self._rate)
+        self._last_angle, self._last_t = ang, now
+        self._seq += 1
+        return InputFrame(t=now, angle=ang, rate=self._rate, seq=self._seq)
+
+    def write(self, out: OutputFrame) -> None:
+        """Apply a bounded torque [N m]: re-upload under the same id when it changed or is due."""
+        with self._lock:
+            if not self._open:
+                return
+            now = self.clock()
+            level = self.cal.level(out.torque)
+            due = now - self._last_upload >= self.cal.keepalive
+            fast_enough = now - self._last_upload >= 1.0 / self.cal.max_update_hz
+            if due or (level != self._level and (fast_enough or level == 0)):
+                self._upload(level, now)
+
+    def tick(self) -> None:
+        """Keep the effect alive when no torque is written (call at least every ``keepalive`` s)."""
+        with self._lock:
+            if self._open and self.clock() - self._last_upload >= self.cal.keepalive:
+                self._upload(self._level or 0, self.clock())
+
+    def zero(self) -> None:
+        """Zero torque now (signal-safe enough: a single upload, no allocation of new ids)."""
+        if self._open and self.effect_id >= 0:
+            try:
+                self.dev.upload_effect(make_constant_effect(self.effect_id, 0))
+                self._level = 0
+            except Exception as exc:  # the device may be gone; nothing else to do
+                log.error("wheel: zeroing the torque failed: %s", exc)
+
+    def close(self) -> None:
+        """Zero the torque, stop and erase the effect, close the device (idempotent)."""
+        with self._lock:
+            if not self._open:
+                return
+            self.zero()
+            try:
+                if self.effect_id >= 0:
+                    self.dev.write(EV_FF, self.effect_id, 0)
+                    self.dev.erase_effect(self.effect_id)
+            except Exception as exc:
+                log.error("wheel: stopping the effect failed: %s", exc)
+            finally:
+                self._open = False
+                try:
+                    self.dev.close()
+                except Exception:
+                    pass
+
+
+_GUARDED: list[Any] = []
+
+
+def install_exit_guards(source: Any, signals: tuple[int, ...] = (signal.SIGTERM, signal.SIGINT,
+                                                                 signal.SIGHUP, signal.SIGQUIT)) -> None:
+    """Zero the torque of ``source`` at interpreter exit and on the given signals.
+
+    The signal handler closes the source (zero torque, effect erased) and then
+    exits with status ``128 + signum``; an uncaught exception reaches ``atexit``.
+    Must be called from the main thread.
+    """
+    _GUARDED.append(source)
+    atexit.register(source.close)
+
+    def handler(signum, frame):  # noqa: ARG001
+        for s in list(_GUARDED):
+            try:
+                s.close()
+            except Exception:
+                pass
+        import os
+        os._exit(128 + signum)
+
+    for sig in signals:
+        signal.signal(sig, handler)

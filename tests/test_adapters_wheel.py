@@ -1,0 +1,181 @@
+"""Force-feedback wheel adapter against a fake device at the evdev boundary (and real processes for exit paths)."""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from services.adapters.contract import OutputFrame, Source
+from services.adapters.wheel import (
+    FF_AUTOCENTER, LEVEL_MAX, MAX_LENGTH_MS, WheelCalibration, WheelSource, make_constant_effect,
+)
+from services.adapters.wheel_fake import FakeFFDevice
+from services.errors import InputError
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def make(cal=None):
+    clk = Clock()
+    dev = FakeFFDevice(clock=clk)
+    src = WheelSource(dev, cal or WheelCalibration(full_scale_torque=2.5, device_hard_cap=2.0), clock=clk)
+    src.open()
+    return clk, dev, src
+
+
+def test_calibration_levels_and_angles():
+    cal = WheelCalibration(full_scale_torque=2.5, device_hard_cap=2.0, torque_sign=-1)
+    assert cal.level(1.25) == -round(LEVEL_MAX / 2)
+    assert cal.level(100.0) == cal.level(2.0) == -round(LEVEL_MAX * 0.8)
+    assert cal.level(float("nan")) == 0 and cal.level(float("-inf")) == 0
+    assert cal.torque(cal.level(1.0)) == pytest.approx(1.0, abs=1e-4)
+    cal = WheelCalibration(lock_to_lock=math.radians(900))
+    assert cal.angle(65535, 0, 65535) == pytest.approx(math.radians(450))
+    assert cal.angle(0, 0, 65535) == pytest.approx(-math.radians(450))
+    with pytest.raises(InputError, match="torque_sign"):
+        WheelCalibration(torque_sign=0)
+    with pytest.raises(InputError, match="keepalive"):
+        WheelCalibration(keepalive=70.0)
+    with pytest.raises(InputError, match="'bogus'"):
+        WheelCalibration.from_mapping({"bogus": 1})
+
+
+def test_open_turns_autocentre_off_and_plays_one_effect():
+    clk, dev, src = make()
+    assert isinstance(src, Source)
+    assert dev.autocenter == 0 and dev.gain == 0xFFFF
+    assert list(dev.effects) == [src.effect_id] and dev.force() == 0
+    assert dev.effects[src.effect_id]["length"] == MAX_LENGTH_MS
+
+
+def test_torque_reuploaded_under_same_id_and_rate_limited():
+    clk, dev, src = make()
+    for k in range(1, 100):
+        clk.t += 0.001  # 1 kHz writes, 500 Hz device
+        src.write(OutputFrame(torque=0.01 * k))
+    ids = {c[1] for c in dev.calls if c[0] == "upload"}
+    assert ids == {src.effect_id} and len(dev.effects) == 1
+    uploads = sum(1 for c in dev.calls if c[0] == "upload")
+    assert 45 <= uploads <= 52  # about every other write
+    assert dev.force() in {src.cal.level(0.98), src.cal.level(0.99)}
+    # a zero is sent at once, whatever the rate limit
+    src.write(OutputFrame(torque=0.0))
+    assert dev.force() == 0
+
+
+def test_hard_cap_at_device_whatever_is_asked():
+    clk, dev, src = make()
+    for tq in (5.0, -1e9, float("inf"), float("nan")):
+        clk.t += 0.01
+        src.write(OutputFrame(torque=tq))
+        assert abs(dev.force()) <= round(LEVEL_MAX * 2.0 / 2.5)
+
+
+def test_keepalive_prevents_expiry():
+    clk, dev, src = make()
+    clk.t += 0.01
+    src.write(OutputFrame(torque=1.0))
+    level = dev.force()
+    assert level > 0
+    # without refresh the fake device (like the kernel) stops the effect after 65.535 s
+    assert dev.force(clk.t + 66.0) == 0
+    for _ in range(200):  # 200 s of a constant torque written at 1 Hz
+        clk.t += 1.0
+        src.write(OutputFrame(torque=1.0))
+        assert dev.force() == level
+    # tick() keeps it alive when nothing is written
+    for _ in range(200):
+        clk.t += 1.0
+        src.tick()
+        assert dev.force() == level
+
+
+def test_angle_and_rate_left_positive():
+    clk, dev, src = make()
+    f0 = src.read()
+    assert f0.angle == pytest.approx(0.0, abs=1e-3)
+    for _ in range(50):
+        clk.t += 0.002
+        dev.turn_to(dev.axis.value / 65535 * 2 - 1 + 0.0005)
+        f = src.read()
+    assert f.angle > 0 and f.rate > 0
+
+
+def test_close_zeroes_and_erases():
+    clk, dev, src = make()
+    clk.t += 0.01
+    src.write(OutputFrame(torque=1.5))
+    eid = src.effect_id
+    src.close()
+    ups = [c for c in dev.calls if c[0] == "upload"]
+    assert ups[-1] == ("upload", eid, 0, MAX_LENGTH_MS)
+    assert ("erase", eid) in dev.calls and dev.closed
+    src.close()  # idempotent
+    src.write(OutputFrame(torque=1.0))  # after close: ignored, never raises
+
+
+def test_effect_built_with_evdev_when_installed():
+    pytest.importorskip("evdev")
+    from evdev import ff
+    e = make_constant_effect(3, -1200)
+    assert isinstance(e, ff.Effect) and e.id == 3 and e.u.ff_constant_effect.level == -1200
+    assert e.ff_replay.length == MAX_LENGTH_MS
+
+
+CHILD = r"""
+import sys, time
+from services.adapters.contract import OutputFrame
+from services.adapters.wheel import WheelSource, WheelCalibration, install_exit_guards
+from services.adapters.wheel_fake import FakeFFDevice
+mode, log = sys.argv[1], sys.argv[2]
+src = WheelSource(FakeFFDevice(log_path=log), WheelCalibration())
+src.open()
+install_exit_guards(src)
+src.write(OutputFrame(torque=2.0))
+print("READY", flush=True)
+if mode == "crash":
+    raise RuntimeError("simulated crash")
+if mode == "exit":
+    sys.exit(0)
+while True:
+    time.sleep(0.01)
+    src.write(OutputFrame(torque=2.0))
+"""
+
+
+@pytest.mark.parametrize("mode, sig", [("signal", signal.SIGTERM), ("signal", signal.SIGINT),
+                                       ("crash", None), ("exit", None)])
+def test_zero_torque_on_exit_signal_or_crash(tmp_path, mode, sig):
+    log = tmp_path / "ff.log"
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    p = subprocess.Popen([sys.executable, "-c", CHILD, mode, str(log)], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, cwd=REPO, env=env)
+    try:
+        assert p.stdout.readline().strip() == "READY"
+        if sig is not None:
+            p.send_signal(sig)
+        p.wait(timeout=10)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    lines = log.read_text().splitlines()
+    uploads = [ln.split() for ln in lines if ln.startswith("upload")]
+    assert any(int(u[2]) > 0 for u in uploads), lines  # the torque was really applied
+    assert int(uploads[-1][2]) == 0, lines[-5:]        # and zeroed last
+    assert lines[-1] == "close" and any(ln.startswith("erase") for ln in lines)
+    if sig is not None:
+        assert p.returncode == 128 + sig
