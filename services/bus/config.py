@@ -44,6 +44,8 @@ def _endpoints(field: str, value: str | Sequence[str] | None) -> list[str]:
         return []
     if isinstance(value, str):
         value = [value]
+    if not isinstance(value, (list, tuple)):
+        raise InputError(f"{field}: {value!r} is not an endpoint or a list of endpoints")
     return [check_endpoint(field, v) for v in value]
 
 
