@@ -109,13 +109,14 @@ def run_loop(
     Wcl = W + np.outer(g, B_a)
     T = Q = Wt = None
     linear_steps = 0
+    size = chunk
     k = 0
     while k < N:
         if not force_steps:
             if T is None:
                 T, Q = scipy.linalg.schur(Acl, output="complex")
                 Wt = Wcl @ Q.conj()
-            L = min(chunk, N - k)
+            L = min(size, N - k)
             Z = np.empty((L + 1, n), dtype=complex)
             Z[0] = Q.conj().T @ x
             for i in range(n - 1, -1, -1):
@@ -140,6 +141,8 @@ def run_loop(
                 x = Xc[m]
             linear_steps += m
             k += m
+            # grow the chunk while the loop stays linear, shrink it after a limit hit
+            size = min(size * 2, 32768) if m == L else chunk
             if k >= N:
                 break
         # sample-by-sample until the limits have been idle for ``idle_steps``

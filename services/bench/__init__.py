@@ -1,0 +1,1 @@
+"""``ecopilot bench``: every speed and dependability figure, measured on the machine at hand."""

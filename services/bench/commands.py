@@ -1,0 +1,103 @@
+"""``ecopilot bench [--quick] --json OUT.json``: run every benchmark part, print a table, write JSON.
+
+Each part is a function returning a dict of figures. A part that cannot run here gives
+``null`` for its keys and a reason in ``notes``; the others still run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import os
+import platform
+import time
+import traceback
+from pathlib import Path
+
+#: (module, function, keys it must provide) in run order.
+PARTS = (
+    ("services.bench.sim", "bench_sim", ("sim_realtime_factor_dt10ms", "sim_realtime_factor_dt1ms")),
+    ("services.identification.bench", "bench_identification",
+     ("ident_wall_s_600s_100hz", "ident_pole_error_pct", "sippy_wall_s", "sippy_pole_error_pct")),
+    ("services.assistance.bench", "bench_design", ("design_wall_s_10_starts", "design_h2_gap_pct", "design_mm_i")),
+    ("services.runtime.bench", "bench_loop",
+     ("loop_rtt_p50_ms", "loop_rtt_p99_ms", "loop_rtt_max_ms", "loop_lost", "zenoh_floor_rtt_p50_ms",
+      "zenoh_floor_rtt_p99_ms")),
+    ("services.runtime.bench", "bench_lockstep", ("lockstep_steps_per_s",)),
+    ("services.recorder.bench", "bench_recorder", ("recorder_msgs_per_s", "recorder_lost", "mcap_read_msgs_per_s")),
+    ("services.bench.faults", "bench_faults", ("fault_recorder_kill_lost_ms", "fault_assist_kill_fade_ms")),
+)
+
+
+def machine() -> dict:
+    info = {"platform": platform.platform(), "python": platform.python_version(), "cpus": os.cpu_count()}
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    info["cpu"] = line.split(":", 1)[1].strip()
+                    break
+        with open("/proc/meminfo") as fh:
+            info["mem_total_kb"] = int(fh.readline().split()[1])
+    except OSError:
+        pass
+    return info
+
+
+def run_parts(quick: bool, only: list[str] | None = None) -> dict:
+    results: dict = {"quick": quick, "machine": machine(), "notes": {}}
+    for module, func, keys in PARTS:
+        if only and not any(o in func or o in module for o in only):
+            continue
+        t0 = time.perf_counter()
+        try:
+            fn = getattr(importlib.import_module(module), func)
+            figures = fn(quick=quick)
+            results.update(figures)
+            for k in keys:
+                if k not in figures:
+                    results[k] = None
+                    results["notes"][k] = f"{module}.{func} did not report it"
+        except Exception as exc:  # a part that cannot run is reported, never fatal
+            for k in keys:
+                results.setdefault(k, None)
+            results["notes"][func] = f"{type(exc).__name__}: {exc}".strip()
+            if os.environ.get("ECOPILOT_BENCH_DEBUG"):
+                traceback.print_exc()
+        results[f"{func}_wall_s"] = time.perf_counter() - t0
+    return results
+
+
+def print_table(results: dict) -> None:
+    width = max(len(k) for k in results)
+    for k, v in results.items():
+        if k in ("machine", "notes"):
+            continue
+        text = "null" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))
+        print(f"{k:<{width}}  {text}")
+    for k, v in results["notes"].items():
+        print(f"note: {k}: {v}")
+
+
+def _run(args: argparse.Namespace) -> int:
+    t0 = time.perf_counter()
+    results = run_parts(args.quick, args.only)
+    results["bench_wall_s"] = time.perf_counter() - t0
+    print_table(results)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        from ..simulation.commands import json_safe
+
+        Path(args.json).write_text(json.dumps(json_safe(results), indent=2) + "\n")
+        print(f"wrote {args.json}")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="measure speed and dependability, JSON out",
+                       description="Run the benchmarks (ratios against baselines measured in the same run).")
+    p.add_argument("--quick", action="store_true", help="shorter runs (within about 2 minutes)")
+    p.add_argument("--json", default=None, help="write the figures here")
+    p.add_argument("--only", nargs="*", default=None, help="run only the parts whose name contains one of these")
+    p.set_defaults(func=_run)
