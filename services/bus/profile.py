@@ -27,7 +27,10 @@ Pure: no zenoh. The format is documented in ``deploy/README.md``::
     nice = 0                    # added niceness (observers may run at 19)
 
 Placeholders in commands: ``{python}`` (this interpreter), ``{rig}``, ``{router}`` (the endpoint
-services connect to, resolved after the router is up), ``{name}``, ``{log_dir}``.
+services connect to, resolved after the router is up), ``{name}``, ``{log_dir}``, ``{profile}``
+(absolute path of this profile file, for nodes that read its other tables such as ``[run]``).
+Top-level tables other than ``[profile]``, ``[router]`` and ``[[service]]`` are left to the rooms
+that read them.
 """
 
 from __future__ import annotations
@@ -45,7 +48,7 @@ from .config import check_endpoint
 from .keys import check_chunk
 
 RESTART_POLICIES = ("no", "on-failure", "always")
-PLACEHOLDERS = ("python", "rig", "router", "name", "log_dir")
+PLACEHOLDERS = ("python", "rig", "router", "name", "log_dir", "profile")
 _PLACEHOLDER = re.compile(r"\{([^{}]*)\}")
 
 
@@ -118,10 +121,7 @@ def expand(command: tuple[str, ...] | list[str], values: dict[str, str], where: 
 
 def parse_profile(data: dict[str, Any], source: str = "<dict>") -> Profile:
     """Validate a profile given as a dict (as read from TOML)."""
-    known_top = {"profile", "router", "service"}
-    for k in data:
-        if k not in known_top:
-            raise InputError(f"{source}: unknown table [{k}] (expected {', '.join(sorted(known_top))})")
+    # other top-level tables (e.g. [run], read by the service nodes) belong to other rooms
     prof = data.get("profile", {})
     if not isinstance(prof, dict):
         raise InputError(f"{source}: [profile] must be a table")
@@ -203,5 +203,6 @@ def load_profile(path: str | Path) -> Profile:
 
 
 def placeholder_values(profile: Profile, router_endpoint: str, name: str) -> dict[str, str]:
+    src = Path(profile.source)
     return {"python": sys.executable, "rig": profile.rig, "router": router_endpoint, "name": name,
-            "log_dir": str(profile.log_dir)}
+            "log_dir": str(profile.log_dir), "profile": str(src.resolve()) if src.is_file() else profile.source}
