@@ -1,0 +1,116 @@
+"""The shared controller ``Gamma_a = alpha_ant Gamma_ref + K (x_vr - x_ref)`` (paper Fig. 1).
+
+Two ways to run it, with identical numbers:
+
+* in-process, vectorised: :meth:`SharedController.affine` gives the simulator the affine law
+  ``command[k] = K x_vr[k] + g[k]`` with ``g = alpha_ant Gamma_ref - K x_ref`` (the simulator
+  applies the cap and slew limit);
+* stepwise, for the assistance service: :meth:`SharedController.step` takes the measured
+  ``x_vr`` and the curvature the generator reads (previewed by ``preview`` seconds if the design
+  used preview) and returns the bounded torque; :meth:`SharedController.reset` restarts it.
+
+The torque is bounded in both paths: ``|Gamma_a| <= cap`` [N m], ``|dGamma_a/dt| <= slew`` [N m/s].
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import InputError
+from ..simulation.laws import AffineLaw, LawContext
+from ..vehicle.model import STATES
+from .design_model import LinearGenerator
+
+
+def bound_torque(command: float, previous: float, cap: float, slew: float, dt: float) -> float:
+    """Apply the slew limit then the cap to one command [N m]."""
+    if not math.isfinite(command):
+        command = 0.0
+    step = slew * dt
+    a = min(max(command, previous - step), previous + step)
+    return min(max(a, -cap), cap)
+
+
+class SharedController:
+    """Shared controller; see module doc.
+
+    Parameters
+    ----------
+    K : (6,) feedback gain on ``x_vr - x_ref`` [N m per SI unit of each state].
+    generator : the trajectory generator (``rho -> [Gamma_ref, x_ref]``).
+    alpha_ant : share of ``Gamma_ref`` applied as feedforward, in [0, 1].
+    preview : [s] the generator reads the curvature this far ahead.
+    feedforward, feedback : switch either part off (the "feedback only" and "feedforward only" laws).
+    cap, slew : torque bound [N m] and slew-rate bound [N m/s] of the stepwise path.
+    name : the law's name.
+    """
+
+    def __init__(self, K, generator: LinearGenerator, alpha_ant: float = 0.5, preview: float = 0.0,
+                 feedforward: bool = True, feedback: bool = True, cap: float = 10.0, slew: float = 100.0,
+                 name: str = "shared") -> None:
+        K = np.asarray(K, dtype=float).ravel()
+        if K.size != 6 or not np.all(np.isfinite(K)):
+            raise InputError(f"K must be 6 finite numbers, got {K.tolist()!r}")
+        if not (0.0 <= alpha_ant <= 1.0):
+            raise InputError(f"alpha_ant must be in [0, 1], got {alpha_ant!r}")
+        if not (cap > 0 and slew > 0):
+            raise InputError(f"cap and slew must be > 0, got {cap!r}, {slew!r}")
+        self.K = K if feedback else np.zeros(6)
+        self.generator = generator
+        self.alpha_ant = float(alpha_ant) if feedforward else 0.0
+        self.preview = float(preview)
+        self.cap, self.slew = float(cap), float(slew)
+        self.name = name
+        self._stepper = None
+        self._dt = None
+        self._prev = 0.0
+
+    # -- in-process ----------------------------------------------------------------------------
+    def generator_curvature(self, ctx: LawContext) -> np.ndarray:
+        """Curvature the generator reads (N,) [1/m]: at the vehicle, or ``preview`` s ahead."""
+        if self.preview > 0:
+            return np.asarray(ctx.track.curvature_at(ctx.s + ctx.speed * self.preview), dtype=float)
+        return np.asarray(ctx.curvature, dtype=float)
+
+    def affine(self, ctx: LawContext) -> AffineLaw:
+        rho = self.generator_curvature(ctx)
+        g_ref, x_ref = self.generator.run(rho, ctx.dt)
+        ff = self.alpha_ant * g_ref
+        g = ff - x_ref @ self.K
+        parts = {"feedforward_torque": ff, "gamma_ref": g_ref}
+        for i, nm in enumerate(STATES):
+            parts[f"ref_{nm}"] = x_ref[:, i]
+        return AffineLaw(K=self.K.copy(), g=g, parts=parts)
+
+    # -- stepwise ------------------------------------------------------------------------------
+    def reset(self, dt: float) -> None:
+        """Start a stepwise run at sample time ``dt`` [s] (generator at rest, torque 0)."""
+        if not (dt > 0 and math.isfinite(dt)):
+            raise InputError(f"dt must be > 0, got {dt!r}")
+        self._dt = float(dt)
+        self._stepper = self.generator.stepper(self._dt)
+        self._prev = 0.0
+
+    def step(self, x_vr, rho_preview: float) -> float:
+        """One sample: ``x_vr`` (6,) measured state, ``rho_preview`` the curvature [1/m] at
+        ``preview`` s ahead (at the vehicle if the design has no preview). Returns the bounded
+        torque [N m]. Call :meth:`reset` first."""
+        if self._stepper is None:
+            raise InputError("SharedController.step called before reset(dt)")
+        x = np.asarray(x_vr, dtype=float).ravel()
+        if x.size != 6:
+            raise InputError(f"x_vr must have 6 entries, got {x.size}")
+        g_ref, x_ref = self._stepper.step(float(rho_preview) if math.isfinite(rho_preview) else 0.0)
+        cmd = self.alpha_ant * g_ref + float(self.K @ (x - x_ref)) if np.all(np.isfinite(x)) else 0.0
+        self._prev = bound_torque(cmd, self._prev, self.cap, self.slew, self._dt)
+        return self._prev
+
+    @property
+    def last_torque(self) -> float:
+        return self._prev
+
+
+__all__ = ["SharedController", "bound_torque"]

@@ -1,0 +1,249 @@
+"""One design, end to end: a :class:`DesignSpec` -> generator -> design plant -> synthesis -> gains file.
+
+A design is described by a :class:`DesignSpec` (weights, sharing levels, generator, preview,
+margin, starts, seed), readable from a TOML file (``[design]`` keys and a ``[weights]``
+table). The result is written as a *gains file* (JSON, ``kind = "ecopilot.assistance.gains"``,
+``version = 1``) holding ``K`` and everything needed to rebuild the same trajectory generator
+at run time.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import tomllib
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from ..driver.params import NOMINAL, DriverParams
+from ..errors import InputError
+from ..vehicle.params import LS2N, VehicleParams
+from .design_model import (
+    PAPER_WEIGHTS, DesignPlant, LinearGenerator, Weights, consistent_references, design_plant,
+    exact_generator, steady_state_generator,
+)
+from .synthesis import SynthesisResult, synthesize
+
+GAINS_KIND = "ecopilot.assistance.gains"
+GAINS_VERSION = 1
+GENERATOR_KINDS = ("exact", "model", "steady_state")
+
+
+@dataclass(frozen=True)
+class DesignSpec:
+    """Everything that defines one feedback design (besides vehicle and driver parameters).
+
+    Attributes
+    ----------
+    speed : [m/s]; alpha_ant, alpha_comp : sharing levels in [0, 1].
+    weights : :class:`Weights` (paper's by default).
+    generator : ``"exact"`` (the driver-alone DVR model, perfect identification), ``"model"``
+        (an identified feedforward model file, ``model``) or ``"steady_state"``.
+    model : path of the identified model file (``generator = "model"``), or ``None``
+        (the default model identified from the virtual driver at start-up).
+    consistent : make ``psi_L_ref, y_L_ref, delta_d_dot_ref`` consistent with ``beta_ref``/``delta_d_ref``.
+    preview : [s] curvature preview of the generator.
+    mm_min, starts, seed : synthesis options.
+    """
+
+    speed: float = 18.0
+    alpha_ant: float = 0.5
+    alpha_comp: float = 0.5
+    weights: Weights = PAPER_WEIGHTS
+    generator: str = "exact"
+    model: str | None = None
+    consistent: bool = False
+    preview: float = 0.0
+    mm_min: float = 0.5
+    starts: int = 10
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.generator not in GENERATOR_KINDS:
+            raise InputError(f"design generator must be one of {', '.join(GENERATOR_KINDS)}, got {self.generator!r}")
+        if self.generator != "model" and self.model is not None:
+            object.__setattr__(self, "generator", "model")
+
+    def replace(self, **kw: Any) -> "DesignSpec":
+        return dataclasses.replace(self, **kw)
+
+    def as_dict(self) -> dict:
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        d["weights"] = self.weights.as_dict()
+        return d
+
+    @classmethod
+    def from_mapping(cls, data: Mapping[str, Any], source: str = "design") -> "DesignSpec":
+        data = dict(data)
+        known = {f.name for f in dataclasses.fields(cls)}
+        w = data.pop("weights", {})
+        if not isinstance(w, Mapping):
+            raise InputError(f"{source}: weights must be a table")
+        for k in data:
+            if k not in known:
+                raise InputError(f"{source}: unknown design key {k!r}; known: {', '.join(sorted(known))}")
+        return cls(**data, weights=Weights.from_mapping(w, source))
+
+    @classmethod
+    def from_toml(cls, path: str | Path) -> "DesignSpec":
+        p = Path(path)
+        try:
+            data = tomllib.loads(p.read_text())
+        except FileNotFoundError:
+            raise InputError(f"design file {p}: not found") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise InputError(f"design file {p}: {exc}") from None
+        d = dict(data.get("design", {}))
+        if "weights" in data:
+            d["weights"] = data["weights"]
+        return cls.from_mapping(d, f"design file {p}")
+
+
+def build_generator(spec: DesignSpec, vp: VehicleParams = LS2N, dp: DriverParams = NOMINAL) -> LinearGenerator:
+    """The trajectory generator a spec asks for (consistent references applied if asked)."""
+    if spec.generator == "exact":
+        gen = exact_generator(vp, dp, spec.speed)
+    elif spec.generator == "steady_state":
+        gen = steady_state_generator(vp, spec.speed)
+    else:
+        gen = model_generator(spec.model, vp, dp, spec.speed)
+    if spec.consistent and spec.generator != "steady_state":
+        gen = consistent_references(gen, vp.l_s)
+    return gen
+
+
+def model_generator(path: str | None, vp: VehicleParams, dp: DriverParams, speed: float) -> LinearGenerator:
+    """An identified feedforward model (file, or the default one identified from the virtual
+    driver) as a :class:`LinearGenerator`, through :mod:`services.assistance.feedforward`."""
+    try:
+        from . import feedforward  # the identification engineer's module
+    except ModuleNotFoundError as exc:
+        raise InputError("model: the identified feedforward generator (services.assistance.feedforward) "
+                         "is not available in this checkout; use generator 'exact'") from exc
+    return _generator_from_feedforward(feedforward, path, vp, dp, speed)
+
+
+def _generator_from_feedforward(ff, path, vp, dp, speed) -> LinearGenerator:
+    if path is None:
+        model = ff.default_model(vehicle=vp, driver=dp, speed=speed) if _accepts(ff.default_model, "vehicle") \
+            else ff.default_model()
+    else:
+        loader = getattr(ff, "load_model", None) or getattr(ff, "load", None)
+        if loader is None:
+            raise InputError("model: services.assistance.feedforward has no load_model()")
+        model = loader(path)
+    A, B, C, D = _abcd(model)
+    return LinearGenerator(A=A, B=B, C=C, D=D, name=f"identified:{path or 'default'}",
+                           meta={"kind": "model", "path": path})
+
+
+def _accepts(fn, name: str) -> bool:
+    import inspect
+
+    try:
+        return name in inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return False
+
+
+def _abcd(model) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """State-space matrices of an identified model (7 outputs in GENERATOR_OUTPUTS order)."""
+    for attr in ("ss", "state_space", "to_ss"):
+        f = getattr(model, attr, None)
+        if callable(f):
+            s = f()
+            return (np.asarray(s.A, float), np.asarray(s.B, float).ravel(), np.asarray(s.C, float),
+                    np.asarray(s.D, float).ravel())
+    if all(hasattr(model, a) for a in ("A", "B", "C", "D")):
+        return (np.asarray(model.A, float), np.asarray(model.B, float).ravel(), np.asarray(model.C, float),
+                np.asarray(model.D, float).ravel())
+    raise InputError(f"model: cannot read a state-space form from {type(model).__name__}")
+
+
+@dataclass
+class Design:
+    """A finished design: the spec, the plant, the synthesis result."""
+
+    spec: DesignSpec
+    plant: DesignPlant
+    result: SynthesisResult
+    vehicle: VehicleParams = LS2N
+    driver: DriverParams = NOMINAL
+
+    @property
+    def K(self) -> np.ndarray:
+        return self.result.K
+
+    def gains_dict(self) -> dict:
+        r = self.result
+        return {
+            "kind": GAINS_KIND, "version": GAINS_VERSION,
+            "K": [float(k) for k in r.K],
+            "state_order": ["slip_angle", "yaw_rate", "heading_error", "lateral_offset", "steering_angle",
+                            "steering_rate"],
+            "h2_norm": r.h2_norm, "input_modulus_margin": r.input_modulus_margin,
+            "closed_loop_stable": r.closed_loop_stable,
+            "spec": self.spec.as_dict(),
+            "driver": dataclasses.asdict(self.driver),
+        }
+
+
+def run_design(spec: DesignSpec, vp: VehicleParams = LS2N, dp: DriverParams = NOMINAL,
+               bounds: bool = True) -> Design:
+    """Build the generator and plant of ``spec`` and synthesise the gain."""
+    gen = build_generator(spec, vp, dp)
+    plant = design_plant(vp, dp, spec.speed, gen, spec.weights, spec.alpha_ant, spec.alpha_comp, spec.preview)
+    res = synthesize(plant, mm_min=spec.mm_min, starts=spec.starts, seed=spec.seed, bounds=bounds)
+    return Design(spec=spec, plant=plant, result=res, vehicle=vp, driver=dp)
+
+
+@lru_cache(maxsize=64)
+def _cached(spec: DesignSpec, vp: VehicleParams, dp: DriverParams) -> Design:
+    return run_design(spec, vp, dp, bounds=False)
+
+
+def cached_design(spec: DesignSpec, vp: VehicleParams = LS2N, dp: DriverParams = NOMINAL) -> Design:
+    """:func:`run_design` memoised in-process (same spec and parameters -> same object)."""
+    return _cached(spec, vp, dp)
+
+
+def save_gains(design: Design, path: str | Path) -> None:
+    Path(path).write_text(json.dumps(design.gains_dict(), indent=2) + "\n")
+
+
+@dataclass(frozen=True)
+class GainsFile:
+    """A loaded gains file: ``K`` (6,) and the spec that rebuilds its generator."""
+
+    K: np.ndarray
+    spec: DesignSpec
+    data: dict = field(default_factory=dict)
+
+
+def load_gains(path: str | Path) -> GainsFile:
+    """Read a gains file written by ``ecopilot design --gains`` (kind and version checked)."""
+    p = Path(path)
+    try:
+        data = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise InputError(f"gains file {p}: not found") from None
+    except json.JSONDecodeError as exc:
+        raise InputError(f"gains file {p}: not JSON ({exc})") from None
+    if not isinstance(data, dict) or data.get("kind") != GAINS_KIND:
+        raise InputError(f"gains file {p}: kind must be {GAINS_KIND!r}, got {data.get('kind') if isinstance(data, dict) else data!r}")
+    if data.get("version") != GAINS_VERSION:
+        raise InputError(f"gains file {p}: version must be {GAINS_VERSION}, got {data.get('version')!r}")
+    K = np.asarray(data.get("K"), dtype=float).ravel() if data.get("K") is not None else np.zeros(0)
+    if K.size != 6 or not np.all(np.isfinite(K)):
+        raise InputError(f"gains file {p}: K must be 6 finite numbers, got {data.get('K')!r}")
+    spec = DesignSpec.from_mapping(data.get("spec", {}), f"gains file {p}")
+    return GainsFile(K=K, spec=spec, data=data)
+
+
+__all__ = ["DesignSpec", "Design", "GainsFile", "build_generator", "run_design", "cached_design",
+           "save_gains", "load_gains", "GAINS_KIND", "GAINS_VERSION"]

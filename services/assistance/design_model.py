@@ -1,0 +1,497 @@
+"""The design plant of the driver-model-based feedback (paper section 4, REFERENCE section 4).
+
+Blocks, all continuous time:
+
+* the Pade driver-vehicle-road model (:func:`services.driver.model.dvr_design_ss`), 9 states
+  for the nominal driver, 10 for the integral ("adaptive") one;
+* the trajectory generator, a linear model ``rho -> [Gamma_ref, x_ref]`` (7 outputs in the
+  order :data:`GENERATOR_OUTPUTS`), see :class:`LinearGenerator`; by default the exact
+  driver-alone DVR model ("perfect identification limit");
+* optionally a preview delay: the generator reads the curvature ``preview`` seconds ahead, the
+  vehicle the same curvature delayed (Pade, order :data:`PREVIEW_PADE_ORDER`);
+* optionally a low-pass curvature shaping filter (``rho_filter_hz``), so that the H2 criterion
+  weighs the road as a low-frequency signal rather than white noise.
+
+Interconnection (``u`` is the feedback torque, ``Gamma_a = alpha_ant Gamma_ref + u``)::
+
+    w = [rho, F_w]          exogenous (curvature [1/m], side wind [N] times ``wind_scale``)
+    z = Q_z [psi_L, y_CG, a, Gamma_a - alpha_comp Gamma_d, Gamma_d, Gamma_a]
+    y = x_vr - x_ref        measured (6)
+    u = K y
+
+``a`` is the lateral acceleration ``v (beta' + r)`` [m/s^2]; its direct feedthrough from the
+wind is left out of ``z`` so that ``T_zw`` is strictly proper (its H2 norm finite).
+``Q_z`` is diagonal ``(c1..c5, 1)`` with ``c_da`` at row 5, column 6.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, Mapping
+
+import control
+import numpy as np
+
+from ..driver.model import dvr_design_ss
+from ..driver.params import NOMINAL, DriverParams
+from ..errors import InputError
+from ..vehicle.params import LS2N, VehicleParams, check_speed
+
+#: Outputs of every trajectory generator, in order (REFERENCE section 3).
+GENERATOR_OUTPUTS = ("driver_torque", "slip_angle", "yaw_rate", "heading_error", "lateral_offset",
+                     "steering_angle", "steering_rate")
+#: Names of the performance outputs before weighting.
+Z_NAMES = ("heading_error", "lateral_offset_cg", "lateral_acceleration", "sharing_error",
+           "driver_torque", "assist_torque")
+PREVIEW_PADE_ORDER = 3
+
+
+class WeightsError(InputError):
+    """Bad design weights (negative, non-finite, unknown key)."""
+
+
+@dataclass(frozen=True)
+class Weights:
+    """Weights of the H2 criterion (paper eq. 4) and design-model options.
+
+    Attributes
+    ----------
+    c1, c2, c3, c4, c5 : float, >= 0
+        Weights on psi_L [1/rad], y_CG [1/m], a [s^2/m], Gamma_a - alpha_comp Gamma_d and
+        Gamma_d [1/(N m)].
+    c_da : float
+        Coupling of Gamma_a into the Gamma_d row (negative rewards torques of the same sign).
+    wind_scale : float, >= 0
+        Intensity of the wind channel [N per unit of w]; the curvature channel has 1 [1/m].
+    rho_filter_hz : float, >= 0
+        Corner of a first-order low-pass shaping the curvature channel [Hz]; 0 = white curvature.
+    """
+
+    c1: float = 200.0
+    c2: float = 20.0
+    c3: float = 3.0
+    c4: float = 10.0
+    c5: float = 1.0
+    c_da: float = -10.0
+    wind_scale: float = 1.0
+    rho_filter_hz: float = 0.0
+
+    _SIGNED = ("c_da",)
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            try:
+                v = float(value)
+            except (TypeError, ValueError):
+                raise WeightsError(f"weight {f.name} must be a number, got {value!r}") from None
+            if not math.isfinite(v):
+                raise WeightsError(f"weight {f.name} must be finite, got {value!r}")
+            if f.name not in self._SIGNED and v < 0:
+                raise WeightsError(f"weight {f.name} must be >= 0, got {value!r}")
+            object.__setattr__(self, f.name, v)
+
+    def Qz(self) -> np.ndarray:
+        """The (6, 6) weighting matrix of eq. 4."""
+        Q = np.diag([self.c1, self.c2, self.c3, self.c4, self.c5, 1.0])
+        Q[4, 5] = self.c_da
+        return Q
+
+    def as_dict(self) -> dict[str, float]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    @classmethod
+    def from_mapping(cls, data: Mapping[str, Any], source: str = "weights") -> "Weights":
+        known = {f.name for f in fields(cls)}
+        for k in data:
+            if k not in known:
+                raise WeightsError(f"{source}: unknown weight {k!r}; known: {', '.join(sorted(known))}")
+        return cls(**{k: data[k] for k in data})
+
+    @classmethod
+    def from_toml(cls, path: str | Path) -> "Weights":
+        """Load from a TOML file: keys at top level or in a ``[weights]`` table."""
+        p = Path(path)
+        try:
+            data = tomllib.loads(p.read_text())
+        except FileNotFoundError:
+            raise WeightsError(f"weights file {p}: not found") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise WeightsError(f"weights file {p}: {exc}") from None
+        if "weights" in data:
+            if not isinstance(data["weights"], dict):
+                raise WeightsError(f"weights file {p}: [weights] must be a table")
+            data = data["weights"]
+        try:
+            return cls.from_mapping(data, f"weights file {p}")
+        except WeightsError as exc:
+            msg = str(exc)
+            raise WeightsError(msg if msg.startswith("weights file") else f"weights file {p}: {msg}") from None
+
+
+PAPER_WEIGHTS = Weights()
+
+
+@dataclass(frozen=True)
+class LinearGenerator:
+    """A trajectory generator ``x_g' = A x_g + B rho``, ``[Gamma_ref, x_ref] = C x_g + D rho``.
+
+    ``A`` (n, n), ``B`` (n,), ``C`` (7, n), ``D`` (7,); outputs in :data:`GENERATOR_OUTPUTS`
+    order (``Gamma_ref`` [N m], then ``x_ref`` in SI units). ``name`` says where it comes from.
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    D: np.ndarray
+    name: str = "generator"
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        A = np.atleast_2d(np.asarray(self.A, dtype=float))
+        n = A.shape[0]
+        B = np.asarray(self.B, dtype=float).reshape(n)
+        C = np.asarray(self.C, dtype=float).reshape(7, n)
+        D = np.asarray(self.D, dtype=float).reshape(7)
+        for nm, M in (("A", A), ("B", B), ("C", C), ("D", D)):
+            if not np.all(np.isfinite(M)):
+                raise InputError(f"generator {self.name}: matrix {nm} has non-finite entries")
+        object.__setattr__(self, "A", A)
+        object.__setattr__(self, "B", B)
+        object.__setattr__(self, "C", C)
+        object.__setattr__(self, "D", D)
+
+    @property
+    def order(self) -> int:
+        return self.A.shape[0]
+
+    def is_stable(self) -> bool:
+        return self.order == 0 or bool(np.max(np.linalg.eigvals(self.A).real) < 0)
+
+    def ss(self) -> control.StateSpace:
+        return control.ss(self.A, self.B[:, None], self.C, self.D[:, None], inputs=["curvature"],
+                          outputs=list(GENERATOR_OUTPUTS), name=self.name)
+
+    def dc_gain(self) -> np.ndarray:
+        """Static gains (7,) from curvature to the outputs."""
+        if self.order == 0:
+            return self.D.copy()
+        return self.D - self.C @ np.linalg.solve(self.A, self.B)
+
+    def run(self, rho: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """Run on a sampled curvature (N,) [1/m] (first-order hold, zero initial state).
+
+        Returns ``Gamma_ref`` (N,) [N m] and ``x_ref`` (N, 6).
+        """
+        rho = np.asarray(rho, dtype=float).ravel()
+        if self.order == 0:
+            Y = rho[:, None] * self.D
+            return Y[:, 0], Y[:, 1:]
+        Phi, G0, G1 = _foh(self.A, self.B[:, None], dt)
+        from scipy.signal import lfilter
+
+        n = self.order
+        # X[k+1] = Phi X[k] + G0 rho[k] + G1 rho[k+1]: stack as a state recursion via Schur-free loop
+        X = np.zeros((rho.size, n))
+        drive = np.zeros((rho.size, n))
+        drive[1:] = rho[:-1, None] * G0[:, 0] + rho[1:, None] * G1[:, 0]
+        # diagonalise when possible for speed; fall back to a plain loop
+        w, V = np.linalg.eig(Phi)
+        if np.linalg.cond(V) < 1e8:
+            Vi = np.linalg.inv(V)
+            Dm = drive @ Vi.T
+            Z = np.empty_like(Dm, dtype=complex)
+            for i in range(n):
+                Z[:, i] = lfilter([1.0], [1.0, -w[i]], Dm[:, i])
+            X = (Z @ V.T).real
+        else:
+            x = np.zeros(n)
+            for k in range(rho.size):
+                x = Phi @ x + drive[k]
+                X[k] = x
+        Y = X @ self.C.T + rho[:, None] * self.D
+        return Y[:, 0], Y[:, 1:]
+
+    def stepper(self, dt: float) -> "GeneratorStepper":
+        return GeneratorStepper(self, dt)
+
+
+class GeneratorStepper:
+    """Stepwise run of a :class:`LinearGenerator` (same first-order hold as :meth:`LinearGenerator.run`).
+
+    ``step(rho)`` takes the curvature at the current sample and returns ``(Gamma_ref, x_ref (6,))``
+    at that sample; the state then advances when the next sample arrives.
+    """
+
+    def __init__(self, gen: LinearGenerator, dt: float) -> None:
+        self.gen = gen
+        self.Phi, G0, G1 = _foh(gen.A, gen.B[:, None], dt)
+        self.G0, self.G1 = G0[:, 0], G1[:, 0]
+        self.x = np.zeros(gen.order)
+        self.prev: float | None = None
+
+    def reset(self) -> None:
+        self.x = np.zeros(self.gen.order)
+        self.prev = None
+
+    def step(self, rho: float) -> tuple[float, np.ndarray]:
+        rho = float(rho)
+        if self.prev is not None:
+            self.x = self.Phi @ self.x + self.G0 * self.prev + self.G1 * rho
+        self.prev = rho
+        y = self.gen.C @ self.x + self.gen.D * rho
+        return float(y[0]), y[1:].copy()
+
+
+def _foh(A: np.ndarray, B: np.ndarray, dt: float):
+    from ..simulation.discrete import c2d_foh
+
+    return c2d_foh(A, B, dt)
+
+
+def exact_generator(vp: VehicleParams = LS2N, dp: DriverParams = NOMINAL, speed: float = 18.0) -> LinearGenerator:
+    """The driver-alone Pade DVR model as trajectory generator (perfect identification limit)."""
+    sys = dvr_design_ss(vp, dp, speed)
+    outs = list(sys.output_labels)
+    rows = [outs.index(nm) for nm in GENERATOR_OUTPUTS]
+    return LinearGenerator(A=sys.A, B=sys.B[:, 1], C=sys.C[rows], D=sys.D[rows, 1],
+                           name=f"exact_dvr_{'integral' if dp.integral else 'nominal'}",
+                           meta={"kind": "exact", "speed": float(speed), "driver_K_i": dp.K_i})
+
+
+def steady_state_generator(vp: VehicleParams = LS2N, speed: float = 18.0) -> LinearGenerator:
+    """Classical steady-state (Rajamani-style) references: a static map of the curvature.
+
+    For a steady turn ``r = v rho`` of the bicycle model, ``beta`` and ``delta_d`` solve
+    ``beta' = r' = 0``; the column torque holding ``delta_d`` equals the self-aligning torque
+    ``Gamma_s``; ``psi_L = -beta``, ``y_L = -l_s beta`` (``y_CG = 0``), ``delta_d_dot = 0``.
+    Order 0: ``Gamma_ref = D[0] rho``, ``x_ref = D[1:] rho``.
+    """
+    from ..vehicle.model import vehicle_road_matrices
+
+    m = vehicle_road_matrices(vp, speed)
+    A = m.A
+    v = float(speed)
+    # unknowns beta, delta_d for rho = 1, r = v
+    M = np.array([[A[0, 0], A[0, 4]], [A[1, 0], A[1, 4]]])
+    rhs = -np.array([A[0, 1] * v, A[1, 1] * v])
+    beta, delta = np.linalg.solve(M, rhs)
+    x = np.array([beta, v, -beta, -vp.l_s * beta, delta, 0.0])
+    gs = float(m.C_gs @ x)
+    D = np.concatenate([[gs], x])
+    return LinearGenerator(A=np.zeros((0, 0)), B=np.zeros(0), C=np.zeros((7, 0)), D=D,
+                           name="steady_state", meta={"kind": "steady_state", "speed": v})
+
+
+def consistent_references(gen: LinearGenerator, l_s: float) -> LinearGenerator:
+    """Make the references geometrically consistent (REFERENCE section 4).
+
+    ``psi_L_ref = -beta_ref``, ``y_L_ref = -l_s beta_ref`` (so ``y_CG_ref = 0``) and
+    ``delta_d_dot_ref`` the exact derivative of ``delta_d_ref`` (its feedthrough from the
+    curvature is kept in :attr:`LinearGenerator.D`; the design plant uses the strictly proper part).
+    """
+    C = gen.C.copy()
+    D = gen.D.copy()
+    ib, ip, iy, idd, idr = 1, 3, 4, 5, 6
+    C[ip], D[ip] = -gen.C[ib], -gen.D[ib]
+    C[iy], D[iy] = -l_s * gen.C[ib], -l_s * gen.D[ib]
+    C[idr] = gen.C[idd] @ gen.A
+    D[idr] = gen.C[idd] @ gen.B
+    return LinearGenerator(A=gen.A, B=gen.B, C=C, D=D, name=gen.name + "+consistent",
+                           meta={**gen.meta, "consistent": True})
+
+
+@dataclass(frozen=True)
+class DesignPlant:
+    """Generalised plant for static output feedback ``u = K y``.
+
+    ``x' = A x + B1 w + B2 u``, ``z = C1 x + D12 u``, ``y = C2 x`` (no feedthrough from ``w``).
+    ``A_io, B_io, C_io`` is the loop seen from the assistance torque input (DVR only):
+    ``S_input = 1 + K C_io (sI - A_io - B_io K C_io)^-1 B_io``.
+    """
+
+    A: np.ndarray
+    B1: np.ndarray
+    B2: np.ndarray
+    C1: np.ndarray
+    D12: np.ndarray
+    C2: np.ndarray
+    A_io: np.ndarray
+    B_io: np.ndarray
+    C_io: np.ndarray
+    n_dvr: int
+    states: tuple[str, ...]
+    speed: float
+    alpha_ant: float
+    alpha_comp: float
+    weights: Weights
+    generator: LinearGenerator
+    preview: float
+    driver: DriverParams
+    vehicle: VehicleParams
+
+    @property
+    def n(self) -> int:
+        return self.A.shape[0]
+
+    def closed_loop(self, K: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(A_cl, B_cl, C_cl)`` of ``T_zw`` under ``u = K y``."""
+        K = np.asarray(K, dtype=float).reshape(1, -1)
+        return self.A + self.B2 @ K @ self.C2, self.B1, self.C1 + self.D12 @ K @ self.C2
+
+    def ss(self) -> control.StateSpace:
+        """The plant as a python-control system, inputs ``[rho, F_w, u]``, outputs ``[z (6), y (6)]``."""
+        B = np.hstack([self.B1, self.B2])
+        C = np.vstack([self.C1, self.C2])
+        D = np.zeros((12, 3))
+        D[:6, 2:] = self.D12
+        return control.ss(self.A, B, C, D, inputs=["rho", "F_w", "u"],
+                          outputs=[f"z{i+1}" for i in range(6)] + [f"y{i+1}" for i in range(6)],
+                          name="design_plant")
+
+
+def _pade_ss(T: float, order: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    num, den = control.pade(T, order)
+    sys = control.ss(control.tf(num, den))
+    return np.asarray(sys.A), np.asarray(sys.B)[:, 0], np.asarray(sys.C)[0], float(np.asarray(sys.D)[0, 0])
+
+
+def design_plant(
+    vp: VehicleParams = LS2N,
+    dp: DriverParams = NOMINAL,
+    speed: float = 18.0,
+    generator: LinearGenerator | None = None,
+    weights: Weights = PAPER_WEIGHTS,
+    alpha_ant: float = 0.5,
+    alpha_comp: float = 0.5,
+    preview: float = 0.0,
+) -> DesignPlant:
+    """Assemble the design plant (see module doc).
+
+    Parameters
+    ----------
+    vp, dp : vehicle and driver parameters (the driver of the DVR model).
+    speed : [m/s].
+    generator : trajectory generator; ``None`` uses :func:`exact_generator` of ``dp``.
+    weights : :class:`Weights`.
+    alpha_ant, alpha_comp : sharing levels in [0, 1].
+    preview : [s] >= 0, how far ahead the generator reads the curvature.
+
+    Raises
+    ------
+    InputError
+        if a level is out of range or the open-loop design model (K = 0) is unstable.
+    """
+    v = check_speed(speed)
+    for nm, val in (("alpha_ant", alpha_ant), ("alpha_comp", alpha_comp)):
+        if not (isinstance(val, (int, float)) and math.isfinite(val) and 0.0 <= val <= 1.0):
+            raise InputError(f"{nm} must be in [0, 1], got {val!r}")
+    if not (math.isfinite(preview) and 0.0 <= preview <= 3.0):
+        raise InputError(f"preview must be in [0, 3] s, got {preview!r}")
+    gen = generator if generator is not None else exact_generator(vp, dp, v)
+    if not gen.is_stable():
+        raise InputError(f"generator {gen.name}: unstable (poles {np.round(np.linalg.eigvals(gen.A), 4).tolist()})")
+    dvr = dvr_design_ss(vp, dp, v)
+    Ad, Bd, Cd = np.asarray(dvr.A), np.asarray(dvr.B), np.asarray(dvr.C)
+    outs = list(dvr.output_labels)
+    nd, ng = Ad.shape[0], gen.order
+    o = {nm: outs.index(nm) for nm in ("heading_error", "lateral_offset_cg", "lateral_acceleration", "driver_torque")}
+    b_a, b_rho, b_w = Bd[:, 0], Bd[:, 1], Bd[:, 2]
+    # optional preview delay and curvature shaping
+    if preview > 0:
+        Ap, Bp, Cp, Dp = _pade_ss(preview, PREVIEW_PADE_ORDER)
+    else:
+        Ap, Bp, Cp, Dp = np.zeros((0, 0)), np.zeros(0), np.zeros(0), 1.0
+    npv = Ap.shape[0]
+    nf = 1 if weights.rho_filter_hz > 0 else 0
+    n = nd + ng + npv + nf
+    i_d, i_g, i_p, i_f = 0, nd, nd + ng, nd + ng + npv
+    A = np.zeros((n, n))
+    B1 = np.zeros((n, 2))
+    B2 = np.zeros((n, 1))
+    # "rho source": either w_rho directly or the shaping filter state
+    src_x = np.zeros(n)
+    src_w = 0.0
+    if nf:
+        wc = 2 * math.pi * weights.rho_filter_hz
+        A[i_f, i_f] = -wc
+        B1[i_f, 0] = wc
+        src_x[i_f] = 1.0
+    else:
+        src_w = 1.0
+    # generator driven by the (previewed) curvature
+    Cg0 = gen.C[0]
+    A[i_g:i_g + ng, i_g:i_g + ng] = gen.A
+    A[i_g:i_g + ng, :] += np.outer(gen.B, src_x)
+    B1[i_g:i_g + ng, 0] += gen.B * src_w
+    # curvature at the vehicle: delayed source
+    veh_rho_x = np.zeros(n)
+    veh_rho_w = 0.0
+    if npv:
+        A[i_p:i_p + npv, i_p:i_p + npv] = Ap
+        A[i_p:i_p + npv, :] += np.outer(Bp, src_x)
+        B1[i_p:i_p + npv, 0] += Bp * src_w
+        veh_rho_x[i_p:i_p + npv] = Cp
+        veh_rho_x += Dp * src_x
+        veh_rho_w = Dp * src_w
+    else:
+        veh_rho_x = src_x.copy()
+        veh_rho_w = src_w
+    # Gamma_a = alpha_ant Gamma_ref + u ; Gamma_ref = Cg0 x_g (strictly proper part)
+    gam_ref_x = np.zeros(n)
+    gam_ref_x[i_g:i_g + ng] = Cg0
+    A[i_d:i_d + nd, i_d:i_d + nd] = Ad
+    A[i_d:i_d + nd, :] += alpha_ant * np.outer(b_a, gam_ref_x)
+    A[i_d:i_d + nd, :] += np.outer(b_rho, veh_rho_x)
+    B1[i_d:i_d + nd, 0] += b_rho * veh_rho_w
+    B1[i_d:i_d + nd, 1] += b_w * weights.wind_scale
+    B2[i_d:i_d + nd, 0] = b_a
+
+    def dvr_row(name: str) -> np.ndarray:
+        r = np.zeros(n)
+        r[i_d:i_d + nd] = Cd[o[name]]
+        return r
+
+    psi, ycg, acc, gd = (dvr_row(nm) for nm in ("heading_error", "lateral_offset_cg", "lateral_acceleration", "driver_torque"))
+    # feedthrough of the assist torque into a (zero for this model, kept for generality)
+    d_acc_a = float(np.asarray(dvr.D)[o["lateral_acceleration"], 0])
+    d_acc_rho = float(np.asarray(dvr.D)[o["lateral_acceleration"], 1])
+    acc = acc + d_acc_a * alpha_ant * gam_ref_x + d_acc_rho * veh_rho_x
+    ga_x = alpha_ant * gam_ref_x
+    Zx = np.vstack([psi, ycg, acc, ga_x - alpha_comp * gd, gd, ga_x])
+    Zu = np.array([[0.0], [0.0], [d_acc_a], [1.0], [0.0], [1.0]])
+    Q = weights.Qz()
+    C1 = Q @ Zx
+    D12 = Q @ Zu
+    C2 = np.zeros((6, n))
+    C2[:, i_d:i_d + 6] = np.eye(6)
+    C2[:, i_g:i_g + ng] = -gen.C[1:]
+    states = tuple(f"dvr.{s}" for s in dvr.state_labels) + tuple(f"gen.x{i}" for i in range(ng)) + \
+        tuple(f"preview.x{i}" for i in range(npv)) + (("rho_filter",) if nf else ())
+    A_io = Ad.copy()
+    B_io = b_a[:, None].copy()
+    C_io = np.zeros((6, nd))
+    C_io[:, :6] = np.eye(6)
+    ev = np.linalg.eigvals(A)
+    if np.max(ev.real) >= 0:
+        raise InputError(f"design model unstable without feedback (spectral abscissa {np.max(ev.real):.4g}); "
+                         "check the driver parameters and the generator")
+    return DesignPlant(A=A, B1=B1, B2=B2, C1=C1, D12=D12, C2=C2, A_io=A_io, B_io=B_io, C_io=C_io,
+                       n_dvr=nd, states=states, speed=v, alpha_ant=float(alpha_ant),
+                       alpha_comp=float(alpha_comp), weights=weights, generator=gen,
+                       preview=float(preview), driver=dp, vehicle=vp)
+
+
+def s_input_ss(plant: DesignPlant, K: np.ndarray) -> control.StateSpace:
+    """Input sensitivity ``S_input`` at the assistance torque for ``u = K y`` (SISO)."""
+    K = np.asarray(K, dtype=float).reshape(1, 6)
+    A = plant.A_io + plant.B_io @ K @ plant.C_io
+    return control.ss(A, plant.B_io, K @ plant.C_io, np.ones((1, 1)), name="S_input")
+
+
+__all__ = ["Weights", "WeightsError", "PAPER_WEIGHTS", "LinearGenerator", "GeneratorStepper",
+           "exact_generator", "steady_state_generator", "consistent_references", "DesignPlant", "design_plant", "s_input_ss",
+           "GENERATOR_OUTPUTS", "Z_NAMES"]
