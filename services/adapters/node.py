@@ -1,0 +1,356 @@
+"""Adapter process: a steering source wired to the bus through the safety supervisor.
+
+``python -m services.adapters.node --rig RIG --router EP --source udp|wheel|fake-wheel|replay [options]``
+
+Each control step (``--rate`` Hz, default 1000; a UDP source steps on every datagram):
+
+1. read the source (:mod:`services.adapters.contract`): driver torque, angle, rate, road,
+   vehicle state;
+2. publish ``driver/input``, ``road/preview`` (when the source has a road) and ``vehicle/state``
+   (when it has its own vehicle; ``step`` = the source sample number);
+3. step the :class:`~services.adapters.safety.SafetySupervisor` with the latest
+   ``assist/command`` (received on zenoh's thread, stamped on receipt with ``time.monotonic()``);
+4. write the bounded torque to the source, publish ``assist/applied`` and every supervisor
+   event on ``safety/event``;
+5. once a second publish ``health/<service>`` with the counters and the latency probe
+   (round trip from the source-sample publication to the assistance command answering it:
+   p50/p99/max over the last 2000) in ``detail``.
+
+The assistance's liveliness token (``alive/<--assistance>``) disappearing starts the fade at
+once (about 10 ms after a kill instead of the 20 ms watchdog). An ``EMERGENCY_STOP``
+``SafetyEvent`` from any other sender latches the e-stop; a ``RESUMED`` event with
+``source = "estop"`` clears it.
+
+Prints ``ecopilot-adapter ready service=<name> source=<kind> [udp=<host>:<port>]`` once the
+source is open and the bus declared. Stops on SIGTERM/SIGINT with zero torque.
+Configuration tables read from ``--profile`` (e.g. ``deploy/lab.toml``): ``[adapter]``,
+``[safety]``, ``[wheel]``; command-line options override them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import threading
+import time
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from ..errors import EcopilotError, InputError
+from .contract import InputFrame, OutputFrame
+from .latency import LatencyProbe
+from .safety import SafetyConfig, SafetyEvent, SafetyOutput, SafetySupervisor
+
+log = logging.getLogger("ecopilot.adapter")
+
+SOURCES = ("udp", "wheel", "fake-wheel", "replay")
+
+
+def load_tables(profile: str | None) -> dict[str, Any]:
+    """The ``[adapter]``, ``[safety]`` and ``[wheel]`` tables of a profile (empty without one)."""
+    if not profile:
+        return {}
+    p = Path(profile)
+    try:
+        data = tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise InputError(f"--profile {str(p)!r} does not exist") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"--profile {str(p)!r} is not valid TOML: {exc}") from None
+    return {k: data.get(k, {}) for k in ("adapter", "safety", "wheel")}
+
+
+def build_source(kind: str, args: argparse.Namespace, tables: dict[str, Any]):
+    """Instantiate the source named ``kind`` from options and profile tables."""
+    ad = tables.get("adapter", {})
+    if kind == "udp":
+        from .udp import ChannelMap, UdpSource
+
+        cmap = ChannelMap.from_toml(args.channel_map or ad.get("channel_map", "deploy/udp_channels.toml"))
+        return UdpSource(cmap, listen=args.udp_listen or ad.get("udp_listen", "127.0.0.1:0"),
+                         send_to=args.udp_send_to or ad.get("udp_send_to"))
+    if kind in ("wheel", "fake-wheel"):
+        from .wheel import WheelCalibration, WheelSource, open_evdev
+
+        wt = dict(tables.get("wheel", {}))
+        cal = WheelCalibration.from_mapping(wt)
+        if kind == "wheel":
+            device = args.wheel_device or wt.get("device")
+            if not device:
+                raise InputError("wheel.device: give --wheel-device /dev/input/eventN or [wheel] device")
+            dev = open_evdev(device)
+        else:
+            from .wheel_fake import FakeFFDevice
+
+            dev = FakeFFDevice(log_path=args.fake_wheel_log)
+        return WheelSource(dev, cal)
+    if kind == "replay":
+        from .replay import ReplaySource, recording_from_csv, recording_from_mcap
+
+        path = args.replay or ad.get("replay")
+        if not path:
+            raise InputError("replay: give --replay FILE (.csv or .mcap)")
+        rec = recording_from_mcap(path) if str(path).endswith(".mcap") else recording_from_csv(path)
+        return ReplaySource(rec, speed=args.replay_speed, loop=args.replay_loop)
+    raise InputError(f"--source {kind!r} is not one of {', '.join(SOURCES)}")
+
+
+def event_message(ev: SafetyEvent):
+    """``ecopilot.v1.SafetyEvent`` for a supervisor event (kinds the schema lacks: KIND_UNSPECIFIED)."""
+    import math
+
+    from schemas import safety_pb2
+
+    names = safety_pb2.SafetyEvent.Kind.keys()
+    kind = safety_pb2.SafetyEvent.Kind.Value(ev.kind) if ev.kind in names else 0
+    reason = ev.reason if ev.kind in names else f"{ev.kind}: {ev.reason}"
+    return safety_pb2.SafetyEvent(
+        kind=kind, reason=reason, source=ev.source,
+        value=ev.value if math.isfinite(ev.value) else 0.0,
+        limit=ev.limit if math.isfinite(ev.limit) else 0.0,
+    )
+
+
+class AdapterNode:
+    """The wiring (used by :func:`main`); the bus objects are created in :meth:`start`."""
+
+    def __init__(self, source, supervisor: SafetySupervisor, *, rig: str, service: str,
+                 assistance: str, rate: float) -> None:
+        self.src = source
+        self.sup = supervisor
+        self.rig, self.service, self.assistance = rig, service, assistance
+        self.period = 1.0 / rate
+        self.probe = LatencyProbe()
+        self.lock = threading.Lock()
+        self.steps = 0
+        self.frames = 0
+        self.out_seq = 0
+        self.last_frame: InputFrame | None = None
+
+    # ---------------------------------------------------------------- bus callbacks
+    def on_assist(self, msg, key, recv_ns) -> None:
+        now = time.monotonic()
+        with self.lock:
+            self.sup.on_assist(msg.torque, now, msg.header.seq)
+            if self.src.has_vehicle and msg.step:
+                self.probe.received(int(msg.step), now)
+            else:
+                self.probe.received(None, now)
+
+    def on_safety(self, msg, key, recv_ns) -> None:
+        from schemas import safety_pb2
+
+        if msg.header.sender == self.service:
+            return
+        with self.lock:
+            if msg.kind == safety_pb2.SafetyEvent.EMERGENCY_STOP:
+                self.sup.emergency_stop(reason=f"{msg.header.sender}: {msg.reason}")
+            elif msg.kind == safety_pb2.SafetyEvent.RESUMED and msg.source == "estop":
+                self.sup.clear_emergency_stop(reason=f"{msg.header.sender}: {msg.reason}")
+
+    def on_alive(self, name: str, up: bool) -> None:
+        if name == self.assistance and not up:
+            with self.lock:
+                self.sup.assist_lost(time.monotonic(), f"{name} liveliness token gone")
+
+    # ---------------------------------------------------------------- run
+    def start(self, router: list[str]) -> None:
+        from schemas import assist_pb2, driver_pb2, safety_pb2, vehicle_pb2
+        from services.bus import keys
+        from services.bus.config import open_session
+        from services.bus.liveliness import AliveMonitor, declare_alive
+        from services.bus.runtime import HealthReporter
+        from services.bus.typed import TypedPublisher, TypedSubscriber
+
+        self.session = s = open_session(router)
+        sv = self.service
+        self.pub_driver = TypedPublisher(s, keys.driver_input(self.rig), driver_pb2.DriverInput, sender=sv)
+        self.pub_road = TypedPublisher(s, keys.road_preview(self.rig), vehicle_pb2.RoadPreview, sender=sv)
+        self.pub_vehicle = TypedPublisher(s, keys.vehicle_state(self.rig), vehicle_pb2.VehicleState, sender=sv)
+        self.pub_applied = TypedPublisher(s, keys.assist_applied(self.rig), assist_pb2.AssistApplied, sender=sv)
+        self.pub_event = TypedPublisher(s, keys.safety_event(self.rig), safety_pb2.SafetyEvent, sender=sv)
+        self.sub_assist = TypedSubscriber(s, keys.assist_command(self.rig), assist_pb2.AssistCommand,
+                                          self.on_assist)
+        self.sub_safety = TypedSubscriber(s, keys.safety_event(self.rig), safety_pb2.SafetyEvent, self.on_safety)
+        self.alive = AliveMonitor(s, self.rig, self.on_alive)
+        self.health = HealthReporter(s, self.rig, sv)
+        self.token = declare_alive(s, self.rig, sv)
+        self.src.open()
+        self.health.start()
+
+    def publish_frame(self, f: InputFrame, now: float) -> None:
+        from schemas import driver_pb2, vehicle_pb2
+
+        # registered before publishing: the answer may arrive before put() returns
+        with self.lock:
+            self.probe.sent(f.seq if self.src.has_vehicle else self.pub_driver.seq + 1, now)
+        self.pub_driver.put(driver_pb2.DriverInput(torque=f.driver_torque, angle=f.angle, rate=f.rate),
+                            sim_time=f.t)
+        if f.curvature is not None:
+            self.pub_road.put(vehicle_pb2.RoadPreview(
+                curvature=f.curvature, preview_distances=list(f.preview_distances),
+                curvatures_ahead=list(f.curvatures_ahead), s=f.s), sim_time=f.t)
+        if self.src.has_vehicle:
+            self.pub_vehicle.put(vehicle_pb2.VehicleState(
+                steering_angle=f.angle, steering_rate=f.rate, step=f.seq, s=f.s, **f.vehicle), sim_time=f.t)
+
+    def step(self, frame: InputFrame | None) -> SafetyOutput:
+        from schemas import assist_pb2
+
+        now = time.monotonic()
+        if frame is not None:
+            self.frames += 1
+            self.last_frame = frame
+            with self.lock:
+                self.sup.on_driver(frame.driver_torque, now, frame.seq)
+                ay = frame.vehicle.get("lateral_acceleration")
+                if ay is not None:
+                    self.sup.on_vehicle(ay, now, frame.seq)
+            self.publish_frame(frame, now)
+        with self.lock:
+            out = self.sup.step(now)
+        self.out_seq += 1
+        self.src.write(OutputFrame(torque=out.torque, t=now, mode=out.mode, seq=self.out_seq))
+        self.steps += 1
+        if frame is not None or out.events or self.steps % 10 == 0:
+            self.pub_applied.put(assist_pb2.AssistApplied(
+                torque=out.torque, requested_torque=out.requested, magnitude_limited=out.magnitude_limited,
+                rate_limited=out.rate_limited, cut=out.cut, step=frame.seq if frame else 0),
+                sim_time=frame.t if frame else 0.0)
+        for ev in out.events:
+            self.pub_event.put(event_message(ev))
+        return out
+
+    def update_health(self) -> None:
+        from schemas import health_pb2
+
+        with self.lock:
+            st = self.probe.stats()
+            counters = {k: v for k, v in self.sup.counters.items() if v}
+            mode = self.sup.mode
+        m = self.health.msg
+        m.received = self.frames + self.sub_assist.stats.received
+        m.published = self.pub_driver.seq + self.pub_applied.seq
+        m.decode_errors = self.sub_assist.stats.decode_errors
+        m.non_finite = self.sub_assist.stats.non_finite
+        m.sequence_gaps = self.sub_assist.stats.sequence_gaps
+        codec = getattr(self.src, "codec", None)
+        bad = sum(codec.rejected.values()) if codec is not None else 0
+        m.state = health_pb2.ServiceHealth.READY if mode == "active" else health_pb2.ServiceHealth.DEGRADED
+        m.detail = f"{st.line()} mode={mode} bad_datagrams={bad} events={counters}"
+
+    def run(self, stop: threading.Event) -> None:
+        event_driven = getattr(self.src, "name", "") == "udp"
+        next_t = time.monotonic() + self.period
+        next_health = time.monotonic() + 1.0
+        while not stop.is_set():
+            frame = self.src.read(max(0.0, next_t - time.monotonic()))
+            if frame is not None:
+                try:
+                    frame.check()
+                except InputError as exc:
+                    log.warning("source frame ignored: %s", exc)
+                    frame = None
+            self.step(frame)
+            now = time.monotonic()
+            if now >= next_health:
+                self.update_health()
+                next_health = now + 1.0
+            if now >= next_t:
+                next_t = max(next_t + self.period, now)  # late: no burst to catch up
+            elif not event_driven:
+                # sleep to ~0.2 ms before the tick, then spin (REFERENCE section 7)
+                while True:
+                    left = next_t - time.monotonic()
+                    if left <= 0:
+                        break
+                    if left > 2e-4:
+                        time.sleep(left - 2e-4)
+                next_t += self.period
+            if getattr(self.src, "finished", False):
+                break
+
+    def stop(self) -> None:
+        """Zero torque at the source, report, close (bus closed by the caller via ``leave``)."""
+        try:
+            self.src.write(OutputFrame(torque=0.0, t=time.monotonic(), mode="estop"))
+        except Exception:
+            pass
+        self.src.close()
+        try:
+            self.update_health()
+            self.health.msg.state = 4  # STOPPING
+            self.health.publish()
+            self.health.stop()
+        except Exception:
+            pass
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m services.adapters.node", description=__doc__.splitlines()[0])
+    p.add_argument("--rig", required=True)
+    p.add_argument("--router", required=True, action="append")
+    p.add_argument("--source", choices=SOURCES, default=None)
+    p.add_argument("--service", default=None, help="service name (default <source>-adapter)")
+    p.add_argument("--assistance", default="assistance", help="service name of the assistance (liveliness)")
+    p.add_argument("--profile", default=None, help="TOML profile with [adapter], [safety], [wheel] tables")
+    p.add_argument("--rate", type=float, default=None, help="control rate [Hz] (default 1000)")
+    p.add_argument("--channel-map", default=None)
+    p.add_argument("--udp-listen", default=None, help="host:port (default 127.0.0.1:0)")
+    p.add_argument("--udp-send-to", default=None, help="host:port of the simulator (default: reply to sender)")
+    p.add_argument("--wheel-device", default=None)
+    p.add_argument("--fake-wheel-log", default=None)
+    p.add_argument("--replay", default=None)
+    p.add_argument("--replay-speed", type=float, default=1.0)
+    p.add_argument("--replay-loop", action="store_true")
+    p.add_argument("--torque-cap", type=float, default=None, help="override safety.torque_cap [N m]")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
+    from services.bus import runtime
+
+    sys.setswitchinterval(1e-4)
+    stop = runtime.stop_event()
+    try:
+        tables = load_tables(args.profile)
+        ad = tables.get("adapter", {})
+        kind = args.source or ad.get("source", "udp")
+        safety = dict(tables.get("safety", {}))
+        if args.torque_cap is not None:
+            safety["torque_cap"] = args.torque_cap
+        sup = SafetySupervisor(SafetyConfig.from_mapping(safety))
+        rate = float(args.rate or ad.get("rate", 1000.0))
+        if not 1.0 <= rate <= 2000.0:
+            raise InputError(f"adapter.rate must be in [1, 2000] Hz, got {rate!r}")
+        src = build_source(kind, args, tables)
+        node = AdapterNode(src, sup, rig=args.rig, service=args.service or f"{kind.replace('fake-', '')}-adapter",
+                           assistance=args.assistance, rate=rate)
+        node.start(args.router)
+    except EcopilotError as exc:
+        print(f"adapter: error: {exc}", file=sys.stderr, flush=True)
+        return 2
+    if kind in ("wheel", "fake-wheel"):
+        from .wheel import install_exit_guards
+
+        install_exit_guards(src)
+        stop = runtime.stop_event()  # our SIGTERM/SIGINT: stop the loop cleanly (atexit also zeroes)
+    extra = ""
+    if kind == "udp":
+        h, pt = src.address
+        extra = f" udp={h}:{pt}"
+    print(f"ecopilot-adapter ready service={node.service} source={kind}{extra}", flush=True)
+    try:
+        node.run(stop)
+    finally:
+        node.stop()
+    runtime.leave(0, node.token, node.session)
+    return 0  # not reached
+
+
+if __name__ == "__main__":
+    sys.exit(main())

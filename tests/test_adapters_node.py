@@ -1,0 +1,217 @@
+"""Adapter node end to end: router, adapter (UDP), reference simulator and an assistance-like publisher,
+all real processes. Kill the assistance: the torque at the simulator must be zero within 100 ms."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SIM = REPO / "deploy" / "udp_reference_sim.py"
+RIG = "adaptertest"
+
+ASSIST = r"""
+import sys, time, threading
+from schemas import assist_pb2, vehicle_pb2
+from services.bus import keys
+from services.bus.config import open_session
+from services.bus.liveliness import declare_alive, wait_matching
+from services.bus.typed import TypedPublisher, TypedSubscriber
+rig, router, torque = sys.argv[1], sys.argv[2], float(sys.argv[3])
+s = open_session(router)
+latest = [0]
+def on_state(msg, key, ns):
+    latest[0] = msg.step
+    pub.put(assist_pb2.AssistCommand(torque=torque, step=msg.step))
+pub = TypedPublisher(s, keys.assist_command(rig), assist_pb2.AssistCommand, sender="assistance")
+sub = TypedSubscriber(s, keys.vehicle_state(rig), vehicle_pb2.VehicleState, on_state)
+tok = declare_alive(s, rig, "assistance")
+wait_matching(pub, 20)
+print("READY", flush=True)
+while True:
+    time.sleep(1)
+"""
+
+
+def _env():
+    return {**os.environ, "PYTHONPATH": str(REPO)}
+
+
+def _readline(proc, prefix, timeout=30.0):
+    out: list[str] = []
+
+    def rd():
+        for line in proc.stdout:
+            if line.startswith(prefix):
+                out.append(line)
+                return
+
+    t = threading.Thread(target=rd, daemon=True)
+    t.start()
+    t.join(timeout)
+    assert out, f"no line starting with {prefix!r} within {timeout} s (exit code {proc.poll()})"
+    return out[0]
+
+
+def _log_rows(path: Path):
+    rows = []
+    if path.exists():
+        for ln in path.read_text().splitlines():
+            parts = ln.split(",")
+            if len(parts) == 2:
+                try:
+                    rows.append((float(parts[0]), float(parts[1])))
+                except ValueError:
+                    pass  # a line being written
+    return rows
+
+
+def _wait_rows(path: Path, pred, timeout=20.0):
+    """Poll the simulator's torque log until ``pred(rows)`` (readiness on data, bounded)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        rows = _log_rows(path)
+        if pred(rows):
+            return rows
+        time.sleep(0.02)
+    raise AssertionError(f"condition not met within {timeout} s; last rows {_log_rows(path)[-3:]}")
+
+
+def _stop(p):
+    if p is not None and p.poll() is None:
+        p.terminate()
+        try:
+            p.wait(5)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+@pytest.mark.slow
+def test_assistance_kill_fades_torque_within_100ms(tmp_path):
+    from services.bus.router import spawn_router
+
+    router = spawn_router(rig=RIG, lease_ms=1000)
+    ep = router.endpoint
+    procs = []
+    try:
+        adapter = subprocess.Popen(
+            [sys.executable, "-m", "services.adapters.node", "--rig", RIG, "--router", ep, "--source", "udp",
+             "--udp-listen", "127.0.0.1:0", "--channel-map", str(REPO / "deploy" / "udp_channels.toml")],
+            stdout=subprocess.PIPE, text=True, cwd=REPO, env=_env())
+        procs.append(adapter)
+        ready = _readline(adapter, "ecopilot-adapter ready")
+        port = int(re.search(r"udp=[\d.]+:(\d+)", ready).group(1))
+
+        log = tmp_path / "torque.csv"
+        sim = subprocess.Popen([sys.executable, str(SIM), "--adapter", f"127.0.0.1:{port}", "--rate", "1000",
+                                "--duration", "60", "--torque-log", str(log)],
+                               stdout=subprocess.PIPE, text=True, cwd=REPO)
+        procs.append(sim)
+        _readline(sim, "READY")
+
+        assist = subprocess.Popen([sys.executable, "-c", ASSIST, RIG, ep, "2.0"], stdout=subprocess.PIPE,
+                                  text=True, cwd=REPO, env=_env())
+        procs.append(assist)
+        _readline(assist, "READY")
+
+        # the assistance torque reaches the simulator through the supervisor (slew-limited ramp)
+        _wait_rows(log, lambda r: len(r) > 200 and all(abs(x[1] - 2.0) < 1e-9 for x in r[-100:]))
+
+        t_kill = time.monotonic()
+        assist.send_signal(signal.SIGKILL)
+        rows = _wait_rows(log, lambda r: any(t > t_kill and tq == 0.0 for t, tq in r), timeout=10)
+        t_zero = next(t for t, tq in rows if t > t_kill and tq == 0.0)
+        fade = t_zero - t_kill
+        after = [tq for t, tq in rows if t > t_kill and t <= t_zero]
+        print(f"\nfade after assistance kill: {fade * 1e3:.1f} ms ({len(after)} torque samples)")
+        assert fade <= 0.100, f"torque zero only {fade * 1e3:.1f} ms after the kill"
+        assert all(b <= a + 1e-12 for a, b in zip(after, after[1:])), "fade not monotonic"
+        assert all(abs(tq) <= 3.0 for _, tq in rows)
+        # stays at zero
+        rows = _wait_rows(log, lambda r: r[-1][0] > t_zero + 0.2)
+        assert all(tq == 0.0 for t, tq in rows if t > t_zero)
+    finally:
+        for p in reversed(procs):
+            _stop(p)
+        router.stop()
+
+
+@pytest.mark.slow
+def test_estop_event_latency_probe_and_events(tmp_path):
+    from schemas import health_pb2, safety_pb2
+    from services.bus import keys
+    from services.bus.config import open_session
+    from services.bus.liveliness import wait_for_services, wait_matching
+    from services.bus.router import spawn_router
+    from services.bus.typed import TypedPublisher, TypedSubscriber
+
+    router = spawn_router(rig=RIG, lease_ms=1000)
+    ep = router.endpoint
+    procs = []
+    session = open_session(ep)
+    events, health = [], []
+    sub_ev = TypedSubscriber(session, keys.safety_event(RIG), safety_pb2.SafetyEvent,
+                             lambda m, k, n: events.append(m))
+    sub_h = TypedSubscriber(session, keys.health(RIG, "udp-adapter"), health_pb2.ServiceHealth,
+                            lambda m, k, n: health.append(m))
+    try:
+        adapter = subprocess.Popen(
+            [sys.executable, "-m", "services.adapters.node", "--rig", RIG, "--router", ep, "--source", "udp",
+             "--channel-map", str(REPO / "deploy" / "udp_channels.toml")],
+            stdout=subprocess.PIPE, text=True, cwd=REPO, env=_env())
+        procs.append(adapter)
+        port = int(re.search(r"udp=[\d.]+:(\d+)", _readline(adapter, "ecopilot-adapter ready")).group(1))
+        wait_for_services(session, RIG, ["udp-adapter"], 20)
+        log = tmp_path / "torque.csv"
+        sim = subprocess.Popen([sys.executable, str(SIM), "--adapter", f"127.0.0.1:{port}", "--duration", "60",
+                                "--torque-log", str(log)], stdout=subprocess.PIPE, text=True, cwd=REPO)
+        procs.append(sim)
+        _readline(sim, "READY")
+        assist = subprocess.Popen([sys.executable, "-c", ASSIST, RIG, ep, "-1.5"], stdout=subprocess.PIPE,
+                                  text=True, cwd=REPO, env=_env())
+        procs.append(assist)
+        _readline(assist, "READY")
+        _wait_rows(log, lambda r: len(r) > 100 and r[-1][1] == -1.5)
+
+        # operator e-stop on the safety topic: latched zero
+        pub = TypedPublisher(session, keys.safety_event(RIG), safety_pb2.SafetyEvent, sender="session")
+        wait_matching(pub, 20)
+        t_stop = time.monotonic()
+        pub.put(safety_pb2.SafetyEvent(kind=safety_pb2.SafetyEvent.EMERGENCY_STOP, reason="operator key"))
+        rows = _wait_rows(log, lambda r: any(t > t_stop and tq == 0.0 for t, tq in r))
+        t_zero = next(t for t, tq in rows if t > t_stop and tq == 0.0)
+        assert t_zero - t_stop < 0.1
+        rows = _wait_rows(log, lambda r: r[-1][0] > t_zero + 0.3)
+        assert all(tq == 0.0 for t, tq in rows if t > t_zero)  # latched although the assistance still asks
+        pub.put(safety_pb2.SafetyEvent(kind=safety_pb2.SafetyEvent.RESUMED, reason="operator", source="estop"))
+        _wait_rows(log, lambda r: r[-1][1] == -1.5)
+
+        # the latency probe is published with the health counters
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and not any("n=" in h.detail and " n=0 " not in h.detail
+                                                      for h in health):
+            time.sleep(0.05)
+        detail = [h.detail for h in health if "rtt_ms" in h.detail][-1]
+        m = re.search(r"p50=([\d.]+) p99=([\d.]+) max=([\d.]+) n=(\d+)", detail)
+        assert m and int(m.group(4)) > 100, detail
+        p50, p99 = float(m.group(1)), float(m.group(2))
+        print(f"\nlatency probe: {detail}")
+        assert 0.0 < p50 <= p99 < 100.0
+        kinds = {e.kind for e in events if e.header.sender == "udp-adapter"}
+        assert safety_pb2.SafetyEvent.EMERGENCY_STOP in kinds and safety_pb2.SafetyEvent.RESUMED in kinds
+    finally:
+        for p in reversed(procs):
+            _stop(p)
+        sub_ev.undeclare()
+        sub_h.undeclare()
+        session.close()
+        router.stop()
