@@ -1,0 +1,140 @@
+"""Recorder process: every topic of a rig into one MCAP file.
+
+``python -m services.recorder.node --rig sim --router tcp/127.0.0.1:7447 --out recordings
+[--participant P --condition C --trial N --note TEXT] [--attach FILE ...] [--path FILE]``
+
+The zenoh callback only appends ``(key, payload bytes, receive ns)`` to a list; the main thread
+swaps the list out and writes it at least every ``--flush-ms`` (default 50 ms, never more than
+100 ms), then flushes the chunk to the OS, so a SIGKILL loses at most about one period
+(``ecopilot recover`` repairs the file). SIGTERM/SIGINT: write what is queued, finish the file
+(summary, footer), leave with ``os._exit(0)``.
+
+Prints ``ecopilot-recorder ready path=<file>`` once subscribed; declares
+``ecopilot/<rig>/alive/<name>`` (default ``recorder``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import platform
+import socket
+import sys
+import threading
+import time
+from pathlib import Path
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m services.recorder.node", description=__doc__.splitlines()[0])
+    p.add_argument("--rig", required=True)
+    p.add_argument("--router", action="append", required=True, help="router endpoint (repeatable)")
+    p.add_argument("--name", default="recorder", help="service name (liveliness token)")
+    p.add_argument("--out", default="recordings", help="directory of recordings")
+    p.add_argument("--path", default=None, help="explicit output file (must not exist)")
+    p.add_argument("--participant", default="anon", help="participant pseudonym (never a real name)")
+    p.add_argument("--condition", default="none")
+    p.add_argument("--trial", default="1")
+    p.add_argument("--note", default="", help="operator note")
+    p.add_argument("--attach", action="append", default=[], help="configuration/model file to attach")
+    p.add_argument("--compression", default="zstd", choices=["zstd", "lz4", "none"])
+    p.add_argument("--flush-ms", type=float, default=50.0, help="write/flush period [ms], <= 100")
+    p.add_argument("--lease-ms", type=int, default=1000)
+    p.add_argument("--profile", default=None, help="accepted for launcher uniformity; attached if given")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from services import __version__
+    from services.bus import keys, runtime
+    from services.bus.config import open_session
+    from services.bus.liveliness import declare_alive
+    from services.errors import EcopilotError, InputError
+
+    from .writer import RecordingWriter, recording_path
+
+    stop = runtime.stop_event()
+    try:
+        if not 1.0 <= args.flush_ms <= 100.0:
+            raise InputError(f"--flush-ms: {args.flush_ms!r} must be in [1, 100] ms")
+        keys.check_chunk("rig", args.rig)
+        path = Path(args.path) if args.path else recording_path(args.out, args.participant, args.condition, args.trial)
+        attach = list(args.attach) + ([args.profile] if args.profile else [])
+        for a in attach:
+            if not Path(a).is_file():
+                raise InputError(f"--attach: {a!r} does not exist")
+        config_hash = hashlib.sha256(b"".join(Path(a).read_bytes() for a in attach)).hexdigest()
+        meta = {"participant": args.participant, "condition": args.condition, "trial": args.trial,
+                "operator_note": args.note, "rig": args.rig, "software_version": __version__,
+                "configuration": ",".join(attach), "configuration_sha256": config_hash,
+                "host": socket.gethostname(), "python": platform.python_version(),
+                "started_ns": time.time_ns()}
+        writer = RecordingWriter(path, compression=args.compression, metadata=meta)
+        for a in attach:
+            writer.attach_file(a)
+        writer.flush()
+        session = open_session(args.router, lease_ms=args.lease_ms)
+    except EcopilotError as exc:
+        print(f"recorder: error: {exc}", file=sys.stderr, flush=True)
+        runtime.leave(2)
+        return 2
+
+    lock = threading.Lock()
+    queue: list[tuple[str, bytes, int]] = []
+    append = queue.append
+
+    def on_sample(sample) -> None:
+        recv = time.time_ns()
+        item = (str(sample.key_expr), sample.payload.to_bytes(), recv)
+        with lock:
+            append(item)
+
+    session_key = keys.session_control(args.rig)
+    sub = session.declare_subscriber(keys.all_topics(args.rig), on_sample)
+    token = declare_alive(session, args.rig, args.name)
+    print(f"ecopilot-recorder ready path={path}", flush=True)
+
+    period = args.flush_ms / 1000.0
+    written = 0
+    from schemas import session_pb2
+
+    def drain() -> int:
+        nonlocal queue, append
+        with lock:
+            batch, queue = queue, []
+            append = queue.append
+        for key, payload, recv in batch:
+            writer.write(key, payload, recv)
+            if key == session_key:  # trial metadata also as a metadata record
+                try:
+                    sc = session_pb2.SessionControl.FromString(payload)
+                    writer.add_metadata(f"session_control_{sc.header.seq}", {
+                        "command": session_pb2.SessionControl.Command.Name(sc.command),
+                        "participant": sc.participant, "condition": sc.condition, "trial": sc.trial,
+                        "operator_note": sc.operator_note, "stamp_ns": sc.header.stamp_ns,
+                        "recv_ns": recv})
+                except Exception:
+                    pass
+        writer.flush()
+        return len(batch)
+
+    next_t = time.monotonic() + period
+    while not stop.is_set():
+        stop.wait(max(0.0, next_t - time.monotonic()))
+        next_t += period
+        if next_t < time.monotonic():  # fell behind: do not try to catch up with a burst
+            next_t = time.monotonic() + period
+        written += drain()
+
+    sub.undeclare()
+    written += drain()
+    stats = writer.close({"stopped_by": "signal"})
+    print(f"ecopilot-recorder finished path={path} messages={stats.messages} raw={stats.raw} "
+          f"gaps={stats.gaps}", flush=True)
+    runtime.leave(0, token, session)
+    return 0  # not reached
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,266 @@
+"""MCAP recording core (no zenoh): raw payloads in, a Foxglove-readable MCAP file out.
+
+* every key of the table (``schemas/README.md``) becomes a channel with its protobuf schema
+  (the FileDescriptorSet is embedded, so Foxglove decodes it natively);
+* ``log_time`` = receive time and ``publish_time`` = ``header.stamp_ns``, both Unix epoch ns;
+* payloads that do not decode as the key's type (or keys outside the table) are kept byte for
+  byte on a schemaless channel ``<key>/raw``: nothing received is lost;
+* per topic and sender, sequence gaps (missing ``header.seq``) are counted;
+* session metadata are MCAP metadata records; configuration/model files are attachments;
+* a file is never overwritten (created with ``O_EXCL``).
+
+The recorder node queues raw bytes in zenoh's callbacks and calls :meth:`RecordingWriter.write_batch`
+and :meth:`RecordingWriter.flush` from its main thread at least every 100 ms.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+import os
+import re
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO
+
+from google.protobuf import descriptor_pb2
+from google.protobuf.message import Message
+from mcap.writer import CompressionType, Writer
+
+from services.bus import keys
+from services.bus.typed import DecodeFailure, count_gap, decode
+from services.errors import InputError
+
+PROFILE = "ecopilot"
+RAW_ENCODING = "application/octet-stream"
+_UNSAFE = re.compile(r"[^A-Za-z0-9-]+")
+
+
+def sanitize(field_name: str, value: object, max_len: int = 40) -> str:
+    """File-name-safe part: letters, digits and '-' only (others become '-'), at most ``max_len``.
+
+    Raises
+    ------
+    InputError
+        If nothing usable remains (e.g. an empty participant pseudonym).
+    """
+    text = _UNSAFE.sub("-", str(value)).strip("-")[:max_len].strip("-")
+    if not text:
+        raise InputError(f"{field_name}: {value!r} gives an empty file-name part")
+    return text
+
+
+def recording_path(out_dir: str | Path, participant: str, condition: str, trial: int | str,
+                   date: _dt.date | None = None) -> Path:
+    """``<out_dir>/<date>_<participant>_<condition>_<trial>.mcap`` with sanitised parts.
+
+    If that file exists, ``-2``, ``-3``, ... is appended before ``.mcap`` (never overwrites).
+    """
+    d = (date or _dt.date.today()).strftime("%Y-%m-%d")
+    stem = "_".join([d, sanitize("participant", participant), sanitize("condition", condition),
+                     sanitize("trial", trial)])
+    out = Path(out_dir)
+    path = out / f"{stem}.mcap"
+    n = 1
+    while path.exists():
+        n += 1
+        path = out / f"{stem}-{n}.mcap"
+    return path
+
+
+def file_descriptor_set(msg_type: type[Message]) -> bytes:
+    """Serialized FileDescriptorSet of ``msg_type``'s file and all its dependencies."""
+    fds = descriptor_pb2.FileDescriptorSet()
+    seen: set[str] = set()
+
+    def add(fd) -> None:
+        if fd.name in seen:
+            return
+        seen.add(fd.name)
+        for dep in fd.dependencies:
+            add(dep)
+        proto = fds.file.add()
+        fd.CopyToProto(proto)
+
+    add(msg_type.DESCRIPTOR.file)
+    return fds.SerializeToString()
+
+
+@dataclass
+class TopicStats:
+    messages: int = 0
+    raw: int = 0
+    gaps: int = 0
+    resets: int = 0
+    bytes: int = 0
+    first_log_ns: int = 0
+    last_log_ns: int = 0
+
+
+@dataclass
+class RecordingStats:
+    """What a recording received, per key (keys are the bus keys, not the ``/raw`` channels)."""
+
+    topics: dict[str, TopicStats] = field(default_factory=dict)
+
+    @property
+    def messages(self) -> int:
+        return sum(t.messages for t in self.topics.values())
+
+    @property
+    def raw(self) -> int:
+        return sum(t.raw for t in self.topics.values())
+
+    @property
+    def gaps(self) -> int:
+        return sum(t.gaps for t in self.topics.values())
+
+    def as_dict(self) -> dict:
+        return {"messages": self.messages, "raw": self.raw, "gaps": self.gaps,
+                "topics": {k: vars(v) for k, v in sorted(self.topics.items())}}
+
+
+class RecordingWriter:
+    """Write bus payloads to a new MCAP file.
+
+    Parameters
+    ----------
+    path : file to create; an existing file raises InputError (never overwritten).
+    compression : "zstd" (default), "lz4" or "none".
+    chunk_size : chunk size in bytes before a chunk is closed on its own; :meth:`flush` closes the
+        chunk in progress anyway.
+    metadata : session metadata, written as an MCAP metadata record named ``session``
+        (values converted to ``str``).
+    """
+
+    def __init__(self, path: str | Path, *, compression: str = "zstd", chunk_size: int = 1 << 20,
+                 metadata: dict[str, object] | None = None) -> None:
+        comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+        if compression not in comp:
+            raise InputError(f"compression: {compression!r} is not one of zstd, lz4, none")
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        except FileExistsError:
+            raise InputError(f"recording: {str(self.path)!r} exists; recordings are never overwritten") from None
+        self._file: IO[bytes] = os.fdopen(fd, "wb")
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=comp[compression])
+        self._writer.start(profile=PROFILE, library="ecopilot-recorder")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._types: dict[str, type[Message] | None] = {}
+        self._last_seq: dict[str, dict[str, int]] = {}
+        self.stats = RecordingStats()
+        self.closed = False
+        if metadata:
+            self.add_metadata("session", metadata)
+
+    # ------------------------------------------------------------------ channels
+    def _schema_id(self, msg_type: type[Message]) -> int:
+        name = msg_type.DESCRIPTOR.full_name
+        sid = self._schemas.get(name)
+        if sid is None:
+            sid = self._writer.register_schema(name=name, encoding="protobuf", data=file_descriptor_set(msg_type))
+            self._schemas[name] = sid
+        return sid
+
+    def _channel(self, topic: str, msg_type: type[Message] | None) -> int:
+        cid = self._channels.get(topic)
+        if cid is None:
+            if msg_type is None:
+                cid = self._writer.register_channel(topic=topic, message_encoding=RAW_ENCODING, schema_id=0)
+            else:
+                cid = self._writer.register_channel(topic=topic, message_encoding="protobuf",
+                                                    schema_id=self._schema_id(msg_type))
+            self._channels[topic] = cid
+        return cid
+
+    def _type_of(self, key: str) -> type[Message] | None:
+        if key not in self._types:
+            self._types[key] = keys.message_type(key)
+        return self._types[key]
+
+    # ------------------------------------------------------------------ data
+    def write(self, key: str, payload: bytes, recv_ns: int) -> bool:
+        """Record one payload received on ``key`` at ``recv_ns`` (Unix ns).
+
+        Returns True if it went to the typed channel, False if to ``<key>/raw``.
+        """
+        st = self.stats.topics.get(key)
+        if st is None:
+            st = self.stats.topics[key] = TopicStats(first_log_ns=recv_ns)
+        st.last_log_ns = recv_ns
+        st.bytes += len(payload)
+        msg_type = self._type_of(key)
+        msg = None
+        if msg_type is not None:
+            try:
+                msg = decode(msg_type, payload)
+            except DecodeFailure:
+                msg = None
+        if msg is None:
+            st.raw += 1
+            self._writer.add_message(self._channel(keys.raw_channel(key), None), log_time=recv_ns,
+                                     data=payload, publish_time=recv_ns, sequence=st.raw & 0xFFFFFFFF)
+            return False
+        h = msg.header
+        gap, reset = count_gap(self._last_seq.setdefault(key, {}), h.sender, h.seq)
+        st.gaps += gap
+        st.resets += reset
+        st.messages += 1
+        self._writer.add_message(self._channel(key, msg_type), log_time=recv_ns, data=payload,
+                                 publish_time=h.stamp_ns or recv_ns, sequence=h.seq & 0xFFFFFFFF)
+        return True
+
+    def write_batch(self, batch: Iterable[tuple[str, bytes, int]]) -> int:
+        """Record ``(key, payload, recv_ns)`` tuples in order; returns how many."""
+        n = 0
+        for key, payload, recv_ns in batch:
+            self.write(key, payload, recv_ns)
+            n += 1
+        return n
+
+    def add_metadata(self, name: str, data: dict[str, object]) -> None:
+        """An MCAP metadata record (string values)."""
+        self._writer.add_metadata(name, {str(k): str(v) for k, v in data.items()})
+
+    def add_attachment(self, name: str, data: bytes, media_type: str = "application/octet-stream",
+                       create_ns: int = 0) -> None:
+        """An MCAP attachment (configuration file, model file)."""
+        now = time.time_ns()
+        self._writer.add_attachment(create_time=create_ns, log_time=now, name=name, media_type=media_type,
+                                    data=bytes(data))
+
+    def attach_file(self, path: str | Path) -> str:
+        """Attach a file by path; returns its SHA-256 (hex)."""
+        p = Path(path)
+        if not p.is_file():
+            raise InputError(f"attachment: {str(p)!r} does not exist")
+        data = p.read_bytes()
+        media = {".toml": "application/toml", ".json": "application/json", ".json5": "application/json5",
+                 ".csv": "text/csv", ".txt": "text/plain"}.get(p.suffix.lower(), "application/octet-stream")
+        self.add_attachment(p.name, data, media, create_ns=int(p.stat().st_mtime * 1e9))
+        return hashlib.sha256(data).hexdigest()
+
+    def flush(self) -> None:
+        """Close the chunk in progress and push it to the OS (no fsync)."""
+        self._writer.flush()
+
+    def close(self, extra_metadata: dict[str, object] | None = None) -> RecordingStats:
+        """Write the recorder statistics as metadata ``recorder``, the summary and footer; close."""
+        if self.closed:
+            return self.stats
+        meta = {"stats": json.dumps(self.stats.as_dict()), "messages": self.stats.messages,
+                "raw": self.stats.raw, "gaps": self.stats.gaps, "finished_ns": time.time_ns()}
+        meta.update(extra_metadata or {})
+        self.add_metadata("recorder", meta)
+        self._writer.finish()
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self._file.close()
+        self.closed = True
+        return self.stats

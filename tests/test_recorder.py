@@ -1,0 +1,313 @@
+"""Recorder: MCAP core checked with mcap's own reader and an independent protobuf decoder,
+torn-file recovery, the recorder process (SIGTERM finishes the file; SIGKILL loses <= 100 ms),
+raw channel for garbage, reading back into numpy, replay."""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+
+from schemas import assist_pb2, driver_pb2, session_pb2, vehicle_pb2
+from services.bus import keys
+from services.bus.config import open_session
+from services.bus.liveliness import wait_for_services, wait_matching
+from services.bus.router import spawn_router
+from services.bus.typed import TypedPublisher, TypedSubscriber
+from services.cli import main as cli_main
+from services.errors import InputError
+from services.recorder.reader import iter_messages, metadata, attachments, topic_arrays, topics
+from services.recorder.recover import recover
+from services.recorder.replay import parse_rate, replay
+from services.recorder.writer import RecordingWriter, recording_path, sanitize
+
+RIG = f"r{os.getpid()}"
+
+
+def _state(seq: int, sender: str = "vehicle", stamp: int | None = None) -> vehicle_pb2.VehicleState:
+    m = vehicle_pb2.VehicleState(slip_angle=0.01 * seq, lateral_offset_cg=0.1 * seq, speed=18.0, step=seq)
+    m.header.seq, m.header.sender, m.header.sim_time = seq, sender, 0.01 * seq
+    m.header.stamp_ns = stamp if stamp is not None else 1_700_000_000_000_000_000 + seq * 10_000_000
+    return m
+
+
+def _write_sample(path: Path, tmp_path: Path) -> dict:
+    cfg = tmp_path / "config.toml"
+    cfg.write_text('[run]\nspeed = 18.0\n')
+    w = RecordingWriter(path, metadata={"participant": "P07", "condition": "shared", "trial": 3})
+    sha = w.attach_file(cfg)
+    key = f"ecopilot/{RIG}/vehicle/state"
+    base = 1_700_000_000_000_000_000
+    seqs = [1, 2, 3, 6, 7]  # 2 missing
+    for s in seqs:
+        w.write(key, _state(s).SerializeToString(), base + s * 10_000_000 + 123)
+    w.write(key, b"\xff\xfegarbage", base + 999)
+    w.write(f"ecopilot/{RIG}/not/in/table", b"opaque", base + 1000)
+    d = driver_pb2.DriverInput(torque=2.5)
+    d.header.seq, d.header.sender, d.header.stamp_ns = 1, "driver", base + 5
+    w.write(f"ecopilot/{RIG}/driver/input", d.SerializeToString(), base + 7)
+    stats = w.close()
+    return {"sha": sha, "stats": stats, "seqs": seqs, "key": key, "base": base}
+
+
+# ------------------------------------------------------------------ names
+def test_recording_path_sanitised_and_never_overwrites(tmp_path):
+    p = recording_path(tmp_path, "P 07/../x", "shared ctl", 3, date=dt.date(2026, 1, 2))
+    assert p.name == "2026-01-02_P-07-x_shared-ctl_3.mcap"
+    p.write_bytes(b"x")
+    p2 = recording_path(tmp_path, "P 07/../x", "shared ctl", 3, date=dt.date(2026, 1, 2))
+    assert p2.name == "2026-01-02_P-07-x_shared-ctl_3-2.mcap"
+    with pytest.raises(InputError, match="never overwritten"):
+        RecordingWriter(p)
+    assert p.read_bytes() == b"x"
+    with pytest.raises(InputError, match="participant"):
+        sanitize("participant", "///")
+
+
+# ------------------------------------------------------------------ writer core, independent reader
+def test_writer_channels_times_raw_metadata_with_mcap_reader(tmp_path):
+    path = tmp_path / "a.mcap"
+    info = _write_sample(path, tmp_path)
+    assert info["stats"].gaps == 2 and info["stats"].raw == 2 and info["stats"].messages == 6
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        summary = reader.get_summary()
+        chans = {c.topic: c for c in summary.channels.values()}
+        key = info["key"]
+        assert set(chans) == {key, key + "/raw", f"ecopilot/{RIG}/not/in/table/raw", f"ecopilot/{RIG}/driver/input"}
+        assert chans[key].message_encoding == "protobuf"
+        assert summary.schemas[chans[key].schema_id].name == "ecopilot.v1.VehicleState"
+        assert chans[key + "/raw"].schema_id == 0
+        # mcap_protobuf decodes from the embedded FileDescriptorSet only (dynamic classes)
+        decoded = [(c.topic, m, d) for _s, c, m, d in reader.iter_decoded_messages(topics=[key])]
+        assert [d.step for _t, _m, d in decoded] == info["seqs"]
+        assert [m.log_time for _t, m, _d in decoded] == [info["base"] + s * 10_000_000 + 123 for s in info["seqs"]]
+        assert [m.publish_time for _t, m, _d in decoded] == [info["base"] + s * 10_000_000 for s in info["seqs"]]
+        assert decoded[2][2].header.sender == "vehicle"
+        raw = [m.data for _s, _c, m in reader.iter_messages(topics=[key + "/raw"])]
+        assert raw == [b"\xff\xfegarbage"]
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        assert meta["session"]["participant"] == "P07" and meta["session"]["trial"] == "3"
+        assert json.loads(meta["recorder"]["stats"])["topics"][key]["gaps"] == 2
+        att = {a.name: a for a in reader.iter_attachments()}
+        assert att["config.toml"].data == b'[run]\nspeed = 18.0\n'
+    assert len(info["sha"]) == 64
+
+
+def test_reader_arrays(tmp_path):
+    path = tmp_path / "a.mcap"
+    info = _write_sample(path, tmp_path)
+    st = topic_arrays(path, "vehicle/state")
+    n = len(info["seqs"])
+    assert st["log_time"].dtype == np.int64 and st["log_time"].shape == (n,)
+    assert np.allclose(st["lateral_offset_cg"], 0.1 * np.array(info["seqs"]))
+    assert np.allclose(st["header.sim_time"], 0.01 * np.array(info["seqs"]))
+    assert st["step"].dtype == np.uint64 and list(st["step"]) == info["seqs"]
+    only = topic_arrays(path, info["key"], fields=["speed"])
+    assert set(only) == {"log_time", "publish_time", "speed"}
+    with pytest.raises(InputError, match="fields"):
+        topic_arrays(path, "vehicle/state", fields=["nope"])
+    with pytest.raises(InputError, match="topic"):
+        topic_arrays(path, "assist/command")
+    recs = list(iter_messages(path, ["driver/input"]))
+    assert len(recs) == 1 and recs[0].message.torque == 2.5
+    assert topics(path)[info["key"] + "/raw"] == 1
+    assert metadata(path)["session"]["condition"] == "shared"
+    assert "config.toml" in attachments(path)
+
+
+# ------------------------------------------------------------------ recover
+def test_recover_torn_file_keeps_complete_chunks(tmp_path):
+    path = tmp_path / "big.mcap"
+    w = RecordingWriter(path, metadata={"participant": "x"})
+    key = f"ecopilot/{RIG}/vehicle/state"
+    sizes = []
+    for i in range(1, 1001):
+        w.write(key, _state(i).SerializeToString(), 1_700_000_000_000_000_000 + i)
+        if i % 100 == 0:
+            w.flush()  # as the node does every <= 100 ms
+            sizes.append(path.stat().st_size)
+    w.close()
+    torn = tmp_path / "torn.mcap"
+    data = path.read_bytes()
+    torn.write_bytes(data[: (sizes[-2] + sizes[-1]) // 2])  # cut inside the tenth chunk
+    with pytest.raises(Exception):
+        with open(torn, "rb") as f:
+            list(make_reader(f).iter_messages())
+    out = tmp_path / "fixed.mcap"
+    rep = recover(torn, out)
+    assert not rep.complete and rep.error
+    assert rep.messages == 900  # the nine complete chunks, the torn tenth lost
+    with open(out, "rb") as f:
+        seqs = [m.sequence for _s, _c, m in make_reader(f).iter_messages()]
+    assert seqs == list(range(1, 901))
+    assert metadata(out)["session"]["participant"] == "x"
+    # a complete file recovers completely; OUT is never overwritten
+    full = tmp_path / "full.mcap"
+    assert recover(path, full).complete
+    with pytest.raises(InputError, match="OUT"):
+        recover(path, full)
+    with pytest.raises(InputError, match="IN"):
+        recover(tmp_path / "missing.mcap", tmp_path / "o.mcap")
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"not an mcap file")
+    assert cli_main(["recover", str(bad), str(tmp_path / "o2.mcap")]) == 2
+    assert cli_main(["recover", str(torn), str(tmp_path / "o3.mcap")]) == 0
+
+
+def test_parse_rate():
+    assert parse_rate("max") is None and parse_rate("2.5") == 2.5
+    for bad in ("0", "-1", "fast", "nan"):
+        with pytest.raises(InputError, match="--rate"):
+            parse_rate(bad)
+
+
+# ------------------------------------------------------------------ the recorder process
+@pytest.fixture(scope="module")
+def router():
+    r = spawn_router(rig=RIG, lease_ms=1000)
+    yield r
+    assert r.stop() == 0
+
+
+def _start_recorder(router, path: Path, *extra: str) -> subprocess.Popen:
+    proc = subprocess.Popen([sys.executable, "-m", "services.recorder.node", "--rig", RIG, "--router",
+                             router.endpoint, "--path", str(path), "--participant", "P01", *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return proc
+
+
+def test_recorder_process_sigterm_finishes_file_with_raw_channel(router, tmp_path):
+    path = tmp_path / "rec.mcap"
+    cfg = tmp_path / "profile.toml"
+    cfg.write_text("[profile]\nrig = 'x'\n")
+    proc = _start_recorder(router, path, "--attach", str(cfg), "--note", "first run")
+    s = open_session(router.endpoint)
+    try:
+        wait_for_services(s, RIG, ["recorder"], timeout=20)
+        pub = TypedPublisher(s, keys.assist_command(RIG), assist_pb2.AssistCommand, sender="assistance")
+        wait_matching(pub, 10)
+        n = 500
+        for i in range(n):
+            pub.put(assist_pb2.AssistCommand(torque=0.01 * i, feedforward_torque=0.005 * i, feedback_torque=0.005 * i))
+        pub.put_bytes(b"\x00\xffnot protobuf at all")          # garbage on a typed topic
+        sc = TypedPublisher(s, keys.session_control(RIG), session_pb2.SessionControl, sender="cli")
+        wait_matching(sc, 10)
+        sc.put(session_pb2.SessionControl(command=session_pb2.SessionControl.START_TRIAL,
+                                          participant="P01", condition="shared", trial=2))
+        # everything published is delivered before SIGTERM: wait on the recorder's view via a probe
+        # subscriber of ours on the same key (same router path), then stop
+        got = TypedSubscriber(s, keys.session_control(RIG), session_pb2.SessionControl)
+        sc.put(session_pb2.SessionControl(command=session_pb2.SessionControl.NOTE, operator_note="end"))
+        got.recv(timeout=10)
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=20)
+        assert proc.returncode == 0, err
+        assert "finished" in out
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        s.close()
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        cmds = [d for _s, _c, _m, d in reader.iter_decoded_messages(topics=[keys.assist_command(RIG)])]
+        assert len(cmds) == n and [c.header.seq for c in cmds] == list(range(1, n + 1))
+        raw = [m.data for _s, _c, m in reader.iter_messages(topics=[keys.assist_command(RIG) + "/raw"])]
+        assert raw == [b"\x00\xffnot protobuf at all"]
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+    assert meta["session"]["operator_note"] == "first run" and meta["session"]["participant"] == "P01"
+    assert meta["recorder"]["gaps"] == "0"
+    assert any(m.get("command") == "START_TRIAL" and m.get("trial") == "2" for m in meta.values())
+    assert "profile.toml" in attachments(path)
+    # never overwrites: a second recorder on the same path refuses
+    again = _start_recorder(router, path)
+    _o, err = again.communicate(timeout=20)
+    assert again.returncode == 2 and "never overwritten" in err
+
+
+def test_recorder_sigkill_recovered_with_at_most_100ms_lost(router, tmp_path):
+    path = tmp_path / "killed.mcap"
+    proc = _start_recorder(router, path)
+    s = open_session(router.endpoint)
+    sent: list[tuple[int, int]] = []  # (seq, stamp_ns)
+    try:
+        wait_for_services(s, RIG, ["recorder"], timeout=20)
+        pub = TypedPublisher(s, keys.vehicle_state(RIG), vehicle_pb2.VehicleState, sender="vehicle")
+        wait_matching(pub, 10)
+        t_end = time.monotonic() + 1.5
+        kill_at = time.monotonic() + 1.0
+        killed_ns = None
+        next_t = time.monotonic()
+        while time.monotonic() < t_end:
+            m = vehicle_pb2.VehicleState(speed=18.0)
+            seq = pub.put(m)
+            sent.append((seq, m.header.stamp_ns))
+            if killed_ns is None and time.monotonic() >= kill_at:
+                proc.send_signal(signal.SIGKILL)
+                killed_ns = time.time_ns()
+            next_t += 0.001  # 1 kHz
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+        proc.wait(10)
+        assert proc.returncode == -signal.SIGKILL
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        s.close()
+    with pytest.raises(Exception):
+        with open(path, "rb") as f:
+            list(make_reader(f).iter_messages())
+    fixed = tmp_path / "fixed.mcap"
+    rep = recover(path, fixed)
+    assert not rep.complete
+    with open(fixed, "rb") as f:
+        msgs = [m for _s, _c, m in make_reader(f).iter_messages(topics=[keys.vehicle_state(RIG)])]
+    seqs = [m.sequence for m in msgs]
+    assert len(seqs) > 500 and seqs == list(range(1, len(seqs) + 1))  # a prefix, no holes
+    last_kept_stamp = msgs[-1].publish_time
+    sent_before_kill = [st for _q, st in sent if st <= killed_ns]
+    lost_ms = (max(sent_before_kill) - last_kept_stamp) / 1e6
+    print(f"SIGKILL: kept {len(seqs)} of {len(sent_before_kill)} sent before the kill, lost window {lost_ms:.1f} ms")
+    assert lost_ms <= 100.0
+
+
+def test_replay_republishes_bytes(router, tmp_path):
+    path = tmp_path / "a.mcap"
+    info = _write_sample(path, tmp_path)
+    s1 = open_session(router.endpoint)
+    s2 = open_session(router.endpoint)
+    try:
+        target = RIG + "replay"
+        sub = TypedSubscriber(s2, keys.vehicle_state(target), vehicle_pb2.VehicleState)
+        raw_sub_payloads: list[bytes] = []
+        raw_sub = s2.declare_subscriber(keys.vehicle_state(target), lambda smp: raw_sub_payloads.append(smp.payload.to_bytes()))
+        probe = s1.declare_publisher(keys.vehicle_state(target))
+        wait_matching(probe, 10)
+        probe.undeclare()
+        rep = replay(path, s1, rate=None, rig=target)
+        assert rep.per_topic[keys.vehicle_state(target)] == len(info["seqs"])
+        got = [sub.recv(timeout=10) for _ in info["seqs"]]
+        assert [g.header.seq for g in got] == info["seqs"]   # original headers kept
+        assert all(p == _state(q).SerializeToString() for p, q in zip(raw_sub_payloads, info["seqs"]))
+        # paced replay: the recorded span (60 ms between first and last state) at rate 2 takes >= 30 ms
+        rep2 = replay(path, s1, rate=2.0, rig=target, topics=[info["key"]])
+        assert rep2.wall_s >= rep2.span_s / 2.0 * 0.95 and rep2.span_s > 0.05
+        raw_sub.undeclare()
+    finally:
+        s1.close()
+        s2.close()
