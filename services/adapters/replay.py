@@ -12,10 +12,9 @@ per-channel arrays):
 * :func:`recording_from_csv` - a CSV file whose header names the channels
   (``t`` [s], ``driver_torque`` [N m], ``curvature`` [1/m], optional ``angle``
   [rad], ``rate`` [rad/s], ``s`` [m] and ``vehicle.<field>`` columns);
-* :func:`recording_from_mcap` - an ecopilot MCAP recording: uses the recorder
-  room's reader (``services.recorder.reader.read_messages``) when it exists,
-  otherwise reads the protobuf channels ``.../driver/input`` and
-  ``.../road/preview`` (and ``.../vehicle/state``) with the ``mcap`` package.
+* :func:`recording_from_mcap` - an ecopilot MCAP recording, read with the recorder
+  room's reader (``services.recorder.reader.iter_messages``); a torn file (no
+  summary) is read up to the tear with ``mcap``'s stream reader.
 
 Playback is sample-and-hold at the recorded instants (no interpolation, so a
 replayed sample is always one that was really recorded), paced by a clock
@@ -187,13 +186,17 @@ def recording_from_mcap(path: str | Path) -> Recording:
     if not p.is_file():
         raise InputError(f"replay file {str(p)!r} does not exist")
     try:
-        from ..recorder import reader as rec_reader  # type: ignore[attr-defined]
-        read_messages = getattr(rec_reader, "read_messages")
-    except (ImportError, AttributeError):
-        read_messages = None
-    if read_messages is not None:
-        return recording_from_messages(
-            ((m[0], m[1], m[2]) for m in read_messages(p)), source=str(p))
+        from ..recorder.reader import iter_messages
+    except ImportError:
+        iter_messages = None
+    if iter_messages is not None:
+        try:
+            msgs = [(r.log_time / 1e9, r.topic, r.message) for r in iter_messages(p)]
+            return recording_from_messages(msgs, source=str(p))
+        except InputError:
+            raise
+        except Exception:  # a torn file (no summary): the stream reader reads up to the tear
+            pass
     return recording_from_messages(_read_mcap_direct(p), source=str(p))
 
 
