@@ -1,0 +1,161 @@
+"""Scaffolding every service node shares: arguments, session, liveliness, health, counters, leaving.
+
+A node calls :func:`start` with its name and ``argv``; it gets a :class:`Service` with the
+session open on the router, the profile loaded and the stop event installed. It declares
+its subscribers and publishers through :meth:`Service.sub` / :meth:`Service.pub` (so the
+health report counts them), then calls :meth:`Service.ready` (liveliness token
+``ecopilot/<rig>/alive/<service>``, health READY, a ``ecopilot-<service> ready`` line on
+stdout), waits on :attr:`Service.stop`, and leaves with :meth:`Service.leave`
+(``os._exit`` after cleanup, REFERENCE section 7).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+import threading
+from typing import Any, Callable
+
+from ..errors import EcopilotError, InputError
+from .profile import RunProfile, load_profile
+
+READY_SUFFIX = "ready"
+
+
+def build_parser(name: str, description: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=f"python -m services.{name}.node", description=description)
+    p.add_argument("--rig", default=None, help="rig name (default: the profile's run.rig)")
+    p.add_argument("--router", required=True, help="router endpoint, e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--profile", default=None, help="TOML profile with a [run] table")
+    p.add_argument("--name", default=None, help=f"service name (default {name})")
+    p.add_argument("--lease-ms", type=int, default=1000, help="zenoh transport lease [ms]")
+    p.add_argument("--log-level", default="INFO")
+    return p
+
+
+class Service:
+    """A running node (see module doc)."""
+
+    def __init__(self, name: str, args: argparse.Namespace, profile: RunProfile) -> None:
+        from ..bus import runtime
+        from ..bus.config import open_session
+
+        self.name = args.name or name
+        self.args = args
+        self.profile = profile
+        self.rig = args.rig or profile.rig
+        from ..bus.keys import check_chunk
+
+        check_chunk("rig", self.rig)
+        check_chunk("name", self.name)
+        self.log = logging.getLogger(f"ecopilot.{self.name}")
+        self.stop = runtime.stop_event()
+        self.session = open_session(args.router, lease_ms=args.lease_ms)
+        self.subs: list[Any] = []
+        self.pubs: list[Any] = []
+        self.extra: dict[str, int] = {}     # node-specific counters (logged at exit)
+        self.lock = threading.Lock()
+        self.token = None
+        self.health = None
+
+    # ---- bus helpers ------------------------------------------------------------------
+    def pub(self, key: str, msg_type, **kw):
+        from ..bus.typed import TypedPublisher
+
+        p = TypedPublisher(self.session, key, msg_type, sender=self.name, **kw)
+        self.pubs.append(p)
+        return p
+
+    def sub(self, key: str, msg_type, callback: Callable, **kw):
+        from ..bus.typed import TypedSubscriber
+
+        s = TypedSubscriber(self.session, key, msg_type, callback, **kw)
+        self.subs.append(s)
+        return s
+
+    def count(self, name: str, n: int = 1) -> None:
+        self.extra[name] = self.extra.get(name, 0) + n
+
+    def totals(self) -> dict[str, int]:
+        """Summed subscriber counters plus published messages and node counters."""
+        t = {"received": 0, "decode_errors": 0, "non_finite": 0, "sequence_gaps": 0}
+        for s in self.subs:
+            st = s.stats
+            t["received"] += st.received
+            t["decode_errors"] += st.decode_errors
+            t["non_finite"] += st.non_finite
+            t["sequence_gaps"] += st.sequence_gaps
+        t["published"] = sum(p.seq for p in self.pubs)
+        t.update(self.extra)
+        return t
+
+    def ready(self, detail: str = "") -> None:
+        """Declare the liveliness token, start the health heartbeat, print the ready line."""
+        from ..bus.liveliness import declare_alive
+        from ..bus.runtime import HealthReporter
+
+        rep = HealthReporter(self.session, self.rig, self.name)
+        base_publish = rep.publish
+
+        def publish() -> None:
+            t = self.totals()
+            m = rep.msg
+            m.received, m.published = t["received"], t["published"]
+            m.decode_errors, m.non_finite, m.sequence_gaps = t["decode_errors"], t["non_finite"], t["sequence_gaps"]
+            m.restarts = int(os.environ.get("ECOPILOT_RESTARTS", "0") or 0)
+            m.detail = " ".join(f"{k}={v}" for k, v in sorted(self.extra.items()))[:200]
+            base_publish()
+
+        rep.publish = publish  # type: ignore[method-assign]
+        self.health = rep.start()
+        self.token = declare_alive(self.session, self.rig, self.name)
+        print(f"ecopilot-{self.name} {READY_SUFFIX} rig={self.rig} pid={os.getpid()} {detail}".rstrip(), flush=True)
+
+    def leave(self, code: int = 0) -> None:
+        """Log the counters, close the token and session, ``os._exit(code)``."""
+        from ..bus import runtime
+
+        self.log.info("exit counters %s", self.totals())
+        if self.health is not None:
+            self.health.stop()
+        runtime.leave(code, *([self.token] if self.token is not None else []), self.session)
+
+
+def start(name: str, argv: list[str] | None, description: str,
+          add_args: Callable[[argparse.ArgumentParser], None] | None = None) -> Service:
+    """Parse ``argv``, set up logging, load the profile and open the session.
+
+    Bad arguments or profile: one line on stderr and exit 2 (never a traceback).
+    """
+    p = build_parser(name, description)
+    if add_args is not None:
+        add_args(p)
+    args = p.parse_args(argv)
+    logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO), stream=sys.stderr,
+                        format=f"%(asctime)s {name}[%(process)d] %(levelname)s %(name)s: %(message)s")
+    sys.setswitchinterval(1e-4)
+    try:
+        profile = load_profile(args.profile)
+        return Service(name, args, profile)
+    except EcopilotError as exc:
+        print(f"{name}: error: {exc}", file=sys.stderr, flush=True)
+        os._exit(2)
+    except Exception as exc:  # zenoh refusing the endpoint, etc.
+        print(f"{name}: error: cannot start: {exc}", file=sys.stderr, flush=True)
+        os._exit(2)
+
+
+def guarded_main(svc: Service, body: Callable[[Service], int]) -> None:
+    """Run ``body(svc)``; an InputError or unexpected error is logged and leaves non-zero."""
+    code = 1
+    try:
+        code = int(body(svc) or 0)
+    except InputError as exc:
+        svc.log.error("%s", exc)
+        code = 2
+    except Exception:
+        svc.log.exception("%s failed", svc.name)
+        code = 1
+    svc.leave(code)
