@@ -1,0 +1,1 @@
+"""Participant sessions: experiment plans and counterbalancing (pure), ``ecopilot plan`` / ``ecopilot session``."""
