@@ -245,6 +245,31 @@ def test_two_bridged_routers_pub_on_one_sub_on_other():
         assert ra.stop() == 0
 
 
+def test_deploy_json5_files_parse_and_local_router_config_runs():
+    import zenoh
+
+    files = sorted((REPO / "deploy").rglob("*.json5"))
+    assert len(files) >= 6
+    for f in files:
+        zenoh.Config.from_file(str(f))  # zenoh's own parser and validation
+    # the one-machine router file, with the port overridden by a free one
+    proc = subprocess.Popen([sys.executable, "-m", "services.bus.router", "--config",
+                             str(REPO / "deploy" / "zenoh-local.json5"), "--listen", "tcp/127.0.0.1:0",
+                             "--rig", RIG + "c"], stdout=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline()
+        from services.bus.router import parse_ready_line
+
+        zid, locs = parse_ready_line(line)
+        assert locs and locs[0].startswith("tcp/127.0.0.1:") and not locs[0].endswith(":7447")
+        s = open_session(locs[0])
+        wait_for_services(s, RIG + "c", ["router"], timeout=10)
+        s.close()
+    finally:
+        proc.terminate()
+        assert proc.wait(10) == 0
+
+
 # ---------------------------------------------------------------- profiles and the launcher
 def _profile(tmp_path: Path, services: str, rig: str) -> Path:
     p = tmp_path / "p.toml"
@@ -352,12 +377,20 @@ alive = false
     assert "restart 1" in log and (tmp_path / "logs" / "router.log").exists()
 
 
-def test_ecopilot_up_cli_sigterm_clean_shutdown(tmp_path):
+def test_ecopilot_up_cli_restart_recorded_and_sigterm_clean_shutdown(tmp_path):
+    """`ecopilot up` as a process: recorder + two probes; a SIGKILLed probe is restarted and the
+    restart is in the recording; SIGTERM stops everything and leaves a finished MCAP file."""
     rig = RIG + "u"
+    rec_dir = tmp_path / "rec"
     services = f"""
+[[service]]
+name = "recorder"
+command = ["{{python}}", "-m", "services.recorder.node", "--rig", "{{rig}}", "--router", "{{router}}", "--out", "{rec_dir}", "--participant", "t1", "--condition", "c", "--trial", "1", "--profile", "{{profile}}"]
+
 [[service]]
 name = "pa"
 command = {_PROBE}
+restart_delay = 0.0
 
 [[service]]
 name = "pb"
@@ -367,14 +400,23 @@ command = {_PROBE}
     proc = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--profile", str(prof)],
                             stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, cwd=REPO)
     lines = []
-    try:
+
+    def read_until(text: str) -> None:
         for line in proc.stderr:
             lines.append(line)
-            if "services up" in line:
-                break
-        assert any("all 2 services up" in x for x in lines), "".join(lines)
-        pids = [int(x.split(" pid ")[1].split(":")[0]) for x in lines if x.startswith("[launcher] started")]
-        assert len(pids) == 2
+            if text in line:
+                return
+        raise AssertionError("".join(lines))
+
+    try:
+        read_until("services up")
+        assert any("all 3 services up" in x for x in lines), "".join(lines)
+        pids = {x.split("started ")[1].split(" ")[0]: int(x.split(" pid ")[1].split(":")[0])
+                for x in lines if x.startswith("[launcher] started")}
+        assert set(pids) == {"recorder", "pa", "pb"}
+        os.kill(pids["pa"], signal.SIGKILL)
+        read_until("restarted pa")
+        read_until("pa alive")
         proc.send_signal(signal.SIGTERM)
         rest = proc.stderr.read()
         assert proc.wait(30) == 0, rest
@@ -382,7 +424,20 @@ command = {_PROBE}
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    assert "stopped: pb=0, pa=0, router=0" in rest
-    for pid in pids:
+    # reverse order: the recorder (first) stops last, just before the router
+    assert "stopped: pb=0, pa=0, recorder=0, router=0" in rest, rest
+    for pid in pids.values():
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)
+    (path,) = rec_dir.glob("*_t1_c_1.mcap")
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:  # the seeking reader needs a finished file (summary + footer)
+        reader = make_reader(f)
+        assert reader.get_summary() is not None
+        events = [safety_pb2.SafetyEvent.FromString(m.data)
+                  for _s, _c, m in reader.iter_messages(topics=[keys.safety_event(rig)])]
+        atts = [a.name for a in reader.iter_attachments()]
+    assert [(e.kind, e.source) for e in events] == [(safety_pb2.SafetyEvent.SERVICE_RESTART, "pa")]
+    assert events[0].value == -signal.SIGKILL
+    assert "p.toml" in atts

@@ -52,12 +52,17 @@ def main(argv: list[str] | None = None) -> int:
         if args.config:
             import zenoh
 
-            cfg = {"mode": "router", "adminspace/enabled": True}
-            base = to_zenoh(cfg, args.config)
+            from .config import _endpoints
+
+            cfg: dict = {"mode": "router", "adminspace/enabled": True}
             if args.listen:
-                base = to_zenoh({**cfg, **router_config(args.listen, connect=args.connect, lease_ms=args.lease_ms)},
-                                args.config)
-            session = zenoh.open(base)
+                cfg["listen/endpoints"] = _endpoints("listen", args.listen)
+            if args.connect:
+                cfg["connect/endpoints"] = _endpoints("connect", args.connect)
+            if args.lease_ms is not None:
+                cfg["transport/link/tx/lease"] = router_config(["tcp/127.0.0.1:0"], lease_ms=args.lease_ms)[
+                    "transport/link/tx/lease"]
+            session = zenoh.open(to_zenoh(cfg, args.config))
         else:
             session = open_session(args.connect, mode="router", listen=args.listen or ["tcp/127.0.0.1:7447"],
                                    lease_ms=args.lease_ms)

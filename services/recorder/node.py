@@ -28,7 +28,8 @@ from pathlib import Path
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m services.recorder.node", description=__doc__.splitlines()[0])
     p.add_argument("--rig", required=True)
-    p.add_argument("--router", action="append", required=True, help="router endpoint (repeatable)")
+    p.add_argument("--router", action="append", default=None, help="router endpoint (repeatable)")
+    p.add_argument("--config", default=None, help="zenoh json5 file (e.g. deploy/lab/zenoh-recording.json5)")
     p.add_argument("--name", default="recorder", help="service name (liveliness token)")
     p.add_argument("--out", default="recordings", help="directory of recordings")
     p.add_argument("--path", default=None, help="explicit output file (must not exist)")
@@ -74,7 +75,9 @@ def main(argv: list[str] | None = None) -> int:
         for a in attach:
             writer.attach_file(a)
         writer.flush()
-        session = open_session(args.router, lease_ms=args.lease_ms)
+        if not args.router and not args.config:
+            raise InputError("--router: missing; give --router tcp/<host>:<port> or --config FILE")
+        session = open_session(args.router, lease_ms=args.lease_ms, config_file=args.config)
     except EcopilotError as exc:
         print(f"recorder: error: {exc}", file=sys.stderr, flush=True)
         runtime.leave(2)
