@@ -21,7 +21,9 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import threading
+from pathlib import Path
 
 import numpy as np
 
@@ -151,12 +153,26 @@ def run(svc: Service) -> int:
                 raise InputError(f"ident/model {msg.model_id!r} v{msg.version}: model_json is not JSON: {exc}") from None
             if not isinstance(spec, dict):
                 raise InputError(f"ident/model {msg.model_id!r}: model_json must be an object, got {spec!r:.60}")
-            unknown = set(spec) - {"driver", "vehicle", "law", "law_options"}
+            unknown = set(spec) - {"driver", "vehicle", "law", "law_options", "model_doc"}
             if unknown:
                 raise InputError(f"ident/model {msg.model_id!r}: unknown model_json key(s) {sorted(unknown)}")
             dp = prof.driver_params().replace(**spec.get("driver", {}))
             vp = prof.vehicle_params().replace(**spec.get("vehicle", {}))
-            new_law = make_law(spec["law"], **spec.get("law_options", {})) if "law" in spec else law
+            opts = {"speed": prof.speed, "dt": dt, "vehicle": vp, "driver": dp, "torque_cap": prof.torque_cap,
+                    "torque_slew": prof.torque_slew, **dict(prof.law_options), **spec.get("law_options", {})}
+            mpath = opts.get("model")
+            if "model_doc" in spec and (not mpath or not Path(mpath).is_file()):
+                # the model file is on another host: write the document it carries
+                import tempfile
+
+                fd, tmp = tempfile.mkstemp(prefix=f"model_{msg.version}_", suffix=".json")
+                with os.fdopen(fd, "w") as fh:
+                    json.dump(spec["model_doc"], fh)
+                opts["model"] = tmp
+            if "law" in spec or "law_options" in spec or "model_doc" in spec:
+                new_law = make_law(spec.get("law", prof.law), **opts)
+            else:
+                new_law = law
             K, g, ff = Evaluator.from_law(new_law, law_context(prof, track, vehicle=vp, driver=dp, n=n))
         except Exception as exc:
             svc.count("bad_models")

@@ -159,7 +159,10 @@ class RunProfile:
     def make_law(self):
         from ..simulation.laws import make_law
 
-        return make_law(self.law, **dict(self.law_options))
+        opts = {"speed": self.speed, "dt": self.dt, "vehicle": self.vehicle_params(), "driver": self.driver_params(),
+                "torque_cap": self.torque_cap, "torque_slew": self.torque_slew}
+        opts.update(dict(self.law_options))
+        return make_law(self.law, **opts)
 
     def scenario(self, track=None, scheme: str = "cosim"):
         """The in-process scenario this run reproduces (driver delay as in the profile)."""

@@ -1,0 +1,119 @@
+"""Loop signals and bookkeeping of a recording (reads MCAP through :mod:`services.recorder.reader`).
+
+:func:`loop_signals` aligns ``vehicle/state``, ``driver/input`` and ``assist/applied`` by step
+(state and applied carry ``step``; the driver input's step is ``round(sim_time / dt)``); a step
+re-published by the vehicle appears once. :func:`recording_report` adds message counts per
+topic, sequence gaps per (topic, sender), raw (undecodable) payloads and service restarts.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+
+
+def _by_step(steps: np.ndarray, *cols: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Keep the last sample of each step, sorted by step."""
+    order = np.argsort(steps, kind="stable")
+    s = steps[order]
+    last = np.ones(s.size, bool)
+    last[:-1] = s[1:] != s[:-1]
+    return (s[last],) + tuple(c[order][last] for c in cols)
+
+
+def loop_signals(path: str | Path, dt: float | None = None) -> dict[str, np.ndarray]:
+    """Per-step signals of the loop recorded in ``path``.
+
+    Returns
+    -------
+    dict with ``step`` (N,), ``t`` [s], ``lateral_offset_cg`` [m], ``steering_angle`` [rad],
+    ``driver_torque`` [N m], ``assist_torque`` [N m] (applied), ``assist_command`` [N m] and ``dt``
+    (0-d array) over the steps present on all three topics.
+
+    Raises
+    ------
+    InputError
+        If the recording lacks a loop topic or has no common step.
+    """
+    from ..recorder.reader import topic_arrays
+
+    try:
+        st = topic_arrays(path, "vehicle/state", ["step", "header.sim_time", "lateral_offset_cg", "steering_angle"])
+        dr = topic_arrays(path, "driver/input", ["header.sim_time", "torque"])
+        ap = topic_arrays(path, "assist/applied", ["step", "torque", "requested_torque"])
+    except InputError as exc:
+        raise InputError(f"recording {str(path)!r}: {exc}") from None
+    if "step" not in st or st["step"].size < 2:
+        raise InputError(f"recording {str(path)!r}: fewer than 2 vehicle/state messages")
+    s_step, s_t, y, delta = _by_step(st["step"].astype(np.int64), st["header.sim_time"], st["lateral_offset_cg"],
+                                     st["steering_angle"])
+    if dt is None:
+        dts = np.diff(s_t) / np.maximum(np.diff(s_step), 1)
+        dt = float(np.median(dts))
+    if not (dt > 0):
+        raise InputError(f"recording {str(path)!r}: cannot infer the step dt from sim_time (got {dt!r})")
+    if "torque" not in dr or "torque" not in ap:
+        raise InputError(f"recording {str(path)!r}: no driver/input or assist/applied messages")
+    d_step, d_tq = _by_step(np.rint(dr["header.sim_time"] / dt).astype(np.int64), dr["torque"])
+    a_step, a_tq, a_cmd = _by_step(ap["step"].astype(np.int64), ap["torque"], ap["requested_torque"])
+    common = np.intersect1d(np.intersect1d(s_step, d_step), a_step)
+    if common.size == 0:
+        raise InputError(f"recording {str(path)!r}: no step present on state, driver and applied topics")
+
+    def pick(steps, vals):
+        return vals[np.searchsorted(steps, common)]
+
+    return {"step": common, "t": common * dt, "lateral_offset_cg": pick(s_step, y),
+            "steering_angle": pick(s_step, delta), "driver_torque": pick(d_step, d_tq),
+            "assist_torque": pick(a_step, a_tq), "assist_command": pick(a_step, a_cmd), "dt": np.asarray(dt)}
+
+
+def recording_report(path: str | Path) -> dict:
+    """Message counts per topic, sequence gaps, raw payloads, restarts and step coverage."""
+    from schemas import safety_pb2
+
+    from ..recorder.reader import iter_messages, topics
+
+    counts = topics(path)
+    last: dict[tuple[str, str], int] = {}
+    gaps: dict[str, int] = {}
+    resets: dict[str, int] = {}
+    restarts: list[dict] = []
+    t0 = None
+    for rec in iter_messages(path):
+        h = getattr(rec.message, "header", None)
+        if t0 is None:
+            t0 = rec.log_time
+        if h is not None and h.seq:
+            k = (rec.topic, h.sender)
+            prev = last.get(k)
+            if prev is not None:
+                if h.seq > prev + 1:
+                    gaps[rec.topic] = gaps.get(rec.topic, 0) + int(h.seq - prev - 1)
+                elif h.seq <= prev:
+                    resets[f"{rec.topic}|{h.sender}"] = resets.get(f"{rec.topic}|{h.sender}", 0) + 1
+            last[k] = h.seq
+        if isinstance(rec.message, safety_pb2.SafetyEvent) and \
+                rec.message.kind == safety_pb2.SafetyEvent.SERVICE_RESTART:
+            restarts.append({"service": rec.message.source, "reason": rec.message.reason,
+                             "log_time_ns": rec.log_time, "after_s": (rec.log_time - t0) / 1e9})
+    raw = {t: c for t, c in counts.items() if t.endswith("/raw")}
+    return {"path": str(path), "message_counts": dict(sorted(counts.items())), "messages": int(sum(counts.values())),
+            "sequence_gaps": dict(sorted(gaps.items())), "sequence_gaps_total": int(sum(gaps.values())),
+            "sequence_resets": resets, "raw_payloads": raw, "restarts": restarts}
+
+
+def recording_indicators(path: str | Path, deadband: float = 0.0) -> dict:
+    """Indicators of the loop recorded in ``path`` (same as ``SimResult.indicators``)."""
+    from .indicators import run_indicators
+
+    sig = loop_signals(path)
+    dt = float(sig["dt"])
+    ind = run_indicators(sig, dt, deadband=deadband)
+    steps = sig["step"]
+    missing = int(steps[-1] - steps[0] + 1 - steps.size)
+    return {"indicators": ind, "steps": int(steps.size), "first_step": int(steps[0]), "last_step": int(steps[-1]),
+            "missing_steps": missing, "dt": dt}

@@ -1,0 +1,194 @@
+"""``ecopilot demo``: the whole platform as separate processes on the built-in circuit.
+
+The infra launcher (:mod:`services.bus.launcher`) starts an embedded router on a free loopback
+port, the recorder, metrics, identification, assistance, driver and vehicle services (one log
+each in ``<out>/logs``), supervises them (a killed service is restarted and the restart is
+published on ``safety/event``, so the recording says when). The vehicle waits for every other
+service's liveliness token, runs the loop (lockstep by default, or real time), and ends the
+trial; the metrics service publishes the trial summary; the demo then stops everything (the
+recorder last, so the MCAP file is finished), reads the recording back and writes
+``<out>/summary.json``: indicators, recording path, message counts, sequence gaps, restarts.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+import time
+from pathlib import Path
+
+from .harness import Collector, launcher_profile
+from .profile import RunProfile
+
+#: law preference when ``shared`` is not registered
+FALLBACK_LAWS = ("shared", "feedback", "feedforward", "rajamani", "none")
+SERVICES = ["recorder", "metrics", "identification", "assistance", "driver", "vehicle"]
+
+
+def choose_law(wanted: str | None = None) -> tuple[str, str]:
+    """(law name, note): ``wanted`` if registered, else the first of :data:`FALLBACK_LAWS` available."""
+    from ..errors import InputError
+    from ..simulation.laws import law_names
+
+    names = law_names()
+    if wanted:
+        if wanted not in names:
+            raise InputError(f"--law: {wanted!r} is not registered; known: {', '.join(names)}")
+        return wanted, "as asked"
+    for name in FALLBACK_LAWS:
+        if name in names:
+            return name, "the shared controller" if name == "shared" else f"fallback: 'shared' not registered, used {name!r}"
+    return "none", "fallback: no law registered"
+
+
+def _clean(obj):
+    if isinstance(obj, dict):
+        return {k: _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def run_demo(out: str | Path = "out/demo", *, duration: float = 30.0, realtime: bool = False, rate_hz: float = 100.0,
+             law: str | None = None, rig: str = "demo", track: str = "circuit", remnant_rms: float = 0.0,
+             kill: tuple[str, float] | None = None, timeout: float | None = None, echo=print,
+             extra_args: dict[str, list[str]] | None = None) -> dict:
+    """Run the demo; returns the summary (also written to ``<out>/summary.json``).
+
+    Parameters
+    ----------
+    duration : simulated seconds on the circuit (> 0).
+    realtime : wall-clock loop at ``rate_hz`` (100..1000 Hz) instead of lockstep.
+    law : assistance law name (default: ``shared``, else the best available).
+    kill : ``(service, fraction)`` SIGKILLs that service once ``fraction`` of the steps is
+        done (fault-injection; the supervisor restarts it).
+    timeout : wall-clock limit of the run phase [s] (default from the duration).
+    """
+    import os
+    import signal
+
+    from ..bus.config import open_session
+    from ..bus.launcher import Launcher
+    from ..bus.liveliness import declare_alive
+    from ..errors import InputError
+    from ..metrics.commands import metrics_of
+
+    if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
+        raise InputError(f"--duration must be > 0 s, got {duration!r}")
+    if not (math.isfinite(rate_hz) and 100.0 <= rate_hz <= 1000.0):
+        raise InputError(f"--rate must be in [100, 1000] Hz, got {rate_hz!r}")
+    t_wall = time.perf_counter()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    law_name, law_note = choose_law(law)
+    dt = 1.0 / rate_hz if realtime else 0.01
+    wait = [s for s in SERVICES if s != "vehicle"] + ["demo"]
+    run = RunProfile(rig=rig, track=track, duration=float(duration), dt=dt, mode="realtime" if realtime else "lockstep",
+                     law=law_name, remnant_rms=remnant_rms, wait_for=tuple(wait), participant="demo",
+                     condition=law_name, metrics_window=5.0)
+    n = run.steps()
+    rec_dir = out / "recordings"
+    rec_dir.mkdir(exist_ok=True)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    rec = rec_dir / f"{stamp}_demo_{law_name}_1.mcap"
+    i = 1
+    while rec.exists():
+        i += 1
+        rec = rec_dir / f"{stamp}_demo_{law_name}_1-{i}.mcap"
+    rec_args = ["--path", str(rec), "--participant", "demo", "--condition", law_name, "--trial", "1",
+                "--attach", str(out / "run.toml")]
+    ident_args = {"identification": ["--models", str(out / "models")]}
+    ident_args.update(extra_args or {})
+    prof = launcher_profile(run, out, SERVICES, recorder_args=rec_args, extra_args=ident_args)
+    la = Launcher(prof, out=open(out / "launcher.log", "a"))
+    echo(f"demo: law {law_name} ({law_note}), {run.mode}, {n} steps of {dt:g} s on {track!r}; logs in {out / 'logs'}")
+    session = col = token = None
+    summary: dict = {}
+    live_trial = None
+    ok = False
+    t_ready = t_done = None
+    try:
+        la.start()
+        session = open_session(la.router_endpoint)
+        col = Collector(session, rig, dt)
+        token = declare_alive(session, rig, "demo")
+        la.wait_ready()
+        t_ready = time.perf_counter()
+        limit = timeout if timeout is not None else 60.0 + (duration * 1.5 if realtime else n / 200.0)
+        deadline = time.monotonic() + limit
+        killed = False
+        while time.monotonic() < deadline:
+            if col.wait_trial(0.05):
+                ok = True
+                break
+            la.supervise_once()
+            if kill and not killed and len(col.applied) >= kill[1] * n:
+                child = next(c for c in la.children if c.spec.name == kill[0])
+                echo(f"demo: SIGKILL {kill[0]} (pid {child.proc.pid}) at step {len(col.applied)}")
+                os.kill(child.proc.pid, signal.SIGKILL)
+                killed = True
+        t_done = time.perf_counter()
+        live_trial = col.trial
+        status = la.status()
+    finally:
+        if col is not None:
+            col.close()
+        if token is not None:
+            try:
+                token.undeclare()
+            except Exception:
+                pass
+        if session is not None:
+            try:
+                session.close()
+            except Exception:
+                pass
+        codes = la.stop()
+    if not ok:
+        raise InputError(f"demo: the run did not finish within the time limit; see {out / 'logs'} "
+                         f"(steps applied: {len(col.applied) if col else 0} of {n})")
+    m = metrics_of(rec)
+    restarts = {name: s["restarts"] for name, s in status.items()}
+    summary = {
+        "law": law_name, "law_note": law_note, "mode": run.mode, "dt": dt, "steps": n, "track": track,
+        "duration_s": float(duration), "recording": str(rec.resolve()),
+        "indicators": m["indicators"],
+        "live_trial_indicators": _indicators_msg(live_trial) if live_trial is not None else None,
+        "recorded_steps": m["steps"], "missing_steps": m["missing_steps"],
+        "message_counts": m["message_counts"], "messages": m["messages"],
+        "sequence_gaps": m["sequence_gaps"], "sequence_gaps_total": m["sequence_gaps_total"],
+        "raw_payloads": m["raw_payloads"], "restarts": restarts, "restart_events": m["restarts"],
+        "exit_codes": codes,
+        "wall_s": {"total": time.perf_counter() - t_wall, "startup": (t_ready - t_wall) if t_ready else None,
+                   "loop": (t_done - t_ready) if (t_done and t_ready) else None},
+    }
+    summary = _clean(summary)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def _indicators_msg(trial) -> dict:
+    ind = trial.indicators
+    return {f.name: getattr(ind, f.name) for f in ind.DESCRIPTOR.fields} | {"samples": trial.samples}
+
+
+def print_summary(s: dict, echo=print) -> None:
+    ind = s["indicators"]
+
+    def f(v):
+        return "n/a" if v is None else f"{v:.3f}"
+
+    echo(f"demo: {s['steps']} steps ({s['mode']}, dt {s['dt']:g} s), law {s['law']} ({s['law_note']})")
+    echo(f"  lateral error  max {f(ind['lateral_error_max_m'])} m  mean {f(ind['lateral_error_mean_m'])} m  "
+         f"std {f(ind['lateral_error_std_m'])} m")
+    echo(f"  sharing        T_co {f(ind['T_co'])}  T_res {f(ind['T_res'])}  T_cont {f(ind['T_cont'])}  "
+         f"P_m {f(ind['P_m'])}  P_c {f(ind['P_c'])}")
+    echo(f"  torques        driver peak {f(ind['driver_torque_peak_Nm'])} N m  "
+         f"assist peak {f(ind['assist_torque_peak_Nm'])} N m")
+    echo(f"  recording      {s['recording']} ({s['messages']} messages, {s['sequence_gaps_total']} gaps, "
+         f"{s['missing_steps']} missing steps, restarts {sum(s['restarts'].values())})")
+    w = s["wall_s"]
+    echo(f"  wall time      {w['total']:.2f} s (start-up {w['startup']:.2f} s, loop {w['loop']:.2f} s)")
