@@ -26,6 +26,7 @@ from services.bus.config import open_session
 from services.bus.liveliness import declare_alive, wait_matching
 from services.bus.typed import TypedPublisher, TypedSubscriber
 rig, router, torque = sys.argv[1], sys.argv[2], float(sys.argv[3])
+free = len(sys.argv) > 4 and sys.argv[4] == "free"   # publish at 1 kHz instead of answering states
 s = open_session(router)
 latest = [0]
 def on_state(msg, key, ns):
@@ -37,7 +38,11 @@ tok = declare_alive(s, rig, "assistance")
 wait_matching(pub, 20)
 print("READY", flush=True)
 while True:
-    time.sleep(1)
+    if free:
+        time.sleep(0.001)
+        pub.put(assist_pb2.AssistCommand(torque=torque))
+    else:
+        time.sleep(1)
 """
 
 
@@ -214,4 +219,47 @@ def test_estop_event_latency_probe_and_events(tmp_path):
         sub_ev.undeclare()
         sub_h.undeclare()
         session.close()
+        router.stop()
+
+
+@pytest.mark.slow
+def test_wheel_adapter_node_applies_torque_and_zeroes_on_sigterm(tmp_path):
+    """fake-wheel source: the FF level follows the assistance; SIGTERM leaves a zero level, effect erased."""
+    from services.bus.router import spawn_router
+    from services.adapters.wheel import WheelCalibration
+
+    router = spawn_router(rig=RIG, lease_ms=1000)
+    ep = router.endpoint
+    log = tmp_path / "ff.log"
+    procs = []
+    try:
+        adapter = subprocess.Popen(
+            [sys.executable, "-m", "services.adapters.node", "--rig", RIG, "--router", ep, "--source", "fake-wheel",
+             "--fake-wheel-log", str(log), "--rate", "500"],
+            stdout=subprocess.PIPE, text=True, cwd=REPO, env=_env())
+        procs.append(adapter)
+        _readline(adapter, "ecopilot-adapter ready")
+        assist = subprocess.Popen([sys.executable, "-c", ASSIST, RIG, ep, "1.0", "free"], stdout=subprocess.PIPE,
+                                  text=True, cwd=REPO, env=_env())
+        procs.append(assist)
+        _readline(assist, "READY")
+        want = WheelCalibration().level(1.0)
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            ups = [ln.split() for ln in log.read_text().splitlines() if ln.startswith("upload")]
+            if ups and int(ups[-1][2]) == want:
+                break
+            time.sleep(0.02)
+        else:
+            raise AssertionError(f"level {want} never reached; last uploads {ups[-3:]}")
+        adapter.send_signal(signal.SIGTERM)
+        adapter.wait(10)
+        lines = log.read_text().splitlines()
+        ups = [ln.split() for ln in lines if ln.startswith("upload")]
+        assert len({u[1] for u in ups}) == 1  # one effect id throughout
+        assert int(ups[-1][2]) == 0 and any(ln.startswith("erase") for ln in lines) and lines[-1] == "close"
+        assert ("autocenter 0") in lines
+    finally:
+        for p in reversed(procs):
+            _stop(p)
         router.stop()

@@ -1,0 +1,58 @@
+"""Adapter contract frames, latency probe, and the SafetyEvent mapping of the node."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from services.adapters.contract import InputFrame
+from services.adapters.latency import LatencyProbe
+from services.adapters.safety import SafetyEvent
+from services.errors import InputError
+
+
+def test_input_frame_check_names_field():
+    InputFrame(t=0.0, driver_torque=1.0, curvature=0.01, vehicle={"speed": 18.0}).check()
+    with pytest.raises(InputError, match="driver_torque"):
+        InputFrame(t=0.0, driver_torque=math.nan).check()
+    with pytest.raises(InputError, match="curvature"):
+        InputFrame(t=0.0, curvature=math.inf).check()
+    with pytest.raises(InputError, match="differ in length"):
+        InputFrame(t=0.0, preview_distances=(1.0,)).check()
+    with pytest.raises(InputError, match="'warp'"):
+        InputFrame(t=0.0, vehicle={"warp": 1.0}).check()
+
+
+def test_latency_probe_exact_and_fallback():
+    p = LatencyProbe(window=100)
+    for k in range(1, 51):
+        p.sent(k, k * 1e-3)
+        assert p.received(k, k * 1e-3 + 0.0004) == pytest.approx(0.0004)
+    p.sent(100, 1.0)
+    p.sent(101, 1.001)
+    assert p.received(101, 1.0015) == pytest.approx(0.0005)
+    assert p.unanswered == 1  # 100 was overtaken
+    assert p.received(999, 2.0) is None  # unknown key
+    s = p.stats()
+    assert s.count == 51 and s.p50 == pytest.approx(0.0004) and s.max == pytest.approx(0.0005)
+    assert "p50=0.400" in s.line()
+    q = LatencyProbe()
+    assert q.received(None, 0.0) is None and math.isnan(q.stats().p50)
+    q.sent(1, 0.0)
+    q.sent(2, 0.001)
+    assert q.received(None, 0.003) == pytest.approx(0.003)  # oldest pending: an upper bound
+    with pytest.raises(InputError, match="window"):
+        LatencyProbe(window=0)
+
+
+def test_event_message_kinds():
+    from schemas import safety_pb2
+    from services.adapters.node import event_message
+
+    m = event_message(SafetyEvent(0.0, "EMERGENCY_STOP", "operator", source="command"))
+    assert m.kind == safety_pb2.SafetyEvent.EMERGENCY_STOP and m.reason == "operator"
+    m = event_message(SafetyEvent(0.0, "LATERAL_ACCELERATION", "iso", value=3.5, limit=3.0))
+    assert m.kind == 0 and m.reason.startswith("LATERAL_ACCELERATION") and m.value == 3.5
+    m = event_message(SafetyEvent(0.0, "STALE_INPUT", "x", value=math.nan, limit=math.inf))
+    assert m.value == 0.0 and m.limit == 0.0
