@@ -377,6 +377,32 @@ alive = false
     assert "restart 1" in log and (tmp_path / "logs" / "router.log").exists()
 
 
+def test_launcher_kills_and_restarts_a_frozen_service(tmp_path):
+    rig = RIG + "f"
+    services = f"""
+[[service]]
+name = "frozen"
+command = {_PROBE}
+restart_delay = 0.0
+health_timeout = 0.3
+"""
+    la = Launcher(load_profile(_profile(tmp_path, services, rig)), out=sys.stderr)
+    la.start()
+    try:
+        la.wait_ready(30)
+        child = la.children[0]
+        pid = child.proc.pid
+        os.kill(pid, signal.SIGSTOP)  # frozen: the token disappears only when the 1 s lease expires
+        deadline = time.monotonic() + 20
+        while not (child.restarts == 1 and child.running) and time.monotonic() < deadline:
+            la.supervise_once()
+            time.sleep(0.02)  # polling the supervisor, bounded by the deadline
+        assert child.health_kills == 1 and child.exits == [-signal.SIGKILL] and child.proc.pid != pid
+        la.wait_ready(20)
+    finally:
+        la.stop()
+
+
 def test_ecopilot_up_cli_restart_recorded_and_sigterm_clean_shutdown(tmp_path):
     """`ecopilot up` as a process: recorder + two probes; a SIGKILLed probe is restarted and the
     restart is in the recording; SIGTERM stops everything and leaves a finished MCAP file."""

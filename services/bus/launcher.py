@@ -52,6 +52,9 @@ class Child:
     failed: bool = False
     restart_at: float | None = None
     started_at: float = 0.0
+    seen_alive: bool = False        # this process showed its token at least once
+    gone_since: float | None = None  # token lost while the process runs
+    health_kills: int = 0
 
     @property
     def running(self) -> bool:
@@ -176,6 +179,8 @@ class Launcher:
                                       preexec_fn=pre if nice else None)
         child.started_at = time.monotonic()
         child.restart_at = None
+        child.seen_alive = False
+        child.gone_since = None
 
     def start(self) -> None:
         """Start the router (embedded) and every service; returns once they are spawned."""
@@ -208,6 +213,12 @@ class Launcher:
         self.started = True
 
     def _on_alive(self, name: str, up: bool) -> None:
+        for c in self.children:
+            if c.spec.name == name:
+                if up:
+                    c.seen_alive, c.gone_since = True, None
+                elif c.seen_alive:
+                    c.gone_since = time.monotonic()
         if self.started:
             self.say(f"{name} {'alive' if up else 'gone'}")
 
@@ -265,6 +276,13 @@ class Launcher:
                     continue
                 code = c.proc.poll()
                 if code is None:
+                    ht = c.spec.health_timeout
+                    if ht > 0 and c.gone_since is not None and now - c.gone_since > ht:
+                        c.health_kills += 1
+                        c.gone_since = None
+                        self.say(f"{c.spec.name} pid {c.proc.pid} runs but is not alive for {ht:g} s "
+                                 "(frozen?): SIGKILL")
+                        _kill_group(c.proc, signal.SIGKILL)
                     continue
                 c.exits.append(code)
                 want = c.spec.restart == "always" or (c.spec.restart == "on-failure" and code != 0)
@@ -285,7 +303,8 @@ class Launcher:
         alive = self.monitor.snapshot() if self.monitor else set()
         return {c.spec.name: {"pid": c.proc.pid if c.proc else None, "running": c.running,
                               "alive": c.spec.name in alive, "restarts": c.restarts,
-                              "exits": list(c.exits), "failed": c.failed} for c in self.children}
+                              "exits": list(c.exits), "failed": c.failed,
+                              "health_kills": c.health_kills} for c in self.children}
 
     def run(self, stop: threading.Event, duration: float | None = None, period: float = 0.05) -> None:
         """Supervise until ``stop`` is set (or ``duration`` seconds pass)."""

@@ -21,6 +21,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--period", type=float, default=1.0, help="health period [s]")
     p.add_argument("--exit-after", type=float, default=None, help="leave after this many seconds")
     p.add_argument("--exit-code", type=int, default=0)
+    p.add_argument("--lease-ms", type=int, default=1000, help="transport lease [ms]")
     args = p.parse_args(argv)
 
     from . import runtime
@@ -28,7 +29,7 @@ def main(argv: list[str] | None = None) -> int:
     from .liveliness import declare_alive
 
     stop = runtime.stop_event()
-    session = open_session(args.router)
+    session = open_session(args.router, lease_ms=args.lease_ms)
     token = declare_alive(session, args.rig, args.name)
     health = runtime.HealthReporter(session, args.rig, args.name, period=args.period).start()
     print(f"probe {args.name} ready", flush=True)

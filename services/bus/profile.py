@@ -25,6 +25,8 @@ Pure: no zenoh. The format is documented in ``deploy/README.md``::
     alive = true                # health from ecopilot/<rig>/alive/<name>
     env = { }                   # extra environment variables
     nice = 0                    # added niceness (observers may run at 19)
+    health_timeout = 0.0        # s; > 0: a running process whose token is gone this long
+                                # (frozen: its lease expired) is SIGKILLed, then restarted by policy
 
 Placeholders in commands: ``{python}`` (this interpreter), ``{rig}``, ``{router}`` (the endpoint
 services connect to, resolved after the router is up), ``{name}``, ``{log_dir}``, ``{profile}``
@@ -64,6 +66,7 @@ class ServiceSpec:
     alive: bool = True
     env: dict[str, str] = field(default_factory=dict)
     nice: int = 0
+    health_timeout: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -159,7 +162,8 @@ def parse_profile(data: dict[str, Any], source: str = "<dict>") -> Profile:
         if sname in seen or sname == "router":
             raise InputError(f"{where}: name = {sname!r} is used twice (or is the reserved 'router')")
         seen.add(sname)
-        unknown = set(svc) - {"name", "command", "restart", "max_restarts", "restart_delay", "alive", "env", "nice"}
+        unknown = set(svc) - {"name", "command", "restart", "max_restarts", "restart_delay", "alive", "env", "nice",
+                             "health_timeout"}
         if unknown:
             raise InputError(f"{where}: unknown key(s) {', '.join(sorted(unknown))}")
         cmd = svc.get("command")
@@ -185,8 +189,11 @@ def parse_profile(data: dict[str, Any], source: str = "<dict>") -> Profile:
         nice = _get(svc, "nice", int, 0, where)
         if not 0 <= nice <= 19:
             raise InputError(f"{where}: nice = {nice} must be in [0, 19]")
+        health_timeout = _get(svc, "health_timeout", float, 0.0, where)
+        if health_timeout < 0:
+            raise InputError(f"{where}: health_timeout = {health_timeout} must be >= 0")
         services.append(ServiceSpec(sname, tuple(cmd), restart, max_restarts, delay,
-                                    _get(svc, "alive", bool, True, where), dict(env), nice))
+                                    _get(svc, "alive", bool, True, where), dict(env), nice, health_timeout))
     return Profile(name, rig, log_dir, ready_timeout, stop_timeout, router, tuple(services), source)
 
 
