@@ -1,0 +1,286 @@
+"""Runtime: profile, live indicators, and the service processes over a real zenoh router.
+
+Process tests start the real nodes through the infra launcher (embedded router on a free port
+``tcp/127.0.0.1:0``), wait on liveliness tokens and on messages (never fixed sleeps), and
+always stop what they start.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from services.errors import InputError
+from services.metrics.indicators import lateral_error, sharing_indicators
+from services.metrics.live import LiveIndicators
+from services.runtime.profile import RunProfile, load_profile
+
+
+# ---------------------------------------------------------------- pure parts
+def test_profile_roundtrip(tmp_path):
+    p = RunProfile(duration=3.0, law="none", driver_overrides={"K_a": 3.0}, wait_for=("driver",), seed=4)
+    f = tmp_path / "run.toml"
+    f.write_text(p.to_toml())
+    q = load_profile(f)
+    assert q == p
+    assert q.steps() == 300
+    assert q.driver_params().K_a == 3.0
+
+
+@pytest.mark.parametrize("changes, field", [
+    ({"speed": -1.0}, "speed"), ({"dt": 0.2}, "dt"), ({"mode": "fast"}, "mode"),
+    ({"torque_cap": float("nan")}, "torque_cap"), ({"rig": "a/b"}, "rig"), ({"bogus": 1}, "bogus"),
+])
+def test_profile_rejects_bad_values(tmp_path, changes, field):
+    body = RunProfile().to_mapping() | changes
+    with pytest.raises(InputError, match=field):
+        from services.runtime.profile import from_mapping
+
+        from_mapping(body)
+
+
+def test_live_indicators_windows_match_batch():
+    rng = np.random.default_rng(1)
+    n, dt = 250, 0.01
+    y, gd, ga = rng.standard_normal(n), rng.standard_normal(n), rng.standard_normal(n)
+    live = LiveIndicators(dt, 1.0)
+    windows = []
+    order = rng.permutation(3 * n)  # any arrival order
+    names = ("lateral_offset_cg", "driver_torque", "assist_torque")
+    for i in order:
+        k, j = divmod(int(i), 3)
+        windows += live.add(k, names[j], (y, gd, ga)[j][k])
+    assert len(windows) == 2  # two complete 100-step windows, the third is partial
+    w = windows[1]
+    ref = sharing_indicators(ga[100:200], gd[100:200])
+    assert w["samples"] == 100 and w["start"] == pytest.approx(1.0)
+    assert w["indicators"]["p_c"] == pytest.approx(ref["P_c"], abs=1e-12)
+    assert w["indicators"]["t_co"] == pytest.approx(ref["T_co"])
+    assert w["indicators"]["lateral_error_max"] == pytest.approx(lateral_error(y[100:200])["lateral_error_max_m"])
+    s = live.summary()
+    assert s["samples"] == n and s["indicators"]["p_m"] == pytest.approx(float(ga @ ga / (gd @ gd)))
+    assert live.add(3, "driver_torque", float("nan")) == [] and live.rejected == 1
+
+
+# ---------------------------------------------------------------- processes
+class Run:
+    """A launcher run with a collector session (see services.runtime.harness)."""
+
+    def __init__(self, tmp_path, run: RunProfile, services, recorder=True, extra_args=None):
+        from services.bus.config import open_session
+        from services.bus.launcher import Launcher
+        from services.bus.liveliness import declare_alive
+        from services.runtime.harness import Collector, launcher_profile
+
+        self.run = run
+        self.rec = tmp_path / "rec.mcap"
+        rec_args = ["--path", str(self.rec), "--flush-ms", "20"]
+        svcs = list(services) + (["recorder"] if recorder else [])
+        self.la = Launcher(launcher_profile(run, tmp_path, svcs, recorder_args=rec_args, extra_args=extra_args),
+                           out=open(tmp_path / "launcher.log", "a"))
+        self.session = self.col = self.token = None
+        try:
+            self.la.start()
+            self.session = open_session(self.la.router_endpoint)
+            self.col = Collector(self.session, run.rig, run.dt)
+            self.token = declare_alive(self.session, run.rig, "tester")
+            self.la.wait_ready(60)
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self):
+        for obj in (self.col,):
+            if obj is not None:
+                obj.close()
+        if self.token is not None:
+            self.token.undeclare()
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+        return self.la.stop()
+
+
+@pytest.fixture
+def shared_law():
+    from services.simulation.laws import law_names
+
+    return "shared" if "shared" in law_names() else "none"
+
+
+def test_lockstep_processes_reproduce_cosim(tmp_path, shared_law):
+    """router + vehicle + driver + assistance + recorder in lockstep == simulate(cosim, exact) to 1e-9."""
+    from services.metrics.recording import loop_signals
+    from services.simulation import simulate
+
+    run = RunProfile(rig="lockeq", duration=12.0, law=shared_law, torque_cap=0.04, torque_slew=0.5,
+                     remnant_rms=0.3, seed=7, delay="exact",
+                     wait_for=("driver", "assistance", "recorder", "tester"))
+    n = run.steps()
+    r = Run(tmp_path, run, ["assistance", "driver", "vehicle"])
+    try:
+        assert r.col.wait_applied(n, 120), f"only {len(r.col.applied)} of {n} steps"
+    finally:
+        codes = r.close()
+    assert all(c == 0 for c in codes.values()), codes
+    sim = simulate(run.scenario())
+    rec = loop_signals(r.rec)
+    assert rec["step"].size == n and rec["step"][-1] == n - 1
+    for name in ("lateral_offset_cg", "driver_torque", "assist_torque"):
+        err = float(np.max(np.abs(rec[name] - sim[name])))
+        assert err <= 1e-9, (name, err)
+    # the test exercises the limits and the assistance (otherwise it proves little)
+    assert np.max(np.abs(sim["assist_torque"])) > 0.01 or shared_law == "none"
+    assert np.any(sim["assist_limited"] > 0) or shared_law == "none"
+    assert np.max(np.abs(sim["driver_remnant"])) > 0.05
+
+
+def _garbage_payloads(rig):
+    """(key, bytes) fault injections: garbage, wrong type, NaN fields, on every loop topic."""
+    from schemas import assist_pb2, driver_pb2, session_pb2, vehicle_pb2
+    from services.bus import keys
+    from services.bus.typed import make_header_fields
+
+    nan = float("nan")
+    out = []
+    topics = {
+        keys.vehicle_state(rig): vehicle_pb2.VehicleState(lateral_offset_cg=nan, step=3, slip_angle=nan),
+        keys.road_preview(rig): vehicle_pb2.RoadPreview(curvature=nan),
+        keys.driver_input(rig): driver_pb2.DriverInput(torque=nan),
+        keys.assist_command(rig): assist_pb2.AssistCommand(torque=nan, step=5),
+        keys.assist_applied(rig): assist_pb2.AssistApplied(torque=float("inf"), step=5),
+        keys.session_control(rig): session_pb2.SessionControl(command=99),
+    }
+    wrong = vehicle_pb2.VehicleState(slip_angle=1.0, steering_rate=2.0, step=9)
+    make_header_fields(wrong, seq=1, sender="fault")
+    for key, msg in topics.items():
+        make_header_fields(msg, seq=1, sender="fault")
+        out.append((key, b"\xff\x00garbage\x13\x37" * 3))
+        out.append((key, msg.SerializeToString()))
+        if "vehicle/state" not in key:
+            out.append((key, wrong.SerializeToString()))
+    # a huge but finite command: must be capped
+    big = assist_pb2.AssistCommand(torque=1e6, step=10**9)
+    make_header_fields(big, seq=2, sender="fault")
+    out.append((keys.assist_command(rig), big.SerializeToString()))
+    return out
+
+
+def test_faults_garbage_nan_wrong_type_are_counted_and_torque_stays_bounded(tmp_path, shared_law):
+    from schemas import health_pb2
+    from services.bus import keys
+    from services.bus.typed import TypedSubscriber
+
+    run = RunProfile(rig="faults", duration=6.0, law=shared_law, torque_cap=0.5,
+                     wait_for=("driver", "assistance", "metrics", "recorder", "tester"))
+    n = run.steps()
+    r = Run(tmp_path, run, ["metrics", "assistance", "driver", "vehicle"])
+    health: dict[str, object] = {}
+    cond = threading.Condition()
+
+    def on_health(msg, key, recv_ns):  # noqa: ARG001
+        with cond:
+            health[msg.service] = msg
+            cond.notify_all()
+
+    try:
+        hs = TypedSubscriber(r.session, f"ecopilot/{run.rig}/health/*", health_pb2.ServiceHealth, on_health)
+        pubs = {}
+        faults = _garbage_payloads(run.rig)
+        for key, _ in faults:
+            if key not in pubs:
+                pubs[key] = r.session.declare_publisher(key)
+        rounds = 0
+        while len(r.col.applied) < n and rounds < 200:   # inject while the loop runs
+            for key, payload in faults:
+                pubs[key].put(payload)
+            rounds += 1
+            with r.col.cond:
+                r.col.cond.wait(0.02)
+        assert r.col.wait_applied(n, 120), f"only {len(r.col.applied)} of {n} steps with faults"
+        services = ("vehicle", "driver", "assistance", "metrics")
+        deadline = time.monotonic() + 10
+        with cond:
+            while time.monotonic() < deadline and not all(
+                    s in health and health[s].decode_errors > 0 and health[s].non_finite > 0 for s in services):
+                cond.wait(0.2)
+        hs.undeclare()
+        snap = dict(health)
+    finally:
+        codes = r.close()
+    for s in ("vehicle", "driver", "assistance", "metrics"):
+        assert s in snap, f"no health from {s}"
+        assert snap[s].decode_errors > 0, (s, snap[s])
+        assert snap[s].non_finite > 0, (s, snap[s])
+    assert all(c == 0 for c in codes.values()), codes
+    applied = np.array([r.col.applied[k].torque for k in range(n)])
+    commands = np.array([m.torque for m in r.col.command.values()])
+    assert np.all(np.isfinite(applied)) and np.max(np.abs(applied)) <= run.torque_cap
+    assert np.all(np.abs(commands[np.isfinite(commands)]) <= 1e6)  # the fake 1e6 is seen on the bus ...
+    real = [m.torque for m in r.col.command.values() if m.header.sender == "assistance"]
+    assert max(abs(x) for x in real) <= run.torque_cap            # ... the assistance's own stay capped
+    # the recorder kept the undecodable payloads on raw channels
+    from services.recorder.reader import topics
+
+    raw = {t: c for t, c in topics(r.rec).items() if t.endswith("/raw")}
+    assert any("driver/input" in t for t in raw), raw
+
+
+def test_identification_queryable_and_model_swap(tmp_path, shared_law):
+    """ident/run answers (errors named), and a model on ident/model is swapped in bumplessly."""
+    from schemas import health_pb2, ident_pb2
+    from services.bus import keys
+    from services.bus.typed import TypedPublisher, TypedSubscriber
+
+    run = RunProfile(rig="ident", duration=8.0, law=shared_law, swap_time=0.5, mode="realtime",
+                     wait_for=("driver", "assistance", "identification", "tester"))
+    n = run.steps()
+    r = Run(tmp_path, run, ["identification", "assistance", "driver", "vehicle"], recorder=False,
+            extra_args={"identification": ["--models", str(tmp_path / "models")]})
+    health: dict[str, object] = {}
+    cond = threading.Condition()
+
+    def on_health(msg, key, recv_ns):  # noqa: ARG001
+        with cond:
+            health[msg.service] = msg
+            cond.notify_all()
+
+    try:
+        hs = TypedSubscriber(r.session, f"ecopilot/{run.rig}/health/assistance", health_pb2.ServiceHealth, on_health)
+        pm = TypedPublisher(r.session, keys.ident_model(run.rig), ident_pb2.IdentifiedModel, sender="tester")
+        from services.bus.liveliness import wait_matching
+
+        wait_matching(pm, 10)
+        pm.put(ident_pb2.IdentifiedModel(model_id="bad", version=1, model_json="{not json"))
+        pm.put(ident_pb2.IdentifiedModel(model_id="drv", version=2, model_json='{"driver": {"K_a": 4.0}}'))
+        assert r.col.wait_applied(n, 120)
+
+        def ask(req: ident_pb2.IdentRequest):
+            replies = list(r.session.get(keys.ident_run(run.rig), payload=req.SerializeToString(), timeout=60.0))
+            oks = [x.ok for x in replies if x.ok is not None]
+            assert len(oks) == 1, replies
+            return ident_pb2.IdentReply.FromString(oks[0].payload.to_bytes())
+
+        rep = ask(ident_pb2.IdentRequest(recording=str(tmp_path / "nope.mcap")))
+        assert not rep.ok and "nope.mcap" in rep.error
+        rep = ask(ident_pb2.IdentRequest(last_seconds=10.0, publish=False))
+        assert rep.ok or rep.error, rep   # a fit on 10 s may be refused, but with a reason
+        deadline = time.monotonic() + 10
+        with cond:
+            while time.monotonic() < deadline and not (
+                    "assistance" in health and "model_swaps=1" in health["assistance"].detail
+                    and "bad_models=1" in health["assistance"].detail):
+                cond.wait(0.2)
+        detail = health.get("assistance").detail if "assistance" in health else ""
+        hs.undeclare()
+    finally:
+        r.close()
+    assert "model_swaps=1" in detail and "bad_models=1" in detail, detail
+    versions = {m.model_version for m in r.col.command.values()}
+    assert versions == {0, 2}, versions
+    a = np.array([r.col.applied[k].torque for k in range(n)])
+    assert np.max(np.abs(np.diff(a))) <= run.torque_slew * run.dt + 1e-12   # bumpless within the slew bound
