@@ -1,5 +1,16 @@
 """The ecopilot bus: zenoh configuration, typed publish/subscribe on the schemas, liveliness,
 the embedded router and the launcher/supervisor.
 
-``services.bus.keys`` (key expressions) imports no zenoh; the rest of the package does.
+Modules (``keys`` and ``profile`` import no zenoh):
+
+- ``keys``: key expressions, one function per topic (``keys.vehicle_state(rig)``, ...), ``message_type(key)``.
+- ``config``: ``open_session(router, mode="peer", listen=None, lease_ms=None, config_file=None)``,
+  ``router_config``, ``peer_config``, ``client_config``, ``to_zenoh``.
+- ``typed``: ``TypedPublisher(session, key, cls, sender=...)``, ``TypedSubscriber(session, key, cls, callback=None)``,
+  ``decode``, ``non_finite_fields``.
+- ``liveliness``: ``declare_alive``, ``AliveMonitor``, ``wait_for_services``, ``wait_matching``, ``BusTimeout``.
+- ``runtime``: ``stop_event()``, ``leave(code, *closables)``, ``HealthReporter``.
+- ``router``: ``python -m services.bus.router``; ``spawn_router()`` -> ``RouterProcess``.
+- ``profile`` / ``launcher``: TOML profiles, ``Launcher``, ``up()`` (``ecopilot up``).
+- ``probe``: a minimal alive + health service.
 """

@@ -108,11 +108,15 @@ class Launcher:
         self.monitor = None
         self._events = None
         self._lock = threading.Lock()
+        self._say_lock = threading.Lock()
         self.started = False
 
     # ----- output -------------------------------------------------------------------------
     def say(self, text: str) -> None:
-        print(f"[launcher] {text}", file=self.out, flush=True)
+        """One whole line on ``out`` (zenoh's threads and the main thread both report)."""
+        with self._say_lock:
+            self.out.write(f"[launcher] {text}\n")
+            self.out.flush()
 
     def _open_log(self, name: str) -> IO:
         self.profile.log_dir.mkdir(parents=True, exist_ok=True)
