@@ -290,6 +290,12 @@ class AdapterNode:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m services.adapters.node", description=__doc__.splitlines()[0])
+    add_arguments(p)
+    return p
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The adapter's options (shared by ``python -m services.adapters.node`` and ``ecopilot adapter``)."""
     p.add_argument("--rig", required=True)
     p.add_argument("--router", required=True, action="append")
     p.add_argument("--source", choices=SOURCES, default=None)
@@ -306,11 +312,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--replay-speed", type=float, default=1.0)
     p.add_argument("--replay-loop", action="store_true")
     p.add_argument("--torque-cap", type=float, default=None, help="override safety.torque_cap [N m]")
-    return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    return run(build_parser().parse_args(argv))
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the adapter until SIGTERM/SIGINT (or the end of a replay); leaves with ``os._exit``."""
     logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
     from services.bus import runtime
 
