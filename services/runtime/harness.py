@@ -101,8 +101,11 @@ class Collector:
             TypedSubscriber(session, keys.assist_applied(rig), assist_pb2.AssistApplied, put(self.applied, by_step)),
             TypedSubscriber(session, keys.assist_command(rig), assist_pb2.AssistCommand, put(self.command, by_step)),
             TypedSubscriber(session, keys.safety_event(rig), safety_pb2.SafetyEvent, self._on_event),
-            TypedSubscriber(session, keys.metrics_live(rig), metrics_pb2.MetricsLive, self._on_live),
-            TypedSubscriber(session, keys.metrics_trial(rig), metrics_pb2.TrialSummary, self._on_trial),
+            # indicators may be NaN (undefined, e.g. P_c without assistance): keep them
+            TypedSubscriber(session, keys.metrics_live(rig), metrics_pb2.MetricsLive, self._on_live,
+                            drop_non_finite=False),
+            TypedSubscriber(session, keys.metrics_trial(rig), metrics_pb2.TrialSummary, self._on_trial,
+                            drop_non_finite=False),
         ]
 
     def _on_event(self, msg, key, recv_ns) -> None:  # noqa: ARG002
