@@ -1,0 +1,395 @@
+"""Trajectory generator: the identified feedforward model run on (previewed) curvature.
+
+Paper section 3.1, REFERENCE sections 3-4. The identified continuous-time model
+``curvature -> [Gamma_d, beta, r, psi_L, y_L, delta_d, delta_d_dot]`` (shared denominator,
+:class:`services.identification.oe.OEModel`) is discretised with an exact first-order hold
+at the generator's sample time and run sample by sample. It yields
+
+* ``gamma_ref`` [N m]: the driver-like torque; ``gamma_a_ref = alpha_ant * gamma_ref`` is the
+  feedforward assistance torque;
+* ``x_ref`` (6,): ``[beta, r, psi_L, y_L, delta_d, delta_d_dot]`` in rad, rad/s, rad, m, rad, rad/s
+  (order of :data:`services.vehicle.model.STATES`).
+
+API (for the assistance laws and the assistance service)
+-------------------------------------------------------
+``gen = TrajectoryGenerator(model, dt, alpha_ant=0.5, consistent=False, l_s=5.0, start="steady")``
+
+``gen.step(curvature) -> Reference``
+    one sample: pass the curvature at the current sample (at the vehicle, or the previewed
+    curvature if the caller wants a preview); returns the reference at that sample and keeps
+    the state.
+``gen.run(curvature_seq) -> ReferenceSeq``
+    the same as calling ``step`` on every element (identical to about 1e-12), vectorised with
+    :func:`scipy.signal.lfilter`; it continues from, and advances, the generator's state.
+``gen.reset(curvature=None)``
+    back to the initial state (rest, or the steady state of ``curvature`` if ``start="steady"``).
+``gen.swap_model(new_model, blend_time=0.5)``
+    bumpless transfer: the new model's state is chosen to reproduce the current reference as
+    well as it can, and the remaining mismatch (value and, for the steering angle, slope) is
+    blended out with a critically damped ``(d0 + (d0/T + d1) t) exp(-t/T)`` over ``blend_time``.
+``consistent=True``
+    ``delta_d_dot_ref`` is the exact derivative of ``delta_d_ref`` (``C_delta (A x + B rho)``),
+    ``psi_L_ref = -beta_ref`` and ``y_L_ref = -l_s beta_ref`` (so ``y_CG_ref = 0``);
+    the model then needs only ``driver_torque, slip_angle, yaw_rate, steering_angle``.
+
+``default_model(speed, vehicle, driver, order, ...) -> OEModel``
+    identified at start-up from the virtual driver alone on a built-in track (cached on disk).
+
+``previewed_curvature(track, s, speed, preview_time)`` is a helper for a previewed input.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from ..identification.oe import OEModel, block_matrices, block_recursion, foh_block
+
+#: Names of the reference states, in the order of ``x_ref``.
+STATE_NAMES = ("slip_angle", "yaw_rate", "heading_error", "lateral_offset", "steering_angle", "steering_rate")
+TORQUE = "driver_torque"
+ALL_OUTPUTS = (TORQUE,) + STATE_NAMES
+#: Outputs the consistent mode needs (the others are derived).
+CONSISTENT_OUTPUTS = (TORQUE, "slip_angle", "yaw_rate", "steering_angle")
+
+_I_BETA, _I_PSI, _I_Y, _I_DELTA, _I_DDOT = 1, 3, 4, 5, 6   # indices in ALL_OUTPUTS
+
+
+@dataclass(frozen=True)
+class Reference:
+    """One sample of the reference: ``gamma_ref``, ``gamma_a_ref`` [N m], ``x_ref`` (6,)."""
+
+    gamma_ref: float
+    gamma_a_ref: float
+    x_ref: np.ndarray
+
+
+@dataclass(frozen=True)
+class ReferenceSeq:
+    """A run of references: ``gamma_ref``, ``gamma_a_ref`` (N,) [N m], ``x_ref`` (N, 6)."""
+
+    gamma_ref: np.ndarray
+    gamma_a_ref: np.ndarray
+    x_ref: np.ndarray
+
+    def parts(self) -> dict[str, np.ndarray]:
+        """Named (N,) arrays: ``feedforward_torque`` (= gamma_a_ref), ``ref_driver_torque`` and
+        ``ref_<state>`` for each state (the convention of :class:`services.simulation.laws.AffineLaw`)."""
+        out = {"feedforward_torque": self.gamma_a_ref, "ref_driver_torque": self.gamma_ref}
+        for j, name in enumerate(STATE_NAMES):
+            out[f"ref_{name}"] = self.x_ref[:, j]
+        return out
+
+
+class _Discrete:
+    """Exact FOH discretisation of an :class:`OEModel` at ``dt`` in its block realisation."""
+
+    def __init__(self, model: OEModel, dt: float, consistent: bool):
+        self.model = model
+        need = CONSISTENT_OUTPUTS if consistent else ALL_OUTPUTS
+        missing = [o for o in need if o not in model.outputs]
+        if missing:
+            raise InputError(f"feedforward model lacks output(s) {', '.join(missing)} "
+                             f"(has {', '.join(model.outputs)}); "
+                             + ("" if consistent else "use consistent=True to derive heading_error, lateral_offset, steering_rate"))
+        self.A, self.B = block_matrices(model.sections)
+        n = self.A.shape[0]
+        C = np.zeros((len(ALL_OUTPUTS), n))
+        for j, o in enumerate(ALL_OUTPUTS):
+            if o in model.outputs:
+                C[j] = model.coeffs[model.index(o)]
+        self.C = C
+        self.n = n
+        self.blocks = []   # (slice, Phi, G0, G1)
+        self.Phi = np.zeros((n, n))
+        self.G0 = np.zeros(n)
+        self.G1 = np.zeros(n)
+        i = 0
+        for s in model.sections:
+            b = len(s)
+            sl = slice(i, i + b)
+            Phi, G0, G1 = foh_block(self.A[sl, sl], self.B[sl], dt)
+            self.blocks.append((sl, Phi, G0, G1))
+            self.Phi[sl, sl] = Phi
+            self.G0[sl] = G0
+            self.G1[sl] = G1
+            i += b
+
+    def steady(self, rho: float) -> np.ndarray:
+        return -np.linalg.solve(self.A, self.B) * rho
+
+    def run_states(self, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """States (N, n) with ``x[0] = x0`` and ``x[k+1] = Phi x[k] + G0 u[k] + G1 u[k+1]``."""
+        X = np.empty((u.size, self.n))
+        for sl, Phi, G0, G1 in self.blocks:
+            xi0 = x0[sl] - G1 * u[0]
+            xi = block_recursion(Phi, Phi @ G1 + G0, u, xi0)
+            X[:, sl] = xi + np.outer(u, G1)
+        return X
+
+
+class TrajectoryGenerator:
+    """Reference generator (see the module docstring for the API).
+
+    Parameters
+    ----------
+    model : identified model with outputs among :data:`ALL_OUTPUTS`.
+    dt : generator sample time [s] (> 0).
+    alpha_ant : anticipation sharing level applied to the torque, ``gamma_a_ref = alpha_ant gamma_ref``.
+    consistent : derive ``delta_d_dot``, ``psi_L``, ``y_L`` references (REFERENCE section 4).
+    l_s : look-ahead distance [m] for ``y_L_ref = -l_s beta_ref`` in the consistent mode.
+    start : ``"steady"`` (first sample starts at the steady state of its curvature) or ``"rest"``.
+    """
+
+    def __init__(self, model: OEModel, dt: float, alpha_ant: float = 0.5, consistent: bool = False,
+                 l_s: float = 5.0, start: str = "steady"):
+        try:
+            dt = float(dt)
+            alpha_ant = float(alpha_ant)
+            l_s = float(l_s)
+        except (TypeError, ValueError):
+            raise InputError(f"dt, alpha_ant and l_s must be numbers, got {dt!r}, {alpha_ant!r}, {l_s!r}") from None
+        if not (math.isfinite(dt) and dt > 0):
+            raise InputError(f"dt must be finite and > 0, got {dt!r}")
+        if not math.isfinite(alpha_ant):
+            raise InputError(f"alpha_ant must be finite, got {alpha_ant!r}")
+        if start not in ("steady", "rest"):
+            raise InputError(f"start must be 'steady' or 'rest', got {start!r}")
+        self.dt = dt
+        self.alpha_ant = alpha_ant
+        self.consistent = bool(consistent)
+        self.l_s = l_s
+        self.start = start
+        self._d = _Discrete(model, dt, self.consistent)
+        self.reset()
+
+    @property
+    def model(self) -> OEModel:
+        return self._d.model
+
+    def reset(self, curvature: float | None = None) -> None:
+        """Forget the state; the next sample starts from rest or the steady state."""
+        self._x = None          # state at the last sample
+        self._u = None          # curvature at the last sample
+        self._blend = None      # (d0 (7,), d1 (7,), T, k) bumpless blend in progress
+        if curvature is not None:
+            self._x = self._initial(float(curvature))
+            self._u = float(curvature)
+
+    def _initial(self, rho: float) -> np.ndarray:
+        return self._d.steady(rho) if self.start == "steady" else np.zeros(self._d.n)
+
+    # -- outputs ---------------------------------------------------------------------------
+    def _outputs(self, X: np.ndarray, u: np.ndarray, kb: np.ndarray | None) -> np.ndarray:
+        """(N, 7) outputs in ALL_OUTPUTS order from states (N, n) and curvature (N,)."""
+        d = self._d
+        Y = X @ d.C.T
+        dot = None
+        if self.consistent:
+            dot = (X @ d.A.T + np.outer(u, d.B)) @ d.C[_I_DELTA]
+        if self._blend is not None and kb is not None:
+            d0, d1, T, _ = self._blend
+            t = kb * self.dt
+            e = np.exp(-t / T)
+            off = (d0[None, :] + (d0 / T + d1)[None, :] * t[:, None]) * e[:, None]
+            Y = Y + off
+            if self.consistent:
+                dot = dot + (d1[_I_DELTA] - (d0[_I_DELTA] / T + d1[_I_DELTA]) * t / T) * e
+        if self.consistent:
+            Y[:, _I_DDOT] = dot
+            Y[:, _I_PSI] = -Y[:, _I_BETA]
+            Y[:, _I_Y] = -self.l_s * Y[:, _I_BETA]
+        return Y
+
+    def _pack(self, Y: np.ndarray) -> ReferenceSeq:
+        g = Y[:, 0].copy()
+        return ReferenceSeq(gamma_ref=g, gamma_a_ref=self.alpha_ant * g, x_ref=Y[:, 1:].copy())
+
+    # -- stepping --------------------------------------------------------------------------
+    def step(self, curvature: float) -> Reference:
+        """Reference at the current sample, given the curvature [1/m] at this sample."""
+        rho = float(curvature)
+        if not math.isfinite(rho):
+            raise InputError(f"curvature must be finite, got {curvature!r}")
+        d = self._d
+        if self._x is None:
+            x = self._initial(rho)
+        else:
+            x = d.Phi @ self._x + d.G0 * self._u + d.G1 * rho
+        self._x, self._u = x, rho
+        kb = None
+        if self._blend is not None:
+            self._blend = self._blend[:3] + (self._blend[3] + 1,)
+            kb = np.array([float(self._blend[3])])
+        Y = self._outputs(x[None, :], np.array([rho]), kb)[0]
+        return Reference(gamma_ref=float(Y[0]), gamma_a_ref=float(self.alpha_ant * Y[0]), x_ref=Y[1:].copy())
+
+    def run(self, curvature_seq) -> ReferenceSeq:
+        """References for a curvature sequence (N,) [1/m]; same as ``step`` on each sample."""
+        u = np.asarray(curvature_seq, float).ravel()
+        if u.size == 0:
+            return ReferenceSeq(np.zeros(0), np.zeros(0), np.zeros((0, 6)))
+        bad = np.flatnonzero(~np.isfinite(u))
+        if bad.size:
+            raise InputError(f"curvature[{int(bad[0])}] must be finite, got {u[bad[0]]!r}")
+        d = self._d
+        if self._x is None:
+            x0 = self._initial(float(u[0]))
+        else:
+            x0 = d.Phi @ self._x + d.G0 * self._u + d.G1 * u[0]
+        X = d.run_states(x0, u)
+        kb = None
+        if self._blend is not None:
+            k0 = self._blend[3]
+            kb = (k0 + 1 + np.arange(u.size)).astype(float)
+            self._blend = self._blend[:3] + (k0 + u.size,)
+        Y = self._outputs(X, u, kb)
+        self._x, self._u = X[-1].copy(), float(u[-1])
+        return self._pack(Y)
+
+    def current(self) -> np.ndarray | None:
+        """Outputs (7,) at the last sample in :data:`ALL_OUTPUTS` order, or None before the first."""
+        if self._x is None:
+            return None
+        kb = None if self._blend is None else np.array([float(self._blend[3])])
+        return self._outputs(self._x[None, :], np.array([self._u]), kb)[0]
+
+    # -- bumpless model swap ---------------------------------------------------------------
+    def swap_model(self, model: OEModel, blend_time: float = 0.5) -> None:
+        """Replace the model while running without a jump in the reference."""
+        if not (isinstance(blend_time, (int, float)) and blend_time > 0 and math.isfinite(blend_time)):
+            raise InputError(f"blend_time must be a number > 0 [s], got {blend_time!r}")
+        new = _Discrete(model, self.dt, self.consistent)
+        y_old = self.current()
+        if y_old is None:
+            self._d = new
+            return
+        dot_old = self._dot_now()
+        u = self._u
+        # weights: the new model's residual scales (else the old outputs' magnitudes)
+        scale = np.array([model.sigma.get(o, 0.0) if o in model.outputs else 0.0 for o in ALL_OUTPUTS])
+        scale = np.where(scale > 0, scale, np.maximum(np.abs(y_old), 1e-6))
+        rows = [0, 1, 2, _I_DELTA] if self.consistent else list(range(len(ALL_OUTPUTS)))
+        Wc = new.C[rows] / scale[rows, None]
+        x_new, *_ = np.linalg.lstsq(Wc, y_old[rows] / scale[rows], rcond=None)
+        old_d, old_blend = self._d, self._blend
+        self._d, self._x, self._blend = new, x_new, None
+        y_new = self.current()
+        dot_new = self._dot_now()
+        d0 = y_old - y_new
+        d1 = np.zeros_like(d0)
+        d1[_I_DELTA] = dot_old - dot_new
+        if self.consistent:
+            d0[[_I_PSI, _I_Y, _I_DDOT]] = 0.0
+        self._blend = (d0, d1, float(blend_time), 0)
+        del old_d, old_blend, u
+
+    def _dot_now(self) -> float:
+        """Time derivative of the steering-angle reference at the last sample (incl. blend)."""
+        d = self._d
+        dot = float(d.C[_I_DELTA] @ (d.A @ self._x + d.B * self._u))
+        if self._blend is not None:
+            d0, d1, T, k = self._blend
+            t = k * self.dt
+            dot += (d1[_I_DELTA] - (d0[_I_DELTA] / T + d1[_I_DELTA]) * t / T) * math.exp(-t / T)
+        return dot
+
+
+def previewed_curvature(track, s: np.ndarray, speed: float, preview_time: float = 0.0) -> np.ndarray:
+    """Curvature [1/m] at ``speed * preview_time`` [m] ahead of the path distances ``s`` (N,)."""
+    return np.asarray(track.curvature_at(np.asarray(s, float) + float(speed) * float(preview_time)), float)
+
+
+# -------------------------------------------------------------------------------------------
+# default model identified from the virtual driver
+# -------------------------------------------------------------------------------------------
+
+_DEFAULT_VERSION = 1   # bump when the identification changes, to invalidate caches
+
+
+def _cache_dir(cache_dir: str | Path | None) -> Path:
+    if cache_dir is not None:
+        return Path(cache_dir)
+    env = os.environ.get("ECOPILOT_CACHE")
+    if env:
+        return Path(env) / "feedforward"
+    home = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "ecopilot" / "feedforward"
+    try:
+        home.mkdir(parents=True, exist_ok=True)
+        if os.access(home, os.W_OK):
+            return home
+    except OSError:
+        pass
+    return Path(tempfile.gettempdir()) / "ecopilot-feedforward"
+
+
+def default_model(speed: float = 18.0, vehicle=None, driver=None, order: int = 2, track: str = "circuit",
+                  dt: float = 0.01, remnant_rms: float = 0.0, seed: int = 0, split: float = 0.7,
+                  laps: int = 1, cache: bool = True, cache_dir: str | Path | None = None) -> OEModel:
+    """Feedforward model identified from the virtual driver alone (no assistance) on a track.
+
+    The driver-vehicle-road loop (``services.simulation``, Pade delay) drives ``track`` at
+    ``speed`` [m/s] for ``laps`` laps at ``dt`` [s]; the 7 outputs of :data:`ALL_OUTPUTS` are
+    identified with :func:`services.identification.oe.identify` at ``order`` (1..6), first
+    ``split`` for identification, the rest for the FIT. The result is cached as a model file
+    under ``~/.cache/ecopilot/feedforward`` (or ``$ECOPILOT_CACHE``, or the temp dir), keyed by a
+    SHA-256 of every input (parameters, track curvature, settings, code version).
+
+    Returns
+    -------
+    OEModel (``provenance["source"]`` says how it was made; ``info["cache"]`` hit or miss).
+    """
+    from ..driver.params import NOMINAL
+    from ..identification.modelfile import ModelFileError, load_model, save_model
+    from ..identification.oe import identify
+    from ..road.tracks import get_track
+    from ..simulation import Scenario, simulate
+    from ..vehicle.params import LS2N
+
+    vehicle = LS2N if vehicle is None else vehicle
+    driver = NOMINAL if driver is None else driver
+    tr = get_track(track)
+    laps = int(laps)
+    if laps < 1:
+        raise InputError(f"laps must be >= 1, got {laps!r}")
+    key_doc = {
+        "v": _DEFAULT_VERSION, "speed": float(speed), "vehicle": dataclasses.asdict(vehicle),
+        "driver": dataclasses.asdict(driver), "order": int(order), "dt": float(dt),
+        "remnant_rms": float(remnant_rms), "seed": int(seed), "split": float(split), "laps": laps,
+        "track": tr.name, "track_sha": hashlib.sha256(np.ascontiguousarray(tr.curvature, float).tobytes()
+                                                      + np.ascontiguousarray(tr.s, float).tobytes()).hexdigest(),
+    }
+    key = hashlib.sha256(json.dumps(key_doc, sort_keys=True, default=str).encode()).hexdigest()
+    path = _cache_dir(cache_dir) / f"ff-{key[:24]}.json"
+    if cache and path.exists():
+        try:
+            m = load_model(path)
+            m.info["cache"] = f"hit {path}"
+            return m
+        except ModelFileError:
+            pass
+    duration = laps * tr.length / float(speed)
+    sc = Scenario(track=tr, speed=float(speed), dt=float(dt), duration=duration, vehicle=vehicle, driver=driver,
+                  remnant_rms=float(remnant_rms), seed=int(seed))
+    sig = simulate(sc).signals
+    t = sig["t"]
+    m = identify(sig["curvature"], {o: sig[o] for o in ALL_OUTPUTS}, float(dt), order=order, split=split,
+                 provenance={"source": f"simulation:{tr.name} driver-alone at {float(speed)} m/s",
+                             "sha256": key, "t_start": float(t[0]), "t_end": float(t[-1]),
+                             "settings": key_doc | {"vehicle": None, "driver": None}})
+    if cache:
+        try:
+            save_model(m, path)
+            m.info["cache"] = f"miss, saved {path}"
+        except OSError as exc:
+            m.info["cache"] = f"miss, not saved ({exc})"
+    return m

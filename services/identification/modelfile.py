@@ -1,0 +1,222 @@
+"""Versioned JSON model file of an identified feedforward model.
+
+Layout (``kind = "ecopilot.feedforward"``, ``schema_version = 1``)::
+
+    {
+      "kind": "ecopilot.feedforward", "schema_version": 1,
+      "input": "curvature", "outputs": [names...], "order": n, "sample_time": dt [s],
+      "denominator": [1, a_1, ..., a_n],                    # highest power first, s-domain
+      "numerators": {name: [b_0, ..., b_(n-1)]},             # highest power first (degree n-1)
+      "sections": [[a1, a2] | [c], ...],                     # the same denominator as factors
+      "section_coefficients": {name: [...]},                 # numerators in the parallel basis
+      "covariance": {"parameters": [...], "matrix": [[...]], "method": "newey-west", "lag": L} | null,
+      "covariance_naive": [[...]] | null,
+      "fit_percent": {name: FIT}, "fit_on": "validation" | "identification",
+      "sigma": {name: residual rms}, "provenance": {"source", "sha256", "t_start", "t_end", ...},
+      "identification": {settings and diagnostics}
+    }
+
+``sections``/``section_coefficients`` are optional on load (derived from the denominator's
+roots when absent); when present they must agree with ``denominator``/``numerators``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import InputError
+from .oe import OEModel, coeffs_from_numerators, denominator, numerators_from_coeffs, sections_from_denominator
+
+KIND = "ecopilot.feedforward"
+SCHEMA_VERSION = 1
+
+
+class ModelFileError(InputError):
+    """A model file that cannot be read; the message names the file, the key and the value."""
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (np.floating, float)):
+        v = float(x)
+        return v if math.isfinite(v) else None
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, complex):
+        return [x.real, x.imag]
+    return x
+
+
+def model_to_dict(model: OEModel) -> dict:
+    """The JSON document of :data:`SCHEMA_VERSION` for ``model``."""
+    nums = model.numerators
+    cov = None
+    if model.cov is not None:
+        cov = {"parameters": model.param_names(), "matrix": model.cov,
+               "method": "newey-west (Bartlett) sandwich", "lag": model.info.get("nw_lag")}
+    return _jsonable({
+        "kind": KIND,
+        "schema_version": SCHEMA_VERSION,
+        "input": "curvature",
+        "outputs": list(model.outputs),
+        "order": model.order,
+        "sample_time": model.dt,
+        "denominator": model.denominator,
+        "numerators": {o: nums[i] for i, o in enumerate(model.outputs)},
+        "sections": [list(s) for s in model.sections],
+        "section_coefficients": {o: model.coeffs[i] for i, o in enumerate(model.outputs)},
+        "covariance": cov,
+        "covariance_naive": model.cov_naive,
+        "fit_percent": model.fit,
+        "fit_identification_percent": model.fit_identification,
+        "fit_on": model.info.get("fit_on"),
+        "sigma": model.sigma,
+        "provenance": model.provenance,
+        "identification": model.info,
+    })
+
+
+def save_model(model: OEModel, path: str | Path) -> Path:
+    """Write ``model`` as JSON to ``path`` (parents created); returns the path."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(p.name + ".tmp")
+    tmp.write_text(json.dumps(model_to_dict(model), indent=1))
+    tmp.replace(p)
+    return p
+
+
+def _vector(doc: dict, key: str, where: str, length: int | None = None) -> np.ndarray:
+    if key not in doc:
+        raise ModelFileError(f"{where}: missing key {key!r}")
+    try:
+        v = np.asarray(doc[key], float)
+    except (TypeError, ValueError):
+        raise ModelFileError(f"{where}: {key} must be a list of numbers, got {doc[key]!r:.80}") from None
+    if v.ndim != 1 or (length is not None and v.size != length):
+        raise ModelFileError(f"{where}: {key} must be a list of {length} numbers, got {doc[key]!r:.80}")
+    if not np.all(np.isfinite(v)):
+        raise ModelFileError(f"{where}: {key} has a non-finite value: {doc[key]!r:.80}")
+    return v
+
+
+def model_from_dict(doc: Any, where: str = "model") -> OEModel:
+    """Build an :class:`OEModel` from a parsed model document (checks kind and version)."""
+    if not isinstance(doc, dict):
+        raise ModelFileError(f"{where}: expected a JSON object, got {type(doc).__name__}")
+    kind = doc.get("kind")
+    if kind != KIND:
+        raise ModelFileError(f"{where}: kind is {kind!r}, expected {KIND!r} (not a feedforward model file)")
+    ver = doc.get("schema_version")
+    if not isinstance(ver, int) or isinstance(ver, bool):
+        raise ModelFileError(f"{where}: schema_version must be an integer, got {ver!r}")
+    if ver != SCHEMA_VERSION:
+        newer = " (written by a newer ecopilot)" if ver > SCHEMA_VERSION else ""
+        raise ModelFileError(f"{where}: schema_version {ver} is not supported{newer}; this version reads {SCHEMA_VERSION}")
+    outputs = doc.get("outputs")
+    if not isinstance(outputs, list) or not outputs or not all(isinstance(o, str) for o in outputs):
+        raise ModelFileError(f"{where}: outputs must be a non-empty list of names, got {outputs!r:.80}")
+    den = _vector(doc, "denominator", where)
+    n = den.size - 1
+    if not 1 <= n <= 6 or den[0] != 1.0:
+        raise ModelFileError(f"{where}: denominator must be monic (leading 1) of order 1..6, got {doc['denominator']!r:.80}")
+    if doc.get("order", n) != n:
+        raise ModelFileError(f"{where}: order {doc.get('order')!r} does not match the denominator (order {n})")
+    dt = doc.get("sample_time")
+    if not isinstance(dt, (int, float)) or not (dt > 0 and math.isfinite(dt)):
+        raise ModelFileError(f"{where}: sample_time must be a number > 0, got {dt!r}")
+    nums_doc = doc.get("numerators")
+    if not isinstance(nums_doc, dict):
+        raise ModelFileError(f"{where}: numerators must be an object name -> list, got {nums_doc!r:.80}")
+    nums = []
+    for o in outputs:
+        if o not in nums_doc:
+            raise ModelFileError(f"{where}: numerators has no entry for output {o!r}")
+        nums.append(_vector(nums_doc, o, f"{where}: numerators", n))
+    nums = np.array(nums)
+    if np.any(np.roots(den).real >= 0):
+        raise ModelFileError(f"{where}: denominator {list(den)} is not stable (poles {np.roots(den)})")
+    if doc.get("sections") is not None:
+        try:
+            secs = [np.asarray(s, float) for s in doc["sections"]]
+        except (TypeError, ValueError):
+            raise ModelFileError(f"{where}: sections must be lists of numbers, got {doc['sections']!r:.80}") from None
+        if sum(s.size for s in secs) != n or any(s.size not in (1, 2) for s in secs):
+            raise ModelFileError(f"{where}: sections {doc['sections']!r:.80} do not make an order-{n} denominator")
+        if not np.allclose(denominator(secs), den, rtol=1e-9, atol=1e-12 * np.max(np.abs(den))):
+            raise ModelFileError(f"{where}: sections do not multiply to the denominator")
+    else:
+        secs = sections_from_denominator(den)
+    sc = doc.get("section_coefficients")
+    if isinstance(sc, dict) and all(o in sc for o in outputs):
+        coeffs = np.array([_vector(sc, o, f"{where}: section_coefficients", n) for o in outputs])
+        back = numerators_from_coeffs(secs, coeffs)
+        if not np.allclose(back, nums, rtol=1e-7, atol=1e-9 * (np.max(np.abs(nums)) + 1e-300)):
+            raise ModelFileError(f"{where}: section_coefficients do not match numerators")
+    else:
+        coeffs = coeffs_from_numerators(secs, nums)
+    cov = None
+    cdoc = doc.get("covariance")
+    P = n + n * len(outputs)
+    if cdoc is not None:
+        try:
+            cov = np.asarray(cdoc["matrix"], float)
+        except (TypeError, ValueError, KeyError):
+            raise ModelFileError(f"{where}: covariance.matrix must be a {P}x{P} list of lists") from None
+        if cov.shape != (P, P):
+            raise ModelFileError(f"{where}: covariance.matrix has shape {cov.shape}, expected ({P}, {P})")
+    cov_naive = None
+    if doc.get("covariance_naive") is not None:
+        cov_naive = np.asarray(doc["covariance_naive"], float)
+        if cov_naive.shape != (P, P):
+            raise ModelFileError(f"{where}: covariance_naive has shape {cov_naive.shape}, expected ({P}, {P})")
+    return OEModel(
+        outputs=tuple(outputs), sections=secs, coeffs=coeffs, dt=float(dt), cov=cov, cov_naive=cov_naive,
+        fit={k: (float(v) if v is not None else float("nan")) for k, v in (doc.get("fit_percent") or {}).items()},
+        fit_identification={k: (float(v) if v is not None else float("nan"))
+                            for k, v in (doc.get("fit_identification_percent") or {}).items()},
+        sigma={k: float(v) for k, v in (doc.get("sigma") or {}).items() if v is not None},
+        info=dict(doc.get("identification") or {}), provenance=dict(doc.get("provenance") or {}),
+    )
+
+
+def load_model(path: str | Path) -> OEModel:
+    """Read a model file written by :func:`save_model`.
+
+    Raises
+    ------
+    ModelFileError
+        Missing file, invalid JSON, wrong ``kind``, unsupported ``schema_version``, bad fields.
+    """
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise ModelFileError(f"{p}: cannot read model file ({exc.strerror or exc})") from None
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ModelFileError(f"{p}: line {exc.lineno}: invalid JSON ({exc.msg})") from None
+    return model_from_dict(doc, where=str(p))
+
+
+def transfer_function(model_or_path: OEModel | str | Path, output: str | None = None):
+    """python-control ``TransferFunction`` (one output, or all as a SIMO system)."""
+    m = model_or_path if isinstance(model_or_path, OEModel) else load_model(model_or_path)
+    return m.tf(output)
+
+
+def state_space(model_or_path: OEModel | str | Path):
+    """python-control ``StateSpace`` (parallel block realisation, input ``curvature``)."""
+    m = model_or_path if isinstance(model_or_path, OEModel) else load_model(model_or_path)
+    return m.ss()

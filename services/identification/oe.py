@@ -1,0 +1,790 @@
+"""Continuous-time SIMO output-error identification with a shared denominator.
+
+Model (paper section 3, REFERENCE section 3)::
+
+    y_i(t) = B_i(s) / A(s) rho(t) + (free response of the initial state) + e_i(t),
+    A(s) = s^n + a_1 s^(n-1) + ... + a_n,   deg B_i <= n - 1 (relative degree >= 1),
+
+one input ``rho`` (curvature [1/m]), ``m`` outputs, ``n`` in 1..6.
+
+Method
+------
+* The denominator is a product of second-order factors ``s^2 + a1 s + a2`` (plus one
+  first-order factor ``s + c`` when ``n`` is odd), each parametrised by
+  ``(log w_n, log 2 zeta)`` (``log c``): every candidate is stable and the search space is
+  well scaled for any order (no raw monomials).
+* Regressors are the states of the *parallel* realisation ``{1, s}/F_k rho`` of each factor,
+  simulated with an exact first-order-hold discretisation and :func:`scipy.signal.lfilter`
+  on second-order recursions (well conditioned at 100 Hz). The free responses of the same
+  factors give the initial-condition regressors.
+* Variable projection: for given factors, every output is linear in its numerator and its
+  initial-condition coefficients (linear least squares, shared regressors); only the factor
+  parameters are optimised, by :func:`scipy.optimize.least_squares`, from several starts.
+* Outputs are weighted by ``1/sigma_i``, with ``sigma_i`` re-estimated from the residuals.
+* The covariance of the monomial parameters ``(a, b_i)`` is a Newey-West (Bartlett)
+  sandwich, robust to coloured output noise; the naive ``(J'WJ)^-1`` is kept for comparison.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+import scipy.linalg
+from scipy.optimize import least_squares
+from scipy.signal import lfilter
+
+from ..errors import InputError
+from ._blas import single_thread_blas
+
+#: Output names the feedforward uses, in the paper's order.
+OUTPUT_NAMES = ("driver_torque", "slip_angle", "yaw_rate", "heading_error", "lateral_offset",
+                "steering_angle", "steering_rate")
+ORDERS = range(1, 7)
+
+
+class IdentificationError(InputError):
+    """Data or settings that do not allow an identification; the message says why."""
+
+
+# ---------------------------------------------------------------------------------------------
+# factors ("sections") of the denominator
+# ---------------------------------------------------------------------------------------------
+
+def theta_to_sections(theta: np.ndarray, n: int) -> list[np.ndarray]:
+    """Section coefficients from the search parameters.
+
+    Returns a list of arrays: ``[a1, a2]`` for ``s^2 + a1 s + a2`` and ``[c]`` for ``s + c``.
+    """
+    secs = []
+    for k in range(n // 2):
+        w = math.exp(theta[2 * k])
+        two_zeta = math.exp(theta[2 * k + 1])
+        secs.append(np.array([two_zeta * w, w * w]))
+    if n % 2:
+        secs.append(np.array([math.exp(theta[-1])]))
+    return secs
+
+
+def sections_to_theta(secs: Sequence[np.ndarray]) -> np.ndarray:
+    out = []
+    for s in secs:
+        if len(s) == 2:
+            w = math.sqrt(s[1])
+            out += [math.log(w), math.log(s[0] / w)]
+        else:
+            out.append(math.log(s[0]))
+    return np.array(out)
+
+
+def section_poly(sec: np.ndarray) -> np.ndarray:
+    return np.concatenate([[1.0], sec])
+
+
+def denominator(secs: Sequence[np.ndarray]) -> np.ndarray:
+    """Monic denominator coefficients, highest power first, shape (n + 1,)."""
+    a = np.array([1.0])
+    for s in secs:
+        a = np.polymul(a, section_poly(s))
+    return a
+
+
+def _basis_polys(secs: Sequence[np.ndarray]) -> list[np.ndarray]:
+    """Numerator polynomials of the parallel basis: regressor j is ``p_j(s)/A(s) rho``."""
+    polys = []
+    for k, s in enumerate(secs):
+        rest = np.array([1.0])
+        for j, o in enumerate(secs):
+            if j != k:
+                rest = np.polymul(rest, section_poly(o))
+        if len(s) == 2:
+            polys.append(rest)                           # 1/F_k
+            polys.append(np.polymul([1.0, 0.0], rest))   # s/F_k
+        else:
+            polys.append(rest)
+    return polys
+
+
+def numerators_from_coeffs(secs: Sequence[np.ndarray], coeffs: np.ndarray) -> np.ndarray:
+    """Monomial numerators (m, n), highest power first, from section-basis coefficients (m, n)."""
+    n = sum(len(s) for s in secs)
+    polys = _basis_polys(secs)
+    M = np.zeros((n, n))
+    for j, p in enumerate(polys):
+        M[n - len(p):, j] = p
+    return np.atleast_2d(coeffs) @ M.T
+
+
+def coeffs_from_numerators(secs: Sequence[np.ndarray], nums: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`numerators_from_coeffs` (partial fractions over the sections)."""
+    n = sum(len(s) for s in secs)
+    polys = _basis_polys(secs)
+    M = np.zeros((n, n))
+    for j, p in enumerate(polys):
+        M[n - len(p):, j] = p
+    return np.linalg.solve(M, np.atleast_2d(nums).T).T
+
+
+def sections_from_denominator(den: Sequence[float]) -> list[np.ndarray]:
+    """Group the roots of a monic stable denominator into second-order factors (complex pairs,
+    then real roots paired in increasing magnitude) and one first-order factor if n is odd."""
+    den = np.asarray(den, float)
+    den = den / den[0]
+    n = den.size - 1
+    if n == 1:
+        return [np.array([den[1]])]
+    r = np.roots(den)
+    cplx = sorted([z for z in r if z.imag > 1e-9 * max(1.0, abs(z))], key=abs)
+    real = sorted([z.real for z in r if abs(z.imag) <= 1e-9 * max(1.0, abs(z))], key=abs)
+    secs = [np.array([-2.0 * z.real, abs(z) ** 2]) for z in cplx]
+    if len(real) % 2:
+        last = real.pop()         # the fastest real pole alone
+        odd = [np.array([-last])]
+    else:
+        odd = []
+    for i in range(0, len(real), 2):
+        p, q = real[i], real[i + 1]
+        secs.append(np.array([-(p + q), p * q]))
+    return secs + odd
+
+
+def block_matrices(secs: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Block-diagonal ``(A, B)`` of the parallel realisation (states ``{1, s}/F_k rho``)."""
+    n = sum(len(s) for s in secs)
+    A = np.zeros((n, n))
+    B = np.zeros(n)
+    i = 0
+    for s in secs:
+        if len(s) == 2:
+            A[i, i + 1] = 1.0
+            A[i + 1, i] = -s[1]
+            A[i + 1, i + 1] = -s[0]
+            B[i + 1] = 1.0
+            i += 2
+        else:
+            A[i, i] = -s[0]
+            B[i] = 1.0
+            i += 1
+    return A, B
+
+
+def foh_block(Ab: np.ndarray, Bb: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact first-order-hold discretisation ``x[k+1] = Phi x[k] + G0 u[k] + G1 u[k+1]``."""
+    b = Ab.shape[0]
+    M = np.zeros((b + 2, b + 2))
+    M[:b, :b] = Ab * dt
+    M[:b, b] = Bb * dt
+    M[b, b + 1] = 1.0
+    E = scipy.linalg.expm(M)
+    Phi = E[:b, :b]
+    Gam1 = E[:b, b]
+    Gam2 = E[:b, b + 1]
+    return Phi, Gam1 - Gam2, Gam2
+
+
+def block_recursion(Phi: np.ndarray, G: np.ndarray, u: np.ndarray, xi0: np.ndarray) -> np.ndarray:
+    """States ``xi[0..N-1]`` (N, b) of ``xi[k+1] = Phi xi[k] + G u[k]``, ``xi[0] = xi0``, for a
+    block of size 1 or 2, by :func:`scipy.signal.lfilter` on the block's characteristic
+    recursion (vectorised, exact up to rounding)."""
+    N = u.size
+    b = Phi.shape[0]
+    out = np.empty((N, b))
+    if b == 1:
+        ut = np.empty(N)
+        ut[0] = xi0[0]
+        ut[1:] = G[0] * u[:-1]
+        out[:, 0] = lfilter([1.0], [1.0, -Phi[0, 0]], ut)
+        return out
+    den = [1.0, -(Phi[0, 0] + Phi[1, 1]), Phi[0, 0] * Phi[1, 1] - Phi[0, 1] * Phi[1, 0]]
+    w = np.empty((2, N))
+    for j in range(2):
+        ut = np.empty(N)
+        ut[0] = xi0[j]
+        ut[1:] = G[j] * u[:-1]
+        w[j] = lfilter([1.0], den, ut)
+    w1 = np.zeros((2, N))
+    w1[:, 1:] = w[:, :-1]
+    out[:, 0] = w[0] - Phi[1, 1] * w1[0] + Phi[0, 1] * w1[1]
+    out[:, 1] = Phi[1, 0] * w1[0] + w[1] - Phi[0, 0] * w1[1]
+    return out
+
+
+def regressors(secs: Sequence[np.ndarray], u: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Forced regressors (N, n) from rest (exact FOH) and free-response regressors (N, n)."""
+    N = u.size
+    n = sum(len(s) for s in secs)
+    F = np.empty((N, n))
+    H = np.empty((N, n))
+    i = 0
+    imp = np.zeros(N)
+    imp[0] = 1.0
+    for s in secs:
+        Ab, Bb = block_matrices([s])
+        b = Ab.shape[0]
+        Phi, G0, G1 = foh_block(Ab, Bb, dt)
+        # xi = x - G1 u ; xi[k+1] = Phi xi[k] + (Phi G1 + G0) u[k] ; x[0] = 0
+        xi = block_recursion(Phi, Phi @ G1 + G0, u, -G1 * u[0])
+        F[:, i:i + b] = xi + np.outer(u, G1)
+        if b == 1:
+            H[:, i] = lfilter([1.0], [1.0, -Phi[0, 0]], imp)
+        else:
+            den = [1.0, -(Phi[0, 0] + Phi[1, 1]), Phi[0, 0] * Phi[1, 1] - Phi[0, 1] * Phi[1, 0]]
+            h = lfilter([1.0], den, imp)
+            H[:, i] = h
+            H[1:, i + 1] = h[:-1]
+            H[0, i + 1] = 0.0
+        i += b
+    return F, H
+
+
+# ---------------------------------------------------------------------------------------------
+# result
+# ---------------------------------------------------------------------------------------------
+
+def fit_percent(y: np.ndarray, yhat: np.ndarray) -> float:
+    """``(1 - ||y - yhat|| / ||y - mean(y)||) * 100`` [%]."""
+    d = np.linalg.norm(y - np.mean(y))
+    if d == 0.0:
+        return float("nan")
+    return float((1.0 - np.linalg.norm(y - yhat) / d) * 100.0)
+
+
+@dataclass
+class OEModel:
+    """An identified (or loaded) curvature-to-outputs model with a shared denominator.
+
+    Attributes
+    ----------
+    outputs : output names, length m.
+    sections : denominator factors (see :func:`theta_to_sections`), total order n.
+    coeffs : (m, n) numerator coefficients in the parallel basis ``{1, s}/F_k``.
+    dt : sample time of the data [s].
+    cov : (n + m n, n + m n) covariance of the monomial parameters
+        ``[a_1..a_n, b_1 (n, highest power first), ..., b_m]`` (Newey-West sandwich), or None.
+    cov_naive : the same from ``(J'WJ)^-1`` (white-noise assumption), or None.
+    fit : FIT [%] per output on validation data (or identification data if no split).
+    sigma : residual rms per output (units of the output).
+    ic : (m, n) initial-condition coefficients (free-response regressors) of the fit.
+    info : settings and diagnostics (starts, cost, wall time, NW lag, samples, split...).
+    provenance : source path, sha256, time range of the data.
+    """
+
+    outputs: tuple[str, ...]
+    sections: list[np.ndarray]
+    coeffs: np.ndarray
+    dt: float
+    cov: np.ndarray | None = None
+    cov_naive: np.ndarray | None = None
+    fit: dict[str, float] = field(default_factory=dict)
+    fit_identification: dict[str, float] = field(default_factory=dict)
+    sigma: dict[str, float] = field(default_factory=dict)
+    ic: np.ndarray | None = None
+    info: dict = field(default_factory=dict)
+    provenance: dict = field(default_factory=dict)
+
+    @property
+    def order(self) -> int:
+        return int(sum(len(s) for s in self.sections))
+
+    @property
+    def denominator(self) -> np.ndarray:
+        return denominator(self.sections)
+
+    @property
+    def numerators(self) -> np.ndarray:
+        return numerators_from_coeffs(self.sections, self.coeffs)
+
+    @property
+    def poles(self) -> np.ndarray:
+        return np.sort_complex(np.roots(self.denominator))
+
+    def index(self, output: str) -> int:
+        try:
+            return self.outputs.index(output)
+        except ValueError:
+            raise InputError(f"output {output!r} is not in the model; it has {', '.join(self.outputs)}") from None
+
+    def zpk(self, output: str) -> tuple[np.ndarray, np.ndarray, float]:
+        """Zeros, poles and gain (leading numerator coefficient) of one output."""
+        b = np.trim_zeros(self.numerators[self.index(output)], "f")
+        scale = np.max(np.abs(b)) if b.size else 0.0
+        while b.size > 1 and abs(b[0]) < 1e-12 * scale:
+            b = b[1:]
+        zeros = np.sort_complex(np.roots(b)) if b.size > 1 else np.array([])
+        gain = float(b[0]) if b.size else 0.0
+        return zeros, self.poles, gain
+
+    def zpk_string(self, output: str, digits: int = 4) -> str:
+        """The transfer function as text, ``k (s + z1)... / ((s + p1)(s^2 + a s + b)...)``."""
+        z, p, k = self.zpk(output)
+        return f"{k:.{digits}g}{_factors(z, digits)}/{_factors(p, digits, paren=True)}"
+
+    def dc_gain(self, output: str) -> float:
+        den = self.denominator
+        return float(self.numerators[self.index(output)][-1] / den[-1])
+
+    def tf(self, output: str | None = None):
+        """python-control TransferFunction of one output (or a SIMO MIMO TF of all)."""
+        import control
+
+        den = self.denominator
+        if output is not None:
+            return control.tf(self.numerators[self.index(output)], den, inputs="curvature",
+                              outputs=output, name=f"ff_{output}")
+        nums = [[list(b)] for b in self.numerators]
+        dens = [[list(den)] for _ in self.outputs]
+        return control.tf(nums, dens, inputs=["curvature"], outputs=list(self.outputs), name="feedforward")
+
+    def ss(self):
+        """python-control StateSpace in the (well-conditioned) parallel block realisation."""
+        import control
+
+        A, B = block_matrices(self.sections)
+        C = np.asarray(self.coeffs, float)
+        return control.ss(A, B.reshape(-1, 1), C, np.zeros((len(self.outputs), 1)), inputs=["curvature"],
+                          outputs=list(self.outputs), name="feedforward")
+
+    def simulate(self, curvature: np.ndarray, ic: np.ndarray | None = None) -> np.ndarray:
+        """Outputs (N, m) on a curvature sequence sampled at ``dt`` (exact FOH), from rest or
+        with the free-response coefficients ``ic`` (m, n)."""
+        u = np.asarray(curvature, float)
+        F, H = regressors(self.sections, u, self.dt)
+        Y = F @ self.coeffs.T
+        if ic is not None:
+            Y = Y + H @ np.asarray(ic).T
+        return Y
+
+    def param_names(self) -> list[str]:
+        n = self.order
+        names = [f"a{j}" for j in range(1, n + 1)]
+        for o in self.outputs:
+            names += [f"{o}.b{j}" for j in range(n)]
+        return names
+
+    def bode(self, omega: np.ndarray, output: str, sd: float = 1.96):
+        """Magnitude [dB], phase [deg] and their +-``sd`` standard-deviation half-widths
+        (delta method on the sandwich covariance; zeros when there is none) at ``omega`` [rad/s]."""
+        n = self.order
+        i = self.index(output)
+        a = self.denominator
+        b = self.numerators[i]
+        s = 1j * np.asarray(omega, float)
+        A = np.polyval(a, s)
+        Bv = np.polyval(b, s)
+        G = Bv / A
+        mag = 20 * np.log10(np.abs(G))
+        ph = np.degrees(np.unwrap(np.angle(G)))
+        if self.cov is None:
+            z = np.zeros_like(mag)
+            return mag, ph, z, z
+        idx = list(range(n)) + list(range(n + i * n, n + (i + 1) * n))
+        C = self.cov[np.ix_(idx, idx)]
+        # d ln G / d a_j = - s^(n-j) / A ; d ln G / d b_k = s^(n-1-k) / B
+        D = np.empty((s.size, 2 * n), complex)
+        for j in range(1, n + 1):
+            D[:, j - 1] = -(s ** (n - j)) / A
+        for k in range(n):
+            D[:, n + k] = (s ** (n - 1 - k)) / Bv
+        dr, di = D.real, D.imag
+        var_ln = np.einsum("fi,ij,fj->f", dr, C, dr)
+        var_ph = np.einsum("fi,ij,fj->f", di, C, di)
+        mag_sd = sd * 20 / math.log(10) * np.sqrt(np.maximum(var_ln, 0))
+        ph_sd = sd * np.degrees(np.sqrt(np.maximum(var_ph, 0)))
+        return mag, ph, mag_sd, ph_sd
+
+    def pole_sd(self) -> np.ndarray:
+        """Standard deviation of each pole's real part and imaginary part, (n, 2) (delta method)."""
+        n = self.order
+        a = self.denominator
+        p = np.roots(a)
+        if self.cov is None:
+            return np.zeros((n, 2))
+        # dp/da_j = - p^(n-j) / A'(p)
+        dA = np.polyval(np.polyder(a), p)
+        D = np.array([[-(pk ** (n - j)) / dA[k] for j in range(1, n + 1)] for k, pk in enumerate(p)])
+        C = self.cov[:n, :n]
+        out = np.empty((n, 2))
+        for k in range(n):
+            out[k, 0] = math.sqrt(max(D[k].real @ C @ D[k].real, 0))
+            out[k, 1] = math.sqrt(max(D[k].imag @ C @ D[k].imag, 0))
+        order = np.argsort(np.sort_complex(p))
+        return out[np.argsort(p.real + 1e-9j * p.imag)] if order is not None else out
+
+    def summary(self) -> dict:
+        """JSON-ready summary: ``order``, ``denominator``, ``poles``, ``outputs`` with
+        ``numerator``, ``zeros``, ``gain``, ``dc_gain``, ``fit_percent``, ``zpk``."""
+        outs = {}
+        for o in self.outputs:
+            z, p, k = self.zpk(o)
+            outs[o] = {
+                "numerator": [float(v) for v in self.numerators[self.index(o)]],
+                "zeros": _cplx_list(z),
+                "gain": k,
+                "dc_gain": self.dc_gain(o),
+                "fit_percent": self.fit.get(o),
+                "fit_identification_percent": self.fit_identification.get(o),
+                "sigma": self.sigma.get(o),
+                "zpk": self.zpk_string(o),
+            }
+        return {
+            "order": self.order,
+            "denominator": [float(v) for v in self.denominator],
+            "poles": _cplx_list(self.poles),
+            "outputs": outs,
+            "sample_time": self.dt,
+        }
+
+
+def _cplx_list(z: np.ndarray) -> list:
+    out = []
+    for v in z:
+        v = complex(v)
+        out.append(v.real if abs(v.imag) < 1e-12 * max(1.0, abs(v)) else [v.real, v.imag])
+    return out
+
+
+def _factors(roots: np.ndarray, digits: int, paren: bool = False) -> str:
+    parts = []
+    done = set()
+    roots = list(roots)
+    for i, r in enumerate(roots):
+        if i in done:
+            continue
+        if abs(r.imag) > 1e-9 * max(1.0, abs(r)):
+            # pair with conjugate
+            j = min((j for j in range(len(roots)) if j not in done and j != i),
+                    key=lambda j: abs(roots[j] - np.conj(r)), default=None)
+            if j is not None:
+                done.add(j)
+            parts.append(f"(s^2 + {-2 * r.real:.{digits}g}s + {abs(r) ** 2:.{digits}g})")
+        else:
+            c = -r.real
+            parts.append(f"(s + {c:.{digits}g})" if c >= 0 else f"(s - {-c:.{digits}g})")
+        done.add(i)
+    if not parts:
+        return "1" if paren else ""
+    text = "".join(parts)
+    return f"({text})" if paren and len(parts) > 1 else text
+
+
+# ---------------------------------------------------------------------------------------------
+# fit
+# ---------------------------------------------------------------------------------------------
+
+def _starts(n: int, dt: float, count: int, rng: np.random.Generator) -> list[np.ndarray]:
+    """Starting factor sets: a deterministic spread plus log-uniform random draws."""
+    wmax = min(60.0, 0.3 / dt)
+    starts = []
+    # deterministic: natural frequencies spread geometrically from 0.7 to a few rad/s
+    nq = n // 2 + n % 2
+    ws = np.geomspace(0.7, min(8.0 * nq, wmax), nq) if nq > 1 else np.array([1.5])
+    secs = [np.array([2 * 1.0 * w, w * w]) for w in ws[: n // 2]]
+    if n % 2:
+        secs.append(np.array([ws[-1]]))
+    starts.append(sections_to_theta(secs))
+    while len(starts) < count:
+        th = []
+        for _ in range(n // 2):
+            w = math.exp(rng.uniform(math.log(0.2), math.log(wmax)))
+            z2 = math.exp(rng.uniform(math.log(0.4), math.log(6.0)))
+            th += [math.log(w), math.log(z2)]
+        if n % 2:
+            th.append(rng.uniform(math.log(0.1), math.log(wmax)))
+        starts.append(np.array(th))
+    return starts
+
+
+def _bounds(n: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Search box: natural frequencies / real poles in [1e-3, 2/dt] rad/s, 2 zeta in [0.02, 200]."""
+    wlo, whi = math.log(1e-3), math.log(2.0 / dt)
+    lo, hi = [], []
+    for _ in range(n // 2):
+        lo += [wlo, math.log(0.02)]
+        hi += [whi, math.log(200.0)]
+    if n % 2:
+        lo.append(wlo)
+        hi.append(whi)
+    return np.array(lo), np.array(hi)
+
+
+class _Problem:
+    """Variable-projection residuals on the identification part."""
+
+    def __init__(self, u: np.ndarray, Y: np.ndarray, dt: float, n: int):
+        self.u, self.Y, self.dt, self.n = u, Y, dt, n
+        self.w = 1.0 / np.std(Y, axis=0)
+        self.nfev = 0
+
+    def solve(self, theta: np.ndarray):
+        secs = theta_to_sections(theta, self.n)
+        F, H = regressors(secs, self.u, self.dt)
+        R = np.hstack([F, H])
+        if not np.all(np.isfinite(R)):
+            return secs, R, None, None
+        scale = np.linalg.norm(R, axis=0)
+        scale[scale == 0] = 1.0
+        Rs = R / scale
+        Q, Rr = np.linalg.qr(Rs)
+        d = np.abs(np.diag(Rr))
+        if d.min() < 1e-10 * d.max():
+            # (nearly) coincident factors: fall back to the rank-revealing solve
+            P, *_ = np.linalg.lstsq(Rs, self.Y, rcond=1e-10)
+        else:
+            P = scipy.linalg.solve_triangular(Rr, Q.T @ self.Y)
+        P = P / scale[:, None]
+        E = self.Y - R @ P
+        return secs, R, P, E
+
+    def residuals(self, theta: np.ndarray) -> np.ndarray:
+        self.nfev += 1
+        _, _, _, E = self.solve(theta)
+        if E is None:
+            return np.full(self.Y.size, 1e6)
+        return (E * self.w).ravel()
+
+
+def identify(
+    curvature: np.ndarray,
+    outputs: dict[str, np.ndarray] | np.ndarray,
+    dt: float,
+    order: int = 2,
+    split: float = 0.7,
+    starts: int = 6,
+    seed: int = 0,
+    nw_lag: int | None = None,
+    output_names: Sequence[str] | None = None,
+    provenance: dict | None = None,
+    progress: Callable[[str, float], None] | None = None,
+    covariance: bool = True,
+) -> OEModel:
+    """Identify the shared-denominator output-error model.
+
+    Parameters
+    ----------
+    curvature : (N,) input [1/m], uniformly sampled at ``dt`` [s].
+    outputs : mapping name -> (N,) array (SI units), or an (N, m) array with ``output_names``.
+    order : denominator order n, 1..6.
+    split : fraction of the samples (from the start) used for identification, in (0, 1];
+        the rest is the validation part on which FIT is computed (identification data if 1).
+    starts : number of starting points (one deterministic spread, the rest seeded random).
+    nw_lag : Newey-West lag [samples]; None chooses it from the residual autocorrelation.
+    progress : optional callback ``progress(stage, fraction)``.
+    covariance : compute the sandwich covariance (needed for Bode confidence bounds).
+
+    Returns
+    -------
+    OEModel
+
+    Raises
+    ------
+    IdentificationError
+        Order out of range, too few samples, input not persistently exciting, non-finite data.
+    """
+    with single_thread_blas():
+        return _identify(curvature, outputs, dt, order, split, starts, seed, nw_lag, output_names,
+                         provenance, progress, covariance)
+
+
+def _identify(curvature, outputs, dt, order, split, starts, seed, nw_lag, output_names, provenance,
+              progress, covariance) -> OEModel:
+    t0 = time.perf_counter()
+    if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or order not in ORDERS:
+        raise IdentificationError(f"order must be an integer in 1..6, got {order!r}")
+    n = int(order)
+    try:
+        dt = float(dt)
+    except (TypeError, ValueError):
+        raise IdentificationError(f"dt must be a number, got {dt!r}") from None
+    if not (math.isfinite(dt) and dt > 0):
+        raise IdentificationError(f"dt must be finite and > 0, got {dt!r}")
+    if not (isinstance(split, (int, float)) and 0.0 < float(split) <= 1.0):
+        raise IdentificationError(f"split must be in (0, 1], got {split!r}")
+    u = np.asarray(curvature, float).ravel()
+    if isinstance(outputs, dict):
+        names = tuple(outputs)
+        Y = np.column_stack([np.asarray(outputs[k], float).ravel() for k in names]) if names else np.zeros((u.size, 0))
+    else:
+        Y = np.asarray(outputs, float)
+        if Y.ndim == 1:
+            Y = Y[:, None]
+        names = tuple(output_names) if output_names is not None else tuple(f"y{i}" for i in range(Y.shape[1]))
+        if len(names) != Y.shape[1]:
+            raise IdentificationError(f"output_names has {len(names)} names for {Y.shape[1]} output columns")
+    if Y.shape[1] == 0:
+        raise IdentificationError("no output to identify: give at least one of " + ", ".join(OUTPUT_NAMES))
+    if Y.shape[0] != u.size:
+        raise IdentificationError(f"curvature has {u.size} samples but the outputs have {Y.shape[0]}")
+    for name, col in [("curvature", u)] + [(k, Y[:, i]) for i, k in enumerate(names)]:
+        bad = np.flatnonzero(~np.isfinite(col))
+        if bad.size:
+            raise IdentificationError(f"{name}: non-finite value {col[bad[0]]!r} at sample {int(bad[0])}")
+    N = u.size
+    n_id = int(round(N * float(split)))
+    need = max(50, 20 * (3 * n))
+    if n_id < need:
+        raise IdentificationError(
+            f"too few samples for order {n}: {n_id} identification samples (split {split}) of {N}, need >= {need}")
+    u_id, Y_id = u[:n_id], Y[:n_id]
+    if np.ptp(u_id) <= 1e-9 * max(1.0, float(np.max(np.abs(u_id)))) or np.max(np.abs(u_id)) == 0:
+        raise IdentificationError(
+            f"curvature is not persistently exciting: constant {u_id[0]!r} 1/m over the identification part")
+    for i, k in enumerate(names):
+        if np.std(Y_id[:, i]) == 0:
+            raise IdentificationError(f"output {k} is constant ({Y_id[0, i]!r}) over the identification part")
+    prob = _Problem(u_id, Y_id, dt, n)
+    # excitation of order n: the forced regressors at a neutral start must be independent
+    secs0 = theta_to_sections(_starts(n, dt, 1, np.random.default_rng(0))[0], n)
+    F0, _ = regressors(secs0, u_id, dt)
+    sv = np.linalg.svd(F0 / np.linalg.norm(F0, axis=0), compute_uv=False)
+    if sv[-1] < 1e-7 * sv[0]:
+        raise IdentificationError(
+            f"curvature is not persistently exciting for order {n} (regressor condition {sv[0] / max(sv[-1], 1e-300):.3g}); "
+            "use a lower order or richer data")
+
+    rng = np.random.default_rng(seed)
+    th_starts = _starts(n, dt, max(1, int(starts)), rng)
+    # the starts run on a subsampled copy (at most 20 Hz), the best one is refined on all samples
+    q = max(1, min(10, int(round(0.05 / dt))))
+    coarse = _Problem(u_id[::q], Y_id[::q], dt * q, n) if q > 1 and n_id // q >= need else prob
+    results = []
+    for j, th in enumerate(th_starts):
+        try:
+            lo, hi = _bounds(n, dt * q)
+            r = least_squares(coarse.residuals, np.clip(th, lo + 1e-9, hi - 1e-9), method="trf", bounds=(lo, hi),
+                              max_nfev=15 * (n + 1), xtol=1e-8, ftol=1e-8, gtol=1e-8, diff_step=1e-7)
+            results.append((float(r.cost), r.x))
+        except (ValueError, np.linalg.LinAlgError):
+            pass
+        if progress:
+            progress("starts", (j + 1) / len(th_starts))
+    if not results:
+        raise IdentificationError("the optimisation failed from every start")
+    results.sort(key=lambda c: c[0])
+    theta = results[0][1]
+    # re-estimate the output weights and refine
+    for _ in range(3):
+        _, _, _, E = prob.solve(theta)
+        w_new = 1.0 / np.maximum(np.sqrt(np.mean(E ** 2, axis=0)), 1e-300)
+        change = np.max(np.abs(w_new / prob.w - 1.0))
+        prob.w = w_new
+        lo, hi = _bounds(n, dt)
+        r = least_squares(prob.residuals, np.clip(theta, lo + 1e-9, hi - 1e-9), method="trf", bounds=(lo, hi),
+                          max_nfev=30 * (n + 1), xtol=1e-10, ftol=1e-10, gtol=1e-10, diff_step=1e-7)
+        theta = r.x
+        if change < 0.01:
+            break
+    if progress:
+        progress("refine", 1.0)
+    secs, R, P, E = prob.solve(theta)
+    coeffs = P[:n].T.copy()
+    ic = P[n:].T.copy()
+    sigma = np.sqrt(np.mean(E ** 2, axis=0))
+    prob.w = 1.0 / sigma
+    # the spread of the best costs over starts tells whether they agree
+    costs = [c for c, _ in results]
+    model = OEModel(outputs=names, sections=secs, coeffs=coeffs, dt=dt, ic=ic,
+                    sigma={k: float(sigma[i]) for i, k in enumerate(names)},
+                    provenance=dict(provenance or {}))
+    # FIT: simulate the whole record from t = 0 with the estimated initial state
+    Yh = model.simulate(u, ic)
+    model.fit_identification = {k: fit_percent(Y_id[:, i], Yh[:n_id, i]) for i, k in enumerate(names)}
+    if n_id < N:
+        model.fit = {k: fit_percent(Y[n_id:, i], Yh[n_id:, i]) for i, k in enumerate(names)}
+    else:
+        model.fit = dict(model.fit_identification)
+    model.info = {
+        "samples": int(N), "identification_samples": int(n_id), "validation_samples": int(N - n_id),
+        "split": float(split), "starts": len(th_starts), "start_costs": costs,
+        "starts_within_1e-6": int(sum(c <= costs[0] * (1 + 1e-6) + 1e-300 for c in costs)),
+        "nfev": prob.nfev, "nfev_coarse": coarse.nfev if coarse is not prob else 0, "subsample": q,
+        "fit_on": "validation" if n_id < N else "identification",
+    }
+    if covariance:
+        _covariance(model, prob, theta, R, P, E, nw_lag)
+        if progress:
+            progress("covariance", 1.0)
+    model.info["wall_s"] = time.perf_counter() - t0
+    return model
+
+
+def choose_nw_lag(E: np.ndarray, threshold: float = 0.05) -> int:
+    """Newey-West lag: twice the largest lag at which an output's residual autocorrelation
+    first falls below ``threshold`` (at least 1, at most N/4)."""
+    N = E.shape[0]
+    nfft = 1 << int(math.ceil(math.log2(2 * N)))
+    lags = []
+    for i in range(E.shape[1]):
+        e = E[:, i] - E[:, i].mean()
+        f = np.fft.rfft(e, nfft)
+        acf = np.fft.irfft(f * np.conj(f), nfft)[:N]
+        acf = acf / acf[0] if acf[0] > 0 else acf
+        below = np.flatnonzero(np.abs(acf) < threshold)
+        lags.append(int(below[0]) if below.size else N // 8)
+    return int(min(max(1, 2 * max(lags)), N // 4))
+
+
+def newey_west(G: np.ndarray, L: int) -> np.ndarray:
+    """Bartlett-weighted long-run covariance ``sum_l (1 - |l|/(L+1)) sum_t g_t g_(t-l)'`` of the
+    score rows ``G`` (N, P), computed exactly as ``(1/(L+1)) sum_k W_k W_k'`` with ``W_k`` the
+    zero-padded moving sums of ``L + 1`` rows (O(N P^2))."""
+    N, P = G.shape
+    C = np.zeros((N + 2 * L + 1, P))
+    C[L + 1:N + L + 1] = G
+    C = np.cumsum(C, axis=0)
+    W = C[L + 1:] - C[:-L - 1]   # window sums of L+1 consecutive padded rows
+    return (W.T @ W) / (L + 1)
+
+
+def _covariance(model: OEModel, prob: _Problem, theta, R, P, E, nw_lag) -> None:
+    n, m = model.order, len(model.outputs)
+    N = prob.u.size
+    w2 = prob.w ** 2
+    # derivative of the regressors w.r.t. theta (central differences of the exact simulation)
+    dR = []
+    for j in range(n):
+        h = 1e-5
+        tp, tm = theta.copy(), theta.copy()
+        tp[j] += h
+        tm[j] -= h
+        Fp, Hp = regressors(theta_to_sections(tp, n), prob.u, prob.dt)
+        Fm, Hm = regressors(theta_to_sections(tm, n), prob.u, prob.dt)
+        dR.append((np.hstack([Fp, Hp]) - np.hstack([Fm, Hm])) / (2 * h))
+    Pn = n + 2 * n * m   # [theta, (coeffs_i, ic_i) for each output]
+    Hm_ = np.zeros((Pn, Pn))
+    G = np.zeros((N, Pn))
+    for i in range(m):
+        Ji = np.empty((N, 3 * n))
+        for j in range(n):
+            Ji[:, j] = dR[j] @ P[:, i]
+        Ji[:, n:] = R
+        idx = list(range(n)) + list(range(n + 2 * n * i, n + 2 * n * (i + 1)))
+        Hm_[np.ix_(idx, idx)] += w2[i] * (Ji.T @ Ji)
+        G[:, idx] += w2[i] * Ji * E[:, i:i + 1]
+    L = choose_nw_lag(E) if nw_lag is None else int(nw_lag)
+    S = newey_west(G, L)
+    d = 1.0 / np.sqrt(np.maximum(np.diag(Hm_), 1e-300))
+    Hs = Hm_ * d[:, None] * d[None, :]
+    Hinv = np.linalg.pinv(Hs, rcond=1e-13) * d[:, None] * d[None, :]
+    cov_phi = Hinv @ S @ Hinv
+    # map phi -> monomial (a_1..a_n, b_i) by central differences (smooth polynomial map)
+    def mono(phi: np.ndarray) -> np.ndarray:
+        secs = theta_to_sections(phi[:n], n)
+        co = np.array([phi[n + 2 * n * i: n + 2 * n * i + n] for i in range(m)])
+        return np.concatenate([denominator(secs)[1:], numerators_from_coeffs(secs, co).ravel()])
+
+    phi0 = np.concatenate([theta] + [np.concatenate([P[:n, i], P[n:, i]]) for i in range(m)])
+    Q = n + n * m
+    T = np.zeros((Q, Pn))
+    for j in range(Pn):
+        h = 1e-6 * max(1.0, abs(phi0[j]))
+        ep = phi0.copy()
+        em = phi0.copy()
+        ep[j] += h
+        em[j] -= h
+        T[:, j] = (mono(ep) - mono(em)) / (2 * h)
+    model.cov = T @ cov_phi @ T.T
+    model.cov_naive = T @ Hinv @ T.T
+    model.info["nw_lag"] = L
