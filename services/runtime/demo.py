@@ -102,7 +102,8 @@ def run_demo(out: str | Path = "out/demo", *, duration: float = 30.0, realtime: 
                 "--attach", str(out / "run.toml")]
     ident_args = {"identification": ["--models", str(out / "models")]}
     ident_args.update(extra_args or {})
-    prof = launcher_profile(run, out, SERVICES, recorder_args=rec_args, extra_args=ident_args)
+    # observers at nice 19 (REFERENCE section 7: the loop keeps its cores, observers catch up)
+    prof = launcher_profile(run, out, SERVICES, recorder_args=rec_args, extra_args=ident_args, nice_observers=19)
     la = Launcher(prof, out=open(out / "launcher.log", "a"))
     echo(f"demo: law {law_name} ({law_note}), {run.mode}, {n} steps of {dt:g} s on {track!r}; logs in {out / 'logs'}")
     session = col = token = None

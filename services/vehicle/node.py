@@ -46,6 +46,7 @@ class _Inbox:
         self.command: dict[int, float] = {}
         self.last_driver = (-1, 0.0)
         self.last_command = (-1, 0.0)
+        self.t_cmd = None
 
     def on_driver(self, msg, key, recv_ns) -> None:  # noqa: ARG002
         k = int(round(msg.header.sim_time / self.dt))
@@ -57,6 +58,8 @@ class _Inbox:
 
     def on_command(self, msg, key, recv_ns) -> None:  # noqa: ARG002
         k = int(msg.step)
+        if self.t_cmd is not None and 0 <= k < self.t_cmd.size and not self.t_cmd[k]:
+            self.t_cmd[k] = time.perf_counter_ns()
         with self.cond:
             self.command[k] = float(msg.torque)
             if k >= self.last_command[0]:
@@ -89,6 +92,10 @@ def run(svc: Service) -> int:
     rig = svc.rig
 
     inbox = _Inbox(dt)
+    timing = svc.args.timing
+    if timing:   # per-step round-trip record: state published -> command received (perf ns)
+        inbox.t_cmd = np.zeros(n, dtype=np.int64)
+    t_pub = np.zeros(n, dtype=np.int64) if timing else None
     svc.sub(keys.driver_input(rig), driver_pb2.DriverInput, inbox.on_driver)
     svc.sub(keys.assist_command(rig), assist_pb2.AssistCommand, inbox.on_command)
     p_prev = svc.pub(keys.road_preview(rig), vehicle_pb2.RoadPreview)
@@ -129,6 +136,8 @@ def run(svc: Service) -> int:
         st.lateral_acceleration = out["lateral_acceleration"]
         st.aligning_torque = out["aligning_torque"]
         st.s, st.step = s, k
+        if t_pub is not None and not t_pub[k]:
+            t_pub[k] = time.perf_counter_ns()
         p_state.put(st, sim_time=t)
 
     def publish_applied(k: int, t: float, a: float, cmd: float, mag: bool, rate: bool) -> None:
@@ -204,6 +213,9 @@ def run(svc: Service) -> int:
     svc.extra["steps"] = done
     svc.log.info("run finished: %d steps in %.3f s (%.0f steps/s)", done, wall, done / wall if wall > 0 else 0.0)
     print(f"ecopilot-vehicle done steps={done} wall_s={wall:.6f}", flush=True)
+    if timing:
+        np.savez(timing, t_pub=t_pub[:done], t_cmd=inbox.t_cmd[:done], late_command=svc.extra.get("late_command", 0),
+                 late_driver=svc.extra.get("late_driver", 0), wall_s=wall, steps=done)
     if done == n:
         p_session.put(session_pb2.SessionControl(command=session_pb2.SessionControl.STOP_TRIAL,
                                                  participant=prof.participant, condition=prof.condition,
@@ -214,7 +226,10 @@ def run(svc: Service) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    svc = start("vehicle", argv, "Vehicle-road model service, the clock in simulation.")
+    def extra(p) -> None:
+        p.add_argument("--timing", default=None, help="write per-step state->command timings (.npz) at the end")
+
+    svc = start("vehicle", argv, "Vehicle-road model service, the clock in simulation.", extra)
     guarded_main(svc, run)
     return 0  # not reached
 
