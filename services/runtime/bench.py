@@ -120,11 +120,45 @@ def bench_loop(rate_hz: float = 1000.0, duration: float = 10.0, observers: bool 
     return res
 
 
+def lockstep_equivalence(duration: float = 12.0, law: str | None = None, out: str | None = None) -> dict:
+    """Max |distributed lockstep - in-process cosim| on y_CG, driver and assist torque.
+
+    Router, vehicle, driver, assistance and recorder as processes (exact delay, remnant on,
+    torque cap and slew limit active); the signals are read back from the recording.
+    """
+    from ..metrics.recording import loop_signals
+    from ..simulation import simulate
+    from .demo import choose_law
+
+    out_dir = Path(out or tempfile.mkdtemp(prefix="ecopilot-equiv-"))
+    law = law or choose_law()[0]
+    services = ["recorder", "assistance", "driver", "vehicle"]
+    run = RunProfile(rig="equiv", duration=duration, law=law, torque_cap=0.04, torque_slew=0.5, remnant_rms=0.3,
+                     seed=7, delay="exact", wait_for=("driver", "assistance", "recorder", "bench"))
+    la, session, declare_alive = _launch(run, out_dir, services, 0)
+    token = declare_alive(session, run.rig, "bench")
+    try:
+        la.wait_ready(60)
+        steps, wall = _vehicle_done(out_dir / "logs" / "vehicle.log", 60 + duration * 5)
+    finally:
+        token.undeclare()
+        session.close()
+        la.stop()
+    rec = loop_signals(out_dir / "bench.mcap")
+    sim = simulate(run.scenario())
+    errs = {name: float(np.max(np.abs(rec[name] - sim[name]))) for name in
+            ("lateral_offset_cg", "driver_torque", "assist_torque")}
+    return {"bench": "lockstep_equivalence", "law": law, "steps": steps, "recorded_steps": int(rec["step"].size),
+            "max_abs_error": errs, "limited_steps": int(np.sum(sim["assist_limited"] > 0)),
+            "steps_per_s": steps / wall}
+
+
 if __name__ == "__main__":  # pragma: no cover
     import json
     import sys
 
     which = sys.argv[1] if len(sys.argv) > 1 else "lockstep"
     dur = float(sys.argv[2]) if len(sys.argv) > 2 else 10.0
-    r = bench_lockstep(dur) if which == "lockstep" else bench_loop(duration=dur)
+    r = {"lockstep": bench_lockstep, "realtime": lambda d: bench_loop(duration=d),
+         "equivalence": lockstep_equivalence}[which](dur)
     print(json.dumps(r, indent=2))

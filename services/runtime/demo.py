@@ -81,6 +81,10 @@ def run_demo(out: str | Path = "out/demo", *, duration: float = 30.0, realtime: 
     if not (math.isfinite(rate_hz) and 100.0 <= rate_hz <= 1000.0):
         raise InputError(f"--rate must be in [100, 1000] Hz, got {rate_hz!r}")
     t_wall = time.perf_counter()
+    import logging
+
+    # NaN indicators (undefined ratios) on metrics topics are expected: keep the demo's output clean
+    logging.getLogger("ecopilot.bus").setLevel(logging.ERROR)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     law_name, law_note = choose_law(law)
