@@ -42,14 +42,16 @@ class SharedController:
     K : (6,) feedback gain on ``x_vr - x_ref`` [N m per SI unit of each state].
     generator : the trajectory generator (``rho -> [Gamma_ref, x_ref]``).
     alpha_ant : share of ``Gamma_ref`` applied as feedforward, in [0, 1].
-    preview : [s] the generator reads the curvature this far ahead.
+    preview : [s] the feedforward generator reads the curvature this far ahead.
+    ref_preview : [s] the references ``x_ref`` are computed from the curvature this far ahead
+        (``None``: same as ``preview``, one generator run).
     feedforward, feedback : switch either part off (the "feedback only" and "feedforward only" laws).
     cap, slew : torque bound [N m] and slew-rate bound [N m/s] of the stepwise path.
     name : the law's name.
     """
 
     def __init__(self, K, generator: LinearGenerator, alpha_ant: float = 0.5, preview: float = 0.0,
-                 feedforward: bool = True, feedback: bool = True, cap: float = 10.0, slew: float = 100.0,
+                 ref_preview: float | None = None, feedforward: bool = True, feedback: bool = True, cap: float = 10.0, slew: float = 100.0,
                  name: str = "shared") -> None:
         K = np.asarray(K, dtype=float).ravel()
         if K.size != 6 or not np.all(np.isfinite(K)):
@@ -62,22 +64,26 @@ class SharedController:
         self.generator = generator
         self.alpha_ant = float(alpha_ant) if feedforward else 0.0
         self.preview = float(preview)
+        self.ref_preview = self.preview if ref_preview is None else float(ref_preview)
         self.cap, self.slew = float(cap), float(slew)
         self.name = name
         self._stepper = None
+        self._stepper_ref = None
         self._dt = None
         self._prev = 0.0
 
     # -- in-process ----------------------------------------------------------------------------
-    def generator_curvature(self, ctx: LawContext) -> np.ndarray:
-        """Curvature the generator reads (N,) [1/m]: at the vehicle, or ``preview`` s ahead."""
-        if self.preview > 0:
-            return np.asarray(ctx.track.curvature_at(ctx.s + ctx.speed * self.preview), dtype=float)
+    def generator_curvature(self, ctx: LawContext, preview: float | None = None) -> np.ndarray:
+        """Curvature (N,) [1/m] read ``preview`` s ahead (default the feedforward preview)."""
+        T = self.preview if preview is None else preview
+        if T > 0:
+            return np.asarray(ctx.track.curvature_at(ctx.s + ctx.speed * T), dtype=float)
         return np.asarray(ctx.curvature, dtype=float)
 
     def affine(self, ctx: LawContext) -> AffineLaw:
-        rho = self.generator_curvature(ctx)
-        g_ref, x_ref = self.generator.run(rho, ctx.dt)
+        g_ref, x_ref = self.generator.run(self.generator_curvature(ctx), ctx.dt)
+        if self.ref_preview != self.preview:
+            _, x_ref = self.generator.run(self.generator_curvature(ctx, self.ref_preview), ctx.dt)
         ff = self.alpha_ant * g_ref
         g = ff - x_ref @ self.K
         parts = {"feedforward_torque": ff, "gamma_ref": g_ref}
@@ -92,18 +98,27 @@ class SharedController:
             raise InputError(f"dt must be > 0, got {dt!r}")
         self._dt = float(dt)
         self._stepper = self.generator.stepper(self._dt)
+        self._stepper_ref = self.generator.stepper(self._dt) if self.ref_preview != self.preview else None
         self._prev = 0.0
 
-    def step(self, x_vr, rho_preview: float) -> float:
-        """One sample: ``x_vr`` (6,) measured state, ``rho_preview`` the curvature [1/m] at
-        ``preview`` s ahead (at the vehicle if the design has no preview). Returns the bounded
-        torque [N m]. Call :meth:`reset` first."""
+    def step(self, x_vr, rho_preview: float, rho_ref: float | None = None) -> float:
+        """One sample: ``x_vr`` (6,) measured state [SI], ``rho_preview`` the curvature [1/m]
+        ``preview`` s ahead (at the vehicle if the design has no preview) and, when
+        ``ref_preview`` differs from ``preview``, ``rho_ref`` the curvature ``ref_preview`` s
+        ahead. Returns the bounded torque [N m]. Call :meth:`reset` first. Non-finite
+        inputs command zero (then bounded by the slew limit)."""
         if self._stepper is None:
             raise InputError("SharedController.step called before reset(dt)")
         x = np.asarray(x_vr, dtype=float).ravel()
         if x.size != 6:
             raise InputError(f"x_vr must have 6 entries, got {x.size}")
-        g_ref, x_ref = self._stepper.step(float(rho_preview) if math.isfinite(rho_preview) else 0.0)
+        rp = float(rho_preview) if math.isfinite(rho_preview) else 0.0
+        g_ref, x_ref = self._stepper.step(rp)
+        if self._stepper_ref is not None:
+            if rho_ref is None:
+                raise InputError("SharedController.step: rho_ref is required when ref_preview != preview")
+            rr = float(rho_ref) if math.isfinite(rho_ref) else 0.0
+            _, x_ref = self._stepper_ref.step(rr)
         cmd = self.alpha_ant * g_ref + float(self.K @ (x - x_ref)) if np.all(np.isfinite(x)) else 0.0
         self._prev = bound_torque(cmd, self._prev, self.cap, self.slew, self._dt)
         return self._prev

@@ -24,7 +24,7 @@ from ..driver.params import NOMINAL, DriverParams
 from ..errors import InputError
 from ..vehicle.params import LS2N, VehicleParams
 from .design_model import (
-    PAPER_WEIGHTS, DesignPlant, LinearGenerator, Weights, consistent_references, design_plant,
+    GENERATOR_OUTPUTS, PAPER_WEIGHTS, DesignPlant, LinearGenerator, Weights, consistent_references, design_plant,
     exact_generator, steady_state_generator,
 )
 from .synthesis import SynthesisResult, synthesize
@@ -46,8 +46,12 @@ class DesignSpec:
         (an identified feedforward model file, ``model``) or ``"steady_state"``.
     model : path of the identified model file (``generator = "model"``), or ``None``
         (the default model identified from the virtual driver at start-up).
+    model_order, model_track : order and identification track of the default identified model.
     consistent : make ``psi_L_ref, y_L_ref, delta_d_dot_ref`` consistent with ``beta_ref``/``delta_d_ref``.
-    preview : [s] curvature preview of the generator.
+    preview : [s] curvature preview of the feedforward generator.
+    ref_preview : [s] curvature preview of the references (``None``: same as ``preview``).
+    preview_in_design : model the preview inside the H2 plant (Pade delays); ``False`` designs K
+        without preview and applies the previews only at run time.
     mm_min, starts, seed : synthesis options.
     """
 
@@ -57,8 +61,12 @@ class DesignSpec:
     weights: Weights = PAPER_WEIGHTS
     generator: str = "exact"
     model: str | None = None
+    model_order: int = 2
+    model_track: str = "circuit"
     consistent: bool = False
     preview: float = 0.0
+    ref_preview: float | None = None
+    preview_in_design: bool = True
     mm_min: float = 0.5
     starts: int = 10
     seed: int = 0
@@ -68,6 +76,8 @@ class DesignSpec:
             raise InputError(f"design generator must be one of {', '.join(GENERATOR_KINDS)}, got {self.generator!r}")
         if self.generator != "model" and self.model is not None:
             object.__setattr__(self, "generator", "model")
+        if not (isinstance(self.model_order, int) and 1 <= self.model_order <= 6):
+            raise InputError(f"design model_order must be an integer in 1..6, got {self.model_order!r}")
 
     def replace(self, **kw: Any) -> "DesignSpec":
         return dataclasses.replace(self, **kw)
@@ -104,6 +114,11 @@ class DesignSpec:
         return cls.from_mapping(d, f"design file {p}")
 
 
+def plant_previews(spec: DesignSpec) -> tuple[float, float | None]:
+    """``(preview, ref_preview)`` of the design plant of ``spec``."""
+    return (spec.preview, spec.ref_preview) if spec.preview_in_design else (0.0, None)
+
+
 def build_generator(spec: DesignSpec, vp: VehicleParams = LS2N, dp: DriverParams = NOMINAL) -> LinearGenerator:
     """The trajectory generator a spec asks for (consistent references applied if asked)."""
     if spec.generator == "exact":
@@ -111,58 +126,54 @@ def build_generator(spec: DesignSpec, vp: VehicleParams = LS2N, dp: DriverParams
     elif spec.generator == "steady_state":
         gen = steady_state_generator(vp, spec.speed)
     else:
-        gen = model_generator(spec.model, vp, dp, spec.speed)
+        gen = model_generator(spec.model, vp, dp, spec.speed, spec.model_order, spec.model_track,
+                              spec.consistent)
     if spec.consistent and spec.generator != "steady_state":
         gen = consistent_references(gen, vp.l_s)
     return gen
 
 
-def model_generator(path: str | None, vp: VehicleParams, dp: DriverParams, speed: float) -> LinearGenerator:
-    """An identified feedforward model (file, or the default one identified from the virtual
-    driver) as a :class:`LinearGenerator`, through :mod:`services.assistance.feedforward`."""
-    try:
-        from . import feedforward  # the identification engineer's module
-    except ModuleNotFoundError as exc:
-        raise InputError("model: the identified feedforward generator (services.assistance.feedforward) "
-                         "is not available in this checkout; use generator 'exact'") from exc
-    return _generator_from_feedforward(feedforward, path, vp, dp, speed)
+def model_generator(path: str | None, vp: VehicleParams, dp: DriverParams, speed: float,
+                    order: int = 2, track: str = "circuit", consistent: bool = False) -> LinearGenerator:
+    """An identified feedforward model as a :class:`LinearGenerator`.
 
+    ``path``: a model file (``services.identification.modelfile``, kind and version checked
+    there); ``None``: :func:`services.assistance.feedforward.default_model` identified from
+    the virtual driver ``dp`` alone on ``track`` at ``order``. Outputs are matched by name; a
+    model without ``heading_error``/``lateral_offset``/``steering_rate`` needs ``consistent``.
+    """
+    if path is not None:
+        from ..identification.modelfile import load_model
 
-def _generator_from_feedforward(ff, path, vp, dp, speed) -> LinearGenerator:
-    if path is None:
-        model = ff.default_model(vehicle=vp, driver=dp, speed=speed) if _accepts(ff.default_model, "vehicle") \
-            else ff.default_model()
+        model = load_model(path)
+        src = str(path)
     else:
-        loader = getattr(ff, "load_model", None) or getattr(ff, "load", None)
-        if loader is None:
-            raise InputError("model: services.assistance.feedforward has no load_model()")
-        model = loader(path)
-    A, B, C, D = _abcd(model)
-    return LinearGenerator(A=A, B=B, C=C, D=D, name=f"identified:{path or 'default'}",
-                           meta={"kind": "model", "path": path})
-
-
-def _accepts(fn, name: str) -> bool:
-    import inspect
-
-    try:
-        return name in inspect.signature(fn).parameters
-    except (TypeError, ValueError):
-        return False
-
-
-def _abcd(model) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """State-space matrices of an identified model (7 outputs in GENERATOR_OUTPUTS order)."""
-    for attr in ("ss", "state_space", "to_ss"):
-        f = getattr(model, attr, None)
-        if callable(f):
-            s = f()
-            return (np.asarray(s.A, float), np.asarray(s.B, float).ravel(), np.asarray(s.C, float),
-                    np.asarray(s.D, float).ravel())
-    if all(hasattr(model, a) for a in ("A", "B", "C", "D")):
-        return (np.asarray(model.A, float), np.asarray(model.B, float).ravel(), np.asarray(model.C, float),
-                np.asarray(model.D, float).ravel())
-    raise InputError(f"model: cannot read a state-space form from {type(model).__name__}")
+        try:
+            from .feedforward import default_model
+        except ModuleNotFoundError as exc:
+            raise InputError("model: services.assistance.feedforward (default identified model) is not "
+                             "available in this checkout; give a model file or use generator 'exact'") from exc
+        model = default_model(speed=speed, vehicle=vp, driver=dp, order=order, track=track)
+        src = f"default(order={order}, track={track})"
+    sys = model.ss()
+    A = np.asarray(sys.A, float)
+    B = np.asarray(sys.B, float).ravel()
+    Cm = np.asarray(sys.C, float)
+    Dm = np.asarray(sys.D, float).ravel()
+    names = list(model.outputs)
+    C = np.zeros((7, A.shape[0]))
+    D = np.zeros(7)
+    derivable = {"heading_error", "lateral_offset", "steering_rate"}
+    for i, nm in enumerate(GENERATOR_OUTPUTS):
+        if nm in names:
+            C[i], D[i] = Cm[names.index(nm)], Dm[names.index(nm)]
+        elif not (consistent and nm in derivable):
+            raise InputError(f"model {src}: output {nm!r} missing (has {names}); "
+                             "use consistent references or a model with all 7 outputs")
+    fit = getattr(model, "fit", {}) or {}
+    return LinearGenerator(A=A, B=B, C=C, D=D, name=f"identified:{src}",
+                           meta={"kind": "model", "path": path, "order": int(A.shape[0]),
+                                 "fit": {k: float(v) for k, v in fit.items()}})
 
 
 @dataclass
@@ -197,7 +208,8 @@ def run_design(spec: DesignSpec, vp: VehicleParams = LS2N, dp: DriverParams = NO
                bounds: bool = True) -> Design:
     """Build the generator and plant of ``spec`` and synthesise the gain."""
     gen = build_generator(spec, vp, dp)
-    plant = design_plant(vp, dp, spec.speed, gen, spec.weights, spec.alpha_ant, spec.alpha_comp, spec.preview)
+    plant = design_plant(vp, dp, spec.speed, gen, spec.weights, spec.alpha_ant, spec.alpha_comp,
+                         *plant_previews(spec))
     res = synthesize(plant, mm_min=spec.mm_min, starts=spec.starts, seed=spec.seed, bounds=bounds)
     return Design(spec=spec, plant=plant, result=res, vehicle=vp, driver=dp)
 

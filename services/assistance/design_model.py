@@ -7,8 +7,10 @@ Blocks, all continuous time:
 * the trajectory generator, a linear model ``rho -> [Gamma_ref, x_ref]`` (7 outputs in the
   order :data:`GENERATOR_OUTPUTS`), see :class:`LinearGenerator`; by default the exact
   driver-alone DVR model ("perfect identification limit");
-* optionally a preview delay: the generator reads the curvature ``preview`` seconds ahead, the
-  vehicle the same curvature delayed (Pade, order :data:`PREVIEW_PADE_ORDER`);
+* optionally preview: the exogenous curvature is the one ``preview`` seconds ahead; the
+  feedforward generator reads it directly, the references ``x_ref`` come from a copy of the
+  generator reading it delayed to ``ref_preview`` s ahead, and the vehicle reads it delayed by
+  ``preview`` (Pade delays, order :data:`PREVIEW_PADE_ORDER`);
 * optionally a low-pass curvature shaping filter (``rho_filter_hz``), so that the H2 criterion
   weighs the road as a low-frequency signal rather than white noise.
 
@@ -332,6 +334,7 @@ class DesignPlant:
     preview: float
     driver: DriverParams
     vehicle: VehicleParams
+    ref_preview: float = 0.0
 
     @property
     def n(self) -> int:
@@ -359,6 +362,44 @@ def _pade_ss(T: float, order: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, 
     return np.asarray(sys.A), np.asarray(sys.B)[:, 0], np.asarray(sys.C)[0], float(np.asarray(sys.D)[0, 0])
 
 
+class _Builder:
+    """Assemble ``x' = A x + B1 w`` block by block; a *signal* is a pair ``(row over x, row over w)``."""
+
+    def __init__(self, nw: int) -> None:
+        self.nw = nw
+        self.blocks: list[tuple[str, np.ndarray, np.ndarray, tuple]] = []  # name, A, B, driving signal
+        self.n = 0
+
+    def add(self, name: str, A: np.ndarray, B: np.ndarray, drive) -> int:
+        """Add a block ``xb' = A xb + B drive`` (B (nb, k) for k driving signals); returns its offset."""
+        off = self.n
+        self.blocks.append((name, np.atleast_2d(A), np.atleast_2d(B.reshape(A.shape[0], -1)), drive))
+        self.n += A.shape[0]
+        return off
+
+    def assemble(self) -> tuple[np.ndarray, np.ndarray]:
+        n = self.n
+        A = np.zeros((n, n))
+        B1 = np.zeros((n, self.nw))
+        off = 0
+        for _, Ab, Bb, drive in self.blocks:
+            nb = Ab.shape[0]
+            A[off:off + nb, off:off + nb] += Ab
+            for k, (sx, sw) in enumerate(drive):
+                sxp = np.zeros(n)
+                sxp[:sx.size] = sx
+                A[off:off + nb, :] += np.outer(Bb[:, k], sxp)
+                B1[off:off + nb, :] += np.outer(Bb[:, k], sw)
+            off += nb
+        return A, B1
+
+
+def _pad(x: np.ndarray, n: int) -> np.ndarray:
+    out = np.zeros(n)
+    out[:x.size] = x
+    return out
+
+
 def design_plant(
     vp: VehicleParams = LS2N,
     dp: DriverParams = NOMINAL,
@@ -368,6 +409,7 @@ def design_plant(
     alpha_ant: float = 0.5,
     alpha_comp: float = 0.5,
     preview: float = 0.0,
+    ref_preview: float | None = None,
 ) -> DesignPlant:
     """Assemble the design plant (see module doc).
 
@@ -378,7 +420,10 @@ def design_plant(
     generator : trajectory generator; ``None`` uses :func:`exact_generator` of ``dp``.
     weights : :class:`Weights`.
     alpha_ant, alpha_comp : sharing levels in [0, 1].
-    preview : [s] >= 0, how far ahead the generator reads the curvature.
+    preview : [s] >= 0, how far ahead the feedforward generator reads the curvature.
+    ref_preview : [s] in [0, preview], how far ahead the references ``x_ref`` are read
+        (``None``: same as ``preview``, one generator); when different, a second copy of the
+        generator produces ``x_ref``.
 
     Raises
     ------
@@ -391,63 +436,54 @@ def design_plant(
             raise InputError(f"{nm} must be in [0, 1], got {val!r}")
     if not (math.isfinite(preview) and 0.0 <= preview <= 3.0):
         raise InputError(f"preview must be in [0, 3] s, got {preview!r}")
+    t_ref = preview if ref_preview is None else float(ref_preview)
+    if not (math.isfinite(t_ref) and 0.0 <= t_ref <= preview + 1e-12):
+        raise InputError(f"ref_preview must be in [0, preview = {preview}] s, got {ref_preview!r}")
     gen = generator if generator is not None else exact_generator(vp, dp, v)
     if not gen.is_stable():
         raise InputError(f"generator {gen.name}: unstable (poles {np.round(np.linalg.eigvals(gen.A), 4).tolist()})")
     dvr = dvr_design_ss(vp, dp, v)
-    Ad, Bd, Cd = np.asarray(dvr.A), np.asarray(dvr.B), np.asarray(dvr.C)
+    Ad, Bd, Cd, Dd = (np.asarray(M) for M in (dvr.A, dvr.B, dvr.C, dvr.D))
     outs = list(dvr.output_labels)
     nd, ng = Ad.shape[0], gen.order
     o = {nm: outs.index(nm) for nm in ("heading_error", "lateral_offset_cg", "lateral_acceleration", "driver_torque")}
     b_a, b_rho, b_w = Bd[:, 0], Bd[:, 1], Bd[:, 2]
-    # optional preview delay and curvature shaping
-    if preview > 0:
-        Ap, Bp, Cp, Dp = _pade_ss(preview, PREVIEW_PADE_ORDER)
-    else:
-        Ap, Bp, Cp, Dp = np.zeros((0, 0)), np.zeros(0), np.zeros(0), 1.0
-    npv = Ap.shape[0]
-    nf = 1 if weights.rho_filter_hz > 0 else 0
-    n = nd + ng + npv + nf
-    i_d, i_g, i_p, i_f = 0, nd, nd + ng, nd + ng + npv
-    A = np.zeros((n, n))
-    B1 = np.zeros((n, 2))
-    B2 = np.zeros((n, 1))
-    # "rho source": either w_rho directly or the shaping filter state
-    src_x = np.zeros(n)
-    src_w = 0.0
-    if nf:
+    bld = _Builder(2)
+    # block 0: the DVR (its couplings to the other blocks are added after assembly)
+    i_d = bld.add("dvr", Ad, np.zeros((nd, 1)), [(np.zeros(0), np.zeros(2))])
+    wrho = np.array([1.0, 0.0])
+    src = (np.zeros(0), wrho)  # the curvature read ``preview`` ahead
+    if weights.rho_filter_hz > 0:
         wc = 2 * math.pi * weights.rho_filter_hz
-        A[i_f, i_f] = -wc
-        B1[i_f, 0] = wc
-        src_x[i_f] = 1.0
+        i_f = bld.add("rho_filter", np.array([[-wc]]), np.array([wc]), [src])
+        src = (np.eye(i_f + 1)[i_f], np.zeros(2))
+
+    def delayed(sig, T: float, name: str):
+        if T <= 1e-12:
+            return sig
+        Ap, Bp, Cp, Dp = _pade_ss(T, PREVIEW_PADE_ORDER)
+        off = bld.add(name, Ap, Bp, [sig])
+        sx = _pad(sig[0], off + Ap.shape[0]) * Dp
+        sx[off:off + Ap.shape[0]] += Cp
+        return (sx, sig[1] * Dp)
+
+    i_gf = bld.add("gen", gen.A, gen.B, [src]) if ng else bld.n
+    ref_sig = delayed(src, preview - t_ref, "ref_delay")
+    if ref_sig is src:
+        i_gr = i_gf
     else:
-        src_w = 1.0
-    # generator driven by the (previewed) curvature
-    Cg0 = gen.C[0]
-    A[i_g:i_g + ng, i_g:i_g + ng] = gen.A
-    A[i_g:i_g + ng, :] += np.outer(gen.B, src_x)
-    B1[i_g:i_g + ng, 0] += gen.B * src_w
-    # curvature at the vehicle: delayed source
-    veh_rho_x = np.zeros(n)
-    veh_rho_w = 0.0
-    if npv:
-        A[i_p:i_p + npv, i_p:i_p + npv] = Ap
-        A[i_p:i_p + npv, :] += np.outer(Bp, src_x)
-        B1[i_p:i_p + npv, 0] += Bp * src_w
-        veh_rho_x[i_p:i_p + npv] = Cp
-        veh_rho_x += Dp * src_x
-        veh_rho_w = Dp * src_w
-    else:
-        veh_rho_x = src_x.copy()
-        veh_rho_w = src_w
-    # Gamma_a = alpha_ant Gamma_ref + u ; Gamma_ref = Cg0 x_g (strictly proper part)
+        i_gr = bld.add("gen_ref", gen.A, gen.B, [ref_sig]) if ng else bld.n
+    veh_sig = delayed(ref_sig, t_ref, "veh_delay")
+    A, B1 = bld.assemble()
+    n = bld.n
+    veh_x, veh_w = _pad(veh_sig[0], n), veh_sig[1]
     gam_ref_x = np.zeros(n)
-    gam_ref_x[i_g:i_g + ng] = Cg0
-    A[i_d:i_d + nd, i_d:i_d + nd] = Ad
+    gam_ref_x[i_gf:i_gf + ng] = gen.C[0]
     A[i_d:i_d + nd, :] += alpha_ant * np.outer(b_a, gam_ref_x)
-    A[i_d:i_d + nd, :] += np.outer(b_rho, veh_rho_x)
-    B1[i_d:i_d + nd, 0] += b_rho * veh_rho_w
+    A[i_d:i_d + nd, :] += np.outer(b_rho, veh_x)
+    B1[i_d:i_d + nd, :] += np.outer(b_rho, veh_w)
     B1[i_d:i_d + nd, 1] += b_w * weights.wind_scale
+    B2 = np.zeros((n, 1))
     B2[i_d:i_d + nd, 0] = b_a
 
     def dvr_row(name: str) -> np.ndarray:
@@ -456,10 +492,9 @@ def design_plant(
         return r
 
     psi, ycg, acc, gd = (dvr_row(nm) for nm in ("heading_error", "lateral_offset_cg", "lateral_acceleration", "driver_torque"))
-    # feedthrough of the assist torque into a (zero for this model, kept for generality)
-    d_acc_a = float(np.asarray(dvr.D)[o["lateral_acceleration"], 0])
-    d_acc_rho = float(np.asarray(dvr.D)[o["lateral_acceleration"], 1])
-    acc = acc + d_acc_a * alpha_ant * gam_ref_x + d_acc_rho * veh_rho_x
+    d_acc_a = float(Dd[o["lateral_acceleration"], 0])
+    d_acc_rho = float(Dd[o["lateral_acceleration"], 1])
+    acc = acc + d_acc_a * alpha_ant * gam_ref_x + d_acc_rho * veh_x
     ga_x = alpha_ant * gam_ref_x
     Zx = np.vstack([psi, ycg, acc, ga_x - alpha_comp * gd, gd, ga_x])
     Zu = np.array([[0.0], [0.0], [d_acc_a], [1.0], [0.0], [1.0]])
@@ -468,9 +503,13 @@ def design_plant(
     D12 = Q @ Zu
     C2 = np.zeros((6, n))
     C2[:, i_d:i_d + 6] = np.eye(6)
-    C2[:, i_g:i_g + ng] = -gen.C[1:]
-    states = tuple(f"dvr.{s}" for s in dvr.state_labels) + tuple(f"gen.x{i}" for i in range(ng)) + \
-        tuple(f"preview.x{i}" for i in range(npv)) + (("rho_filter",) if nf else ())
+    C2[:, i_gr:i_gr + ng] = -gen.C[1:]
+    states: list[str] = []
+    for name, Ab, _, _ in bld.blocks:
+        if name == "dvr":
+            states += [f"dvr.{s}" for s in dvr.state_labels]
+        else:
+            states += [f"{name}.x{i}" for i in range(Ab.shape[0])]
     A_io = Ad.copy()
     B_io = b_a[:, None].copy()
     C_io = np.zeros((6, nd))
@@ -480,9 +519,9 @@ def design_plant(
         raise InputError(f"design model unstable without feedback (spectral abscissa {np.max(ev.real):.4g}); "
                          "check the driver parameters and the generator")
     return DesignPlant(A=A, B1=B1, B2=B2, C1=C1, D12=D12, C2=C2, A_io=A_io, B_io=B_io, C_io=C_io,
-                       n_dvr=nd, states=states, speed=v, alpha_ant=float(alpha_ant),
+                       n_dvr=nd, states=tuple(states), speed=v, alpha_ant=float(alpha_ant),
                        alpha_comp=float(alpha_comp), weights=weights, generator=gen,
-                       preview=float(preview), driver=dp, vehicle=vp)
+                       preview=float(preview), driver=dp, vehicle=vp, ref_preview=float(t_ref))
 
 
 def s_input_ss(plant: DesignPlant, K: np.ndarray) -> control.StateSpace:

@@ -9,7 +9,8 @@
 Every factory takes keyword options (unknown ones ignored): ``speed`` [m/s], ``alpha_ant``,
 ``alpha_comp``, ``vehicle``, ``driver`` (the parameters the design model uses; default those
 of the simulated driver when the simulator passes them), ``gains`` (a gains file from
-``ecopilot design --gains``; no synthesis then), ``model`` (an identified feedforward model
+``ecopilot design --gains`` or a schedule from ``ecopilot schedule``, interpolated at ``speed``
+and ``alpha_ant``; no synthesis then), ``model`` (an identified feedforward model
 file, the generator), ``design`` (a design TOML: weights, preview, consistency...). Without
 ``gains`` the gain is synthesised at start-up (about 1 s, memoised in-process).
 """
@@ -24,6 +25,18 @@ from ..vehicle.params import LS2N
 from .controller import SharedController
 from .design import DesignSpec, build_generator, cached_design, load_gains
 from .design_model import steady_state_generator
+from .schedule import SCHEDULE_KIND, load_schedule
+
+
+def _file_kind(path) -> str | None:
+    import json
+    from pathlib import Path
+
+    try:
+        d = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None  # load_gains reports the error
+    return d.get("kind") if isinstance(d, dict) else None
 
 
 def _spec_and_K(opts: dict[str, Any]):
@@ -31,6 +44,14 @@ def _spec_and_K(opts: dict[str, Any]):
     dp = opts.get("driver") or NOMINAL
     gains = opts.get("gains")
     if gains:
+        if _file_kind(gains) == SCHEDULE_KIND:
+            sch = load_schedule(gains)
+            speed = float(opts.get("speed") or sch.spec.speed)
+            level = float(opts["alpha_ant"]) if opts.get("alpha_ant") is not None else sch.spec.alpha_ant
+            spec = sch.spec_at(speed, level)
+            if opts.get("model"):
+                spec = spec.replace(generator="model", model=str(opts["model"]))
+            return spec, sch.gains(speed, level), vp, dp
         gf = load_gains(gains)
         spec = gf.spec
         if opts.get("model"):
@@ -55,9 +76,11 @@ def _make(kind: str, **opts: Any) -> SharedController:
     slew = float(opts.get("torque_slew") or 100.0)
     if kind == "rajamani":
         gen = steady_state_generator(vp, spec.speed)
-        return SharedController(K, gen, alpha_ant, preview=spec.preview, cap=cap, slew=slew, name="rajamani")
+        return SharedController(K, gen, alpha_ant, preview=spec.preview, ref_preview=spec.ref_preview, cap=cap,
+                                slew=slew, name="rajamani")
     gen = build_generator(spec, vp, dp)
-    return SharedController(K, gen, alpha_ant, preview=spec.preview, feedforward=kind != "feedback",
+    return SharedController(K, gen, alpha_ant, preview=spec.preview, ref_preview=spec.ref_preview,
+                            feedforward=kind != "feedback",
                             feedback=kind != "feedforward", cap=cap, slew=slew, name=kind)
 
 

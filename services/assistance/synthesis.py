@@ -246,6 +246,17 @@ def lqr_start(plant: DesignPlant) -> np.ndarray:
     return K
 
 
+def gain_scale(plant: DesignPlant) -> np.ndarray:
+    """Natural scale of each gain entry (6,) [N m per unit]: the driver-alone rms driver torque
+    over the rms of each measurement (both from the K = 0 Lyapunov solution)."""
+    Acl, Bcl, _ = plant.closed_loop(np.zeros(6))
+    P = scipy.linalg.solve_continuous_lyapunov(Acl, -Bcl @ Bcl.T)
+    std_y = np.sqrt(np.maximum(np.diag(plant.C2 @ P @ plant.C2.T), 1e-300))
+    row = plant.C1[4] / max(plant.weights.c5, 1e-12) if plant.weights.c5 > 0 else plant.C1[4]
+    std_t = math.sqrt(max(float(row @ P @ row), 1e-300))
+    return std_t / std_y
+
+
 def lower_bounds(plant: DesignPlant) -> tuple[float | None, float | None]:
     """``(h2syn, lqr)``: the full-order dynamic output feedback optimum from ``control.h2syn``
     (with a 1e-4 measurement-noise regularisation it requires, the resulting controller
@@ -379,7 +390,9 @@ def synthesize(
     Parameters
     ----------
     plant : the design plant.
-    mm_min : required input modulus margin, 0 < mm_min < 1 (``||S_input||_inf <= 1/mm_min``).
+    mm_min : required input modulus margin > 0 (``||S_input||_inf <= 1/mm_min``). Since
+        ``S_input(inf) = 1``, no gain reaches a margin above 1; K = 0 (driver alone, stable)
+        has exactly 1.
     starts : number of starts (>= 1): ``K = 0``, the projected LQR gain, then seeded random ones.
     seed : seed of the random starts (the result is deterministic given it).
     maxiter : SLSQP iterations per start.
@@ -393,25 +406,31 @@ def synthesize(
         when no start gives a verified gain meeting the margin; the message states the best
         margin found.
     """
-    if not (isinstance(mm_min, (int, float)) and 0.0 < mm_min < 1.0):
-        raise InputError(f"mm_min must be in (0, 1) (Mm_i = 1/||S_input||_inf <= 1), got {mm_min!r}")
+    if not (isinstance(mm_min, (int, float)) and math.isfinite(mm_min) and mm_min > 0.0):
+        raise InputError(f"mm_min must be a finite number > 0, got {mm_min!r}")
     if not (isinstance(starts, int) and starts >= 1):
         raise InputError(f"starts must be an integer >= 1, got {starts!r}")
     t0 = time.perf_counter()
     smax = 1.0 / mm_min
     rng = np.random.default_rng(seed)
     J_ol, _ = h2_cost(plant, np.zeros(6), grad=False)
+    scale = gain_scale(plant)
     try:
-        K_lqr = lqr_start(plant)
-    except Exception:  # noqa: BLE001
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            K_lqr = lqr_start(plant)
+        if not np.all(np.isfinite(K_lqr)):
+            K_lqr = np.zeros(6)
+    except Exception:  # noqa: BLE001 - an optional start
         K_lqr = np.zeros(6)
-    scale = np.maximum(np.abs(K_lqr), 1.0)
     cand: list[tuple[str, np.ndarray]] = [(f"given{i}", np.asarray(k, float).ravel()) for i, k in enumerate(extra_starts or [])]
     cand += [("zero", np.zeros(6)), ("lqr", K_lqr)]
     while len(cand) < starts + len(extra_starts or []):
         # random directions around zero and around the LQR projection, spread over magnitudes
         base = np.zeros(6) if len(cand) % 2 == 0 else K_lqr
-        cand.append(("random", base + scale * rng.standard_normal(6) * 10 ** rng.uniform(-1.0, 0.5)))
+        cand.append(("random", base + scale * rng.standard_normal(6) * 10 ** rng.uniform(-1.5, -0.3)))
     cand = cand[: starts + len(extra_starts or [])]
     results: list[StartResult] = []
     best: tuple[float, np.ndarray, Verification] | None = None

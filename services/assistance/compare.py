@@ -1,0 +1,235 @@
+"""The paper's results side by side (``ecopilot compare``): Table 2, Fig. 9/10 and the trade-off chart.
+
+Every row is simulated on the same run: the LIVIC track at 18 m/s, dt 0.01 s, Pade driver delay,
+driver remnant 0.2 N m rms (1 Hz low-pass, seeded), torque cap 10 N m and slew 100 N m/s,
+``alpha_ant = alpha_comp = 0.5``. T_cont is given raw and with a 0.05 N m dead-band (both torques
+below it ignored). The "paper" row quotes the paper's Table 2 (not simulated).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..driver.params import DriverParams
+from ..road.tracks import get_track
+from ..simulation import Scenario, simulate
+from ..simulation.laws import NoAssist
+from .controller import SharedController
+from .design import DesignSpec, build_generator, cached_design
+from .design_model import steady_state_generator
+
+PRESETS = Path(__file__).resolve().parent / "presets"
+PAPER_TABLE2 = {"lateral_error_max_m": 1.39, "lateral_error_mean_m": 0.22, "lateral_error_std_m": 0.31,
+                "T_co": 0.47, "T_res": 0.41, "T_cont": 0.11, "P_m": 0.22, "P_c": 0.57,
+                "input_modulus_margin": 0.505}
+COLUMNS = ("lateral_error_max_m", "lateral_error_mean_m", "lateral_error_std_m", "T_co", "T_res", "T_cont",
+           "T_cont_deadband", "P_m", "P_c", "input_modulus_margin")
+HEAD = ("max|y_CG| m", "mean|y_CG| m", "std y_CG m", "T_co", "T_res", "T_cont", "T_cont db", "P_m", "P_c", "Mm_i")
+
+
+@dataclass(frozen=True)
+class Row:
+    label: str
+    driver: DriverParams
+    law: str            # none | shared | feedforward | feedback | rajamani
+    spec: DesignSpec | None
+
+
+def preset(name: str) -> DesignSpec:
+    """A tuned design of ``services/assistance/presets/NAME.toml``."""
+    return DesignSpec.from_toml(PRESETS / f"{name}.toml")
+
+
+def _controller(row: Row) -> tuple[object, float]:
+    if row.law == "none":
+        return NoAssist(), math.nan
+    d = cached_design(row.spec, dp=row.driver)
+    s = row.spec
+    if row.law == "rajamani":
+        gen = steady_state_generator(speed=s.speed)
+    else:
+        gen = build_generator(s, dp=row.driver)
+    law = SharedController(d.K, gen, s.alpha_ant, preview=s.preview, ref_preview=s.ref_preview,
+                           feedforward=row.law != "feedback", feedback=row.law != "feedforward", name=row.law)
+    return law, d.result.input_modulus_margin
+
+
+def run_row(row: Row, track, remnant: float, seed: int, seeds: tuple[int, ...] = ()):
+    law, mm = _controller(row)
+    sc = Scenario(track=track, speed=18.0, dt=0.01, assist=law, remnant_rms=remnant, seed=seed, driver=row.driver)
+    r = simulate(sc)
+    ind = r.indicators(deadband=0.05)
+    out = {k: float(ind[k]) for k in COLUMNS if k in ind}
+    out["input_modulus_margin"] = mm
+    if seeds:
+        spread = {}
+        for sd in seeds:
+            ri = simulate(Scenario(track=track, speed=18.0, dt=0.01, assist=law, remnant_rms=remnant, seed=sd,
+                                   driver=row.driver)).indicators(deadband=0.05)
+            for k in ("lateral_error_max_m", "lateral_error_mean_m", "T_cont", "P_m", "P_c"):
+                spread.setdefault(k, []).append(float(ri[k]))
+        out["over_seeds"] = {k: {"min": min(v), "max": max(v), "mean": float(np.mean(v))} for k, v in spread.items()}
+    return out, r
+
+
+def default_rows() -> list[Row]:
+    nom, integ = DriverParams(), DriverParams(K_i=0.5)
+    paper = DesignSpec()
+    rows = [
+        Row("driver alone (nominal)", nom, "none", None),
+        Row("shared, paper recipe (nominal)", nom, "shared", paper),
+        Row("feedforward only (nominal)", nom, "feedforward", paper),
+        Row("feedback only (nominal)", nom, "feedback", paper),
+        Row("rajamani + feedback (nominal)", nom, "rajamani", paper),
+        Row("shared, tuned (nominal)", nom, "shared", preset("nominal_tuned")),
+        Row("driver alone (integral)", integ, "none", None),
+        Row("shared, paper recipe (integral)", integ, "shared", paper),
+        Row("shared, tuned, exact generator (integral)", integ, "shared", preset("integral_tuned")),
+    ]
+    try:
+        rows.append(Row("shared, tuned, identified generator (integral)", integ, "shared",
+                        preset("integral_identified")))
+    except Exception:  # noqa: BLE001 - the identified generator needs services.assistance.feedforward
+        pass
+    return rows
+
+
+def markdown_table(results: list[tuple[str, dict]]) -> str:
+    lines = ["| run | " + " | ".join(HEAD) + " |", "|---|" + "---:|" * len(HEAD)]
+    for label, r in results:
+        cells = []
+        for k in COLUMNS:
+            v = r.get(k)
+            cells.append("" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.3f}")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def sweep(spec: DesignSpec, driver: DriverParams, track, levels, remnant: float, seed: int) -> list[dict]:
+    """Indicators over the sharing level ``alpha_ant = alpha_comp`` (one design per level)."""
+    out = []
+    for a in levels:
+        s = spec.replace(alpha_ant=float(a), alpha_comp=float(a))
+        try:
+            r, _ = run_row(Row(f"a={a}", driver, "shared", s), track, remnant, seed)
+        except Exception as exc:  # noqa: BLE001 - an infeasible level is reported, not fatal
+            out.append({"level": float(a), "error": str(exc)})
+            continue
+        out.append({"level": float(a), **r})
+    return out
+
+
+def run_compare(track: str, json_path: str, plots: str | None = None, readme_table: str | None = None,
+                seed: int = 1, remnant: float = 0.2, quick: bool = False) -> dict:
+    t0 = time.perf_counter()
+    tr = get_track(track)
+    rows = default_rows()
+    results: list[tuple[str, dict]] = [("paper, Table 2 (quoted)", dict(PAPER_TABLE2))]
+    runs = {}
+    for row in rows:
+        tuned = "tuned" in row.label
+        r, sim = run_row(row, tr, remnant, seed, seeds=(1, 2, 3, 4, 5) if tuned and not quick else ())
+        results.append((row.label, r))
+        runs[row.label] = sim
+    levels = (0.3, 0.5, 0.7) if quick else (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
+    curves = {}
+    sweeps = [("tuned, nominal driver", preset("nominal_tuned"), DriverParams()),
+              ("tuned, integral driver", preset("integral_tuned"), DriverParams(K_i=0.5)),
+              ("paper recipe, nominal driver", DesignSpec(), DriverParams())]
+    if not quick:
+        try:
+            sweeps.append(("tuned identified, integral driver", preset("integral_identified"), DriverParams(K_i=0.5)))
+        except Exception:  # noqa: BLE001
+            pass
+    for name, spec, dp in sweeps:
+        curves[name] = sweep(spec, dp, tr, levels, remnant, seed)
+    table = markdown_table(results)
+    out = {"track": str(track), "speed": 18.0, "dt": 0.01, "remnant_rms": remnant, "seed": seed,
+           "deadband_Nm": 0.05, "rows": [{"label": lbl, **r} for lbl, r in results], "tradeoff": curves,
+           "table_markdown": table, "wall_s": time.perf_counter() - t0}
+    Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+    Path(json_path).write_text(json.dumps(_safe(out), indent=2) + "\n")
+    if readme_table:
+        Path(readme_table).write_text(table + "\n")
+    if plots:
+        make_plots(Path(plots), runs, curves, results)
+    return out
+
+
+def _safe(o):
+    if isinstance(o, dict):
+        return {k: _safe(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_safe(v) for v in o]
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    return o
+
+
+def make_plots(outdir: Path, runs: dict, curves: dict, results) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    outdir.mkdir(parents=True, exist_ok=True)
+    # Fig. 9: torques
+    pick = [k for k in runs if k.startswith("shared")]
+    fig, axes = plt.subplots(len(pick), 1, figsize=(10, 2.4 * len(pick)), sharex=True)
+    axes = np.atleast_1d(axes)
+    for ax, k in zip(axes, pick):
+        r = runs[k]
+        ax.plot(r["t"], r["driver_torque"], lw=0.8, label="driver torque $\\Gamma_d$")
+        ax.plot(r["t"], r["assist_torque"], lw=0.8, label="assistance torque $\\Gamma_a$")
+        ax.set_ylabel("N m")
+        ax.set_title(k, fontsize=9)
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="upper right", fontsize=8)
+    axes[-1].set_xlabel("time [s]")
+    fig.tight_layout()
+    fig.savefig(outdir / "assistance_fig9_torques.png", dpi=110)
+    plt.close(fig)
+    # Fig. 10: lateral error
+    fig, axes = plt.subplots(2, 1, figsize=(10, 5), sharex=True)
+    for ax, drv in zip(axes, ("nominal", "integral")):
+        for k, r in runs.items():
+            if k.endswith(f"({drv})") and ("alone" in k or k.startswith("shared")):
+                ax.plot(r["t"], r["lateral_offset_cg"], lw=0.8, label=k)
+        ax.set_ylabel("$y_{CG}$ [m]")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="upper right")
+    axes[-1].set_xlabel("time [s]")
+    fig.tight_layout()
+    fig.savefig(outdir / "assistance_fig10_lateral_error.png", dpi=110)
+    plt.close(fig)
+    # trade-off chart
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4))
+    ys = (("lateral_error_mean_m", "mean |y_CG| [m]"), ("T_cont", "T_cont (raw)"), ("P_c", "P_c"))
+    alone = {lbl: r for lbl, r in results if lbl.startswith("driver alone")}
+    for ax, (key, name) in zip(axes, ys):
+        for cname, pts in curves.items():
+            ok = [p for p in pts if "error" not in p]
+            ax.plot([p["P_m"] for p in ok], [p[key] for p in ok], "o-", ms=3, label=cname)
+            for p in ok:
+                ax.annotate(f"{p['level']:.1f}", (p["P_m"], p[key]), fontsize=6)
+        for lbl, r in alone.items():
+            if key in r and r[key] is not None and math.isfinite(r[key]):
+                ax.plot([0.0], [r[key]], "ks" if "nominal" in lbl else "k^", label=lbl)
+        ax.plot([PAPER_TABLE2["P_m"]], [PAPER_TABLE2[key]], "r*", ms=12, label="paper, Table 2")
+        ax.set_xlabel("P_m")
+        ax.set_ylabel(name)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.suptitle("Trade-off over the sharing level alpha_ant = alpha_comp (labels), LIVIC 18 m/s, remnant 0.2 N m")
+    fig.tight_layout()
+    fig.savefig(outdir / "assistance_tradeoff.png", dpi=110)
+    plt.close(fig)
+
+
+__all__ = ["run_compare", "default_rows", "markdown_table", "sweep", "preset", "PAPER_TABLE2"]

@@ -1,0 +1,159 @@
+"""Gain schedules over speed and sharing level, in one JSON file, interpolated at run time.
+
+A schedule is a grid of designs: speeds ``v_i`` (default 10..30 m/s) times sharing levels
+``a_j`` (``alpha_ant = alpha_comp = a_j``), every node a verified synthesis from the same base
+:class:`DesignSpec` (neighbouring nodes seed each other, so the gains vary smoothly). At run
+time :meth:`Schedule.gains` interpolates ``K`` bilinearly (clamped to the grid, or refused
+outside it with ``extrapolate=False``); :meth:`Schedule.check` re-verifies an interpolated gain
+on the design plant of that point (stability and input modulus margin).
+
+File: ``{"kind": "ecopilot.assistance.schedule", "version": 1, "speeds": [...], "levels": [...],
+"K": [[[6 numbers] per level] per speed], "h2_norm": ..., "input_modulus_margin": ..., "spec": {...},
+"driver": {...}}``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..driver.params import NOMINAL, DriverParams
+from ..errors import InputError
+from ..vehicle.params import LS2N, VehicleParams
+from .design import DesignSpec, build_generator, plant_previews
+from .design_model import design_plant
+from .synthesis import synthesize, verify
+
+SCHEDULE_KIND = "ecopilot.assistance.schedule"
+SCHEDULE_VERSION = 1
+DEFAULT_SPEEDS = (10.0, 15.0, 20.0, 25.0, 30.0)
+DEFAULT_LEVELS = (0.25, 0.5, 0.75)
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """Gains ``K[i, j]`` (6,) at ``speeds[i]`` [m/s] and ``levels[j]``; see module doc."""
+
+    speeds: np.ndarray
+    levels: np.ndarray
+    K: np.ndarray            # (ns, nl, 6)
+    h2_norm: np.ndarray      # (ns, nl)
+    margin: np.ndarray       # (ns, nl)
+    spec: DesignSpec
+    driver: DriverParams = NOMINAL
+    wall_s: float = 0.0
+
+    def _locate(self, grid: np.ndarray, x: float, name: str, extrapolate: bool) -> tuple[int, float]:
+        if not math.isfinite(x):
+            raise InputError(f"schedule: {name} must be finite, got {x!r}")
+        if x < grid[0] - 1e-12 or x > grid[-1] + 1e-12:
+            if not extrapolate:
+                raise InputError(f"schedule: {name} {x:g} outside the scheduled range [{grid[0]:g}, {grid[-1]:g}]")
+            x = min(max(x, grid[0]), grid[-1])
+        if grid.size == 1:
+            return 0, 0.0
+        i = int(np.clip(np.searchsorted(grid, x) - 1, 0, grid.size - 2))
+        t = (x - grid[i]) / (grid[i + 1] - grid[i])
+        return i, float(min(max(t, 0.0), 1.0))
+
+    def gains(self, speed: float, level: float, extrapolate: bool = True) -> np.ndarray:
+        """Bilinear interpolation of ``K`` at ``speed`` [m/s] and sharing ``level``."""
+        i, u = self._locate(self.speeds, float(speed), "speed", extrapolate)
+        j, w = self._locate(self.levels, float(level), "level", extrapolate)
+        i1 = min(i + 1, self.speeds.size - 1)
+        j1 = min(j + 1, self.levels.size - 1)
+        K = ((1 - u) * (1 - w) * self.K[i, j] + u * (1 - w) * self.K[i1, j]
+             + (1 - u) * w * self.K[i, j1] + u * w * self.K[i1, j1])
+        return K
+
+    def spec_at(self, speed: float, level: float) -> DesignSpec:
+        return self.spec.replace(speed=float(speed), alpha_ant=float(level), alpha_comp=float(level))
+
+    def check(self, speed: float, level: float, vp: VehicleParams = LS2N) -> dict:
+        """Verify the interpolated gain on the design plant at ``(speed, level)``."""
+        spec = self.spec_at(speed, level)
+        gen = build_generator(spec, vp, self.driver)
+        plant = design_plant(vp, self.driver, spec.speed, gen, spec.weights, spec.alpha_ant, spec.alpha_comp,
+                             *plant_previews(spec))
+        ver = verify(plant, self.gains(speed, level))
+        return {"stable": ver.stable, "input_modulus_margin": ver.input_modulus_margin, "h2_norm": ver.h2_norm}
+
+    def as_dict(self) -> dict:
+        return {
+            "kind": SCHEDULE_KIND, "version": SCHEDULE_VERSION,
+            "speeds": self.speeds.tolist(), "levels": self.levels.tolist(),
+            "K": self.K.tolist(), "h2_norm": self.h2_norm.tolist(),
+            "input_modulus_margin": self.margin.tolist(),
+            "spec": self.spec.as_dict(), "driver": dataclasses.asdict(self.driver), "wall_s": self.wall_s,
+        }
+
+    def save(self, path: str | Path) -> None:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(json.dumps(self.as_dict(), indent=1) + "\n")
+
+
+def build_schedule(spec: DesignSpec = DesignSpec(), speeds=DEFAULT_SPEEDS, levels=DEFAULT_LEVELS,
+                   vp: VehicleParams = LS2N, dp: DriverParams = NOMINAL, starts: int | None = None) -> Schedule:
+    """Design every grid node (see module doc); raises if a node cannot meet the margin."""
+    sp = np.asarray(sorted(float(v) for v in speeds))
+    lv = np.asarray(sorted(float(a) for a in levels))
+    if sp.size == 0 or lv.size == 0:
+        raise InputError("schedule: speeds and levels must not be empty")
+    if np.any(np.diff(sp) <= 0) or np.any(np.diff(lv) <= 0):
+        raise InputError("schedule: speeds and levels must be distinct")
+    if np.any(lv < 0) or np.any(lv > 1):
+        raise InputError(f"schedule: levels must be in [0, 1], got {lv.tolist()}")
+    t0 = time.perf_counter()
+    K = np.zeros((sp.size, lv.size, 6))
+    H = np.zeros((sp.size, lv.size))
+    M = np.zeros((sp.size, lv.size))
+    n_st = spec.starts if starts is None else starts
+    for i, v in enumerate(sp):
+        for j, a in enumerate(lv):
+            s = spec.replace(speed=float(v), alpha_ant=float(a), alpha_comp=float(a))
+            gen = build_generator(s, vp, dp)
+            plant = design_plant(vp, dp, s.speed, gen, s.weights, s.alpha_ant, s.alpha_comp,
+                                 *plant_previews(s))
+            seeds = [K[i, j - 1]] if j > 0 else ([K[i - 1, j]] if i > 0 else [])
+            r = synthesize(plant, mm_min=s.mm_min, starts=n_st, seed=s.seed, bounds=False, extra_starts=seeds)
+            K[i, j], H[i, j], M[i, j] = r.K, r.h2_norm, r.input_modulus_margin
+    return Schedule(speeds=sp, levels=lv, K=K, h2_norm=H, margin=M, spec=spec, driver=dp,
+                    wall_s=time.perf_counter() - t0)
+
+
+def load_schedule(path: str | Path) -> Schedule:
+    """Read a schedule file (kind, version and shapes checked)."""
+    p = Path(path)
+    try:
+        d = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise InputError(f"schedule file {p}: not found") from None
+    except json.JSONDecodeError as exc:
+        raise InputError(f"schedule file {p}: not JSON ({exc})") from None
+    if not isinstance(d, dict) or d.get("kind") != SCHEDULE_KIND:
+        raise InputError(f"schedule file {p}: kind must be {SCHEDULE_KIND!r}")
+    if d.get("version") != SCHEDULE_VERSION:
+        raise InputError(f"schedule file {p}: version must be {SCHEDULE_VERSION}, got {d.get('version')!r}")
+    try:
+        sp = np.asarray(d["speeds"], float)
+        lv = np.asarray(d["levels"], float)
+        K = np.asarray(d["K"], float)
+        H = np.asarray(d.get("h2_norm", np.zeros(K.shape[:2])), float)
+        M = np.asarray(d.get("input_modulus_margin", np.zeros(K.shape[:2])), float)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputError(f"schedule file {p}: bad field ({exc})") from None
+    if K.shape != (sp.size, lv.size, 6) or not np.all(np.isfinite(K)):
+        raise InputError(f"schedule file {p}: K must have shape ({sp.size}, {lv.size}, 6), got {K.shape}")
+    spec = DesignSpec.from_mapping(d.get("spec", {}), f"schedule file {p}")
+    dp = DriverParams.from_mapping(d["driver"]) if "driver" in d else NOMINAL
+    return Schedule(speeds=sp, levels=lv, K=K, h2_norm=H, margin=M, spec=spec, driver=dp,
+                    wall_s=float(d.get("wall_s", 0.0)))
+
+
+__all__ = ["Schedule", "build_schedule", "load_schedule", "SCHEDULE_KIND", "SCHEDULE_VERSION"]
