@@ -710,6 +710,17 @@ def _identify(curvature, outputs, dt, order, split, starts, seed, nw_lag, output
     return model
 
 
+def identify_dataset(ds, order: int = 2, split: float = 0.7, outputs: Sequence[str] | None = None,
+                     **kw) -> OEModel:
+    """:func:`identify` on a :class:`services.identification.dataset.Dataset` (provenance kept)."""
+    names = [o for o in (outputs or ds.outputs) if o in ds.outputs]
+    missing = [o for o in (outputs or []) if o not in ds.outputs]
+    if missing:
+        raise IdentificationError(f"{ds.source}: no column {', '.join(missing)} (has {', '.join(ds.outputs)})")
+    return identify(ds.curvature, {o: ds.outputs[o] for o in names}, ds.dt, order=order, split=split,
+                    provenance=ds.provenance(), **kw)
+
+
 def choose_nw_lag(E: np.ndarray, threshold: float = 0.05) -> int:
     """Newey-West lag: twice the largest lag at which an output's residual autocorrelation
     first falls below ``threshold`` (at least 1, at most N/4)."""

@@ -1,0 +1,361 @@
+"""One dataset type for identification, with a reader per format (arrays, CSV, MCAP).
+
+A :class:`Dataset` holds uniformly sampled ``t`` [s], the input ``curvature`` [1/m] and named
+outputs among :data:`OUTPUT_UNITS` (SI, left positive), plus provenance: source path, the
+file's SHA-256, the time range, and notes (for instance an explicit resampling).
+
+CSV: a header row with ``t``, ``curvature``, ``driver_torque`` and any of ``slip_angle``,
+``yaw_rate``, ``heading_error``, ``lateral_offset``, ``steering_angle``, ``steering_rate``;
+a unit may follow in brackets (``t [s]``) and must then be the SI one. Lines starting with
+``#`` are comments. MCAP: an ecopilot recording (``vehicle/state``, ``road/preview``,
+``driver/input`` channels), read through :mod:`services.recorder.reader`.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import math
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Mapping
+
+import numpy as np
+
+from ..errors import InputError
+
+#: Output names and their SI units.
+OUTPUT_UNITS = {
+    "driver_torque": "N m", "slip_angle": "rad", "yaw_rate": "rad/s", "heading_error": "rad",
+    "lateral_offset": "m", "steering_angle": "rad", "steering_rate": "rad/s",
+}
+INPUT_UNITS = {"t": "s", "curvature": "1/m"}
+COLUMN_UNITS = {**INPUT_UNITS, **OUTPUT_UNITS}
+REQUIRED_CSV = ("t", "curvature", "driver_torque")
+_UNIT_ALIASES = {"N m": {"n m", "nm", "n.m", "n*m", "n·m"}, "1/m": {"1/m", "m^-1", "m-1", "/m"},
+                 "rad/s": {"rad/s", "rad s^-1", "rad.s^-1"}, "rad": {"rad"}, "m": {"m"}, "s": {"s"}}
+
+
+class DatasetError(InputError):
+    """Bad identification data; the message names the file, row or column and the value."""
+
+
+@dataclass
+class Dataset:
+    """Uniformly sampled identification data.
+
+    Attributes
+    ----------
+    t : (N,) sample times [s], uniform.
+    curvature : (N,) road curvature input [1/m].
+    outputs : name -> (N,) array, names among :data:`OUTPUT_UNITS`.
+    source : where the data came from (a path, or ``"arrays"``).
+    sha256 : SHA-256 of the source file (None for arrays).
+    notes : what the reader did (resampling, channel alignment).
+    """
+
+    t: np.ndarray
+    curvature: np.ndarray
+    outputs: dict[str, np.ndarray]
+    source: str = "arrays"
+    sha256: str | None = None
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def dt(self) -> float:
+        return float((self.t[-1] - self.t[0]) / (self.t.size - 1)) if self.t.size > 1 else float("nan")
+
+    @property
+    def samples(self) -> int:
+        return int(self.t.size)
+
+    @property
+    def time_range(self) -> tuple[float, float]:
+        return float(self.t[0]), float(self.t[-1])
+
+    def provenance(self) -> dict:
+        return {"source": self.source, "sha256": self.sha256, "t_start": self.time_range[0],
+                "t_end": self.time_range[1], "samples": self.samples, "sample_time": self.dt,
+                "notes": list(self.notes)}
+
+
+def _check_uniform(t: np.ndarray, where: str, resample: str, rows: np.ndarray | None = None):
+    """Return (t_uniform, dt, note or None, index map) or raise."""
+    if t.size < 2:
+        raise DatasetError(f"{where}: needs at least 2 samples, got {t.size}")
+    d = np.diff(t)
+    bad = np.flatnonzero(~(d > 0))
+    if bad.size:
+        i = int(bad[0]) + 1
+        row = int(rows[i]) if rows is not None else i
+        raise DatasetError(f"{where}: row {row}: t = {t[i]!r} s is not after the previous sample ({t[i - 1]!r} s); "
+                           "time must increase strictly")
+    dt = float(np.median(d))
+    if np.max(np.abs(d - dt)) <= 1e-6 * dt + 1e-12:
+        return t, dt, None
+    if resample == "reject":
+        i = int(np.argmax(np.abs(d - dt))) + 1
+        row = int(rows[i]) if rows is not None else i
+        raise DatasetError(f"{where}: row {row}: non-uniform sampling (step {d[i - 1]:.6g} s against the median "
+                           f"{dt:.6g} s); resample it or allow resampling")
+    big = np.flatnonzero(d > 10 * dt)
+    if big.size:
+        i = int(big[0]) + 1
+        row = int(rows[i]) if rows is not None else i
+        raise DatasetError(f"{where}: row {row}: gap of {d[i - 1]:.6g} s (median step {dt:.6g} s); "
+                           "a gap over 10 steps is not interpolated, split the file")
+    n = int(math.floor((t[-1] - t[0]) / dt + 1e-9)) + 1
+    tu = t[0] + dt * np.arange(n)
+    note = (f"non-uniform sampling (steps {d.min():.6g}..{d.max():.6g} s) resampled linearly to a uniform "
+            f"{dt:.6g} s grid ({t.size} -> {n} samples)")
+    return tu, dt, note
+
+
+def from_arrays(t, curvature, outputs: Mapping[str, np.ndarray] | None = None, *, source: str = "arrays",
+                sha256: str | None = None, resample: str = "auto", notes: list[str] | None = None,
+                **more: np.ndarray) -> Dataset:
+    """Dataset from arrays. ``outputs`` (or keyword arrays) named among :data:`OUTPUT_UNITS`.
+
+    ``resample``: ``"auto"`` resamples non-uniform time linearly (with a note), ``"reject"`` raises.
+    """
+    if resample not in ("auto", "reject"):
+        raise DatasetError(f"resample must be 'auto' or 'reject', got {resample!r}")
+    outs = dict(outputs or {})
+    outs.update(more)
+    t = np.asarray(t, float).ravel()
+    u = np.asarray(curvature, float).ravel()
+    unknown = [k for k in outs if k not in OUTPUT_UNITS]
+    if unknown:
+        raise DatasetError(f"{source}: unknown output(s) {', '.join(map(repr, unknown))}; "
+                           f"known: {', '.join(OUTPUT_UNITS)}")
+    if not outs:
+        raise DatasetError(f"{source}: no output; give at least one of {', '.join(OUTPUT_UNITS)}")
+    cols = {"t": t, "curvature": u}
+    for k, v in outs.items():
+        cols[k] = np.asarray(v, float).ravel()
+    for k, v in cols.items():
+        if v.size != t.size:
+            raise DatasetError(f"{source}: column {k} has {v.size} samples, t has {t.size}")
+        bad = np.flatnonzero(~np.isfinite(v))
+        if bad.size:
+            raise DatasetError(f"{source}: sample {int(bad[0])}: {k} = {v[bad[0]]!r} is not finite")
+    tu, dt, note = _check_uniform(t, source, resample)
+    notes = list(notes or [])
+    if note:
+        notes.append(note)
+        cols = {k: (tu if k == "t" else np.interp(tu, t, v)) for k, v in cols.items()}
+    return Dataset(t=cols["t"], curvature=cols["curvature"],
+                   outputs={k: cols[k] for k in outs}, source=source, sha256=sha256, notes=notes)
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+_HEAD = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_]*)\s*(?:\[\s*([^\]]*)\s*\])?\s*$")
+
+
+def _parse_header(cells: list[str], where: str) -> list[str]:
+    names = []
+    for j, cell in enumerate(cells):
+        m = _HEAD.match(cell)
+        if not m:
+            raise DatasetError(f"{where}: header column {j + 1}: cannot read {cell!r} (expected a name, "
+                               "optionally followed by [unit])")
+        name, unit = m.group(1), m.group(2)
+        if name not in COLUMN_UNITS:
+            raise DatasetError(f"{where}: header column {j + 1}: unknown column {name!r}; known: "
+                               f"{', '.join(COLUMN_UNITS)}")
+        if unit is not None:
+            want = COLUMN_UNITS[name]
+            if unit.strip().lower() not in _UNIT_ALIASES[want] | {want.lower()}:
+                raise DatasetError(f"{where}: header column {j + 1}: {name} is in {unit!r}, expected SI {want!r}")
+        if name in names:
+            raise DatasetError(f"{where}: header column {j + 1}: duplicate column {name!r}")
+        names.append(name)
+    missing = [c for c in REQUIRED_CSV if c not in names]
+    if missing:
+        raise DatasetError(f"{where}: missing column(s) {', '.join(missing)} (has {', '.join(names)})")
+    return names
+
+
+def read_csv(path: str | Path, resample: str = "auto",
+             progress: Callable[[str, float], None] | None = None) -> Dataset:
+    """Read an identification CSV (see the module docstring).
+
+    Raises
+    ------
+    DatasetError
+        Unreadable file, bad header (unknown/missing column, wrong unit), a row with a wrong number
+        of fields, a value that is not a number or not finite (row = file line, column named),
+        time not increasing, non-uniform sampling with ``resample="reject"``.
+    """
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DatasetError(f"{p}: cannot read ({exc})") from None
+    lines = text.splitlines()
+    header_line = None
+    for i, line in enumerate(lines):
+        if line.strip() and not line.lstrip().startswith("#"):
+            header_line = i
+            break
+    if header_line is None:
+        raise DatasetError(f"{p}: empty file (no header)")
+    header = next(csv.reader([lines[header_line]]))
+    names = _parse_header(header, str(p))
+    ncol = len(names)
+    data_lines = [(i + 1, ln) for i, ln in enumerate(lines[header_line + 1:], start=header_line + 1)
+                  if ln.strip() and not ln.lstrip().startswith("#")]
+    if not data_lines:
+        raise DatasetError(f"{p}: no data rows after the header")
+    rows = np.array([r for r, _ in data_lines])
+    arr = None
+    try:
+        arr = np.loadtxt(io.StringIO("\n".join(ln for _, ln in data_lines)), delimiter=",", ndmin=2)
+        if arr.shape[1] != ncol:
+            arr = None
+    except ValueError:
+        arr = None
+    if arr is None:   # locate the offending row and column
+        arr = np.empty((len(data_lines), ncol))
+        for k, (row, ln) in enumerate(data_lines):
+            cells = next(csv.reader([ln]))
+            if len(cells) != ncol:
+                raise DatasetError(f"{p}: line {row}: {len(cells)} fields, the header has {ncol}")
+            for j, c in enumerate(cells):
+                try:
+                    arr[k, j] = float(c)
+                except ValueError:
+                    raise DatasetError(f"{p}: line {row}, column {names[j]}: {c.strip()!r} is not a number") from None
+            if progress and k % 20000 == 0:
+                progress("read", k / len(data_lines))
+    finite = np.isfinite(arr)
+    if not finite.all():
+        k, j = map(int, np.argwhere(~finite)[0])
+        raise DatasetError(f"{p}: line {rows[k]}, column {names[j]}: {arr[k, j]!r} is not finite "
+                           "(NaN/inf rows are not accepted; remove or fill them)")
+    if progress:
+        progress("read", 1.0)
+    cols = {n: arr[:, j] for j, n in enumerate(names)}
+    t = cols.pop("t")
+    u = cols.pop("curvature")
+    _check_uniform(t, str(p), resample, rows)   # raises with the file line when needed
+    return from_arrays(t, u, cols, source=str(p), sha256=_sha256(p), resample=resample)
+
+
+#: MCAP channels (topic suffix, field) for each dataset column.
+MCAP_CHANNELS = {
+    "curvature": ("road/preview", "curvature"),
+    "driver_torque": ("driver/input", "torque"),
+    **{k: ("vehicle/state", k) for k in ("slip_angle", "yaw_rate", "heading_error", "lateral_offset",
+                                         "steering_angle", "steering_rate")},
+}
+
+
+def read_mcap(path: str | Path, outputs: tuple[str, ...] | None = None, resample: str = "auto") -> Dataset:
+    """Read an ecopilot MCAP recording (``road/preview``, ``driver/input``, ``vehicle/state``).
+
+    Times are the messages' ``header.sim_time`` (the receive ``log_time`` when sim_time is
+    absent); every channel is linearly interpolated onto the ``vehicle/state`` times (said in
+    ``notes``). Raises :class:`DatasetError` naming the missing channels.
+    """
+    from ..recorder.reader import topic_arrays, topics
+
+    p = Path(path)
+    if not p.is_file():
+        raise DatasetError(f"{p}: recording does not exist")
+    try:
+        have = topics(p)
+    except InputError as exc:
+        raise DatasetError(str(exc)) from None
+    except Exception as exc:  # mcap raises its own errors on non-MCAP files
+        raise DatasetError(f"{p}: not a readable MCAP recording ({type(exc).__name__}: {exc})") from None
+    wanted = ("curvature",) + tuple(outputs or OUTPUT_UNITS)
+    needed_topics = sorted({MCAP_CHANNELS[c][0] for c in wanted} | {"vehicle/state"})
+
+    def present(suffix: str) -> bool:
+        return any(t == suffix or t.endswith("/" + suffix) for t, n in have.items() if n > 0)
+
+    missing = [s for s in needed_topics if not present(s)]
+    if missing:
+        raise DatasetError(f"{p}: recording lacks the channel(s) {', '.join(missing)} needed for "
+                           f"identification (has {', '.join(sorted(have)) or 'none'})")
+    arrays = {}
+    for suffix in needed_topics:
+        try:
+            arrays[suffix] = topic_arrays(p, suffix)
+        except InputError as exc:
+            raise DatasetError(f"{p}: {exc}") from None
+
+    def times(a: dict) -> np.ndarray:
+        st = a.get("header.sim_time")
+        if st is not None and st.size and np.ptp(st) > 0:
+            return np.asarray(st, float)
+        return (a["log_time"] - a["log_time"][0]).astype(float) * 1e-9
+
+    base = arrays["vehicle/state"]
+    t = times(base)
+    cols = {}
+    notes = []
+    for c in wanted:
+        suffix, fld = MCAP_CHANNELS[c]
+        a = arrays[suffix]
+        if fld not in a:
+            raise DatasetError(f"{p}: channel {suffix} has no field {fld!r}")
+        tc = times(a)
+        order = np.argsort(tc, kind="stable")
+        tc, v = tc[order], np.asarray(a[fld], float)[order]
+        keep = np.concatenate([[True], np.diff(tc) > 0])
+        tc, v = tc[keep], v[keep]
+        if suffix != "vehicle/state":
+            if tc.size < 2:
+                raise DatasetError(f"{p}: channel {suffix} has {tc.size} message(s)")
+            if tc[0] > t[0] + 1e-9 or tc[-1] < t[-1] - 1e-9:
+                lo, hi = max(t[0], tc[0]), min(t[-1], tc[-1])
+                sel = (t >= lo) & (t <= hi)
+                t = t[sel]
+                for k in cols:
+                    cols[k] = cols[k][sel]
+                base_sel = sel
+                notes.append(f"trimmed to {lo:.3f}..{hi:.3f} s where {suffix} overlaps vehicle/state")
+                del base_sel
+            cols[c] = np.interp(t, tc, v)
+        else:
+            order_b = np.argsort(times(base), kind="stable")
+            tb = times(base)[order_b]
+            vb = np.asarray(base[fld], float)[order_b]
+            cols[c] = np.interp(t, tb, vb)
+    notes.append("road/preview and driver/input interpolated onto the vehicle/state times")
+    outs = {k: cols[k] for k in wanted if k != "curvature"}
+    return from_arrays(t, cols["curvature"], outs, source=str(p), sha256=_sha256(p), resample=resample,
+                       notes=notes)
+
+
+def read_dataset(path: str | Path, resample: str = "auto",
+                 progress: Callable[[str, float], None] | None = None) -> Dataset:
+    """Read a ``.csv`` or ``.mcap`` file into a :class:`Dataset` (by extension)."""
+    p = Path(path)
+    suffix = p.suffix.lower()
+    if suffix == ".csv":
+        return read_csv(p, resample=resample, progress=progress)
+    if suffix == ".mcap":
+        return read_mcap(p, resample=resample)
+    raise DatasetError(f"{p}: unknown data format {suffix or '(no extension)'!r}; use .csv or .mcap")
+
+
+def write_csv(ds: Dataset, path: str | Path) -> Path:
+    """Write ``ds`` as an identification CSV with SI units in the header."""
+    p = Path(path)
+    names = ["t", "curvature"] + list(ds.outputs)
+    head = ",".join(f"{n} [{COLUMN_UNITS[n]}]" for n in names)
+    arr = np.column_stack([ds.t, ds.curvature] + [ds.outputs[k] for k in ds.outputs])
+    np.savetxt(p, arr, delimiter=",", header=head, comments="", fmt="%.10g")
+    return p
