@@ -1,6 +1,24 @@
-"""In-process closed loop (vehicle-road + driver + assistance) and its discretisation."""
+"""In-process closed loop (vehicle-road + driver + assistance) and its discretisation.
 
-from .core import Scenario, SimResult, simulate
-from .laws import AffineLaw, LawContext, NoAssist, make_law, register_law
+The names below are imported lazily, so that ``ecopilot --help`` does not pay for
+python-control and scipy.
+"""
 
-__all__ = ["Scenario", "SimResult", "simulate", "AffineLaw", "LawContext", "NoAssist", "make_law", "register_law"]
+from __future__ import annotations
+
+from typing import Any
+
+_EXPORTS = {
+    "Scenario": "core", "SimResult": "core", "simulate": "core",
+    "AffineLaw": "laws", "LawContext": "laws", "NoAssist": "laws", "make_law": "laws", "register_law": "laws",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        import importlib
+
+        return getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -9,23 +9,22 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from ..driver.params import DriverParams
 from ..errors import InputError
-from ..road.tracks import get_track
-from ..vehicle.params import VehicleParams, vehicle_set
-from .core import SIGNAL_UNITS, Scenario, simulate
-from .laws import law_names, make_law
+
+# numpy, scipy and python-control are imported when a command runs, not when the CLI starts.
 
 
-def _vehicle(text: str) -> VehicleParams:
+def _vehicle(text: str):
+    from ..vehicle.params import VehicleParams, vehicle_set
+
     if text.endswith(".toml"):
         return VehicleParams.from_toml(text)
     return vehicle_set(text)
 
 
-def _driver(args: argparse.Namespace) -> DriverParams:
+def _driver(args: argparse.Namespace):
+    from ..driver.params import DriverParams
+
     base = DriverParams.from_toml(args.driver_params) if args.driver_params else DriverParams()
     changes: dict[str, Any] = {}
     if args.driver == "integral":
@@ -65,8 +64,14 @@ def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="remnant seed")
 
 
-def scenario_from_args(args: argparse.Namespace) -> Scenario:
+def scenario_from_args(args: argparse.Namespace):
     """Build (and validate) a :class:`Scenario` from the options of :func:`add_scenario_arguments`."""
+    import numpy as np
+
+    from ..road.tracks import get_track
+    from .core import Scenario
+    from .laws import make_law
+
     for name in ("alpha_ant", "alpha_comp"):
         v = getattr(args, name)
         if not (math.isfinite(v) and 0.0 <= v <= 1.0):
@@ -92,6 +97,8 @@ def scenario_from_args(args: argparse.Namespace) -> Scenario:
 
 def json_safe(obj: Any) -> Any:
     """Replace NaN/inf by None (undefined indicators, e.g. P_c without assistance)."""
+    import numpy as np
+
     if isinstance(obj, dict):
         return {k: json_safe(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
@@ -103,8 +110,12 @@ def json_safe(obj: Any) -> Any:
     return obj
 
 
-def write_csv(path: str | Path, signals: dict[str, np.ndarray]) -> None:
+def write_csv(path: str | Path, signals: dict) -> None:
     """One column per signal, units in the header (``name [unit]``)."""
+    import numpy as np
+
+    from .core import SIGNAL_UNITS
+
     names = list(signals)
     header = ",".join(f"{n} [{SIGNAL_UNITS.get(n, '1')}]" for n in names)
     data = np.column_stack([signals[n] for n in names])
@@ -112,6 +123,8 @@ def write_csv(path: str | Path, signals: dict[str, np.ndarray]) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from .core import simulate
+
     t0 = time.perf_counter()
     sc = scenario_from_args(args)
     result = simulate(sc)
@@ -156,4 +169,5 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", default=None, help="write the indicators as JSON here")
     p.add_argument("--csv", default=None, help="write every signal as CSV here (units in the header)")
     p.set_defaults(func=_run)
-    p.epilog = "laws: " + ", ".join(law_names())
+    p.epilog = ("laws: none (built in); shared, feedforward, feedback, rajamani (services/assistance); "
+                "an unknown name lists the registered ones")
