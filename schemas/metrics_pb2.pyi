@@ -59,3 +59,23 @@ class TrialSummary(_message.Message):
     condition: str
     trial: int
     def __init__(self, header: _Optional[_Union[_header_pb2.Header, _Mapping]] = ..., indicators: _Optional[_Union[Indicators, _Mapping]] = ..., start_time: _Optional[float] = ..., end_time: _Optional[float] = ..., samples: _Optional[int] = ..., participant: _Optional[str] = ..., condition: _Optional[str] = ..., trial: _Optional[int] = ...) -> None: ...
+
+class LatencyStats(_message.Message):
+    __slots__ = ("header", "p50_ms", "p99_ms", "max_ms", "mean_ms", "samples", "lost", "window_s")
+    HEADER_FIELD_NUMBER: _ClassVar[int]
+    P50_MS_FIELD_NUMBER: _ClassVar[int]
+    P99_MS_FIELD_NUMBER: _ClassVar[int]
+    MAX_MS_FIELD_NUMBER: _ClassVar[int]
+    MEAN_MS_FIELD_NUMBER: _ClassVar[int]
+    SAMPLES_FIELD_NUMBER: _ClassVar[int]
+    LOST_FIELD_NUMBER: _ClassVar[int]
+    WINDOW_S_FIELD_NUMBER: _ClassVar[int]
+    header: _header_pb2.Header
+    p50_ms: float
+    p99_ms: float
+    max_ms: float
+    mean_ms: float
+    samples: int
+    lost: int
+    window_s: float
+    def __init__(self, header: _Optional[_Union[_header_pb2.Header, _Mapping]] = ..., p50_ms: _Optional[float] = ..., p99_ms: _Optional[float] = ..., max_ms: _Optional[float] = ..., mean_ms: _Optional[float] = ..., samples: _Optional[int] = ..., lost: _Optional[int] = ..., window_s: _Optional[float] = ...) -> None: ...

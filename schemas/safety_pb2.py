@@ -25,7 +25,7 @@ _sym_db = _symbol_database.Default()
 from schemas import header_pb2 as schemas_dot_header__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x14schemas/safety.proto\x12\x0b\x65\x63opilot.v1\x1a\x14schemas/header.proto\"\xe1\x02\n\x0bSafetyEvent\x12#\n\x06header\x18\x01 \x01(\x0b\x32\x13.ecopilot.v1.Header\x12+\n\x04kind\x18\x02 \x01(\x0e\x32\x1d.ecopilot.v1.SafetyEvent.Kind\x12\x0e\n\x06reason\x18\x03 \x01(\t\x12\r\n\x05value\x18\x04 \x01(\x01\x12\r\n\x05limit\x18\x05 \x01(\x01\x12\x0e\n\x06source\x18\x06 \x01(\t\"\xc1\x01\n\x04Kind\x12\x14\n\x10KIND_UNSPECIFIED\x10\x00\x12\x10\n\x0cTORQUE_LIMIT\x10\x01\x12\x0e\n\nRATE_LIMIT\x10\x02\x12\x13\n\x0f\x44RIVER_OVERRIDE\x10\x03\x12\x0f\n\x0bSTALE_INPUT\x10\x04\x12\x14\n\x10NON_FINITE_INPUT\x10\x05\x12\x0f\n\x0b\x42\x41\x44_MESSAGE\x10\x06\x12\x13\n\x0fSERVICE_RESTART\x10\x07\x12\x12\n\x0e\x45MERGENCY_STOP\x10\x08\x12\x0b\n\x07RESUMED\x10\tb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x14schemas/safety.proto\x12\x0b\x65\x63opilot.v1\x1a\x14schemas/header.proto\"\x8d\x03\n\x0bSafetyEvent\x12#\n\x06header\x18\x01 \x01(\x0b\x32\x13.ecopilot.v1.Header\x12+\n\x04kind\x18\x02 \x01(\x0e\x32\x1d.ecopilot.v1.SafetyEvent.Kind\x12\x0e\n\x06reason\x18\x03 \x01(\t\x12\r\n\x05value\x18\x04 \x01(\x01\x12\r\n\x05limit\x18\x05 \x01(\x01\x12\x0e\n\x06source\x18\x06 \x01(\t\"\xed\x01\n\x04Kind\x12\x14\n\x10KIND_UNSPECIFIED\x10\x00\x12\x10\n\x0cTORQUE_LIMIT\x10\x01\x12\x0e\n\nRATE_LIMIT\x10\x02\x12\x13\n\x0f\x44RIVER_OVERRIDE\x10\x03\x12\x0f\n\x0bSTALE_INPUT\x10\x04\x12\x14\n\x10NON_FINITE_INPUT\x10\x05\x12\x0f\n\x0b\x42\x41\x44_MESSAGE\x10\x06\x12\x13\n\x0fSERVICE_RESTART\x10\x07\x12\x12\n\x0e\x45MERGENCY_STOP\x10\x08\x12\x0b\n\x07RESUMED\x10\t\x12\x18\n\x14LATERAL_ACCELERATION\x10\n\x12\x10\n\x0cLATERAL_JERK\x10\x0b\"\xd0\x01\n\rSafetyCommand\x12#\n\x06header\x18\x01 \x01(\x0b\x32\x13.ecopilot.v1.Header\x12\x33\n\x07\x63ommand\x18\x02 \x01(\x0e\x32\".ecopilot.v1.SafetyCommand.Command\x12\x0e\n\x06reason\x18\x03 \x01(\t\x12\x10\n\x08operator\x18\x04 \x01(\t\"C\n\x07\x43ommand\x12\x17\n\x13\x43OMMAND_UNSPECIFIED\x10\x00\x12\x12\n\x0e\x45MERGENCY_STOP\x10\x01\x12\x0b\n\x07RELEASE\x10\x02\x62\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -33,7 +33,11 @@ _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'schemas.safety_pb2', _globa
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
   _globals['_SAFETYEVENT']._serialized_start=60
-  _globals['_SAFETYEVENT']._serialized_end=413
+  _globals['_SAFETYEVENT']._serialized_end=457
   _globals['_SAFETYEVENT_KIND']._serialized_start=220
-  _globals['_SAFETYEVENT_KIND']._serialized_end=413
+  _globals['_SAFETYEVENT_KIND']._serialized_end=457
+  _globals['_SAFETYCOMMAND']._serialized_start=460
+  _globals['_SAFETYCOMMAND']._serialized_end=668
+  _globals['_SAFETYCOMMAND_COMMAND']._serialized_start=601
+  _globals['_SAFETYCOMMAND_COMMAND']._serialized_end=668
 # @@protoc_insertion_point(module_scope)

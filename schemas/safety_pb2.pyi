@@ -21,6 +21,8 @@ class SafetyEvent(_message.Message):
         SERVICE_RESTART: _ClassVar[SafetyEvent.Kind]
         EMERGENCY_STOP: _ClassVar[SafetyEvent.Kind]
         RESUMED: _ClassVar[SafetyEvent.Kind]
+        LATERAL_ACCELERATION: _ClassVar[SafetyEvent.Kind]
+        LATERAL_JERK: _ClassVar[SafetyEvent.Kind]
     KIND_UNSPECIFIED: SafetyEvent.Kind
     TORQUE_LIMIT: SafetyEvent.Kind
     RATE_LIMIT: SafetyEvent.Kind
@@ -31,6 +33,8 @@ class SafetyEvent(_message.Message):
     SERVICE_RESTART: SafetyEvent.Kind
     EMERGENCY_STOP: SafetyEvent.Kind
     RESUMED: SafetyEvent.Kind
+    LATERAL_ACCELERATION: SafetyEvent.Kind
+    LATERAL_JERK: SafetyEvent.Kind
     HEADER_FIELD_NUMBER: _ClassVar[int]
     KIND_FIELD_NUMBER: _ClassVar[int]
     REASON_FIELD_NUMBER: _ClassVar[int]
@@ -44,3 +48,23 @@ class SafetyEvent(_message.Message):
     limit: float
     source: str
     def __init__(self, header: _Optional[_Union[_header_pb2.Header, _Mapping]] = ..., kind: _Optional[_Union[SafetyEvent.Kind, str]] = ..., reason: _Optional[str] = ..., value: _Optional[float] = ..., limit: _Optional[float] = ..., source: _Optional[str] = ...) -> None: ...
+
+class SafetyCommand(_message.Message):
+    __slots__ = ("header", "command", "reason", "operator")
+    class Command(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+        __slots__ = ()
+        COMMAND_UNSPECIFIED: _ClassVar[SafetyCommand.Command]
+        EMERGENCY_STOP: _ClassVar[SafetyCommand.Command]
+        RELEASE: _ClassVar[SafetyCommand.Command]
+    COMMAND_UNSPECIFIED: SafetyCommand.Command
+    EMERGENCY_STOP: SafetyCommand.Command
+    RELEASE: SafetyCommand.Command
+    HEADER_FIELD_NUMBER: _ClassVar[int]
+    COMMAND_FIELD_NUMBER: _ClassVar[int]
+    REASON_FIELD_NUMBER: _ClassVar[int]
+    OPERATOR_FIELD_NUMBER: _ClassVar[int]
+    header: _header_pb2.Header
+    command: SafetyCommand.Command
+    reason: str
+    operator: str
+    def __init__(self, header: _Optional[_Union[_header_pb2.Header, _Mapping]] = ..., command: _Optional[_Union[SafetyCommand.Command, str]] = ..., reason: _Optional[str] = ..., operator: _Optional[str] = ...) -> None: ...

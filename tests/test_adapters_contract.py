@@ -36,6 +36,8 @@ def test_latency_probe_exact_and_fallback():
     assert p.received(999, 2.0) is None  # unknown key
     s = p.stats()
     assert s.count == 51 and s.p50 == pytest.approx(0.0004) and s.max == pytest.approx(0.0005)
+    assert s.mean == pytest.approx((50 * 0.0004 + 0.0005) / 51)
+    assert s.span == pytest.approx(1.0015 - 0.0014)  # first answer at 1e-3 + 4e-4, last at 1.0015
     assert "p50=0.400" in s.line()
     q = LatencyProbe()
     assert q.received(None, 0.0) is None and math.isnan(q.stats().p50)
@@ -49,10 +51,43 @@ def test_latency_probe_exact_and_fallback():
 def test_event_message_kinds():
     from schemas import safety_pb2
     from services.adapters.node import event_message
+    from services.adapters.safety import EVENT_KINDS
 
     m = event_message(SafetyEvent(0.0, "EMERGENCY_STOP", "operator", source="command"))
     assert m.kind == safety_pb2.SafetyEvent.EMERGENCY_STOP and m.reason == "operator"
-    m = event_message(SafetyEvent(0.0, "LATERAL_ACCELERATION", "iso", value=3.5, limit=3.0))
-    assert m.kind == 0 and m.reason.startswith("LATERAL_ACCELERATION") and m.value == 3.5
+    m = event_message(SafetyEvent(0.0, "LATERAL_ACCELERATION", "iso", value=3.5, limit=3.0, source="vehicle"))
+    assert m.kind == safety_pb2.SafetyEvent.LATERAL_ACCELERATION and m.reason == "iso"
+    assert (m.value, m.limit, m.source) == (3.5, 3.0, "vehicle")
+    m = event_message(SafetyEvent(0.0, "LATERAL_JERK", "iso", value=-6.0, limit=5.0))
+    assert m.kind == safety_pb2.SafetyEvent.LATERAL_JERK and m.value == -6.0
     m = event_message(SafetyEvent(0.0, "STALE_INPUT", "x", value=math.nan, limit=math.inf))
     assert m.value == 0.0 and m.limit == 0.0
+    # every supervisor kind has its own schema value: nothing goes out unspecified
+    for k in EVENT_KINDS:
+        m = event_message(SafetyEvent(0.0, k, "r"))
+        assert m.kind != safety_pb2.SafetyEvent.KIND_UNSPECIFIED and safety_pb2.SafetyEvent.Kind.Name(m.kind) == k
+        assert m.reason == "r"
+    # a name the schema does not know is not dropped: unspecified, name kept in the reason
+    m = event_message(SafetyEvent(0.0, "FUTURE_MONITOR", "new"))
+    assert m.kind == safety_pb2.SafetyEvent.KIND_UNSPECIFIED and m.reason == "FUTURE_MONITOR: new"
+
+
+def test_latency_message_in_ms_and_finite_when_empty():
+    from schemas import metrics_pb2
+    from services.adapters.node import latency_message
+    from services.bus.typed import non_finite_fields
+
+    p = LatencyProbe()
+    p.sent(1, 0.0)
+    p.sent(2, 0.5)  # never answered once 3 is: lost
+    p.sent(3, 1.0)
+    p.received(1, 0.002)
+    p.received(3, 1.004)
+    m = latency_message(p.stats())
+    assert isinstance(m, metrics_pb2.LatencyStats)
+    assert m.samples == 2 and m.lost == 1
+    assert m.max_ms == pytest.approx(4.0) and m.mean_ms == pytest.approx(3.0)
+    assert m.p50_ms == pytest.approx(3.0) and 3.0 < m.p99_ms <= 4.0
+    assert m.window_s == pytest.approx(1.002)
+    empty = latency_message(LatencyProbe().stats())
+    assert empty.samples == 0 and empty.p50_ms == 0.0 and empty.max_ms == 0.0 and not non_finite_fields(empty)

@@ -151,8 +151,10 @@ def test_assistance_kill_fades_torque_within_100ms(tmp_path):
 
 
 @pytest.mark.slow
-def test_estop_event_latency_probe_and_events(tmp_path):
-    from schemas import health_pb2, safety_pb2
+def test_estop_command_latency_topic_and_events(tmp_path):
+    """E-stop and release as SafetyCommand on safety/command, reported as SafetyEvents; a stop
+    *event* on safety/event is a report and does not stop; the probe's LatencyStats on metrics/latency."""
+    from schemas import metrics_pb2, safety_pb2
     from services.bus import keys
     from services.bus.config import open_session
     from services.bus.liveliness import wait_for_services, wait_matching
@@ -163,11 +165,11 @@ def test_estop_event_latency_probe_and_events(tmp_path):
     ep = router.endpoint
     procs = []
     session = open_session(ep)
-    events, health = [], []
+    events, latency = [], []
     sub_ev = TypedSubscriber(session, keys.safety_event(RIG), safety_pb2.SafetyEvent,
                              lambda m, k, n: events.append(m))
-    sub_h = TypedSubscriber(session, keys.health(RIG, "udp-adapter"), health_pb2.ServiceHealth,
-                            lambda m, k, n: health.append(m))
+    sub_lat = TypedSubscriber(session, keys.metrics_latency(RIG), metrics_pb2.LatencyStats,
+                              lambda m, k, n: latency.append(m))
     try:
         adapter = subprocess.Popen(
             [sys.executable, "-m", "services.adapters.node", "--rig", RIG, "--router", ep, "--source", "udp",
@@ -187,37 +189,62 @@ def test_estop_event_latency_probe_and_events(tmp_path):
         _readline(assist, "READY")
         _wait_rows(log, lambda r: len(r) > 100 and r[-1][1] == -1.5)
 
-        # operator e-stop on the safety topic: latched zero
-        pub = TypedPublisher(session, keys.safety_event(RIG), safety_pb2.SafetyEvent, sender="session")
+        # a stop *event* is a report, not an order: published first (same session, same priority,
+        # so it reaches the adapter before the command), it must not be what latches the stop
+        evp = TypedPublisher(session, keys.safety_event(RIG), safety_pb2.SafetyEvent, sender="launcher")
+        pub = TypedPublisher(session, keys.safety_command(RIG), safety_pb2.SafetyCommand, sender="session")
+        wait_matching(evp, 20)
         wait_matching(pub, 20)
+        evp.put(safety_pb2.SafetyEvent(kind=safety_pb2.SafetyEvent.EMERGENCY_STOP, reason="old-style report",
+                                       source="estop"))
+        # operator e-stop on the command topic: latched zero
         t_stop = time.monotonic()
-        pub.put(safety_pb2.SafetyEvent(kind=safety_pb2.SafetyEvent.EMERGENCY_STOP, reason="operator key"))
+        pub.put(safety_pb2.SafetyCommand(command=safety_pb2.SafetyCommand.EMERGENCY_STOP, reason="operator key",
+                                         operator="alice"))
         rows = _wait_rows(log, lambda r: any(t > t_stop and tq == 0.0 for t, tq in r))
         t_zero = next(t for t, tq in rows if t > t_stop and tq == 0.0)
         assert t_zero - t_stop < 0.1
         rows = _wait_rows(log, lambda r: r[-1][0] > t_zero + 0.3)
         assert all(tq == 0.0 for t, tq in rows if t > t_zero)  # latched although the assistance still asks
-        pub.put(safety_pb2.SafetyEvent(kind=safety_pb2.SafetyEvent.RESUMED, reason="operator", source="estop"))
+        # an unknown command value is ignored: the stop stays latched (the release below is what
+        # restores the torque, and it is reported once)
+        pub.put(safety_pb2.SafetyCommand(command=7, reason="garbage", operator="alice"))
+        pub.put(safety_pb2.SafetyCommand(command=safety_pb2.SafetyCommand.RELEASE, reason="operator",
+                                         operator="bob"))
         _wait_rows(log, lambda r: r[-1][1] == -1.5)
 
-        # the latency probe is published with the health counters
+        # the adapter reported what it did on each command, naming the operator
         deadline = time.monotonic() + 10
-        while time.monotonic() < deadline and not any("n=" in h.detail and " n=0 " not in h.detail
-                                                      for h in health):
+        mine = []
+        while time.monotonic() < deadline:
+            mine = [(e.kind, e.source, e.reason) for e in list(events) if e.header.sender == "udp-adapter"
+                    and e.kind in (safety_pb2.SafetyEvent.EMERGENCY_STOP, safety_pb2.SafetyEvent.RESUMED)
+                    and e.source == "command"]
+            if len(mine) >= 2:
+                break
+            time.sleep(0.02)
+        assert mine == [(safety_pb2.SafetyEvent.EMERGENCY_STOP, "command", "alice (session): operator key"),
+                        (safety_pb2.SafetyEvent.RESUMED, "command", "bob (session): operator")], mine
+
+        # the latency probe is published on metrics/latency (~1 Hz)
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and not any(m.samples > 100 for m in list(latency)):
             time.sleep(0.05)
-        detail = [h.detail for h in health if "rtt_ms" in h.detail][-1]
-        m = re.search(r"p50=([\d.]+) p99=([\d.]+) max=([\d.]+) n=(\d+)", detail)
-        assert m and int(m.group(4)) > 100, detail
-        p50, p99 = float(m.group(1)), float(m.group(2))
-        print(f"\nlatency probe: {detail}")
-        assert 0.0 < p50 <= p99 < 100.0
-        kinds = {e.kind for e in events if e.header.sender == "udp-adapter"}
-        assert safety_pb2.SafetyEvent.EMERGENCY_STOP in kinds and safety_pb2.SafetyEvent.RESUMED in kinds
+        full = [m for m in list(latency) if m.samples > 100]
+        assert full, [(m.samples, m.p50_ms) for m in latency]
+        m = full[-1]
+        print(f"\nlatency probe: p50 {m.p50_ms:.3f} p99 {m.p99_ms:.3f} max {m.max_ms:.3f} mean {m.mean_ms:.3f} ms, "
+              f"n={m.samples} lost={m.lost} window {m.window_s:.2f} s")
+        assert m.header.sender == "udp-adapter" and m.header.stamp_ns > 0
+        assert 0.0 < m.p50_ms <= m.p99_ms <= m.max_ms < 100.0 and 0.0 < m.mean_ms <= m.max_ms
+        assert 0.0 < m.window_s < 60.0 and m.lost >= 0
+        seqs = [x.header.seq for x in latency]
+        assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
     finally:
         for p in reversed(procs):
             _stop(p)
         sub_ev.undeclare()
-        sub_h.undeclare()
+        sub_lat.undeclare()
         session.close()
         router.stop()
 

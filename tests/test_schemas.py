@@ -71,7 +71,8 @@ def test_topic_messages_start_with_the_header():
         assert field.message_type is header_pb2.Header.DESCRIPTOR
     for required in ("VehicleState", "RoadPreview", "DriverInput", "AssistCommand", "AssistApplied",
                      "SafetyEvent", "MetricsLive", "TrialSummary", "IdentifiedModel", "IdentRequest",
-                     "IdentReply", "SessionControl", "ClockTick", "ServiceHealth"):
+                     "IdentReply", "SessionControl", "ClockTick", "ServiceHealth", "SafetyCommand",
+                     "LatencyStats"):
         assert required in names
 
 
@@ -104,7 +105,8 @@ def test_key_table_matches_keys_module():
     documented = {k.replace("<rig>", rig) for k in rows}
     built = {keys.road_preview(rig), keys.vehicle_state(rig), keys.driver_input(rig),
              keys.assist_command(rig), keys.assist_applied(rig), keys.safety_event(rig),
-             keys.metrics_live(rig), keys.metrics_trial(rig), keys.ident_model(rig),
+             keys.safety_command(rig), keys.metrics_live(rig), keys.metrics_trial(rig),
+             keys.metrics_latency(rig), keys.ident_model(rig),
              keys.ident_run(rig), keys.session_control(rig), keys.clock_tick(rig),
              keys.health(rig, "<service>".strip("<>")).replace("/service", "/<service>"),
              keys.alive(rig, "service").replace("/service", "/<service>")}
@@ -117,6 +119,49 @@ def test_key_table_matches_keys_module():
             assert "ident/run" in key or "alive/" in key, key
             continue
         assert f"`{cls.DESCRIPTOR.name}`" in cell, (key, cell)
+
+
+def test_safety_enums_are_append_only():
+    """Recorded numbers keep their meaning: values are only ever added, never renumbered."""
+    from schemas import safety_pb2
+
+    kinds = {"KIND_UNSPECIFIED": 0, "TORQUE_LIMIT": 1, "RATE_LIMIT": 2, "DRIVER_OVERRIDE": 3, "STALE_INPUT": 4,
+             "NON_FINITE_INPUT": 5, "BAD_MESSAGE": 6, "SERVICE_RESTART": 7, "EMERGENCY_STOP": 8, "RESUMED": 9,
+             "LATERAL_ACCELERATION": 10, "LATERAL_JERK": 11}
+    assert dict(safety_pb2.SafetyEvent.Kind.items()) == kinds
+    assert dict(safety_pb2.SafetyCommand.Command.items()) == {"COMMAND_UNSPECIFIED": 0, "EMERGENCY_STOP": 1,
+                                                              "RELEASE": 2}
+    fields = {f.name: f.number for f in safety_pb2.SafetyCommand.DESCRIPTOR.fields}
+    assert fields == {"header": 1, "command": 2, "reason": 3, "operator": 4}
+
+
+def test_recorder_writes_the_new_topics_with_their_types(tmp_path):
+    """safety/command and metrics/latency reach typed MCAP channels through keys.message_type."""
+    from schemas import metrics_pb2, safety_pb2
+    from services.bus.typed import make_header_fields
+    from services.recorder.reader import iter_messages, topics
+    from services.recorder.writer import RecordingWriter
+
+    rig = "rigA"
+    assert keys.message_type(keys.safety_command(rig)) is safety_pb2.SafetyCommand
+    assert keys.message_type(keys.metrics_latency(rig)) is metrics_pb2.LatencyStats
+    cmd = make_header_fields(safety_pb2.SafetyCommand(command=safety_pb2.SafetyCommand.EMERGENCY_STOP,
+                                                      reason="key", operator="alice"), seq=1, sender="session")
+    lat = make_header_fields(metrics_pb2.LatencyStats(p50_ms=0.4, p99_ms=1.2, max_ms=5.0, mean_ms=0.5,
+                                                      samples=2000, lost=3, window_s=2.0), seq=1, sender="udp-adapter")
+    path = tmp_path / "r.mcap"
+    w = RecordingWriter(path)
+    assert w.write(keys.safety_command(rig), cmd.SerializeToString(), 1)
+    assert w.write(keys.metrics_latency(rig), lat.SerializeToString(), 2)
+    # a SafetyEvent sent on the command topic is not taken for a command: raw channel
+    ev = make_header_fields(safety_pb2.SafetyEvent(kind=safety_pb2.SafetyEvent.EMERGENCY_STOP, reason="x",
+                                                   source="estop"), seq=2, sender="old")
+    assert not w.write(keys.safety_command(rig), ev.SerializeToString(), 3)
+    stats = w.close()
+    assert stats.topics[keys.safety_command(rig)].raw == 1
+    recs = [(r.topic, r.message) for r in iter_messages(path)]
+    assert recs == [(keys.safety_command(rig), cmd), (keys.metrics_latency(rig), lat)]
+    assert topics(path)[keys.raw_channel(keys.safety_command(rig))] == 1
 
 
 def test_bad_key_chunks_raise_input_error():

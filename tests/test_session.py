@@ -128,7 +128,7 @@ def test_lab_profile_is_valid():
 
 @pytest.mark.slow
 def test_session_records_trial_with_metadata_and_shows_indicators(tmp_path):
-    from schemas import metrics_pb2, session_pb2
+    from schemas import metrics_pb2, safety_pb2, session_pb2
     from services.bus import keys
     from services.bus.config import open_session
     from services.bus.router import spawn_router
@@ -143,6 +143,9 @@ def test_session_records_trial_with_metadata_and_shows_indicators(tmp_path):
     s = open_session(router.endpoint)
     got = []
     sub = TypedSubscriber(s, keys.session_control(rig), session_pb2.SessionControl, lambda m, k, n: got.append(m))
+    commands = []
+    sub_cmd = TypedSubscriber(s, keys.safety_command(rig), safety_pb2.SafetyCommand,
+                              lambda m, k, n: commands.append(m))
     live = TypedPublisher(s, keys.metrics_live(rig), metrics_pb2.MetricsLive, sender="metrics")
     stop = threading.Event()
 
@@ -155,8 +158,9 @@ def test_session_records_trial_with_metadata_and_shows_indicators(tmp_path):
     try:
         p = subprocess.run(
             [sys.executable, "-m", "services.cli", "session", "--participant", "P07", "--condition", "shared50",
-             "--trial", "3", "--profile", str(profile), "--duration", "1.5", "--summary-wait", "0"],
-            capture_output=True, text=True, timeout=60, cwd=REPO, stdin=subprocess.DEVNULL,
+             "--trial", "3", "--profile", str(profile), "--duration", "1.5", "--summary-wait", "0",
+             "--operator", "tester"],
+            capture_output=True, text=True, timeout=60, cwd=REPO, input="e\nr\n",
             env={**os.environ, "PYTHONPATH": str(REPO)})
     finally:
         stop.set()
@@ -175,6 +179,15 @@ def test_session_records_trial_with_metadata_and_shows_indicators(tmp_path):
         assert "P07" in meta and "shared50" in meta
         recs = [r for r in iter_messages(path) if r.topic.endswith("session/control")]
         assert [r.message.command for r in recs] == [c[0] for c in cmds]
+        # operator keys e, r: SafetyCommands on safety/command (not events), recorded with their type
+        assert "EMERGENCY STOP sent" in p.stdout and "emergency stop release sent" in p.stdout
+        want = [(safety_pb2.SafetyCommand.EMERGENCY_STOP, "tester", "session"),
+                (safety_pb2.SafetyCommand.RELEASE, "tester", "session")]
+        assert [(c.command, c.operator, c.header.sender) for c in commands] == want
+        recs = [r for r in iter_messages(path) if r.topic == keys.safety_command(rig)]
+        assert all(isinstance(r.message, safety_pb2.SafetyCommand) for r in recs)
+        assert [(r.message.command, r.message.operator, r.message.header.sender) for r in recs] == want
+        assert not [r for r in iter_messages(path) if r.topic.startswith(keys.safety_event(rig))]
         # a second run with the same trial number refuses to overwrite
         p2 = subprocess.run(
             [sys.executable, "-m", "services.cli", "session", "--participant", "P07", "--condition", "shared50",
@@ -188,5 +201,6 @@ def test_session_records_trial_with_metadata_and_shows_indicators(tmp_path):
         assert p3.returncode == 2 and "'shared99' not in the plan" in p3.stderr
     finally:
         sub.undeclare()
+        sub_cmd.undeclare()
         s.close()
         router.stop()

@@ -24,11 +24,15 @@ key (``ecopilot/<rig>/``)  message        direction   fields used
 ``vehicle/state``          VehicleState   publish     the VehicleState fields the source provides
                                                       (only when ``has_vehicle``)
 ``assist/applied``         AssistApplied  publish     torque after the supervisor, requested, limits, cut
-``safety/event``           SafetyEvent    publish     every supervisor intervention
-``health/<service>``       ServiceHealth  publish     counters, latency probe (p50/p99/max) in ``detail``
+``safety/event``           SafetyEvent    publish     every supervisor intervention, including what it
+                                                      did on a command (EMERGENCY_STOP when the stop
+                                                      latches, RESUMED with source ``"command"``)
+``metrics/latency``        LatencyStats   publish     latency probe, ~1 Hz: p50_ms, p99_ms, max_ms,
+                                                      mean_ms, samples, lost, window_s [s]
+``health/<service>``       ServiceHealth  publish     counters; mode and event counts in ``detail``
 ``assist/command``         AssistCommand  subscribe   torque [N m] (total), step
-``safety/event``           SafetyEvent    subscribe   EMERGENCY_STOP from another sender latches the
-                                                      e-stop; RESUMED with source ``"estop"`` clears it
+``safety/command``         SafetyCommand  subscribe   EMERGENCY_STOP latches the e-stop, RELEASE
+                                                      clears it (reason, operator go in the event)
 ``alive/assistance``       liveliness     subscribe   token gone: fade starts at once
 =========================  =============  ==========  ==================================================
 

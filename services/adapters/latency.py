@@ -6,7 +6,9 @@ sample (the vehicle step, or the driver-input sequence number) and
 command carries the key it answers (``AssistCommand.step``), the match is
 exact; otherwise ``received(None, t)`` pairs the command with the oldest
 publication not yet answered (an upper bound of the round trip).
-Statistics (p50, p99, max) are over the last ``window`` round trips.
+Statistics (p50, p99, max, mean, and the time the window spans) are over the last ``window``
+round trips; the adapter node publishes them about once a second as ``ecopilot.v1.LatencyStats``
+on ``ecopilot/<rig>/metrics/latency``.
 """
 
 from __future__ import annotations
@@ -22,18 +24,32 @@ from ..errors import InputError
 
 @dataclass(frozen=True)
 class LatencyStats:
-    """Round-trip statistics over the window [s]; NaN when empty."""
+    """Round-trip statistics over the window.
+
+    Attributes
+    ----------
+    count : int
+        Round trips in the window.
+    p50, p99, max, mean : float
+        Median, 99th percentile, largest and mean round trip [s]; NaN when ``count`` is 0.
+    unanswered : int
+        Publications never answered since the probe was created (cumulative).
+    span : float
+        Time from the earliest to the latest answer in the window [s] (0 with fewer than two).
+    """
 
     count: int
     p50: float
     p99: float
     max: float
     unanswered: int
+    mean: float = math.nan
+    span: float = 0.0
 
     def line(self) -> str:
-        """One line for logs and ``ServiceHealth.detail`` (milliseconds)."""
+        """One line for logs (milliseconds)."""
         return (f"rtt_ms p50={self.p50 * 1e3:.3f} p99={self.p99 * 1e3:.3f} max={self.max * 1e3:.3f} "
-                f"n={self.count} unanswered={self.unanswered}")
+                f"mean={self.mean * 1e3:.3f} n={self.count} unanswered={self.unanswered}")
 
 
 class LatencyProbe:
@@ -53,6 +69,7 @@ class LatencyProbe:
         if not isinstance(max_pending, int) or max_pending < 1:
             raise InputError(f"latency max_pending must be an integer >= 1, got {max_pending!r}")
         self._rtts: deque[float] = deque(maxlen=window)
+        self._answered_at: deque[float] = deque(maxlen=window)
         self._pending: OrderedDict[int, float] = OrderedDict()
         self._max_pending = max_pending
         self.unanswered = 0
@@ -86,12 +103,14 @@ class LatencyProbe:
         if not math.isfinite(rtt) or rtt < 0:
             return None
         self._rtts.append(rtt)
+        self._answered_at.append(t)
         return rtt
 
     def stats(self) -> LatencyStats:
-        """p50, p99 and max of the round trips in the window."""
+        """p50, p99, max, mean and time span of the round trips in the window."""
         if not self._rtts:
             return LatencyStats(0, math.nan, math.nan, math.nan, self.unanswered)
         a = np.fromiter(self._rtts, float)
         return LatencyStats(len(a), float(np.percentile(a, 50)), float(np.percentile(a, 99)),
-                            float(a.max()), self.unanswered)
+                            float(a.max()), self.unanswered, mean=float(a.mean()),
+                            span=float(max(self._answered_at) - min(self._answered_at)))

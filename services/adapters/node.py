@@ -12,14 +12,16 @@ Each control step (``--rate`` Hz, default 1000; a UDP source steps on every data
    ``assist/command`` (received on zenoh's thread, stamped on receipt with ``time.monotonic()``);
 4. write the bounded torque to the source, publish ``assist/applied`` and every supervisor
    event on ``safety/event``;
-5. once a second publish ``health/<service>`` with the counters and the latency probe
-   (round trip from the source-sample publication to the assistance command answering it:
-   p50/p99/max over the last 2000) in ``detail``.
+5. once a second publish ``metrics/latency`` (``LatencyStats`` of the latency probe: round trip
+   from the source-sample publication to the assistance command answering it, p50/p99/max/mean
+   over the last 2000) and update ``health/<service>`` (counters, mode, rejected datagrams and
+   commands, event counts in ``detail``).
 
 The assistance's liveliness token (``alive/<--assistance>``) disappearing starts the fade at
-once (about 10 ms after a kill instead of the 20 ms watchdog). An ``EMERGENCY_STOP``
-``SafetyEvent`` from any other sender latches the e-stop; a ``RESUMED`` event with
-``source = "estop"`` clears it.
+once (about 10 ms after a kill instead of the 20 ms watchdog). A ``SafetyCommand``
+``EMERGENCY_STOP`` on ``safety/command`` latches the e-stop and ``RELEASE`` clears it; the
+supervisor reports both as ``SafetyEvent`` (``EMERGENCY_STOP``, ``RESUMED`` with
+``source = "command"``) on ``safety/event``. The adapter does not act on ``safety/event``.
 
 Prints ``ecopilot-adapter ready service=<name> source=<kind> [udp=<host>:<port>]`` once the
 source is open and the bus declared. Stops on SIGTERM/SIGINT with zero torque.
@@ -31,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import sys
 import threading
 import time
@@ -40,7 +43,7 @@ from typing import Any
 
 from ..errors import EcopilotError, InputError
 from .contract import InputFrame, OutputFrame
-from .latency import LatencyProbe
+from .latency import LatencyProbe, LatencyStats
 from .safety import SafetyConfig, SafetyEvent, SafetyOutput, SafetySupervisor
 
 log = logging.getLogger("ecopilot.adapter")
@@ -97,20 +100,38 @@ def build_source(kind: str, args: argparse.Namespace, tables: dict[str, Any]):
     raise InputError(f"--source {kind!r} is not one of {', '.join(SOURCES)}")
 
 
-def event_message(ev: SafetyEvent):
-    """``ecopilot.v1.SafetyEvent`` for a supervisor event (kinds the schema lacks: KIND_UNSPECIFIED)."""
-    import math
+def _finite(x: float) -> float:
+    return x if math.isfinite(x) else 0.0
 
+
+def event_message(ev: SafetyEvent):
+    """``ecopilot.v1.SafetyEvent`` for a supervisor event.
+
+    Every kind of :data:`~services.adapters.safety.EVENT_KINDS` is a value of
+    ``SafetyEvent.Kind`` (checked by the tests); a name the schema does not know would go out as
+    ``KIND_UNSPECIFIED`` with the name at the start of ``reason`` rather than be dropped.
+    Non-finite ``value``/``limit`` (not applicable) are sent as 0.
+    """
     from schemas import safety_pb2
 
     names = safety_pb2.SafetyEvent.Kind.keys()
-    kind = safety_pb2.SafetyEvent.Kind.Value(ev.kind) if ev.kind in names else 0
-    reason = ev.reason if ev.kind in names else f"{ev.kind}: {ev.reason}"
-    return safety_pb2.SafetyEvent(
-        kind=kind, reason=reason, source=ev.source,
-        value=ev.value if math.isfinite(ev.value) else 0.0,
-        limit=ev.limit if math.isfinite(ev.limit) else 0.0,
-    )
+    known = ev.kind in names and ev.kind != "KIND_UNSPECIFIED"
+    kind = safety_pb2.SafetyEvent.Kind.Value(ev.kind) if known else safety_pb2.SafetyEvent.KIND_UNSPECIFIED
+    reason = ev.reason if known else f"{ev.kind}: {ev.reason}"
+    return safety_pb2.SafetyEvent(kind=kind, reason=reason, source=ev.source,
+                                  value=_finite(ev.value), limit=_finite(ev.limit))
+
+
+def latency_message(st: LatencyStats):
+    """``ecopilot.v1.LatencyStats`` (milliseconds) for the probe's statistics (zeros when empty)."""
+    from schemas import metrics_pb2
+
+    def ms(x: float) -> float:
+        return _finite(x) * 1e3 if st.count else 0.0
+
+    return metrics_pb2.LatencyStats(p50_ms=ms(st.p50), p99_ms=ms(st.p99), max_ms=ms(st.max),
+                                    mean_ms=ms(st.mean), samples=st.count, lost=st.unanswered,
+                                    window_s=_finite(st.span))
 
 
 class AdapterNode:
@@ -127,6 +148,7 @@ class AdapterNode:
         self.steps = 0
         self.frames = 0
         self.out_seq = 0
+        self.bad_commands = 0
         self.last_frame: InputFrame | None = None
 
     # ---------------------------------------------------------------- bus callbacks
@@ -139,16 +161,22 @@ class AdapterNode:
             else:
                 self.probe.received(None, now)
 
-    def on_safety(self, msg, key, recv_ns) -> None:
+    def on_command(self, msg, key, recv_ns) -> None:
+        """A ``SafetyCommand``: latch or release the e-stop (reported by the supervisor's events)."""
         from schemas import safety_pb2
 
-        if msg.header.sender == self.service:
-            return
+        who = msg.operator or msg.header.sender
+        reason = f"{who} ({msg.header.sender}): {msg.reason}" if msg.reason else f"{who} ({msg.header.sender})"
         with self.lock:
-            if msg.kind == safety_pb2.SafetyEvent.EMERGENCY_STOP:
-                self.sup.emergency_stop(reason=f"{msg.header.sender}: {msg.reason}")
-            elif msg.kind == safety_pb2.SafetyEvent.RESUMED and msg.source == "estop":
-                self.sup.clear_emergency_stop(reason=f"{msg.header.sender}: {msg.reason}")
+            if msg.command == safety_pb2.SafetyCommand.EMERGENCY_STOP:
+                self.sup.emergency_stop(reason=reason)
+                return
+            if msg.command == safety_pb2.SafetyCommand.RELEASE:
+                self.sup.clear_emergency_stop(reason=reason)
+                return
+            self.bad_commands += 1
+        log.warning("%s: command %d from %s ignored (neither EMERGENCY_STOP nor RELEASE)",
+                    key, msg.command, msg.header.sender)
 
     def on_alive(self, name: str, up: bool) -> None:
         if name == self.assistance and not up:
@@ -157,7 +185,7 @@ class AdapterNode:
 
     # ---------------------------------------------------------------- run
     def start(self, router: list[str]) -> None:
-        from schemas import assist_pb2, driver_pb2, safety_pb2, vehicle_pb2
+        from schemas import assist_pb2, driver_pb2, metrics_pb2, safety_pb2, vehicle_pb2
         from services.bus import keys
         from services.bus.config import open_session
         from services.bus.liveliness import AliveMonitor, declare_alive
@@ -171,9 +199,11 @@ class AdapterNode:
         self.pub_vehicle = TypedPublisher(s, keys.vehicle_state(self.rig), vehicle_pb2.VehicleState, sender=sv)
         self.pub_applied = TypedPublisher(s, keys.assist_applied(self.rig), assist_pb2.AssistApplied, sender=sv)
         self.pub_event = TypedPublisher(s, keys.safety_event(self.rig), safety_pb2.SafetyEvent, sender=sv)
+        self.pub_latency = TypedPublisher(s, keys.metrics_latency(self.rig), metrics_pb2.LatencyStats, sender=sv)
         self.sub_assist = TypedSubscriber(s, keys.assist_command(self.rig), assist_pb2.AssistCommand,
                                           self.on_assist)
-        self.sub_safety = TypedSubscriber(s, keys.safety_event(self.rig), safety_pb2.SafetyEvent, self.on_safety)
+        self.sub_command = TypedSubscriber(s, keys.safety_command(self.rig), safety_pb2.SafetyCommand,
+                                           self.on_command)
         self.alive = AliveMonitor(s, self.rig, self.on_alive)
         self.health = HealthReporter(s, self.rig, sv)
         self.token = declare_alive(s, self.rig, sv)
@@ -223,23 +253,31 @@ class AdapterNode:
             self.pub_event.put(event_message(ev))
         return out
 
+    def publish_latency(self) -> None:
+        """Publish the latency probe's statistics on ``metrics/latency``."""
+        with self.lock:
+            st = self.probe.stats()
+        f = self.last_frame
+        self.pub_latency.put(latency_message(st), sim_time=f.t if f is not None else 0.0)
+
     def update_health(self) -> None:
         from schemas import health_pb2
 
         with self.lock:
-            st = self.probe.stats()
             counters = {k: v for k, v in self.sup.counters.items() if v}
             mode = self.sup.mode
+            bad_commands = self.bad_commands
         m = self.health.msg
-        m.received = self.frames + self.sub_assist.stats.received
+        subs = (self.sub_assist.stats, self.sub_command.stats)
+        m.received = self.frames + sum(st.received for st in subs)
         m.published = self.pub_driver.seq + self.pub_applied.seq
-        m.decode_errors = self.sub_assist.stats.decode_errors
-        m.non_finite = self.sub_assist.stats.non_finite
+        m.decode_errors = sum(st.decode_errors for st in subs)
+        m.non_finite = sum(st.non_finite for st in subs)
         m.sequence_gaps = self.sub_assist.stats.sequence_gaps
         codec = getattr(self.src, "codec", None)
         bad = sum(codec.rejected.values()) if codec is not None else 0
         m.state = health_pb2.ServiceHealth.READY if mode == "active" else health_pb2.ServiceHealth.DEGRADED
-        m.detail = f"{st.line()} mode={mode} bad_datagrams={bad} events={counters}"
+        m.detail = f"mode={mode} bad_datagrams={bad} bad_commands={bad_commands} events={counters}"
 
     def run(self, stop: threading.Event) -> None:
         event_driven = getattr(self.src, "name", "") == "udp"
@@ -257,6 +295,7 @@ class AdapterNode:
             now = time.monotonic()
             if now >= next_health:
                 self.update_health()
+                self.publish_latency()
                 next_health = now + 1.0
             if now >= next_t:
                 next_t = max(next_t + self.period, now)  # late: no burst to catch up
@@ -280,6 +319,7 @@ class AdapterNode:
             pass
         self.src.close()
         try:
+            self.publish_latency()
             self.update_health()
             self.health.msg.state = 4  # STOPPING
             self.health.publish()

@@ -41,9 +41,8 @@ from typing import Any, Mapping
 
 from ..errors import InputError
 
-#: Event kinds. The first nine are the names of ``ecopilot.v1.SafetyEvent.Kind``;
-#: the ISO 11270 monitors add two more (published with kind KIND_UNSPECIFIED
-#: and the name in the reason when the schema lacks them).
+#: Event kinds: names of ``ecopilot.v1.SafetyEvent.Kind`` (the ISO 11270 monitors are
+#: ``LATERAL_ACCELERATION`` and ``LATERAL_JERK``).
 EVENT_KINDS = (
     "TORQUE_LIMIT", "RATE_LIMIT", "DRIVER_OVERRIDE", "STALE_INPUT", "NON_FINITE_INPUT",
     "BAD_MESSAGE", "SERVICE_RESTART", "EMERGENCY_STOP", "RESUMED",

@@ -36,8 +36,10 @@ TOPICS: dict[str, type[Message]] = {
     "assist/command": assist_pb2.AssistCommand,
     "assist/applied": assist_pb2.AssistApplied,
     "safety/event": safety_pb2.SafetyEvent,
+    "safety/command": safety_pb2.SafetyCommand,
     "metrics/live": metrics_pb2.MetricsLive,
     "metrics/trial": metrics_pb2.TrialSummary,
+    "metrics/latency": metrics_pb2.LatencyStats,
     "ident/model": ident_pb2.IdentifiedModel,
     "session/control": session_pb2.SessionControl,
     "clock/tick": clock_pb2.ClockTick,
@@ -95,6 +97,11 @@ def safety_event(rig: str) -> str:
     return _key(rig, "safety/event")
 
 
+def safety_command(rig: str) -> str:
+    """``ecopilot/<rig>/safety/command`` (SafetyCommand)."""
+    return _key(rig, "safety/command")
+
+
 def metrics_live(rig: str) -> str:
     """``ecopilot/<rig>/metrics/live`` (MetricsLive)."""
     return _key(rig, "metrics/live")
@@ -103,6 +110,11 @@ def metrics_live(rig: str) -> str:
 def metrics_trial(rig: str) -> str:
     """``ecopilot/<rig>/metrics/trial`` (TrialSummary)."""
     return _key(rig, "metrics/trial")
+
+
+def metrics_latency(rig: str) -> str:
+    """``ecopilot/<rig>/metrics/latency`` (LatencyStats)."""
+    return _key(rig, "metrics/latency")
 
 
 def ident_model(rig: str) -> str:

@@ -13,8 +13,11 @@
        t<trial>.mcap``, metadata participant/condition/trial/note, the profile and plan attached)
        unless ``--no-record`` (then the profile's own recorder records);
     3. publish ``SessionControl START_TRIAL`` with the metadata on ``session/control``;
-    4. show progress, the live indicators (``metrics/live``) and every safety event on the
-       terminal; keys (then Enter): ``e`` emergency stop, ``r`` release it, ``q`` end the trial;
+    4. show progress, the live indicators (``metrics/live``), the adapter's round trip
+       (``metrics/latency``) and every safety event (``safety/event``) on the terminal; keys
+       (then Enter): ``e`` emergency stop, ``r`` release it (a ``SafetyCommand`` on
+       ``safety/command`` with ``--operator``; the adapters report what they did as safety
+       events), ``q`` end the trial;
     5. at the end of the duration, on ``q`` or Ctrl-C: publish ``STOP_TRIAL``, print the trial
        summary if the metrics service sends one, stop the recorder cleanly (its file finished).
 """
@@ -22,6 +25,7 @@
 from __future__ import annotations
 
 import argparse
+import getpass
 import json
 import os
 import queue
@@ -110,7 +114,31 @@ def _fmt_indicators(m) -> str:
             f"|y_CG| max {i.lateral_error_max:.2f} m")
 
 
+def _fmt_latency(m) -> str:
+    if not m.samples:
+        return "rtt: no round trip yet"
+    return f"rtt p50 {m.p50_ms:.2f} p99 {m.p99_ms:.2f} max {m.max_ms:.2f} ms"
+
+
+def _kind_name(kind: int) -> str:
+    from schemas import safety_pb2
+
+    try:
+        return safety_pb2.SafetyEvent.Kind.Name(kind)
+    except ValueError:
+        return f"kind {kind}"
+
+
+def _default_operator() -> str:
+    try:
+        return getpass.getuser()
+    except (OSError, KeyError):
+        return "operator"
+
+
 def _session(args: argparse.Namespace) -> int:
+    import zenoh
+
     from schemas import metrics_pb2, safety_pb2, session_pb2
     from services.bus import keys
     from services.bus.config import open_session
@@ -138,6 +166,9 @@ def _session(args: argparse.Namespace) -> int:
         duration = 120.0
     if not duration > 0:
         raise InputError(f"--duration {duration!r} must be > 0 s")
+    operator = args.operator if args.operator is not None else _default_operator()
+    if not operator.strip() or "\n" in operator:
+        raise InputError(f"--operator {operator!r} must be a non-empty name on one line")
     rig = prof.rig
     router = _router_endpoint(prof, args.router)
     out_dir = Path(args.out or sess.get("out", "recordings"))
@@ -150,8 +181,10 @@ def _session(args: argparse.Namespace) -> int:
             print(f"waiting for {', '.join(wait_for)} on rig {rig} ...", flush=True)
             wait_for_services(session, rig, wait_for, float(sess.get("wait_timeout", 30.0)))
         ctl = TypedPublisher(session, keys.session_control(rig), session_pb2.SessionControl, sender="session")
-        evp = TypedPublisher(session, keys.safety_event(rig), safety_pb2.SafetyEvent, sender="session")
+        cmdp = TypedPublisher(session, keys.safety_command(rig), safety_pb2.SafetyCommand, sender="session",
+                              priority=zenoh.Priority.REAL_TIME, express=True)
         live: list[Any] = []
+        latency: list[Any] = []
         summary: list[Any] = []
         events: queue.Queue = queue.Queue()
         subs = [
@@ -160,6 +193,8 @@ def _session(args: argparse.Namespace) -> int:
                             lambda m, k, n: summary.append(m)),
             TypedSubscriber(session, keys.safety_event(rig), safety_pb2.SafetyEvent,
                             lambda m, k, n: events.put(m)),
+            TypedSubscriber(session, keys.metrics_latency(rig), metrics_pb2.LatencyStats,
+                            lambda m, k, n: latency.append(m)),
         ]
         path = None
         if not args.no_record:
@@ -203,27 +238,29 @@ def _session(args: argparse.Namespace) -> int:
                 k = keys_thread.q.get(timeout=min(0.1, max(0.0, t0 + duration - now)))
             except queue.Empty:
                 k = None
-            if k == "e":
-                evp.put(safety_pb2.SafetyEvent(kind=safety_pb2.SafetyEvent.EMERGENCY_STOP,
-                                               reason="operator key", source="estop"))
-                print("EMERGENCY STOP sent", flush=True)
-            elif k == "r":
-                evp.put(safety_pb2.SafetyEvent(kind=safety_pb2.SafetyEvent.RESUMED,
-                                               reason="operator released the emergency stop", source="estop"))
-                print("emergency stop released", flush=True)
+            if k in ("e", "r"):
+                estop = k == "e"
+                cmdp.put(safety_pb2.SafetyCommand(
+                    command=safety_pb2.SafetyCommand.EMERGENCY_STOP if estop else safety_pb2.SafetyCommand.RELEASE,
+                    reason="operator key" if estop else "operator released the emergency stop",
+                    operator=operator))
+                what = "EMERGENCY STOP sent" if estop else "emergency stop release sent"
+                if not cmdp.matching:
+                    what += f" -- WARNING: nobody subscribes to {keys.safety_command(rig)} (no adapter running?)"
+                print(what, flush=True)
             elif k == "q":
                 ended_by = "operator"
                 break
             while not events.empty():
                 ev = events.get()
                 if ev.header.sender != "session":
-                    name = safety_pb2.SafetyEvent.Kind.Name(ev.kind)
-                    print(f"  safety {name} from {ev.header.sender}: {ev.reason}", flush=True)
+                    print(f"  safety {_kind_name(ev.kind)} from {ev.header.sender}: {ev.reason}", flush=True)
             if time.monotonic() >= next_print:
                 el = time.monotonic() - t0
                 bar = "#" * int(20 * el / duration)
                 ind = _fmt_indicators(live[-1]) if live else "no live indicators yet"
-                print(f"[{bar:<20s}] {el:6.1f}/{duration:g} s  {ind}", flush=True)
+                rtt = f"  {_fmt_latency(latency[-1])}" if latency else ""
+                print(f"[{bar:<20s}] {el:6.1f}/{duration:g} s  {ind}{rtt}", flush=True)
                 next_print += 1.0
         if stop.is_set():
             ended_by = "signal"
@@ -276,6 +313,8 @@ def register(subparsers) -> None:
     s.add_argument("--router", default=None, help="router endpoint (default: from the profile)")
     s.add_argument("--out", default=None, help="recordings directory (default: [session] out)")
     s.add_argument("--note", default="", help="operator note recorded with the trial")
+    s.add_argument("--operator", default=None,
+                   help="name put in the e-stop/release SafetyCommand (default: the login name)")
     s.add_argument("--no-record", action="store_true", help="do not start a recorder for this trial")
     s.add_argument("--summary-wait", type=float, default=2.0, help="s to wait for the metrics trial summary")
     s.set_defaults(func=_session)
