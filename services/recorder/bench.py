@@ -42,8 +42,8 @@ import time
 from pathlib import Path
 
 #: Messages per run: quick (under ~20 s on 2 shared cores) and full (under ~90 s).
-QUICK_COUNT = 150_000
-FULL_COUNT = 1_000_000
+QUICK_COUNT = 60_000
+FULL_COUNT = 500_000
 PUBLISH_PREFIX = "ecopilot-bench-publisher"
 SENDER = "bench"
 
