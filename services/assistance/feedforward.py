@@ -240,7 +240,7 @@ class TrajectoryGenerator:
             return ReferenceSeq(np.zeros(0), np.zeros(0), np.zeros((0, 6)))
         bad = np.flatnonzero(~np.isfinite(u))
         if bad.size:
-            raise InputError(f"curvature[{int(bad[0])}] must be finite, got {u[bad[0]]!r}")
+            raise InputError(f"curvature[{int(bad[0])}] must be finite, got {float(u[bad[0]])!r}")
         d = self._d
         if self._x is None:
             x0 = self._initial(float(u[0]))

@@ -82,7 +82,8 @@ class Dataset:
 
 
 def _check_uniform(t: np.ndarray, where: str, resample: str, rows: np.ndarray | None = None):
-    """Return (t_uniform, dt, note or None, index map) or raise."""
+    """Return (t_uniform, dt, note or None) or raise; ``rows`` maps samples to file lines."""
+    word = "line" if rows is not None else "sample"
     if t.size < 2:
         raise DatasetError(f"{where}: needs at least 2 samples, got {t.size}")
     d = np.diff(t)
@@ -90,7 +91,7 @@ def _check_uniform(t: np.ndarray, where: str, resample: str, rows: np.ndarray | 
     if bad.size:
         i = int(bad[0]) + 1
         row = int(rows[i]) if rows is not None else i
-        raise DatasetError(f"{where}: row {row}: t = {t[i]!r} s is not after the previous sample ({t[i - 1]!r} s); "
+        raise DatasetError(f"{where}: {word} {row}: t = {float(t[i])!r} s is not after the previous sample ({float(t[i - 1])!r} s); "
                            "time must increase strictly")
     dt = float(np.median(d))
     if np.max(np.abs(d - dt)) <= 1e-6 * dt + 1e-12:
@@ -98,13 +99,13 @@ def _check_uniform(t: np.ndarray, where: str, resample: str, rows: np.ndarray | 
     if resample == "reject":
         i = int(np.argmax(np.abs(d - dt))) + 1
         row = int(rows[i]) if rows is not None else i
-        raise DatasetError(f"{where}: row {row}: non-uniform sampling (step {d[i - 1]:.6g} s against the median "
+        raise DatasetError(f"{where}: {word} {row}: non-uniform sampling (step {d[i - 1]:.6g} s against the median "
                            f"{dt:.6g} s); resample it or allow resampling")
     big = np.flatnonzero(d > 10 * dt)
     if big.size:
         i = int(big[0]) + 1
         row = int(rows[i]) if rows is not None else i
-        raise DatasetError(f"{where}: row {row}: gap of {d[i - 1]:.6g} s (median step {dt:.6g} s); "
+        raise DatasetError(f"{where}: {word} {row}: gap of {d[i - 1]:.6g} s (median step {dt:.6g} s); "
                            "a gap over 10 steps is not interpolated, split the file")
     n = int(math.floor((t[-1] - t[0]) / dt + 1e-9)) + 1
     tu = t[0] + dt * np.arange(n)
@@ -140,7 +141,7 @@ def from_arrays(t, curvature, outputs: Mapping[str, np.ndarray] | None = None, *
             raise DatasetError(f"{source}: column {k} has {v.size} samples, t has {t.size}")
         bad = np.flatnonzero(~np.isfinite(v))
         if bad.size:
-            raise DatasetError(f"{source}: sample {int(bad[0])}: {k} = {v[bad[0]]!r} is not finite")
+            raise DatasetError(f"{source}: sample {int(bad[0])}: {k} = {float(v[bad[0]])!r} is not finite")
     tu, dt, note = _check_uniform(t, source, resample)
     notes = list(notes or [])
     if note:
@@ -240,7 +241,7 @@ def read_csv(path: str | Path, resample: str = "auto",
     finite = np.isfinite(arr)
     if not finite.all():
         k, j = map(int, np.argwhere(~finite)[0])
-        raise DatasetError(f"{p}: line {rows[k]}, column {names[j]}: {arr[k, j]!r} is not finite "
+        raise DatasetError(f"{p}: line {rows[k]}, column {names[j]}: {float(arr[k, j])!r} is not finite "
                            "(NaN/inf rows are not accepted; remove or fill them)")
     if progress:
         progress("read", 1.0)

@@ -620,7 +620,7 @@ def _identify(curvature, outputs, dt, order, split, starts, seed, nw_lag, output
     for name, col in [("curvature", u)] + [(k, Y[:, i]) for i, k in enumerate(names)]:
         bad = np.flatnonzero(~np.isfinite(col))
         if bad.size:
-            raise IdentificationError(f"{name}: non-finite value {col[bad[0]]!r} at sample {int(bad[0])}")
+            raise IdentificationError(f"{name}: non-finite value {float(col[bad[0]])!r} at sample {int(bad[0])}")
     N = u.size
     n_id = int(round(N * float(split)))
     need = max(50, 20 * (3 * n))
