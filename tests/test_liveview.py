@@ -237,3 +237,14 @@ def test_bridge_core_queue_bound_and_unwatched_channels():
     b.drain()
     assert b.stats.unknown_keys == 2
     b.close()
+
+
+def test_bench_liveview_short_run_delivers_everything():
+    """Five loop topics at 200 Hz for 0.5 s through the bridge: the client gets every message."""
+    from services.liveview.bench import bench_liveview
+
+    res = bench_liveview(seconds=0.5, rate=200.0)
+    assert res["liveview_published"] == 5 * 100
+    assert res["liveview_delivered"] == res["liveview_published"] and res["liveview_lost"] == 0
+    for k in ("liveview_msgs_per_s", "liveview_cpu_pct", "liveview_latency_p50_ms", "liveview_latency_p99_ms"):
+        assert res[k] is not None and res[k] > 0, k
