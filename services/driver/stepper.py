@@ -17,7 +17,7 @@ import math
 import numpy as np
 
 from ..errors import InputError
-from ..simulation.discrete import c2d_foh, c2d_zoh
+from ..simulation.discrete import c2d_foh, c2d_zoh, delay_line
 from .model import driver_matrices
 from .params import DriverParams
 
@@ -48,36 +48,12 @@ class DriverStepper:
             if dt > dp.tau_p + 1e-12:
                 raise InputError(f"dt = {dt} s exceeds tau_p = {dp.tau_p} s: the exact delay needs dt <= tau_p")
             dm = driver_matrices(dp, speed, "split")
-            nd = dm.A.shape[0]
             Phi_x, Gx = c2d_zoh(dm.A, dm.B[:, :4], dt)
             _, h0, h1 = c2d_foh(dm.A, dm.B[:, 4:5], dt)
-            h0, h1 = h0[:, 0], h1[:, 0]
-            ratio = dp.tau_p / dt
-            m = int(math.floor(ratio + 1e-9))
-            f = ratio - m
-            if f < 1e-9:
-                f = 0.0
-            L = m + 1
-            n = nd + L
-            Cu, Du = dm.C[1], dm.D[1, :4]     # command u_v = Cu x + Du u
-            Phi = np.zeros((n, n))
-            Gu = np.zeros((n, 4))
-            Phi[:nd, :nd] = Phi_x
-            Gu[:nd] = Gx
-            Phi[:nd, nd + m - 1] += h0 * (1 - f)
-            Phi[:nd, nd + m] += h0 * f
-            if m >= 2:
-                Phi[:nd, nd + m - 2] += h1 * (1 - f)
-            else:
-                Phi[:nd, :nd] += np.outer(h1 * (1 - f), Cu)
-                Gu[:nd] += np.outer(h1 * (1 - f), Du)
-            Phi[:nd, nd + m - 1] += h1 * f
-            Phi[nd, :nd] = Cu
-            Gu[nd] = Du
-            for i in range(1, L):
-                Phi[nd + i, nd + i - 1] = 1.0
-            self.Phi, self.Gu = Phi, Gu
-            self.C_torque = np.concatenate([dm.C[0], np.zeros(L)])
+            # the command u_v = C[1] x + D[1] u closes the loop through the delay line
+            self.Phi, self.Gu = delay_line(Phi_x, Gx, h0[:, 0], h1[:, 0], dm.C[1], dm.D[1, :4], dp.tau_p, dt)
+            self.C_torque = np.zeros(self.Phi.shape[0])
+            self.C_torque[: dm.A.shape[0]] = dm.C[0]
         self.n = self.Phi.shape[0]
         self.x = np.zeros(self.n)
 

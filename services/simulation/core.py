@@ -30,7 +30,7 @@ from ..errors import InputError
 from ..road.tracks import Track
 from ..vehicle.model import STATES, vehicle_road_matrices
 from ..vehicle.params import LS2N, VehicleParams
-from .discrete import Limits, c2d_foh, c2d_zoh, run_loop
+from .discrete import Limits, c2d_foh, c2d_zoh, delay_line, run_loop
 from .laws import AssistanceLaw, LawContext, NoAssist
 
 SCHEMES = ("monolithic", "cosim")
@@ -207,43 +207,15 @@ def _monolithic(sc: Scenario) -> _Loop:
         Phi, G0, G1 = c2d_foh(dvr.A, dvr.B[:, known], sc.dt)
         return _Loop(Phi=Phi, B_a=Ga[:, 0], G0=G0, G1=G1, iv=np.arange(6),
                      igd=dvr.states.index("driver_torque_state"))
-    # exact delay: augment with a delay line R[i] = u_v[k-1-i], i = 0..L-1
+    # exact delay: close the split model through a delay line of its command u_v
     idel = dvr.input_index("delayed_command")
-    cols = known + [idel]
-    Phi_x, H0, H1 = c2d_foh(dvr.A, dvr.B[:, cols], sc.dt)
-    ratio = sc.driver.tau_p / sc.dt
-    m = int(math.floor(ratio + 1e-9))
-    f = max(ratio - m, 0.0)
-    if f < 1e-9:
-        f = 0.0
-    L = m + 1
-    N = n + L
+    Phi_x, H0, H1 = c2d_foh(dvr.A, dvr.B[:, known + [idel]], sc.dt)
     ic = dvr.output_index("command")
-    Cc = dvr.C[ic]
-    Dc = dvr.D[ic, known]  # command feedthrough of the known inputs (theta_far)
-    Phi = np.zeros((N, N))
-    G0 = np.zeros((N, len(KNOWN)))
-    G1 = np.zeros((N, len(KNOWN)))
-    Phi[:n, :n] = Phi_x
-    G0[:n] = H0[:, :-1]
+    Phi, G0 = delay_line(Phi_x, H0[:, :-1], H0[:, -1], H1[:, -1], dvr.C[ic], dvr.D[ic, known],
+                         sc.driver.tau_p, sc.dt)
+    G1 = np.zeros_like(G0)
     G1[:n] = H1[:, :-1]
-    h0, h1 = H0[:, -1], H1[:, -1]
-    # delta_k = (1-f) R[m-1] + f R[m]
-    Phi[:n, n + m - 1] += h0 * (1 - f)
-    Phi[:n, n + m] += h0 * f
-    # delta_{k+1} = (1-f) u_v[k+1-m] + f R[m-1]; u_v[k+1-m] = R[m-2] if m >= 2 else u_v[k]
-    if m >= 2:
-        Phi[:n, n + m - 2] += h1 * (1 - f)
-    else:
-        Phi[:n, :n] += np.outer(h1 * (1 - f), Cc)
-        G0[:n] += np.outer(h1 * (1 - f), Dc)
-    Phi[:n, n + m - 1] += h1 * f
-    # shift: R'[0] = u_v[k] = Cc x + Dc u ; R'[i] = R[i-1]
-    Phi[n, :n] = Cc
-    G0[n] = Dc
-    for i in range(1, L):
-        Phi[n + i, n + i - 1] = 1.0
-    B_a = np.zeros(N)
+    B_a = np.zeros(Phi.shape[0])
     B_a[:n] = Ga[:, 0]
     return _Loop(Phi=Phi, B_a=B_a, G0=G0, G1=G1, iv=np.arange(6), igd=dvr.states.index("driver_torque_state"))
 

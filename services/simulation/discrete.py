@@ -52,6 +52,52 @@ def c2d_zoh(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.nda
     return E[:n, :n], E[:n, n:]
 
 
+def delay_line(
+    Phi_x: np.ndarray, G_x: np.ndarray, h0: np.ndarray, h1: np.ndarray,
+    c_cmd: np.ndarray, d_cmd: np.ndarray, delay: float, dt: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Close a discretised system through an exact delay line of one of its outputs.
+
+    The system ``x[k+1] = Phi_x x[k] + G_x u[k] + h0 w[k] + h1 w[k+1]`` is driven by the
+    delayed command ``w(t) = c(t - delay)`` (first-order held), where the command is the output
+    ``c[k] = c_cmd @ x[k] + d_cmd @ u[k]``. With ``delay = (m + f) dt`` (m >= 1 whole samples, f in
+    [0, 1)), ``w[k] = (1 - f) c[k-m] + f c[k-m-1]``. The delay line ``R[i] = c[k-1-i]``,
+    ``i = 0..m``, is appended to the state.
+
+    Returns ``(Phi, G)``, shapes ``(n + m + 1, n + m + 1)`` and ``(n + m + 1, len(u))``, of
+    ``X[k+1] = Phi X[k] + G u[k]``. Raises ValueError when ``delay < dt``.
+    """
+    n = Phi_x.shape[0]
+    ratio = delay / dt
+    m = int(np.floor(ratio + 1e-9))
+    if m < 1:
+        raise ValueError(f"delay {delay} s is shorter than the sample time {dt} s")
+    f = ratio - m
+    if f < 1e-9:
+        f = 0.0
+    L = m + 1
+    Phi = np.zeros((n + L, n + L))
+    G = np.zeros((n + L, G_x.shape[1]))
+    Phi[:n, :n] = Phi_x
+    G[:n] = G_x
+    # w[k] = (1-f) R[m-1] + f R[m]
+    Phi[:n, n + m - 1] += h0 * (1 - f)
+    Phi[:n, n + m] += h0 * f
+    # w[k+1] = (1-f) c[k+1-m] + f R[m-1], and c[k+1-m] = R[m-2] if m >= 2 else c[k]
+    if m >= 2:
+        Phi[:n, n + m - 2] += h1 * (1 - f)
+    else:
+        Phi[:n, :n] += np.outer(h1 * (1 - f), c_cmd)
+        G[:n] += np.outer(h1 * (1 - f), d_cmd)
+    Phi[:n, n + m - 1] += h1 * f
+    # shift: R'[0] = c[k], R'[i] = R[i-1]
+    Phi[n, :n] = c_cmd
+    G[n] = d_cmd
+    for i in range(1, L):
+        Phi[n + i, n + i - 1] = 1.0
+    return Phi, G
+
+
 @dataclass(frozen=True)
 class Limits:
     """Torque limits applied to the assistance: ``|a| <= cap`` [N m], ``|da/dt| <= slew`` [N m/s]."""
