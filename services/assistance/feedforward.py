@@ -25,8 +25,8 @@ API (for the assistance laws and the assistance service)
     back to the initial state (rest, or the steady state of ``curvature`` if ``start="steady"``).
 ``gen.swap_model(new_model, blend_time=0.5)``
     bumpless transfer: the new model's state is chosen to reproduce the current reference as
-    well as it can, and the remaining mismatch (value and, for the steering angle, slope) is
-    blended out with a critically damped ``(d0 + (d0/T + d1) t) exp(-t/T)`` over ``blend_time``.
+    well as it can, and the remaining mismatch (value, slope and second derivative of every
+    reference) is blended out with ``(d0 + c1 t + c2 t^2) exp(-t/T)``, ``T = blend_time`` [s].
 ``consistent=True``
     ``delta_d_dot_ref`` is the exact derivative of ``delta_d_ref`` (``C_delta (A x + B rho)``),
     ``psi_L_ref = -beta_ref`` and ``y_L_ref = -l_s beta_ref`` (so ``y_CG_ref = 0``);
@@ -197,13 +197,11 @@ class TrajectoryGenerator:
         if self.consistent:
             dot = (X @ d.A.T + np.outer(u, d.B)) @ d.C[_I_DELTA]
         if self._blend is not None and kb is not None:
-            d0, d1, T, _ = self._blend
+            d0, c1, c2, T, _ = self._blend
             t = kb * self.dt
-            e = np.exp(-t / T)
-            off = (d0[None, :] + (d0 / T + d1)[None, :] * t[:, None]) * e[:, None]
-            Y = Y + off
+            Y = Y + _blend_value(d0, c1, c2, T, t)
             if self.consistent:
-                dot = dot + (d1[_I_DELTA] - (d0[_I_DELTA] / T + d1[_I_DELTA]) * t / T) * e
+                dot = dot + _blend_rate(d0, c1, c2, T, t)[:, _I_DELTA]
         if self.consistent:
             Y[:, _I_DDOT] = dot
             Y[:, _I_PSI] = -Y[:, _I_BETA]
@@ -223,13 +221,15 @@ class TrajectoryGenerator:
         d = self._d
         if self._x is None:
             x = self._initial(rho)
+            self._udot = 0.0
         else:
             x = d.Phi @ self._x + d.G0 * self._u + d.G1 * rho
+            self._udot = (rho - self._u) / self.dt
         self._x, self._u = x, rho
         kb = None
         if self._blend is not None:
-            self._blend = self._blend[:3] + (self._blend[3] + 1,)
-            kb = np.array([float(self._blend[3])])
+            self._blend = self._blend[:4] + (self._blend[4] + 1,)
+            kb = np.array([float(self._blend[4])])
         Y = self._outputs(x[None, :], np.array([rho]), kb)[0]
         return Reference(gamma_ref=float(Y[0]), gamma_a_ref=float(self.alpha_ant * Y[0]), x_ref=Y[1:].copy())
 
@@ -249,10 +249,12 @@ class TrajectoryGenerator:
         X = d.run_states(x0, u)
         kb = None
         if self._blend is not None:
-            k0 = self._blend[3]
+            k0 = self._blend[4]
             kb = (k0 + 1 + np.arange(u.size)).astype(float)
-            self._blend = self._blend[:3] + (k0 + u.size,)
+            self._blend = self._blend[:4] + (k0 + u.size,)
         Y = self._outputs(X, u, kb)
+        prev = u[-2] if u.size > 1 else (self._u if self._x is not None else u[-1])
+        self._udot = (float(u[-1]) - float(prev)) / self.dt
         self._x, self._u = X[-1].copy(), float(u[-1])
         return self._pack(Y)
 
@@ -260,7 +262,7 @@ class TrajectoryGenerator:
         """Outputs (7,) at the last sample in :data:`ALL_OUTPUTS` order, or None before the first."""
         if self._x is None:
             return None
-        kb = None if self._blend is None else np.array([float(self._blend[3])])
+        kb = None if self._blend is None else np.array([float(self._blend[4])])
         return self._outputs(self._x[None, :], np.array([self._u]), kb)[0]
 
     # -- bumpless model swap ---------------------------------------------------------------
@@ -273,7 +275,7 @@ class TrajectoryGenerator:
         if y_old is None:
             self._d = new
             return
-        dot_old = self._dot_now()
+        dot_old, acc_old = self._dot_now(), self._acc_now()
         u = self._u
         # weights: the new model's residual scales (else the old outputs' magnitudes)
         scale = np.array([model.sigma.get(o, 0.0) if o in model.outputs else 0.0 for o in ALL_OUTPUTS])
@@ -284,25 +286,58 @@ class TrajectoryGenerator:
         old_d, old_blend = self._d, self._blend
         self._d, self._x, self._blend = new, x_new, None
         y_new = self.current()
-        dot_new = self._dot_now()
+        dot_new, acc_new = self._dot_now(), self._acc_now()
         d0 = y_old - y_new
-        d1 = np.zeros_like(d0)
-        d1[_I_DELTA] = dot_old - dot_new
+        d1 = dot_old - dot_new          # match the slope and curvature of every reference too
+        d2 = acc_old - acc_new
         if self.consistent:
             d0[[_I_PSI, _I_Y, _I_DDOT]] = 0.0
-        self._blend = (d0, d1, float(blend_time), 0)
+            d1[[_I_PSI, _I_Y, _I_DDOT]] = 0.0
+            d2[[_I_PSI, _I_Y, _I_DDOT]] = 0.0
+        T = float(blend_time)
+        c1 = d1 + d0 / T
+        c2 = 0.5 * (d2 + 2.0 * c1 / T - d0 / T ** 2)
+        self._blend = (d0, c1, c2, T, 0)
         del old_d, old_blend, u
 
-    def _dot_now(self) -> float:
-        """Time derivative of the steering-angle reference at the last sample (incl. blend)."""
+    def _dot_now(self) -> np.ndarray:
+        """Time derivatives (7,) of the raw model outputs at the last sample (incl. blend)."""
         d = self._d
-        dot = float(d.C[_I_DELTA] @ (d.A @ self._x + d.B * self._u))
+        dot = d.C @ (d.A @ self._x + d.B * self._u)
         if self._blend is not None:
-            d0, d1, T, k = self._blend
-            t = k * self.dt
-            dot += (d1[_I_DELTA] - (d0[_I_DELTA] / T + d1[_I_DELTA]) * t / T) * math.exp(-t / T)
+            d0, c1, c2, T, k = self._blend
+            dot = dot + _blend_rate(d0, c1, c2, T, np.array([k * self.dt]))[0]
         return dot
 
+    def _acc_now(self) -> np.ndarray:
+        """Second derivatives (7,) of the raw outputs at the last sample (curvature rate from the
+        last two samples; incl. blend)."""
+        d = self._d
+        xdot = d.A @ self._x + d.B * self._u
+        acc = d.C @ (d.A @ xdot + d.B * getattr(self, "_udot", 0.0))
+        if self._blend is not None:
+            d0, c1, c2, T, k = self._blend
+            acc = acc + _blend_acc(d0, c1, c2, T, k * self.dt)
+        return acc
+
+
+def _blend_value(d0, c1, c2, T, t):
+    """(N, 7) offsets ``(d0 + c1 t + c2 t^2) exp(-t/T)``."""
+    e = np.exp(-t / T)[:, None]
+    t = t[:, None]
+    return (d0 + c1 * t + c2 * t * t) * e
+
+
+def _blend_rate(d0, c1, c2, T, t):
+    e = np.exp(-t / T)[:, None]
+    t = t[:, None]
+    return ((c1 - d0 / T) + (2 * c2 - c1 / T) * t - (c2 / T) * t * t) * e
+
+
+def _blend_acc(d0, c1, c2, T, t: float):
+    e = math.exp(-t / T)
+    a0, a1, a2 = (c1 - d0 / T), (2 * c2 - c1 / T), -(c2 / T)
+    return ((a1 + 2 * a2 * t) - (a0 + a1 * t + a2 * t * t) / T) * e
 
 def previewed_curvature(track, s: np.ndarray, speed: float, preview_time: float = 0.0) -> np.ndarray:
     """Curvature [1/m] at ``speed * preview_time`` [m] ahead of the path distances ``s`` (N,)."""

@@ -91,7 +91,9 @@ def _sippy(u: np.ndarray, Y: np.ndarray, dt: float, n_id: int) -> dict:
         for i in range(Y.shape[1]):
             sys_id = system_identification(Y[:n_id, i], u[:n_id], "OE", OE_orders=[2, 2, 1], tsample=dt)
             den = np.asarray(sys_id.G.den[0][0] if hasattr(sys_id.G, "den") else sys_id.F, float).ravel()
-            poles.append(np.log(np.roots(den).astype(complex)) / dt)
+            zr = np.roots(den).astype(complex)
+            zr = zr[np.abs(zr) > 1e-9]          # z = 0 roots come from the input delay, not poles
+            poles.append(np.log(zr) / dt)
     except Exception as exc:  # report, never crash the benchmark
         return {"available": True, "error": f"{type(exc).__name__}: {exc}", "wall_s": time.perf_counter() - t0}
     wall = time.perf_counter() - t0
