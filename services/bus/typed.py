@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import math
+import operator
 import queue
 import threading
 import time
@@ -55,6 +56,62 @@ def non_finite_fields(msg: Message, prefix: str = "") -> list[str]:
     return bad
 
 
+def _finite_checker(desc) -> Callable[[Message], bool] | None:
+    """A fast ``all float fields finite?`` test for messages of ``desc`` (None: use the slow path).
+
+    It sums the float fields (nested messages recursively, repeated floats included): a NaN or
+    an infinity makes the sum non-finite. A sum can also overflow with finite terms, so a
+    non-finite sum only means "maybe": :func:`non_finite_fields` then gives the exact answer.
+    """
+    scalars, repeats, subs = [], [], []
+    for fd in desc.fields:
+        if fd.type in _FLOATS:
+            (repeats if fd.is_repeated else scalars).append(fd.name)
+        elif fd.type == FieldDescriptor.TYPE_MESSAGE:
+            if fd.is_repeated:
+                return None
+            sub = _finite_checker(fd.message_type)
+            if sub is None:
+                return None
+            subs.append((operator.attrgetter(fd.name), sub))
+    get = operator.attrgetter(*scalars) if len(scalars) > 1 else None
+    one = scalars[0] if len(scalars) == 1 else None
+    isfinite = math.isfinite
+
+    def check(msg: Message) -> bool:
+        if get is not None:
+            total = sum(get(msg))
+        elif one is not None:
+            total = getattr(msg, one)
+        else:
+            total = 0.0
+        for name in repeats:
+            total += sum(getattr(msg, name))
+        if not isfinite(total):
+            return False
+        for attr, sub in subs:
+            if not sub(attr(msg)):
+                return False
+        return True
+
+    return check
+
+
+_CHECKERS: dict[Any, Callable[[Message], bool] | None] = {}
+
+
+def all_finite(msg: Message) -> bool:
+    """True when every float/double field of ``msg`` is finite (fast path of :func:`non_finite_fields`)."""
+    desc = msg.DESCRIPTOR
+    try:
+        check = _CHECKERS[desc]
+    except KeyError:
+        check = _CHECKERS[desc] = _finite_checker(desc)
+    if check is not None and check(msg):
+        return True
+    return not non_finite_fields(msg)
+
+
 class DecodeFailure(ValueError):
     """A payload that is not a valid message of the expected type (reason in the message)."""
 
@@ -74,11 +131,22 @@ def decode(msg_type: type[M], payload: bytes, *, strict: bool = True) -> M:
     except DecodeError as exc:
         raise DecodeFailure(f"not a {msg_type.DESCRIPTOR.name}: {exc}") from None
     if strict:
-        if "header" in msg_type.DESCRIPTOR.fields_by_name and not msg.HasField("header"):
+        if _has_header(msg_type) and not msg.HasField("header"):
             raise DecodeFailure(f"not a {msg_type.DESCRIPTOR.name}: no header")
         if len(UnknownFieldSet(msg)):
             raise DecodeFailure(f"not a {msg_type.DESCRIPTOR.name}: unknown fields (wrong type?)")
     return msg
+
+
+_HEADER: dict[type, bool] = {}
+
+
+def _has_header(msg_type: type) -> bool:
+    try:
+        return _HEADER[msg_type]
+    except KeyError:
+        h = _HEADER[msg_type] = "header" in msg_type.DESCRIPTOR.fields_by_name
+        return h
 
 
 class _RateLimitedLog:
@@ -148,6 +216,7 @@ class TypedPublisher(Generic[M]):
         if priority is not None:
             kwargs["priority"] = priority
         self.publisher = session.declare_publisher(key, **kwargs)
+        self._put = self.publisher.put
         self.seq = 0
         self._lock = threading.Lock()
 
@@ -157,19 +226,21 @@ class TypedPublisher(Generic[M]):
         ``sim_time`` [s] sets ``header.sim_time``; ``keep_header`` publishes the header as given
         (replay).
         """
-        if not isinstance(msg, self.msg_type):
+        if type(msg) is not self.msg_type and not isinstance(msg, self.msg_type):
             raise InputError(f"msg: {type(msg).__name__} on {self.key}, expected {self.msg_type.__name__}")
         with self._lock:
+            h = msg.header
             if not keep_header:
                 self.seq += 1
-                h = msg.header
-                h.seq = self.seq
+                seq = h.seq = self.seq
                 h.stamp_ns = time.time_ns()
-                h.sender = self.sender
+                if h.sender != self.sender:
+                    h.sender = self.sender
                 if sim_time is not None:
-                    h.sim_time = float(sim_time)
-            seq = msg.header.seq
-            self.publisher.put(msg.SerializeToString())
+                    h.sim_time = sim_time
+            else:
+                seq = h.seq
+            self._put(msg.SerializeToString())
         return seq
 
     def put_bytes(self, payload: bytes) -> None:
@@ -209,13 +280,17 @@ class TypedSubscriber(Generic[M]):
         self._queue: queue.Queue[tuple[M, str, int]] | None = None if callback else queue.Queue(maxsize)
         self._drop_non_finite, self._strict = drop_non_finite, strict
         self._warn = _RateLimitedLog()
+        # a concrete key (no wildcard) is the key of every sample: no per-sample str()
+        self._fixed_key = key if ("*" not in key and "$" not in key) else None
+        self._header = _has_header(msg_type)
+        self._gap_keys: dict[tuple[str, str], str] = {}
         self.subscriber = session.declare_subscriber(key, self._on_sample)
 
     def _on_sample(self, sample) -> None:
         recv_ns = time.time_ns()
         st = self.stats
         st.received += 1
-        key = str(sample.key_expr)
+        key = self._fixed_key or str(sample.key_expr)
         try:
             msg = decode(self.msg_type, sample.payload.to_bytes(), strict=self._strict)
         except DecodeFailure as exc:
@@ -223,18 +298,25 @@ class TypedSubscriber(Generic[M]):
             st.last_error = f"{key}: {exc}"
             self._warn(st.decode_errors, "%s: dropped payload: %s", key, exc)
             return
-        bad = non_finite_fields(msg)
-        if bad:
+        if not all_finite(msg):
+            bad = non_finite_fields(msg)
             st.non_finite += 1
             st.last_error = f"{key}: non-finite {', '.join(bad)}"
             self._warn(st.non_finite, "%s: non-finite fields %s", key, ", ".join(bad))
             if self._drop_non_finite:
                 return
-        if "header" in self.msg_type.DESCRIPTOR.fields_by_name:
+        if self._header:
             h = msg.header
-            gap, reset = count_gap(st.last_seq, f"{key}|{h.sender}", h.seq)
-            st.sequence_gaps += gap
-            st.sequence_resets += reset
+            sender = h.sender
+            try:
+                gkey = self._gap_keys[(key, sender)]
+            except KeyError:
+                gkey = self._gap_keys[(key, sender)] = f"{key}|{sender}"
+            gap, reset = count_gap(st.last_seq, gkey, h.seq)
+            if gap:
+                st.sequence_gaps += gap
+            if reset:
+                st.sequence_resets += 1
         st.delivered += 1
         if self._callback is not None:
             try:

@@ -9,9 +9,15 @@ publishes ``assist/applied`` and steps :class:`VehicleStepper` with column torqu
 ``Gamma_d + a`` (zero-order held) and curvature/wind first-order held.
 
 * lockstep: waits for both inputs of step ``k`` (re-publishing the step every
-  ``run.resend_s`` while they are missing, so a restarted service resynchronises);
+  ``run.resend_s`` while they are missing, so a restarted service resynchronises). The zenoh
+  callback that brings the last missing input does the step and publishes the next one itself
+  (no wake-up of another thread on the critical path);
 * realtime: a wall clock at ``1/dt`` Hz; it sleeps until ~0.2 ms before the deadline, then
-  spins; a late input is replaced by the last value received (counted as ``late_*``).
+  spins (yielding the GIL); a late input is replaced by the last value received (counted as
+  ``late_*``).
+
+The per-step arithmetic is the stepper's, compiled to Python floats
+(:mod:`services.runtime.fastlin`); curvature, preview and forcing are precomputed for the run.
 
 When the run is over it publishes ``session/control`` STOP_TRIAL and idles until SIGTERM.
 Undecodable or non-finite inputs are counted by the subscribers and ignored; a
@@ -37,11 +43,15 @@ SPIN_S = 2e-4
 
 
 class _Inbox:
-    """Latest inputs by step, shared between zenoh callbacks and the loop."""
+    """Latest inputs by step, written by the zenoh callbacks (real-time mode).
+
+    The real-time loop does not need a wake-up: it sleeps and spins to the end of the period
+    anyway, then reads what arrived. Plain dict stores are atomic under the GIL.
+    """
 
     def __init__(self, dt: float) -> None:
+        self.inv_dt = 1.0 / dt
         self.dt = dt
-        self.cond = threading.Condition()
         self.driver: dict[int, float] = {}
         self.command: dict[int, float] = {}
         self.last_driver = (-1, 0.0)
@@ -50,57 +60,209 @@ class _Inbox:
 
     def on_driver(self, msg, key, recv_ns) -> None:  # noqa: ARG002
         k = int(round(msg.header.sim_time / self.dt))
-        with self.cond:
-            self.driver[k] = float(msg.torque)
-            if k >= self.last_driver[0]:
-                self.last_driver = (k, float(msg.torque))
-            self.cond.notify_all()
+        tq = msg.torque
+        self.driver[k] = tq
+        if k >= self.last_driver[0]:
+            self.last_driver = (k, tq)
 
     def on_command(self, msg, key, recv_ns) -> None:  # noqa: ARG002
-        k = int(msg.step)
-        if self.t_cmd is not None and 0 <= k < self.t_cmd.size and not self.t_cmd[k]:
-            self.t_cmd[k] = time.perf_counter_ns()
-        with self.cond:
-            self.command[k] = float(msg.torque)
-            if k >= self.last_command[0]:
-                self.last_command = (k, float(msg.torque))
-            self.cond.notify_all()
-
-    def have(self, k: int) -> bool:
-        return k in self.driver and k in self.command
+        k = msg.step
+        t_cmd = self.t_cmd
+        if t_cmd is not None and 0 <= k < t_cmd.size and not t_cmd[k]:
+            t_cmd[k] = time.perf_counter_ns()
+        tq = msg.torque
+        self.command[k] = tq
+        if k >= self.last_command[0]:
+            self.last_command = (k, tq)
 
     def forget_before(self, k: int) -> None:
         for d in (self.driver, self.command):
-            for old in [s for s in d if s < k]:
-                del d[old]
+            for old in [s for s in list(d) if s < k]:   # list(d): an atomic copy (callbacks insert)
+                d.pop(old, None)
+
+
+class _Plant:
+    """The vehicle's per-step work (limits, stepping, publishing), in Python floats.
+
+    Used by the lockstep callbacks and the real-time loop alike, so both apply exactly the
+    same arithmetic. ``x`` is the state tuple ``[beta, r, psi_L, y_L, delta_d, delta_d_dot]``.
+    """
+
+    def __init__(self, svc: Service, prof, n: int, t_pub) -> None:
+        from ..runtime.fastlin import FastVehicle
+
+        track = prof.track_obj()
+        vp = prof.vehicle_params()
+        dp = prof.driver_params()
+        self.v, self.dt, self.n = prof.speed, prof.dt, n
+        stepper = VehicleStepper(vp, self.v, self.dt)
+        self.fast = FastVehicle(stepper)
+        self.x = tuple(float(c) for c in stepper.x)
+        self.limits = Limits(prof.torque_cap, prof.torque_slew)
+        self.step_lim = self.limits.slew * self.dt
+        self.cap = self.limits.cap
+        self.wind = float(prof.wind)
+        far = self.v * dp.preview_time
+        self.distances = ([far] if dp.preview_time else []) + [d for d in prof.preview_distances if d != far]
+        # everything known in advance: curvature at each step (k = 0..n), the preview ahead, the forcing
+        t = np.arange(n + 1) * self.dt
+        self.s = (self.v * t).tolist()
+        rho = np.asarray(track.curvature_at(self.v * t), dtype=float)
+        self.rho = rho.tolist()
+        self.ahead = track.curvature_at(np.add.outer(self.v * t[:n], np.asarray(self.distances, dtype=float))).tolist() \
+            if self.distances else [[] for _ in range(n)]
+        self.force = self.fast.forcing(self.wind, rho)
+        self.t_pub = t_pub
+        rig = svc.rig
+        self.p_prev = svc.pub(keys.road_preview(rig), vehicle_pb2.RoadPreview)
+        self.p_state = svc.pub(keys.vehicle_state(rig), vehicle_pb2.VehicleState)
+        self.p_applied = svc.pub(keys.assist_applied(rig), assist_pb2.AssistApplied)
+        self.pv = vehicle_pb2.RoadPreview(preview_distances=self.distances)
+        self.st = vehicle_pb2.VehicleState(speed=self.v)
+        self.ap = assist_pb2.AssistApplied()
+        self.a_prev = 0.0
+        self.last_applied = None
+
+    def publish_step(self, k: int) -> None:
+        """``road/preview`` and ``vehicle/state`` of step ``k``."""
+        t = k * self.dt
+        s = self.s[k]
+        pv = self.pv
+        pv.curvature, pv.s = self.rho[k], s
+        pv.curvatures_ahead[:] = self.ahead[k]
+        self.p_prev.put(pv, sim_time=t)
+        x = self.x
+        gs, ycg, ay = self.fast.outputs(x, self.wind)
+        st = self.st
+        st.slip_angle, st.yaw_rate, st.heading_error, st.lateral_offset, st.steering_angle, st.steering_rate = x
+        st.lateral_offset_cg, st.lateral_acceleration, st.aligning_torque = ycg, ay, gs
+        st.s, st.step = s, k
+        t_pub = self.t_pub
+        if t_pub is not None and not t_pub[k]:
+            t_pub[k] = time.perf_counter_ns()
+        self.p_state.put(st, sim_time=t)
+
+    def publish_applied(self, k: int, a: float, cmd: float, mag: bool, rate: bool) -> None:
+        ap = self.ap
+        ap.torque, ap.requested_torque, ap.magnitude_limited, ap.rate_limited, ap.step = a, cmd, mag, rate, k
+        self.p_applied.put(ap, sim_time=k * self.dt)
+
+    def finish(self, k: int, gd: float, cmd: float) -> None:
+        """Apply the limits to ``cmd``, publish ``assist/applied`` of step ``k``, step to ``k + 1``."""
+        a_prev = self.a_prev
+        if not math.isfinite(cmd):  # the subscriber drops NaN; keep the wheel safe regardless
+            cmd = a_prev
+        if not math.isfinite(gd):
+            gd = 0.0
+        step_lim = self.step_lim
+        slewed = min(max(cmd, a_prev - step_lim), a_prev + step_lim)   # Limits.apply, inlined
+        a = min(max(slewed, -self.cap), self.cap)
+        rate_lim, mag_lim = slewed != cmd, a != slewed
+        self.last_applied = (k, a, cmd, mag_lim, rate_lim)
+        self.publish_applied(k, a, cmd, mag_lim, rate_lim)
+        self.x = self.fast.step_forced(self.x, gd + a, self.force[k])
+        self.a_prev = a
+
+
+class _Lockstep:
+    """Lockstep in the zenoh callbacks: the callback that completes step ``k``'s inputs steps
+    the plant and publishes step ``k + 1`` itself (no hand-off to another thread)."""
+
+    def __init__(self, plant: _Plant, stop) -> None:
+        self.plant = plant
+        self.n = plant.n
+        self.dt = plant.dt
+        self.lock = threading.Lock()
+        self.k = 0
+        self.driver: dict[int, float] = {}
+        self.command: dict[int, float] = {}
+        self.done = threading.Event()
+        self.stop = stop
+        self.running = False
+
+    def begin(self) -> None:
+        with self.lock:
+            self.running = True
+            self.plant.publish_step(0)
+
+    def on_driver(self, msg, key, recv_ns) -> None:  # noqa: ARG002
+        k = int(round(msg.header.sim_time / self.dt))
+        with self.lock:
+            if k >= self.k:
+                self.driver[k] = msg.torque
+                self._advance()
+
+    def on_command(self, msg, key, recv_ns) -> None:  # noqa: ARG002
+        k = msg.step
+        with self.lock:
+            if k >= self.k:
+                self.command[k] = msg.torque
+                self._advance()
+
+    def _advance(self) -> None:
+        if not self.running:
+            return
+        drv, com, plant = self.driver, self.command, self.plant
+        while True:
+            k = self.k
+            if k not in drv or k not in com:
+                return
+            if self.stop.is_set():
+                self.running = False
+                self.done.set()
+                return
+            plant.finish(k, drv.pop(k), com.pop(k))
+            self.k = k = k + 1
+            if k >= self.n:
+                self.running = False
+                self.done.set()
+                return
+            plant.publish_step(k)
+
+    def resend(self) -> None:
+        """Re-publish the last applied torque and the current step (a restarted service resynchronises)."""
+        with self.lock:
+            if not self.running:
+                return
+            for d in (self.driver, self.command):
+                for old in [s for s in d if s < self.k]:
+                    del d[old]
+            if self.plant.last_applied is not None:
+                self.plant.publish_applied(*self.plant.last_applied)
+            self.plant.publish_step(self.k)
 
 
 def run(svc: Service) -> int:
     from ..bus.liveliness import wait_for_services, wait_matching
 
     prof = svc.profile
-    track = prof.track_obj()
-    vp = prof.vehicle_params()
-    dp = prof.driver_params()
-    v, dt = prof.speed, prof.dt
-    n = prof.steps(track)
-    stepper = VehicleStepper(vp, v, dt)
-    limits = Limits(prof.torque_cap, prof.torque_slew)
-    wind = prof.wind
-    far = v * dp.preview_time
-    distances = ([far] if dp.preview_time else []) + [d for d in prof.preview_distances if d != far]
+    n = prof.steps(prof.track_obj())
+    dt = prof.dt
     rig = svc.rig
+    realtime = prof.mode == "realtime"
 
-    inbox = _Inbox(dt)
     timing = svc.args.timing
-    if timing:   # per-step round-trip record: state published -> command received (perf ns)
-        inbox.t_cmd = np.zeros(n, dtype=np.int64)
+    t_cmd = np.zeros(n, dtype=np.int64) if timing else None   # per-step state published -> command received
     t_pub = np.zeros(n, dtype=np.int64) if timing else None
-    svc.sub(keys.driver_input(rig), driver_pb2.DriverInput, inbox.on_driver)
-    svc.sub(keys.assist_command(rig), assist_pb2.AssistCommand, inbox.on_command)
-    p_prev = svc.pub(keys.road_preview(rig), vehicle_pb2.RoadPreview)
-    p_state = svc.pub(keys.vehicle_state(rig), vehicle_pb2.VehicleState)
-    p_applied = svc.pub(keys.assist_applied(rig), assist_pb2.AssistApplied)
+    plant = _Plant(svc, prof, n, t_pub)
+    if realtime:
+        inbox = _Inbox(dt)
+        inbox.t_cmd = t_cmd
+        on_driver, on_command = inbox.on_driver, inbox.on_command
+    else:
+        lock = _Lockstep(plant, svc.stop)
+        on_driver, on_command = lock.on_driver, lock.on_command
+
+        def on_command_timed(msg, key, recv_ns) -> None:
+            k = msg.step
+            if 0 <= k < n and not t_cmd[k]:
+                t_cmd[k] = time.perf_counter_ns()
+            lock.on_command(msg, key, recv_ns)
+
+        if timing:
+            on_command = on_command_timed
+    svc.sub(keys.driver_input(rig), driver_pb2.DriverInput, on_driver)
+    svc.sub(keys.assist_command(rig), assist_pb2.AssistCommand, on_command)
     p_session = svc.pub(keys.session_control(rig), session_pb2.SessionControl)
     svc.ready(f"mode={prof.mode} steps={n} dt={dt}")
 
@@ -109,112 +271,36 @@ def run(svc: Service) -> int:
     while not svc.stop.is_set():
         try:
             wait_for_services(svc.session, rig, waits, timeout=1.0)
-            wait_matching(p_state, timeout=1.0)
+            wait_matching(plant.p_state, timeout=1.0)
             break
         except TimeoutError:
             continue
     if svc.stop.is_set():
         return 0
 
-    def curvature(s: float) -> float:
-        return float(track.curvature_at(s))
-
-    pv = vehicle_pb2.RoadPreview(preview_distances=distances)
-    st = vehicle_pb2.VehicleState(speed=v)
-    ap = assist_pb2.AssistApplied()
-
-    def publish_step(k: int, t: float, s: float, rho: float) -> None:
-        pv.curvature, pv.s = rho, s
-        del pv.curvatures_ahead[:]
-        pv.curvatures_ahead.extend(float(c) for c in track.curvature_at(s + np.asarray(distances)))
-        p_prev.put(pv, sim_time=t)
-        out = stepper.outputs(wind)
-        x = stepper.x
-        st.slip_angle, st.yaw_rate, st.heading_error, st.lateral_offset = x[0], x[1], x[2], x[3]
-        st.steering_angle, st.steering_rate = x[4], x[5]
-        st.lateral_offset_cg = out["lateral_offset_cg"]
-        st.lateral_acceleration = out["lateral_acceleration"]
-        st.aligning_torque = out["aligning_torque"]
-        st.s, st.step = s, k
-        if t_pub is not None and not t_pub[k]:
-            t_pub[k] = time.perf_counter_ns()
-        p_state.put(st, sim_time=t)
-
-    def publish_applied(k: int, t: float, a: float, cmd: float, mag: bool, rate: bool) -> None:
-        ap.torque, ap.requested_torque, ap.magnitude_limited, ap.rate_limited, ap.step = a, cmd, mag, rate, k
-        p_applied.put(ap, sim_time=t)
-
-    realtime = prof.mode == "realtime"
-    a_prev = 0.0
-    gd, cmd = 0.0, 0.0
-    last_applied = None
-    t_start = time.perf_counter()
-    t0 = time.monotonic()
-    rho = curvature(0.0)
     svc.log.info("running %d steps (%s)", n, prof.mode)
-    done = 0
-    for k in range(n):
-        if svc.stop.is_set():
-            break
-        t = k * dt
-        s = v * t
-        t_next = (k + 1) * dt
-        rho_next = curvature(v * t_next)
-        publish_step(k, t, s, rho)
-        with inbox.cond:
-            if realtime:
-                deadline = t0 + t_next
-                while not inbox.have(k):
-                    left = deadline - time.monotonic() - SPIN_S
-                    if left <= 0:
-                        break
-                    inbox.cond.wait(left)
-            else:
-                while not inbox.have(k) and not svc.stop.is_set():
-                    if not inbox.cond.wait(prof.resend_s) and not inbox.have(k):
-                        svc.count("resends")
-                        inbox.cond.release()
-                        try:
-                            if last_applied is not None:
-                                publish_applied(*last_applied)
-                            publish_step(k, t, s, rho)
-                        finally:
-                            inbox.cond.acquire()
-            if k in inbox.driver:
-                gd = inbox.driver[k]
-            else:
-                gd = inbox.last_driver[1]
-                svc.count("late_driver")
-            if k in inbox.command:
-                cmd = inbox.command[k]
-            else:
-                cmd = inbox.last_command[1]
-                svc.count("late_command")
-            inbox.forget_before(k)
-        if realtime:
-            deadline = t0 + t_next
-            while time.monotonic() < deadline:
-                pass
-        if not math.isfinite(cmd):  # the subscriber drops NaN; keep the wheel safe regardless
-            cmd = a_prev
-        if not math.isfinite(gd):
-            gd = 0.0
-        a = limits.apply(cmd, a_prev, dt)
-        step_lim = limits.slew * dt
-        slewed = min(max(cmd, a_prev - step_lim), a_prev + step_lim)
-        rate_lim, mag_lim = slewed != cmd, a != slewed
-        last_applied = (k, t, a, cmd, mag_lim, rate_lim)
-        publish_applied(*last_applied)
-        stepper.step(gd + a, wind, rho, wind, rho_next)
-        a_prev = a
-        rho = rho_next
-        done = k + 1
+    t_start = time.perf_counter()
+    if realtime:
+        done = _run_realtime(svc, plant, inbox, n, dt)
+    else:
+        lock.begin()
+        last_k = 0
+        while not lock.done.wait(prof.resend_s):
+            if svc.stop.is_set():
+                break
+            if lock.k == last_k:       # no progress for resend_s: re-publish the step
+                svc.count("resends")
+                lock.resend()
+            last_k = lock.k
+        with lock.lock:
+            lock.running = False
+            done = lock.k
     wall = time.perf_counter() - t_start
     svc.extra["steps"] = done
     svc.log.info("run finished: %d steps in %.3f s (%.0f steps/s)", done, wall, done / wall if wall > 0 else 0.0)
     print(f"ecopilot-vehicle done steps={done} wall_s={wall:.6f}", flush=True)
     if timing:
-        np.savez(timing, t_pub=t_pub[:done], t_cmd=inbox.t_cmd[:done], late_command=svc.extra.get("late_command", 0),
+        np.savez(timing, t_pub=t_pub[:done], t_cmd=t_cmd[:done], late_command=svc.extra.get("late_command", 0),
                  late_driver=svc.extra.get("late_driver", 0), wall_s=wall, steps=done)
     if done == n:
         p_session.put(session_pb2.SessionControl(command=session_pb2.SessionControl.STOP_TRIAL,
@@ -223,6 +309,41 @@ def run(svc: Service) -> int:
                       sim_time=done * dt)
     svc.stop.wait()
     return 0
+
+
+def _run_realtime(svc: Service, plant: _Plant, inbox: _Inbox, n: int, dt: float) -> int:
+    """Wall clock at ``1/dt`` Hz: publish step ``k``, sleep until ~``SPIN_S`` before the end of the
+    period (the callbacks store the inputs meanwhile), spin to it, then take what arrived."""
+    stop = svc.stop
+    monotonic, sleep = time.monotonic, time.sleep
+    late_driver = late_command = 0
+    done = 0
+    t0 = monotonic()
+    for k in range(n):
+        if stop.is_set():
+            break
+        plant.publish_step(k)
+        deadline = t0 + (k + 1) * dt
+        left = deadline - monotonic() - SPIN_S
+        if left > 0:
+            sleep(left)
+        while monotonic() < deadline:
+            sleep(0)   # releases the GIL: a command arriving now is taken (and timed) at once
+        gd = inbox.driver.get(k)
+        if gd is None:
+            gd = inbox.last_driver[1]
+            late_driver += 1
+        cmd = inbox.command.get(k)
+        if cmd is None:
+            cmd = inbox.last_command[1]
+            late_command += 1
+        if k & 63 == 0:
+            inbox.forget_before(k)
+        plant.finish(k, gd, cmd)
+        done = k + 1
+    svc.extra["late_driver"] = late_driver
+    svc.extra["late_command"] = late_command
+    return done
 
 
 def main(argv: list[str] | None = None) -> int:
