@@ -54,8 +54,10 @@ class Evaluator:
 
     def __init__(self, K, g, ff, model_id: str = "builtin", version: int = 0) -> None:
         self.K, self.g, self.ff = K, g, ff
+        self._fast = self._compile(K, g, ff)
         self.model_id, self.version = model_id, version
         self.old = None
+        self._old_fast = None
         self.blend_from = 0
         self.blend_steps = 1
 
@@ -70,26 +72,39 @@ class Evaluator:
             raise InputError(f"law {getattr(law, 'name', law)!r}: non-finite gains or feedforward")
         return K, g, ff
 
+    @staticmethod
+    def _compile(K, g, ff):
+        """``(K @ x as Python code, g list, ff list)``: no numpy on the per-step path."""
+        from ..runtime.fastlin import affine, state_names, unpack
+
+        dot = affine([(np.asarray(K, dtype=float).reshape(6), state_names(6))], ["x"], prelude=[unpack(6)],
+                     scalar=True, name="assist_gain")
+        return dot, np.asarray(g, dtype=float).tolist(), np.asarray(ff, dtype=float).tolist()
+
     def swap(self, K, g, ff, model_id: str, version: int, at: int, steps: int) -> None:
         self.old = (self.K, self.g, self.ff)
+        self._old_fast = self._fast
+        self._fast = self._compile(K, g, ff)
         self.K, self.g, self.ff = K, g, ff
         self.model_id, self.version = model_id, version
         self.blend_from, self.blend_steps = at, max(int(steps), 1)
 
-    def __call__(self, k: int, x: np.ndarray) -> tuple[float, float]:
-        """Unlimited command and its feedforward part at step ``k``."""
-        i = min(k, self.g.size - 1)
-        c = float(self.K @ x + self.g[i])
-        ff = float(self.ff[i])
+    def __call__(self, k: int, x) -> tuple[float, float]:
+        """Unlimited command and its feedforward part at step ``k`` (``x``: 6 floats)."""
+        dot, g, ffs = self._fast
+        i = min(k, len(g) - 1)
+        c = dot(x) + g[i]
+        ff = ffs[i]
         if self.old is not None:
             w = (k - self.blend_from) / self.blend_steps
             if w >= 1.0:
                 self.old = None
+                self._old_fast = None
             else:
                 w = max(w, 0.0)
-                Ko, go, ffo = self.old
-                c = (1.0 - w) * float(Ko @ x + go[i]) + w * c
-                ff = (1.0 - w) * float(ffo[i]) + w * ff
+                dot_o, go, ffo = self._old_fast
+                c = (1.0 - w) * (dot_o(x) + go[i]) + w * c
+                ff = (1.0 - w) * ffo[i] + w * ff
         return c, ff
 
 
@@ -106,15 +121,17 @@ def run(svc: Service) -> int:
     p_evt = svc.pub(keys.safety_event(rig), safety_pb2.SafetyEvent)
     lock = threading.Lock()
     st = {"prev": 0.0, "last_step": -1}
-    sent: dict[int, assist_pb2.AssistCommand] = {}
+    sent: dict[int, tuple] = {}   # step -> the fields published (a re-published state gets the same answer)
     pending: list = []   # a swapped-in model waiting for the next step
     cmd = assist_pb2.AssistCommand()
 
     def on_state(msg, key, recv_ns) -> None:  # noqa: ARG001
-        k = int(msg.step)
+        k = msg.step
         with lock:
             if k in sent:          # re-published step: same answer
-                p_cmd.put(sent[k], sim_time=k * dt)
+                cmd.torque, cmd.feedforward_torque, cmd.feedback_torque, cmd.model_id, cmd.model_version = sent[k]
+                cmd.step = k
+                p_cmd.put(cmd, sim_time=k * dt)
                 svc.count("repeats")
                 return
             if k < st["last_step"]:
@@ -126,8 +143,8 @@ def run(svc: Service) -> int:
                 ev.swap(K, g, ff, mid, ver, at=k, steps=round(prof.swap_time / dt))
                 svc.count("model_swaps")
                 svc.log.info("swapped in model %s v%d at step %d (blend %.2f s)", mid, ver, k, prof.swap_time)
-            x = np.array([msg.slip_angle, msg.yaw_rate, msg.heading_error, msg.lateral_offset,
-                          msg.steering_angle, msg.steering_rate])
+            x = (msg.slip_angle, msg.yaw_rate, msg.heading_error, msg.lateral_offset,
+                 msg.steering_angle, msg.steering_rate)
             c, ff = ev(k, x)
             if not math.isfinite(c):
                 svc.count("non_finite_command")
@@ -136,14 +153,15 @@ def run(svc: Service) -> int:
                 ff = 0.0
             a = limits.apply(c, st["prev"], dt)
             st["prev"], st["last_step"] = a, k
-            cmd.torque, cmd.feedforward_torque, cmd.feedback_torque = a, ff, a - ff
-            cmd.model_id, cmd.model_version, cmd.step = ev.model_id, ev.version, k
+            fields = (a, ff, a - ff, ev.model_id, ev.version)
+            cmd.torque, cmd.feedforward_torque, cmd.feedback_torque, cmd.model_id, cmd.model_version = fields
+            cmd.step = k
             p_cmd.put(cmd, sim_time=k * dt)
-            out = assist_pb2.AssistCommand()
-            out.CopyFrom(cmd)
-            sent[k] = out
-            for old in [s for s in sent if s < k - KEEP]:
-                del sent[old]
+            sent[k] = fields
+            sent.pop(k - KEEP - 1, None)
+            if not k & 255:
+                for old in [s for s in sent if s < k - KEEP]:
+                    del sent[old]
 
     def build_model(msg) -> None:
         try:

@@ -33,7 +33,16 @@ class VirtualDriver:
         self.dp = prof.driver_params()
         self.vp = prof.vehicle_params()
         self.v, self.dt = prof.speed, prof.dt
+        from ..runtime.fastlin import FastDriver
+
         self.stepper = DriverStepper(self.dp, self.v, self.dt, delay=prof.delay)
+        self.fast = FastDriver(self.stepper)      # the stepper's update in Python floats
+        self.x = tuple(float(c) for c in self.stepper.x)
+        self.torque = self.fast.torque(self.x)
+        self.D_far = float(self.dp.D_far)
+        self.inv_l_s = 1.0 / self.vp.l_s
+        self.l_s = float(self.vp.l_s)
+        self._far_i = 0
         self.gen = RemnantGenerator(self.dt, prof.remnant_rms, prof.remnant_cutoff_hz, prof.seed) \
             if prof.remnant_rms > 0 else None
         self.gen_at = 0            # step of the generator's next value
@@ -61,8 +70,8 @@ class VirtualDriver:
         return self.rem
 
     def on_state(self, msg) -> None:
-        k = int(msg.step)
-        theta_near = msg.heading_error + msg.lateral_offset / self.vp.l_s
+        k = msg.step
+        theta_near = msg.heading_error + msg.lateral_offset / self.l_s
         with self.lock:
             self.states[k] = (theta_near, msg.steering_angle, msg.steering_rate, msg.aligning_torque)
             if self.cur is None:
@@ -78,10 +87,15 @@ class VirtualDriver:
         rho = msg.curvature
         if self.dp.preview_time:
             rho = None
-            for d, c in zip(msg.preview_distances, msg.curvatures_ahead):
-                if d == self.far:
-                    rho = c
-                    break
+            dists, ahead = msg.preview_distances, msg.curvatures_ahead
+            i = self._far_i
+            if i < len(dists) and i < len(ahead) and dists[i] == self.far:
+                rho = ahead[i]       # where the far point was last time (the vehicle's layout is fixed)
+            else:
+                for i, (d, c) in enumerate(zip(dists, ahead)):
+                    if d == self.far:
+                        rho, self._far_i = c, i
+                        break
             if rho is None:  # far point not published: interpolate what is there
                 import numpy as np
 
@@ -89,12 +103,12 @@ class VirtualDriver:
                 cs = [msg.curvature, *msg.curvatures_ahead]
                 rho = float(np.interp(self.far, ds, cs))
         with self.lock:
-            self.rho_far[k] = float(rho)
+            self.rho_far[k] = rho
             self._advance(None)
 
     def on_applied(self, msg) -> None:
         with self.lock:
-            self.applied[int(msg.step)] = float(msg.torque)
+            self.applied[msg.step] = msg.torque
             self._advance(None)
 
     def _advance(self, newest: int | None) -> None:
@@ -104,7 +118,7 @@ class VirtualDriver:
         while True:
             k = self.cur
             if k in self.states and k not in self.sent:
-                tq = self.stepper.torque + self._remnant(k)
+                tq = self.torque + self._remnant(k)
                 self.sent[k] = tq
                 _, delta, ddot, _ = self.states[k]
                 self.publish(k, tq, delta, ddot)
@@ -118,12 +132,18 @@ class VirtualDriver:
             rho_far = self.rho_far.get(k, self.last_rho_far)
             a = self.applied.get(k, self.last_applied)
             theta_near, delta, _, gamma_s = state
-            self.stepper.step(self.dp.D_far * rho_far, theta_near, delta, gamma_s - a)
+            self.x = x = self.fast.step(self.x, self.D_far * rho_far, theta_near, delta, gamma_s - a)
+            self.torque = self.fast.torque(x)
             self.last, self.last_rho_far, self.last_applied = state, rho_far, a
             self.cur = k + 1
-            for d in (self.states, self.rho_far, self.applied, self.sent):
-                for old in [s for s in d if s < k - KEEP]:
-                    del d[old]
+            old = k - KEEP - 1
+            if k & 255:          # the one step leaving the window
+                for d in (self.states, self.rho_far, self.applied, self.sent):
+                    d.pop(old, None)
+            else:                # and now and then everything older (stragglers)
+                for d in (self.states, self.rho_far, self.applied, self.sent):
+                    for s in [s for s in d if s <= old]:
+                        del d[s]
 
 
 def run(svc: Service) -> int:
