@@ -180,18 +180,67 @@ def test_csv_roundtrip_and_provenance(tmp_path, case):
     assert prov["source"] == str(p) and prov["t_start"] == 0.0 and abs(prov["t_end"] - 29.99) < 1e-9
 
 
-def test_mcap_missing_channels_named(tmp_path):
-    pytest.importorskip("mcap")
-    from services.recorder.writer import RecordingWriter  # noqa: F401  (the recorder room's writer)
-    from mcap.writer import Writer
+def _record(path, sig, topics=("vehicle", "road", "driver"), n=None):
+    from schemas import driver_pb2, vehicle_pb2
+    from services.bus import keys
+    from services.recorder.writer import RecordingWriter
 
-    p = tmp_path / "empty.mcap"
-    with open(p, "wb") as f:
-        w = Writer(f)
-        w.start()
-        w.finish()
-    with pytest.raises(DatasetError, match=r"lacks the channel\(s\) driver/input, road/preview, vehicle/state"):
+    n = sig["t"].size if n is None else n
+    w = RecordingWriter(path)
+    t0 = 1_700_000_000_000_000_000
+    for k in range(n):
+        ns = t0 + int(round(sig["t"][k] * 1e9))
+        if "vehicle" in topics:
+            m = vehicle_pb2.VehicleState(**{f: float(sig[f][k]) for f in ("slip_angle", "yaw_rate", "heading_error",
+                                                                          "lateral_offset", "steering_angle",
+                                                                          "steering_rate")})
+            m.header.sim_time = float(sig["t"][k])
+            m.header.seq = k
+            w.write(keys.vehicle_state("sim"), m.SerializeToString(), ns)
+        if "road" in topics:
+            m = vehicle_pb2.RoadPreview(curvature=float(sig["curvature"][k]))
+            m.header.sim_time = float(sig["t"][k])
+            m.header.seq = k
+            w.write(keys.road_preview("sim"), m.SerializeToString(), ns + 1000)
+        if "driver" in topics:
+            m = driver_pb2.DriverInput(torque=float(sig["driver_torque"][k]))
+            m.header.sim_time = float(sig["t"][k])
+            m.header.seq = k
+            w.write(keys.driver_input("sim"), m.SerializeToString(), ns + 2000)
+    w.close()
+    return path
+
+
+@pytest.fixture(scope="module")
+def driver_signals():
+    from services.identification.experiments import driver_alone
+
+    return driver_alone("circuit", 18.0)
+
+
+def test_mcap_recording_reads_into_the_same_dataset(tmp_path, driver_signals):
+    sig = driver_signals
+    n = 6000
+    p = _record(tmp_path / "run.mcap", sig, n=n)
+    ds = read_dataset(p)
+    assert ds.samples == n and abs(ds.dt - 0.01) < 1e-12 and len(ds.sha256) == 64
+    for o in ("driver_torque", "yaw_rate", "steering_rate"):
+        assert np.allclose(ds.outputs[o], sig[o][:n], rtol=0, atol=1e-12)
+    assert np.allclose(ds.curvature, sig["curvature"][:n], atol=1e-15)
+    from services.identification.oe import identify_dataset
+
+    m = identify_dataset(ds, order=2, covariance=False)
+    assert m.provenance["source"] == str(p) and m.fit["steering_angle"] > 80
+
+
+def test_mcap_missing_channels_named(tmp_path, driver_signals):
+    p = _record(tmp_path / "veh.mcap", driver_signals, topics=("vehicle",), n=50)
+    with pytest.raises(DatasetError, match=r"lacks the channel\(s\) driver/input, road/preview"):
         read_dataset(p)
+    bad = tmp_path / "x.mcap"
+    bad.write_bytes(b"not an mcap file at all")
+    with pytest.raises(DatasetError, match="x.mcap"):
+        read_dataset(bad)
 
 
 # -- model file ------------------------------------------------------------------------------

@@ -325,9 +325,7 @@ def read_mcap(path: str | Path, outputs: tuple[str, ...] | None = None, resample
                 t = t[sel]
                 for k in cols:
                     cols[k] = cols[k][sel]
-                base_sel = sel
                 notes.append(f"trimmed to {lo:.3f}..{hi:.3f} s where {suffix} overlaps vehicle/state")
-                del base_sel
             cols[c] = np.interp(t, tc, v)
         else:
             order_b = np.argsort(times(base), kind="stable")
