@@ -128,6 +128,9 @@ def _compare(args: argparse.Namespace) -> int:
     res = run_compare(track=args.track, json_path=args.json, plots=args.plots, readme_table=args.table,
                       seed=args.seed, remnant=args.remnant, quick=args.quick)
     print(res["table_markdown"])
+    if res.get("ablation_table_markdown"):
+        print()
+        print(res["ablation_table_markdown"])
     return 0
 
 

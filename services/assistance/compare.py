@@ -8,6 +8,7 @@ below it ignored). The "paper" row quotes the paper's Table 2 (not simulated).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -100,6 +101,34 @@ def default_rows() -> list[Row]:
     return rows
 
 
+def ablation_rows() -> list[Row]:
+    """One lever changed at a time from the tuned presets (what made the difference)."""
+    nom, integ = DriverParams(), DriverParams(K_i=0.5)
+    tn, ti = preset("nominal_tuned"), preset("integral_tuned")
+    rows = [
+        Row("nominal tuned, no preview", nom, "shared", tn.replace(preview=0.0, ref_preview=None)),
+        Row("nominal tuned, white curvature (no 0.2 Hz shaping)", nom, "shared",
+            tn.replace(weights=dataclasses.replace(tn.weights, rho_filter_hz=0.0))),
+        Row("nominal tuned, paper weights c2/c4/c_da", nom, "shared",
+            tn.replace(weights=dataclasses.replace(tn.weights, c2=20.0, c4=10.0, c_da=-10.0))),
+        Row("nominal tuned, preview inside the H2 plant (Pade)", nom, "shared", tn.replace(preview_in_design=True)),
+        Row("nominal tuned, consistent references", nom, "shared", tn.replace(consistent=True)),
+        Row("integral tuned, no preview", integ, "shared", ti.replace(preview=0.0, ref_preview=None)),
+        Row("integral tuned, consistent references", integ, "shared", ti.replace(consistent=True)),
+    ]
+    try:
+        ii = preset("integral_identified")
+        rows += [
+            Row("integral identified, order 2 generator", integ, "shared", ii.replace(model_order=2)),
+            Row("integral identified, order 3 generator", integ, "shared", ii.replace(model_order=3)),
+            Row("integral identified, order 4, consistent references", integ, "shared", ii.replace(consistent=True)),
+            Row("integral identified, order 4, no preview", integ, "shared", ii.replace(preview=0.0, ref_preview=None)),
+        ]
+    except Exception:  # noqa: BLE001
+        pass
+    return rows
+
+
 def markdown_table(results: list[tuple[str, dict]]) -> str:
     lines = ["| run | " + " | ".join(HEAD) + " |", "|---|" + "---:|" * len(HEAD)]
     for label, r in results:
@@ -137,6 +166,14 @@ def run_compare(track: str, json_path: str, plots: str | None = None, readme_tab
         r, sim = run_row(row, tr, remnant, seed, seeds=(1, 2, 3, 4, 5) if tuned and not quick else ())
         results.append((row.label, r))
         runs[row.label] = sim
+    ablations: list[tuple[str, dict]] = []
+    if not quick:
+        for row in ablation_rows():
+            try:
+                r, _ = run_row(row, tr, remnant, seed)
+            except Exception as exc:  # noqa: BLE001 - e.g. an infeasible margin: reported
+                r = {"error": str(exc)}
+            ablations.append((row.label, r))
     levels = (0.3, 0.5, 0.7) if quick else (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
     curves = {}
     sweeps = [("tuned, nominal driver", preset("nominal_tuned"), DriverParams()),
@@ -150,13 +187,14 @@ def run_compare(track: str, json_path: str, plots: str | None = None, readme_tab
     for name, spec, dp in sweeps:
         curves[name] = sweep(spec, dp, tr, levels, remnant, seed)
     table = markdown_table(results)
-    out = {"track": str(track), "speed": 18.0, "dt": 0.01, "remnant_rms": remnant, "seed": seed,
+    abl_table = markdown_table(ablations) if ablations else ""
+    out = {"ablations": [{"label": lbl, **r} for lbl, r in ablations], "ablation_table_markdown": abl_table,"track": str(track), "speed": 18.0, "dt": 0.01, "remnant_rms": remnant, "seed": seed,
            "deadband_Nm": 0.05, "rows": [{"label": lbl, **r} for lbl, r in results], "tradeoff": curves,
            "table_markdown": table, "wall_s": time.perf_counter() - t0}
     Path(json_path).parent.mkdir(parents=True, exist_ok=True)
     Path(json_path).write_text(json.dumps(_safe(out), indent=2) + "\n")
     if readme_table:
-        Path(readme_table).write_text(table + "\n")
+        Path(readme_table).write_text(table + "\n\n" + abl_table + "\n")
     if plots:
         make_plots(Path(plots), runs, curves, results)
     return out
