@@ -648,13 +648,19 @@ def _identify(curvature, outputs, dt, order, split, starts, seed, nw_lag, output
     th_starts = _starts(n, dt, max(1, int(starts)), rng)
     # the starts run on a subsampled copy (at most 20 Hz), the best one is refined on all samples
     q = max(1, min(10, int(round(0.05 / dt))))
-    coarse = _Problem(u_id[::q], Y_id[::q], dt * q, n) if q > 1 and n_id // q >= need else prob
+    n_coarse = min(n_id // q, 12000)          # at most 10 minutes at 20 Hz for the starts
+    coarse = (_Problem(u_id[: n_coarse * q: q], Y_id[: n_coarse * q: q], dt * q, n)
+              if q > 1 and n_coarse >= need else prob)
+    lo_c, hi_c = _bounds(n, dt * (q if coarse is not prob else 1))
+    lo, hi = _bounds(n, dt)
+    timing = {}
+    tic = time.perf_counter()
     results = []
     for j, th in enumerate(th_starts):
         try:
-            lo, hi = _bounds(n, dt * q)
-            r = least_squares(coarse.residuals, np.clip(th, lo + 1e-9, hi - 1e-9), method="trf", bounds=(lo, hi),
-                              max_nfev=15 * (n + 1), xtol=1e-8, ftol=1e-8, gtol=1e-8, diff_step=1e-7)
+            r = least_squares(coarse.residuals, np.clip(th, lo_c + 1e-9, hi_c - 1e-9), method="trf",
+                              bounds=(lo_c, hi_c), max_nfev=15 * (n + 1), xtol=1e-8, ftol=1e-8, gtol=1e-8,
+                              diff_step=1e-7)
             results.append((float(r.cost), r.x))
         except (ValueError, np.linalg.LinAlgError):
             pass
@@ -664,18 +670,28 @@ def _identify(curvature, outputs, dt, order, split, starts, seed, nw_lag, output
         raise IdentificationError("the optimisation failed from every start")
     results.sort(key=lambda c: c[0])
     theta = results[0][1]
-    # re-estimate the output weights and refine
-    for _ in range(3):
-        _, _, _, E = prob.solve(theta)
-        w_new = 1.0 / np.maximum(np.sqrt(np.mean(E ** 2, axis=0)), 1e-300)
-        change = np.max(np.abs(w_new / prob.w - 1.0))
-        prob.w = w_new
-        lo, hi = _bounds(n, dt)
-        r = least_squares(prob.residuals, np.clip(theta, lo + 1e-9, hi - 1e-9), method="trf", bounds=(lo, hi),
-                          max_nfev=30 * (n + 1), xtol=1e-10, ftol=1e-10, gtol=1e-10, diff_step=1e-7)
-        theta = r.x
-        if change < 0.01:
-            break
+    timing["starts_s"] = time.perf_counter() - tic
+
+    def refine(pr: _Problem, th: np.ndarray, passes: int, lo_, hi_, tol: float) -> np.ndarray:
+        """Re-estimate the output weights 1/sigma_i from the residuals and re-optimise."""
+        for _ in range(passes):
+            _, _, _, E_ = pr.solve(th)
+            w_new = 1.0 / np.maximum(np.sqrt(np.mean(E_ ** 2, axis=0)), 1e-300)
+            change = np.max(np.abs(w_new / pr.w - 1.0))
+            pr.w = w_new
+            r_ = least_squares(pr.residuals, np.clip(th, lo_ + 1e-9, hi_ - 1e-9), method="trf", bounds=(lo_, hi_),
+                               max_nfev=30 * (n + 1), xtol=tol, ftol=tol, gtol=tol, diff_step=1e-7)
+            th = r_.x
+            if change < 0.01:
+                break
+        return th
+
+    tic = time.perf_counter()
+    if coarse is not prob:
+        theta = refine(coarse, theta, 2, lo_c, hi_c, 1e-9)
+    prob.w = coarse.w.copy()
+    theta = refine(prob, theta, 3, lo, hi, 1e-10)
+    timing["refine_s"] = time.perf_counter() - tic
     if progress:
         progress("refine", 1.0)
     secs, R, P, E = prob.solve(theta)
@@ -703,9 +719,12 @@ def _identify(curvature, outputs, dt, order, split, starts, seed, nw_lag, output
         "fit_on": "validation" if n_id < N else "identification",
     }
     if covariance:
+        tic = time.perf_counter()
         _covariance(model, prob, theta, R, P, E, nw_lag)
+        timing["covariance_s"] = time.perf_counter() - tic
         if progress:
             progress("covariance", 1.0)
+    model.info["timing"] = timing
     model.info["wall_s"] = time.perf_counter() - t0
     return model
 
