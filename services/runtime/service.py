@@ -32,6 +32,9 @@ def build_parser(name: str, description: str) -> argparse.ArgumentParser:
     p.add_argument("--name", default=None, help=f"service name (default {name})")
     p.add_argument("--lease-ms", type=int, default=1000, help="zenoh transport lease [ms]")
     p.add_argument("--log-level", default="INFO")
+    from .sched import add_arguments
+
+    add_arguments(p)
     return p
 
 
@@ -59,6 +62,7 @@ class Service:
         self.lock = threading.Lock()
         self.token = None
         self.health = None
+        self.sched = getattr(args, "sched_report", "default")
 
     # ---- bus helpers ------------------------------------------------------------------
     def pub(self, key: str, msg_type, **kw):
@@ -111,7 +115,8 @@ class Service:
         rep.publish = publish  # type: ignore[method-assign]
         self.health = rep.start()
         self.token = declare_alive(self.session, self.rig, self.name)
-        print(f"ecopilot-{self.name} {READY_SUFFIX} rig={self.rig} pid={os.getpid()} {detail}".rstrip(), flush=True)
+        print(f"ecopilot-{self.name} {READY_SUFFIX} rig={self.rig} pid={os.getpid()} sched={self.sched} {detail}".rstrip(),
+              flush=True)
 
     def leave(self, code: int = 0) -> None:
         """Log the counters, close the token and session, ``os._exit(code)``."""
@@ -137,6 +142,10 @@ def start(name: str, argv: list[str] | None, description: str,
                         format=f"%(asctime)s {name}[%(process)d] %(levelname)s %(name)s: %(message)s")
     sys.setswitchinterval(1e-4)
     try:
+        from .sched import apply, parse_cpus
+
+        # before the session: zenoh's threads, created when it opens, inherit the scheduling
+        args.sched_report = apply(args.rt_priority, parse_cpus(args.cpus), args.nice)
         profile = load_profile(args.profile)
         return Service(name, args, profile)
     except EcopilotError as exc:

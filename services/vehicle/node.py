@@ -300,6 +300,10 @@ def run(svc: Service) -> int:
     svc.log.info("run finished: %d steps in %.3f s (%.0f steps/s)", done, wall, done / wall if wall > 0 else 0.0)
     print(f"ecopilot-vehicle done steps={done} wall_s={wall:.6f}", flush=True)
     if timing:
+        if realtime and done:     # the last commands may still be on their way (not lost, late)
+            end = time.monotonic() + 0.2
+            while not t_cmd[done - 1] and time.monotonic() < end:
+                time.sleep(0.005)
         np.savez(timing, t_pub=t_pub[:done], t_cmd=t_cmd[:done], late_command=svc.extra.get("late_command", 0),
                  late_driver=svc.extra.get("late_driver", 0), wall_s=wall, steps=done)
     if done == n:
