@@ -73,6 +73,11 @@ def test_unstable_generator_rejected():
         design_plant(generator=bad)
 
 
+def test_unstable_design_model_rejected():
+    with pytest.raises(InputError, match="design model unstable"):
+        design_plant(dp=DriverParams(K_i=3.0))
+
+
 def test_bound_torque():
     a = 0.0
     out = []

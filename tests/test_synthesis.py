@@ -126,3 +126,24 @@ def test_infeasible_margin_reports_best_margin(integral_plant):
     assert 0.9 < exc.value.best_margin <= 1.0 + 1e-9
     with pytest.raises(InputError):
         synthesize(integral_plant, mm_min=-0.5)
+
+
+def test_damping_floor_is_met_and_verified(integral_plant):
+    from services.assistance.synthesis import damping_margin, min_damping
+
+    free = synthesize(integral_plant, mm_min=0.5, starts=2, seed=0, bounds=False)
+    assert free.min_damping_ratio < 0.35  # the floor below is binding
+    r = synthesize(integral_plant, mm_min=0.5, starts=2, seed=0, bounds=False, zeta_min=0.35)
+    Acl = integral_plant.A_io + integral_plant.B_io @ r.K[None, :] @ integral_plant.C_io
+    ev = np.linalg.eigvals(Acl)
+    ev = ev[np.abs(ev.imag) > 1e-9]
+    assert np.min(-ev.real / np.abs(ev)) >= 0.35 * (1 - 1e-4)
+    assert r.min_damping_ratio == pytest.approx(min_damping(integral_plant, r.K))
+    assert r.input_modulus_margin >= 0.5 * (1 - 1e-6) and r.h2_norm >= free.h2_norm * (1 - 1e-9)
+    # gradient of the damping margin against central differences
+    K = r.K
+    v, g = damping_margin(integral_plant, K, 0.35)
+    E = np.zeros(6)
+    E[0] = 1e-5 * abs(K[0])
+    fd = (damping_margin(integral_plant, K + E, 0.35)[0] - damping_margin(integral_plant, K - E, 0.35)[0]) / (2 * E[0])
+    assert g[0] == pytest.approx(fd, rel=1e-3, abs=1e-9)

@@ -46,7 +46,7 @@ def spec_from_args(args: argparse.Namespace) -> DesignSpec:
     if args.weights:
         ch["weights"] = Weights.from_toml(args.weights)
     for name in ("speed", "mm_min", "starts", "seed", "alpha_ant", "alpha_comp", "preview", "ref_preview",
-                 "model_order"):
+                 "model_order", "zeta_min"):
         v = getattr(args, name, None)
         if v is not None:
             ch[name] = v
@@ -69,6 +69,7 @@ def add_design_arguments(p: argparse.ArgumentParser, with_speed: bool = True) ->
     if with_speed:
         p.add_argument("--speed", type=float, default=None, help="design speed [m/s] (default 18)")
     p.add_argument("--mm-min", type=float, default=None, help="required input modulus margin (default 0.5)")
+    p.add_argument("--zeta-min", type=float, default=None, help="damping-ratio floor of the closed-loop poles")
     p.add_argument("--model", default=None, help="identified feedforward model file (the generator)")
     p.add_argument("--generator", default=None, choices=["exact", "model", "steady_state"],
                    help="generator: exact DVR model (default), identified model, steady state")

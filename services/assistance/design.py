@@ -52,7 +52,8 @@ class DesignSpec:
     ref_preview : [s] curvature preview of the references (``None``: same as ``preview``).
     preview_in_design : model the preview inside the H2 plant (Pade delays); ``False`` designs K
         without preview and applies the previews only at run time.
-    mm_min, starts, seed : synthesis options.
+    mm_min, starts, seed : synthesis options; zeta_min an optional damping-ratio floor of the
+        closed-loop poles (0 = none).
     """
 
     speed: float = 18.0
@@ -68,6 +69,7 @@ class DesignSpec:
     ref_preview: float | None = None
     preview_in_design: bool = True
     mm_min: float = 0.5
+    zeta_min: float = 0.0
     starts: int = 10
     seed: int = 0
 
@@ -210,7 +212,8 @@ def run_design(spec: DesignSpec, vp: VehicleParams = LS2N, dp: DriverParams = NO
     gen = build_generator(spec, vp, dp)
     plant = design_plant(vp, dp, spec.speed, gen, spec.weights, spec.alpha_ant, spec.alpha_comp,
                          *plant_previews(spec))
-    res = synthesize(plant, mm_min=spec.mm_min, starts=spec.starts, seed=spec.seed, bounds=bounds)
+    res = synthesize(plant, mm_min=spec.mm_min, starts=spec.starts, seed=spec.seed, bounds=bounds,
+                     zeta_min=spec.zeta_min)
     return Design(spec=spec, plant=plant, result=res, vehicle=vp, driver=dp)
 
 

@@ -439,6 +439,11 @@ def design_plant(
     t_ref = preview if ref_preview is None else float(ref_preview)
     if not (math.isfinite(t_ref) and 0.0 <= t_ref <= preview + 1e-12):
         raise InputError(f"ref_preview must be in [0, preview = {preview}] s, got {ref_preview!r}")
+    dvr_poles = np.linalg.eigvals(np.asarray(dvr_design_ss(vp, dp, v).A))
+    if np.max(dvr_poles.real) >= 0:
+        raise InputError(f"design model unstable: the driver-vehicle-road model alone (K = 0) has poles "
+                         f"{np.round(dvr_poles[dvr_poles.real >= 0], 4).tolist()} in the right half-plane; "
+                         "check the driver parameters (for instance K_i)")
     gen = generator if generator is not None else exact_generator(vp, dp, v)
     if not gen.is_stable():
         raise InputError(f"generator {gen.name}: unstable (poles {np.round(np.linalg.eigvals(gen.A), 4).tolist()})")

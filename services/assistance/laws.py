@@ -3,6 +3,7 @@
 ``shared``       ``alpha_ant Gamma_ref + K (x_vr - x_ref)`` (paper)
 ``feedforward``  ``alpha_ant Gamma_ref`` only
 ``feedback``     ``K (x_vr - x_ref)`` only (same K and references)
+``shared_tuned`` ``shared`` with the tuned preset for the simulated driver (README)
 ``rajamani``     classical steady-state feedforward ``alpha_ant Gamma_ss(rho)`` with the same
                  feedback ``K`` on ``x_vr - x_ss(rho)``
 
@@ -84,6 +85,21 @@ def _make(kind: str, **opts: Any) -> SharedController:
                             feedback=kind != "feedforward", cap=cap, slew=slew, name=kind)
 
 
+def shared_tuned(**opts: Any) -> SharedController:
+    """``shared`` with the tuned preset of the simulated driver (``presets/integral_tuned.toml``
+    for a driver with integral action, ``presets/nominal_tuned.toml`` otherwise), unless a
+    ``design`` or ``gains`` file is given."""
+    from pathlib import Path
+
+    if not opts.get("design") and not opts.get("gains"):
+        dp = opts.get("driver") or NOMINAL
+        name = "integral_tuned" if dp.integral else "nominal_tuned"
+        opts = {**opts, "design": str(Path(__file__).resolve().parent / "presets" / f"{name}.toml")}
+    law = _make("shared", **opts)
+    law.name = "shared_tuned"
+    return law
+
+
 def shared(**opts: Any) -> SharedController:
     return _make("shared", **opts)
 
@@ -104,3 +120,4 @@ register_law("shared", shared)
 register_law("feedforward", feedforward)
 register_law("feedback", feedback)
 register_law("rajamani", rajamani)
+register_law("shared_tuned", shared_tuned)

@@ -121,7 +121,8 @@ def build_schedule(spec: DesignSpec = DesignSpec(), speeds=DEFAULT_SPEEDS, level
             plant = design_plant(vp, dp, s.speed, gen, s.weights, s.alpha_ant, s.alpha_comp,
                                  *plant_previews(s))
             seeds = [K[i, j - 1]] if j > 0 else ([K[i - 1, j]] if i > 0 else [])
-            r = synthesize(plant, mm_min=s.mm_min, starts=n_st, seed=s.seed, bounds=False, extra_starts=seeds)
+            r = synthesize(plant, mm_min=s.mm_min, starts=n_st, seed=s.seed, bounds=False, extra_starts=seeds,
+                           zeta_min=s.zeta_min)
             K[i, j], H[i, j], M[i, j] = r.K, r.h2_norm, r.input_modulus_margin
     return Schedule(speeds=sp, levels=lv, K=K, h2_norm=H, margin=M, spec=spec, driver=dp,
                     wall_s=time.perf_counter() - t0)

@@ -120,6 +120,29 @@ def spectral_abscissa(plant: DesignPlant, K: np.ndarray) -> tuple[float, np.ndar
     return float(w[i].real), np.real(g)
 
 
+def damping_margin(plant: DesignPlant, K: np.ndarray, zeta: float) -> tuple[float, np.ndarray]:
+    """``min_i (-Re l_i - zeta |l_i|)`` over the K-dependent poles and its gradient (6,) at the
+    minimising pole; >= 0 means every pole has a damping ratio >= ``zeta``."""
+    K = np.asarray(K, dtype=float).reshape(1, 6)
+    A = plant.A_io + plant.B_io @ K @ plant.C_io
+    w, vl, vr = scipy.linalg.eig(A, left=True, right=True)
+    val = -w.real - zeta * np.abs(w)
+    i = int(np.argmin(val))
+    u, v = vl[:, i], vr[:, i]
+    dl = (np.conj(u) @ plant.B_io[:, 0]) * (plant.C_io @ v) / (np.conj(u) @ v)
+    lam = w[i]
+    g = -np.real(dl) - zeta * np.real(np.conj(lam) * dl) / max(abs(lam), 1e-300)
+    return float(val[i]), g
+
+
+def min_damping(plant: DesignPlant, K: np.ndarray) -> float:
+    """Smallest damping ratio of the K-dependent closed-loop poles (1 if all are real)."""
+    K = np.asarray(K, dtype=float).reshape(1, 6)
+    w = np.linalg.eigvals(plant.A_io + plant.B_io @ K @ plant.C_io)
+    w = w[np.abs(w.imag) > 1e-9]
+    return float(np.min(-w.real / np.abs(w))) if w.size else 1.0
+
+
 def closed_loop_poles(plant: DesignPlant, K: np.ndarray) -> np.ndarray:
     Acl, _, _ = plant.closed_loop(K)
     ev = np.linalg.eigvals(Acl)
@@ -152,7 +175,8 @@ def verify(plant: DesignPlant, K: np.ndarray) -> Verification:
     S = s_input_ss(plant, K)
     sinf = float(control.norm(S, "inf"))
     J, _ = h2_cost(plant, K, grad=False)
-    gap = abs(math.sqrt(J) - h2) / max(h2, 1e-300)
+    # a negative J means an inaccurate Lyapunov solution (nearly unstable loop): not verified
+    gap = abs(math.sqrt(J) - h2) / max(h2, 1e-300) if (J > 0 and math.isfinite(J) and math.isfinite(h2)) else math.inf
     return Verification(True, h2, sinf, 1.0 / sinf, float(np.max(ev.real)), gap)
 
 
@@ -206,6 +230,8 @@ class SynthesisResult:
     h2syn_lower_bound: float | None
     lqr_lower_bound: float | None
     margin_active: bool
+    min_damping_ratio: float = 1.0
+    zeta_min: float = 0.0
     per_start: list[StartResult] = field(default_factory=list)
 
     def as_dict(self) -> dict:
@@ -216,6 +242,8 @@ class SynthesisResult:
             "input_modulus_margin": self.input_modulus_margin,
             "mm_min": self.mm_min,
             "margin_active": self.margin_active,
+            "min_damping_ratio": self.min_damping_ratio,
+            "zeta_min": self.zeta_min,
             "closed_loop_stable": self.closed_loop_stable,
             "closed_loop_poles": [[float(p.real), float(p.imag)] for p in self.closed_loop_poles],
             "spectral_abscissa": self.spectral_abscissa,
@@ -320,7 +348,7 @@ def _stabilise(plant: DesignPlant, K0: np.ndarray, target: float, max_iter: int 
     return res.x if a < target else None
 
 
-def _optimise_start(plant, K0, scale, J0, smax, abs_margin, maxiter):
+def _optimise_start(plant, K0, scale, J0, smax, abs_margin, maxiter, zeta_min=0.0):
     """One SLSQP run from ``K0``; returns ``(K, iterations, message)``."""
     last = {"J": J0}
 
@@ -349,6 +377,9 @@ def _optimise_start(plant, K0, scale, J0, smax, abs_margin, maxiter):
 
     cons = [{"type": "ineq", "fun": c_hinf, "jac": c_hinf_jac},
             {"type": "ineq", "fun": c_abs, "jac": c_abs_jac}]
+    if zeta_min > 0:
+        cons.append({"type": "ineq", "fun": lambda p: damping_margin(plant, p * scale, zeta_min)[0],
+                     "jac": lambda p: damping_margin(plant, p * scale, zeta_min)[1] * scale})
     p0 = K0 / scale
     res = scipy.optimize.minimize(lambda p: obj(p)[0], p0, jac=lambda p: obj(p)[1], method="SLSQP",
                                   constraints=cons, options={"maxiter": maxiter, "ftol": 1e-10})
@@ -382,6 +413,7 @@ def synthesize(
     seed: int = 0,
     maxiter: int = 200,
     abscissa_margin: float = 1e-3,
+    zeta_min: float = 0.0,
     bounds: bool = True,
     extra_starts: list[np.ndarray] | None = None,
 ) -> SynthesisResult:
@@ -398,6 +430,7 @@ def synthesize(
     maxiter : SLSQP iterations per start.
     abscissa_margin : required closed-loop stability degree [1/s].
     bounds : also compute the full-order ``h2syn`` and state-feedback lower bounds.
+    zeta_min : optional lower bound on the damping ratio of the closed-loop DVR poles (0 = none).
     extra_starts : gains tried first (for instance a previous design, a schedule neighbour).
 
     Raises
@@ -442,12 +475,18 @@ def synthesize(
                                        "stabilising phase failed"))
             continue
         try:
-            K, nit, msg = _optimise_start(plant, Ks, scale, J_ol, smax, abscissa_margin, maxiter)
+            K, nit, msg = _optimise_start(plant, Ks, scale, J_ol, smax, abscissa_margin, maxiter, zeta_min)
         except (np.linalg.LinAlgError, ValueError, slycot.exceptions.SlycotError) as exc:  # pragma: no cover
             results.append(StartResult(i, kind, None, math.inf, 0.0, False, 0, time.perf_counter() - ts, str(exc)))
             continue
-        ver = verify(plant, K)
+        try:
+            ver = verify(plant, K)
+        except (np.linalg.LinAlgError, ValueError, slycot.exceptions.SlycotError) as exc:
+            results.append(StartResult(i, kind, K, math.inf, 0.0, False, nit, time.perf_counter() - ts,
+                                       f"verification failed: {exc}"))
+            continue
         ok = ver.stable and ver.input_modulus_margin >= mm_min * (1 - 1e-6) and ver.h2_rel_gap < 1e-6 \
+            and (zeta_min <= 0 or min_damping(plant, K) >= zeta_min * (1 - 1e-4)) \
             and ver.spectral_abscissa < 0
         results.append(StartResult(i, kind, K, ver.h2_norm, ver.input_modulus_margin, ok, nit,
                                    time.perf_counter() - ts, msg))
@@ -456,7 +495,8 @@ def synthesize(
     if best is None:
         mm, Kb = _best_margin(plant, [np.zeros(6), K_lqr] + [r.K for r in results if r.K is not None])
         raise InfeasibleMarginError(
-            f"mm-min: no stabilising gain met Mm_i >= {mm_min:g} in {len(cand)} starts; "
+            f"mm-min: no stabilising gain met Mm_i >= {mm_min:g}"
+            + (f" with damping >= {zeta_min:g}" if zeta_min > 0 else "") + f" in {len(cand)} starts; "
             f"best input modulus margin found {mm:.4f}"
             + (f" (K = {np.round(Kb, 4).tolist()})" if Kb is not None else ""),
             mm, Kb)
@@ -469,6 +509,7 @@ def synthesize(
         accepted_starts=sum(r.accepted for r in results), seed=seed,
         wall_s=time.perf_counter() - t0, h2_open_loop=math.sqrt(J_ol), h2syn_lower_bound=h2s,
         lqr_lower_bound=lqrb, margin_active=bool(ver.input_modulus_margin < mm_min * 1.01),
+        min_damping_ratio=min_damping(plant, K), zeta_min=float(zeta_min),
         per_start=results)
 
 
