@@ -100,6 +100,7 @@ def _sippy(u: np.ndarray, Y: np.ndarray, dt: float, n_id: int) -> dict:
     true = np.roots(TRUE_DEN)
     errs = [_rel_err(p, true) for p in poles]
     return {"available": True, "wall_s": wall, "pole_error_percent": float(np.max(errs)),
+            "pole_error_percent_per_output": dict(zip(OUTPUT_NAMES, map(float, errs))),
             "poles_driver_torque": [[complex(p).real, complex(p).imag] for p in poles[0]]}
 
 
