@@ -396,22 +396,22 @@ class OEModel:
         return mag, ph, mag_sd, ph_sd
 
     def pole_sd(self) -> np.ndarray:
-        """Standard deviation of each pole's real part and imaginary part, (n, 2) (delta method)."""
+        """Standard deviations (n, 2) of the real and imaginary parts of :attr:`poles` (same order),
+        by the delta method on the sandwich covariance (zeros when there is none)."""
         n = self.order
         a = self.denominator
-        p = np.roots(a)
+        p = self.poles
         if self.cov is None:
             return np.zeros((n, 2))
-        # dp/da_j = - p^(n-j) / A'(p)
+        # dp/da_j = -p^(n-j) / A'(p)
         dA = np.polyval(np.polyder(a), p)
-        D = np.array([[-(pk ** (n - j)) / dA[k] for j in range(1, n + 1)] for k, pk in enumerate(p)])
         C = self.cov[:n, :n]
         out = np.empty((n, 2))
-        for k in range(n):
-            out[k, 0] = math.sqrt(max(D[k].real @ C @ D[k].real, 0))
-            out[k, 1] = math.sqrt(max(D[k].imag @ C @ D[k].imag, 0))
-        order = np.argsort(np.sort_complex(p))
-        return out[np.argsort(p.real + 1e-9j * p.imag)] if order is not None else out
+        for k, pk in enumerate(p):
+            d = np.array([-(pk ** (n - j)) / dA[k] for j in range(1, n + 1)])
+            out[k, 0] = math.sqrt(max(d.real @ C @ d.real, 0.0))
+            out[k, 1] = math.sqrt(max(d.imag @ C @ d.imag, 0.0))
+        return out
 
     def summary(self) -> dict:
         """JSON-ready summary: ``order``, ``denominator``, ``poles``, ``outputs`` with
