@@ -682,6 +682,8 @@ def _identify(curvature, outputs, dt, order, split, starts, seed, nw_lag, output
             r_ = least_squares(pr.residuals, np.clip(th, lo_ + 1e-9, hi_ - 1e-9), method="trf", bounds=(lo_, hi_),
                                max_nfev=30 * (n + 1), xtol=tol, ftol=tol, gtol=tol, diff_step=1e-7)
             th = r_.x
+            if progress:
+                progress("refine", 0.5 if pr is not prob else 0.75)
             if change < 0.01:
                 break
         return th
