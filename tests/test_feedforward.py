@@ -49,8 +49,8 @@ def test_run_equals_step(model, consistent, curvature):
     X = np.array([s.x_ref for s in S])
     G = np.array([s.gamma_ref for s in S])
     scale = np.max(np.abs(X), axis=0)
-    assert np.max(np.abs(R.x_ref - X) / scale) < 1e-11
-    assert np.max(np.abs(R.gamma_ref - G)) < 1e-11 * np.max(np.abs(G))
+    assert np.max(np.abs(R.x_ref - X) / scale) < 1e-12
+    assert np.max(np.abs(R.gamma_ref - G)) < 1e-12 * np.max(np.abs(G))
     assert np.allclose(R.gamma_a_ref, 0.5 * R.gamma_ref, rtol=0, atol=0)
     # a run continues from the state where steps left it, and vice versa
     g3 = TrajectoryGenerator(model, DT, consistent=consistent)
@@ -58,7 +58,7 @@ def test_run_equals_step(model, consistent, curvature):
     b = [g3.step(c) for c in curvature[500:700]]
     c = g3.run(curvature[700:])
     X3 = np.vstack([a.x_ref, [r.x_ref for r in b], c.x_ref])
-    assert np.max(np.abs(X3 - X) / scale) < 1e-11
+    assert np.max(np.abs(X3 - X) / scale) < 1e-12
 
 
 def test_outputs_follow_the_model(curvature):
@@ -104,7 +104,7 @@ def test_bumpless_swap(consistent, curvature):
         g2.step(c)
     g2.swap_model(M4, blend_time=0.5)
     S = np.array([g2.step(c).x_ref for c in curvature[k:k + 300]])
-    assert np.max(np.abs(S - b.x_ref[:300]) / typical) < 1e-10
+    assert np.max(np.abs(S - b.x_ref[:300]) / np.max(np.abs(b.x_ref), axis=0)) < 1e-12
 
 
 def test_consistent_references(curvature):

@@ -52,7 +52,9 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..identification.oe import OEModel, block_matrices, block_recursion, foh_block
+from scipy.signal import lfilter
+
+from ..identification.oe import OEModel, block_matrices, foh_block
 
 #: Names of the reference states, in the order of ``x_ref``.
 STATE_NAMES = ("slip_angle", "yaw_rate", "heading_error", "lateral_offset", "steering_angle", "steering_rate")
@@ -127,14 +129,55 @@ class _Discrete:
     def steady(self, rho: float) -> np.ndarray:
         return -np.linalg.solve(self.A, self.B) * rho
 
-    def run_states(self, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """States (N, n) with ``x[0] = x0`` and ``x[k+1] = Phi x[k] + G0 u[k] + G1 u[k+1]``."""
-        X = np.empty((u.size, self.n))
+    # The recursion x[k+1] = Phi x[k] + G0 u[k] + G1 u[k+1] is run per block in the form
+    # xi = x - G1 u, xi[k+1] = Phi xi[k] + Gin u[k], through lfilter on the block's characteristic
+    # polynomial with its filter state carried between calls: a long call and sample-by-sample
+    # calls do the same arithmetic, so run() and step() agree to rounding of the output products.
+    def seg_start(self, x0: np.ndarray, u0: float):
+        """Start a segment at state ``x0`` with curvature ``u0``: returns (x, filter states)."""
+        states = []
+        X = np.empty(self.n)
         for sl, Phi, G0, G1 in self.blocks:
-            xi0 = x0[sl] - G1 * u[0]
-            xi = block_recursion(Phi, Phi @ G1 + G0, u, xi0)
-            X[:, sl] = xi + np.outer(u, G1)
-        return X
+            b = Phi.shape[0]
+            den = _den(Phi)
+            xi0 = x0[sl] - G1 * u0
+            w, zi = lfilter([1.0], den, xi0[:, None], axis=1, zi=np.zeros((b, den.size - 1)))
+            w1 = np.zeros((b, 1))
+            X[sl] = _combine(Phi, w, w1)[:, 0] + G1 * u0
+            states.append((zi, w[:, -1].copy()))
+        return X, states
+
+    def advance(self, states, u_prev: float, u: np.ndarray):
+        """States (N, n) at the samples of ``u`` (N,), continuing from ``states``; new states."""
+        N = u.size
+        X = np.empty((N, self.n))
+        prev = np.concatenate([[u_prev], u[:-1]])
+        new = []
+        for (sl, Phi, G0, G1), (zi, wlast) in zip(self.blocks, states):
+            den = _den(Phi)
+            Gin = Phi @ G1 + G0
+            ut = Gin[:, None] * prev[None, :]
+            w, zf = lfilter([1.0], den, ut, axis=1, zi=zi)
+            w1 = np.concatenate([wlast[:, None], w[:, :-1]], axis=1)
+            X[:, sl] = (_combine(Phi, w, w1) + G1[:, None] * u[None, :]).T
+            new.append((zf, w[:, -1].copy()))
+        return X, new
+
+
+def _den(Phi: np.ndarray) -> np.ndarray:
+    if Phi.shape[0] == 1:
+        return np.array([1.0, -Phi[0, 0]])
+    return np.array([1.0, -(Phi[0, 0] + Phi[1, 1]), Phi[0, 0] * Phi[1, 1] - Phi[0, 1] * Phi[1, 0]])
+
+
+def _combine(Phi: np.ndarray, w: np.ndarray, w1: np.ndarray) -> np.ndarray:
+    """Block states from the filtered channels ``w`` (b, N) and their one-sample delays ``w1``."""
+    if Phi.shape[0] == 1:
+        return w.copy()
+    out = np.empty_like(w)
+    out[0] = w[0] - Phi[1, 1] * w1[0] + Phi[0, 1] * w1[1]
+    out[1] = Phi[1, 0] * w1[0] + w[1] - Phi[0, 0] * w1[1]
+    return out
 
 
 class TrajectoryGenerator:
@@ -180,10 +223,12 @@ class TrajectoryGenerator:
         """Forget the state; the next sample starts from rest or the steady state."""
         self._x = None          # state at the last sample
         self._u = None          # curvature at the last sample
-        self._blend = None      # (d0 (7,), d1 (7,), T, k) bumpless blend in progress
+        self._fs = None         # per-block filter states of the recursion
+        self._udot = 0.0
+        self._blend = None      # (d0, c1, c2, T, k) bumpless blend in progress
         if curvature is not None:
-            self._x = self._initial(float(curvature))
             self._u = float(curvature)
+            self._x, self._fs = self._d.seg_start(self._initial(self._u), self._u)
 
     def _initial(self, rho: float) -> np.ndarray:
         return self._d.steady(rho) if self.start == "steady" else np.zeros(self._d.n)
@@ -220,10 +265,11 @@ class TrajectoryGenerator:
             raise InputError(f"curvature must be finite, got {curvature!r}")
         d = self._d
         if self._x is None:
-            x = self._initial(rho)
+            x, self._fs = d.seg_start(self._initial(rho), rho)
             self._udot = 0.0
         else:
-            x = d.Phi @ self._x + d.G0 * self._u + d.G1 * rho
+            X, self._fs = d.advance(self._fs, self._u, np.array([rho]))
+            x = X[0]
             self._udot = (rho - self._u) / self.dt
         self._x, self._u = x, rho
         kb = None
@@ -243,10 +289,15 @@ class TrajectoryGenerator:
             raise InputError(f"curvature[{int(bad[0])}] must be finite, got {float(u[bad[0]])!r}")
         d = self._d
         if self._x is None:
-            x0 = self._initial(float(u[0]))
+            x0, fs = d.seg_start(self._initial(float(u[0])), float(u[0]))
+            if u.size > 1:
+                Xr, fs = d.advance(fs, float(u[0]), u[1:])
+                X = np.vstack([x0[None, :], Xr])
+            else:
+                X = x0[None, :]
         else:
-            x0 = d.Phi @ self._x + d.G0 * self._u + d.G1 * u[0]
-        X = d.run_states(x0, u)
+            X, fs = d.advance(self._fs, self._u, u)
+        self._fs = fs
         kb = None
         if self._blend is not None:
             k0 = self._blend[4]
@@ -284,7 +335,8 @@ class TrajectoryGenerator:
         Wc = new.C[rows] / scale[rows, None]
         x_new, *_ = np.linalg.lstsq(Wc, y_old[rows] / scale[rows], rcond=None)
         old_d, old_blend = self._d, self._blend
-        self._d, self._x, self._blend = new, x_new, None
+        self._d, self._blend = new, None
+        self._x, self._fs = new.seg_start(x_new, u)
         y_new = self.current()
         dot_new, acc_new = self._dot_now(), self._acc_now()
         d0 = y_old - y_new
