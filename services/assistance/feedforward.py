@@ -19,8 +19,12 @@ API (for the assistance laws and the assistance service)
     curvature if the caller wants a preview); returns the reference at that sample and keeps
     the state.
 ``gen.run(curvature_seq) -> ReferenceSeq``
-    the same as calling ``step`` on every element (identical to about 1e-12), vectorised with
-    :func:`scipy.signal.lfilter`; it continues from, and advances, the generator's state.
+    the same as calling ``step`` on every element (both run one lfilter recursion with its
+    state carried, so they agree to rounding, ~1e-15 relative), vectorised; it continues from,
+    and advances, the generator's state. ``ReferenceSeq.parts()`` names the arrays as the
+    simulator's ``AffineLaw.parts`` expects (``feedforward_torque``, ``ref_<state>``).
+``gen.current()``
+    the 7 references at the last sample (``ALL_OUTPUTS`` order), or None before the first.
 ``gen.reset(curvature=None)``
     back to the initial state (rest, or the steady state of ``curvature`` if ``start="steady"``).
 ``gen.swap_model(new_model, blend_time=0.5)``
