@@ -68,6 +68,12 @@ def run_row(row: Row, track, remnant: float, seed: int, seeds: tuple[int, ...] =
     ind = r.indicators(deadband=0.05)
     out = {k: float(ind[k]) for k in COLUMNS if k in ind}
     out["input_modulus_margin"] = mm
+    if row.law != "none":
+        from .synthesis import min_damping
+
+        d = cached_design(row.spec, dp=row.driver)
+        out["min_damping_ratio"] = min_damping(d.plant, d.K)
+        out["driver_torque_peak_Nm"] = float(ind["driver_torque_peak_Nm"])
     if seeds:
         spread = {}
         for sd in seeds:
@@ -106,6 +112,7 @@ def ablation_rows() -> list[Row]:
     nom, integ = DriverParams(), DriverParams(K_i=0.5)
     tn, ti = preset("nominal_tuned"), preset("integral_tuned")
     rows = [
+        Row("nominal tuned, no damping floor", nom, "shared", tn.replace(zeta_min=0.0)),
         Row("nominal tuned, no preview", nom, "shared", tn.replace(preview=0.0, ref_preview=None)),
         Row("nominal tuned, white curvature (no 0.2 Hz shaping)", nom, "shared",
             tn.replace(weights=dataclasses.replace(tn.weights, rho_filter_hz=0.0))),
@@ -113,12 +120,14 @@ def ablation_rows() -> list[Row]:
             tn.replace(weights=dataclasses.replace(tn.weights, c2=20.0, c4=10.0, c_da=-10.0))),
         Row("nominal tuned, preview inside the H2 plant (Pade)", nom, "shared", tn.replace(preview_in_design=True)),
         Row("nominal tuned, consistent references", nom, "shared", tn.replace(consistent=True)),
+        Row("integral tuned, no damping floor", integ, "shared", ti.replace(zeta_min=0.0)),
         Row("integral tuned, no preview", integ, "shared", ti.replace(preview=0.0, ref_preview=None)),
         Row("integral tuned, consistent references", integ, "shared", ti.replace(consistent=True)),
     ]
     try:
         ii = preset("integral_identified")
         rows += [
+            Row("integral identified, no damping floor", integ, "shared", ii.replace(zeta_min=0.0)),
             Row("integral identified, order 2 generator", integ, "shared", ii.replace(model_order=2)),
             Row("integral identified, order 3 generator", integ, "shared", ii.replace(model_order=3)),
             Row("integral identified, order 4, consistent references", integ, "shared", ii.replace(consistent=True)),
