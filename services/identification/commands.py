@@ -95,7 +95,9 @@ def run_identify(args: argparse.Namespace) -> int:
     doc["wall_s"] = time.perf_counter() - t0
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(doc, indent=1, default=float))
+        from .modelfile import _jsonable
+
+        Path(args.json).write_text(json.dumps(_jsonable(doc), indent=1, allow_nan=False))
     if not args.quiet:
         print(f"{ds.source}: {ds.samples} samples at {ds.dt:g} s, order {model.order}, FIT on {doc['fit_on']} "
               f"data, {doc['wall_s']:.2f} s")

@@ -52,6 +52,8 @@ def _jsonable(x: Any) -> Any:
         return v if math.isfinite(v) else None
     if isinstance(x, (np.integer,)):
         return int(x)
+    if isinstance(x, np.bool_):
+        return bool(x)
     if isinstance(x, complex):
         return [x.real, x.imag]
     return x

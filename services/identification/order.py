@@ -49,8 +49,8 @@ def order_report(curvature: np.ndarray, outputs: dict[str, np.ndarray], dt: floa
         m = identify(curvature, outputs, dt, order=n, split=split, covariance=False, **kw)
         models[n] = m
         canc = cancelled_poles(m, rel_tol)
-        rows.append({"order": n, "fit_percent": dict(m.fit), "mean_fit": float(np.mean(list(m.fit.values()))),
-                     "min_fit": float(np.min(list(m.fit.values()))),
+        rows.append({"order": n, "fit_percent": dict(m.fit), "mean_fit": float(np.nanmean(list(m.fit.values()))),
+                     "min_fit": float(np.nanmin(list(m.fit.values()))),
                      "poles": [[p.real, p.imag] for p in m.poles], "cancelled_poles": [[p.real, p.imag] for p in canc],
                      "wall_s": time.perf_counter() - t0})
         if progress:
