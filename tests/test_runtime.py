@@ -43,6 +43,71 @@ def test_profile_rejects_bad_values(tmp_path, changes, field):
         from_mapping(body)
 
 
+@pytest.mark.parametrize("dt", [0.01, 0.001])
+def test_fastlin_steppers_match_numpy_steppers(dt):
+    """The nodes' Python-float step maths (services.runtime.fastlin) is the steppers' to rounding."""
+    from services.driver.stepper import DriverStepper
+    from services.runtime.fastlin import FastDriver, FastVehicle
+    from services.vehicle.stepper import VehicleStepper
+
+    p = RunProfile()
+    vs, ds = VehicleStepper(p.vehicle_params(), p.speed, dt), DriverStepper(p.driver_params(), p.speed, dt)
+    fv, fd = FastVehicle(vs), FastDriver(ds)
+    rng = np.random.default_rng(3)
+    rho = rng.standard_normal(401) * 0.01
+    force = fv.forcing(5.0, rho)
+    x, xf, xd = tuple(vs.x), tuple(vs.x), tuple(ds.x)
+    for k in range(400):
+        tq = float(rng.standard_normal())
+        vs.step(tq, 5.0, rho[k], 5.0, rho[k + 1])
+        x = fv.step(x, tq, 5.0, rho[k], 5.0, rho[k + 1])
+        xf = fv.step_forced(xf, tq, force[k])
+        scale = 1.0 + np.max(np.abs(vs.x))
+        assert np.max(np.abs(np.array(x) - vs.x)) <= 1e-12 * scale
+        assert np.max(np.abs(np.array(xf) - vs.x)) <= 1e-12 * scale
+        out = vs.outputs(5.0)
+        gs, ycg, ay = fv.outputs(x, 5.0)
+        assert gs == pytest.approx(out["aligning_torque"], rel=1e-12, abs=1e-12)
+        assert ycg == pytest.approx(out["lateral_offset_cg"], rel=1e-12, abs=1e-12)
+        assert ay == pytest.approx(out["lateral_acceleration"], rel=1e-12, abs=1e-12)
+        u = rng.standard_normal(4) * 0.1
+        ds.step(*u)
+        xd = fd.step(xd, *u)
+        assert np.max(np.abs(np.array(xd) - ds.x)) <= 1e-12 * (1.0 + np.max(np.abs(ds.x)))
+        assert fd.torque(xd) == pytest.approx(ds.torque, rel=1e-12, abs=1e-12)
+    assert np.max(np.abs(vs.x)) > 0 and np.max(np.abs(ds.x)) > 0
+
+
+def test_all_finite_agrees_with_non_finite_fields():
+    from schemas import vehicle_pb2
+
+    from services.bus.typed import all_finite, non_finite_fields
+
+    big = 1e308   # finite values whose sum overflows: the fast path must not call them non-finite
+    cases = [vehicle_pb2.RoadPreview(curvature=0.01, curvatures_ahead=[0.0, 0.02]),
+             vehicle_pb2.RoadPreview(curvature=big, curvatures_ahead=[big, big]),
+             vehicle_pb2.RoadPreview(curvature=float("nan")),
+             vehicle_pb2.RoadPreview(curvatures_ahead=[0.0, float("-inf")]),
+             vehicle_pb2.VehicleState(slip_angle=big, yaw_rate=big),
+             vehicle_pb2.VehicleState(speed=float("inf"))]
+    s = vehicle_pb2.VehicleState(speed=18.0)
+    s.header.sim_time = float("nan")
+    cases.append(s)
+    for m in cases:
+        assert all_finite(m) == (not non_finite_fields(m)), m
+
+
+def test_sched_options_parse_and_apply_reports():
+    from services.runtime import sched
+
+    assert sched.parse_cpus("0,1") == [0, 1] and sched.parse_cpus("0-1") == [0, 1] and sched.parse_cpus("") is None
+    with pytest.raises(InputError, match="cpus"):
+        sched.parse_cpus("a")
+    with pytest.raises(InputError, match="rt-priority"):
+        sched.apply(rt_priority=200)
+    assert sched.apply() == "default"
+
+
 def test_live_indicators_windows_match_batch():
     rng = np.random.default_rng(1)
     n, dt = 250, 0.01

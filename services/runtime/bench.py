@@ -47,7 +47,16 @@ def _vehicle_done(log: Path, timeout: float) -> tuple[int, float]:
     raise TimeoutError(f"vehicle did not finish within {timeout:g} s (see {log})")
 
 
-def _sched_args(rt_priority: int, cpus: str | None) -> list[str]:
+def _default_rt_priority() -> int:
+    """``ECOPILOT_BENCH_RT_PRIORITY`` (e.g. 20 for SCHED_FIFO on a shared machine), else 0 (default scheduling)."""
+    try:
+        return int(os.environ.get("ECOPILOT_BENCH_RT_PRIORITY", "0") or 0)
+    except ValueError:
+        return 0
+
+
+def _sched_args(rt_priority: int | None, cpus: str | None) -> list[str]:
+    rt_priority = _default_rt_priority() if rt_priority is None else rt_priority
     return (["--rt-priority", str(int(rt_priority))] if rt_priority else []) + (["--cpus", str(cpus)] if cpus else [])
 
 
@@ -59,13 +68,16 @@ def _loop_args(services: list[str], rt_priority: int, cpus: str | None, extra: d
     return args
 
 
-def _scheduling(logs: Path, services: list[str]) -> dict:
-    """What each service reported it got (``sched=...`` in its ready line)."""
+def _scheduling(logs: Path, services: list[str], nice: int = 0) -> dict:
+    """What each service reported it got (``sched=...`` in its ready line); the observers are
+    reniced by the launcher (``nice``), which the recorder does not report itself."""
     out = {}
     for s in services:
         f = logs / f"{s}.log"
         m = re.search(r"ecopilot-\S+ ready .*?sched=(\S+)", f.read_text(errors="replace")) if f.exists() else None
         out[s] = m.group(1) if m else "default"
+        if nice and s in ("recorder", "metrics") and out[s] == "default":
+            out[s] = f"nice={nice} (launcher)"
     return out
 
 
@@ -96,14 +108,16 @@ def zenoh_floor(router: str, rig: str, count: int, rate_hz: float, rt_priority: 
 
 
 def bench_lockstep(duration: float | None = None, observers: bool = True, nice: int = 19, out: str | None = None,
-                   law: str = "none", quick: bool = False, rt_priority: int = 0, cpus: str | None = None) -> dict:
+                   law: str = "none", quick: bool = False, rt_priority: int | None = None,
+                   cpus: str | None = None) -> dict:
     """Lockstep steps/s (vehicle loop wall time) for ``duration`` simulated seconds at 100 Hz, next to
     the lockstep floor measured in the same run: back-to-back zenoh ping-pong between two processes
     (one round trip per step, the least a lockstep step costs across processes).
 
     ``duration`` None: 60 s simulated (``quick``, a few seconds of wall time) or 300 s.
-    ``rt_priority`` (SCHED_FIFO) and ``cpus`` (pinning) apply to vehicle, driver, assistance and the
-    ping-pong processes; ``nice`` to the observers (recorder, metrics). Optional: refused = reported.
+    ``rt_priority`` (SCHED_FIFO; None: ``$ECOPILOT_BENCH_RT_PRIORITY`` or off) and ``cpus`` (pinning)
+    apply to vehicle, driver, assistance and the ping-pong processes; ``nice`` to the observers
+    (recorder, metrics). Optional: a refusal is reported in ``*_scheduling``, never fatal.
     """
     duration = float(duration if duration is not None else (60.0 if quick else 300.0))
     out_dir = Path(out or tempfile.mkdtemp(prefix="ecopilot-bench-lock-"))
@@ -130,12 +144,12 @@ def bench_lockstep(duration: float | None = None, observers: bool = True, nice: 
            "lockstep_ratio_to_floor": rate / floor["rounds_per_s"] if floor.get("rounds_per_s") else None,
            "lockstep_floor": floor, "lockstep_observers": services[3:],
            "lockstep_observer_nice": nice if observers else None, "lockstep_law": law, "cpus": os.cpu_count(),
-           "lockstep_scheduling": _scheduling(out_dir / "logs", services), "lockstep_logs": str(out_dir / "logs")}
+           "lockstep_scheduling": _scheduling(out_dir / "logs", services, nice if observers else 0), "lockstep_logs": str(out_dir / "logs")}
     return res
 
 
 def bench_loop(rate_hz: float = 1000.0, duration: float | None = None, observers: bool = False, nice: int = 19,
-               out: str | None = None, law: str = "none", quick: bool = False, rt_priority: int = 0,
+               out: str | None = None, law: str = "none", quick: bool = False, rt_priority: int | None = None,
                cpus: str | None = None) -> dict:
     """Real-time loop round trip state -> assist command at the vehicle, next to a raw zenoh
     ping-pong at the same rate between two processes, measured in the same run (just before the loop,
@@ -184,7 +198,7 @@ def bench_loop(rate_hz: float = 1000.0, duration: float | None = None, observers
            "loop_p99_ratio_to_floor": None,
            "loop_state_to_assist": loop, "loop_floor": floor, "loop_observers": services[3:],
            "loop_observer_nice": nice if observers else None, "cpus": os.cpu_count(),
-           "loop_scheduling": _scheduling(out_dir / "logs", services), "loop_logs": str(out_dir / "logs")}
+           "loop_scheduling": _scheduling(out_dir / "logs", services, nice if observers else 0), "loop_logs": str(out_dir / "logs")}
     if "p99_ms" in loop and floor.get("p99_ms"):
         res["loop_p99_ratio_to_floor"] = loop["p99_ms"] / floor["p99_ms"]
     # issue 5: p99 <= 1 ms, within 1.5x the floor of the same run, zero loss
@@ -238,7 +252,8 @@ if __name__ == "__main__":  # pragma: no cover
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--observers", action="store_true", help="also run the recorder and metrics (niced)")
     ap.add_argument("--nice", type=int, default=19, help="observers' nice value")
-    ap.add_argument("--rt-priority", type=int, default=0, help="SCHED_FIFO priority of the loop processes")
+    ap.add_argument("--rt-priority", type=int, default=None,
+                    help="SCHED_FIFO priority of the loop processes (default $ECOPILOT_BENCH_RT_PRIORITY or off)")
     ap.add_argument("--cpus", default=None, help="pin the loop processes to these CPUs")
     a = ap.parse_args()
     if a.which == "lockstep":
