@@ -320,3 +320,18 @@ def test_cli_identify_json_model_plots(tmp_path, case, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "line 3, column curvature" in err[0]
     assert cli_main(["identify", str(p), "--order", "9"]) == 2
+
+
+def test_simulate_csv_is_identifiable(tmp_path):
+    """The CSV of ``ecopilot simulate --csv`` reads as a dataset: its extra signals are ignored, with a note."""
+    from services.identification.dataset import read_csv
+    from services.road.tracks import builtin_track
+    from services.simulation import Scenario, simulate
+    from services.simulation.commands import write_csv
+
+    r = simulate(Scenario(track=builtin_track("circuit"), dt=0.01, duration=30.0))
+    write_csv(tmp_path / "sim.csv", r.signals)
+    ds = read_csv(tmp_path / "sim.csv")
+    assert "driver_torque" in ds.outputs and "steering_rate" in ds.outputs
+    assert "lateral_offset_cg" not in ds.outputs
+    assert any("ignored simulator columns" in n and "lateral_offset_cg" in n for n in ds.notes)

@@ -162,14 +162,21 @@ def _sha256(path: Path) -> str:
 _HEAD = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_]*)\s*(?:\[\s*([^\]]*)\s*\])?\s*$")
 
 
-def _parse_header(cells: list[str], where: str) -> list[str]:
-    names = []
+def _parse_header(cells: list[str], where: str) -> list[str | None]:
+    """Column names in order; ``None`` for a column of an ``ecopilot simulate --csv`` file that
+    identification does not use (ignored, with a note by the caller)."""
+    from ..simulation.signals import SIGNAL_UNITS
+
+    names: list[str | None] = []
     for j, cell in enumerate(cells):
         m = _HEAD.match(cell)
         if not m:
             raise DatasetError(f"{where}: header column {j + 1}: cannot read {cell!r} (expected a name, "
                                "optionally followed by [unit])")
         name, unit = m.group(1), m.group(2)
+        if name not in COLUMN_UNITS and name in SIGNAL_UNITS:
+            names.append(None)
+            continue
         if name not in COLUMN_UNITS:
             raise DatasetError(f"{where}: header column {j + 1}: unknown column {name!r}; known: "
                                f"{', '.join(COLUMN_UNITS)}")
@@ -212,6 +219,7 @@ def read_csv(path: str | Path, resample: str = "auto",
         raise DatasetError(f"{p}: empty file (no header)")
     header = next(csv.reader([lines[header_line]]))
     names = _parse_header(header, str(p))
+    labels = [h.split("[")[0].strip() for h in header]
     ncol = len(names)
     data_lines = [(i + 1, ln) for i, ln in enumerate(lines[header_line + 1:], start=header_line + 1)
                   if ln.strip() and not ln.lstrip().startswith("#")]
@@ -235,21 +243,23 @@ def read_csv(path: str | Path, resample: str = "auto",
                 try:
                     arr[k, j] = float(c)
                 except ValueError:
-                    raise DatasetError(f"{p}: line {row}, column {names[j]}: {c.strip()!r} is not a number") from None
+                    raise DatasetError(f"{p}: line {row}, column {labels[j]}: {c.strip()!r} is not a number") from None
             if progress and k % 20000 == 0:
                 progress("read", k / len(data_lines))
-    finite = np.isfinite(arr)
+    finite = np.isfinite(arr) | np.array([n is None for n in names])[None, :]
     if not finite.all():
         k, j = map(int, np.argwhere(~finite)[0])
-        raise DatasetError(f"{p}: line {rows[k]}, column {names[j]}: {float(arr[k, j])!r} is not finite "
+        raise DatasetError(f"{p}: line {rows[k]}, column {labels[j]}: {float(arr[k, j])!r} is not finite "
                            "(NaN/inf rows are not accepted; remove or fill them)")
     if progress:
         progress("read", 1.0)
-    cols = {n: arr[:, j] for j, n in enumerate(names)}
+    cols = {n: arr[:, j] for j, n in enumerate(names) if n is not None}
     t = cols.pop("t")
     u = cols.pop("curvature")
     _check_uniform(t, str(p), resample, rows)   # raises with the file line when needed
-    return from_arrays(t, u, cols, source=str(p), sha256=_sha256(p), resample=resample)
+    ignored = [lab for lab, n in zip(labels, names) if n is None]
+    notes = [f"ignored simulator columns not used for identification: {', '.join(ignored)}"] if ignored else None
+    return from_arrays(t, u, cols, source=str(p), sha256=_sha256(p), resample=resample, notes=notes)
 
 
 #: MCAP channels (topic suffix, field) for each dataset column.

@@ -114,7 +114,7 @@ def write_csv(path: str | Path, signals: dict) -> None:
     """One column per signal, units in the header (``name [unit]``)."""
     import numpy as np
 
-    from .core import SIGNAL_UNITS
+    from .signals import SIGNAL_UNITS
 
     names = list(signals)
     header = ",".join(f"{n} [{SIGNAL_UNITS.get(n, '1')}]" for n in names)

@@ -32,21 +32,10 @@ from ..vehicle.model import STATES, vehicle_road_matrices
 from ..vehicle.params import LS2N, VehicleParams
 from .discrete import Limits, c2d_foh, c2d_zoh, delay_line, run_loop
 from .laws import AssistanceLaw, LawContext, NoAssist
+from .signals import SIGNAL_UNITS
 
 SCHEMES = ("monolithic", "cosim")
 DELAYS = ("pade", "exact")
-
-#: Units of every signal in a :class:`SimResult`.
-SIGNAL_UNITS = {
-    "t": "s", "s": "m", "curvature": "1/m", "far_curvature": "1/m", "wind_force": "N",
-    "slip_angle": "rad", "yaw_rate": "rad/s", "heading_error": "rad", "lateral_offset": "m",
-    "steering_angle": "rad", "steering_rate": "rad/s", "driver_torque": "N m",
-    "driver_remnant": "N m", "assist_torque": "N m", "assist_command": "N m",
-    "feedforward_torque": "N m", "feedback_torque": "N m", "aligning_torque": "N m",
-    "lateral_offset_cg": "m", "lateral_acceleration": "m/s^2", "theta_near": "rad",
-    "theta_far": "rad", "assist_limited": "1",
-}
-
 
 @dataclass(frozen=True)
 class Scenario:
