@@ -30,8 +30,18 @@ PAPER_TABLE2 = {"lateral_error_max_m": 1.39, "lateral_error_mean_m": 0.22, "late
                 "T_co": 0.47, "T_res": 0.41, "T_cont": 0.11, "P_m": 0.22, "P_c": 0.57,
                 "input_modulus_margin": 0.505}
 COLUMNS = ("lateral_error_max_m", "lateral_error_mean_m", "lateral_error_std_m", "T_co", "T_res", "T_cont",
-           "T_cont_deadband", "P_m", "P_c", "input_modulus_margin")
-HEAD = ("max|y_CG| m", "mean|y_CG| m", "std y_CG m", "T_co", "T_res", "T_cont", "T_cont db", "P_m", "P_c", "Mm_i")
+           "T_cont_deadband", "P_m", "P_c", "input_modulus_margin", "driver_torque_peak_Nm", "driver_torque_hf_rms_Nm")
+HEAD = ("max|y_CG| m", "mean|y_CG| m", "std y_CG m", "T_co", "T_res", "T_cont", "T_cont db", "P_m", "P_c", "Mm_i",
+        "peak Gd N m", "Gd >0.7 Hz rms N m")
+
+
+def hf_rms(x: np.ndarray, dt: float, cutoff_hz: float = 0.7) -> float:
+    """rms of ``x`` above ``cutoff_hz`` (2nd-order Butterworth high-pass, zero phase): the
+    steering-torque oscillation a driver would feel."""
+    from scipy.signal import butter, filtfilt
+
+    b, a = butter(2, cutoff_hz * 2 * dt, "high")
+    return float(np.std(filtfilt(b, a, x)))
 
 
 @dataclass(frozen=True)
@@ -68,12 +78,13 @@ def run_row(row: Row, track, remnant: float, seed: int, seeds: tuple[int, ...] =
     ind = r.indicators(deadband=0.05)
     out = {k: float(ind[k]) for k in COLUMNS if k in ind}
     out["input_modulus_margin"] = mm
+    out["driver_torque_peak_Nm"] = float(ind["driver_torque_peak_Nm"])
+    out["driver_torque_hf_rms_Nm"] = hf_rms(r["driver_torque"], sc.dt)
     if row.law != "none":
         from .synthesis import min_damping
 
         d = cached_design(row.spec, dp=row.driver)
         out["min_damping_ratio"] = min_damping(d.plant, d.K)
-        out["driver_torque_peak_Nm"] = float(ind["driver_torque_peak_Nm"])
     if seeds:
         spread = {}
         for sd in seeds:
@@ -113,6 +124,8 @@ def ablation_rows() -> list[Row]:
     tn, ti = preset("nominal_tuned"), preset("integral_tuned")
     rows = [
         Row("nominal tuned, no damping floor", nom, "shared", tn.replace(zeta_min=0.0)),
+        Row("nominal tuned, two horizons (feedforward 0.7 s, references 0.5 s)", nom, "shared",
+            tn.replace(preview=0.7, ref_preview=0.5)),
         Row("nominal tuned, no preview", nom, "shared", tn.replace(preview=0.0, ref_preview=None)),
         Row("nominal tuned, white curvature (no 0.2 Hz shaping)", nom, "shared",
             tn.replace(weights=dataclasses.replace(tn.weights, rho_filter_hz=0.0))),
@@ -121,6 +134,8 @@ def ablation_rows() -> list[Row]:
         Row("nominal tuned, preview inside the H2 plant (Pade)", nom, "shared", tn.replace(preview_in_design=True)),
         Row("nominal tuned, consistent references", nom, "shared", tn.replace(consistent=True)),
         Row("integral tuned, no damping floor", integ, "shared", ti.replace(zeta_min=0.0)),
+        Row("integral tuned, two horizons (feedforward 1.0 s, references 0.5 s)", integ, "shared",
+            ti.replace(preview=1.0, ref_preview=0.5)),
         Row("integral tuned, no preview", integ, "shared", ti.replace(preview=0.0, ref_preview=None)),
         Row("integral tuned, consistent references", integ, "shared", ti.replace(consistent=True)),
     ]
@@ -128,6 +143,8 @@ def ablation_rows() -> list[Row]:
         ii = preset("integral_identified")
         rows += [
             Row("integral identified, no damping floor", integ, "shared", ii.replace(zeta_min=0.0)),
+            Row("integral identified, two horizons (feedforward 1.0 s, references 0.6 s)", integ, "shared",
+                ii.replace(preview=1.0, ref_preview=0.6)),
             Row("integral identified, order 2 generator", integ, "shared", ii.replace(model_order=2)),
             Row("integral identified, order 3 generator", integ, "shared", ii.replace(model_order=3)),
             Row("integral identified, order 4, consistent references", integ, "shared", ii.replace(consistent=True)),
