@@ -81,8 +81,12 @@ def print_table(results: dict) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
+    if args.rt_priority:
+        # the loop benchmarks start vehicle, driver, assistance and the ping-pong floor with SCHED_FIFO
+        os.environ["ECOPILOT_BENCH_RT_PRIORITY"] = str(int(args.rt_priority))
     t0 = time.perf_counter()
     results = run_parts(args.quick, args.only)
+    results["rt_priority"] = int(args.rt_priority or 0)
     results["bench_wall_s"] = time.perf_counter() - t0
     print_table(results)
     if args.json:
@@ -100,4 +104,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--quick", action="store_true", help="shorter runs (within about 2 minutes)")
     p.add_argument("--json", default=None, help="write the figures here")
     p.add_argument("--only", nargs="*", default=None, help="run only the parts whose name contains one of these")
+    p.add_argument("--rt-priority", type=int, default=0,
+                   help="SCHED_FIFO priority for the loop processes and their floor (0: default scheduling); "
+                        "refused priorities are reported, never fatal")
     p.set_defaults(func=_run)
