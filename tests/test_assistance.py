@@ -177,3 +177,17 @@ def test_cli_design_json_and_errors(tmp_path, capsys):
     assert "c3" in capsys.readouterr().err
     assert main(["design", "--mm-min", "1.5", "--starts", "2", "--json", str(out)]) == 2
     assert "best input modulus margin found" in capsys.readouterr().err
+
+
+def test_compare_row_and_table():
+    from services.assistance.compare import COLUMNS, Row, markdown_table, run_row
+
+    spec = DesignSpec(starts=1, preview=0.5, ref_preview=0.5, preview_in_design=False)
+    out, sim = run_row(Row("x", DriverParams(), "shared", spec), TRACK, 0.2, 1)
+    for k in COLUMNS:
+        assert k in out and np.isfinite(out[k])
+    alone, _ = run_row(Row("alone", DriverParams(), "none", None), TRACK, 0.2, 1)
+    assert alone["P_m"] == 0.0
+    assert out["driver_torque_hf_rms_Nm"] > 0
+    table = markdown_table([("x", out), ("alone", alone)])
+    assert table.count("\n") == 3 and "| x |" in table
