@@ -147,3 +147,14 @@ def test_damping_floor_is_met_and_verified(integral_plant):
     E[0] = 1e-5 * abs(K[0])
     fd = (damping_margin(integral_plant, K + E, 0.35)[0] - damping_margin(integral_plant, K - E, 0.35)[0]) / (2 * E[0])
     assert g[0] == pytest.approx(fd, rel=1e-3, abs=1e-9)
+
+
+def test_beats_the_prototype_gain_on_its_own_case():
+    """REFERENCE section 4: integral driver, exact generator, c = (200, 20, 3, 30, 1), c_da = -5 gave the
+    prototype K = [-4.06, -12.74, -34.58, -3.54, 1.40, 0.34] with Mm_i = 0.50. On our plant that gain meets
+    the margin; our synthesis must find a verified gain with a lower H2 cost at the same margin."""
+    p = design_plant(dp=DriverParams(K_i=0.5), weights=Weights(c4=30.0, c_da=-5.0))
+    proto = verify(p, np.array([-4.06, -12.74, -34.58, -3.54, 1.40, 0.34]))
+    assert proto.stable and proto.input_modulus_margin == pytest.approx(0.5, abs=0.01)
+    r = synthesize(p, mm_min=0.5, starts=4, seed=0, bounds=False)
+    assert r.h2_norm < proto.h2_norm
