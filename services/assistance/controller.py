@@ -15,7 +15,6 @@ The torque is bounded in both paths: ``|Gamma_a| <= cap`` [N m], ``|dGamma_a/dt|
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
