@@ -349,3 +349,48 @@ def test_identification_queryable_and_model_swap(tmp_path, shared_law):
     assert versions == {0, 2}, versions
     a = np.array([r.col.applied[k].torque for k in range(n)])
     assert np.max(np.abs(np.diff(a))) <= run.torque_slew * run.dt + 1e-12   # bumpless within the slew bound
+
+
+def test_emergency_stop_in_a_simulation_only_rig(tmp_path, shared_law):
+    """With no adapter, the vehicle obeys safety/command: a stop holds the applied torque at zero
+    whatever the assistance commands, a release hands it back (slew-limited), both are reported."""
+    from schemas import safety_pb2
+    from services.bus import keys
+    from services.bus.liveliness import declare_alive, wait_matching
+    from services.bus.typed import TypedPublisher
+
+    run = RunProfile(rig="estop", track="bend", duration=20.0, law=shared_law,
+                     wait_for=("driver", "assistance", "tester", "operator"))
+    n = run.steps()
+    r = Run(tmp_path, run, ["assistance", "driver", "vehicle"], recorder=False)
+    operator = None
+    try:
+        pub = TypedPublisher(r.session, keys.safety_command(run.rig), safety_pb2.SafetyCommand, sender="session")
+        wait_matching(pub, 20)
+        pub.put(safety_pb2.SafetyCommand(command=safety_pb2.SafetyCommand.EMERGENCY_STOP, reason="test",
+                                         operator="op"))
+        deadline = time.monotonic() + 20
+        while not any(e.kind == safety_pb2.SafetyEvent.EMERGENCY_STOP for e in list(r.col.events)):
+            assert time.monotonic() < deadline, "the vehicle did not report the stop"
+            time.sleep(0.01)
+        operator = declare_alive(r.session, run.rig, "operator")   # the run starts now, stopped
+        # release once the bend has begun (the commands are then far from zero)
+        k_release = int(12.0 / run.dt)
+        deadline = time.monotonic() + 60
+        while k_release not in r.col.applied:
+            assert time.monotonic() < deadline, "the run did not reach the release step"
+            time.sleep(0.002)
+        pub.put(safety_pb2.SafetyCommand(command=safety_pb2.SafetyCommand.RELEASE, reason="test", operator="op"))
+        assert r.col.wait_applied(n, 120)
+    finally:
+        if operator is not None:
+            operator.undeclare()
+        r.close()
+    cmd = np.array([r.col.applied[k].requested_torque for k in range(n)])
+    a = np.array([r.col.applied[k].torque for k in range(n)])
+    assert np.max(np.abs(cmd[:k_release])) > 0.05           # the assistance did ask for torque
+    assert np.all(a[:k_release] == 0.0)                     # and got none while stopped
+    assert np.max(np.abs(np.diff(a))) <= run.torque_slew * run.dt + 1e-12
+    np.testing.assert_allclose(a[-100:], cmd[-100:], atol=1e-12)   # handed back after the release
+    kinds = [e.kind for e in r.col.events]
+    assert safety_pb2.SafetyEvent.EMERGENCY_STOP in kinds and safety_pb2.SafetyEvent.RESUMED in kinds

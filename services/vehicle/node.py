@@ -19,6 +19,10 @@ publishes ``assist/applied`` and steps :class:`VehicleStepper` with column torqu
 The per-step arithmetic is the stepper's, compiled to Python floats
 (:mod:`services.runtime.fastlin`); curvature, preview and forcing are precomputed for the run.
 
+In a simulation-only rig the vehicle is also the last stage before the (simulated) wheel, so it
+obeys ``safety/command``: EMERGENCY_STOP fades the assistance to zero at the slew rate and holds
+it there until RELEASE; both are reported as ``safety/event``.
+
 When the run is over it publishes ``session/control`` STOP_TRIAL and idles until SIGTERM.
 Undecodable or non-finite inputs are counted by the subscribers and ignored; a
 non-finite command never reaches the wheel (the applied torque is always within the cap).
@@ -32,7 +36,7 @@ import time
 
 import numpy as np
 
-from schemas import assist_pb2, driver_pb2, session_pb2, vehicle_pb2
+from schemas import assist_pb2, driver_pb2, safety_pb2, session_pb2, vehicle_pb2
 
 from ..bus import keys
 from ..runtime.service import Service, guarded_main, start
@@ -122,6 +126,7 @@ class _Plant:
         self.ap = assist_pb2.AssistApplied()
         self.a_prev = 0.0
         self.last_applied = None
+        self.estop = False     # set from the safety/command callback; read once per step
 
     def publish_step(self, k: int) -> None:
         """``road/preview`` and ``vehicle/state`` of step ``k``."""
@@ -152,14 +157,17 @@ class _Plant:
         a_prev = self.a_prev
         if not math.isfinite(cmd):  # the subscriber drops NaN; keep the wheel safe regardless
             cmd = a_prev
+        requested = cmd
+        if self.estop:              # emergency stop: fade to zero at the slew rate, hold zero
+            cmd = 0.0
         if not math.isfinite(gd):
             gd = 0.0
         step_lim = self.step_lim
         slewed = min(max(cmd, a_prev - step_lim), a_prev + step_lim)   # Limits.apply, inlined
         a = min(max(slewed, -self.cap), self.cap)
         rate_lim, mag_lim = slewed != cmd, a != slewed
-        self.last_applied = (k, a, cmd, mag_lim, rate_lim)
-        self.publish_applied(k, a, cmd, mag_lim, rate_lim)
+        self.last_applied = (k, a, requested, mag_lim, rate_lim)
+        self.publish_applied(k, a, requested, mag_lim, rate_lim)
         self.x = self.fast.step_forced(self.x, gd + a, self.force[k])
         self.a_prev = a
 
@@ -263,6 +271,21 @@ def run(svc: Service) -> int:
             on_command = on_command_timed
     svc.sub(keys.driver_input(rig), driver_pb2.DriverInput, on_driver)
     svc.sub(keys.assist_command(rig), assist_pb2.AssistCommand, on_command)
+    p_event = svc.pub(keys.safety_event(rig), safety_pb2.SafetyEvent)
+
+    def on_safety_command(msg, key, recv_ns) -> None:  # noqa: ARG001
+        who = f"{msg.operator or 'operator'} ({msg.header.sender}): {msg.reason}"
+        if msg.command == safety_pb2.SafetyCommand.EMERGENCY_STOP:
+            plant.estop = True
+            p_event.put(safety_pb2.SafetyEvent(kind=safety_pb2.SafetyEvent.EMERGENCY_STOP, reason=who,
+                                               source="command"))
+        elif msg.command == safety_pb2.SafetyCommand.RELEASE and plant.estop:
+            plant.estop = False
+            p_event.put(safety_pb2.SafetyEvent(kind=safety_pb2.SafetyEvent.RESUMED, reason=who, source="command"))
+        else:
+            svc.count("bad_commands")
+
+    svc.sub(keys.safety_command(rig), safety_pb2.SafetyCommand, on_safety_command)
     p_session = svc.pub(keys.session_control(rig), session_pb2.SessionControl)
     svc.ready(f"mode={prof.mode} steps={n} dt={dt}")
 
