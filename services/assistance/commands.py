@@ -11,8 +11,8 @@ from typing import Any
 from ..driver.params import DriverParams
 from ..errors import InputError
 from ..vehicle.params import VehicleParams, vehicle_set
-from .design import DesignSpec, run_design, save_gains
-from .design_model import Weights
+
+# the design machinery (python-control, slycot) is imported when a command runs, not at CLI start-up
 
 
 def _safe(obj: Any) -> Any:
@@ -41,6 +41,9 @@ def _driver(args: argparse.Namespace) -> DriverParams:
 
 def spec_from_args(args: argparse.Namespace) -> DesignSpec:
     """The design spec of the common design options (a ``--design`` file, then explicit options)."""
+    from .design import DesignSpec
+    from .design_model import Weights
+
     spec = DesignSpec.from_toml(args.design) if getattr(args, "design", None) else DesignSpec()
     ch: dict[str, Any] = {}
     if args.weights:
@@ -93,6 +96,8 @@ def add_design_arguments(p: argparse.ArgumentParser, with_speed: bool = True) ->
 
 
 def _design(args: argparse.Namespace) -> int:
+    from .design import run_design, save_gains
+
     spec = spec_from_args(args)
     dp = _driver(args)
     vp = _vehicle(args.vehicle)
