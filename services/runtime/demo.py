@@ -12,6 +12,8 @@ recorder last, so the MCAP file is finished), reads the recording back and write
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import math
 import threading
@@ -22,7 +24,7 @@ from .harness import Collector, launcher_profile
 from .profile import RunProfile
 
 #: law preference when ``shared`` is not registered
-FALLBACK_LAWS = ("shared", "feedback", "feedforward", "rajamani", "none")
+FALLBACK_LAWS = ("shared_tuned", "shared", "feedback", "feedforward", "rajamani", "none")
 SERVICES = ["recorder", "metrics", "identification", "assistance", "driver", "vehicle"]
 
 
@@ -38,7 +40,8 @@ def choose_law(wanted: str | None = None) -> tuple[str, str]:
         return wanted, "as asked"
     for name in FALLBACK_LAWS:
         if name in names:
-            return name, "the shared controller" if name == "shared" else f"fallback: 'shared' not registered, used {name!r}"
+            return name, ("the shared controller" if name.startswith("shared")
+                          else f"fallback: no shared law registered, used {name!r}")
     return "none", "fallback: no law registered"
 
 
@@ -52,7 +55,7 @@ def _clean(obj):
     return obj
 
 
-def run_demo(out: str | Path = "out/demo", *, duration: float = 30.0, realtime: bool = False, rate_hz: float = 100.0,
+def run_demo(out: str | Path = "out/demo", *, duration: float | None = None, realtime: bool = False, rate_hz: float = 100.0,
              law: str | None = None, rig: str = "demo", track: str = "circuit", remnant_rms: float = 0.0,
              kill: tuple[str, float] | None = None, timeout: float | None = None, echo=print,
              extra_args: dict[str, list[str]] | None = None) -> dict:
@@ -60,7 +63,7 @@ def run_demo(out: str | Path = "out/demo", *, duration: float = 30.0, realtime: 
 
     Parameters
     ----------
-    duration : simulated seconds on the circuit (> 0).
+    duration : simulated seconds on the circuit (> 0); None drives one lap of it (121 s at 18 m/s).
     realtime : wall-clock loop at ``rate_hz`` (100..1000 Hz) instead of lockstep.
     law : assistance law name (default: ``shared``, else the best available).
     kill : ``(service, fraction)`` SIGKILLs that service once ``fraction`` of the steps is
@@ -76,7 +79,7 @@ def run_demo(out: str | Path = "out/demo", *, duration: float = 30.0, realtime: 
     from ..errors import InputError
     from ..metrics.commands import metrics_of
 
-    if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
+    if duration is not None and not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
         raise InputError(f"--duration must be > 0 s, got {duration!r}")
     if not (math.isfinite(rate_hz) and 100.0 <= rate_hz <= 1000.0):
         raise InputError(f"--rate must be in [100, 1000] Hz, got {rate_hz!r}")
@@ -90,7 +93,7 @@ def run_demo(out: str | Path = "out/demo", *, duration: float = 30.0, realtime: 
     law_name, law_note = choose_law(law)
     dt = 1.0 / rate_hz if realtime else 0.01
     wait = [s for s in SERVICES if s != "vehicle"] + ["demo"]
-    run = RunProfile(rig=rig, track=track, duration=float(duration), dt=dt, mode="realtime" if realtime else "lockstep",
+    run = RunProfile(rig=rig, track=track, duration=None if duration is None else float(duration), dt=dt, mode="realtime" if realtime else "lockstep",
                      law=law_name, remnant_rms=remnant_rms, wait_for=tuple(wait), participant="demo",
                      condition=law_name, metrics_window=5.0)
     n = run.steps()
@@ -122,7 +125,7 @@ def run_demo(out: str | Path = "out/demo", *, duration: float = 30.0, realtime: 
         token = declare_alive(session, rig, "demo")
         la.wait_ready()
         t_ready = time.perf_counter()
-        limit = timeout if timeout is not None else 60.0 + (duration * 1.5 if realtime else n / 200.0)
+        limit = timeout if timeout is not None else 60.0 + (n * dt * 1.5 if realtime else n / 200.0)
         deadline = time.monotonic() + limit
         killed = False
         while time.monotonic() < deadline:
@@ -137,6 +140,7 @@ def run_demo(out: str | Path = "out/demo", *, duration: float = 30.0, realtime: 
                 killed = True
         t_done = time.perf_counter()
         live_trial = col.trial
+        got = col.arrays(n) if ok and not realtime and kill is None else None
         status = la.status()
     finally:
         if col is not None:
@@ -156,11 +160,13 @@ def run_demo(out: str | Path = "out/demo", *, duration: float = 30.0, realtime: 
         raise InputError(f"demo: the run did not finish within the time limit; see {out / 'logs'} "
                          f"(steps applied: {len(col.applied) if col else 0} of {n})")
     m = metrics_of(rec)
+    reference = _in_process_reference(run, got)
     restarts = {name: s["restarts"] for name, s in status.items()}
     summary = {
         "law": law_name, "law_note": law_note, "mode": run.mode, "dt": dt, "steps": n, "track": track,
-        "duration_s": float(duration), "recording": str(rec.resolve()),
+        "duration_s": n * dt, "recording": str(rec.resolve()),
         "indicators": m["indicators"],
+        "in_process": reference,
         "live_trial_indicators": _indicators_msg(live_trial) if live_trial is not None else None,
         "recorded_steps": m["steps"], "missing_steps": m["missing_steps"],
         "message_counts": m["message_counts"], "messages": m["messages"],
@@ -173,6 +179,24 @@ def run_demo(out: str | Path = "out/demo", *, duration: float = 30.0, realtime: 
     summary = _clean(summary)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
+
+
+def _in_process_reference(run, got: dict | None) -> dict:
+    """The same scenario in-process (scheme cosim): the driver alone for comparison and, for a
+    lockstep run, the largest difference between the distributed run and its in-process twin."""
+    import numpy as np
+
+    from ..simulation import NoAssist, simulate
+
+    sc = run.scenario()
+    alone = simulate(dataclasses.replace(sc, assist=NoAssist())).indicators()
+    out: dict = {"driver_alone": {k: alone[k] for k in ("lateral_error_max_m", "lateral_error_mean_m",
+                                                         "lateral_error_std_m", "driver_torque_peak_Nm")}}
+    if got is not None:
+        twin = simulate(sc)
+        out["max_abs_difference"] = {k: float(np.max(np.abs(got[k] - twin[k][: got[k].size])))
+                                     for k in ("lateral_offset_cg", "driver_torque", "assist_torque")}
+    return out
 
 
 def _indicators_msg(trial) -> dict:
@@ -195,5 +219,14 @@ def print_summary(s: dict, echo=print) -> None:
          f"assist peak {f(ind['assist_torque_peak_Nm'])} N m")
     echo(f"  recording      {s['recording']} ({s['messages']} messages, {s['sequence_gaps_total']} gaps, "
          f"{s['missing_steps']} missing steps, restarts {sum(s['restarts'].values())})")
+    ref = s.get("in_process") or {}
+    if ref.get("driver_alone"):
+        a = ref["driver_alone"]
+        echo(f"  driver alone   max {f(a['lateral_error_max_m'])} m  mean {f(a['lateral_error_mean_m'])} m  "
+             f"std {f(a['lateral_error_std_m'])} m  (same scenario, in-process)")
+    if ref.get("max_abs_difference"):
+        d = ref["max_abs_difference"]
+        echo(f"  in-process     the distributed run equals the in-process co-simulation to "
+             f"{max(d.values()):.1e} (y_CG, driver and assist torque)")
     w = s["wall_s"]
     echo(f"  wall time      {w['total']:.2f} s (start-up {w['startup']:.2f} s, loop {w['loop']:.2f} s)")
