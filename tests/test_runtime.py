@@ -34,6 +34,7 @@ def test_profile_roundtrip(tmp_path):
 @pytest.mark.parametrize("changes, field", [
     ({"speed": -1.0}, "speed"), ({"dt": 0.2}, "dt"), ({"mode": "fast"}, "mode"),
     ({"torque_cap": float("nan")}, "torque_cap"), ({"rig": "a/b"}, "rig"), ({"bogus": 1}, "bogus"),
+    ({"assist_source": "map"}, "assist_source"),
 ])
 def test_profile_rejects_bad_values(tmp_path, changes, field):
     body = RunProfile().to_mapping() | changes
@@ -129,6 +130,100 @@ def test_live_indicators_windows_match_batch():
     s = live.summary()
     assert s["samples"] == n and s["indicators"]["p_m"] == pytest.approx(float(ga @ ga / (gd @ gd)))
     assert live.add(3, "driver_torque", float("nan")) == [] and live.rejected == 1
+
+
+# ---------------------------------------------------------------- assistance, live source (pure parts)
+def test_preview_curvature_interpolates_and_clamps():
+    from services.assistance.node import preview_curvature
+
+    # points (0, 1), (10, 2), (20, 4); unsorted and a non-finite pair are tolerated
+    d, c = [20.0, float("nan"), 10.0], [4.0, 9.0, 2.0]
+    assert preview_curvature(1.0, d, c, 0.0) == (1.0, False)
+    assert preview_curvature(1.0, d, c, 5.0) == (pytest.approx(1.5), False)
+    assert preview_curvature(1.0, d, c, 15.0) == (pytest.approx(3.0), False)
+    assert preview_curvature(1.0, d, c, 20.0) == (pytest.approx(4.0), False)
+    assert preview_curvature(1.0, d, c, 25.0) == (4.0, True)            # beyond: clamped, and said so
+    assert preview_curvature(1.0, [], [], 3.0) == (1.0, True)            # nothing ahead published
+
+
+def test_online_evaluator_reproduces_the_precomputed_law_on_exact_curvature():
+    """Fed the simulated states and the exact previewed curvature, the online path gives the
+    simulator's torque to rounding (one generator + K arithmetic), also with ref_preview != preview;
+    fed the curvature interpolated in a 10/20 m preview it differs (what the live test bounds)."""
+    from services.assistance.controller import SharedController
+    from services.assistance.node import OnlineEvaluator, preview_curvature
+    from services.simulation import simulate
+    from services.simulation.discrete import Limits
+    from services.vehicle.model import STATES
+
+    base = RunProfile(duration=8.0, law="shared_tuned", track="circuit")
+    tuned = base.make_law()
+    two = SharedController(tuned.K, tuned.generator, tuned.alpha_ant, preview=0.7, ref_preview=0.3,
+                           cap=base.torque_cap, slew=base.torque_slew, name="two_previews")
+    tr = base.track_obj()
+    for law in (tuned, two):
+        import dataclasses
+
+        sig = simulate(dataclasses.replace(base.scenario(), assist=law)).signals
+        X = np.column_stack([sig[nm] for nm in STATES])
+        lim = Limits(base.torque_cap, base.torque_slew)
+        for how in ("exact", "interp"):
+            import copy
+
+            ev = OnlineEvaluator(copy.copy(law), base.dt, "t")
+            prev, out = 0.0, []
+            for k in range(X.shape[0]):
+                s = base.speed * k * base.dt
+                if how == "exact":
+                    rp, rr = (float(tr.curvature_at(s + base.speed * T)) for T in (law.preview, law.ref_preview))
+                else:
+                    ahead = tr.curvature_at(s + np.array([10.0, 20.0]))
+                    rp, rr = (preview_curvature(float(tr.curvature_at(s)), [10.0, 20.0], ahead,
+                                                base.speed * T)[0] for T in (law.preview, law.ref_preview))
+                c, _ = ev(X[k], rp, rr, prev)
+                prev = lim.apply(c, prev, base.dt)
+                out.append(prev)
+            err = float(np.max(np.abs(np.array(out) - sig["assist_torque"])))
+            peak = float(np.max(np.abs(sig["assist_torque"])))
+            assert peak > 0.1, peak
+            if how == "exact":
+                assert err <= 1e-9, (law.name, err)
+            else:
+                assert 1e-4 < err < 0.2 * peak, (law.name, err, peak)
+
+
+def test_online_swap_warm_starts_the_new_generator():
+    """Swapping in the same law mid-run changes nothing (the new generator is warm-started on the
+    curvature history, so its reference is the one it would have had); a cold one would jump."""
+    import copy
+
+    from services.assistance.node import OnlineEvaluator
+
+    run = RunProfile(duration=8.0, law="shared_tuned", track="bend")
+    law = run.make_law()
+    tr = run.track_obj()
+    n = run.steps()
+    rng = np.random.default_rng(3)
+    X = 1e-3 * rng.standard_normal((n, 6))
+    rho = [float(tr.curvature_at(run.speed * (k * run.dt + law.preview))) for k in range(n)]
+
+    def drive(swap_at, warm):
+        ev = OnlineEvaluator(copy.copy(law), run.dt, "a")
+        prev, out = 0.0, []
+        for k in range(n):
+            if k == swap_at:
+                new = copy.copy(law)
+                fed = ev.warm(new, ev.snapshot() if warm else [])
+                ev.swap(new, fed if warm else 10 ** 9, "b", 1, steps=round(run.swap_time / run.dt))
+            a, _ = ev(X[k], rho[k], rho[k], prev)
+            prev = a
+            out.append(a)
+        return np.array(out)
+
+    same = drive(None, True)
+    assert np.max(np.abs(same)) > 0.1
+    np.testing.assert_allclose(drive(500, True), same, atol=1e-12)
+    assert np.max(np.abs(drive(500, False) - same)) > 1e-3
 
 
 # ---------------------------------------------------------------- processes
@@ -394,3 +489,124 @@ def test_emergency_stop_in_a_simulation_only_rig(tmp_path, shared_law):
     np.testing.assert_allclose(a[-100:], cmd[-100:], atol=1e-12)   # handed back after the release
     kinds = [e.kind for e in r.col.events]
     assert safety_pb2.SafetyEvent.EMERGENCY_STOP in kinds and safety_pb2.SafetyEvent.RESUMED in kinds
+
+
+def _health_watch(session, rig, service="assistance"):
+    """(latest ServiceHealth holder, condition, subscriber) for ``service``."""
+    from schemas import health_pb2
+    from services.bus.typed import TypedSubscriber
+
+    box: dict[str, object] = {}
+    cond = threading.Condition()
+
+    def on_health(msg, key, recv_ns):  # noqa: ARG001
+        with cond:
+            box["h"] = msg
+            cond.notify_all()
+
+    return box, cond, TypedSubscriber(session, f"ecopilot/{rig}/health/{service}", health_pb2.ServiceHealth,
+                                      on_health)
+
+
+def _wait_detail(box, cond, needles, timeout):
+    deadline = time.monotonic() + timeout
+    with cond:
+        while time.monotonic() < deadline and not ("h" in box and all(x in box["h"].detail for x in needles)):
+            cond.wait(0.2)
+        return box["h"].detail if "h" in box else ""
+
+
+def test_live_source_in_lockstep_is_close_to_the_precomputed_law(tmp_path):
+    """assist_source = "live": the assistance runs its generator online on road/preview (the vehicle
+    node publishes the curvature now and at 10 m and 20 m). The law (shared_tuned) reads 0.7 s =
+    12.6 m ahead, which the node interpolates linearly between 10 m and 20 m, where the precomputed
+    law (== simulate(cosim), see test_lockstep_processes_reproduce_cosim) reads the track exactly:
+    so the torques are close, not equal. Tolerance: max |difference| <= 15 % of the peak torque
+    and RMS <= 5 % of it (measured ~7.5 % and ~1.6 %); below 1e-6 would mean the preview was not used."""
+    from services.simulation import simulate
+
+    run = RunProfile(rig="livels", track="circuit", duration=12.0, law="shared_tuned", assist_source="live",
+                     wait_for=("driver", "assistance", "tester"))
+    n = run.steps()
+    r = Run(tmp_path, run, ["assistance", "driver", "vehicle"], recorder=False)
+    try:
+        assert r.col.wait_applied(n, 120), f"only {len(r.col.applied)} of {n} steps"
+    finally:
+        codes = r.close()
+    assert all(c == 0 for c in codes.values()), codes
+    a = np.array([r.col.applied[k].torque for k in range(n)])
+    ff = np.array([r.col.command[k].feedforward_torque for k in range(n)])
+    fb = np.array([r.col.command[k].feedback_torque for k in range(n)])
+    tq = np.array([r.col.command[k].torque for k in range(n)])
+    sim = simulate(run.scenario())
+    ref = sim["assist_torque"]
+    peak = float(np.max(np.abs(ref)))
+    err = np.abs(a - ref)
+    print(f"live vs precomputed: max {err.max():.4g} N m, rms {np.sqrt(np.mean(err ** 2)):.4g} N m, peak {peak:.4g}")
+    assert peak > 0.1, peak                               # the law does assist on this track
+    assert 1e-6 < err.max() <= 0.15 * peak, (err.max(), peak)
+    assert float(np.sqrt(np.mean(err ** 2))) <= 0.05 * peak
+    assert np.max(np.abs(a)) <= run.torque_cap and np.max(np.abs(np.diff(a))) <= run.torque_slew * run.dt + 1e-12
+    np.testing.assert_allclose(ff + fb, tq, atol=1e-12)  # the parts add up
+    assert np.max(np.abs(ff)) > 0.05                     # and the feedforward is there
+    assert {r.col.command[k].model_id for k in range(n)} == {"law:shared_tuned"}
+
+
+def test_live_source_model_swap_from_identification(tmp_path):
+    """assist_source = "live": an identified feedforward model file (kind ecopilot.feedforward) on
+    ident/model replaces the generator (and the law's gain synthesised for it) bumplessly: the torque
+    stays within the slew bound, the feedforward has no jump at the swap, and health counts the swap,
+    the bad model and the preview horizon clamped once (12.6 m needed, 10 m published)."""
+    import json
+
+    from schemas import ident_pb2
+    from services.assistance.feedforward import default_model
+    from services.bus import keys
+    from services.bus.liveliness import wait_matching
+    from services.bus.typed import TypedPublisher
+    from services.identification.modelfile import model_to_dict
+
+    doc = model_to_dict(default_model(speed=18.0, order=2, cache_dir=tmp_path / "cache"))
+    run = RunProfile(rig="liveswap", track="circuit", duration=16.0, law="shared_tuned", assist_source="live",
+                     swap_time=0.5, mode="realtime", preview_distances=(5.0, 10.0),
+                     wait_for=("driver", "assistance", "tester"))
+    n = run.steps()
+    r = Run(tmp_path, run, ["assistance", "driver", "vehicle"], recorder=False)
+    try:
+        box, cond, hs = _health_watch(r.session, run.rig)
+        pm = TypedPublisher(r.session, keys.ident_model(run.rig), ident_pb2.IdentifiedModel, sender="tester")
+        wait_matching(pm, 10)
+        deadline = time.monotonic() + 60
+        while 550 not in r.col.command:   # 5.5 s: the swap (build ~1-3 s) falls in the bend after 6 s
+            assert time.monotonic() < deadline, "the run did not start"
+            time.sleep(0.005)
+        pm.put(ident_pb2.IdentifiedModel(model_id="wrong", version=1, model_json='{"kind": "ecopilot.gains"}'))
+        pm.put(ident_pb2.IdentifiedModel(model_id="feedforward-liveswap", version=2, model_json=json.dumps(doc)))
+        detail = _wait_detail(box, cond, ["model_swaps=1", "bad_models=1"], 60)
+        assert r.col.wait_applied(n, 120), f"only {len(r.col.applied)} of {n} steps"
+        detail = _wait_detail(box, cond, ["model_swaps=1", "bad_models=1", "preview_clamped=1"], 10)
+        hs.undeclare()
+    finally:
+        codes = r.close()
+    assert all(c == 0 for c in codes.values()), codes
+    assert "model_swaps=1" in detail and "bad_models=1" in detail and "preview_clamped=1" in detail, detail
+    steps = sorted(r.col.command)
+    ver = np.array([r.col.command[k].model_version for k in steps])
+    assert set(ver.tolist()) == {0, 2}, set(ver.tolist())
+    k_swap = steps[int(np.argmax(ver == 2))]
+    assert k_swap < n - round(run.swap_time / run.dt), "swapped too late to see the blend"
+    assert all(r.col.command[k].model_version == 2 for k in steps if k >= k_swap)
+    a = np.array([r.col.applied[k].torque for k in range(n)])
+    assert np.max(np.abs(a)) <= run.torque_cap
+    assert np.max(np.abs(np.diff(a))) <= run.torque_slew * run.dt + 1e-12     # bumpless within the slew bound
+    cmd = np.array([r.col.command[k].torque for k in steps])
+    assert np.max(np.abs(np.diff(cmd))) <= run.torque_slew * run.dt + 1e-12
+    # no jump in the reference: the feedforward step at the swap is like the steps before it
+    ff = {k: r.col.command[k].feedforward_torque for k in steps}
+    dff = {k: abs(ff[k] - ff[k - 1]) for k in steps if k - 1 in ff}
+    before = max(v for k, v in dff.items() if k < k_swap)
+    around = max(v for k, v in dff.items() if k_swap <= k < k_swap + 5)
+    print(f"swap at step {k_swap}: feedforward {ff[k_swap]:.3g} N m, max |d feedforward| {around:.3g} N m "
+          f"at the swap, {before:.3g} before")
+    assert abs(ff[k_swap]) > 0.02, ("swap out of the bend, the check below would prove nothing", ff[k_swap])
+    assert around <= 3.0 * before + 1e-6, (around, before)

@@ -8,6 +8,10 @@ Two ways to run it, with identical numbers:
 * stepwise, for the assistance service: :meth:`SharedController.step` takes the measured
   ``x_vr`` and the curvature the generator reads (previewed by ``preview`` seconds if the design
   used preview) and returns the bounded torque; :meth:`SharedController.reset` restarts it.
+  :meth:`SharedController.advance` runs the generator over curvature samples without a torque
+  (warm start of a controller swapped in while running), :meth:`SharedController.set_last_torque`
+  sets the torque the next slew limit starts from, and :attr:`SharedController.last_feedforward`
+  / :attr:`SharedController.last_reference` give the parts of the last step.
 
 The torque is bounded in both paths: ``|Gamma_a| <= cap`` [N m], ``|dGamma_a/dt| <= slew`` [N m/s].
 """
@@ -70,6 +74,8 @@ class SharedController:
         self._stepper_ref = None
         self._dt = None
         self._prev = 0.0
+        self._ff = 0.0
+        self._ref = None
 
     # -- in-process ----------------------------------------------------------------------------
     def generator_curvature(self, ctx: LawContext, preview: float | None = None) -> np.ndarray:
@@ -99,6 +105,8 @@ class SharedController:
         self._stepper = self.generator.stepper(self._dt)
         self._stepper_ref = self.generator.stepper(self._dt) if self.ref_preview != self.preview else None
         self._prev = 0.0
+        self._ff = 0.0
+        self._ref = None
 
     def step(self, x_vr, rho_preview: float, rho_ref: float | None = None) -> float:
         """One sample: ``x_vr`` (6,) measured state [SI], ``rho_preview`` the curvature [1/m]
@@ -120,11 +128,54 @@ class SharedController:
             _, x_ref = self._stepper_ref.step(rr)
         cmd = self.alpha_ant * g_ref + float(self.K @ (x - x_ref)) if np.all(np.isfinite(x)) else 0.0
         self._prev = bound_torque(cmd, self._prev, self.cap, self.slew, self._dt)
+        self._ff = self.alpha_ant * g_ref
+        self._ref = (g_ref, x_ref)
         return self._prev
+
+    def advance(self, rho_preview, rho_ref=None) -> None:
+        """Run the generator(s) over curvature samples (N,) [1/m] without computing a torque.
+
+        Same samples as :meth:`step` would take (``rho_ref`` needed when ``ref_preview`` differs
+        from ``preview``); the generator state then is the one ``step`` on these samples leaves.
+        Used to warm-start a controller swapped in while running. Call :meth:`reset` first.
+        """
+        if self._stepper is None:
+            raise InputError("SharedController.advance called before reset(dt)")
+        rp = np.asarray(rho_preview, dtype=float).ravel()
+        rr = None
+        if self._stepper_ref is not None:
+            if rho_ref is None:
+                raise InputError("SharedController.advance: rho_ref is required when ref_preview != preview")
+            rr = np.asarray(rho_ref, dtype=float).ravel()
+            if rr.size != rp.size:
+                raise InputError(f"SharedController.advance: rho_ref has {rr.size} samples, rho_preview {rp.size}")
+        for i in range(rp.size):
+            v = float(rp[i]) if math.isfinite(rp[i]) else 0.0
+            g_ref, x_ref = self._stepper.step(v)
+            if rr is not None:
+                w = float(rr[i]) if math.isfinite(rr[i]) else 0.0
+                _, x_ref = self._stepper_ref.step(w)
+            self._ff = self.alpha_ant * g_ref
+            self._ref = (g_ref, x_ref)
+
+    def set_last_torque(self, torque: float) -> None:
+        """Set the torque [N m] the slew limit of the next :meth:`step` starts from (bounded by the cap)."""
+        t = float(torque) if math.isfinite(torque) else 0.0
+        self._prev = min(max(t, -self.cap), self.cap)
 
     @property
     def last_torque(self) -> float:
         return self._prev
+
+    @property
+    def last_feedforward(self) -> float:
+        """``alpha_ant Gamma_ref`` [N m] of the last step (unlimited; 0 before the first)."""
+        return self._ff
+
+    @property
+    def last_reference(self):
+        """``(Gamma_ref [N m], x_ref (6,))`` of the last step, or None before the first."""
+        return self._ref
 
 
 __all__ = ["SharedController", "bound_torque"]

@@ -2,19 +2,50 @@
 
 ``python -m services.assistance.node --router EP [--rig R] [--profile run.toml]``
 
-Every law of :mod:`services.simulation.laws` is affine in the vehicle-road state,
-``command[k] = K @ x_vr[k] + g[k]``; the node precomputes ``(K, g)`` with ``law.affine(ctx)``
-for the run (the same context the in-process simulator builds), then on each
-``vehicle/state`` of step ``k`` publishes ``assist/command`` (step ``k``) with the torque after
-the cap and slew limit (:class:`Limits`), its feedforward part and the feedback rest.
+Two sources of the road, chosen by the run profile key ``[run] assist_source`` (told to the
+operator at start-up, in the log and the ready line):
+
+``"track"`` (default; simulated rigs)
+    Every law of :mod:`services.simulation.laws` is affine in the vehicle-road state,
+    ``command[k] = K @ x_vr[k] + g[k]``; the node precomputes ``(K, g)`` with ``law.affine(ctx)``
+    for the run from the profile's track (the same context the in-process simulator builds), then
+    on each ``vehicle/state`` of step ``k`` publishes ``assist/command`` (step ``k``). Exact for
+    simulation: the lockstep run reproduces the in-process co-simulation to rounding.
+``"live"`` (lab rigs: the road comes from a simulator adapter)
+    The law's trajectory generator runs online, sample by sample, on the curvature received on
+    ``road/preview``. On each ``vehicle/state`` the node takes the ``road/preview`` of the same
+    step (``round(header.sim_time / dt)`` equal to the state's ``step`` or its own sim time),
+    else the latest one received; the curvature the generator reads ``preview`` s ahead is
+    interpolated linearly in ``[curvature, curvatures_ahead]`` at the distances
+    ``[0, preview_distances]`` [m] at ``speed * preview`` (``speed``: the state's, or
+    ``run.speed`` if the state has none); a horizon beyond the farthest published distance is
+    clamped to it, logged once as a warning naming the distance needed and counted once in
+    health (``preview_clamped``). :meth:`SharedController.step` then gives the torque. Until
+    the first ``road/preview`` the command is zero (``no_preview`` counted). Only
+    :class:`~services.assistance.controller.SharedController` laws have a stepwise path; any
+    other law falls back to the precomputed track path (warned: it follows the step index, not
+    the car's position) if ``run.track`` loads, else start-up fails with an error naming
+    ``run.assist_source``.
+
+Both publish ``assist/command`` with the torque after the cap and slew limit (:class:`Limits`),
+its feedforward part (``alpha_ant Gamma_ref``) and the feedback rest (``torque - feedforward``).
 
 Bounded in every path: a non-finite state is dropped by the subscriber, a non-finite law
-value is replaced by zero, and the published torque is always within ``run.torque_cap``.
+value is replaced by zero, and the published torque is always within ``run.torque_cap`` and
+changes by at most ``run.torque_slew * dt`` per step.
 
 Model swap: an ``ident/model`` message whose ``model_json`` is a JSON object with any of
-``{"driver": {DriverParams fields}, "vehicle": {...}, "law": name, "law_options": {...}}``
-rebuilds the law in a background thread; the new ``(K, g)`` replaces the old one blended
-linearly over ``run.swap_time`` seconds (bumpless). A bad model is logged and counted.
+``{"driver": {DriverParams fields}, "vehicle": {...}, "law": name, "law_options": {...},
+"model_doc": {model file}}`` (what the identification service publishes), or a bare
+identified feedforward model document (``kind = "ecopilot.feedforward"``, the JSON model file of
+:mod:`services.identification.modelfile`), rebuilds the law in a background thread (the
+model becomes the law's generator). Track source: the new ``(K, g)`` replaces the old one
+blended linearly over ``run.swap_time`` seconds. Live source: the new controller's generator is
+warm-started on the curvature samples received so far (up to :data:`HISTORY_S` s), so its
+reference is the one it would have had running all along, then the old and new controllers'
+torques are blended linearly over ``run.swap_time`` (no jump in the reference; both are
+slew-limited from the published torque). A bad model is logged, counted (``bad_models``) and
+reported on ``safety/event``, never fatal; swaps are counted (``model_swaps``).
 """
 
 from __future__ import annotations
@@ -23,6 +54,7 @@ import json
 import math
 import os
 import threading
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +68,30 @@ from ..simulation.discrete import Limits
 from ..simulation.laws import LawContext, make_law
 
 KEEP = 8
+#: [s] curvature history kept in live mode to warm-start a swapped-in generator
+HISTORY_S = 30.0
+#: identified feedforward model file kind (``services.identification.modelfile.KIND``)
+MODEL_KIND = "ecopilot.feedforward"
+
+
+def preview_curvature(curvature: float, distances, ahead, distance: float) -> tuple[float, bool]:
+    """Curvature [1/m] at ``distance`` [m] ahead, interpolated linearly in a ``road/preview``.
+
+    The points are ``(0, curvature)`` and ``(distances[i], ahead[i])`` (pairs with a non-finite
+    value or a distance <= 0 are skipped; the distances need not be sorted). Returns
+    ``(rho, clamped)``: ``clamped`` is True when ``distance`` lies beyond the farthest point
+    (then ``rho`` is that point's curvature). A negative ``distance`` reads the curvature now.
+    """
+    pts = sorted((float(d), float(c)) for d, c in zip(distances, ahead)
+                 if math.isfinite(d) and math.isfinite(c) and d > 0.0)
+    x0, y0 = 0.0, float(curvature)
+    if not (distance > 0.0):
+        return y0, False
+    for d, c in pts:
+        if distance <= d:
+            return y0 + (c - y0) * (distance - x0) / (d - x0), False
+        x0, y0 = d, c
+    return y0, True
 
 
 def law_context(prof, track, vehicle=None, driver=None, n: int | None = None) -> LawContext:
@@ -108,22 +164,153 @@ class Evaluator:
         return c, ff
 
 
+class OnlineEvaluator:
+    """A :class:`SharedController` stepped online, with a bumpless swap to a new one.
+
+    ``__call__(x, rho_p, rho_r, prev)`` -> ``(torque, feedforward)``: the controller's bounded
+    torque [N m] (slew-limited from ``prev``, the torque published last) and its feedforward
+    part. The curvature samples seen are kept (``HISTORY_S`` s) to warm-start a new controller.
+    """
+
+    def __init__(self, ctrl, dt: float, model_id: str, version: int = 0) -> None:
+        ctrl.reset(dt)
+        self.ctrl, self.dt = ctrl, float(dt)
+        self.model_id, self.version = model_id, version
+        self.two = ctrl.ref_preview != ctrl.preview
+        self.samples = 0
+        self.hist: deque = deque(maxlen=max(int(round(HISTORY_S / dt)), 10))   # (sample, rho_p, rho_r)
+        self.lock = threading.Lock()          # guards hist (read by the builder thread)
+        self.old = None
+        self.blend_from = 0
+        self.blend_steps = 1
+
+    def snapshot(self) -> list:
+        with self.lock:
+            return list(self.hist)
+
+    def warm(self, ctrl, hist: list) -> int:
+        """Reset ``ctrl`` and run its generator over ``hist``; returns the last sample number fed."""
+        ctrl.reset(self.dt)
+        if hist:
+            ctrl.advance([h[1] for h in hist], [h[2] for h in hist] if ctrl.ref_preview != ctrl.preview else None)
+        return hist[-1][0] if hist else 0
+
+    def swap(self, ctrl, fed_to: int, model_id: str, version: int, steps: int) -> None:
+        """Swap in ``ctrl`` (warm-started up to sample ``fed_to``), blended over ``steps`` samples."""
+        with self.lock:
+            rest = [h for h in self.hist if h[0] > fed_to]
+        if rest:
+            ctrl.advance([h[1] for h in rest], [h[2] for h in rest] if ctrl.ref_preview != ctrl.preview else None)
+        self.old = self.ctrl
+        self.ctrl = ctrl
+        self.model_id, self.version = model_id, version
+        self.blend_from, self.blend_steps = self.samples, max(int(steps), 1)
+
+    def __call__(self, x, rho_p: float, rho_r: float, prev: float) -> tuple[float, float]:
+        self.samples += 1
+        with self.lock:
+            self.hist.append((self.samples, rho_p, rho_r))
+        ctrl = self.ctrl
+        ctrl.set_last_torque(prev)
+        a = ctrl.step(x, rho_p, rho_r if ctrl.ref_preview != ctrl.preview else None)
+        ff = ctrl.last_feedforward
+        if self.old is not None:
+            w = (self.samples - self.blend_from) / self.blend_steps
+            if w >= 1.0:
+                self.old = None
+            else:
+                o = self.old
+                o.set_last_torque(prev)
+                ao = o.step(x, rho_p, rho_r if o.ref_preview != o.preview else None)
+                a = (1.0 - w) * ao + w * a
+                ff = (1.0 - w) * o.last_feedforward + w * ff
+        return a, ff
+
+
+def _track_or_none(prof):
+    """``(track, None)`` if ``run.track`` loads, else ``(None, the reason)``."""
+    if not str(prof.track).strip():
+        return None, "run.track is empty"
+    try:
+        return prof.track_obj(), None
+    except InputError as exc:
+        return None, str(exc)
+
+
 def run(svc: Service) -> int:
+    from .controller import SharedController
+
     prof = svc.profile
     rig = svc.rig
-    track = prof.track_obj()
-    n = prof.steps(track)
     dt = prof.dt
+    source = prof.assist_source
     law = prof.make_law()
-    ev = Evaluator(*Evaluator.from_law(law, law_context(prof, track, n=n)), model_id=f"law:{law.name}")
+    online = source == "live" and isinstance(law, SharedController)
+    track = n = ev = None
+    if not online:
+        track, why = _track_or_none(prof)
+        if track is None:
+            raise InputError(f"profile run.assist_source = {source!r}: law {law.name!r} has no stepwise path "
+                             f"(not a SharedController) and needs the run's track, which is not known: {why}")
+        n = prof.steps(track)
+        ev = Evaluator(*Evaluator.from_law(law, law_context(prof, track, n=n)), model_id=f"law:{law.name}")
+        if source == "live":
+            svc.log.warning("assist source 'live' requested, but law %r has no stepwise path: falling back to the "
+                            "law precomputed on track %r by step index (it does not follow road/preview)",
+                            law.name, prof.track)
+            mode = f"track-fallback (law {law.name} precomputed on {prof.track})"
+        else:
+            mode = f"track (law precomputed on {prof.track}, {n} steps)"
+    else:
+        ev = OnlineEvaluator(law, dt, model_id=f"law:{law.name}")
+        mode = (f"live (generator online on road/preview, preview {law.preview:g} s"
+                + (f", references {law.ref_preview:g} s" if law.ref_preview != law.preview else "") + ")")
+    svc.log.info("assist source: %s", mode)
     limits = Limits(prof.torque_cap, prof.torque_slew)
     p_cmd = svc.pub(keys.assist_command(rig), assist_pb2.AssistCommand)
     p_evt = svc.pub(keys.safety_event(rig), safety_pb2.SafetyEvent)
     lock = threading.Lock()
-    st = {"prev": 0.0, "last_step": -1}
+    st = {"prev": 0.0, "last_step": -1, "clamp_warned": False, "no_preview_warned": False}
     sent: dict[int, tuple] = {}   # step -> the fields published (a re-published state gets the same answer)
     pending: list = []   # a swapped-in model waiting for the next step
     cmd = assist_pb2.AssistCommand()
+    previews: dict[int, object] = {}   # step (round(sim_time / dt)) -> RoadPreview (live)
+    latest = {"pv": None}
+
+    def on_preview(msg, key, recv_ns) -> None:  # noqa: ARG001
+        k = int(round(msg.header.sim_time / dt))
+        with lock:
+            previews[k] = msg
+            latest["pv"] = msg
+            if len(previews) > 4 * KEEP:
+                for old in sorted(previews)[:-KEEP]:
+                    del previews[old]
+
+    def live_curvature(msg) -> tuple[float, float] | None:
+        """``(rho_preview, rho_ref)`` for this state from the matching or latest road/preview."""
+        pv = previews.get(msg.step)
+        if pv is None:
+            pv = previews.get(int(round(msg.header.sim_time / dt)))
+        if pv is None:
+            pv = latest["pv"]
+            if pv is None:
+                return None
+            svc.count("preview_latest")
+        v = msg.speed if (math.isfinite(msg.speed) and msg.speed > 0.0) else prof.speed
+        ctrl = ev.ctrl
+        out = []
+        for T in (ctrl.preview, ctrl.ref_preview):
+            d = v * T
+            rho, clamped = preview_curvature(pv.curvature, pv.preview_distances, pv.curvatures_ahead, d)
+            if clamped and not st["clamp_warned"]:
+                st["clamp_warned"] = True
+                svc.count("preview_clamped")
+                far = max([x for x in pv.preview_distances if math.isfinite(x)] or [0.0])
+                svc.log.warning("road/preview reaches %.2f m but the generator reads %.2f s ahead = %.2f m at "
+                                "%.2f m/s: clamped to the farthest curvature; publish a preview distance >= %.2f m",
+                                far, T, d, v, d)
+            out.append(rho)
+        return out[0], out[1]
 
     def on_state(msg, key, recv_ns) -> None:  # noqa: ARG001
         k = msg.step
@@ -138,14 +325,31 @@ def run(svc: Service) -> int:
                 svc.count("stale_states")
                 return
             if pending:
-                K, g, ff, mid, ver = pending.pop()
+                item = pending.pop()
                 pending.clear()
-                ev.swap(K, g, ff, mid, ver, at=k, steps=round(prof.swap_time / dt))
+                steps = round(prof.swap_time / dt)
+                if online:
+                    ctrl, fed_to, mid, ver = item
+                    ev.swap(ctrl, fed_to, mid, ver, steps=steps)
+                else:
+                    K, g, ff, mid, ver = item
+                    ev.swap(K, g, ff, mid, ver, at=k, steps=steps)
                 svc.count("model_swaps")
                 svc.log.info("swapped in model %s v%d at step %d (blend %.2f s)", mid, ver, k, prof.swap_time)
             x = (msg.slip_angle, msg.yaw_rate, msg.heading_error, msg.lateral_offset,
                  msg.steering_angle, msg.steering_rate)
-            c, ff = ev(k, x)
+            if online:
+                rr = live_curvature(msg)
+                if rr is None:
+                    svc.count("no_preview")
+                    if not st["no_preview_warned"]:
+                        st["no_preview_warned"] = True
+                        svc.log.warning("no road/preview received yet: commanding zero torque")
+                    c, ff = 0.0, 0.0
+                else:
+                    c, ff = ev(x, rr[0], rr[1], st["prev"])
+            else:
+                c, ff = ev(k, x)
             if not math.isfinite(c):
                 svc.count("non_finite_command")
                 c = 0.0
@@ -171,6 +375,11 @@ def run(svc: Service) -> int:
                 raise InputError(f"ident/model {msg.model_id!r} v{msg.version}: model_json is not JSON: {exc}") from None
             if not isinstance(spec, dict):
                 raise InputError(f"ident/model {msg.model_id!r}: model_json must be an object, got {spec!r:.60}")
+            if "kind" in spec:     # a bare model file document
+                if spec.get("kind") != MODEL_KIND:
+                    raise InputError(f"ident/model {msg.model_id!r}: model_json kind {spec.get('kind')!r} is not "
+                                     f"{MODEL_KIND!r}")
+                spec = {"model_doc": spec}
             unknown = set(spec) - {"driver", "vehicle", "law", "law_options", "model_doc"}
             if unknown:
                 raise InputError(f"ident/model {msg.model_id!r}: unknown model_json key(s) {sorted(unknown)}")
@@ -189,9 +398,22 @@ def run(svc: Service) -> int:
                 opts["model"] = tmp
             if "law" in spec or "law_options" in spec or "model_doc" in spec:
                 new_law = make_law(spec.get("law", prof.law), **opts)
+            elif online:
+                import copy
+
+                new_law = copy.copy(law)   # same law: a fresh stepwise state
             else:
                 new_law = law
-            K, g, ff = Evaluator.from_law(new_law, law_context(prof, track, vehicle=vp, driver=dp, n=n))
+            mid, ver = msg.model_id or "ident", int(msg.version)
+            if online:
+                if not isinstance(new_law, SharedController):
+                    raise InputError(f"ident/model {msg.model_id!r}: law {getattr(new_law, 'name', new_law)!r} has "
+                                     f"no stepwise path (not a SharedController), cannot run live")
+                fed_to = ev.warm(new_law, ev.snapshot())
+                item = (new_law, fed_to, mid, ver)
+            else:
+                K, g, ff = Evaluator.from_law(new_law, law_context(prof, track, vehicle=vp, driver=dp, n=n))
+                item = (K, g, ff, mid, ver)
         except Exception as exc:
             svc.count("bad_models")
             svc.log.warning("model %r v%d rejected: %s", msg.model_id, msg.version, exc)
@@ -199,14 +421,16 @@ def run(svc: Service) -> int:
                                              reason=f"model {msg.model_id} v{msg.version} rejected: {exc}"[:200]))
             return
         with lock:
-            pending.append((K, g, ff, msg.model_id or "ident", int(msg.version)))
+            pending.append(item)
 
     def on_model(msg, key, recv_ns) -> None:  # noqa: ARG001
         threading.Thread(target=build_model, args=(msg,), name="model-build", daemon=True).start()
 
     svc.sub(keys.ident_model(rig), ident_pb2.IdentifiedModel, on_model)
+    if online:
+        svc.sub(keys.road_preview(rig), vehicle_pb2.RoadPreview, on_preview)
     svc.sub(keys.vehicle_state(rig), vehicle_pb2.VehicleState, on_state)
-    svc.ready(f"law={law.name} cap={prof.torque_cap}")
+    svc.ready(f"law={law.name} cap={prof.torque_cap} source={'live' if online else 'track'}")
     svc.stop.wait()
     return 0
 

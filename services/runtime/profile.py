@@ -12,7 +12,15 @@ A profile is a TOML file; the nodes read its ``[run]`` table (``--profile FILE``
     torque_cap = 10.0        # N m
     torque_slew = 100.0      # N m/s
     remnant_rms = 0.0        # N m
+    assist_source = "track"  # or "live": where the assistance reads the road (below)
     ...
+
+``assist_source`` says where the assistance service gets the road curvature its law's trajectory
+generator runs on: ``"track"`` (default, simulated rigs) precomputes the law over the whole run
+from ``track`` (exact for simulation, the lockstep run then reproduces the in-process one);
+``"live"`` (lab rigs, the road comes from a simulator adapter) runs the generator online on the
+curvature received on ``road/preview`` (previewed curvature interpolated in its
+``curvatures_ahead``), sample by sample. See :mod:`services.assistance.node`.
 
 Unknown keys are rejected by name. :meth:`RunProfile.scenario` gives the in-process
 :class:`services.simulation.Scenario` (scheme ``cosim``) the distributed run reproduces.
@@ -30,6 +38,8 @@ from typing import Any, Mapping
 from ..errors import InputError
 
 MODES = ("lockstep", "realtime")
+#: values of ``run.assist_source``
+ASSIST_SOURCES = ("track", "live")
 
 
 @dataclass(frozen=True)
@@ -53,6 +63,8 @@ class RunProfile:
     metrics_window : live indicator window [s of simulated time].
     resend_s : lockstep: re-publish a step whose inputs are missing after this long [s].
     swap_time : bumpless model swap blend time [s].
+    assist_source : "track" (default: the assistance law precomputed from ``track``) or "live"
+        (its generator run online on the curvature received on ``road/preview``; lab rigs).
     wait_for : services the vehicle waits for (liveliness) before step 0.
     participant, condition, trial : session metadata.
     """
@@ -79,6 +91,7 @@ class RunProfile:
     metrics_window: float = 5.0
     resend_s: float = 0.5
     swap_time: float = 1.0
+    assist_source: str = "track"
     wait_for: tuple = ("driver", "assistance")
     participant: str = "demo"
     condition: str = "sim"
@@ -107,6 +120,9 @@ class RunProfile:
             num("duration", 0.0)
         if self.mode not in MODES:
             raise InputError(f"profile run.mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+        if self.assist_source not in ASSIST_SOURCES:
+            raise InputError(f"profile run.assist_source must be one of {', '.join(map(repr, ASSIST_SOURCES))}, "
+                             f"got {self.assist_source!r}")
         if self.delay not in ("exact", "pade"):
             raise InputError(f"profile run.delay must be 'exact' or 'pade', got {self.delay!r}")
         if not isinstance(self.seed, int) or isinstance(self.seed, bool):
