@@ -18,9 +18,9 @@ from pathlib import Path
 #: (module, function, keys it must provide) in run order.
 PARTS = (
     ("services.bench.sim", "bench_sim", ("sim_realtime_factor_dt10ms", "sim_realtime_factor_dt1ms")),
-    ("services.identification.bench", "bench_identification",
+    ("services.bench.parts", "bench_ident",
      ("ident_wall_s_600s_100hz", "ident_pole_error_pct", "sippy_wall_s", "sippy_pole_error_pct")),
-    ("services.assistance.bench", "bench_design", ("design_wall_s_10_starts", "design_h2_gap_pct", "design_mm_i")),
+    ("services.bench.parts", "bench_synthesis", ("design_wall_s_10_starts", "design_h2_gap_pct", "design_mm_i")),
     ("services.runtime.bench", "bench_loop",
      ("loop_rtt_p50_ms", "loop_rtt_p99_ms", "loop_rtt_max_ms", "loop_lost", "zenoh_floor_rtt_p50_ms",
       "zenoh_floor_rtt_p99_ms")),
