@@ -9,7 +9,10 @@ swaps the list out and writes it at least every ``--flush-ms`` (default 50 ms, n
 (``ecopilot recover`` repairs the file). SIGTERM/SIGINT: write what is queued, finish the file
 (summary, footer), leave with ``os._exit(0)``.
 
-Prints ``ecopilot-recorder ready path=<file>`` once subscribed; declares
+Prints ``ecopilot-recorder ready path=<file>`` once subscribed, and
+``ecopilot-recorder recorded session_control seq=<n> sender=<s> command=<C>`` once a session
+control message is written and flushed (``ecopilot session`` waits for its STOP_TRIAL before it
+stops the recorder, so the end of a trial is never lost); declares
 ``ecopilot/<rig>/alive/<name>`` (default ``recorder``).
 """
 
@@ -107,6 +110,7 @@ def main(argv: list[str] | None = None) -> int:
         with lock:
             batch, queue = queue, []
             append = queue.append
+        acks = []
         for key, payload, recv in batch:
             writer.write(key, payload, recv)
             if key == session_key:  # trial metadata also as a metadata record
@@ -117,9 +121,13 @@ def main(argv: list[str] | None = None) -> int:
                         "participant": sc.participant, "condition": sc.condition, "trial": sc.trial,
                         "operator_note": sc.operator_note, "stamp_ns": sc.header.stamp_ns,
                         "recv_ns": recv})
+                    acks.append(sc)
                 except Exception:
                     pass
         writer.flush()
+        for sc in acks:   # after the flush: whoever waits for it (ecopilot session) may stop us now
+            print(f"ecopilot-recorder recorded session_control seq={sc.header.seq} sender={sc.header.sender} "
+                  f"command={session_pb2.SessionControl.Command.Name(sc.command)}", flush=True)
         return len(batch)
 
     next_t = time.monotonic() + period

@@ -266,10 +266,12 @@ def _session(args: argparse.Namespace) -> int:
             ended_by = "signal"
         for s, h in prev.items():
             signal.signal(s, h)
-        ctl.put(session_pb2.SessionControl(command=session_pb2.SessionControl.STOP_TRIAL, participant=participant,
-                                           condition=args.condition, trial=args.trial,
-                                           operator_note=f"ended by {ended_by}"))
+        stop_seq = ctl.put(session_pb2.SessionControl(command=session_pb2.SessionControl.STOP_TRIAL,
+                                                      participant=participant, condition=args.condition,
+                                                      trial=args.trial, operator_note=f"ended by {ended_by}"))
         print(f"trial ended ({ended_by}) after {time.monotonic() - t0:.1f} s", flush=True)
+        if rec_proc is not None and not _wait_recorded(rec_proc, stop_seq, sender="session", timeout=10.0):
+            print("warning: the trial recorder did not confirm the STOP_TRIAL within 10 s", flush=True)
         deadline = time.monotonic() + args.summary_wait
         while not summary and time.monotonic() < deadline:
             time.sleep(0.05)
@@ -289,6 +291,22 @@ def _session(args: argparse.Namespace) -> int:
             print(fin[-1] if fin else f"recorder exited with {rec_proc.returncode}", flush=True)
         session.close()
     return 0
+
+
+def _wait_recorded(rec_proc: subprocess.Popen, seq: int, sender: str, timeout: float) -> bool:
+    """Read the recorder's stdout until it confirms it wrote and flushed our session-control
+    message ``seq`` (a readiness handshake, not a sleep); False after ``timeout`` s."""
+    want = f"ecopilot-recorder recorded session_control seq={seq} sender={sender} "
+    found = threading.Event()
+
+    def read() -> None:
+        for line in rec_proc.stdout:
+            if line.startswith(want):
+                found.set()
+                return
+
+    threading.Thread(target=read, daemon=True).start()
+    return found.wait(timeout)
 
 
 def register(subparsers) -> None:
