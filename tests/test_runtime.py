@@ -415,6 +415,11 @@ def test_identification_queryable_and_model_swap(tmp_path, shared_law):
         from services.bus.liveliness import wait_matching
 
         wait_matching(pm, 10)
+        # swap during the run, not before it: wait until the assistance has answered some steps
+        deadline = time.monotonic() + 60
+        while len(r.col.command) < 50:
+            assert time.monotonic() < deadline, "the run did not start"
+            time.sleep(0.01)
         pm.put(ident_pb2.IdentifiedModel(model_id="bad", version=1, model_json="{not json"))
         pm.put(ident_pb2.IdentifiedModel(model_id="drv", version=2, model_json='{"driver": {"K_a": 4.0}}'))
         assert r.col.wait_applied(n, 120)
