@@ -17,6 +17,7 @@ import pytest
 from services.errors import InputError
 from services.metrics.indicators import lateral_error, sharing_indicators
 from services.metrics.live import LiveIndicators
+from services.runtime.harness import RunHarness as Run
 from services.runtime.profile import RunProfile, load_profile
 
 
@@ -227,44 +228,6 @@ def test_online_swap_warm_starts_the_new_generator():
 
 
 # ---------------------------------------------------------------- processes
-class Run:
-    """A launcher run with a collector session (see services.runtime.harness)."""
-
-    def __init__(self, tmp_path, run: RunProfile, services, recorder=True, extra_args=None):
-        from services.bus.config import open_session
-        from services.bus.launcher import Launcher
-        from services.bus.liveliness import declare_alive
-        from services.runtime.harness import Collector, launcher_profile
-
-        self.run = run
-        self.rec = tmp_path / "rec.mcap"
-        rec_args = ["--path", str(self.rec), "--flush-ms", "20"]
-        svcs = list(services) + (["recorder"] if recorder else [])
-        self.la = Launcher(launcher_profile(run, tmp_path, svcs, recorder_args=rec_args, extra_args=extra_args),
-                           out=open(tmp_path / "launcher.log", "a"))
-        self.session = self.col = self.token = None
-        try:
-            self.la.start()
-            self.session = open_session(self.la.router_endpoint)
-            self.col = Collector(self.session, run.rig, run.dt)
-            self.token = declare_alive(self.session, run.rig, "tester")
-            self.la.wait_ready(60)
-        except BaseException:
-            self.close()
-            raise
-
-    def close(self):
-        for obj in (self.col,):
-            if obj is not None:
-                obj.close()
-        if self.token is not None:
-            self.token.undeclare()
-        if self.session is not None:
-            self.session.close()
-            self.session = None
-        return self.la.stop()
-
-
 @pytest.fixture
 def shared_law():
     from services.simulation.laws import law_names

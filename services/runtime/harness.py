@@ -155,3 +155,43 @@ class Collector:
                 s.undeclare()
             except Exception:
                 pass
+
+
+class RunHarness:
+    """Services of ``run`` started by the launcher (router on a free port, recorder to
+    ``<tmp_path>/rec.mcap``), a :class:`Collector` on its own session and a ``tester``
+    liveliness token; :meth:`close` stops everything and returns the exit codes."""
+
+    def __init__(self, tmp_path, run: RunProfile, services, recorder=True, extra_args=None):
+        from ..bus.config import open_session
+        from ..bus.launcher import Launcher
+        from ..bus.liveliness import declare_alive
+
+        tmp_path = Path(tmp_path)
+        self.run = run
+        self.rec = tmp_path / "rec.mcap"
+        rec_args = ["--path", str(self.rec), "--flush-ms", "20"]
+        svcs = list(services) + (["recorder"] if recorder else [])
+        self.la = Launcher(launcher_profile(run, tmp_path, svcs, recorder_args=rec_args, extra_args=extra_args),
+                           out=open(tmp_path / "launcher.log", "a"))
+        self.session = self.col = self.token = None
+        try:
+            self.la.start()
+            self.session = open_session(self.la.router_endpoint)
+            self.col = Collector(self.session, run.rig, run.dt)
+            self.token = declare_alive(self.session, run.rig, "tester")
+            self.la.wait_ready(60)
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self):
+        for obj in (self.col,):
+            if obj is not None:
+                obj.close()
+        if self.token is not None:
+            self.token.undeclare()
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+        return self.la.stop()
