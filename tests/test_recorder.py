@@ -311,3 +311,21 @@ def test_replay_republishes_bytes(router, tmp_path):
     finally:
         s1.close()
         s2.close()
+
+
+def test_committed_sample_recording_opens_with_an_independent_reader():
+    """recordings/sample/: a finished MCAP file that mcap's own reader opens, with every loop topic."""
+    from pathlib import Path
+
+    from mcap.reader import make_reader
+
+    path = Path(__file__).resolve().parents[1] / "recordings" / "sample" / "demo_shared_tuned_10s.mcap"
+    with path.open("rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        topics = {ch.topic: summary.statistics.channel_message_counts.get(cid, 0)
+                  for cid, ch in summary.channels.items()}
+        schemas = {s.encoding for s in summary.schemas.values()}
+    assert schemas == {"protobuf"}
+    for t in ("vehicle/state", "driver/input", "assist/command", "assist/applied", "road/preview"):
+        assert topics[f"ecopilot/demo/{t}"] == 1000, (t, topics)
