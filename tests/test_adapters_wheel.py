@@ -142,10 +142,15 @@ from services.adapters.contract import OutputFrame
 from services.adapters.wheel import WheelSource, WheelCalibration, install_exit_guards
 from services.adapters.wheel_fake import FakeFFDevice
 mode, log = sys.argv[1], sys.argv[2]
-src = WheelSource(FakeFFDevice(log_path=log), WheelCalibration())
+dev = FakeFFDevice(log_path=log)
+src = WheelSource(dev, WheelCalibration())
 src.open()
 install_exit_guards(src)
-src.write(OutputFrame(torque=2.0))
+# readiness on the device itself: write until the torque is really uploaded (the adapter
+# rate-limits uploads to max_update_hz, so the first write right after open() may be held back)
+while not any(e["level"] != 0 for e in dev.effects.values()):
+    src.write(OutputFrame(torque=2.0))
+    time.sleep(0.001)
 print("READY", flush=True)
 if mode == "crash":
     raise RuntimeError("simulated crash")
