@@ -65,8 +65,13 @@ def test_sigkill_of_a_service_is_restarted_and_recorded(tmp_path):
     assert s["restarts"]["driver"] == 1, s["restarts"]
     ev = [e for e in s["restart_events"] if e["service"] == "driver"]
     assert len(ev) == 1 and "driver" in ev[0]["reason"]
-    # the run still completed every step after the restart (the vehicle re-published the step)
-    assert s["recorded_steps"] == s["steps"] and s["missing_steps"] == 0
+    # the run still completed every step after the restart (the vehicle re-published the step):
+    # every applied torque and vehicle state is recorded ...
+    counts = s["message_counts"]
+    assert counts["ecopilot/demo/assist/applied"] >= s["steps"] and counts["ecopilot/demo/vehicle/state"] >= s["steps"]
+    # ... but the killed driver's last torque may have reached the vehicle and not the recorder
+    # (peers talk directly; SIGKILL ends the process between the two sends): at most that one step
+    assert s["recorded_steps"] >= s["steps"] - 1 and s["missing_steps"] <= 1, (s["recorded_steps"], s["missing_steps"])
     # while the driver was down the vehicle re-published its step (duplicates, not gaps)
     assert s["message_counts"]["ecopilot/demo/assist/applied"] > s["steps"]
     assert s["sequence_gaps_total"] == 0
