@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import math
 import os
-import queue
 import signal
 import subprocess
 import sys

@@ -9,7 +9,6 @@ must stay within the cap and slew limit, and the run must still equal its in-pro
 
 from __future__ import annotations
 
-import threading
 import time
 from collections import Counter
 

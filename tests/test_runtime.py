@@ -7,7 +7,6 @@ always stop what they start.
 
 from __future__ import annotations
 
-import math
 import threading
 import time
 

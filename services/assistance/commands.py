@@ -6,23 +6,18 @@ import argparse
 import json
 import math
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ..driver.params import DriverParams
 from ..errors import InputError
+from ..jsonio import json_safe
+
+if TYPE_CHECKING:
+    from .design import DesignSpec
 from ..vehicle.params import VehicleParams, vehicle_set
 
 # the design machinery (python-control, slycot) is imported when a command runs, not at CLI start-up
 
-
-def _safe(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {k: _safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_safe(v) for v in obj]
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    return obj
 
 
 def _vehicle(text: str) -> VehicleParams:
@@ -106,7 +101,7 @@ def _design(args: argparse.Namespace) -> int:
     out = {**r.as_dict(), "spec": spec.as_dict(), "driver": args.driver, "driver_K_i": dp.K_i,
            "generator": d.plant.generator.name, "plant_states": d.plant.n}
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps(_safe(out), indent=2) + "\n")
+    Path(args.json).write_text(json.dumps(json_safe(out), indent=2) + "\n")
     if args.gains:
         Path(args.gains).parent.mkdir(parents=True, exist_ok=True)
         save_gains(d, args.gains)

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ..driver.params import DriverParams
+from ..jsonio import json_safe
 from ..road.tracks import get_track
 from ..simulation import Scenario, simulate
 from ..simulation.laws import NoAssist
@@ -218,22 +219,13 @@ def run_compare(track: str, json_path: str, plots: str | None = None, readme_tab
            "deadband_Nm": 0.05, "rows": [{"label": lbl, **r} for lbl, r in results], "tradeoff": curves,
            "table_markdown": table, "wall_s": time.perf_counter() - t0}
     Path(json_path).parent.mkdir(parents=True, exist_ok=True)
-    Path(json_path).write_text(json.dumps(_safe(out), indent=2) + "\n")
+    Path(json_path).write_text(json.dumps(json_safe(out), indent=2) + "\n")
     if readme_table:
         Path(readme_table).write_text(table + "\n\n" + abl_table + "\n")
     if plots:
         make_plots(Path(plots), runs, curves, results)
     return out
 
-
-def _safe(o):
-    if isinstance(o, dict):
-        return {k: _safe(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_safe(v) for v in o]
-    if isinstance(o, float):
-        return o if math.isfinite(o) else None
-    return o
 
 
 def make_plots(outdir: Path, runs: dict, curves: dict, results) -> None:

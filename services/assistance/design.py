@@ -21,6 +21,7 @@ import numpy as np
 
 from ..driver.params import NOMINAL, DriverParams
 from ..errors import InputError
+from ..jsonio import load_versioned
 from ..vehicle.params import LS2N, VehicleParams
 from .design_model import (
     GENERATOR_OUTPUTS, PAPER_WEIGHTS, DesignPlant, LinearGenerator, Weights, consistent_references, design_plant,
@@ -242,16 +243,7 @@ class GainsFile:
 def load_gains(path: str | Path) -> GainsFile:
     """Read a gains file written by ``ecopilot design --gains`` (kind and version checked)."""
     p = Path(path)
-    try:
-        data = json.loads(p.read_text())
-    except FileNotFoundError:
-        raise InputError(f"gains file {p}: not found") from None
-    except json.JSONDecodeError as exc:
-        raise InputError(f"gains file {p}: not JSON ({exc})") from None
-    if not isinstance(data, dict) or data.get("kind") != GAINS_KIND:
-        raise InputError(f"gains file {p}: kind must be {GAINS_KIND!r}, got {data.get('kind') if isinstance(data, dict) else data!r}")
-    if data.get("version") != GAINS_VERSION:
-        raise InputError(f"gains file {p}: version must be {GAINS_VERSION}, got {data.get('version')!r}")
+    data = load_versioned(p, GAINS_KIND, GAINS_VERSION, "gains file")
     K = np.asarray(data.get("K"), dtype=float).ravel() if data.get("K") is not None else np.zeros(0)
     if K.size != 6 or not np.all(np.isfinite(K)):
         raise InputError(f"gains file {p}: K must be 6 finite numbers, got {data.get('K')!r}")

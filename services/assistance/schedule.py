@@ -25,6 +25,7 @@ import numpy as np
 
 from ..driver.params import NOMINAL, DriverParams
 from ..errors import InputError
+from ..jsonio import load_versioned
 from ..vehicle.params import LS2N, VehicleParams
 from .design import DesignSpec, build_generator, plant_previews
 from .design_model import design_plant
@@ -131,16 +132,7 @@ def build_schedule(spec: DesignSpec = DesignSpec(), speeds=DEFAULT_SPEEDS, level
 def load_schedule(path: str | Path) -> Schedule:
     """Read a schedule file (kind, version and shapes checked)."""
     p = Path(path)
-    try:
-        d = json.loads(p.read_text())
-    except FileNotFoundError:
-        raise InputError(f"schedule file {p}: not found") from None
-    except json.JSONDecodeError as exc:
-        raise InputError(f"schedule file {p}: not JSON ({exc})") from None
-    if not isinstance(d, dict) or d.get("kind") != SCHEDULE_KIND:
-        raise InputError(f"schedule file {p}: kind must be {SCHEDULE_KIND!r}")
-    if d.get("version") != SCHEDULE_VERSION:
-        raise InputError(f"schedule file {p}: version must be {SCHEDULE_VERSION}, got {d.get('version')!r}")
+    d = load_versioned(p, SCHEDULE_KIND, SCHEDULE_VERSION, "schedule file")
     try:
         sp = np.asarray(d["speeds"], float)
         lv = np.asarray(d["levels"], float)

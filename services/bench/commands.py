@@ -91,7 +91,7 @@ def _run(args: argparse.Namespace) -> int:
     print_table(results)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        from ..simulation.commands import json_safe
+        from ..jsonio import json_safe
 
         Path(args.json).write_text(json.dumps(json_safe(results), indent=2) + "\n")
         print(f"wrote {args.json}")

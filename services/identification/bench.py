@@ -7,7 +7,6 @@ bench extra) on the same data when it is installed. ``scaling()`` times 1, 10, 6
 
 from __future__ import annotations
 
-import math
 import time
 
 import numpy as np

@@ -7,16 +7,8 @@ import json
 import math
 from pathlib import Path
 
+from ..jsonio import json_safe
 
-def _clean(obj):
-    """JSON-safe copy (NaN/inf -> None)."""
-    if isinstance(obj, dict):
-        return {k: _clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_clean(v) for v in obj]
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
 
 
 def metrics_of(path: str | Path, deadband: float = 0.0) -> dict:
@@ -33,7 +25,7 @@ def _metrics(args: argparse.Namespace) -> int:
 
     if not (args.deadband >= 0 and math.isfinite(args.deadband)):
         raise InputError(f"--deadband must be >= 0 N m, got {args.deadband!r}")
-    out = _clean(metrics_of(args.file, deadband=args.deadband))
+    out = json_safe(metrics_of(args.file, deadband=args.deadband))
     ind = out["indicators"]
     print(f"{args.file}: {out['steps']} steps, dt {out['dt']:g} s, {out['messages']} messages, "
           f"{out['sequence_gaps_total']} sequence gaps, {len(out['restarts'])} restarts")

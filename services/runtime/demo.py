@@ -16,10 +16,10 @@ import dataclasses
 
 import json
 import math
-import threading
 import time
 from pathlib import Path
 
+from ..jsonio import json_safe
 from .harness import Collector, launcher_profile
 from .profile import RunProfile
 
@@ -44,15 +44,6 @@ def choose_law(wanted: str | None = None) -> tuple[str, str]:
                           else f"fallback: no shared law registered, used {name!r}")
     return "none", "fallback: no law registered"
 
-
-def _clean(obj):
-    if isinstance(obj, dict):
-        return {k: _clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_clean(v) for v in obj]
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
 
 
 def run_demo(out: str | Path = "out/demo", *, duration: float | None = None, realtime: bool = False, rate_hz: float = 100.0,
@@ -176,7 +167,7 @@ def run_demo(out: str | Path = "out/demo", *, duration: float | None = None, rea
         "wall_s": {"total": time.perf_counter() - t_wall, "startup": (t_ready - t_wall) if t_ready else None,
                    "loop": (t_done - t_ready) if (t_done and t_ready) else None},
     }
-    summary = _clean(summary)
+    summary = json_safe(summary)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
 

@@ -27,7 +27,6 @@ from __future__ import annotations
 import argparse
 import getpass
 import json
-import os
 import queue
 import signal
 import subprocess

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import InputError
+from ..jsonio import json_safe
 
 # numpy, scipy and python-control are imported when a command runs, not when the CLI starts.
 
@@ -94,20 +95,6 @@ def scenario_from_args(args: argparse.Namespace):
     sc.validate()
     return sc
 
-
-def json_safe(obj: Any) -> Any:
-    """Replace NaN/inf by None (undefined indicators, e.g. P_c without assistance)."""
-    import numpy as np
-
-    if isinstance(obj, dict):
-        return {k: json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [json_safe(v) for v in obj]
-    if isinstance(obj, (float, np.floating)):
-        return float(obj) if math.isfinite(obj) else None
-    if isinstance(obj, np.integer):
-        return int(obj)
-    return obj
 
 
 def write_csv(path: str | Path, signals: dict) -> None:

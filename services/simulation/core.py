@@ -24,7 +24,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from ..driver.model import driver_matrices, driver_vehicle_road
+from ..driver.model import driver_vehicle_road
 from ..driver.params import NOMINAL, DriverParams
 from ..errors import InputError
 from ..road.tracks import Track
@@ -32,7 +32,7 @@ from ..vehicle.model import STATES, vehicle_road_matrices
 from ..vehicle.params import LS2N, VehicleParams
 from .discrete import Limits, c2d_foh, c2d_zoh, delay_line, run_loop
 from .laws import AssistanceLaw, LawContext, NoAssist
-from .signals import SIGNAL_UNITS
+from .signals import SIGNAL_UNITS  # noqa: F401  (re-exported: the units of SimResult.signals)
 
 SCHEMES = ("monolithic", "cosim")
 DELAYS = ("pade", "exact")
