@@ -37,11 +37,10 @@ import math
 import sys
 import threading
 import time
-import tomllib
-from pathlib import Path
 from typing import Any
 
 from ..errors import EcopilotError, InputError
+from ..tomlio import read_toml
 from .contract import InputFrame, OutputFrame
 from .latency import LatencyProbe, LatencyStats
 from .safety import SafetyConfig, SafetyEvent, SafetyOutput, SafetySupervisor
@@ -55,13 +54,7 @@ def load_tables(profile: str | None) -> dict[str, Any]:
     """The ``[adapter]``, ``[safety]`` and ``[wheel]`` tables of a profile (empty without one)."""
     if not profile:
         return {}
-    p = Path(profile)
-    try:
-        data = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise InputError(f"--profile {str(p)!r} does not exist") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"--profile {str(p)!r} is not valid TOML: {exc}") from None
+    data = read_toml(profile, "--profile")
     return {k: data.get(k, {}) for k in ("adapter", "safety", "wheel")}
 
 

@@ -38,12 +38,12 @@ import select
 import socket
 import struct
 import time
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
 from ..errors import InputError
+from ..tomlio import read_toml
 from .contract import VEHICLE_FIELDS, InputFrame, OutputFrame
 
 log = logging.getLogger(__name__)
@@ -115,12 +115,7 @@ class ChannelMap:
     def from_toml(cls, path: str | Path) -> "ChannelMap":
         """Load a channel map file; errors name the file, the channel and the value."""
         p = Path(path)
-        try:
-            data = tomllib.loads(p.read_text())
-        except FileNotFoundError:
-            raise InputError(f"channel map {str(p)!r} does not exist") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise InputError(f"channel map {str(p)!r} is not valid TOML: {exc}") from None
+        data = read_toml(p, "channel map")
         return cls.from_mapping(data, where=str(p))
 
     @classmethod

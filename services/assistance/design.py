@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import tomllib
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -21,6 +20,7 @@ import numpy as np
 
 from ..driver.params import NOMINAL, DriverParams
 from ..errors import InputError
+from ..tomlio import read_toml
 from ..jsonio import load_versioned
 from ..vehicle.params import LS2N, VehicleParams
 from .design_model import (
@@ -104,12 +104,7 @@ class DesignSpec:
     @classmethod
     def from_toml(cls, path: str | Path) -> "DesignSpec":
         p = Path(path)
-        try:
-            data = tomllib.loads(p.read_text())
-        except FileNotFoundError:
-            raise InputError(f"design file {p}: not found") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise InputError(f"design file {p}: {exc}") from None
+        data = read_toml(p, "design file")
         d = dict(data.get("design", {}))
         if "weights" in data:
             d["weights"] = data["weights"]

@@ -29,7 +29,6 @@ wind is left out of ``z`` so that ``T_zw`` is strictly proper (its H2 norm finit
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Mapping
@@ -40,6 +39,7 @@ import numpy as np
 from ..driver.model import dvr_design_ss
 from ..driver.params import NOMINAL, DriverParams
 from ..errors import InputError
+from ..tomlio import read_toml
 from ..vehicle.params import LS2N, VehicleParams, check_speed
 
 #: Outputs of every trajectory generator, in order (REFERENCE section 3).
@@ -117,12 +117,7 @@ class Weights:
     def from_toml(cls, path: str | Path) -> "Weights":
         """Load from a TOML file: keys at top level or in a ``[weights]`` table."""
         p = Path(path)
-        try:
-            data = tomllib.loads(p.read_text())
-        except FileNotFoundError:
-            raise WeightsError(f"weights file {p}: not found") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise WeightsError(f"weights file {p}: {exc}") from None
+        data = read_toml(p, "weights file", WeightsError)
         if "weights" in data:
             if not isinstance(data["weights"], dict):
                 raise WeightsError(f"weights file {p}: [weights] must be a table")

@@ -37,9 +37,10 @@ that read them.
 
 from __future__ import annotations
 
+from ..tomlio import read_toml
+
 import re
 import sys
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -200,13 +201,7 @@ def parse_profile(data: dict[str, Any], source: str = "<dict>") -> Profile:
 def load_profile(path: str | Path) -> Profile:
     """Read and validate a TOML profile."""
     p = Path(path)
-    if not p.is_file():
-        raise InputError(f"profile: {str(p)!r} does not exist")
-    try:
-        data = tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"profile {str(p)!r}: {exc}") from None
-    return parse_profile(data, str(p))
+    return parse_profile(read_toml(p, "profile"), str(p))
 
 
 def placeholder_values(profile: Profile, router_endpoint: str, name: str) -> dict[str, str]:

@@ -30,12 +30,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
 from ..errors import InputError
+from ..tomlio import read_toml
 
 MODES = ("lockstep", "realtime")
 #: values of ``run.assist_source``
@@ -243,13 +243,7 @@ def load_profile(path: str | Path | None, table: str = "run") -> RunProfile:
     if path is None:
         return RunProfile()
     p = Path(path)
-    try:
-        with p.open("rb") as fh:
-            data = tomllib.load(fh)
-    except FileNotFoundError:
-        raise InputError(f"profile: {str(p)!r} does not exist") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"profile {str(p)!r} is not valid TOML: {exc}") from None
+    data = read_toml(p, "profile")
     run = data.get(table, {})
     if not isinstance(run, dict):
         raise InputError(f"profile {str(p)!r}: [{table}] is not a table")

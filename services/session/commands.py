@@ -33,11 +33,11 @@ import subprocess
 import sys
 import threading
 import time
-import tomllib
 from pathlib import Path
 from typing import Any
 
 from ..errors import InputError
+from ..tomlio import read_toml
 from .plan import check_participant, load_plan
 
 
@@ -71,7 +71,7 @@ def _load_profile_tables(path: str) -> tuple[Any, dict[str, Any]]:
     from services.bus.profile import load_profile
 
     prof = load_profile(path)
-    data = tomllib.loads(Path(path).read_text())
+    data = read_toml(path, "profile")   # load_profile validated it already
     sess = data.get("session", {})
     if not isinstance(sess, dict):
         raise InputError(f"{path}: [session] must be a table")

@@ -40,12 +40,12 @@ from __future__ import annotations
 
 import math
 import re
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from ..errors import InputError
+from ..tomlio import read_toml
 
 COUNTERBALANCE = ("williams", "latin", "none")
 _ID = re.compile(r"^[A-Za-z0-9_-]+$")
@@ -256,10 +256,4 @@ def parse_plan(data: dict[str, Any], source: str = "<plan>") -> Plan:
 def load_plan(path: str | Path) -> Plan:
     """Read and validate a plan file."""
     p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise InputError(f"plan file {str(p)!r} does not exist") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"plan file {str(p)!r} is not valid TOML: {exc}") from None
-    return parse_plan(data, str(p))
+    return parse_plan(read_toml(p, "plan file"), str(p))

@@ -13,13 +13,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Mapping
 
 
 from ..errors import InputError
+from ..tomlio import read_toml
 
 
 class ParameterError(InputError):
@@ -138,13 +138,7 @@ def from_mapping(cls: type, data: Mapping[str, Any], what: str):
 def load_toml_table(path: str | Path, table: str | None) -> dict[str, Any]:
     """Read a TOML file and return one table of it as a dict (errors name the file)."""
     p = Path(path)
-    try:
-        with p.open("rb") as fh:
-            data = tomllib.load(fh)
-    except FileNotFoundError:
-        raise ParameterError(f"parameter file {str(p)!r} does not exist") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ParameterError(f"parameter file {str(p)!r} is not valid TOML: {exc}") from None
+    data = read_toml(p, "parameter file", ParameterError)
     if table is not None:
         if table not in data or not isinstance(data[table], dict):
             raise ParameterError(f"parameter file {str(p)!r} has no table [{table}]")
