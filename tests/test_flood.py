@@ -71,8 +71,8 @@ def test_flood_and_malformed_payloads_change_nothing_and_lose_nothing(tmp_path):
         codes = r.close()
     assert sent_flood > 1000
     # no service died or restarted
-    assert all(c == 0 for c in codes.values()), codes
-    assert all(s["restarts"] == 0 for s in status.values()), status
+    assert all(c == 0 for c in codes.values()), sorted(codes.items())
+    assert all(s["restarts"] == 0 for s in status.values()), sorted(status.items())
     # torque bounds
     a = got["assist_torque"]
     assert np.max(np.abs(a)) <= run.torque_cap + 1e-12

@@ -33,8 +33,19 @@ def stop_event() -> threading.Event:
     return _STOP
 
 
+#: Longest a process spends closing its zenoh objects on the way out [s].
+LEAVE_TIMEOUT_S = 3.0
+
+
 def leave(code: int = 0, *closables) -> None:
-    """Close ``closables`` (sessions, tokens; errors ignored), flush stdio, ``os._exit(code)``."""
+    """Close ``closables`` (sessions, tokens; errors ignored), flush stdio, ``os._exit(code)``.
+
+    Closing a zenoh session can hang (REFERENCE section 7); a timer leaves with the same code
+    after :data:`LEAVE_TIMEOUT_S`, so a stop never needs the supervisor's SIGKILL.
+    """
+    timer = threading.Timer(LEAVE_TIMEOUT_S, os._exit, args=(code,))
+    timer.daemon = True
+    timer.start()
     for c in closables:
         try:
             c.close() if hasattr(c, "close") else c.undeclare()

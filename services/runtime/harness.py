@@ -137,11 +137,29 @@ class Collector:
     def wait_trial(self, timeout: float) -> bool:
         return self.done.wait(timeout)
 
-    def arrays(self, n: int) -> dict:
-        """``lateral_offset_cg``, ``driver_torque``, ``assist_torque`` (n,) for steps ``0..n-1``."""
+    def arrays(self, n: int, timeout: float = 30.0) -> dict:
+        """``lateral_offset_cg``, ``driver_torque``, ``assist_torque`` (n,) for steps ``0..n-1``.
+
+        Waits (at most ``timeout`` s) until state, driver input and applied torque of every step
+        have arrived: the topics are delivered independently, so the last applied torque may
+        come before the last driver input. KeyError names a step still missing after that."""
         import numpy as np
 
+        deadline = time.monotonic() + timeout
         with self.cond:
+            stores = (self.state, self.driver, self.applied)
+            missing = [[k for k in range(n) if k not in d] for d in stores]
+
+            def complete() -> bool:
+                for i, d in enumerate(stores):
+                    missing[i] = [k for k in missing[i] if k not in d]
+                return not any(missing)
+
+            while not complete():
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self.cond.wait(left)
             return {
                 "lateral_offset_cg": np.array([self.state[k].lateral_offset_cg for k in range(n)]),
                 "steering_angle": np.array([self.state[k].steering_angle for k in range(n)]),
