@@ -49,12 +49,7 @@ def plot_validation(model: OEModel, t: np.ndarray, curvature: np.ndarray, output
     axes[0, 0].legend(loc="upper right", fontsize=8)
     axes[-1, 0].set_xlabel("t [s]")
     fig.suptitle(f"Validation ({model.info.get('fit_on', 'validation')} data), order {model.order}", fontsize=10)
-    fig.tight_layout()
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    return p
+    return _save(fig, path)
 
 
 def plot_bode(model: OEModel, path: str | Path, outputs: Sequence[str] | None = None,
@@ -84,12 +79,7 @@ def plot_bode(model: OEModel, path: str | Path, outputs: Sequence[str] | None = 
     axes[0, 0].set_ylabel("magnitude [dB]")
     axes[1, 0].set_ylabel("phase [deg]")
     axes[0, 0].legend(fontsize=7)
-    fig.tight_layout()
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    return p
+    return _save(fig, path)
 
 
 def plot_etfe(e: ETFE, path: str | Path, outputs: Sequence[str] | None = None) -> Path:
@@ -109,6 +99,13 @@ def plot_etfe(e: ETFE, path: str | Path, outputs: Sequence[str] | None = None) -
     axes[1, 0].set_ylabel("phase [deg]")
     fig.suptitle(f"ETFE, Hamming lag window gamma = {e.gamma}, data decimated by {e.factor} "
                  f"(dt = {e.dt:g} s)", fontsize=10)
+    return _save(fig, path)
+
+
+def _save(fig, path: str | Path) -> Path:
+    """Lay out, write the PNG (parent folder created) and free the figure."""
+    plt = _plt()
+
     fig.tight_layout()
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
