@@ -188,11 +188,43 @@ def _start_recorder(router, path: Path, *extra: str) -> subprocess.Popen:
     return proc
 
 
+class _StdoutLines:
+    """The recorder's stdout lines, read on a thread, so a test can wait for one of them (what the
+    recorder process itself says it has written) and still collect the rest after it exits."""
+
+    def __init__(self, proc: subprocess.Popen) -> None:
+        self.lines: list[str] = []
+        self._cv = threading.Condition()
+        self._thread = threading.Thread(target=self._read, args=(proc,), daemon=True)
+        self._thread.start()
+
+    def _read(self, proc: subprocess.Popen) -> None:
+        for line in proc.stdout:
+            with self._cv:
+                self.lines.append(line.rstrip("\n"))
+                self._cv.notify_all()
+        with self._cv:
+            self.lines.append(None)   # EOF
+            self._cv.notify_all()
+
+    def wait_for(self, text: str, timeout: float) -> str:
+        with self._cv:
+            ok = self._cv.wait_for(lambda: any(ln is None or text in ln for ln in self.lines), timeout)
+            hit = [ln for ln in self.lines if ln is not None and text in ln]
+        assert ok and hit, f"recorder never printed {text!r} within {timeout} s: {self.lines}"
+        return hit[0]
+
+    def rest(self, timeout: float = 20) -> str:
+        self._thread.join(timeout)
+        return "\n".join(ln for ln in self.lines if ln is not None)
+
+
 def test_recorder_process_sigterm_finishes_file_with_raw_channel(router, tmp_path):
     path = tmp_path / "rec.mcap"
     cfg = tmp_path / "profile.toml"
     cfg.write_text("[profile]\nrig = 'x'\n")
     proc = _start_recorder(router, path, "--attach", str(cfg), "--note", "first run")
+    lines = _StdoutLines(proc)
     s = open_session(router.endpoint)
     try:
         wait_for_services(s, RIG, ["recorder"], timeout=20)
@@ -206,13 +238,17 @@ def test_recorder_process_sigterm_finishes_file_with_raw_channel(router, tmp_pat
         wait_matching(sc, 10)
         sc.put(session_pb2.SessionControl(command=session_pb2.SessionControl.START_TRIAL,
                                           participant="P01", condition="shared", trial=2))
-        # everything published is delivered before SIGTERM: wait on the recorder's view via a probe
-        # subscriber of ours on the same key (same router path), then stop
-        got = TypedSubscriber(s, keys.session_control(RIG), session_pb2.SessionControl)
+        # Readiness is what the recorder PROCESS says it has written: it prints
+        # "ecopilot-recorder recorded session_control seq=N ... command=NOTE" once that message is
+        # written and flushed. The NOTE goes out after the 500 commands and the garbage from the same
+        # session with the same priority and congestion control (BLOCK), so the router delivers them
+        # first, in order. (A probe subscriber in our own session heard the NOTE locally, before the
+        # router had delivered anything to the recorder: 86 of 500 were recorded in one run.)
         sc.put(session_pb2.SessionControl(command=session_pb2.SessionControl.NOTE, operator_note="end"))
-        got.recv(timeout=10)
+        lines.wait_for("recorded session_control seq=2 sender=cli command=NOTE", timeout=20)
         proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=20)
+        proc.wait(20)
+        out, err = lines.rest(), proc.stderr.read()
         assert proc.returncode == 0, err
         assert "finished" in out
     finally:

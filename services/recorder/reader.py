@@ -9,12 +9,20 @@ For the identification and metrics rooms::
 Topics are given as a full key (``ecopilot/sim/vehicle/state``) or a suffix (``vehicle/state``,
 which must match the topic of one rig only). Messages are decoded with the classes of
 ``schemas/`` (by the full protobuf name of the channel's schema).
+
+Every function here opens its file through :func:`check_recording`, the one place that tells a
+finished recording from a torn or still-recording one (no footer, no summary, a chunk that does
+not decompress) and from something that is not MCAP at all (empty, bad magic). It raises
+:class:`TornRecordingError` (the message names ``ecopilot recover``) or
+:class:`NotRecordingError`, both :class:`services.errors.InputError`, so every command that reads
+through this module (identify, metrics, replay, rec) prints one line instead of a traceback.
 """
 
 from __future__ import annotations
 
 import importlib
 import pkgutil
+import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,9 +30,80 @@ from pathlib import Path
 import numpy as np
 from google.protobuf.descriptor import FieldDescriptor
 from google.protobuf.message import Message
+from google.protobuf.message import DecodeError
+from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
 from services.errors import InputError
+
+MAGIC = b"\x89MCAP0\r\n"
+#: What mcap's readers raise on a damaged file (a truncated record surfaces as struct.error,
+#: a bad compressed chunk as the decompressor's error, a bad CRC as McapError).
+_READ_ERRORS = (McapError, struct.error, EOFError, ValueError, KeyError, RuntimeError, OSError)
+
+
+class RecordingError(InputError):
+    """A recording that cannot be read as a finished MCAP file (the message says why)."""
+
+
+class NotRecordingError(RecordingError):
+    """Not an MCAP file at all: empty, or bad magic bytes."""
+
+
+class TornRecordingError(RecordingError):
+    """An MCAP file without its footer/summary (recorder killed, disk full, or still recording),
+    or with a damaged chunk: ``ecopilot recover`` rewrites what is readable into a new file."""
+
+
+def _torn(p: Path, why: str) -> TornRecordingError:
+    return TornRecordingError(
+        f"recording: {str(p)!r} {why}; if it is still being recorded wait for the recorder to finish, "
+        f"otherwise repair a copy with `ecopilot recover {p} {p.with_name(p.stem + '-recovered.mcap')}`")
+
+
+def check_recording(path: str | Path) -> Path:
+    """The path of a finished MCAP recording, or a one-line :class:`RecordingError`.
+
+    Checks, cheapest first: the file exists and is not empty, starts with the MCAP magic, ends
+    with it (a torn or in-progress file does not: the footer is written last), and its summary
+    section (schemas, channels, statistics, chunk index) reads back.
+
+    Raises
+    ------
+    InputError
+        The file does not exist (or is a directory).
+    NotRecordingError
+        Empty, or not MCAP (bad magic).
+    TornRecordingError
+        No footer or an unreadable summary; the message names ``ecopilot recover``.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"recording: {str(p)!r} does not exist")
+    size = p.stat().st_size
+    if size == 0:
+        raise NotRecordingError(f"recording: {str(p)!r} is empty (0 bytes), not an MCAP recording")
+    with open(p, "rb") as f:
+        head = f.read(8)
+        if head != MAGIC:
+            raise NotRecordingError(f"recording: {str(p)!r} is not an MCAP file (starts with {head[:8]!r}, "
+                                    f"not the MCAP magic)")
+        f.seek(max(0, size - 8))
+        tail = f.read(8)
+        if size < 2 * len(MAGIC) + 8 or tail != MAGIC:
+            raise _torn(p, f"is torn or still being recorded (ends without the MCAP footer, {size} bytes)")
+        f.seek(0)
+        try:
+            summary = make_reader(f).get_summary()
+        except _READ_ERRORS as exc:
+            raise _torn(p, f"has an unreadable summary ({type(exc).__name__})") from None
+        if summary is None:
+            raise _torn(p, "has no summary section (written by a streaming writer or cut short)")
+    return p
+
+
+def _damaged(p: Path, exc: BaseException) -> TornRecordingError:
+    return _torn(p, f"is damaged inside ({type(exc).__name__}: {str(exc)[:80]})")
 
 _NUMERIC = {FieldDescriptor.TYPE_DOUBLE, FieldDescriptor.TYPE_FLOAT, FieldDescriptor.TYPE_INT64,
             FieldDescriptor.TYPE_UINT64, FieldDescriptor.TYPE_INT32, FieldDescriptor.TYPE_UINT32,
@@ -57,19 +136,14 @@ class Record:
     publish_time: int  # source stamp, Unix ns
 
 
-def _open(path: str | Path):
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(f"recording: {str(p)!r} does not exist")
-    return p
+def _open(path: str | Path) -> Path:
+    return check_recording(path)
 
 
 def topics(path: str | Path) -> dict[str, int]:
     """Channel topic -> message count, from the file's summary."""
     with open(_open(path), "rb") as f:
         summary = make_reader(f).get_summary()
-        if summary is None:
-            raise InputError(f"recording: {str(path)!r} has no summary (torn? run ecopilot recover)")
         counts = summary.statistics.channel_message_counts if summary.statistics else {}
         return {ch.topic: counts.get(cid, 0) for cid, ch in summary.channels.items()}
 
@@ -90,16 +164,37 @@ def resolve_topic(path: str | Path, topic: str) -> str:
 def iter_messages(path: str | Path, topic_list: list[str] | None = None) -> Iterator[Record]:
     """Decoded messages in log-time order (raw and unknown channels are skipped)."""
     classes = message_classes()
-    wanted = None if topic_list is None else [resolve_topic(path, t) for t in topic_list]
-    with open(_open(path), "rb") as f:
-        reader = make_reader(f)
-        for schema, channel, msg in reader.iter_messages(topics=wanted, log_time_order=True):
+    p = _open(path)
+    wanted = None if topic_list is None else [resolve_topic(p, t) for t in topic_list]
+    with open(p, "rb") as f:
+        for schema, channel, msg in iter_raw(p, f, wanted):
             if schema is None or schema.encoding != "protobuf":
                 continue
             cls = classes.get(schema.name)
             if cls is None:
                 continue
-            yield Record(channel.topic, cls.FromString(msg.data), msg.log_time, msg.publish_time)
+            try:
+                decoded = cls.FromString(msg.data)
+            except DecodeError as exc:
+                raise _damaged(p, exc) from None
+            yield Record(channel.topic, decoded, msg.log_time, msg.publish_time)
+
+
+def iter_raw(p: Path, f, topic_list: list[str] | None = None, start_ns: int | None = None,
+             end_ns: int | None = None):
+    """``(schema, channel, message)`` of mcap's reader in log-time order, read errors of a damaged
+    file raised as :class:`TornRecordingError`. ``p`` is the checked path, ``f`` its open file;
+    ``start_ns`` inclusive, ``end_ns`` exclusive (log time, Unix ns)."""
+    it = make_reader(f, validate_crcs=True).iter_messages(topics=topic_list, start_time=start_ns, end_time=end_ns,
+                                      log_time_order=True)
+    while True:
+        try:
+            item = next(it)
+        except StopIteration:
+            return
+        except _READ_ERRORS as exc:
+            raise _damaged(p, exc) from None
+        yield item
 
 
 def _columns(cls: type[Message], prefix: str = "") -> list[tuple[str, list[str]]]:
@@ -166,11 +261,19 @@ def topic_arrays(path: str | Path, topic: str, fields: list[str] | None = None) 
 
 def metadata(path: str | Path) -> dict[str, dict[str, str]]:
     """MCAP metadata records by name (``session``, ``recorder``, ...)."""
-    with open(_open(path), "rb") as f:
-        return {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
+    p = _open(path)
+    with open(p, "rb") as f:
+        try:
+            return {m.name: dict(m.metadata) for m in make_reader(f, validate_crcs=True).iter_metadata()}
+        except _READ_ERRORS as exc:
+            raise _damaged(p, exc) from None
 
 
 def attachments(path: str | Path) -> dict[str, bytes]:
     """MCAP attachments by name."""
-    with open(_open(path), "rb") as f:
-        return {a.name: bytes(a.data) for a in make_reader(f).iter_attachments()}
+    p = _open(path)
+    with open(p, "rb") as f:
+        try:
+            return {a.name: bytes(a.data) for a in make_reader(f, validate_crcs=True).iter_attachments()}
+        except _READ_ERRORS as exc:
+            raise _damaged(p, exc) from None

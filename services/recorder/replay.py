@@ -11,10 +11,10 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mcap.reader import make_reader
-
 from services.bus import keys
 from services.errors import InputError
+
+from .reader import check_recording, iter_raw
 
 
 @dataclass
@@ -64,16 +64,13 @@ def replay(path: str | Path, session, *, rate: float | None = 1.0, rig: str | No
     """
     import zenoh
 
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(f"FILE: {str(p)!r} does not exist")
+    p = check_recording(path)
     pubs: dict[str, object] = {}
     rep = ReplayReport()
     t_wall0 = time.monotonic()
     t_log0 = None
     with open(p, "rb") as f:
-        reader = make_reader(f)
-        for _schema, channel, msg in reader.iter_messages(topics=topics, log_time_order=True):
+        for _schema, channel, msg in iter_raw(p, f, topics):
             target = _target(channel.topic, rig, include_raw)
             if target is None:
                 continue
