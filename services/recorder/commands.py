@@ -1,4 +1,5 @@
-"""CLI of the recorder room: ``ecopilot recover IN OUT``, ``ecopilot replay FILE [--rate X|max]``."""
+"""CLI of the recorder room: ``ecopilot recover IN OUT``, ``ecopilot replay FILE [--rate X|max]`` and the
+``ecopilot rec`` group (``info``, ``export``, ``trim``; see :mod:`services.recorder.tools`)."""
 
 from __future__ import annotations
 
@@ -21,15 +22,58 @@ def _recover(args: argparse.Namespace) -> int:
 def _replay(args: argparse.Namespace) -> int:
     from services.bus.config import open_session
 
+    from .reader import check_recording
     from .replay import parse_rate, replay
 
     rate = parse_rate(args.rate)
+    check_recording(args.file)   # a torn or foreign file is an error before any connection
     session = open_session(args.router, lease_ms=1000)
     try:
         rep = replay(args.file, session, rate=rate, rig=args.rig, include_raw=args.include_raw)
     finally:
         session.close()
     print(f"replayed {rep.messages} messages ({rep.span_s:.3f} s recorded) in {rep.wall_s:.3f} s")
+    return 0
+
+
+def _rec_info(args: argparse.Namespace) -> int:
+    from .tools import format_info, info
+
+    rep = info(args.file)
+    if args.json == "-":
+        print(json.dumps(rep, indent=2))
+        return 0
+    print(format_info(rep))
+    if args.json:
+        from pathlib import Path
+
+        out = Path(args.json)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(rep, indent=2))
+        print(f"wrote {out}")
+    return 0
+
+
+def _rec_export(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from .tools import export
+
+    src = Path(args.file)
+    out = Path(args.out) if args.out else src.with_name(src.stem + "_export")
+    files = export(src, out, fmt=args.format, topics=args.topics, trial=args.trial, merged=args.merged,
+                   base=args.base)
+    print(f"exported {len(files)} table(s) ({args.format}) to {out}: {', '.join(f.name for f in files)}")
+    return 0
+
+
+def _rec_trim(args: argparse.Namespace) -> int:
+    from .tools import trim
+
+    rep = trim(args.file, args.output, start_s=args.start, end_s=args.end, trial=args.trial)
+    print(f"trimmed {rep.messages} messages ({(rep.end_ns - rep.start_ns) / 1e9:.3f} s window) with "
+          f"{rep.schemas} schemas, {rep.channels} channels, {rep.metadata} metadata, {rep.attachments} "
+          f"attachments -> {args.output}")
     return 0
 
 
@@ -49,3 +93,29 @@ def register(subparsers) -> None:
     p.add_argument("--rig", default=None, help="republish under ecopilot/<rig>/ instead of the recorded rig")
     p.add_argument("--include-raw", action="store_true", help="also republish undecodable payloads")
     p.set_defaults(func=_replay)
+
+    rec = subparsers.add_parser("rec", help="recording tools: info, export, trim",
+                                description="Inspect, export and cut MCAP recordings. A torn or still-"
+                                            "recording file is refused with a line naming ecopilot recover.")
+    rsub = rec.add_subparsers(dest="rec_command", metavar="SUBCOMMAND")
+    rec.set_defaults(func=lambda a: (rec.print_help(), 2)[1])
+    i = rsub.add_parser("info", help="duration, topics, rates, gaps, drops, trials, safety events")
+    i.add_argument("file", metavar="FILE")
+    i.add_argument("--json", default=None, metavar="OUT", help="also write the report as JSON ('-': stdout only)")
+    i.set_defaults(func=_rec_info)
+    e = rsub.add_parser("export", help="tables for pandas/R: one per topic or merged on one time base")
+    e.add_argument("file", metavar="FILE")
+    e.add_argument("--format", choices=["csv", "parquet"], default="csv")
+    e.add_argument("--topics", nargs="+", default=None, help="keys or suffixes (vehicle/state); default every typed topic")
+    e.add_argument("--trial", type=int, default=None, help="only this trial (START_TRIAL to STOP_TRIAL)")
+    e.add_argument("--merged", action="store_true", help="one table on the time base of --base (as-of join)")
+    e.add_argument("--base", default=None, help="time base topic for --merged (default vehicle/state)")
+    e.add_argument("--out", default=None, help="new directory (default FILE's stem + '_export' beside it)")
+    e.set_defaults(func=_rec_export)
+    t = rsub.add_parser("trim", help="a time window into a new file (schemas, metadata, attachments kept)")
+    t.add_argument("file", metavar="FILE")
+    t.add_argument("output", metavar="OUT")
+    t.add_argument("--start", type=float, default=None, help="[s] after the first message (default: start)")
+    t.add_argument("--end", type=float, default=None, help="[s] after the first message (default: end)")
+    t.add_argument("--trial", type=int, default=None, help="the window of this trial instead of --start/--end")
+    t.set_defaults(func=_rec_trim)

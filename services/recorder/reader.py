@@ -185,8 +185,8 @@ def iter_raw(p: Path, f, topic_list: list[str] | None = None, start_ns: int | No
     """``(schema, channel, message)`` of mcap's reader in log-time order, read errors of a damaged
     file raised as :class:`TornRecordingError`. ``p`` is the checked path, ``f`` its open file;
     ``start_ns`` inclusive, ``end_ns`` exclusive (log time, Unix ns)."""
-    it = make_reader(f, validate_crcs=True).iter_messages(topics=topic_list, start_time=start_ns, end_time=end_ns,
-                                      log_time_order=True)
+    bounds = {k: v for k, v in (("starting_at", start_ns), ("ending_before", end_ns)) if v is not None}
+    it = make_reader(f, validate_crcs=True).iter_messages(topics=topic_list, log_time_order=True, **bounds)
     while True:
         try:
             item = next(it)

@@ -1,0 +1,554 @@
+"""Recording tools behind ``ecopilot rec``: :func:`info`, :func:`export` and :func:`trim`.
+
+Every file is opened through :func:`services.recorder.reader.check_recording`, so a torn,
+in-progress or foreign file is a one-line :class:`~services.recorder.reader.RecordingError`
+naming ``ecopilot recover`` before anything is written.
+
+* :func:`info`: duration, topics with message counts, rates (``rate_hz``: publications per
+  second from ``header.seq`` over the source stamps, so lost messages count; ``receive_rate_hz``:
+  messages recorded per second of receive time), sequence gaps per (topic, sender) from ``header.seq``, the drop counters the
+  services report in their health and latency messages (every ``ServiceHealth``/``LatencyStats``
+  field whose name says it counts drops or losses; ``None`` when the schema has none), trial
+  markers (``session/control`` START_TRIAL / STOP_TRIAL, paired into trials), safety events,
+  metadata and attachments.
+* :func:`export`: one table per topic, or one table on the time base of one topic (as-of join:
+  each other topic's latest sample at or before the row, never a later one), as CSV or Parquet
+  (pyarrow). Protobuf fields are flattened (``header.sim_time``, ``curvatures_ahead.3``), enums
+  by name, with the unit the ``.proto`` comment gives in brackets: ``lateral_offset_cg[m]``.
+* :func:`trim`: a time window into a new file with every schema, channel, metadata record and
+  attachment of the source, plus a ``trim`` metadata record saying where it came from.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import re
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+from google.protobuf.descriptor import FieldDescriptor
+from google.protobuf.message import Message
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+
+from services.errors import InputError
+
+from .reader import _READ_ERRORS, _damaged, check_recording, iter_raw, message_classes, resolve_topic
+
+SCHEMA_DIR = Path(__file__).resolve().parents[2] / "schemas"
+#: A field of a health or latency message counts drops if its name matches this.
+DROP_FIELD = re.compile(r"(drop|lost|overrun|discard)", re.IGNORECASE)
+_UNIT = re.compile(r"\[([^\[\]]+)\]")
+_FIELD = re.compile(r"^\s*(?:repeated\s+|optional\s+)?[\w.]+\s+(\w+)\s*=\s*\d+\s*;")
+_UNITS: dict[str, dict[str, str]] = {}
+
+
+# ---------------------------------------------------------------------------- units from the .proto files
+def field_units() -> dict[str, dict[str, str]]:
+    """``{"ecopilot.v1.VehicleState": {"slip_angle": "rad", ...}}`` from the comments of ``schemas/*.proto``.
+
+    A field's unit is the last ``[...]`` in the comment block right above it (``[-]``,
+    dimensionless, gives none). Fields without a bracketed unit are absent.
+    """
+    if _UNITS:
+        return _UNITS
+    for proto in sorted(SCHEMA_DIR.glob("*.proto")):
+        package, stack, comment = "", [], []
+        for line in proto.read_text().splitlines():
+            s = line.strip()
+            if s.startswith("package "):
+                package = s[len("package "):].rstrip(";").strip()
+            elif s.startswith("//"):
+                comment.append(s[2:])
+                continue
+            elif s.startswith(("message ", "enum ")):
+                stack.append((s.split()[0], s.split()[1]))
+            elif s.startswith("}"):
+                if stack:
+                    stack.pop()
+            elif stack and stack[-1][0] == "message":
+                m = _FIELD.match(s)
+                if m:
+                    units = _UNIT.findall(" ".join(comment))
+                    if units and units[-1].strip() not in ("-", ""):
+                        full = ".".join([package] + [name for _k, name in stack])
+                        _UNITS.setdefault(full, {})[m.group(1)] = units[-1].strip()
+            comment = []
+    return _UNITS
+
+
+# ---------------------------------------------------------------------------- flattening
+def _flatten(msg: Message, prefix: str, out: dict[str, object], units: dict[str, dict[str, str]]) -> None:
+    desc = msg.DESCRIPTOR
+    unit_of = units.get(desc.full_name, {})
+    for fd in desc.fields:
+        unit = unit_of.get(fd.name)
+        name = prefix + fd.name
+        value = getattr(msg, fd.name)
+        if fd.is_repeated:
+            if fd.type == FieldDescriptor.TYPE_MESSAGE:
+                continue   # no repeated sub-messages in the schemas today
+            for i, v in enumerate(value):
+                out[f"{name}.{i}" + (f"[{unit}]" if unit else "")] = _scalar(fd, v)
+        elif fd.type == FieldDescriptor.TYPE_MESSAGE:
+            _flatten(value, name + ".", out, units)
+        else:
+            out[name + (f"[{unit}]" if unit else "")] = _scalar(fd, value)
+
+
+def _scalar(fd, v):
+    if fd.type == FieldDescriptor.TYPE_ENUM:
+        ev = fd.enum_type.values_by_number.get(int(v))
+        return ev.name if ev is not None else int(v)
+    if fd.type == FieldDescriptor.TYPE_BYTES:
+        return bytes(v).hex()
+    return v
+
+
+def flatten(msg: Message) -> dict[str, object]:
+    """One message as ``{column: value}``: nested fields dotted, repeated ones numbered, enums by
+    name, units of the ``.proto`` comments in brackets (``header.sim_time``, ``speed[m/s]``)."""
+    out: dict[str, object] = {}
+    _flatten(msg, "", out, field_units())
+    return out
+
+
+# ---------------------------------------------------------------------------- info
+def _rate(first: int | None, last: int | None, n: int) -> float | None:
+    if n < 2 or first is None or last is None or last <= first:
+        return None
+    return (n - 1) / ((last - first) / 1e9)
+
+
+def _short(topic: str) -> str:
+    parts = topic.split("/")
+    return "/".join(parts[2:]) if len(parts) > 2 and parts[0] == "ecopilot" else topic
+
+
+@dataclass
+class _Topic:
+    messages: int = 0
+    first_log: int | None = None
+    last_log: int | None = None
+    first_pub: int | None = None
+    last_pub: int | None = None
+    gaps: int = 0
+    resets: int = 0
+
+    def __post_init__(self) -> None:
+        #: sender -> [first seq, first stamp, last seq, last stamp] of its current stream
+        self.streams: dict[str, list[int]] = {}
+
+    def publication_rate(self) -> float | None:
+        """Publications per second from ``header.seq`` over the source stamps, summed over senders
+        (lost messages count: they were published); messages over the publish-time span when the
+        messages carry no sequence numbers."""
+        rates = [(q1 - q0) / ((s1 - s0) / 1e9) for q0, s0, q1, s1 in self.streams.values() if q1 > q0 and s1 > s0]
+        if rates:
+            return sum(rates)
+        return _rate(self.first_pub, self.last_pub, self.messages)
+
+
+def info(path: str | Path) -> dict:
+    """Summary of a finished recording (see the module doc); JSON-ready (``None`` = not known)."""
+    from schemas import health_pb2, metrics_pb2, safety_pb2, session_pb2
+
+    p = check_recording(path)
+    classes = message_classes()
+    with open(p, "rb") as f:
+        try:
+            r = make_reader(f, validate_crcs=True)
+            header = r.get_header()
+            summary = r.get_summary()
+            meta_names = [m.name for m in r.iter_metadata()]
+            att = [{"name": a.name, "media_type": a.media_type, "bytes": len(a.data)} for a in r.iter_attachments()]
+        except _READ_ERRORS as exc:
+            raise _damaged(p, exc) from None
+    st = summary.statistics
+    counts = dict(st.channel_message_counts) if st else {}
+    channels = {cid: ch for cid, ch in summary.channels.items()}
+    per: dict[str, _Topic] = {ch.topic: _Topic() for ch in channels.values()}
+    last_seq: dict[tuple[str, str], int] = {}
+    markers: list[dict] = []
+    events: list[dict] = []
+    drops: dict[str, dict] = {}
+    t0 = st.message_start_time if st and st.message_count else None
+    with open(p, "rb") as f:
+        for schema, channel, msg in iter_raw(p, f):
+            t = per[channel.topic]
+            t.messages += 1
+            if t.first_log is None:
+                t.first_log, t.first_pub = msg.log_time, msg.publish_time
+            t.last_log = msg.log_time
+            t.first_pub = min(t.first_pub, msg.publish_time)
+            t.last_pub = max(t.last_pub or 0, msg.publish_time)
+            cls = classes.get(schema.name) if schema is not None and schema.encoding == "protobuf" else None
+            if cls is None:
+                continue
+            try:
+                m = cls.FromString(msg.data)
+            except Exception as exc:
+                raise _damaged(p, exc) from None
+            h = getattr(m, "header", None)
+            if h is not None and h.seq:
+                k = (channel.topic, h.sender)
+                prev = last_seq.get(k)
+                if prev is not None:
+                    if h.seq > prev + 1:
+                        t.gaps += int(h.seq - prev - 1)
+                    elif h.seq <= prev:
+                        t.resets += 1
+                last_seq[k] = h.seq
+                stream = t.streams.get(h.sender)
+                if stream is None or h.seq <= stream[2]:   # first or restarted stream: start over
+                    t.streams[h.sender] = [h.seq, msg.publish_time, h.seq, msg.publish_time]
+                else:
+                    stream[2], stream[3] = h.seq, msg.publish_time
+            rel = (msg.log_time - t0) / 1e9 if t0 is not None else None
+            if isinstance(m, session_pb2.SessionControl):
+                markers.append({"command": session_pb2.SessionControl.Command.Name(m.command), "trial": m.trial,
+                                "participant": m.participant, "condition": m.condition, "note": m.operator_note,
+                                "log_time_ns": msg.log_time, "t_s": rel, "topic": channel.topic})
+            elif isinstance(m, safety_pb2.SafetyEvent):
+                events.append({"kind": safety_pb2.SafetyEvent.Kind.Name(m.kind), "reason": m.reason,
+                               "value": m.value, "limit": m.limit, "source": m.source, "sender": h.sender,
+                               "log_time_ns": msg.log_time, "t_s": rel})
+            elif isinstance(m, (health_pb2.ServiceHealth, metrics_pb2.LatencyStats)):
+                drops[channel.topic] = _drop_counters(m, h.sender, rel)
+    topics_out = {}
+    for cid, ch in sorted(channels.items(), key=lambda kv: kv[1].topic):
+        t = per[ch.topic]
+        sch = summary.schemas.get(ch.schema_id)
+        expected = t.messages + t.gaps
+        topics_out[ch.topic] = {
+            "schema": sch.name if sch is not None else None, "encoding": ch.message_encoding,
+            "messages": counts.get(cid, t.messages),
+            "rate_hz": t.publication_rate(),
+            "receive_rate_hz": _rate(t.first_log, t.last_log, t.messages),
+            "first_s": (t.first_log - t0) / 1e9 if t.first_log is not None and t0 is not None else None,
+            "last_s": (t.last_log - t0) / 1e9 if t.last_log is not None and t0 is not None else None,
+            "gaps": t.gaps, "resets": t.resets,
+            "drop_ratio": (t.gaps / expected) if expected else None,
+        }
+    start = st.message_start_time if st and st.message_count else None
+    end = st.message_end_time if st and st.message_count else None
+    return {
+        "path": str(p), "bytes": p.stat().st_size, "torn": False, "profile": header.profile,
+        "library": header.library, "messages": int(st.message_count) if st else 0,
+        "start_ns": start, "end_ns": end, "duration_s": (end - start) / 1e9 if start is not None else 0.0,
+        "topics": topics_out, "gaps_total": sum(v["gaps"] for v in topics_out.values()),
+        "raw_channels": sorted(t for t in topics_out if t.endswith("/raw")),
+        "trial_markers": markers, "trials": _pair_trials(markers, end),
+        "safety_events": {"count": len(events), "by_kind": _count(e["kind"] for e in events), "events": events},
+        "drop_counters": drops, "metadata": meta_names, "attachments": att,
+    }
+
+
+def _drop_counters(m: Message, sender: str, rel: float | None) -> dict:
+    """Last report of a health/latency topic: every counter of drops it carries (``None`` for
+    ``dropped`` when its schema has no such field), plus its gap and decode-error counters."""
+    names = [fd.name for fd in m.DESCRIPTOR.fields if DROP_FIELD.search(fd.name)]
+    out: dict[str, object] = {"schema": m.DESCRIPTOR.name, "sender": sender, "at_s": rel}
+    if names:
+        for n in names:
+            out[n] = int(getattr(m, n))
+    else:
+        out["dropped"] = None
+    for n in ("sequence_gaps", "decode_errors"):
+        if n in m.DESCRIPTOR.fields_by_name:
+            out[n] = int(getattr(m, n))
+    return out
+
+
+def _count(items) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for i in items:
+        out[i] = out.get(i, 0) + 1
+    return dict(sorted(out.items()))
+
+
+def _pair_trials(markers: list[dict], end_ns: int | None) -> list[dict]:
+    """START_TRIAL .. the next STOP_TRIAL (or the end of the file: ``stopped`` False)."""
+    trials: list[dict] = []
+    cur = None
+    for mk in markers:
+        if mk["command"] == "START_TRIAL":
+            if cur is not None:
+                trials.append(cur)
+            cur = {"trial": mk["trial"], "participant": mk["participant"], "condition": mk["condition"],
+                   "start_ns": mk["log_time_ns"], "end_ns": end_ns, "stopped": False}
+        elif mk["command"] == "STOP_TRIAL" and cur is not None:
+            cur.update(end_ns=mk["log_time_ns"], stopped=True)
+            trials.append(cur)
+            cur = None
+    if cur is not None:
+        trials.append(cur)
+    for t in trials:
+        t["duration_s"] = (t["end_ns"] - t["start_ns"]) / 1e9 if t["end_ns"] is not None else None
+    return trials
+
+
+def format_info(rep: dict) -> str:
+    """Human-readable :func:`info` (one screen)."""
+    ln = [f"{rep['path']}: {rep['messages']} messages, {rep['duration_s']:.3f} s, {rep['bytes']} bytes, "
+          f"finished (not torn), {rep['gaps_total']} sequence gaps"]
+    ln.append(f"  {'topic':40s} {'msgs':>8s} {'rate Hz':>9s} {'recv Hz':>9s} {'gaps':>6s}  schema")
+    for topic, t in rep["topics"].items():
+        f = (lambda v: "-" if v is None else f"{v:.2f}")
+        ln.append(f"  {topic:40s} {t['messages']:8d} {f(t['rate_hz']):>9s} {f(t['receive_rate_hz']):>9s} "
+                  f"{t['gaps']:6d}  {t['schema'] or t['encoding']}")
+    for topic, d in sorted(rep["drop_counters"].items()):
+        vals = ", ".join(f"{k}={'null' if v is None else v}" for k, v in d.items() if k not in ("schema", "sender", "at_s"))
+        ln.append(f"  drops reported on {topic} ({d['schema']}, last report): {vals}")
+    for t in rep["trials"]:
+        end = "stopped" if t["stopped"] else "not stopped (file ends)"
+        ln.append(f"  trial {t['trial']} {t['participant']}/{t['condition']}: {t['duration_s']:.3f} s, {end}")
+    if not rep["trials"]:
+        other = ", ".join(f"{m['command']} at {m['t_s']:.3f} s" for m in rep["trial_markers"])
+        ln.append("  no trials (no session/control START_TRIAL)" + (f"; markers: {other}" if other else ""))
+    se = rep["safety_events"]
+    ln.append(f"  safety events: {se['count']}" + (f" ({', '.join(f'{k} {v}' for k, v in se['by_kind'].items())})"
+                                                  if se["count"] else ""))
+    ln.append(f"  metadata: {', '.join(rep['metadata']) or 'none'}; attachments: "
+              f"{', '.join(a['name'] for a in rep['attachments']) or 'none'}")
+    return "\n".join(ln)
+
+
+# ---------------------------------------------------------------------------- windows
+def trial_window(rep: dict, trial: int) -> tuple[int, int]:
+    """``(start_ns, end_ns)`` of trial ``trial`` (its START_TRIAL to its STOP_TRIAL or the end)."""
+    found = [t for t in rep["trials"] if t["trial"] == trial]
+    if not found:
+        have = ", ".join(str(t["trial"]) for t in rep["trials"]) or "none"
+        raise InputError(f"--trial: {trial!r} has no START_TRIAL marker in {rep['path']!r} (trials: {have})")
+    if len(found) > 1:
+        raise InputError(f"--trial: {trial!r} was started {len(found)} times in {rep['path']!r}; trim by time instead")
+    return found[0]["start_ns"], found[0]["end_ns"] + 1
+
+
+def _topics(p: Path, names: list[str] | None, all_topics: list[str]) -> list[str]:
+    if not names:
+        return all_topics
+    return [resolve_topic(p, t) for t in names]
+
+
+# ---------------------------------------------------------------------------- export
+def _tables(p: Path, wanted: list[str], start_ns: int | None, end_ns: int | None, t0: int) -> dict[str, dict]:
+    """``{topic: {"columns": [...], "rows": [dict, ...]}}`` of the decoded typed channels."""
+    classes = message_classes()
+    tables: dict[str, dict] = {}
+    with open(p, "rb") as f:
+        for schema, channel, msg in iter_raw(p, f, wanted, start_ns, end_ns):
+            cls = classes.get(schema.name) if schema is not None and schema.encoding == "protobuf" else None
+            if cls is None:
+                continue   # raw and foreign channels: bytes, nothing to tabulate
+            try:
+                row = {"log_time_ns": msg.log_time, "publish_time_ns": msg.publish_time,
+                       "t[s]": (msg.log_time - t0) / 1e9}
+                row.update(flatten(cls.FromString(msg.data)))
+            except Exception as exc:
+                raise _damaged(p, exc) from None
+            tab = tables.setdefault(channel.topic, {"columns": {}, "rows": []})
+            for k in row:
+                tab["columns"].setdefault(k, None)
+            tab["rows"].append(row)
+    for tab in tables.values():
+        tab["columns"] = list(tab["columns"])
+    return tables
+
+
+def _merge(tables: dict[str, dict], base: str) -> dict:
+    """As-of join on the log times of ``base``: every other topic's latest row at or before."""
+    import bisect
+
+    bt = tables[base]
+    cols = list(bt["columns"])
+    rows = [dict(r) for r in bt["rows"]]
+    for topic, tab in tables.items():
+        if topic == base:
+            continue
+        name = _short(topic)
+        times = [r["log_time_ns"] for r in tab["rows"]]
+        tcols = [c for c in tab["columns"] if c != "t[s]"]
+        cols.extend(f"{name}/{c}" for c in tcols)
+        for r in rows:
+            i = bisect.bisect_right(times, r["log_time_ns"]) - 1
+            src = tab["rows"][i] if i >= 0 else {}
+            for c in tcols:
+                r[f"{name}/{c}"] = src.get(c)
+    return {"columns": cols, "rows": rows}
+
+
+def _write_csv(tab: dict, path: Path) -> None:
+    with open(path, "x", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(tab["columns"])
+        for r in tab["rows"]:
+            w.writerow(["" if r.get(c) is None else repr(r[c]) if isinstance(r.get(c), float) else r[c]
+                        for c in tab["columns"]])
+
+
+def _write_parquet(tab: dict, path: Path, source: Path, topic: str) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    data = {c: [r.get(c) for r in tab["rows"]] for c in tab["columns"]}
+    table = pa.table(data).replace_schema_metadata({"ecopilot.source": str(source), "ecopilot.topic": topic})
+    with open(path, "xb") as f:   # never overwrite, like the recorder
+        pq.write_table(table, f)
+
+
+def export(path: str | Path, out_dir: str | Path, *, fmt: str = "csv", topics: list[str] | None = None,
+           trial: int | None = None, merged: bool = False, base: str | None = None) -> list[Path]:
+    """Write the typed channels of ``path`` as tables into the new directory ``out_dir``.
+
+    One file per topic (``vehicle_state.csv`` for ``ecopilot/<rig>/vehicle/state``) or, with
+    ``merged``, one file ``merged.<ext>`` on the time base of ``base`` (default ``vehicle/state``
+    if recorded, else the first topic). Columns: ``log_time_ns``, ``publish_time_ns`` (Unix ns),
+    ``t[s]`` (log time since the first message of the file) and the flattened fields.
+    Returns the files written.
+
+    Raises
+    ------
+    InputError
+        Unknown format, topic or trial; ``out_dir`` exists; nothing to export.
+    """
+    p = check_recording(path)
+    if fmt not in ("csv", "parquet"):
+        raise InputError(f"--format: {fmt!r} is not one of csv, parquet")
+    out = Path(out_dir)
+    if out.exists():
+        raise InputError(f"--out: {str(out)!r} exists; export writes a new directory (never overwrites)")
+    rep = info(p)
+    typed = [t for t, v in rep["topics"].items() if v["encoding"] == "protobuf"]
+    wanted = _topics(p, topics, typed)
+    start_ns, end_ns = trial_window(rep, trial) if trial is not None else (None, None)
+    tables = _tables(p, wanted, start_ns, end_ns, rep["start_ns"] or 0)
+    if not tables:
+        raise InputError(f"recording {str(p)!r}: no decodable messages on {', '.join(wanted) or 'any topic'}"
+                         + (f" in trial {trial}" if trial is not None else ""))
+    if merged:
+        if base is None:
+            base = next((t for t in tables if t.endswith("/vehicle/state")), next(iter(tables)))
+        else:
+            base = resolve_topic(p, base)
+        if base not in tables:
+            raise InputError(f"--base: {base!r} has no messages in the window")
+        tables = {"merged": _merge(tables, base)}
+    out.mkdir(parents=True)
+    written = []
+    try:
+        for topic, tab in tables.items():
+            name = "merged" if topic == "merged" else _short(topic).replace("/", "_")
+            f = out / f"{name}.{fmt}"
+            if fmt == "csv":
+                _write_csv(tab, f)
+            else:
+                _write_parquet(tab, f, p, topic if topic != "merged" else f"merged on {base}")
+            written.append(f)
+    except BaseException:   # no half-written export left behind
+        shutil.rmtree(out, ignore_errors=True)
+        raise
+    return written
+
+
+# ---------------------------------------------------------------------------- trim
+@dataclass
+class TrimReport:
+    messages: int = 0
+    channels: int = 0
+    schemas: int = 0
+    metadata: int = 0
+    attachments: int = 0
+    start_ns: int = 0
+    end_ns: int = 0
+
+    def as_dict(self) -> dict:
+        return dict(vars(self))
+
+
+def _seconds(name: str, v: float | None) -> float | None:
+    if v is None:
+        return None
+    if not math.isfinite(v) or v < 0:
+        raise InputError(f"{name}: {v!r} must be a finite time >= 0 s from the start of the recording")
+    return float(v)
+
+
+def trim(path: str | Path, dst: str | Path, *, start_s: float | None = None, end_s: float | None = None,
+         trial: int | None = None, compression: str = "zstd") -> TrimReport:
+    """Copy the messages with log time in ``[start, end)`` into the new file ``dst``.
+
+    ``start_s``/``end_s`` are seconds after the first message of the file (either may be
+    omitted), or ``trial`` picks a trial's window. Every schema, channel, metadata record and
+    attachment is kept; a ``trim`` metadata record names the source and the window.
+
+    Raises
+    ------
+    InputError
+        A bad window, ``dst`` exists or is the input.
+    """
+    p = check_recording(path)
+    dst = Path(dst)
+    if dst.exists():
+        raise InputError(f"OUT: {str(dst)!r} exists; trim never overwrites")
+    s, e = _seconds("--start", start_s), _seconds("--end", end_s)
+    if s is not None and e is not None and not e > s:
+        raise InputError(f"--end: {e!r} must be after --start {s!r} s")
+    rep = info(p)
+    t0 = rep["start_ns"] or 0
+    if trial is not None:
+        if s is not None or e is not None:
+            raise InputError("--trial: give either --trial or --start/--end, not both")
+        lo, hi = trial_window(rep, trial)
+    else:
+        lo = t0 + round(s * 1e9) if s is not None else t0
+        hi = t0 + round(e * 1e9) if e is not None else (rep["end_ns"] or t0) + 1
+    comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
+    out = TrimReport(start_ns=lo, end_ns=hi)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    with open(p, "rb") as f:
+        try:
+            r = make_reader(f, validate_crcs=True)
+            header = r.get_header()
+            summary = r.get_summary()
+            metas = [(m.name, dict(m.metadata)) for m in r.iter_metadata()]
+            atts = list(r.iter_attachments())
+        except _READ_ERRORS as exc:
+            raise _damaged(p, exc) from None
+    try:
+        _copy(p, dst, comp, header, summary, metas, atts, lo, hi, t0, out)
+    except BaseException:   # no half-written file left behind
+        dst.unlink(missing_ok=True)
+        raise
+    return out
+
+
+def _copy(p, dst, comp, header, summary, metas, atts, lo, hi, t0, out: TrimReport) -> None:
+    with open(dst, "xb") as fo:
+        w = Writer(fo, compression=comp)
+        w.start(profile=header.profile, library=header.library or "ecopilot-rec-trim")
+        smap = {0: 0}
+        for sid, sch in sorted(summary.schemas.items()):
+            smap[sid] = w.register_schema(sch.name, sch.encoding, sch.data)
+            out.schemas += 1
+        cmap = {}
+        for cid, ch in sorted(summary.channels.items()):
+            cmap[cid] = w.register_channel(ch.topic, ch.message_encoding, smap.get(ch.schema_id, 0), dict(ch.metadata))
+            out.channels += 1
+        with open(p, "rb") as f:
+            for _schema, channel, msg in iter_raw(p, f, None, lo, hi):
+                w.add_message(cmap[channel.id], msg.log_time, msg.data, msg.publish_time, msg.sequence)
+                out.messages += 1
+        for name, data in metas:
+            w.add_metadata(name, data)
+            out.metadata += 1
+        for a in atts:
+            w.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
+            out.attachments += 1
+        w.add_metadata("trim", {"source": str(p), "start_ns": str(lo), "end_ns": str(hi),
+                                "start_s": f"{(lo - t0) / 1e9:.9f}", "end_s": f"{(hi - t0) / 1e9:.9f}",
+                                "messages": str(out.messages)})
+        w.finish()
