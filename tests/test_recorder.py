@@ -64,15 +64,36 @@ def _write_sample(path: Path, tmp_path: Path) -> dict:
 # ------------------------------------------------------------------ names
 def test_recording_path_sanitised_and_never_overwrites(tmp_path):
     p = recording_path(tmp_path, "P 07/../x", "shared ctl", 3, date=dt.date(2026, 1, 2))
-    assert p.name == "2026-01-02_P-07-x_shared-ctl_3.mcap"
+    assert p == tmp_path / "P-07-x" / "2026-01-02_P-07-x_shared-ctl_t03.mcap"
+    p.parent.mkdir()
     p.write_bytes(b"x")
     p2 = recording_path(tmp_path, "P 07/../x", "shared ctl", 3, date=dt.date(2026, 1, 2))
-    assert p2.name == "2026-01-02_P-07-x_shared-ctl_3-2.mcap"
+    assert p2.name == "2026-01-02_P-07-x_shared-ctl_t03-2.mcap"
     with pytest.raises(InputError, match="never overwritten"):
         RecordingWriter(p)
     assert p.read_bytes() == b"x"
     with pytest.raises(InputError, match="participant"):
         sanitize("participant", "///")
+
+
+def test_recording_path_is_the_one_scheme(tmp_path):
+    """<out>/<participant>/<date>[T<HHMMSS>]_<participant>_<condition>_t<NN>[_part<K>].mcap"""
+    d = dt.date(2026, 12, 15)
+    assert recording_path(tmp_path, "P07", "shared50", "3", d) == tmp_path / "P07" / "2026-12-15_P07_shared50_t03.mcap"
+    assert recording_path(tmp_path, "P07", "shared50", 12, d).name == "2026-12-15_P07_shared50_t12.mcap"
+    assert recording_path(tmp_path, "P07", "shared50", 123, d).name == "2026-12-15_P07_shared50_t123.mcap"
+    assert recording_path(tmp_path, "P07", "manual", "practice", d).name == "2026-12-15_P07_manual_tpractice.mcap"
+    assert recording_path(tmp_path, "demo", "shared_tuned", 1, d, time_of_day=dt.time(9, 5, 7)).name == \
+        "2026-12-15T090507_demo_shared-tuned_t01.mcap"
+    assert recording_path(tmp_path, "P07", "c", 3, d, part=2).name == "2026-12-15_P07_c_t03_part2.mcap"
+    assert recording_path(tmp_path, "P07", "c", 3, d, part=1).name == "2026-12-15_P07_c_t03.mcap"
+    today = dt.date.today().strftime("%Y-%m-%d")
+    assert recording_path(tmp_path, "P07", "c", 1).name == f"{today}_P07_c_t01.mcap"
+    for bad in ({"trial": -1}, {"trial": "%%"}, {"part": 0}, {"part": "2"}):
+        kw = {"trial": 1, **bad}
+        trial = kw.pop("trial")
+        with pytest.raises(InputError, match="trial|part"):
+            recording_path(tmp_path, "P07", "c", trial, d, **kw)
 
 
 # ------------------------------------------------------------------ writer core, independent reader
@@ -271,6 +292,30 @@ def test_recorder_process_sigterm_finishes_file_with_raw_channel(router, tmp_pat
     again = _start_recorder(router, path)
     _o, err = again.communicate(timeout=20)
     assert again.returncode == 2 and "never overwritten" in err
+
+
+def test_recorder_node_names_its_file_with_recording_path(router, tmp_path):
+    expect = recording_path(tmp_path / "recs", "P 09", "shared50", 4)   # before the file exists
+    proc = _start_recorder_out(router, tmp_path / "recs", "--participant", "P 09", "--condition", "shared50",
+                               "--trial", "4")
+    lines = _StdoutLines(proc)
+    try:
+        ready = lines.wait_for("ecopilot-recorder ready path=", timeout=30)
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(20)
+        assert proc.returncode == 0, proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert ready.split("path=", 1)[1] == str(expect) and expect.is_file()
+    assert metadata(expect)["session"]["participant"] == "P 09"
+
+
+def _start_recorder_out(router, out: Path, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "services.recorder.node", "--rig", RIG, "--router",
+                             router.endpoint, "--out", str(out), *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 def test_recorder_sigkill_recovered_with_at_most_100ms_lost(router, tmp_path):

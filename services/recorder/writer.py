@@ -53,16 +53,64 @@ def sanitize(field_name: str, value: object, max_len: int = 40) -> str:
     return text
 
 
-def recording_path(out_dir: str | Path, participant: str, condition: str, trial: int | str,
-                   date: _dt.date | None = None) -> Path:
-    """``<out_dir>/<date>_<participant>_<condition>_<trial>.mcap`` with sanitised parts.
+def trial_part(trial: int | str) -> str:
+    """``t03`` for trial 3 (or ``"3"``, ``"03"``): ``t`` and at least two digits; a label that is not
+    a number is kept sanitised (``tpractice``).
 
-    If that file exists, ``-2``, ``-3``, ... is appended before ``.mcap`` (never overwrites).
+    Raises
+    ------
+    InputError
+        A negative trial number, or a label with no usable character.
     """
+    text = str(trial).strip()
+    if text.lstrip("-").isdigit():
+        n = int(text)
+        if n < 0:
+            raise InputError(f"trial: {trial!r} must be >= 0")
+        return f"t{n:02d}"
+    return "t" + sanitize("trial", text)
+
+
+def recording_path(out_dir: str | Path, participant: str, condition: str, trial: int | str,
+                   date: _dt.date | None = None, *, time_of_day: _dt.time | None = None,
+                   part: int | None = None) -> Path:
+    """THE recording name of every path (recorder node, ``ecopilot session``, ``ecopilot demo``)::
+
+        <out_dir>/<participant>/<YYYY-MM-DD>[T<HHMMSS>]_<participant>_<condition>_t<NN>[_part<K>].mcap
+
+    e.g. ``recordings/P07/2026-12-15_P07_shared50_t03.mcap``. One folder per participant (their
+    data stay together and can be removed together); the name repeats the participant so a file
+    copied out of its folder still says whose it is; date first so names sort by day; the trial as
+    ``t`` + two digits so trials sort numerically. Parts are sanitised (letters, digits, '-':
+    ``"shared 50%"`` -> ``shared-50``).
+
+    Parameters
+    ----------
+    date : the day of the recording (default today, local time).
+    time_of_day : keyword-only; adds ``THHMMSS`` to the date (several runs a day of the same
+        trial, e.g. the demo).
+    part : keyword-only; ``_part<K>`` for the K-th file of one trial (K >= 2; None or 1 adds
+        nothing), e.g. a recorder restarted mid-trial.
+
+    If the file exists, ``-2``, ``-3``, ... is appended before ``.mcap`` (never overwrites).
+
+    Raises
+    ------
+    InputError
+        A part that sanitises to nothing, a negative trial, a part number < 1.
+    """
+    p_name = sanitize("participant", participant)
     d = (date or _dt.date.today()).strftime("%Y-%m-%d")
-    stem = "_".join([d, sanitize("participant", participant), sanitize("condition", condition),
-                     sanitize("trial", trial)])
-    out = Path(out_dir)
+    if time_of_day is not None:
+        d += "T" + time_of_day.strftime("%H%M%S")
+    fields = [d, p_name, sanitize("condition", condition), trial_part(trial)]
+    if part is not None:
+        if isinstance(part, bool) or not isinstance(part, int) or part < 1:
+            raise InputError(f"part: {part!r} must be an integer >= 1")
+        if part > 1:
+            fields.append(f"part{part}")
+    stem = "_".join(fields)
+    out = Path(out_dir) / p_name
     path = out / f"{stem}.mcap"
     n = 1
     while path.exists():

@@ -88,14 +88,12 @@ def run_demo(out: str | Path = "out/demo", *, duration: float | None = None, rea
                      law=law_name, remnant_rms=remnant_rms, wait_for=tuple(wait), participant="demo",
                      condition=law_name, metrics_window=5.0)
     n = run.steps()
-    rec_dir = out / "recordings"
-    rec_dir.mkdir(exist_ok=True)
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    rec = rec_dir / f"{stamp}_demo_{law_name}_1.mcap"
-    i = 1
-    while rec.exists():
-        i += 1
-        rec = rec_dir / f"{stamp}_demo_{law_name}_1-{i}.mcap"
+    import datetime
+
+    from services.recorder.writer import recording_path   # the one name scheme (recordings/README.md)
+
+    now = datetime.datetime.now()
+    rec = recording_path(out / "recordings", "demo", law_name, 1, now.date(), time_of_day=now.time())
     rec_args = ["--path", str(rec), "--participant", "demo", "--condition", law_name, "--trial", "1",
                 "--attach", str(out / "run.toml")]
     ident_args = {"identification": ["--models", str(out / "models")]}
