@@ -38,12 +38,15 @@ def loop_signals(path: str | Path, dt: float | None = None) -> dict[str, np.ndar
     InputError
         If the recording lacks a loop topic or has no common step.
     """
-    from ..recorder.reader import topic_arrays
+    from ..recorder.reader import RecordingError, check_recording, topic_arrays
 
+    check_recording(path)   # torn / in-progress / not MCAP: the reader's one-line error, unchanged
     try:
         st = topic_arrays(path, "vehicle/state", ["step", "header.sim_time", "lateral_offset_cg", "steering_angle"])
         dr = topic_arrays(path, "driver/input", ["header.sim_time", "torque"])
         ap = topic_arrays(path, "assist/applied", ["step", "torque", "requested_torque"])
+    except RecordingError:
+        raise
     except InputError as exc:
         raise InputError(f"recording {str(path)!r}: {exc}") from None
     if "step" not in st or st["step"].size < 2:

@@ -72,7 +72,7 @@ def field_units() -> dict[str, dict[str, str]]:
                 m = _FIELD.match(s)
                 if m:
                     units = _UNIT.findall(" ".join(comment))
-                    if units and units[-1].strip() not in ("-", ""):
+                    if units and units[-1].strip() not in ("-", "", "i", "j", "k", "n"):   # not an index
                         full = ".".join([package] + [name for _k, name in stack])
                         _UNITS.setdefault(full, {})[m.group(1)] = units[-1].strip()
             comment = []
