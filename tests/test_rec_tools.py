@@ -310,3 +310,64 @@ def test_rec_trim_keeps_schemas_metadata_attachments(finished, tmp_path, capsys)
         assert len(err.strip().splitlines()) == 1 and "--" in err, (bad, err)
     assert not (tmp_path / "x.mcap").exists()
     assert cli_main(["rec", "trim", str(finished), str(out)]) == 2 and "never overwrites" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------ a file the recorder process is writing
+def test_file_of_a_running_recorder_is_refused_then_read_once_finished(tmp_path, capsys):
+    """The real in-progress case: the recorder node has written (and flushed) data but not its footer."""
+    import signal
+    import subprocess
+    import sys
+    import threading
+
+    from services.bus import keys
+    from services.bus.config import open_session
+    from services.bus.liveliness import wait_for_services, wait_matching
+    from services.bus.router import spawn_router
+    from services.bus.typed import TypedPublisher
+
+    rig = f"rt{os.getpid()}"
+    router = spawn_router(rig=rig, lease_ms=1000)
+    path = tmp_path / "live.mcap"
+    proc = subprocess.Popen([sys.executable, "-m", "services.recorder.node", "--rig", rig, "--router",
+                             router.endpoint, "--path", str(path)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    lines: list[str] = []
+    cv = threading.Condition()
+
+    def read():
+        for ln in proc.stdout:
+            with cv:
+                lines.append(ln)
+                cv.notify_all()
+
+    threading.Thread(target=read, daemon=True).start()
+    s = open_session(router.endpoint)
+    try:
+        wait_for_services(s, rig, ["recorder"], timeout=20)
+        pub = TypedPublisher(s, keys.vehicle_state(rig), vehicle_pb2.VehicleState, sender="vehicle")
+        sc = TypedPublisher(s, keys.session_control(rig), session_pb2.SessionControl, sender="cli")
+        wait_matching(pub, 10)
+        wait_matching(sc, 10)
+        for k in range(1, 101):
+            pub.put(vehicle_pb2.VehicleState(speed=18.0, step=k))
+        sc.put(session_pb2.SessionControl(command=session_pb2.SessionControl.NOTE, operator_note="mark"))
+        with cv:   # the recorder itself says the NOTE (sent after the 100 states) is written and flushed
+            assert cv.wait_for(lambda: any("command=NOTE" in ln for ln in lines), 20), lines
+        assert path.stat().st_size > 0
+        for argv in (["rec", "info", str(path)], ["metrics", str(path)]):
+            assert cli_main(argv) == 2
+            err = capsys.readouterr().err.strip()
+            assert len(err.splitlines()) == 1 and "still being recorded" in err and "ecopilot recover" in err, err
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(20) == 0, proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        s.close()
+        router.stop()
+    assert cli_main(["rec", "info", str(path), "--json", "-"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["topics"][keys.vehicle_state(rig)]["messages"] == 100 and rep["gaps_total"] == 0
+    assert [m["command"] for m in rep["trial_markers"]] == ["NOTE"] and rep["trials"] == []
