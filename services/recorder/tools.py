@@ -80,38 +80,55 @@ def field_units() -> dict[str, dict[str, str]]:
 
 
 # ---------------------------------------------------------------------------- flattening
-def _flatten(msg: Message, prefix: str, out: dict[str, object], units: dict[str, dict[str, str]]) -> None:
-    desc = msg.DESCRIPTOR
-    unit_of = units.get(desc.full_name, {})
+_PLANS: dict[str, list] = {}
+
+
+def _plan(desc, prefix: str) -> list:
+    """Per message type, once: ``(kind, attribute, column, converter, sub-plan)`` for each field."""
+    unit_of = field_units().get(desc.full_name, {})
+    ops = []
     for fd in desc.fields:
         unit = unit_of.get(fd.name)
-        name = prefix + fd.name
-        value = getattr(msg, fd.name)
+        suffix = f"[{unit}]" if unit else ""
+        conv = _enum_name(fd) if fd.type == FieldDescriptor.TYPE_ENUM else \
+            (lambda v: bytes(v).hex()) if fd.type == FieldDescriptor.TYPE_BYTES else None
         if fd.is_repeated:
-            if fd.type == FieldDescriptor.TYPE_MESSAGE:
-                continue   # no repeated sub-messages in the schemas today
-            for i, v in enumerate(value):
-                out[f"{name}.{i}" + (f"[{unit}]" if unit else "")] = _scalar(fd, v)
+            if fd.type != FieldDescriptor.TYPE_MESSAGE:   # no repeated sub-messages in the schemas today
+                ops.append(("rep", fd.name, (prefix + fd.name, suffix), conv, None))
         elif fd.type == FieldDescriptor.TYPE_MESSAGE:
-            _flatten(value, name + ".", out, units)
+            ops.append(("msg", fd.name, None, None, _plan(fd.message_type, prefix + fd.name + ".")))
         else:
-            out[name + (f"[{unit}]" if unit else "")] = _scalar(fd, value)
+            ops.append(("one", fd.name, prefix + fd.name + suffix, conv, None))
+    return ops
 
 
-def _scalar(fd, v):
-    if fd.type == FieldDescriptor.TYPE_ENUM:
-        ev = fd.enum_type.values_by_number.get(int(v))
-        return ev.name if ev is not None else int(v)
-    if fd.type == FieldDescriptor.TYPE_BYTES:
-        return bytes(v).hex()
-    return v
+def _enum_name(fd):
+    names = {v.number: v.name for v in fd.enum_type.values}
+    return lambda v: names.get(int(v), int(v))
+
+
+def _run(ops: list, msg: Message, out: dict[str, object]) -> None:
+    for kind, attr, col, conv, sub in ops:
+        v = getattr(msg, attr)
+        if kind == "one":
+            out[col] = conv(v) if conv else v
+        elif kind == "msg":
+            _run(sub, v, out)
+        else:
+            name, suffix = col
+            for i, x in enumerate(v):
+                out[f"{name}.{i}{suffix}"] = conv(x) if conv else x
 
 
 def flatten(msg: Message) -> dict[str, object]:
     """One message as ``{column: value}``: nested fields dotted, repeated ones numbered, enums by
     name, units of the ``.proto`` comments in brackets (``header.sim_time``, ``speed[m/s]``)."""
+    name = msg.DESCRIPTOR.full_name
+    ops = _PLANS.get(name)
+    if ops is None:
+        ops = _PLANS[name] = _plan(msg.DESCRIPTOR, "")
     out: dict[str, object] = {}
-    _flatten(msg, "", out, field_units())
+    _run(ops, msg, out)
     return out
 
 
@@ -328,6 +345,14 @@ def trial_window(rep: dict, trial: int) -> tuple[int, int]:
     return found[0]["start_ns"], found[0]["end_ns"] + 1
 
 
+def _summary(p: Path):
+    with open(p, "rb") as f:
+        try:
+            return make_reader(f, validate_crcs=True).get_summary()
+        except _READ_ERRORS as exc:
+            raise _damaged(p, exc) from None
+
+
 def _topics(p: Path, names: list[str] | None, all_topics: list[str]) -> list[str]:
     if not names:
         return all_topics
@@ -421,11 +446,12 @@ def export(path: str | Path, out_dir: str | Path, *, fmt: str = "csv", topics: l
     out = Path(out_dir)
     if out.exists():
         raise InputError(f"--out: {str(out)!r} exists; export writes a new directory (never overwrites)")
-    rep = info(p)
-    typed = [t for t, v in rep["topics"].items() if v["encoding"] == "protobuf"]
+    summ = _summary(p)
+    typed = sorted(ch.topic for ch in summ.channels.values() if ch.message_encoding == "protobuf")
     wanted = _topics(p, topics, typed)
-    start_ns, end_ns = trial_window(rep, trial) if trial is not None else (None, None)
-    tables = _tables(p, wanted, start_ns, end_ns, rep["start_ns"] or 0)
+    start_ns, end_ns = trial_window(info(p), trial) if trial is not None else (None, None)
+    st = summ.statistics
+    tables = _tables(p, wanted, start_ns, end_ns, st.message_start_time if st and st.message_count else 0)
     if not tables:
         raise InputError(f"recording {str(p)!r}: no decodable messages on {', '.join(wanted) or 'any topic'}"
                          + (f" in trial {trial}" if trial is not None else ""))
@@ -497,15 +523,16 @@ def trim(path: str | Path, dst: str | Path, *, start_s: float | None = None, end
     s, e = _seconds("--start", start_s), _seconds("--end", end_s)
     if s is not None and e is not None and not e > s:
         raise InputError(f"--end: {e!r} must be after --start {s!r} s")
-    rep = info(p)
-    t0 = rep["start_ns"] or 0
+    st = _summary(p).statistics
+    t0 = st.message_start_time if st and st.message_count else 0
+    t1 = st.message_end_time if st and st.message_count else 0
     if trial is not None:
         if s is not None or e is not None:
             raise InputError("--trial: give either --trial or --start/--end, not both")
-        lo, hi = trial_window(rep, trial)
+        lo, hi = trial_window(info(p), trial)
     else:
         lo = t0 + round(s * 1e9) if s is not None else t0
-        hi = t0 + round(e * 1e9) if e is not None else (rep["end_ns"] or t0) + 1
+        hi = t0 + round(e * 1e9) if e is not None else t1 + 1
     comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
     out = TrimReport(start_ns=lo, end_ns=hi)
     dst.parent.mkdir(parents=True, exist_ok=True)
