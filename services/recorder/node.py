@@ -9,6 +9,10 @@ swaps the list out and writes it at least every ``--flush-ms`` (default 50 ms, n
 (``ecopilot recover`` repairs the file). SIGTERM/SIGINT: write what is queued, finish the file
 (summary, footer), leave with ``os._exit(0)``.
 
+Without ``--path`` the file is ``recording_path(--out, --participant, --condition, --trial)``
+(:func:`services.recorder.writer.recording_path`, the one name scheme:
+``<out>/<participant>/<YYYY-MM-DD>_<participant>_<condition>_t<NN>.mcap``, see recordings/README.md).
+
 Prints ``ecopilot-recorder ready path=<file>`` once subscribed, and
 ``ecopilot-recorder recorded session_control seq=<n> sender=<s> command=<C>`` once a session
 control message is written and flushed (``ecopilot session`` waits for its STOP_TRIAL before it
@@ -34,7 +38,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--router", action="append", default=None, help="router endpoint (repeatable)")
     p.add_argument("--config", default=None, help="zenoh json5 file (e.g. deploy/lab/zenoh-recording.json5)")
     p.add_argument("--name", default="recorder", help="service name (liveliness token)")
-    p.add_argument("--out", default="recordings", help="directory of recordings")
+    p.add_argument("--out", default="recordings",
+                   help="directory of recordings (file: <out>/<participant>/<date>_<participant>_<condition>_t<NN>.mcap)")
     p.add_argument("--path", default=None, help="explicit output file (must not exist)")
     p.add_argument("--participant", default="anon", help="participant pseudonym (never a real name)")
     p.add_argument("--condition", default="none")
