@@ -135,6 +135,18 @@ def test_bad_recordings_give_one_line_errors_in_every_command(command, tmp_path,
         writer.close()
 
 
+def test_rec_info_json_says_torn(tmp_path, capsys):
+    files = _bad_files(tmp_path)
+    files.pop("_writer").close()
+    out = tmp_path / "info.json"
+    assert cli_main(["rec", "info", str(files["torn"]), "--json", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    doc = json.loads(out.read_text())
+    assert doc["torn"] is True and doc["error"] in err and "ecopilot recover" in doc["error"]
+    assert cli_main(["rec", "info", str(files["in-progress"]), "--json", "-"]) == 0   # finished by close()
+    assert json.loads(capsys.readouterr().out)["torn"] is False
+
+
 def test_reader_raises_input_error_subclass_for_torn_files(tmp_path):
     files = _bad_files(tmp_path)
     files.pop("_writer").close()   # closing finishes live.mcap: it becomes a complete file

@@ -37,16 +37,27 @@ def _replay(args: argparse.Namespace) -> int:
 
 
 def _rec_info(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from .reader import TornRecordingError
     from .tools import format_info, info
 
-    rep = info(args.file)
+    try:
+        rep = info(args.file)
+    except TornRecordingError as exc:
+        if args.json:   # scripts get "torn": true too; the one-line error follows (exit 2)
+            doc = json.dumps({"path": str(args.file), "torn": True, "error": str(exc)}, indent=2)
+            if args.json == "-":
+                print(doc)
+            else:
+                Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+                Path(args.json).write_text(doc)
+        raise
     if args.json == "-":
         print(json.dumps(rep, indent=2))
         return 0
     print(format_info(rep))
     if args.json:
-        from pathlib import Path
-
         out = Path(args.json)
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(rep, indent=2))
