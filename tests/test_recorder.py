@@ -64,15 +64,36 @@ def _write_sample(path: Path, tmp_path: Path) -> dict:
 # ------------------------------------------------------------------ names
 def test_recording_path_sanitised_and_never_overwrites(tmp_path):
     p = recording_path(tmp_path, "P 07/../x", "shared ctl", 3, date=dt.date(2026, 1, 2))
-    assert p.name == "2026-01-02_P-07-x_shared-ctl_3.mcap"
+    assert p == tmp_path / "P-07-x" / "2026-01-02_P-07-x_shared-ctl_t03.mcap"
+    p.parent.mkdir()
     p.write_bytes(b"x")
     p2 = recording_path(tmp_path, "P 07/../x", "shared ctl", 3, date=dt.date(2026, 1, 2))
-    assert p2.name == "2026-01-02_P-07-x_shared-ctl_3-2.mcap"
+    assert p2.name == "2026-01-02_P-07-x_shared-ctl_t03-2.mcap"
     with pytest.raises(InputError, match="never overwritten"):
         RecordingWriter(p)
     assert p.read_bytes() == b"x"
     with pytest.raises(InputError, match="participant"):
         sanitize("participant", "///")
+
+
+def test_recording_path_is_the_one_scheme(tmp_path):
+    """<out>/<participant>/<date>[T<HHMMSS>]_<participant>_<condition>_t<NN>[_part<K>].mcap"""
+    d = dt.date(2026, 12, 15)
+    assert recording_path(tmp_path, "P07", "shared50", "3", d) == tmp_path / "P07" / "2026-12-15_P07_shared50_t03.mcap"
+    assert recording_path(tmp_path, "P07", "shared50", 12, d).name == "2026-12-15_P07_shared50_t12.mcap"
+    assert recording_path(tmp_path, "P07", "shared50", 123, d).name == "2026-12-15_P07_shared50_t123.mcap"
+    assert recording_path(tmp_path, "P07", "manual", "practice", d).name == "2026-12-15_P07_manual_tpractice.mcap"
+    assert recording_path(tmp_path, "demo", "shared_tuned", 1, d, time_of_day=dt.time(9, 5, 7)).name == \
+        "2026-12-15T090507_demo_shared-tuned_t01.mcap"
+    assert recording_path(tmp_path, "P07", "c", 3, d, part=2).name == "2026-12-15_P07_c_t03_part2.mcap"
+    assert recording_path(tmp_path, "P07", "c", 3, d, part=1).name == "2026-12-15_P07_c_t03.mcap"
+    today = dt.date.today().strftime("%Y-%m-%d")
+    assert recording_path(tmp_path, "P07", "c", 1).name == f"{today}_P07_c_t01.mcap"
+    for bad in ({"trial": -1}, {"trial": "%%"}, {"part": 0}, {"part": "2"}):
+        kw = {"trial": 1, **bad}
+        trial = kw.pop("trial")
+        with pytest.raises(InputError, match="trial|part"):
+            recording_path(tmp_path, "P07", "c", trial, d, **kw)
 
 
 # ------------------------------------------------------------------ writer core, independent reader
@@ -188,11 +209,43 @@ def _start_recorder(router, path: Path, *extra: str) -> subprocess.Popen:
     return proc
 
 
+class _StdoutLines:
+    """The recorder's stdout lines, read on a thread, so a test can wait for one of them (what the
+    recorder process itself says it has written) and still collect the rest after it exits."""
+
+    def __init__(self, proc: subprocess.Popen) -> None:
+        self.lines: list[str] = []
+        self._cv = threading.Condition()
+        self._thread = threading.Thread(target=self._read, args=(proc,), daemon=True)
+        self._thread.start()
+
+    def _read(self, proc: subprocess.Popen) -> None:
+        for line in proc.stdout:
+            with self._cv:
+                self.lines.append(line.rstrip("\n"))
+                self._cv.notify_all()
+        with self._cv:
+            self.lines.append(None)   # EOF
+            self._cv.notify_all()
+
+    def wait_for(self, text: str, timeout: float) -> str:
+        with self._cv:
+            ok = self._cv.wait_for(lambda: any(ln is None or text in ln for ln in self.lines), timeout)
+            hit = [ln for ln in self.lines if ln is not None and text in ln]
+        assert ok and hit, f"recorder never printed {text!r} within {timeout} s: {self.lines}"
+        return hit[0]
+
+    def rest(self, timeout: float = 20) -> str:
+        self._thread.join(timeout)
+        return "\n".join(ln for ln in self.lines if ln is not None)
+
+
 def test_recorder_process_sigterm_finishes_file_with_raw_channel(router, tmp_path):
     path = tmp_path / "rec.mcap"
     cfg = tmp_path / "profile.toml"
     cfg.write_text("[profile]\nrig = 'x'\n")
     proc = _start_recorder(router, path, "--attach", str(cfg), "--note", "first run")
+    lines = _StdoutLines(proc)
     s = open_session(router.endpoint)
     try:
         wait_for_services(s, RIG, ["recorder"], timeout=20)
@@ -206,13 +259,17 @@ def test_recorder_process_sigterm_finishes_file_with_raw_channel(router, tmp_pat
         wait_matching(sc, 10)
         sc.put(session_pb2.SessionControl(command=session_pb2.SessionControl.START_TRIAL,
                                           participant="P01", condition="shared", trial=2))
-        # everything published is delivered before SIGTERM: wait on the recorder's view via a probe
-        # subscriber of ours on the same key (same router path), then stop
-        got = TypedSubscriber(s, keys.session_control(RIG), session_pb2.SessionControl)
+        # Readiness is what the recorder PROCESS says it has written: it prints
+        # "ecopilot-recorder recorded session_control seq=N ... command=NOTE" once that message is
+        # written and flushed. The NOTE goes out after the 500 commands and the garbage from the same
+        # session with the same priority and congestion control (BLOCK), so the router delivers them
+        # first, in order. (A probe subscriber in our own session heard the NOTE locally, before the
+        # router had delivered anything to the recorder: 86 of 500 were recorded in one run.)
         sc.put(session_pb2.SessionControl(command=session_pb2.SessionControl.NOTE, operator_note="end"))
-        got.recv(timeout=10)
+        lines.wait_for("recorded session_control seq=2 sender=cli command=NOTE", timeout=20)
         proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=20)
+        proc.wait(20)
+        out, err = lines.rest(), proc.stderr.read()
         assert proc.returncode == 0, err
         assert "finished" in out
     finally:
@@ -235,6 +292,30 @@ def test_recorder_process_sigterm_finishes_file_with_raw_channel(router, tmp_pat
     again = _start_recorder(router, path)
     _o, err = again.communicate(timeout=20)
     assert again.returncode == 2 and "never overwritten" in err
+
+
+def test_recorder_node_names_its_file_with_recording_path(router, tmp_path):
+    expect = recording_path(tmp_path / "recs", "P 09", "shared50", 4)   # before the file exists
+    proc = _start_recorder_out(router, tmp_path / "recs", "--participant", "P 09", "--condition", "shared50",
+                               "--trial", "4")
+    lines = _StdoutLines(proc)
+    try:
+        ready = lines.wait_for("ecopilot-recorder ready path=", timeout=30)
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(20)
+        assert proc.returncode == 0, proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert ready.split("path=", 1)[1] == str(expect) and expect.is_file()
+    assert metadata(expect)["session"]["participant"] == "P 09"
+
+
+def _start_recorder_out(router, out: Path, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "services.recorder.node", "--rig", RIG, "--router",
+                             router.endpoint, "--out", str(out), *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 def test_recorder_sigkill_recovered_with_at_most_100ms_lost(router, tmp_path):
