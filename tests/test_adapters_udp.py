@@ -78,6 +78,35 @@ def test_codec_scale_offset_and_rejections(cmap):
     assert vals == (-1.5, 1.0)
 
 
+def test_codec_restarted_simulator_resyncs_reordered_still_rejected(cmap):
+    """Issue 10: a restarted simulator (sequence back at 1 after 25000) was dropped for good
+    ("sequence 1 <= last 25000"); it is a restart: counted and accepted. A datagram a few
+    sequence numbers behind is a reordered one and stays rejected."""
+    codec = UdpCodec(cmap)
+    n = len(cmap.inputs)
+    vals = [0.0] * n
+    for seq in range(24990, 25001):
+        assert codec.decode(encode(seq, vals)) is not None
+    assert codec.decode(encode(25000 - 3, vals)) is None  # reordered, inside the window
+    assert codec.decode(encode(25000, vals)) is None      # duplicate
+    assert codec.rejected["reordered"] == 2 and codec.restarts == 0
+    f = codec.decode(encode(1, vals))                     # the simulator restarted
+    assert f is not None and f.seq == 1
+    assert codec.restarts == 1 and codec.last_restart == (1, 25000)
+    for seq in range(2, 50):                              # and its stream goes on
+        assert codec.decode(encode(seq, vals)) is not None
+    assert codec.rejected["reordered"] == 2
+    # a restart whose first datagrams were lost (back at 7, far below 25000 earlier) also resyncs
+    codec2 = UdpCodec(cmap)
+    assert codec2.decode(encode(25000, vals)) is not None
+    assert codec2.decode(encode(7, vals)) is not None and codec2.restarts == 1
+    # a wrapped 64-bit counter is a restart too, not a permanent lock-out
+    codec3 = UdpCodec(cmap)
+    assert codec3.decode(encode(2**64 - 1, vals)) is not None
+    assert codec3.decode(encode(1, vals)) is not None and codec3.restarts == 1
+    assert codec3.decode(encode(2, vals)) is not None
+
+
 def _start_sim(args, tmp_path):
     proc = subprocess.Popen([sys.executable, str(SIM), *args], stdout=subprocess.PIPE, text=True)
     line = proc.stdout.readline()

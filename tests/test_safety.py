@@ -9,7 +9,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from services.adapters.safety import (
-    SafetyConfig, SafetySupervisor, accel_per_torque_from_vehicle,
+    REORDER_WINDOW, SafetyConfig, SafetySupervisor, accel_per_torque_from_vehicle,
 )
 from services.errors import InputError
 
@@ -64,17 +64,24 @@ def test_effective_cap_includes_iso_bound():
 
 # ---------------------------------------------------------------- nominal behaviour
 def test_follows_request_within_cap_and_slew():
-    sup = SafetySupervisor()
-    outs = run(sup, 0.0, 0.2, assist=1.5)
+    cfg = SafetyConfig()
+    sup = SafetySupervisor(cfg)
+    outs = run(sup, 0.0, 0.4, assist=1.5)
     torques = [o.torque for _, o in outs]
     assert torques[-1] == pytest.approx(1.5)
-    # 60 N m/s: 1.5 N m takes 25 ms
-    assert torques[10] == pytest.approx(0.6, abs=1e-9)
+    # the first engagement ramps in at the ISO 11270 rise rate (5 m/s^3 / 0.79 = 6.3 N m/s)
+    assert cfg.ramp_rate == pytest.approx(5.0 / 0.79)
+    assert torques[10] == pytest.approx(10 * DT * cfg.ramp_rate, abs=1e-9)
     assert outs[-1][1].mode == "active"
-    outs = run(sup, 0.201, 0.4, assist=50.0)
+    outs = run(sup, 0.401, 1.0, assist=50.0)
     assert max(abs(o.torque) for _, o in outs) == pytest.approx(3.0)
     assert "TORQUE_LIMIT" in kinds(outs)
     assert kinds(outs).count("TORQUE_LIMIT") == 1  # one event per engagement, not per step
+    # once engaged, the slew limit (60 N m/s) bounds the changes
+    outs = run(sup, 1.001, 1.2, assist=-3.0)
+    ts = [o.torque for _, o in outs]
+    assert ts[-1] == pytest.approx(-3.0)
+    assert max(abs(b - a) for a, b in zip(ts, ts[1:])) == pytest.approx(60.0 * DT)
 
 
 def test_no_driver_input_means_zero():
@@ -86,10 +93,10 @@ def test_no_driver_input_means_zero():
 
 def test_assist_watchdog_fades_within_100ms():
     sup = SafetySupervisor()
-    run(sup, 0.0, 0.2, assist=-3.0)
+    run(sup, 0.0, 0.6, assist=-3.0)
     assert sup.torque == pytest.approx(-3.0)
-    last_cmd = 0.2
-    outs = run(sup, 0.201, 0.4, assist=None)
+    last_cmd = 0.6
+    outs = run(sup, 0.601, 0.8, assist=None)
     zero_at = next(t for t, o in outs if o.torque == 0.0)
     assert zero_at - last_cmd <= 0.100 + 1e-9
     # the fade starts only after the 20 ms timeout: torque held until then
@@ -98,66 +105,71 @@ def test_assist_watchdog_fades_within_100ms():
     mags = [abs(o.torque) for _, o in outs]
     assert all(b <= a + 1e-12 for a, b in zip(mags, mags[1:]))
     assert "STALE_INPUT" in kinds(outs)
-    # assistance back: re-engages with the slew limit and reports it
-    outs = run(sup, 0.401, 0.5, assist=1.0)
+    # assistance back: re-engages through the ramp (no step) and reports it
+    outs = run(sup, 0.801, 1.2, assist=1.0)
     assert sup.torque == pytest.approx(1.0) and "RESUMED" in kinds(outs)
+    ts = [o.torque for _, o in outs]
+    assert max(b - a for a, b in zip(ts, ts[1:])) <= SafetyConfig().ramp_rate * DT + 1e-12
 
 
 def test_driver_input_silent_zeroes_fast():
     sup = SafetySupervisor()
-    run(sup, 0.0, 0.2, assist=3.0)
-    outs = run(sup, 0.201, 0.4, assist=3.0, driver=None)
+    run(sup, 0.0, 0.6, assist=3.0)
+    assert sup.torque == pytest.approx(3.0)
+    outs = run(sup, 0.601, 0.8, assist=3.0, driver=None)
     zero_at = next(t for t, o in outs if o.torque == 0.0)
     # 50 ms input timeout + 3 N m at 60 N m/s = 100 ms
-    assert zero_at - 0.2 <= 0.1 + 1e-9
+    assert zero_at - 0.6 <= 0.1 + 1e-9
     assert outs[-1][1].mode == "input_stale"
 
 
 def test_assist_lost_starts_fade_immediately():
     sup = SafetySupervisor()
-    run(sup, 0.0, 0.1, assist=3.0)
-    sup.assist_lost(0.1)
-    outs = run(sup, 0.101, 0.2, assist=None)
+    run(sup, 0.0, 0.6, assist=3.0)
+    assert sup.torque == pytest.approx(3.0)
+    sup.assist_lost(0.6)
+    outs = run(sup, 0.601, 0.7, assist=None)
     zero_at = next(t for t, o in outs if o.torque == 0.0)
-    assert zero_at - 0.1 <= 0.060 + 1e-9
+    assert zero_at - 0.6 <= 0.060 + 1e-9
     assert "SERVICE_RESTART" in kinds(outs)
 
 
 def test_driver_override_fades_and_releases():
     cfg = SafetyConfig()
     sup = SafetySupervisor(cfg)
-    run(sup, 0.0, 0.1, assist=2.0, driver=0.5)
+    run(sup, 0.0, 0.4, assist=2.0, driver=0.5)
     assert sup.torque == pytest.approx(2.0)
     # a short opposing push does not override
-    run(sup, 0.101, 0.1 + cfg.override_time / 2, assist=2.0, driver=-4.0)
-    run(sup, 0.2, 0.3, assist=2.0, driver=0.0)
+    run(sup, 0.401, 0.4 + cfg.override_time / 2, assist=2.0, driver=-4.0)
+    run(sup, 0.5, 0.6, assist=2.0, driver=0.0)
     assert sup.mode == "active"
     # a sustained one does, and the torque fades within fade_time
-    outs = run(sup, 0.301, 0.8, assist=2.0, driver=-4.0)
+    outs = run(sup, 0.601, 1.1, assist=2.0, driver=-4.0)
     ev = [(t, e) for t, o in outs for e in o.events if e.kind == "DRIVER_OVERRIDE"]
     assert len(ev) == 1
     t_ov = ev[0][0]
-    assert t_ov - 0.301 == pytest.approx(cfg.override_time, abs=2 * DT)
+    assert t_ov - 0.601 == pytest.approx(cfg.override_time, abs=2 * DT)
     assert all(o.torque == 0.0 for t, o in outs if t >= t_ov + cfg.fade_time + DT)
     # pushing along with the assistance is never an override
     sup2 = SafetySupervisor(cfg)
     outs = run(sup2, 0.0, 1.0, assist=2.0, driver=5.0)
     assert "DRIVER_OVERRIDE" not in kinds(outs)
-    # letting go re-engages after release_time
-    outs = run(sup, 0.801, 0.8 + cfg.release_time + 0.1, assist=2.0, driver=0.0)
+    # letting go re-engages after release_time, through the ramp
+    outs = run(sup, 1.101, 1.1 + cfg.release_time + 0.5, assist=2.0, driver=0.0)
     assert "RESUMED" in kinds(outs) and sup.torque == pytest.approx(2.0)
 
 
 def test_emergency_stop_latched():
     sup = SafetySupervisor()
-    run(sup, 0.0, 0.1, assist=3.0)
+    run(sup, 0.0, 0.6, assist=3.0)
+    assert sup.torque == pytest.approx(3.0)
     sup.emergency_stop(reason="operator key")
-    outs = run(sup, 0.101, 0.5, assist=3.0)
+    outs = run(sup, 0.601, 1.0, assist=3.0)
     assert outs[-1][1].torque == 0.0 and outs[-1][1].mode == "estop"
     assert kinds(outs).count("EMERGENCY_STOP") == 1
-    assert next(t for t, o in outs if o.torque == 0.0) - 0.1 <= 3.0 / 60.0 + 2 * DT
+    assert next(t for t, o in outs if o.torque == 0.0) - 0.6 <= 3.0 / 60.0 + 2 * DT
     sup.clear_emergency_stop()
-    run(sup, 0.501, 0.7, assist=3.0)
+    run(sup, 1.001, 1.6, assist=3.0)
     assert sup.torque == pytest.approx(3.0)
 
 
@@ -173,11 +185,11 @@ def test_iso_model_bound_limits_torque_and_rise_rate():
 
 def test_iso_measured_lateral_acceleration_fades_assistance():
     sup = SafetySupervisor()
-    run(sup, 0.0, 0.1, assist=2.0, ay=1.0)
-    outs = run(sup, 0.101, 0.3, assist=2.0, ay=3.5)  # over the limit, same direction as the torque
+    run(sup, 0.0, 0.4, assist=2.0, ay=1.0)
+    outs = run(sup, 0.401, 0.6, assist=2.0, ay=3.5)  # over the limit, same direction as the torque
     assert "LATERAL_ACCELERATION" in kinds(outs)
     assert outs[-1][1].torque == 0.0 and outs[-1][1].mode == "lateral"
-    outs = run(sup, 0.301, 1.0, assist=2.0, ay=1.0)
+    outs = run(sup, 0.601, 1.6, assist=2.0, ay=1.0)
     assert "RESUMED" in kinds(outs) and sup.torque == pytest.approx(2.0)
     # against the torque: the assistance is not the cause, no intervention
     sup = SafetySupervisor()
@@ -198,7 +210,7 @@ def test_rejections_non_finite_future_duplicate_reordered():
     assert not sup.on_assist(float("nan"), 0.0)
     assert not sup.on_assist(1.0, float("inf"))
     assert not sup.on_assist("x", 0.0)
-    assert not sup.on_assist(1.0, 10.0)  # future stamp
+    assert not sup.on_assist(1.0, 10.0)  # future stamp (no clock given: the last step time)
     assert sup.on_assist(1.0, 0.0, seq=5)
     assert not sup.on_assist(2.0, 0.0, seq=5)  # duplicate
     assert not sup.on_assist(2.0, 0.0, seq=4)  # reordered
@@ -216,75 +228,412 @@ def test_clock_not_advancing_holds_torque():
         assert sup.step(bad).torque == before
 
 
-# ---------------------------------------------------------------- properties
-finite = st.floats(min_value=-1e6, max_value=1e6, allow_nan=False)
-value = st.one_of(finite, st.sampled_from([math.nan, math.inf, -math.inf, 1e308, -1e308, 0.0]))
-dt_s = st.one_of(st.floats(min_value=0.0, max_value=0.05), st.sampled_from([0.0, 0.001, -0.01, math.nan]))
-op = st.one_of(
-    st.tuples(st.just("assist"), value, st.floats(-0.2, 0.05), st.one_of(st.none(), st.integers(0, 50))),
-    st.tuples(st.just("driver"), value, st.floats(-0.2, 0.05), st.one_of(st.none(), st.integers(0, 50))),
-    st.tuples(st.just("vehicle"), value, st.floats(-0.2, 0.05), st.none()),
-    st.tuples(st.just("step"), dt_s, st.just(0.0), st.none()),
-    st.tuples(st.just("estop"), st.just(0.0), st.just(0.0), st.none()),
-    st.tuples(st.just("clear"), st.just(0.0), st.just(0.0), st.none()),
-    st.tuples(st.just("lost"), st.just(0.0), st.just(0.0), st.none()),
-)
-configs = st.builds(
-    SafetyConfig,
-    torque_cap=st.floats(0.5, 3.0),
-    slew_rate=st.floats(60.0, 500.0),
-    accel_per_torque=st.one_of(st.just(0.0), st.floats(0.1, 3.0)),
-)
+# ---------------------------------------------------------------- issue 10: restarts, timing, re-arm
+def run_seq(sup, t0, t1, assist, seq0, driver=0.0, dseq0=None):
+    """Like :func:`run` with sequence numbers: assistance from ``seq0``, driver from ``dseq0``."""
+    outs = []
+    n = int(round((t1 - t0) / DT))
+    for k in range(n + 1):
+        t = t0 + k * DT
+        sup.on_driver(driver, t, None if dseq0 is None else dseq0 + k)
+        if assist is not None:
+            sup.on_assist(assist, t, seq0 + k)
+        outs.append((t, sup.step(t)))
+    return outs
 
 
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(cfg=configs, ops=st.lists(op, max_size=300))
-def test_property_torque_always_within_cap_and_slew(cfg, ops):
+def events_of(outs, kind):
+    return [(t, e) for t, o in outs for e in o.events if e.kind == kind]
+
+
+def assert_ramp_from_zero(outs, rate, cap):
+    """The torque goes to zero first, then rises at most ``rate`` [N m/s] per step."""
+    ts = [o.torque for _, o in outs]
+    k0 = next(i for i, x in enumerate(ts) if x == 0.0)
+    assert all(abs(b) <= abs(a) + 1e-12 for a, b in zip(ts[:k0], ts[1:k0 + 1])), "no rise before zero"
+    rises = [abs(b) - abs(a) for a, b in zip(ts[k0:], ts[k0 + 1:])]
+    assert max(rises) <= rate * DT + 1e-12
+    return k0
+
+
+def test_restarted_assistance_seq_back_at_1_is_accepted_with_ramp_and_event():
+    """Issue 10 item 3: a restarted assistance starts again at seq 1 and was locked out
+    silently until its seq passed the old one."""
+    cfg = SafetyConfig()
     sup = SafetySupervisor(cfg)
-    now = 0.0
-    prev_t, prev_torque = None, 0.0
-    cap = cfg.effective_cap
-    for kind, v, off, seq in ops:
-        if kind == "step":
-            cand = now + v if isinstance(v, float) else now
-            out = sup.step(cand)
-            if math.isfinite(cand) and (prev_t is None or cand >= prev_t):
-                advanced = 0.0 if prev_t is None else cand - prev_t
-                prev_t = now = cand
-            else:
-                advanced = 0.0
-            assert math.isfinite(out.torque)
-            assert abs(out.torque) <= cap + 1e-12
-            assert abs(out.torque - prev_torque) <= cfg.slew_rate * advanced + 1e-9
-            prev_torque = out.torque
-        elif kind == "assist":
-            sup.on_assist(v, now + off, seq)
-        elif kind == "driver":
-            sup.on_driver(v, now + off, seq)
-        elif kind == "vehicle":
-            sup.on_vehicle(v, now + off, seq)
-        elif kind == "estop":
-            sup.emergency_stop()
-        elif kind == "clear":
-            sup.clear_emergency_stop()
-        else:
-            sup.assist_lost(now)
+    run_seq(sup, 0.0, 1.0, 2.0, seq0=24000)
+    assert sup.torque == pytest.approx(2.0)
+    outs = run_seq(sup, 1.001, 2.0, 2.0, seq0=1)   # same stream, restarted sender
+    ev = events_of(outs, "SERVICE_RESTART")
+    assert len(ev) == 1 and ev[0][1].source == "assist"
+    assert ev[0][1].value == 1.0 and ev[0][1].limit == 25000.0
+    assert "ramps in from zero" in ev[0][1].reason and "ISO 11270" in ev[0][1].reason
+    assert sup.restarts["assist"] == 1
+    # re-engaged through a ramp from zero (the torque fades to zero first)
+    assert_ramp_from_zero(outs, cfg.ramp_rate, cfg.effective_cap)
+    assert sup.torque == pytest.approx(2.0)
+    # a sample a few behind is a reordered one, not a restart: rejected, no event
+    assert not sup.on_assist(2.5, 2.0, 1000 - 3)
+    assert sup.step(2.001).events == [] and sup.restarts["assist"] == 1
 
 
-@settings(max_examples=100, deadline=None)
-@given(values=st.lists(value, min_size=1, max_size=200), cut=st.integers(0, 199))
-def test_property_silence_always_reaches_zero_within_100ms(values, cut):
-    """Whatever the assistance sent before falling silent, the torque is zero 100 ms later."""
+def test_restart_after_liveliness_loss_and_back():
+    cfg = SafetyConfig()
+    sup = SafetySupervisor(cfg)
+    run_seq(sup, 0.0, 1.0, -2.0, seq0=1)
+    sup.assist_lost(1.0, "assistance liveliness token gone")
+    outs = run_seq(sup, 1.001, 1.2, None, 0)
+    assert sup.torque == 0.0 and events_of(outs, "SERVICE_RESTART")
+    sup.assist_alive(1.2, "assistance liveliness token back")
+    outs = run_seq(sup, 1.201, 2.0, -2.0, seq0=1)
+    ev = events_of(outs, "SERVICE_RESTART")
+    assert len(ev) == 1 and "liveliness token back" in ev[0][1].reason
+    assert_ramp_from_zero(outs, cfg.ramp_rate, cfg.effective_cap)
+    assert sup.torque == pytest.approx(-2.0)
+    # liveliness "up" of a service never lost is not a restart
+    sup.assist_alive(2.0)
+    assert sup.step(2.001).events == []
+
+
+def test_restarted_simulator_driver_seq_resyncs():
+    """A restarted simulator: the driver input's sequence drops back to 1."""
     sup = SafetySupervisor()
-    t = 0.0
-    for k, v in enumerate(values[: cut + 1]):
-        t = k * DT
-        sup.on_driver(0.0, t)
-        sup.on_assist(v, t)
-        sup.step(t)
-    t_last = t
-    while t < t_last + 0.100 - 1e-9:
-        t += DT
-        sup.on_driver(0.0, t)
+    run_seq(sup, 0.0, 1.0, 1.0, seq0=1, dseq0=25000 - 1000)
+    outs = run_seq(sup, 1.001, 1.8, 1.0, seq0=1001, dseq0=1)
+    ev = events_of(outs, "SERVICE_RESTART")
+    assert [e.source for _, e in ev] == ["driver"] and sup.restarts["driver"] == 1
+    assert outs[-1][1].mode == "active" and sup.torque == pytest.approx(1.0)
+
+
+def test_future_check_uses_the_clock_at_receipt_not_the_last_step():
+    """Item 4a: a loop running 12 ms late stamped fresh commands "in the future"."""
+    clock = [0.0]
+    sup = SafetySupervisor(clock=lambda: clock[0])
+    for k in range(101):
+        clock[0] = k * DT
+        sup.on_driver(0.0, clock[0])
+        sup.on_assist(1.0, clock[0])
+        sup.step(clock[0])
+    assert sup.mode == "active"
+    clock[0] = 0.112                     # the loop is late: receipt 12 ms after the last step
+    assert sup.on_assist(1.5, 0.112, None)
+    assert sup.on_driver(0.0, 0.112)
+    out = sup.step(0.112)
+    assert [e.kind for e in out.events] == [] and out.requested == 1.5
+    # a stamp really ahead of the clock is still rejected with an event
+    assert not sup.on_assist(1.0, 0.112 + 0.05)
+    assert [e.kind for e in sup.step(0.113).events] == ["BAD_MESSAGE"]
+
+
+def test_stall_does_not_become_a_torque_step():
+    """Item 4b: after a 24.5 ms stall one step went from 0 to 1.47 N m (60 N m/s * 24.5 ms)."""
+    cfg = SafetyConfig(rearm_rate=60.0)
+    clock = [0.1245]
+    sup = SafetySupervisor(cfg, period=DT, clock=lambda: clock[0])
+    run(sup, 0.0, 0.1, assist=0.0)
+    sup.on_driver(0.0, 0.1245)
+    sup.on_assist(3.0, 0.1245)
+    out = sup.step(0.1245)
+    assert 0.0 < out.torque <= 60.0 * 2 * DT + 1e-12     # at most two periods of rise
+    # a fade still uses the whole elapsed time (the deadline holds through a stall)
+    clock[0] = 1.0
+    t_last = run(sup, 0.1255, 0.3, assist=3.0)[-1][0]
+    assert sup.torque == pytest.approx(3.0)
+    sup.assist_lost(t_last)
+    clock[0] = t_last + 0.0245
+    sup.on_driver(0.0, clock[0])
+    out = sup.step(clock[0])
+    assert out.torque == pytest.approx(3.0 - cfg.fade_rate * 0.0245)
+
+
+def test_estop_release_ramps_in_from_zero_at_iso_rate_and_says_so():
+    """Item 4c: after RELEASE the torque went straight toward the request at the slew rate."""
+    cfg = SafetyConfig(accel_per_torque=0.79)
+    sup = SafetySupervisor(cfg)
+    run(sup, 0.0, 1.0, assist=3.0)
+    sup.emergency_stop(reason="key e")
+    run(sup, 1.001, 1.02, assist=3.0)    # released before the torque reached zero
+    assert sup.torque > 0.0
+    sup.clear_emergency_stop(reason="alice (session): key r")
+    outs = run(sup, 1.021, 2.0, assist=3.0)
+    ev = events_of(outs, "RESUMED")
+    assert len(ev) == 1 and ev[0][1].source == "command"
+    assert ev[0][1].reason.startswith("alice (session): key r; torque ramps in from zero at 6.33 N m/s")
+    k0 = assert_ramp_from_zero(outs, cfg.ramp_rate, cfg.effective_cap)
+    t0 = outs[k0][0]
+    # 3 N m at 5 m/s^3 / 0.79 (m/s^2)/(N m): 0.47 s, not the 50 ms of the slew limit
+    t_full = next(t for t, o in outs if o.torque == pytest.approx(3.0))
+    assert t_full - t0 == pytest.approx(3.0 / cfg.ramp_rate, abs=2 * DT)
+
+
+# ---------------------------------------------------------------- properties
+# The scenario strategy draws programs of segments, each hundreds of 1 kHz steps long: drive
+# (requests up to twice the cap), assistance silence, liveliness loss and return, input
+# silence, e-stop and release, driver override, ISO-limit lateral acceleration, clock jumps
+# and clocks that do not advance, sequence restarts and 64-bit wraps of the assistance and of
+# the simulator, and garbage (NaN, inf, strings, future stamps, duplicates). Every step is
+# checked against the bounds; every example records what it reached, and the test fails if
+# the stated shares are not met (a strategy that stops exploring fails).
+#
+# Number of examples: 200 scenarios, median ~3700 steps (~0.7 M supervisor steps in all), take
+# ~12 s here (2 shared cores): enough that every segment kind occurs in well over a hundred
+# examples in many orders and configurations, and the shares below are measured over a sample
+# whose binomial standard deviation is ~3.5 points (thresholds >= 15 points below the measured
+# shares, so a pass is not luck and a strategy that stops exploring fails).
+PROPERTY_EXAMPLES = 200
+
+SEGMENTS = ("drive", "big", "silence", "lost", "input_silence", "estop", "override", "lateral",
+            "clock_jump", "clock_freeze", "restart", "wrap", "sim_restart", "garbage")
+
+
+@st.composite
+def scenarios(draw):
+    cfg = draw(st.builds(
+        SafetyConfig,
+        torque_cap=st.floats(0.5, 3.0),
+        slew_rate=st.floats(60.0, 500.0),
+        accel_per_torque=st.one_of(st.just(0.0), st.floats(0.2, 2.0)),
+        rearm_rate=st.one_of(st.just(0.0), st.floats(5.0, 100.0)),
+    ))
+    cap = cfg.effective_cap
+    n_ramp = int(cap / cfg.ramp_rate / DT) + 50        # steps for a ramp from zero to the cap
+    request = st.one_of(st.floats(0.8 * cap, 2.0 * cap), st.floats(-2.0 * cap, -0.8 * cap),
+                        st.floats(-cap, cap))
+    first = draw(st.tuples(st.just("drive"), st.integers(n_ramp, 2 * n_ramp + 200),
+                           st.sampled_from([1.5 * cap, -1.5 * cap])))
+    # a random half (at least) of the fault kinds, in random order, each after a drive that
+    # may or may not reach the cap first
+    order = draw(st.permutations(SEGMENTS[1:]))
+    k = draw(st.integers(len(order) // 2, len(order)))
+    segs = [first]
+    for kind in order[:k]:
+        n = draw(st.integers(20, 400))
+        req = draw(request)
+        if draw(st.booleans()):
+            segs.append(("drive", n_ramp, math.copysign(1.5 * cap, req or 1.0)))
+        else:
+            segs.append(("drive", draw(st.integers(20, 2 * n_ramp)), draw(request)))
+        segs.append((kind, n, req))
+    return cfg, segs, draw(st.integers(0, 2**32 - 1))
+
+
+class Checker:
+    """Runs a scenario through a supervisor and checks every step against the bounds."""
+
+    def __init__(self, cfg: SafetyConfig, seed: int) -> None:
+        import random
+
+        self.cfg, self.cap = cfg, cfg.effective_cap
+        self.rng = random.Random(seed)
+        self.clock = 0.0
+        self.sup = SafetySupervisor(cfg, period=DT, clock=lambda: self.clock)
+        self.now = 0.0
+        self.prev = 0.0
+        self.aseq = 0
+        self.dseq = 0
+        self.last_assist = -math.inf     # stamp of the last accepted command
+        self.lost_at = -math.inf
+        self.estop_at = None
+        self.driver_silent_since = None
+        self.envelope = None             # external ramp model after restart / release events
+        self.seen = {k: False for k in ("cap", "fade_from_cap", "restart", "resumed_after_restart",
+                                        "estop_release", "override", "jump", "freeze", "lateral",
+                                        "sim_restart", "wrap", "bad")}
+        self.steps = 0
+
+    def feed(self, request, driver=0.0, ay=None, assist=True, drive=True, garbage=False):
+        """One control period: samples received in between, then the step."""
+        dt = DT * self.rng.uniform(0.5, 1.5)
+        t_recv = self.now + dt * self.rng.uniform(0.0, 1.0)
+        self.clock = t_recv
+        if drive:
+            self.dseq += 1
+            self.sup.on_driver(driver, t_recv, self.dseq)
+        if assist:
+            self.aseq += 1
+            if self.sup.on_assist(request, t_recv, self.aseq):
+                self.last_assist = t_recv
+        if ay is not None:
+            self.sup.on_vehicle(ay, t_recv, self.dseq)
+        if garbage:
+            g = self.rng.choice([math.nan, math.inf, -math.inf, "x", None, 1e308])
+            self.sup.on_assist(g, t_recv, self.aseq + 1)
+            self.sup.on_driver(g, t_recv)
+            self.sup.on_assist(request * 10, t_recv + 0.5, self.aseq + 2)   # future stamp
+            self.sup.on_assist(request * 10, t_recv, self.aseq - 2)         # reordered
+            self.sup.on_vehicle(g, t_recv)
+        self.step(self.now + dt)
+
+    def step(self, t, advance=True):
+        c, sup = self.cfg, self.sup
+        self.clock = max(self.clock, t) if math.isfinite(t) else self.clock
         out = sup.step(t)
-    assert out.torque == 0.0
+        self.steps += 1
+        T = out.torque
+        ok_clock = math.isfinite(t) and t >= self.now
+        dt = t - self.now if ok_clock else 0.0
+        assert math.isfinite(T) and abs(T) <= self.cap + 1e-12, (T, self.cap)
+        assert abs(T - self.prev) <= c.slew_rate * dt + 1e-9, (self.prev, T, dt)
+        shrinking = abs(T) <= abs(self.prev) and T * self.prev >= 0.0
+        if not shrinking:  # ISO 11270 rise rate, over at most two periods of elapsed time
+            assert abs(T - self.prev) <= c.rise_rate * min(dt, 2 * DT) + 1e-9, (self.prev, T, dt)
+        kinds_ = [e.kind for e in out.events]
+        for e in out.events:
+            if (e.kind == "SERVICE_RESTART" and e.source in ("assist", "driver")) or \
+                    (e.kind == "RESUMED" and e.source == "command"):
+                self.envelope = ("hold", 0.0)
+            if e.kind == "DRIVER_OVERRIDE":
+                self.seen["override"] = True
+            if e.kind in ("LATERAL_ACCELERATION", "LATERAL_JERK"):
+                self.seen["lateral"] = True
+            if e.kind in ("BAD_MESSAGE", "NON_FINITE_INPUT"):
+                self.seen["bad"] = True
+        # ramp from zero after a restart or a release (external model of the promise)
+        if self.envelope is not None:
+            state, env = self.envelope
+            if state == "hold":
+                assert shrinking, "the torque rises before going through zero after a re-arm"
+                if self.prev == 0.0 or T == 0.0:
+                    self.envelope = ("ramp", 0.0) if T == 0.0 else ("ramp", abs(T))
+                    assert abs(T) <= c.ramp_rate * min(dt, 2 * DT) + 1e-9
+            else:
+                env += c.ramp_rate * min(dt, 2 * DT)
+                assert abs(T) <= env + 1e-9, (T, env)
+                self.envelope = None if env >= self.cap else ("ramp", env)
+        # deadlines of the watchdogs, e-stop and liveliness loss (two steps of quantisation)
+        if ok_clock:
+            q = 3 * 1.5 * DT
+            if t - self.last_assist > c.assist_timeout + c.fade_time + q:
+                assert T == 0.0, ("assistance silent", t - self.last_assist, T)
+            if t - self.lost_at > c.fade_time + q and self.last_assist < self.lost_at:
+                assert T == 0.0, ("assistance lost", T)
+            if self.estop_at is not None and t - self.estop_at[0] > self.estop_at[1] / c.slew_rate + q:
+                assert T == 0.0, ("e-stop", T)
+            if self.driver_silent_since is not None and \
+                    t - self.driver_silent_since > c.input_timeout + self.cap / c.slew_rate + q:
+                assert T == 0.0, ("input silent", T)
+            self.now = t
+        if abs(T) >= self.cap * (1 - 1e-9):
+            self.seen["cap"] = True
+        if self.seen["restart"] and abs(T) > 0.0 and "SERVICE_RESTART" not in kinds_:
+            self.seen["resumed_after_restart"] = True
+        self.prev = T
+        return out
+
+    def run(self, segs):
+        c = self.cfg
+        for kind, n, req in segs:
+            if kind in ("drive", "big"):
+                r = req * (3.0 if kind == "big" else 1.0)
+                for _ in range(n):
+                    self.feed(r, driver=0.3 * math.copysign(1.0, r))
+            elif kind in ("silence", "lost"):
+                at_cap = abs(self.prev) >= 0.9 * self.cap
+                if kind == "lost":
+                    self.sup.assist_lost(self.now)
+                    self.lost_at = self.now
+                for _ in range(n):
+                    self.feed(req, assist=False)
+                if at_cap and self.prev == 0.0:
+                    self.seen["fade_from_cap"] = True
+                if kind == "lost":
+                    self.sup.assist_alive(self.now)
+                    self.aseq = 0
+            elif kind == "input_silence":
+                self.driver_silent_since = self.last_driver_stamp()
+                for _ in range(n):
+                    self.feed(req, drive=False)
+                self.driver_silent_since = None
+            elif kind == "estop":
+                self.sup.emergency_stop(reason="property")
+                self.estop_at = (self.now, abs(self.prev))
+                for _ in range(n):
+                    self.feed(req)
+                self.estop_at = None
+                self.sup.clear_emergency_stop(reason="property")
+                self.seen["estop_release"] = True
+            elif kind == "override":
+                for _ in range(n + int(c.override_time / DT)):
+                    self.feed(req, driver=-math.copysign(c.override_torque * 1.3, req))
+            elif kind == "lateral":
+                for _ in range(n):
+                    self.feed(req, ay=math.copysign(c.max_lateral_accel * 1.2, self.prev or req))
+            elif kind == "clock_jump":
+                self.seen["jump"] = True
+                self.step(self.now + self.rng.choice([0.0245, 0.1, 2.0, 1e4]))
+            elif kind == "clock_freeze":
+                self.seen["freeze"] = True
+                for _ in range(min(n, 50)):
+                    self.feed_frozen(req)
+            elif kind in ("restart", "wrap"):
+                self.seen["restart"] = True
+                if kind == "wrap":
+                    self.seen["wrap"] = True
+                    self.aseq = 2**64 - 3
+                    for _ in range(3):
+                        self.feed(req)
+                self.aseq = 0          # next command carries seq 1
+            elif kind == "sim_restart":
+                self.seen["sim_restart"] = True
+                for _ in range(n // 4):  # the simulator is down for a while, then starts again at 1
+                    self.feed(req, drive=False)
+                self.dseq = 0
+            elif kind == "garbage":
+                for _ in range(n):
+                    self.feed(req, garbage=True)
+
+    def last_driver_stamp(self):
+        return self.clock
+
+    def feed_frozen(self, req):
+        self.sup.on_driver(0.0, self.now, None)
+        self.step(self.rng.choice([self.now, self.now - 0.01, math.nan, -math.inf]))
+
+
+def test_property_bounds_deadlines_and_ramps_over_long_scenarios():
+    """Within the cap, the slew bound and the ISO rise rate at every step; watchdog, e-stop and
+    liveliness deadlines met; ramps from zero after restarts and releases; and the examples
+    really reached the cap, faded from it, restarted and came back."""
+    counts: dict[str, int] = {}
+    steps: list[int] = []
+
+    @settings(max_examples=PROPERTY_EXAMPLES, deadline=None,
+              suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+    @given(scn=scenarios())
+    def prop(scn):
+        cfg, segs, seed = scn
+        chk = Checker(cfg, seed)
+        chk.run(segs)
+        steps.append(chk.steps)
+        counts["examples"] = counts.get("examples", 0) + 1
+        for k, v in chk.seen.items():
+            counts[k] = counts.get(k, 0) + int(v)
+
+    prop()
+    n = counts["examples"]
+    share = {k: counts[k] / n for k in counts if k != "examples"}
+    print(f"\n{n} examples, steps median {sorted(steps)[len(steps) // 2]} min {min(steps)}; shares "
+          + " ".join(f"{k}={v:.2f}" for k, v in sorted(share.items())))
+    assert sorted(steps)[len(steps) // 2] >= 1000 and min(steps) >= 300
+    # stated shares (measured at 150 examples: cap 1.00, fade_from_cap 0.37, restart 0.92,
+    # resumed_after_restart 0.87, the others 0.62-0.89)
+    assert share["cap"] >= 0.9, share
+    assert share["fade_from_cap"] >= 0.2, share
+    assert share["restart"] >= 0.6 and share["resumed_after_restart"] >= 0.6, share
+    for k in ("estop_release", "override", "jump", "freeze", "sim_restart", "wrap", "bad", "lateral"):
+        assert share[k] >= 0.4, (k, share)
+
+
+@settings(max_examples=200, deadline=None)
+@given(last=st.integers(REORDER_WINDOW + 2, 2**64 - 1), first=st.integers(1, REORDER_WINDOW + 1),
+       value=st.floats(-3.0, 3.0))
+def test_property_restart_never_locks_out(last, first, value):
+    """Whatever the last sequence number of the old incarnation, the new one (from 1, or its
+    first samples lost) is accepted at once, with an event."""
+    sup = SafetySupervisor()
+    sup.on_driver(0.0, 0.0)
+    assert sup.on_assist(0.0, 0.0, last)
+    sup.step(0.0)
+    accepted = sup.on_assist(value, 0.001, first if first <= 1 or last - first > REORDER_WINDOW else 1)
+    assert accepted
+    assert [e.kind for e in sup.step(0.001).events] == ["SERVICE_RESTART"]

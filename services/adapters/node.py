@@ -172,8 +172,14 @@ class AdapterNode:
                     key, msg.command, msg.header.sender)
 
     def on_alive(self, name: str, up: bool) -> None:
-        if name == self.assistance and not up:
-            with self.lock:
+        """Liveliness of the assistance: gone starts the fade at once; back (after gone) is a
+        restarted process, re-engaged through a ramp from zero (both recorded as SERVICE_RESTART)."""
+        if name != self.assistance:
+            return
+        with self.lock:
+            if up:
+                self.sup.assist_alive(time.monotonic(), f"{name} liveliness token back")
+            else:
                 self.sup.assist_lost(time.monotonic(), f"{name} liveliness token gone")
 
     # ---------------------------------------------------------------- run
@@ -365,10 +371,11 @@ def run(args: argparse.Namespace) -> int:
         safety = dict(tables.get("safety", {}))
         if args.torque_cap is not None:
             safety["torque_cap"] = args.torque_cap
-        sup = SafetySupervisor(SafetyConfig.from_mapping(safety))
         rate = float(args.rate or ad.get("rate", 1000.0))
         if not 1.0 <= rate <= 2000.0:
             raise InputError(f"adapter.rate must be in [1, 2000] Hz, got {rate!r}")
+        # stamps are taken with time.monotonic() on receipt: the future check reads the same clock
+        sup = SafetySupervisor(SafetyConfig.from_mapping(safety), period=1.0 / rate, clock=time.monotonic)
         src = build_source(kind, args, tables)
         node = AdapterNode(src, sup, rig=args.rig, service=args.service or f"{kind.replace('fake-', '')}-adapter",
                            assistance=args.assistance, rate=rate)

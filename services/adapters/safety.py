@@ -12,6 +12,13 @@ Guarantees (whatever the inputs: NaN, inf, huge, stale, reordered, duplicated):
   ``min(torque_cap, device_hard_cap, max_lateral_accel / accel_per_torque)``;
 * ``|torque[k] - torque[k-1]| <= slew_rate * (now[k] - now[k-1])``; a clock that
   does not advance (or is not finite) freezes the torque;
+* a magnitude *increase* is bounded by ``rise_rate * min(dt, RISE_DT_PERIODS * period)``:
+  a stalled loop never turns the stall into a torque step (a decrease toward zero may use
+  the whole elapsed time, so fades keep their deadline);
+* every engagement (start, assistance fresh again, override or ISO release, e-stop release,
+  restart) ramps in at most at ``ramp_rate`` (the ISO 11270 rise rate); after a restart of
+  the assistance or of the simulator (sequence number dropping back, liveliness token back)
+  and after an e-stop release the ramp starts from zero, each with a ``SafetyEvent``;
 * the assistance silent for more than ``assist_timeout`` (default 20 ms) fades
   the torque linearly to zero in at most ``fade_time`` (default 60 ms, so zero
   at the latest 80 ms after the last command);
@@ -29,7 +36,10 @@ Guarantees (whatever the inputs: NaN, inf, huge, stale, reordered, duplicated):
 
 Time is the supervisor's own clock in seconds (the adapter's
 ``time.monotonic()``); sample stamps are on the same clock (the adapter stamps
-on receipt). Torques in N m, left positive.
+on receipt). A stamp is "in the future" when it leads the clock *read at
+receipt* (the ``clock`` argument) by more than ``max_future``; without a
+clock, the time of the last step stands in for it (simulated-time callers that
+stamp at step boundaries). Torques in N m, left positive.
 """
 
 from __future__ import annotations
@@ -48,6 +58,17 @@ EVENT_KINDS = (
     "BAD_MESSAGE", "SERVICE_RESTART", "EMERGENCY_STOP", "RESUMED",
     "LATERAL_ACCELERATION", "LATERAL_JERK",
 )
+
+#: A sequence number this far below the last one (or back at 1) is a restarted sender, not a
+#: reordered sample: the stream is re-synchronised and the event recorded.
+REORDER_WINDOW = 16
+
+#: A magnitude increase uses at most this many nominal periods of elapsed time (stall guard).
+RISE_DT_PERIODS = 2.0
+
+#: Steady-state a_y per N m [m/s^2 / N m] used for the ramp-in rate when ``accel_per_torque``
+#: is 0 (the LS2N vehicle hands off, :func:`accel_per_torque_from_vehicle`; conservative).
+RAMP_GAIN_FALLBACK = 0.79
 
 #: Supervisor modes, in decreasing priority.
 MODES = ("estop", "input_stale", "assist_stale", "override", "lateral", "active")
@@ -166,6 +187,10 @@ class SafetyConfig:
         within the limits before the assistance re-engages [s].
     max_future : float
         Largest tolerated lead of a sample stamp over the supervisor clock [s].
+    rearm_rate : float
+        Ramp-in rate after an engagement [N m/s]; 0 (default) is the ISO 11270 rise rate
+        ``max_lateral_jerk / accel_per_torque`` (with :data:`RAMP_GAIN_FALLBACK` when
+        ``accel_per_torque`` is 0), see :attr:`ramp_rate`.
     """
 
     torque_cap: float = 3.0
@@ -184,10 +209,11 @@ class SafetyConfig:
     jerk_filter_time: float = 0.05
     lateral_hold_time: float = 0.50
     max_future: float = 0.005
+    rearm_rate: float = 0.0
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
-            zero_ok = f.name in ("accel_per_torque", "max_future", "release_torque")
+            zero_ok = f.name in ("accel_per_torque", "max_future", "release_torque", "rearm_rate")
             object.__setattr__(self, f.name, _num(f.name, getattr(self, f.name), allow_zero=zero_ok))
         if self.torque_cap > self.device_hard_cap:
             raise InputError(
@@ -221,6 +247,21 @@ class SafetyConfig:
         if self.accel_per_torque > 0.0:
             rate = min(rate, self.max_lateral_jerk / self.accel_per_torque)
         return rate
+
+    @property
+    def ramp_rate(self) -> float:
+        """Rate of the ramp-in after an engagement [N m/s] (<= :attr:`rise_rate`).
+
+        ``rearm_rate`` when set, else the ISO 11270 rise rate: the torque rate that raises the
+        induced lateral acceleration at ``max_lateral_jerk`` (5 m/s^3 / 0.79 = 6.3 N m/s for
+        the LS2N vehicle: 3 N m in 0.47 s).
+        """
+        if self.rearm_rate > 0.0:
+            rate = self.rearm_rate
+        else:
+            gain = self.accel_per_torque if self.accel_per_torque > 0.0 else RAMP_GAIN_FALLBACK
+            rate = self.max_lateral_jerk / gain
+        return min(rate, self.rise_rate)
 
     @property
     def fade_rate(self) -> float:
@@ -304,10 +345,19 @@ class SafetySupervisor:
     ----------
     config : SafetyConfig
         Limits.
+    period : float
+        Nominal step period [s] (the adapter's ``1 / rate``); a magnitude increase uses at
+        most ``RISE_DT_PERIODS * period`` of elapsed time.
+    clock : callable, optional
+        The clock the stamps are taken on (``time.monotonic``), read at receipt for the
+        future-stamp check; None: the last step time stands in for it.
     """
 
-    def __init__(self, config: SafetyConfig | None = None) -> None:
+    def __init__(self, config: SafetyConfig | None = None, *, period: float = 0.001,
+                 clock: Any = None) -> None:
         self.config = config if config is not None else SafetyConfig()
+        self.period = _num("period", period)
+        self._clock = clock
         self._now: float | None = None
         self._torque = 0.0
         self._assist = _Stream()
@@ -327,6 +377,12 @@ class SafetySupervisor:
         self._rate_limited = False
         self._pending: list[SafetyEvent] = []
         self.counters: dict[str, int] = {k: 0 for k in EVENT_KINDS}
+        # ramp-in envelope |torque| <= _ramp (None: no ramp); _ramp_hold: wait for zero first
+        self._ramp: float | None = None
+        self._ramp_hold = False
+        self._assist_down = False
+        #: restarts detected per stream (sequence drop or liveliness back)
+        self.restarts: dict[str, int] = {"assist": 0, "driver": 0, "vehicle": 0}
 
     # ------------------------------------------------------------------ state
     @property
@@ -338,6 +394,11 @@ class SafetySupervisor:
     def mode(self) -> str:
         """Current mode (one of :data:`MODES`)."""
         return self._mode
+
+    @property
+    def ramping(self) -> bool:
+        """True while an engagement ramp bounds the torque."""
+        return self._ramp is not None
 
     @property
     def estopped(self) -> bool:
@@ -365,30 +426,65 @@ class SafetySupervisor:
             self._event(ref, "NON_FINITE_INPUT", f"{name} sample not finite: value={v!r} t={tv!r}",
                         value=v if math.isfinite(v) else math.nan, source=name)
             return False
-        if self._now is not None and tv > self._now + self.config.max_future:
+        # the future is judged against the clock read now (receipt), not the last step: a loop
+        # running late must not turn fresh samples into "future" ones
+        clock = self._read_clock()
+        if clock is not None and tv > clock + self.config.max_future:
             stream.rejected += 1
-            self._event(ref, "BAD_MESSAGE", f"{name} sample stamped {tv - self._now:.6g} s in the future",
-                        value=tv - self._now, limit=self.config.max_future, source=name)
+            self._event(ref, "BAD_MESSAGE", f"{name} sample stamped {tv - clock:.6g} s in the future",
+                        value=tv - clock, limit=self.config.max_future, source=name)
             return False
+        sq: int | None = None
         if seq is not None:
             try:
                 sq = int(seq)
             except (TypeError, ValueError, OverflowError):
                 sq = None
-            if sq is not None and stream.seq is not None and sq <= stream.seq:
-                stream.rejected += 1  # duplicate or reordered: silently counted
+        restart = False
+        if sq is not None and stream.seq is not None and sq <= stream.seq:
+            restart = sq < stream.seq and (sq <= 1 or stream.seq - sq > REORDER_WINDOW)
+            if not restart:
+                stream.rejected += 1  # duplicate or reordered: counted
                 return False
+        if tv < stream.t or (tv == stream.t and sq is None):
+            stream.rejected += 1  # older stamp than what we hold (or a duplicate without seq)
+            return False
+        if restart:
+            self._restarted(name, f"{name} sequence restarted at {sq} after {stream.seq}: sender restarted",
+                            float(sq), float(stream.seq))
+        if sq is not None:
             stream.seq = sq
-        if tv <= stream.t and seq is None:
-            stream.rejected += 1  # duplicate or reordered stamp
-            return False
-        if tv < stream.t:
-            stream.rejected += 1  # older than what we hold (reordered with a newer seq)
-            return False
         stream.t = tv
         stream.value = v
         stream.received += 1
         return True
+
+    def _read_clock(self) -> float | None:
+        if self._clock is None:
+            return self._now
+        try:
+            c = float(self._clock())
+        except Exception:
+            return self._now
+        return c if math.isfinite(c) else self._now
+
+    def _restarted(self, name: str, reason: str, value: float = math.nan, limit: float = math.nan) -> None:
+        """A sender restarted: record it; the assistance re-engages through a ramp from zero."""
+        self.restarts[name] = self.restarts.get(name, 0) + 1
+        if name == "vehicle":
+            self._ay_filt, self._jerk = None, 0.0  # no jerk across two incarnations
+        self._arm_ramp()
+        self._event(self._now if self._now is not None else math.nan, "SERVICE_RESTART",
+                    f"{reason}; torque ramps in from zero{self._ramp_note()}", value=value, limit=limit,
+                    source=name)
+
+    def _arm_ramp(self) -> None:
+        """Next engagement ramps in from zero (the torque first goes to zero)."""
+        self._ramp = 0.0
+        self._ramp_hold = True
+
+    def _ramp_note(self) -> str:
+        return f" at {self.config.ramp_rate:.3g} N m/s (ISO 11270 rise rate)"
 
     def on_assist(self, torque: Any, t: Any, seq: Any = None) -> bool:
         """Assistance torque command [N m] stamped ``t`` [s]. Returns True when accepted."""
@@ -417,10 +513,32 @@ class SafetySupervisor:
         return True
 
     def assist_lost(self, t: Any, reason: str = "assistance liveliness lost") -> None:
-        """The assistance process is known dead (liveliness): start the fade now, not at the timeout."""
+        """The assistance process is known dead (liveliness): start the fade now, not at the timeout.
+
+        Its sequence numbers are forgotten (a new incarnation starts again at 1) and the next
+        engagement ramps in from zero.
+        """
         self._assist.t = -math.inf
+        self._assist.seq = None
+        self._assist_down = True
+        self._arm_ramp()
         self._event(self._now if self._now is not None else math.nan, "SERVICE_RESTART", reason,
                     source="assist")
+
+    def assist_alive(self, t: Any = None, reason: str = "assistance liveliness token back") -> None:
+        """The assistance's liveliness is back after :meth:`assist_lost`: a restarted process.
+
+        Recorded as ``SERVICE_RESTART``; its commands are accepted from any sequence number and
+        the torque ramps in from zero. No effect (and no event) when it was not lost.
+        """
+        if not self._assist_down:
+            return
+        self._assist_down = False
+        self._assist.seq = None
+        self.restarts["assist"] += 1
+        self._arm_ramp()
+        self._event(self._now if self._now is not None else math.nan, "SERVICE_RESTART",
+                    f"{reason}: restarted, torque ramps in from zero{self._ramp_note()}", source="assist")
 
     def emergency_stop(self, t: Any = None, reason: str = "emergency stop") -> None:
         """Latch an emergency stop: torque to zero at the full slew rate, held until cleared."""
@@ -434,8 +552,9 @@ class SafetySupervisor:
         """Release a latched emergency stop (operator action)."""
         if self._estop:
             self._estop = False
-            self._event(self._now if self._now is not None else math.nan, "RESUMED", str(reason),
-                        source="command")
+            self._arm_ramp()
+            self._event(self._now if self._now is not None else math.nan, "RESUMED",
+                        f"{reason}; torque ramps in from zero{self._ramp_note()}", source="command")
 
     # ------------------------------------------------------------------ step
     def _fresh(self, s: _Stream, now: float, timeout: float) -> bool:
@@ -493,16 +612,34 @@ class SafetySupervisor:
             mode, target, rate = "lateral", 0.0, c.fade_rate
         else:
             mode, target, rate = "active", request, c.slew_rate
-        self._mode = mode
+        prev_mode, self._mode = self._mode, mode
+        prev = self._torque
+        # a stall must not become a torque step: an increase uses at most a few periods
+        dt_rise = min(dt, RISE_DT_PERIODS * self.period)
 
         cap = c.effective_cap
         mag_limited = abs(target) > cap
         target = max(-cap, min(cap, target))
-        prev = self._torque
+        ramp_rate = math.inf
+        if mode == "active":
+            if prev_mode != "active":
+                # every engagement ramps in; from zero when armed (restart, e-stop release)
+                self._ramp = abs(prev) if self._ramp is None else min(self._ramp, abs(prev))
+            if self._ramp is not None:
+                if self._ramp_hold:
+                    if prev == 0.0:
+                        self._ramp_hold = False
+                    else:
+                        rate = c.fade_rate  # fade to zero before the ramp starts
+                else:
+                    self._ramp = min(cap, self._ramp + c.ramp_rate * dt_rise)
+                    ramp_rate = c.ramp_rate
+                target = max(-self._ramp, min(self._ramp, target))
         shrinking = abs(target) <= abs(prev) and target * prev >= 0.0
-        if not shrinking:
-            rate = min(rate, c.rise_rate)
-        step_max = rate * dt
+        if shrinking:
+            step_max = rate * dt
+        else:
+            step_max = min(rate, c.rise_rate, ramp_rate) * dt_rise
         delta = target - prev
         rate_limited = abs(delta) > step_max + 1e-12
         if rate_limited:
@@ -511,12 +648,14 @@ class SafetySupervisor:
         if not math.isfinite(new):  # cannot happen with finite inputs; belt and braces
             new = prev
         self._torque = max(-cap, min(cap, new))
+        if mode == "active" and self._ramp is not None and not self._ramp_hold and self._ramp >= cap:
+            self._ramp = None  # ramp done: the cap and the slew limit bound the torque again
 
         if mode == "active":
             if mag_limited and not self._mag_limited:
                 self._event(nv, "TORQUE_LIMIT", "assistance torque clipped to the cap",
                             value=request, limit=cap, source="assist")
-            if rate_limited and not self._rate_limited:
+            if rate_limited and not self._rate_limited and self._ramp is None:
                 self._event(nv, "RATE_LIMIT", "assistance torque rate clipped",
                             value=(target - prev) / dt if dt > 0 else math.inf,
                             limit=c.rise_rate if not shrinking else c.slew_rate, source="assist")

@@ -21,7 +21,9 @@ with ``si = scale * raw + offset`` (so a simulator in degrees or right-positive
 converts at the boundary). Malformed datagrams - too short, too long, bad
 magic, wrong version or direction, a channel count other than the map's, a
 non-finite value, an older sequence number - are counted by reason, logged
-(at most once a second per reason) and ignored.
+(at most once a second per reason) and ignored. A sequence number back at 1 (or
+far below the last) is a restarted simulator: counted in ``UdpCodec.restarts``
+and accepted (the supervisor records the restart and ramps the torque in).
 
 Fields a ``sim_to_adapter`` channel may map to: ``t``, ``driver_torque``,
 ``angle``, ``rate``, ``curvature``, ``s``, ``curvature_ahead`` (with a
@@ -45,6 +47,7 @@ from typing import Any, Mapping
 from ..errors import InputError
 from ..tomlio import read_toml
 from .contract import VEHICLE_FIELDS, InputFrame, OutputFrame
+from .safety import REORDER_WINDOW
 
 log = logging.getLogger(__name__)
 
@@ -186,12 +189,20 @@ class UdpCodec:
         Count of rejected datagrams per reason (:data:`REJECT_REASONS`).
     accepted : int
         Count of decoded datagrams.
+    restarts : int
+        Count of simulator restarts detected: a sequence number back at 1, or more than
+        :data:`~services.adapters.safety.REORDER_WINDOW` below the last one, re-synchronises
+        the stream (a datagram just a few behind is a reordered one and is rejected).
+    last_restart : tuple or None
+        ``(new sequence, last sequence before it)`` of the latest restart.
     """
 
     def __init__(self, cmap: ChannelMap) -> None:
         self.map = cmap
         self.rejected = {r: 0 for r in REJECT_REASONS}
         self.accepted = 0
+        self.restarts = 0
+        self.last_restart: tuple[int, int] | None = None
         self._last_seq = 0
         self._out_seq = 0
         self._last_log: dict[str, float] = {}
@@ -242,8 +253,14 @@ class UdpCodec:
                 return None
             vals.append(v)
         if seq <= self._last_seq:
-            self._reject("reordered", f"sequence {seq} <= last {self._last_seq}")
-            return None
+            if not (seq < self._last_seq and (seq <= 1 or self._last_seq - seq > REORDER_WINDOW)):
+                self._reject("reordered", f"sequence {seq} <= last {self._last_seq}")
+                return None
+            # back at 1 (or far below): a restarted simulator, not a reordered datagram; resync
+            self.restarts += 1
+            self.last_restart = (int(seq), int(self._last_seq))
+            log.warning("udp simulator restarted: sequence %d after %d, re-synchronised [%d restarts]",
+                        seq, self._last_seq, self.restarts)
         self._last_seq = seq
         self.accepted += 1
         f = InputFrame(t=0.0, seq=int(seq))
