@@ -223,8 +223,10 @@ def test_estop_command_latency_topic_and_events(tmp_path):
             if len(mine) >= 2:
                 break
             time.sleep(0.02)
-        assert mine == [(safety_pb2.SafetyEvent.EMERGENCY_STOP, "command", "alice (session): operator key"),
-                        (safety_pb2.SafetyEvent.RESUMED, "command", "bob (session): operator")], mine
+        assert mine[0] == (safety_pb2.SafetyEvent.EMERGENCY_STOP, "command", "alice (session): operator key"), mine
+        # the release says that the torque ramps back in from zero (issue 10 item 4c)
+        assert len(mine) == 2 and mine[1][:2] == (safety_pb2.SafetyEvent.RESUMED, "command"), mine
+        assert mine[1][2].startswith("bob (session): operator; torque ramps in from zero at "), mine
 
         # the latency probe is published on metrics/latency (~1 Hz)
         deadline = time.monotonic() + 10

@@ -33,8 +33,10 @@ def test_bench_faults_reports_its_keys(monkeypatch):
     fades = iter([{"fade_ms": 40.0, "bounded": True, "stays_zero": True},
                   {"fade_ms": 61.0, "bounded": True, "stays_zero": False}])
     monkeypatch.setattr(f, "assist_fault_trial", lambda sig: next(fades))
+    monkeypatch.setattr(f, "bench_restarts", lambda quick: {"fault_false_rejections": 0})
     out = bench_faults(quick=True)
     assert out["fault_recorder_kills"] == 5
     assert 0 <= out["fault_recorder_kill_lost_ms"] <= 50
     assert out["fault_assist_kill_fade_ms"] == 40.0 and out["fault_assist_stop_fade_ms"] == 61.0
     assert out["fault_torque_bounded"] is False
+    assert out["fault_false_rejections"] == 0

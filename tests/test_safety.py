@@ -441,10 +441,13 @@ class Checker:
                                         "sim_restart", "wrap", "bad")}
         self.steps = 0
 
-    def feed(self, request, driver=0.0, ay=None, assist=True, drive=True, garbage=False):
-        """One control period: samples received in between, then the step."""
-        dt = DT * self.rng.uniform(0.5, 1.5)
-        t_recv = self.now + dt * self.rng.uniform(0.0, 1.0)
+    def feed(self, request, driver=0.0, ay=None, assist=True, drive=True, garbage=False, dt=None):
+        """One control period (or a stall of ``dt``): samples received in between, then the step."""
+        if dt is None:
+            dt = DT * self.rng.uniform(0.5, 1.5)
+            t_recv = self.now + dt * self.rng.uniform(0.0, 1.0)
+        else:  # a stalled loop: the samples arrived during the stall
+            t_recv = self.now + dt * self.rng.uniform(0.9, 1.0)
         self.clock = t_recv
         if drive:
             self.dseq += 1
@@ -559,8 +562,16 @@ class Checker:
                 for _ in range(n):
                     self.feed(req, ay=math.copysign(c.max_lateral_accel * 1.2, self.prev or req))
             elif kind == "clock_jump":
+                # a stall in the middle of a rise (a reversal of the request), samples fresh at
+                # its end, or a bare jump of the clock
                 self.seen["jump"] = True
-                self.step(self.now + self.rng.choice([0.0245, 0.1, 2.0, 1e4]))
+                for _ in range(min(n, 30)):
+                    self.feed(-req)
+                stall = self.rng.choice([0.0245, 0.1, 2.0, 1e4])
+                if self.rng.random() < 0.75:
+                    self.feed(req, dt=stall)
+                else:
+                    self.step(self.now + stall)
             elif kind == "clock_freeze":
                 self.seen["freeze"] = True
                 for _ in range(min(n, 50)):

@@ -13,6 +13,11 @@ everything it started.
   (``deploy/udp_reference_sim.py``) at 1 kHz logging the torque it receives, and an assistance
   publisher answering each vehicle state with a constant torque; SIGKILL or SIGSTOP it and
   measure, at the simulator, the time until the applied torque is zero.
+- :func:`assist_restart_trial`, :func:`sim_restart_trial`: SIGKILL the assistance and start it
+  again / SIGKILL the simulator and start a new one (sequence numbers back at 1); measure at
+  the simulator the resume through the ramp, with the adapter's ``SERVICE_RESTART`` events.
+- :func:`clean_run_trial`: a clean 10 s real-time run, the adapter's events by kind (no
+  ``BAD_MESSAGE`` may occur).
 """
 
 from __future__ import annotations
@@ -245,11 +250,262 @@ def bench_faults(quick: bool = False, seed: int = 1) -> dict:
         trials = [recorder_kill_trial(Path(tmp), rng) for _ in range(kills)]
     fades_kill = [assist_fault_trial(signal.SIGKILL) for _ in range(1 if quick else 3)]
     fades_stop = [assist_fault_trial(signal.SIGSTOP) for _ in range(1 if quick else 3)]
-    return {
+    out = {
         "fault_recorder_kill_lost_ms": max(t["lost_ms"] for t in trials),
         "fault_recorder_kill_window_ms": max(t["window_ms"] or 0.0 for t in trials),
         "fault_recorder_kills": len(trials),
         "fault_assist_kill_fade_ms": max(f["fade_ms"] for f in fades_kill),
         "fault_assist_stop_fade_ms": max(f["fade_ms"] for f in fades_stop),
         "fault_torque_bounded": all(f["bounded"] and f["stays_zero"] for f in fades_kill + fades_stop),
+    }
+    out.update(bench_restarts(quick=quick))  # restarts and false rejections (issue 10)
+    return out
+
+
+# ------------------------------------------------------------------ restarts and false rejections
+# (issue 10: a restarted assistance or simulator is re-synchronised with an event and ramps back
+# in from zero; a clean real-time run has no BAD_MESSAGE.) Kept apart from the trials above.
+
+ASSIST_RESTARTABLE = r"""
+import sys, threading, time
+from schemas import assist_pb2, vehicle_pb2
+from services.bus import keys
+from services.bus.config import open_session
+from services.bus.liveliness import declare_alive
+from services.bus.typed import TypedPublisher, TypedSubscriber
+rig, router, torque = sys.argv[1], sys.argv[2], float(sys.argv[3])
+s = open_session(router, lease_ms=1000)
+pub = TypedPublisher(s, keys.assist_command(rig), assist_pb2.AssistCommand, sender="assistance")
+tok = declare_alive(s, rig, "assistance")
+first = threading.Event()
+def on_state(msg, key, ns):
+    pub.put(assist_pb2.AssistCommand(torque=torque, step=msg.step))
+    if not first.is_set():
+        first.set()
+        print(f"FIRST {time.monotonic():.6f} seq={pub.seq}", flush=True)
+sub = TypedSubscriber(s, keys.vehicle_state(rig), vehicle_pb2.VehicleState, on_state)
+while True:
+    time.sleep(1)
+"""
+
+
+class _Events:
+    """``safety/event`` of the adapter, collected in this process (bus session of its own)."""
+
+    def __init__(self, endpoint: str, rig: str) -> None:
+        from schemas import safety_pb2
+        from services.bus import keys
+        from services.bus.config import open_session
+        from services.bus.typed import TypedSubscriber
+
+        self.kinds = safety_pb2.SafetyEvent.Kind
+        self.items: list[tuple[float, int, str, str]] = []
+        self.session = open_session(endpoint)
+        self.sub = TypedSubscriber(self.session, keys.safety_event(rig), safety_pb2.SafetyEvent,
+                                   lambda m, k, n: self.items.append((time.monotonic(), m.kind, m.source,
+                                                                      m.reason)))
+
+    def of(self, kind: str, after: float = -1.0) -> list[tuple[float, int, str, str]]:
+        k = self.kinds.Value(kind)
+        return [e for e in list(self.items) if e[1] == k and e[0] > after]
+
+    def count(self) -> dict[str, int]:
+        out: dict[str, int] = {}
+        for _, k, _, _ in list(self.items):
+            out[self.kinds.Name(k)] = out.get(self.kinds.Name(k), 0) + 1
+        return out
+
+    def wait(self, kind: str, after: float, pred, timeout: float) -> list:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            evs = self.of(kind, after)
+            if pred(evs):
+                return evs
+            time.sleep(0.02)
+        raise RuntimeError(f"no {kind} event as expected within {timeout} s: {self.count()}")
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        self.session.close()
+
+
+def _start_adapter(rig: str, endpoint: str, procs: list) -> int:
+    adapter = subprocess.Popen(
+        [sys.executable, "-m", "services.adapters.node", "--rig", rig, "--router", endpoint,
+         "--source", "udp", "--udp-listen", "127.0.0.1:0", "--channel-map",
+         str(REPO / "deploy" / "udp_channels.toml")],
+        stdout=subprocess.PIPE, text=True, cwd=REPO, env=_env())
+    procs.append(adapter)
+    ready = _readline(adapter, "ecopilot-adapter ready")
+    return int(ready.split("udp=", 1)[1].split()[0].rsplit(":", 1)[1])
+
+
+def _start_sim(port: int, log: Path, duration: float, procs: list) -> tuple[subprocess.Popen, float]:
+    sim = subprocess.Popen([sys.executable, str(SIM), "--adapter", f"127.0.0.1:{port}", "--rate", "1000",
+                            "--duration", str(duration), "--torque-log", str(log)],
+                           stdout=subprocess.PIPE, text=True, cwd=REPO)
+    procs.append(sim)
+    _readline(sim, "READY")
+    return sim, time.monotonic()  # its first datagram follows the READY line
+
+
+def _start_assist(rig: str, endpoint: str, torque: float, procs: list) -> tuple[subprocess.Popen, float]:
+    """An assistance answering each vehicle state; returns it and the time of its first command."""
+    a = subprocess.Popen([sys.executable, "-c", ASSIST_RESTARTABLE, rig, endpoint, str(torque)],
+                         stdout=subprocess.PIPE, text=True, cwd=REPO, env=_env())
+    procs.append(a)
+    line = _readline(a, "FIRST")
+    return a, float(line.split()[1])
+
+
+def _rise_per_sample(rows: list[tuple[float, float]]) -> float:
+    return max((abs(b) - abs(a) for (_, a), (_, b) in zip(rows, rows[1:])), default=0.0)
+
+
+def assist_restart_trial(torque: float = 2.0, timeout: float = 30.0) -> dict:
+    """SIGKILL the assistance, start it again (its sequence numbers start again at 1), measure at
+    the simulator: the fade to zero, then the time from its first new command until the torque
+    is back at the request, and the largest rise per received sample (a ramp, not a step)."""
+    from ..adapters.safety import SafetyConfig
+    from ..bus.router import spawn_router
+
+    rig = f"assistrestart{os.getpid()}{int(time.time() * 1e3) % 100000}"
+    router = spawn_router(rig=rig, lease_ms=1000)
+    procs: list[subprocess.Popen] = []
+    events = _Events(router.endpoint, rig)
+    with tempfile.TemporaryDirectory() as tmp:
+        log = Path(tmp) / "torque.csv"
+        try:
+            port = _start_adapter(rig, router.endpoint, procs)
+            _start_sim(port, log, 120, procs)
+            first, _ = _start_assist(rig, router.endpoint, torque, procs)
+            _wait_rows(log, lambda r: len(r) > 100 and all(abs(x[1] - torque) < 1e-9 for x in r[-50:]), timeout)
+            t_kill = time.monotonic()
+            first.send_signal(signal.SIGKILL)
+            first.wait(10)
+            rows = _wait_rows(log, lambda r: any(t > t_kill and q == 0.0 for t, q in r), timeout)
+            t_zero = next(t for t, q in rows if t > t_kill and q == 0.0)
+            _, t_first = _start_assist(rig, router.endpoint, torque, procs)
+            rows = _wait_rows(log, lambda r: any(t > t_first and abs(q - torque) < 1e-9 for t, q in r), timeout)
+            t_back = next(t for t, q in rows if t > t_first and abs(q - torque) < 1e-9)
+            after = [(t, q) for t, q in rows if t_zero <= t <= t_back]
+            t_nonzero = next(t for t, q in after if q != 0.0)
+            restarts = events.wait("SERVICE_RESTART", t_kill, lambda e: len(e) >= 2, timeout)
+            return {
+                "fade_ms": (t_zero - t_kill) * 1e3,
+                "resume_ms": (t_back - t_first) * 1e3,       # first new command -> request reached
+                "first_torque_ms": (t_nonzero - t_first) * 1e3,
+                "max_rise_per_sample": _rise_per_sample(after),
+                "ramp_rate": SafetyConfig().ramp_rate,
+                "bounded": all(abs(q) <= abs(torque) + 1e-9 for _, q in rows if q is not None),
+                "restart_events": [r for _, _, _, r in restarts],
+            }
+        finally:
+            for p in reversed(procs):
+                _stop(p)
+            events.close()
+            router.stop()
+
+
+def sim_restart_trial(torque: float = 1.0, timeout: float = 30.0) -> dict:
+    """The simulator crashes (SIGKILL) and a new one starts (its UDP sequence back at 1, a new
+    port): the time from its first datagram until it receives the adapter's datagrams again
+    (resync) and until the assistance torque is applied again; the adapter's restart events."""
+    from ..bus.router import spawn_router
+
+    rig = f"simrestart{os.getpid()}{int(time.time() * 1e3) % 100000}"
+    router = spawn_router(rig=rig, lease_ms=1000)
+    procs: list[subprocess.Popen] = []
+    events = _Events(router.endpoint, rig)
+    with tempfile.TemporaryDirectory() as tmp:
+        log1, log2 = Path(tmp) / "torque1.csv", Path(tmp) / "torque2.csv"
+        try:
+            port = _start_adapter(rig, router.endpoint, procs)
+            sim1, _ = _start_sim(port, log1, 120, procs)
+            _start_assist(rig, router.endpoint, torque, procs)
+            # the torque reached the first simulator (its log is written in 8 KiB blocks), and its
+            # sequence is far past the reorder window
+            rows1 = _wait_rows(log1, lambda r: len(r) > 200 and abs(r[-1][1] - torque) < 1e-9, timeout)
+            t_crash = time.monotonic()
+            sim1.send_signal(signal.SIGKILL)
+            sim1.wait(10)
+            sim2, t_start2 = _start_sim(port, log2, 120, procs)
+            rows = _wait_rows(log2, lambda r: any(abs(q - torque) < 1e-9 for _, q in r), timeout)
+            t_reply = rows[0][0]
+            t_nonzero = next(t for t, q in rows if q != 0.0)
+            t_back = next(t for t, q in rows if abs(q - torque) < 1e-9)
+            restarts = events.wait("SERVICE_RESTART", t_crash, lambda e: any(x[2] == "driver" for x in e),
+                                   timeout)
+            return {
+                "resync_ms": (t_reply - t_start2) * 1e3,       # first reply to the new simulator
+                "resume_ms": (t_nonzero - t_start2) * 1e3,     # assistance torque applied again
+                "back_ms": (t_back - t_start2) * 1e3,          # request reached (after the ramp)
+                "max_rise_per_sample": _rise_per_sample(rows),
+                "restart_events": [r for _, _, src, r in restarts if src == "driver"],
+                "bounded": all(abs(q) <= abs(torque) + 1e-9 for _, q in rows1 + rows),
+            }
+        finally:
+            for p in reversed(procs):
+                _stop(p)
+            events.close()
+            router.stop()
+
+
+def clean_run_trial(duration: float = 10.0, torque: float = 1.5, timeout: float = 30.0) -> dict:
+    """A clean real-time run (UDP simulator at 1 kHz, an assistance answering each vehicle state)
+    of ``duration`` seconds once the torque is applied: the adapter's SafetyEvents by kind
+    (``BAD_MESSAGE`` must be 0: nothing in a clean run is a bad message)."""
+    from ..bus.router import spawn_router
+
+    rig = f"cleanrun{os.getpid()}{int(time.time() * 1e3) % 100000}"
+    router = spawn_router(rig=rig, lease_ms=1000)
+    procs: list[subprocess.Popen] = []
+    events = _Events(router.endpoint, rig)
+    with tempfile.TemporaryDirectory() as tmp:
+        log = Path(tmp) / "torque.csv"
+        try:
+            port = _start_adapter(rig, router.endpoint, procs)
+            sim, _ = _start_sim(port, log, duration + timeout, procs)
+            _start_assist(rig, router.endpoint, torque, procs)
+            rows = _wait_rows(log, lambda r: any(abs(q - torque) < 1e-9 for _, q in r), timeout)
+            t0 = next(t for t, q in rows if abs(q - torque) < 1e-9)
+            rows = _wait_rows(log, lambda r: r[-1][0] >= t0 + duration, duration + timeout)
+            # the events published up to the end of the window have arrived (same session order)
+            time.sleep(0.2)
+            window = [e for e in list(events.items) if t0 <= e[0] <= t0 + duration + 0.2]
+            kinds = events.kinds
+            by_kind: dict[str, int] = {}
+            for _, k, src, _ in window:
+                name = f"{kinds.Name(k)}/{src}"
+                by_kind[name] = by_kind.get(name, 0) + 1
+            bad = sum(1 for _, k, _, _ in window if k == kinds.Value("BAD_MESSAGE"))
+            return {
+                "duration_s": duration,
+                "bad_message": bad,
+                "events": by_kind,
+                "samples": sum(1 for t, _ in rows if t0 <= t <= t0 + duration),
+                "bounded": all(abs(q) <= abs(torque) + 1e-9 for _, q in rows),
+            }
+        finally:
+            for p in reversed(procs):
+                _stop(p)
+            events.close()
+            router.stop()
+
+
+def bench_restarts(quick: bool = False) -> dict:
+    """Figures for ``ecopilot bench`` (part of :func:`bench_faults`): worst resume after an
+    assistance SIGKILL + restart and after a simulator restart, and the BAD_MESSAGE events of a
+    clean 10 s real-time run (must be 0)."""
+    n = 1 if quick else 3
+    assist = [assist_restart_trial() for _ in range(n)]
+    sims = [sim_restart_trial() for _ in range(n)]
+    clean = clean_run_trial(10.0)
+    return {
+        "fault_assist_restart_resume_ms": max(a["resume_ms"] for a in assist),
+        "fault_assist_restart_fade_ms": max(a["fade_ms"] for a in assist),
+        "fault_sim_restart_resync_ms": max(s["resync_ms"] for s in sims),
+        "fault_sim_restart_resume_ms": max(s["resume_ms"] for s in sims),
+        "fault_false_rejections": clean["bad_message"],
+        "fault_restart_torque_bounded": all(x["bounded"] for x in assist + sims + [clean]),
     }

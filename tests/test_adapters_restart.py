@@ -1,0 +1,82 @@
+"""Restarts at the wheel (issue 10), real processes: router, UDP adapter (safety supervisor),
+the reference simulator logging the torque it receives, an assistance answering each vehicle
+state. The torque is measured at the simulator side.
+
+- the assistance SIGKILLed, then started again (its sequence numbers back at 1): fade to zero,
+  then accepted again, ramping in from zero, the request reached within 1 s of its first new
+  command; the adapter records SERVICE_RESTART events;
+- the simulator SIGKILLed and a new one started (UDP sequence back at 1): the adapter
+  re-synchronises within 0.5 s, records the restart, and the torque comes back through the ramp;
+- a clean 10 s real-time run: no BAD_MESSAGE event (issue 10 item 4a).
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from services.adapters.safety import RISE_DT_PERIODS, SafetyConfig
+from services.bench.faults import (
+    assist_restart_trial, bench_restarts, clean_run_trial, sim_restart_trial,
+)
+
+PERIOD = 1e-3  # the adapter's default rate, 1 kHz
+RAMP = SafetyConfig().ramp_rate
+# one adapter step raises the torque by at most ramp_rate * RISE_DT_PERIODS periods; a sample
+# the simulator missed can make two steps appear as one
+MAX_RISE_PER_SAMPLE = 2 * RAMP * RISE_DT_PERIODS * PERIOD
+
+
+@pytest.mark.slow
+def test_assistance_sigkill_restart_fades_then_ramps_back_within_1s():
+    torque = 2.0
+    r = assist_restart_trial(torque)
+    print(f"\nassistance restart: fade {r['fade_ms']:.1f} ms, first torque {r['first_torque_ms']:.1f} ms, "
+          f"request reached {r['resume_ms']:.1f} ms after the first new command, "
+          f"largest rise {r['max_rise_per_sample']:.4f} N m per sample; events {r['restart_events']}")
+    assert r["fade_ms"] <= 100.0, r
+    assert r["resume_ms"] <= 1000.0, r
+    # a ramp from zero at the ISO 11270 rise rate, not a step at the slew rate
+    assert r["max_rise_per_sample"] <= MAX_RISE_PER_SAMPLE, r
+    assert r["resume_ms"] >= 0.9 * torque / RAMP * 1e3, r
+    ev = r["restart_events"]
+    assert any("liveliness token gone" in e for e in ev), ev
+    assert any("ramps in from zero" in e for e in ev), ev
+    assert r["bounded"], r
+
+
+@pytest.mark.slow
+def test_simulator_restart_resyncs_within_500ms():
+    torque = 1.0
+    r = sim_restart_trial(torque)  # the adapter reads the newest of a burst: seq 1 or 2
+    print(f"\nsimulator restart: resync {r['resync_ms']:.1f} ms, torque again {r['resume_ms']:.1f} ms, "
+          f"request reached {r['back_ms']:.1f} ms; events {r['restart_events']}")
+    assert r["resync_ms"] <= 500.0 and r["resume_ms"] <= 500.0, r
+    assert r["max_rise_per_sample"] <= MAX_RISE_PER_SAMPLE, r
+    assert r["restart_events"] and "sequence restarted at" in r["restart_events"][0], r
+    assert r["bounded"], r
+
+
+@pytest.mark.slow
+def test_clean_10s_realtime_run_has_no_bad_message():
+    r = clean_run_trial(10.0)
+    print(f"\nclean 10 s run: {r['samples']} torque samples, events {r['events']}")
+    assert r["samples"] >= 5000, r
+    assert r["bad_message"] == 0, r
+    assert r["bounded"], r
+
+
+def test_bench_restarts_aggregates_worst_case(monkeypatch):
+    import services.bench.faults as f
+
+    a = iter([{"resume_ms": 400.0, "fade_ms": 40.0, "bounded": True},
+              {"resume_ms": 350.0, "fade_ms": 50.0, "bounded": True},
+              {"resume_ms": 300.0, "fade_ms": 45.0, "bounded": True}])
+    s = iter([{"resync_ms": 1.0, "resume_ms": 3.0, "bounded": True}, {"resync_ms": 2.0, "resume_ms": 9.0,
+              "bounded": False}, {"resync_ms": 1.5, "resume_ms": 4.0, "bounded": True}])
+    monkeypatch.setattr(f, "assist_restart_trial", lambda: next(a))
+    monkeypatch.setattr(f, "sim_restart_trial", lambda: next(s))
+    monkeypatch.setattr(f, "clean_run_trial", lambda d: {"bad_message": 2, "bounded": True})
+    out = bench_restarts(quick=False)
+    assert out["fault_assist_restart_resume_ms"] == 400.0 and out["fault_assist_restart_fade_ms"] == 50.0
+    assert out["fault_sim_restart_resync_ms"] == 2.0 and out["fault_sim_restart_resume_ms"] == 9.0
+    assert out["fault_false_rejections"] == 2 and out["fault_restart_torque_bounded"] is False
