@@ -91,14 +91,15 @@ def test_no_driver_input_means_zero():
     assert outs[-1][1].mode == "input_stale"
 
 
-def test_assist_watchdog_fades_within_100ms():
+def test_assist_watchdog_fades_within_80ms():
+    """README: "assistance silent for 20 ms: fade to zero within 80 ms" (one 1 ms step of slack)."""
     sup = SafetySupervisor()
     run(sup, 0.0, 0.6, assist=-3.0)
     assert sup.torque == pytest.approx(-3.0)
     last_cmd = 0.6
     outs = run(sup, 0.601, 0.8, assist=None)
     zero_at = next(t for t, o in outs if o.torque == 0.0)
-    assert zero_at - last_cmd <= 0.100 + 1e-9
+    assert zero_at - last_cmd <= 0.080 + DT + 1e-9
     # the fade starts only after the 20 ms timeout: torque held until then
     assert all(o.torque == pytest.approx(-3.0) for t, o in outs if t - last_cmd <= 0.020 - 1e-9)
     # a linear, monotonic fade
@@ -503,9 +504,10 @@ class Checker:
                 env += c.ramp_rate * min(dt, 2 * DT)
                 assert abs(T) <= env + 1e-9, (T, env)
                 self.envelope = None if env >= self.cap else ("ramp", env)
-        # deadlines of the watchdogs, e-stop and liveliness loss (two steps of quantisation)
+        # deadlines of the watchdogs, e-stop and liveliness loss; q: one control period (the
+        # longest of the jittered 1 kHz steps) of quantisation: the step after the deadline
         if ok_clock:
-            q = 3 * 1.5 * DT
+            q = 1.5 * DT + 1e-9
             if t - self.last_assist > c.assist_timeout + c.fade_time + q:
                 assert T == 0.0, ("assistance silent", t - self.last_assist, T)
             if t - self.lost_at > c.fade_time + q and self.last_assist < self.lost_at:

@@ -15,10 +15,12 @@ Guarantees (whatever the inputs: NaN, inf, huge, stale, reordered, duplicated):
 * a magnitude *increase* is bounded by ``rise_rate * min(dt, RISE_DT_PERIODS * period)``:
   a stalled loop never turns the stall into a torque step (a decrease toward zero may use
   the whole elapsed time, so fades keep their deadline);
-* every engagement (start, assistance fresh again, override or ISO release, e-stop release,
-  restart) ramps in at most at ``ramp_rate`` (the ISO 11270 rise rate); after a restart of
-  the assistance or of the simulator (sequence number dropping back, liveliness token back)
-  and after an e-stop release the ramp starts from zero, each with a ``SafetyEvent``;
+* an engagement from zero ramps in at ``ramp_rate`` (the ISO 11270 rise rate): the first
+  one, and after any cut that brought the torque to zero (watchdog, override, ISO monitor);
+  after a restart of the assistance or of the simulator (sequence number dropping back,
+  liveliness token back) and after an e-stop release the torque first goes to zero and then
+  ramps in, each with a ``SafetyEvent`` saying so; a short cut that did not reach zero
+  resumes at the rise rate up to where the ramp was;
 * the assistance silent for more than ``assist_timeout`` (default 20 ms) fades
   the torque linearly to zero in at most ``fade_time`` (default 60 ms, so zero
   at the latest 80 ms after the last command);
@@ -378,7 +380,7 @@ class SafetySupervisor:
         self._pending: list[SafetyEvent] = []
         self.counters: dict[str, int] = {k: 0 for k in EVENT_KINDS}
         # ramp-in envelope |torque| <= _ramp (None: no ramp); _ramp_hold: wait for zero first
-        self._ramp: float | None = None
+        self._ramp: float | None = 0.0   # the first engagement ramps in from zero
         self._ramp_hold = False
         self._assist_down = False
         #: restarts detected per stream (sequence drop or liveliness back)
@@ -612,7 +614,7 @@ class SafetySupervisor:
             mode, target, rate = "lateral", 0.0, c.fade_rate
         else:
             mode, target, rate = "active", request, c.slew_rate
-        prev_mode, self._mode = self._mode, mode
+        self._mode = mode
         prev = self._torque
         # a stall must not become a torque step: an increase uses at most a few periods
         dt_rise = min(dt, RISE_DT_PERIODS * self.period)
@@ -622,9 +624,9 @@ class SafetySupervisor:
         target = max(-cap, min(cap, target))
         ramp_rate = math.inf
         if mode == "active":
-            if prev_mode != "active":
-                # every engagement ramps in; from zero when armed (restart, e-stop release)
-                self._ramp = abs(prev) if self._ramp is None else min(self._ramp, abs(prev))
+            # an engagement from zero (start, restart, e-stop release, or after any cut that
+            # reached zero) ramps in at ramp_rate; the envelope is frozen while cut, and a short
+            # cut that did not reach zero resumes at the rise rate up to the envelope
             if self._ramp is not None:
                 if self._ramp_hold:
                     if prev == 0.0:
@@ -650,6 +652,8 @@ class SafetySupervisor:
         self._torque = max(-cap, min(cap, new))
         if mode == "active" and self._ramp is not None and not self._ramp_hold and self._ramp >= cap:
             self._ramp = None  # ramp done: the cap and the slew limit bound the torque again
+        elif mode != "active" and self._torque == 0.0 and self._ramp != 0.0:
+            self._ramp, self._ramp_hold = 0.0, False  # cut down to zero: the re-engagement ramps
 
         if mode == "active":
             if mag_limited and not self._mag_limited:

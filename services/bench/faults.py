@@ -391,6 +391,11 @@ def assist_restart_trial(torque: float = 2.0, timeout: float = 30.0) -> dict:
             after = [(t, q) for t, q in rows if t_zero <= t <= t_back]
             t_nonzero = next(t for t, q in after if q != 0.0)
             restarts = events.wait("SERVICE_RESTART", t_kill, lambda e: len(e) >= 2, timeout)
+            during: dict[str, int] = {}
+            for t, k, src, _ in list(events.items):
+                if t_first <= t <= t_back:
+                    name = f"{events.kinds.Name(k)}/{src}"
+                    during[name] = during.get(name, 0) + 1
             return {
                 "fade_ms": (t_zero - t_kill) * 1e3,
                 "resume_ms": (t_back - t_first) * 1e3,       # first new command -> request reached
@@ -399,6 +404,7 @@ def assist_restart_trial(torque: float = 2.0, timeout: float = 30.0) -> dict:
                 "ramp_rate": SafetyConfig().ramp_rate,
                 "bounded": all(abs(q) <= abs(torque) + 1e-9 for _, q in rows if q is not None),
                 "restart_events": [r for _, _, _, r in restarts],
+                "events_during_resume": during,
             }
         finally:
             for p in reversed(procs):
