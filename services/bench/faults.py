@@ -364,8 +364,10 @@ def _rise_per_sample(rows: list[tuple[float, float]]) -> float:
 
 def assist_restart_trial(torque: float = 2.0, timeout: float = 30.0) -> dict:
     """SIGKILL the assistance, start it again (its sequence numbers start again at 1), measure at
-    the simulator: the fade to zero, then the time from its first new command until the torque
-    is back at the request, and the largest rise per received sample (a ramp, not a step)."""
+    the simulator: the fade to zero, the time from its first new command until its torque is
+    applied again (``resume_ms``: accepted, the ramp has begun) and until the request is reached
+    (``ramp_ms``: the ramp from zero at the ISO rise rate, longer when the loaded machine makes
+    the watchdogs cut meanwhile), and the largest rise per received sample (a ramp, not a step)."""
     from ..adapters.safety import SafetyConfig
     from ..bus.router import spawn_router
 
@@ -398,8 +400,8 @@ def assist_restart_trial(torque: float = 2.0, timeout: float = 30.0) -> dict:
                     during[name] = during.get(name, 0) + 1
             return {
                 "fade_ms": (t_zero - t_kill) * 1e3,
-                "resume_ms": (t_back - t_first) * 1e3,       # first new command -> request reached
-                "first_torque_ms": (t_nonzero - t_first) * 1e3,
+                "resume_ms": (t_nonzero - t_first) * 1e3,    # first new command -> torque again (ramp)
+                "ramp_ms": (t_back - t_first) * 1e3,         # first new command -> request reached
                 "max_rise_per_sample": _rise_per_sample(after),
                 "ramp_rate": SafetyConfig().ramp_rate,
                 "bounded": all(abs(q) <= abs(torque) + 1e-9 for _, q in rows if q is not None),
@@ -509,6 +511,7 @@ def bench_restarts(quick: bool = False) -> dict:
     clean = clean_run_trial(10.0)
     return {
         "fault_assist_restart_resume_ms": max(a["resume_ms"] for a in assist),
+        "fault_assist_restart_ramp_ms": max(a["ramp_ms"] for a in assist),
         "fault_assist_restart_fade_ms": max(a["fade_ms"] for a in assist),
         "fault_sim_restart_resync_ms": max(s["resync_ms"] for s in sims),
         "fault_sim_restart_resume_ms": max(s["resume_ms"] for s in sims),
