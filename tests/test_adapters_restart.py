@@ -21,9 +21,13 @@ from services.bench.faults import (
 
 PERIOD = 1e-3  # the adapter's default rate, 1 kHz
 RAMP = SafetyConfig().ramp_rate
-# one adapter step raises the torque by at most ramp_rate * RISE_DT_PERIODS periods; a sample
-# the simulator missed can make two steps appear as one
-MAX_RISE_PER_SAMPLE = 2 * RAMP * RISE_DT_PERIODS * PERIOD
+SLEW = SafetyConfig().slew_rate
+# how far above the ramp from zero (rate RAMP from the last zero sample) a simulator sample may
+# be: the datagrams' transit jitter (20 ms on this loaded machine) and two steps of 2 periods.
+# A step at the slew rate (the defect) is 9.5 times steeper and exceeds it within 3 ms.
+RAMP_SLACK = RAMP * 0.020 + 2 * RAMP * RISE_DT_PERIODS * PERIOD
+# no sample may rise by more than the rise rate over two periods, twice (a missed sample)
+MAX_RISE_PER_SAMPLE = 2 * SLEW * RISE_DT_PERIODS * PERIOD
 
 
 @pytest.mark.slow
@@ -32,7 +36,8 @@ def test_assistance_sigkill_restart_fades_then_ramps_back_within_1s():
     r = assist_restart_trial(torque)
     print(f"\nassistance restart: fade {r['fade_ms']:.1f} ms, torque again {r['resume_ms']:.1f} ms and request "
           f"reached {r['ramp_ms']:.1f} ms after the first new command, largest rise "
-          f"{r['max_rise_per_sample']:.4f} N m per sample; events {r['restart_events']}, "
+          f"{r['max_rise_per_sample']:.4f} N m per sample, above the ramp {r['ramp_excess']:.4f} N m; "
+          f"events {r['restart_events']}, "
           f"during the ramp {r['events_during_resume']}")
     assert r["fade_ms"] <= 100.0, r
     # accepted again (before the fix: locked out until its seq passed the old one, seconds)
@@ -40,6 +45,7 @@ def test_assistance_sigkill_restart_fades_then_ramps_back_within_1s():
     # through a ramp from zero at the ISO 11270 rise rate, not a step at the slew rate (the
     # request is reached 0.32 s after the first command when nothing cuts meanwhile; on a
     # loaded machine the watchdogs may cut during the ramp, which restarts from where it was)
+    assert r["ramp_excess"] <= RAMP_SLACK, r
     assert r["max_rise_per_sample"] <= MAX_RISE_PER_SAMPLE, r
     assert r["ramp_ms"] >= 0.9 * torque / RAMP * 1e3, r
     ev = r["restart_events"]
@@ -53,8 +59,10 @@ def test_simulator_restart_resyncs_within_500ms():
     torque = 1.0
     r = sim_restart_trial(torque)  # the adapter reads the newest of a burst: seq 1 or 2
     print(f"\nsimulator restart: resync {r['resync_ms']:.1f} ms, torque again {r['resume_ms']:.1f} ms, "
-          f"request reached {r['back_ms']:.1f} ms; events {r['restart_events']}")
+          f"request reached {r['back_ms']:.1f} ms, above the ramp {r['ramp_excess']:.4f} N m; "
+          f"events {r['restart_events']}")
     assert r["resync_ms"] <= 500.0 and r["resume_ms"] <= 500.0, r
+    assert r["ramp_excess"] <= RAMP_SLACK, r
     assert r["max_rise_per_sample"] <= MAX_RISE_PER_SAMPLE, r
     assert r["restart_events"] and "sequence restarted at" in r["restart_events"][0], r
     assert r["bounded"], r

@@ -23,6 +23,7 @@ everything it started.
 from __future__ import annotations
 
 import json
+import math
 import os
 import random
 import signal
@@ -362,6 +363,19 @@ def _rise_per_sample(rows: list[tuple[float, float]]) -> float:
     return max((abs(b) - abs(a) for (_, a), (_, b) in zip(rows, rows[1:])), default=0.0)
 
 
+def _ramp_excess(rows: list[tuple[float, float]], rate: float) -> float:
+    """Largest ``|q| - rate * (t - t0)`` [N m] over the rows, t0 the last row with zero torque
+    before it: how far the torque got above a ramp from zero at ``rate`` [N m/s] (<= 0 for a
+    ramp; a cut during the ramp freezes the supervisor's envelope, so this bound still holds)."""
+    t0, worst = None, -math.inf
+    for t, q in rows:
+        if q == 0.0:
+            t0 = t
+        elif t0 is not None:
+            worst = max(worst, abs(q) - rate * (t - t0))
+    return worst
+
+
 def assist_restart_trial(torque: float = 2.0, timeout: float = 30.0) -> dict:
     """SIGKILL the assistance, start it again (its sequence numbers start again at 1), measure at
     the simulator: the fade to zero, the time from its first new command until its torque is
@@ -403,6 +417,7 @@ def assist_restart_trial(torque: float = 2.0, timeout: float = 30.0) -> dict:
                 "resume_ms": (t_nonzero - t_first) * 1e3,    # first new command -> torque again (ramp)
                 "ramp_ms": (t_back - t_first) * 1e3,         # first new command -> request reached
                 "max_rise_per_sample": _rise_per_sample(after),
+                "ramp_excess": _ramp_excess(after, SafetyConfig().ramp_rate),
                 "ramp_rate": SafetyConfig().ramp_rate,
                 "bounded": all(abs(q) <= abs(torque) + 1e-9 for _, q in rows if q is not None),
                 "restart_events": [r for _, _, _, r in restarts],
@@ -419,6 +434,7 @@ def sim_restart_trial(torque: float = 1.0, timeout: float = 30.0) -> dict:
     """The simulator crashes (SIGKILL) and a new one starts (its UDP sequence back at 1, a new
     port): the time from its first datagram until it receives the adapter's datagrams again
     (resync) and until the assistance torque is applied again; the adapter's restart events."""
+    from ..adapters.safety import SafetyConfig
     from ..bus.router import spawn_router
 
     rig = f"simrestart{os.getpid()}{int(time.time() * 1e3) % 100000}"
@@ -449,6 +465,7 @@ def sim_restart_trial(torque: float = 1.0, timeout: float = 30.0) -> dict:
                 "resume_ms": (t_nonzero - t_start2) * 1e3,     # assistance torque applied again
                 "back_ms": (t_back - t_start2) * 1e3,          # request reached (after the ramp)
                 "max_rise_per_sample": _rise_per_sample(rows),
+                "ramp_excess": _ramp_excess([(t, q) for t, q in rows if t <= t_back], SafetyConfig().ramp_rate),
                 "restart_events": [r for _, _, src, r in restarts if src == "driver"],
                 "bounded": all(abs(q) <= abs(torque) + 1e-9 for _, q in rows1 + rows),
             }
