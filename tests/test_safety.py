@@ -650,3 +650,23 @@ def test_property_restart_never_locks_out(last, first, value):
     accepted = sup.on_assist(value, 0.001, first if first <= 1 or last - first > REORDER_WINDOW else 1)
     assert accepted
     assert [e.kind for e in sup.step(0.001).events] == ["SERVICE_RESTART"]
+
+
+def test_liveliness_back_after_the_first_commands_does_not_dip_the_ramp():
+    """The new incarnation's commands may arrive before its liveliness token: the ramp they
+    started goes on (no second fade), and the restart is still recorded."""
+    cfg = SafetyConfig()
+    sup = SafetySupervisor(cfg)
+    run_seq(sup, 0.0, 1.0, 2.0, seq0=500)
+    sup.assist_lost(1.0)
+    run_seq(sup, 1.001, 1.2, None, 0)
+    outs = run_seq(sup, 1.201, 1.3, 2.0, seq0=1)
+    before = sup.torque
+    assert 0.0 < before < 2.0
+    sup.assist_alive(1.3)
+    outs += run_seq(sup, 1.301, 1.8, 2.0, seq0=101)
+    ts = [o.torque for _, o in outs]
+    assert all(b >= a for a, b in zip(ts, ts[1:])), "the ramp dipped"
+    ev = events_of(outs, "SERVICE_RESTART")
+    assert len(ev) == 1 and "already ramp in from zero" in ev[0][1].reason
+    assert sup.torque == pytest.approx(2.0)

@@ -18,7 +18,8 @@ Each control step (``--rate`` Hz, default 1000; a UDP source steps on every data
    commands, event counts in ``detail``).
 
 The assistance's liveliness token (``alive/<--assistance>``) disappearing starts the fade at
-once (about 10 ms after a kill instead of the 20 ms watchdog). A ``SafetyCommand``
+once (about 10 ms after a kill instead of the 20 ms watchdog); the token back is a restarted
+assistance (``SERVICE_RESTART``), accepted from its seq 1 and ramped in from zero. A ``SafetyCommand``
 ``EMERGENCY_STOP`` on ``safety/command`` latches the e-stop and ``RELEASE`` clears it; the
 supervisor reports both as ``SafetyEvent`` (``EMERGENCY_STOP``, ``RESUMED`` with
 ``source = "command"``) on ``safety/event``. The adapter does not act on ``safety/event``.

@@ -536,11 +536,16 @@ class SafetySupervisor:
         if not self._assist_down:
             return
         self._assist_down = False
-        self._assist.seq = None
         self.restarts["assist"] += 1
-        self._arm_ramp()
+        if math.isfinite(self._assist.t):
+            # its first commands arrived before its token: already ramping in from zero
+            note = "restarted, its commands already ramp in from zero"
+        else:
+            self._assist.seq = None
+            self._arm_ramp()
+            note = "restarted, torque ramps in from zero"
         self._event(self._now if self._now is not None else math.nan, "SERVICE_RESTART",
-                    f"{reason}: restarted, torque ramps in from zero{self._ramp_note()}", source="assist")
+                    f"{reason}: {note}{self._ramp_note()}", source="assist")
 
     def emergency_stop(self, t: Any = None, reason: str = "emergency stop") -> None:
         """Latch an emergency stop: torque to zero at the full slew rate, held until cleared."""
