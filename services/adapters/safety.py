@@ -596,7 +596,8 @@ class SafetySupervisor:
                 s.stale = False
                 if s.reported:
                     s.reported = False
-                    self._event(nv, "RESUMED", f"{name} input fresh again", source=name)
+                    ramp = f"; torque ramps in from zero{self._ramp_note()}" if self._ramp == 0.0 else ""
+                    self._event(nv, "RESUMED", f"{name} input fresh again{ramp}", source=name)
             elif not fresh and not s.stale:
                 s.stale = True
                 s.reported = True
