@@ -377,7 +377,7 @@ def test_estop_release_ramps_in_from_zero_at_iso_rate_and_says_so():
 # the stated shares are not met (a strategy that stops exploring fails).
 #
 # Number of examples: 200 scenarios, median ~3700 steps (~0.7 M supervisor steps in all), take
-# ~12 s here (2 shared cores): enough that every segment kind occurs in well over a hundred
+# ~11 s here at load 6 on 2 cores (44 s at load 15), so a few tens of seconds in CI: enough that every segment kind occurs in well over a hundred
 # examples in many orders and configurations, and the shares below are measured over a sample
 # whose binomial standard deviation is ~3.5 points (thresholds >= 15 points below the measured
 # shares, so a pass is not luck and a strategy that stops exploring fails).
