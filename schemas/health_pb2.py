@@ -25,7 +25,7 @@ _sym_db = _symbol_database.Default()
 from schemas import header_pb2 as schemas_dot_header__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x14schemas/health.proto\x12\x0b\x65\x63opilot.v1\x1a\x14schemas/header.proto\"\xe1\x02\n\rServiceHealth\x12#\n\x06header\x18\x01 \x01(\x0b\x32\x13.ecopilot.v1.Header\x12\x0f\n\x07service\x18\x02 \x01(\t\x12/\n\x05state\x18\x03 \x01(\x0e\x32 .ecopilot.v1.ServiceHealth.State\x12\x0b\n\x03pid\x18\x04 \x01(\r\x12\x10\n\x08received\x18\x05 \x01(\x04\x12\x11\n\tpublished\x18\x06 \x01(\x04\x12\x15\n\rdecode_errors\x18\x07 \x01(\x04\x12\x12\n\nnon_finite\x18\x08 \x01(\x04\x12\x15\n\rsequence_gaps\x18\t \x01(\x04\x12\x10\n\x08restarts\x18\n \x01(\r\x12\x0e\n\x06\x64\x65tail\x18\x0b \x01(\t\"S\n\x05State\x12\x15\n\x11STATE_UNSPECIFIED\x10\x00\x12\x0c\n\x08STARTING\x10\x01\x12\t\n\x05READY\x10\x02\x12\x0c\n\x08\x44\x45GRADED\x10\x03\x12\x0c\n\x08STOPPING\x10\x04\x62\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x14schemas/health.proto\x12\x0b\x65\x63opilot.v1\x1a\x14schemas/header.proto\"\xf2\x02\n\rServiceHealth\x12#\n\x06header\x18\x01 \x01(\x0b\x32\x13.ecopilot.v1.Header\x12\x0f\n\x07service\x18\x02 \x01(\t\x12/\n\x05state\x18\x03 \x01(\x0e\x32 .ecopilot.v1.ServiceHealth.State\x12\x0b\n\x03pid\x18\x04 \x01(\r\x12\x10\n\x08received\x18\x05 \x01(\x04\x12\x11\n\tpublished\x18\x06 \x01(\x04\x12\x15\n\rdecode_errors\x18\x07 \x01(\x04\x12\x12\n\nnon_finite\x18\x08 \x01(\x04\x12\x15\n\rsequence_gaps\x18\t \x01(\x04\x12\x10\n\x08restarts\x18\n \x01(\r\x12\x0e\n\x06\x64\x65tail\x18\x0b \x01(\t\x12\x0f\n\x07\x64ropped\x18\x0c \x01(\x04\"S\n\x05State\x12\x15\n\x11STATE_UNSPECIFIED\x10\x00\x12\x0c\n\x08STARTING\x10\x01\x12\t\n\x05READY\x10\x02\x12\x0c\n\x08\x44\x45GRADED\x10\x03\x12\x0c\n\x08STOPPING\x10\x04\x62\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -33,7 +33,7 @@ _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'schemas.health_pb2', _globa
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
   _globals['_SERVICEHEALTH']._serialized_start=60
-  _globals['_SERVICEHEALTH']._serialized_end=413
-  _globals['_SERVICEHEALTH_STATE']._serialized_start=330
-  _globals['_SERVICEHEALTH_STATE']._serialized_end=413
+  _globals['_SERVICEHEALTH']._serialized_end=430
+  _globals['_SERVICEHEALTH_STATE']._serialized_start=347
+  _globals['_SERVICEHEALTH_STATE']._serialized_end=430
 # @@protoc_insertion_point(module_scope)

@@ -8,7 +8,7 @@ from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 DESCRIPTOR: _descriptor.FileDescriptor
 
 class ServiceHealth(_message.Message):
-    __slots__ = ("header", "service", "state", "pid", "received", "published", "decode_errors", "non_finite", "sequence_gaps", "restarts", "detail")
+    __slots__ = ("header", "service", "state", "pid", "received", "published", "decode_errors", "non_finite", "sequence_gaps", "restarts", "detail", "dropped")
     class State(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
         __slots__ = ()
         STATE_UNSPECIFIED: _ClassVar[ServiceHealth.State]
@@ -32,6 +32,7 @@ class ServiceHealth(_message.Message):
     SEQUENCE_GAPS_FIELD_NUMBER: _ClassVar[int]
     RESTARTS_FIELD_NUMBER: _ClassVar[int]
     DETAIL_FIELD_NUMBER: _ClassVar[int]
+    DROPPED_FIELD_NUMBER: _ClassVar[int]
     header: _header_pb2.Header
     service: str
     state: ServiceHealth.State
@@ -43,4 +44,5 @@ class ServiceHealth(_message.Message):
     sequence_gaps: int
     restarts: int
     detail: str
-    def __init__(self, header: _Optional[_Union[_header_pb2.Header, _Mapping]] = ..., service: _Optional[str] = ..., state: _Optional[_Union[ServiceHealth.State, str]] = ..., pid: _Optional[int] = ..., received: _Optional[int] = ..., published: _Optional[int] = ..., decode_errors: _Optional[int] = ..., non_finite: _Optional[int] = ..., sequence_gaps: _Optional[int] = ..., restarts: _Optional[int] = ..., detail: _Optional[str] = ...) -> None: ...
+    dropped: int
+    def __init__(self, header: _Optional[_Union[_header_pb2.Header, _Mapping]] = ..., service: _Optional[str] = ..., state: _Optional[_Union[ServiceHealth.State, str]] = ..., pid: _Optional[int] = ..., received: _Optional[int] = ..., published: _Optional[int] = ..., decode_errors: _Optional[int] = ..., non_finite: _Optional[int] = ..., sequence_gaps: _Optional[int] = ..., restarts: _Optional[int] = ..., detail: _Optional[str] = ..., dropped: _Optional[int] = ...) -> None: ...

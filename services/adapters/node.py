@@ -269,8 +269,11 @@ class AdapterNode:
         m.sequence_gaps = self.sub_assist.stats.sequence_gaps
         codec = getattr(self.src, "codec", None)
         bad = sum(codec.rejected.values()) if codec is not None else 0
+        m.dropped = getattr(self.src, "dropped", 0)   # source samples never published (UdpSource)
         m.state = health_pb2.ServiceHealth.READY if mode == "active" else health_pb2.ServiceHealth.DEGRADED
-        m.detail = f"mode={mode} bad_datagrams={bad} bad_commands={bad_commands} events={counters}"
+        drops = getattr(self.src, "drop_counts", None)
+        drops = f" dropped={drops()}" if drops is not None else ""
+        m.detail = f"mode={mode} bad_datagrams={bad} bad_commands={bad_commands} events={counters}{drops}"
 
     def run(self, stop: threading.Event) -> None:
         event_driven = getattr(self.src, "name", "") == "udp"

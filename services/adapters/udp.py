@@ -38,6 +38,7 @@ import select
 import socket
 import struct
 import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
@@ -61,6 +62,8 @@ MAX_CHANNELS = 4096
 IN_FIELDS = ("t", "driver_torque", "angle", "rate", "curvature", "s", "curvature_ahead", "ignore")
 OUT_FIELDS = ("torque", "t", "mode", "seq")
 #: Reasons a datagram is rejected (keys of :attr:`UdpCodec.rejected`).
+#: A sequence this far below the highest seen (or back to 1) is a sender restart (UdpSource accounting).
+RESTART_GAP = 1000
 REJECT_REASONS = ("short", "long", "magic", "version", "direction", "count", "non_finite", "reordered")
 
 
@@ -294,11 +297,20 @@ class UdpSource:
         ``"host:port"`` the adapter binds (port 0: any free port, see :attr:`address`).
     send_to : str or None
         ``"host:port"`` of the simulator; None: reply to the sender of the last valid datagram.
+    max_queue : int
+        Frames kept for the caller when it falls behind; older ones are dropped (counted).
+
+    Every datagram received is either returned by :meth:`read` (in arrival order, one per
+    call) or counted in :attr:`dropped`; datagrams the simulator sent that never arrived
+    (kernel buffer overflow, network) are counted from the sequence numbers.
     """
 
     name = "udp"
 
-    def __init__(self, cmap: ChannelMap, listen: str = "127.0.0.1:0", send_to: str | None = None) -> None:
+    def __init__(self, cmap: ChannelMap, listen: str = "127.0.0.1:0", send_to: str | None = None,
+                 max_queue: int = 1000) -> None:
+        if max_queue < 1:
+            raise InputError(f"udp max_queue must be >= 1, got {max_queue!r}")
         self.codec = UdpCodec(cmap)
         self.has_vehicle = cmap.has_vehicle
         self.has_road = cmap.has_road
@@ -307,6 +319,16 @@ class UdpSource:
         self._peer: tuple[str, int] | None = self._send_to
         self._sock: socket.socket | None = None
         self.sent = 0
+        self.max_queue = int(max_queue)
+        self._queue: deque[InputFrame] = deque()
+        self.datagrams = 0      # every datagram received from the socket
+        self.returned = 0       # frames handed to the caller by read()
+        self.invalid = 0        # decoded but failing InputFrame.check()
+        self.overflow = 0       # queued frames discarded: the caller fell max_queue behind, or close()
+        self._epoch_max = 0     # highest sequence seen since the last sender restart
+        self._epoch_count = 0   # datagrams with a readable header seen since then
+        self._lost_before = 0   # lost in earlier epochs
+        self.sender_restarts = 0
 
     @property
     def address(self) -> tuple[str, int]:
@@ -326,27 +348,91 @@ class UdpSource:
         s.setblocking(False)
         self._sock = s
 
-    def read(self, timeout: float) -> InputFrame | None:
-        """Drain the socket and return the newest valid frame (None if none within ``timeout`` s)."""
-        assert self._sock is not None, "open() first"
-        newest = None
-        deadline = time.monotonic() + max(0.0, timeout)
+    @property
+    def lost(self) -> int:
+        """Datagrams the simulator numbered but that never arrived (sequence gaps) [-]."""
+        return self._lost_before + max(0, self._epoch_max - self._epoch_count)
+
+    @property
+    def dropped(self) -> int:
+        """Datagrams never returned by :meth:`read`: rejected by the codec (by reason in
+        ``codec.rejected``), invalid frames, queue overflow, and lost in transit [-]."""
+        return sum(self.codec.rejected.values()) + self.invalid + self.overflow + self.lost
+
+    def drop_counts(self) -> dict[str, int]:
+        """The parts of :attr:`dropped`."""
+        return {"rejected": sum(self.codec.rejected.values()), "invalid": self.invalid,
+                "overflow": self.overflow, "lost": self.lost}
+
+    @property
+    def pending(self) -> int:
+        """Frames received and not yet returned."""
+        return len(self._queue)
+
+    def _count_seq(self, data: bytes) -> None:
+        """Sequence accounting on every datagram (malformed ones included: they used a sequence
+        number at the sender). A sequence far below the highest seen (or 1) is a sender
+        restart: a new epoch starts."""
+        if len(data) >= HEADER_SIZE and data[:4] == MAGIC:
+            seq = HEADER.unpack_from(data)[3]
+            if seq < self._epoch_max and (seq == 1 or self._epoch_max - seq > RESTART_GAP):
+                self._lost_before += max(0, self._epoch_max - self._epoch_count)
+                self._epoch_max = self._epoch_count = 0
+                self.sender_restarts += 1
+            if seq > self._epoch_max:
+                self._epoch_max = seq
+        self._epoch_count += 1   # an unreadable datagram still used a number at the sender
+
+    def _drain(self) -> None:
+        """Receive every datagram waiting in the socket into the queue (decoded, checked)."""
+        sock, q = self._sock, self._queue
         while True:
             try:
-                data, addr = self._sock.recvfrom(65536)
-            except BlockingIOError:
-                if newest is not None:
-                    return newest
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return None
-                select.select([self._sock], [], [], left)
-                continue
+                data, addr = sock.recvfrom(65536)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:   # e.g. ICMP port unreachable after a send to a gone simulator
+                log.debug("udp receive: %s", exc)
+                return
+            self.datagrams += 1
+            self._count_seq(data)
             f = self.codec.decode(data)
-            if f is not None:
-                newest = f
-                if self._send_to is None:
-                    self._peer = addr
+            if f is None:
+                continue
+            try:
+                f.check()
+            except InputError as exc:
+                self.invalid += 1
+                log.warning("udp frame ignored: %s", exc)
+                continue
+            if self._send_to is None:
+                self._peer = addr
+            q.append(f)
+            if len(q) > self.max_queue:
+                q.popleft()
+                self.overflow += 1
+
+    def read(self, timeout: float) -> InputFrame | None:
+        """The oldest frame not yet returned (None if none arrives within ``timeout`` s).
+
+        Drains the socket into a queue first, so every datagram is returned once, in order,
+        or counted in :attr:`dropped`.
+        """
+        assert self._sock is not None, "open() first"
+        self._drain()
+        if self._queue:
+            self.returned += 1
+            return self._queue.popleft()
+        deadline = time.monotonic() + max(0.0, timeout)
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return None
+            select.select([self._sock], [], [], left)
+            self._drain()
+            if self._queue:
+                self.returned += 1
+                return self._queue.popleft()
 
     def write(self, out: OutputFrame) -> None:
         """Send the bounded torque to the simulator (dropped until a peer is known)."""
@@ -365,5 +451,8 @@ class UdpSource:
         try:
             self.write(OutputFrame(torque=0.0, t=time.monotonic(), mode="estop"))
         finally:
+            self._drain()            # what arrived but will never be returned is counted as dropped
+            self.overflow += len(self._queue)
+            self._queue.clear()
             self._sock.close()
             self._sock = None

@@ -1,0 +1,272 @@
+"""labsim as a process, at 1 kHz, against the real adapter node and a router (all real processes).
+
+* it drives: y_CG not identically 0, driver torque correlated with the road curvature, the
+  assistance torque of a bus publisher reaches the simulator's column (measured in labsim's log);
+* the adapter publishes every datagram or counts it: published + dropped == sent (10 s at 1 kHz,
+  the sent count from labsim's own summary, published from the samples seen on the bus);
+* labsim's own torque watchdog: adapter killed -> 0 applied within the timeout;
+* a restart (SIGUSR2) starts the sequence at 1 again, a scenario reset (SIGUSR1) restarts the lap.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+MAP = REPO / "deploy" / "udp_channels.toml"
+
+ASSIST = r"""
+import sys, time
+from schemas import assist_pb2, vehicle_pb2
+from services.bus import keys
+from services.bus.config import open_session
+from services.bus.liveliness import declare_alive, wait_matching
+from services.bus.typed import TypedPublisher, TypedSubscriber
+rig, router, torque = sys.argv[1], sys.argv[2], float(sys.argv[3])
+s = open_session(router)
+def on_state(msg, key, ns):
+    pub.put(assist_pb2.AssistCommand(torque=torque, step=msg.step))
+pub = TypedPublisher(s, keys.assist_command(rig), assist_pb2.AssistCommand, sender="assistance")
+sub = TypedSubscriber(s, keys.vehicle_state(rig), vehicle_pb2.VehicleState, on_state)
+tok = declare_alive(s, rig, "assistance")
+wait_matching(pub, 20)
+print("READY", flush=True)
+while True:
+    time.sleep(1)
+"""
+
+
+def _env():
+    return {**os.environ, "PYTHONPATH": str(REPO)}
+
+
+def _readline(proc, prefix, timeout=30.0):
+    out: list[str] = []
+
+    def rd():
+        for line in proc.stdout:
+            if line.startswith(prefix):
+                out.append(line)
+                return
+
+    t = threading.Thread(target=rd, daemon=True)
+    t.start()
+    t.join(timeout)
+    assert out, f"no line starting with {prefix!r} within {timeout} s (exit code {proc.poll()})"
+    return out[0]
+
+
+def _stop(p):
+    if p is not None and p.poll() is None:
+        p.terminate()
+        try:
+            p.wait(5)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def read_log(path: Path) -> dict[str, np.ndarray]:
+    """labsim's step log as columns (a last line being written is skipped)."""
+    lines = path.read_text().splitlines()
+    head = lines[0].split(",")
+    rows = [ln.split(",") for ln in lines[1:]]
+    rows = [r for r in rows if len(r) == len(head)]
+    data = np.array(rows, dtype=float).reshape(-1, len(head))
+    return {h: data[:, i] for i, h in enumerate(head)}
+
+
+def _wait(pred, timeout, what):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        v = pred()
+        if v:
+            return v
+        time.sleep(0.02)
+    raise AssertionError(f"{what}: not within {timeout} s")
+
+
+class Rig:
+    """Router, adapter node and a bus observer in this process (vehicle/state steps, adapter health)."""
+
+    def __init__(self, rig: str) -> None:
+        from services.bus.router import spawn_router
+
+        self.rig = rig
+        self.router = spawn_router(rig=rig, lease_ms=1000)
+        self.procs: list[subprocess.Popen] = []
+        self.steps: list[int] = []
+        self.last_seq = 0
+        self.health = None
+        self.session = None
+
+    def start_adapter(self) -> int:
+        adapter = subprocess.Popen(
+            [sys.executable, "-m", "services.adapters.node", "--rig", self.rig, "--router", self.router.endpoint,
+             "--source", "udp", "--udp-listen", "127.0.0.1:0", "--channel-map", str(MAP)],
+            stdout=subprocess.PIPE, text=True, cwd=REPO, env=_env())
+        self.procs.append(adapter)
+        self.adapter = adapter
+        ready = _readline(adapter, "ecopilot-adapter ready")
+        return int(re.search(r"udp=[\d.]+:(\d+)", ready).group(1))
+
+    def observe(self) -> None:
+        from schemas import health_pb2, vehicle_pb2
+        from services.bus import keys
+        from services.bus.config import open_session
+        from services.bus.typed import TypedSubscriber
+
+        self.session = s = open_session(self.router.endpoint)
+
+        def on_state(msg, key, ns):
+            self.steps.append(msg.step)
+            self.last_seq = msg.header.seq
+
+        def on_health(msg, key, ns):
+            self.health = msg
+
+        self._subs = [TypedSubscriber(s, keys.vehicle_state(self.rig), vehicle_pb2.VehicleState, on_state),
+                      TypedSubscriber(s, keys.health(self.rig, "udp-adapter"), health_pb2.ServiceHealth, on_health)]
+        _wait(lambda: self.health is not None, 20, "adapter health seen")
+
+    def labsim(self, port: int, *extra: str, log: Path | None = None, summary: Path | None = None):
+        cmd = [sys.executable, "-m", "services.labsim", "--adapter", f"127.0.0.1:{port}", "--map", str(MAP),
+               "--rate", "1000", *extra]
+        if log:
+            cmd += ["--log", str(log)]
+        if summary:
+            cmd += ["--summary", str(summary)]
+        p = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, cwd=REPO, env=_env())
+        self.procs.append(p)
+        _readline(p, "labsim ready")
+        return p
+
+    def assistance(self, torque: float):
+        p = subprocess.Popen([sys.executable, "-c", ASSIST, self.rig, self.router.endpoint, str(torque)],
+                             stdout=subprocess.PIPE, text=True, cwd=REPO, env=_env())
+        self.procs.append(p)
+        _readline(p, "READY")
+        return p
+
+    def close(self) -> None:
+        for p in reversed(self.procs):
+            _stop(p)
+        if self.session is not None:
+            try:
+                self.session.close()
+            except Exception:
+                pass
+        self.router.stop()
+
+
+@pytest.fixture
+def rig(request):
+    r = Rig(f"labsim{os.getpid()}{request.node.name[-6:].replace('_', '')}")
+    yield r
+    r.close()
+
+
+@pytest.mark.slow
+def test_labsim_1khz_drives_and_the_adapter_publishes_every_datagram_or_counts_it(rig, tmp_path):
+    port = rig.start_adapter()
+    rig.observe()
+    rig.assistance(0.5)
+    log, summ = tmp_path / "labsim.csv", tmp_path / "summary.json"
+    sim = rig.labsim(port, "--duration", "10", "--track", "circuit", "--participant",
+                     str(REPO / "deploy" / "participants" / "P01.toml"), log=log, summary=summ)
+    assert sim.wait(60) == 0
+    s = json.loads(summ.read_text())
+    sent = s["sent"]
+    assert sent == 10000 and s["last_seq"] == 10000
+
+    def balanced():
+        h = rig.health
+        return h is not None and len(rig.steps) + h.dropped == sent and rig.last_seq == len(rig.steps)
+
+    _wait(balanced, 15, f"published + dropped == sent ({sent})")
+    published, dropped = len(rig.steps), rig.health.dropped
+    assert len(set(rig.steps)) == published, "a datagram published twice"
+    assert set(rig.steps) <= set(range(1, sent + 1))
+    print(f"\nlabsim 1 kHz 10 s: sent {sent}, published {published}, dropped {dropped} "
+          f"({rig.health.detail}); late steps {s['late_steps']}, max late {s['max_late_ms']:.2f} ms")
+
+    d = read_log(log)
+    assert d["seq"].size == sent
+    # it drives: the participant follows the road
+    assert np.max(np.abs(d["y_cg"])) > 1e-3
+    assert np.corrcoef(d["driver_torque"], d["curvature"])[0, 1] > 0.6
+    # the assistance torque reached the column (through the supervisor's ramp), never above 0.5
+    assert np.max(np.abs(d["assist_torque"])) <= 0.5 + 1e-12
+    assert np.mean(np.abs(d["assist_torque"][-2000:] - 0.5) < 1e-9) > 0.95
+
+
+@pytest.mark.slow
+def test_labsim_watchdog_zeroes_the_torque_when_the_adapter_dies(rig, tmp_path):
+    port = rig.start_adapter()
+    rig.assistance(0.8)
+    log = tmp_path / "labsim.csv"
+    sim = rig.labsim(port, "--torque-timeout", "0.05", log=log)
+
+    def steady():
+        try:
+            d = read_log(log)
+        except (IndexError, ValueError):
+            return False
+        return d["seq"].size > 500 and np.all(np.abs(d["assist_torque"][-200:] - 0.8) < 1e-9)
+
+    _wait(steady, 30, "assistance torque 0.8 N m applied at the simulator")
+    t_kill = time.monotonic()
+    rig.adapter.send_signal(signal.SIGKILL)
+    rig.adapter.wait(5)
+    _wait(lambda: read_log(log)["t_mono"][-1] > t_kill + 0.3, 10, "labsim logging after the kill")
+    sim.send_signal(signal.SIGTERM)
+    assert sim.wait(10) == 0
+    d = read_log(log)
+    after = d["t_mono"] > t_kill
+    t_zero = d["t_mono"][after & (d["assist_torque"] == 0.0)][0]
+    print(f"\nlabsim watchdog: zero {1e3 * (t_zero - t_kill):.1f} ms after the adapter kill (timeout 50 ms)")
+    assert t_zero - t_kill <= 0.05 + 0.01
+    assert np.all(d["assist_torque"][d["t_mono"] >= t_zero] == 0.0)
+
+
+@pytest.mark.slow
+def test_labsim_restart_starts_the_sequence_at_1_and_reset_restarts_the_lap(rig, tmp_path):
+    port = rig.start_adapter()
+    log = tmp_path / "labsim.csv"
+    sim = rig.labsim(port, log=log)
+
+    def rows(n):
+        try:
+            d = read_log(log)
+        except (IndexError, ValueError):
+            return None
+        return d if d["seq"].size > n else None
+
+    d = _wait(lambda: rows(300), 30, "300 steps")
+    n0 = d["seq"].size
+    sim.send_signal(signal.SIGUSR1)            # scenario reset: lap restarts, sequence goes on
+    d = _wait(lambda: (r := rows(n0 + 300)) is not None and np.any(np.diff(r["s"][n0:]) < 0) and r, 10,
+              "lap restart")
+    seq, s = d["seq"], d["s"]
+    i = n0 + int(np.flatnonzero(np.diff(s[n0:]) < 0)[0]) + 1
+    assert s[i] == 0.0 and np.all(np.diff(seq) == 1)
+    n1 = seq.size
+    sim.send_signal(signal.SIGUSR2)            # simulator restart: sequence starts at 1 again
+    d = _wait(lambda: (r := rows(n1 + 300)) is not None and np.any(r["seq"][n1:] == 1) and r, 10,
+              "sequence restart")
+    j = n1 + int(np.flatnonzero(d["seq"][n1:] == 1)[0])
+    assert d["seq"][j - 1] > 300 and d["s"][j] == 0.0 and d["t_sim"][j] == 0.0
+    assert np.all(np.diff(d["seq"][j:]) == 1)
+    sim.send_signal(signal.SIGTERM)
+    assert sim.wait(10) == 0
