@@ -1,6 +1,12 @@
 #!/usr/bin/env python3
 """Reference simulator side of the ecopilot UDP adapter (format version 1). Adapt it to your simulator.
 
+This is an example of the datagram format, not a simulator: its toy vehicle keeps lane offset
+and heading at 0 and its driver torque ignores the road. For realistic tests (a vehicle on a
+track driven by a virtual participant, real-time at up to 1 kHz, its own torque watchdog, a
+log of the torque applied at the column) use labsim: ``python -m services.labsim --adapter
+127.0.0.1:8192`` (services/labsim/README.md). ``deploy/udp_example.c`` is the same codec in C.
+
 Standard library only, so it can be copied next to a simulator plug-in. It
 
 * reads the same channel map as the adapter (``deploy/udp_channels.toml``),

@@ -25,10 +25,11 @@ bound, and at the end ``labsim done {json}`` (the summary, also written to ``--s
 
 ``--log FILE.csv`` writes one row per step (flushed every 0.1 s)::
 
-    seq,t_sim,t_mono,assist_torque,assist_received,driver_torque,y_cg,curvature,s,late
+    seq,t_sim,t_mono,assist_torque,assist_received,rx_age,driver_torque,y_cg,curvature,s,late
 
 ``assist_torque`` is the torque applied at the simulator over the step [N m] (after the
 watchdog and the bound), ``assist_received`` the last torque received (before them),
+``rx_age`` the time since that torque arrived [s] (-1: none yet),
 ``t_mono`` the step's end on the monotonic clock [s], ``seq`` the datagram sequence of the step.
 """
 
@@ -50,7 +51,7 @@ from ..road.tracks import get_track
 from .core import LabSimCore, Participant, SimCodec, TorqueWatchdog, check_map
 
 SPIN_S = 2e-4
-LOG_HEADER = "seq,t_sim,t_mono,assist_torque,assist_received,driver_torque,y_cg,curvature,s,late\n"
+LOG_HEADER = "seq,t_sim,t_mono,assist_torque,assist_received,rx_age,driver_torque,y_cg,curvature,s,late\n"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -182,7 +183,8 @@ class LabSim:
             now = time.monotonic()
             tq = self.wd.applied(now)
             if log is not None:
-                log.write(f"{codec.seq},{o['t']:.6f},{now:.6f},{tq:.9g},{self.last_rx:.9g},"
+                age = now - self.wd.t_last if self.wd.t_last is not None else -1.0
+                log.write(f"{codec.seq},{o['t']:.6f},{now:.6f},{tq:.9g},{self.last_rx:.9g},{age:.6f},"
                           f"{o['driver_torque']:.9g},{o['vehicle.lateral_offset_cg']:.9g},"
                           f"{o['curvature']:.9g},{o['s']:.4f},{int(late)}\n")
                 if now >= next_flush:
