@@ -23,7 +23,6 @@ direction 1), and :func:`run_offline` (lockstep run with a given assistance).
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import struct
 from dataclasses import dataclass
@@ -388,7 +387,3 @@ def run_offline(core: LabSimCore, n: int, assist: Callable[[dict[str, float]], f
         core.step(a)
     return out
 
-
-def replace_driver(p: Participant, **changes: Any) -> Participant:
-    """A copy of ``p`` with driver parameters changed (names checked)."""
-    return dataclasses.replace(p, driver=p.driver.replace(**changes))
