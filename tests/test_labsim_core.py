@@ -43,6 +43,20 @@ def test_offline_lockstep_matches_the_in_process_cosimulation(dt, pfile):
     assert np.corrcoef(r["driver_torque"], r["curvature"])[0, 1] > 0.6
 
 
+@pytest.mark.shared
+def test_offline_on_the_livic_track_matches_the_cosimulation(livic_path):
+    p = Participant.from_toml(PARTICIPANTS[0])
+    track = get_track(livic_path)
+    n = 6000
+    r = run_offline(LabSimCore(track, 18.0, 0.01, p), n)
+    sim = simulate(Scenario(track=track, speed=18.0, dt=0.01, duration=n * 0.01, driver=p.driver, delay="exact",
+                            scheme="cosim", remnant_rms=p.remnant_rms, remnant_cutoff_hz=p.remnant_cutoff_hz,
+                            seed=p.seed), force_steps=True)
+    for key in ("driver_torque", "lateral_offset_cg", "steering_angle"):
+        assert np.max(np.abs(r[key] - sim[key])) <= 1e-11 * max(1.0, float(np.max(np.abs(sim[key])))), key
+    assert np.corrcoef(r["driver_torque"], r["curvature"])[0, 1] > 0.6
+
+
 def test_offline_with_a_torque_law_matches_the_cosimulation_loop():
     """A constant assistance torque: the column sees driver + assistance exactly as the cosim does."""
     track = get_track("bend")

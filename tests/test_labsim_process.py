@@ -141,9 +141,10 @@ class Rig:
                       TypedSubscriber(s, keys.health(self.rig, "udp-adapter"), health_pb2.ServiceHealth, on_health)]
         _wait(lambda: self.health is not None, 20, "adapter health seen")
 
-    def labsim(self, port: int, *extra: str, log: Path | None = None, summary: Path | None = None):
+    def labsim(self, port: int, *extra: str, log: Path | None = None, summary: Path | None = None,
+               rate: int = 1000):
         cmd = [sys.executable, "-m", "services.labsim", "--adapter", f"127.0.0.1:{port}", "--map", str(MAP),
-               "--rate", "1000", *extra]
+               "--rate", str(rate), *extra]
         if log:
             cmd += ["--log", str(log)]
         if summary:
@@ -181,7 +182,7 @@ class Rig:
 
 @pytest.fixture
 def rig(request):
-    r = Rig(f"labsim{os.getpid()}{request.node.name[-6:].replace('_', '')}")
+    r = Rig(f"labsim{os.getpid()}" + re.sub(r"[^A-Za-z0-9]", "", request.node.name)[-10:])
     yield r
     r.close()
 
@@ -298,10 +299,12 @@ def test_labsim_watchdog_zeroes_the_torque_when_the_adapter_dies(rig, tmp_path):
 
 
 @pytest.mark.slow
-def test_labsim_restart_starts_the_sequence_at_1_and_reset_restarts_the_lap(rig, tmp_path):
+@pytest.mark.parametrize("rate", [1000, 100])
+def test_labsim_restart_starts_the_sequence_at_1_and_reset_restarts_the_lap(rig, tmp_path, rate):
     port = rig.start_adapter()
+    rig.observe()
     log = tmp_path / "labsim.csv"
-    sim = rig.labsim(port, log=log)
+    sim = rig.labsim(port, log=log, rate=rate)
 
     def rows(n):
         try:
@@ -325,5 +328,7 @@ def test_labsim_restart_starts_the_sequence_at_1_and_reset_restarts_the_lap(rig,
     j = n1 + int(np.flatnonzero(d["seq"][n1:] == 1)[0])
     assert d["seq"][j - 1] > 300 and d["s"][j] == 0.0 and d["t_sim"][j] == 0.0
     assert np.all(np.diff(d["seq"][j:]) == 1)
+    assert np.all(np.diff(d["t_sim"][:j]) == pytest.approx(1.0 / rate))   # simulator time: k / rate
+    _wait(lambda: len(rig.steps) > 100, 10, "the adapter publishing labsim's samples")
     sim.send_signal(signal.SIGTERM)
     assert sim.wait(10) == 0
