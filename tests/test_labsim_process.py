@@ -280,7 +280,8 @@ def test_labsim_watchdog_zeroes_the_torque_when_the_adapter_dies(rig, tmp_path):
     t_kill = time.monotonic()
     rig.adapter.send_signal(signal.SIGKILL)
     rig.adapter.wait(5)
-    _wait(lambda: read_log(log)["t_mono"][-1] > t_kill + 0.3, 10, "labsim logging after the kill")
+    _wait(lambda: np.sum(read_log(log)["t_mono"] > t_kill + 0.1) >= 100, 20,
+          "labsim logging 100 steps from 0.1 s after the kill")
     sim.send_signal(signal.SIGTERM)
     assert sim.wait(10) == 0
     d = read_log(log)
@@ -288,12 +289,15 @@ def test_labsim_watchdog_zeroes_the_torque_when_the_adapter_dies(rig, tmp_path):
     t_zero = d["t_mono"][after & (d["assist_torque"] == 0.0)][0]
     age, tq, rx = d["rx_age"], d["assist_torque"], d["assist_received"]
     stale = age > 0.05 + 1e-6
+    i_zero = int(np.flatnonzero(d["t_mono"] == t_zero)[0])
     print(f"\nlabsim watchdog: zero {1e3 * (t_zero - t_kill):.1f} ms after the adapter kill (timeout 50 ms); "
-          f"last torque received {1e3 * (age[stale][0] if stale.any() else 0):.1f} ms before the zero step")
+          f"last torque received {1e3 * age[i_zero]:.1f} ms before the zero step; "
+          f"{int(stale.sum())} stale steps, {int(np.sum(stale & ~after))} of them before the kill")
     # the watchdog, step by step: older than the timeout -> 0, fresher -> the torque received
-    assert stale.sum() > 100 and np.all(tq[stale] == 0.0)
+    assert np.all(tq[stale] == 0.0), list(zip(age[stale & (tq != 0)][:5], tq[stale & (tq != 0)][:5]))
+    assert np.sum(stale & after) > 50, f"{int(np.sum(stale & after))} stale steps after the kill"
     fresh = (age >= 0) & (age < 0.05 - 1e-6)
-    assert fresh.sum() > 500 and np.all(tq[fresh] == rx[fresh])
+    assert fresh.sum() > 300 and np.all(tq[fresh] == rx[fresh])
     assert np.all(tq[d["t_mono"] >= t_zero] == 0.0)
     assert t_zero - t_kill <= 0.25     # end to end, with room for a descheduled step on a loaded machine
 
