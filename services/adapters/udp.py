@@ -62,8 +62,6 @@ MAX_CHANNELS = 4096
 IN_FIELDS = ("t", "driver_torque", "angle", "rate", "curvature", "s", "curvature_ahead", "ignore")
 OUT_FIELDS = ("torque", "t", "mode", "seq")
 #: Reasons a datagram is rejected (keys of :attr:`UdpCodec.rejected`).
-#: A sequence this far below the highest seen (or back to 1) is a sender restart (UdpSource accounting).
-RESTART_GAP = 1000
 REJECT_REASONS = ("short", "long", "magic", "version", "direction", "count", "non_finite", "reordered")
 
 
@@ -284,6 +282,10 @@ def parse_endpoint(text: str, field: str) -> tuple[str, int]:
     if not sep or not host or not 0 <= p <= 65535:
         raise InputError(f"{field} must be 'host:port', got {text!r}")
     return host, p
+
+
+#: A sequence this far below the highest seen (or back to 1) is a sender restart (UdpSource accounting).
+RESTART_GAP = 1000
 
 
 class UdpSource:
