@@ -24,5 +24,7 @@ simulate: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
+# the bench extra: SIPPY (sippy-unipi), the identification baseline of `ecopilot bench`
 bench: $(STAMP)
+	$(BIN)/pip install --quiet -e ".[test,bench]"
 	$(BIN)/ecopilot bench --json out/bench.json

@@ -1,0 +1,1 @@
+"""Result JSON under ``docs/results/`` and the README blocks generated from it (``ecopilot results``)."""

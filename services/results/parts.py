@@ -1,0 +1,178 @@
+"""Result parts: each one is a JSON file under ``docs/results/`` and the function that refreshes it.
+
+A part runs the rooms' own public functions or the ``ecopilot`` commands (in a subprocess, so the
+numbers are the ones a user gets) and stores what they return, with the command line that gives
+it, the date and the git revision. Nothing here computes a figure itself.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+from typing import Callable
+
+from ..errors import InputError
+from ..jsonio import json_safe
+
+REPO = Path(__file__).resolve().parents[2]
+RESULTS = REPO / "docs" / "results"
+
+
+def _revision() -> str | None:
+    try:
+        return subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, timeout=10).stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def _stamp(command: str, data: dict) -> dict:
+    return {"command": command, "generated_utc": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+            "revision": _revision(), **data}
+
+
+def _cli(*args: str, timeout: float = 3600.0) -> None:
+    """Run ``python -m services.cli ARGS`` with this tree's code; raise with its stderr on failure."""
+    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    r = subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=REPO, env=env, capture_output=True,
+                       text=True, timeout=timeout)
+    if r.returncode != 0:
+        raise RuntimeError(f"ecopilot {' '.join(args)} failed ({r.returncode}): {r.stderr.strip()[-2000:]}")
+
+
+def _sim(args: list[str]) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "sim.json"
+        _cli("simulate", *args, "--json", str(out))
+        return json.loads(out.read_text())
+
+
+def _livic(shared: Path) -> Path:
+    p = shared / "data" / "tracks" / "livic_satory.csv"
+    if not p.is_file():
+        raise InputError(f"--shared: {shared} has no data/tracks/livic_satory.csv (the LIVIC track)")
+    return p
+
+
+# --------------------------------------------------------------------------- refreshers
+
+def refresh_ident_orders(shared: Path) -> dict:
+    from ..identification.experiments import fit_by_order
+
+    rows = fit_by_order(track="circuit", speed=18.0, orders=range(1, 7))
+    return _stamp("python -m services.identification.experiments orders 18",
+                  {"track": "circuit", "speed": 18.0, "driver": "nominal", "rows": rows})
+
+
+def refresh_ident_second(shared: Path) -> dict:
+    from ..identification.experiments import second_experiment
+
+    return _stamp("python -m services.identification.experiments second", second_experiment(orders=(2, 3, 4)))
+
+
+def refresh_ident_bench(shared: Path) -> dict:
+    from ..identification.bench import bench_identification, covariance_check, scaling
+
+    seeds = [{k: v for k, v in bench_identification(10.0, seed=s, sippy=False).items()
+              if k in ("minutes", "samples", "wall_s", "pole_error_percent", "zero_error_percent")} | {"seed": s}
+             for s in (0, 1, 2)]
+    return _stamp("services.identification.bench: bench_identification(10, seed) for seeds 0-2, "
+                  "covariance_check(20), scaling((1, 10, 60))",
+                  {"seeds": seeds, "covariance": covariance_check(runs=20), "scaling": scaling((1, 10, 60))})
+
+
+def refresh_simulate(shared: Path) -> dict:
+    livic = str(_livic(shared))
+    forms = []
+    for label, delay, scheme in (("Pade, monolithic", "pade", "monolithic"),
+                                 ("exact delay, monolithic", "exact", "monolithic"),
+                                 ("exact delay, cosim", "exact", "cosim")):
+        forms.append({"label": label, "delay": delay, "scheme": scheme,
+                      "indicators": _sim(["--track", livic, "--speed", "18", "--assist", "none",
+                                          "--delay", delay, "--scheme", scheme])})
+    circuit = {law: _sim(["--track", "circuit", "--assist", law, "--remnant", "0.2", "--seed", "1"])
+               for law in ("none", "shared_tuned")}
+    return _stamp("ecopilot simulate --track LIVIC --speed 18 --assist none --delay D --scheme S; "
+                  "ecopilot simulate --track circuit --assist none|shared_tuned --remnant 0.2 --seed 1",
+                  {"livic_driver_alone": forms, "circuit_remnant_seed1": circuit})
+
+
+def refresh_assistance(shared: Path) -> dict:
+    livic = str(_livic(shared))
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "compare.json"
+        _cli("compare", "--track", livic, "--json", str(out), "--plots", str(REPO / "docs" / "figures"))
+        data = json.loads(out.read_text())
+    data["track"] = "livic_satory.csv"
+    return _stamp("ecopilot compare --track ../shared/data/tracks/livic_satory.csv "
+                  "--json docs/results/assistance_compare.json --plots docs/figures", data)
+
+
+def _bench(*args: str) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "bench.json"
+        _cli("bench", *args, "--json", str(out))
+        return json.loads(out.read_text())
+
+
+def refresh_bench(shared: Path) -> dict:
+    try:
+        load = os.getloadavg()
+    except OSError:
+        load = None
+    data = _bench()
+    return _stamp("ecopilot bench --json out/bench.json", {"load_average_before": load, **data})
+
+
+def refresh_bench_rt(shared: Path) -> dict:
+    data = _bench("--rt-priority", "20", "--only", "bench_loop", "bench_lockstep")
+    return _stamp("ecopilot bench --rt-priority 20 --only bench_loop bench_lockstep --json out/bench_rt.json", data)
+
+
+def refresh_demo(shared: Path) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        _cli("demo", "--out", tmp)
+        data = json.loads((Path(tmp) / "summary.json").read_text())
+    data.pop("recording", None)   # a path in a temporary directory
+    return _stamp("ecopilot demo --out out/demo", data)
+
+
+#: part name -> (JSON file under docs/results, refresher, rough wall time)
+PARTS: dict[str, tuple[str, Callable[[Path], dict], str]] = {
+    "ident_orders": ("ident_orders.json", refresh_ident_orders, "1-2 min"),
+    "ident_second": ("ident_second.json", refresh_ident_second, "1 min"),
+    "ident_bench": ("ident_bench.json", refresh_ident_bench, "1 min"),
+    "simulate": ("simulate.json", refresh_simulate, "1 min"),
+    "assistance": ("assistance_compare.json", refresh_assistance, "3-5 min"),
+    "bench": ("bench.json", refresh_bench, "6-10 min"),
+    "bench_rt": ("bench_rt.json", refresh_bench_rt, "2-3 min"),
+    "demo": ("demo_summary.json", refresh_demo, "1 min"),
+}
+
+
+def load(part: str, root: Path = REPO) -> dict:
+    """The committed JSON of ``part`` (``InputError`` naming the file when it is missing or unreadable)."""
+    path = root / "docs" / "results" / PARTS[part][0]
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise InputError(f"{path}: missing; run `ecopilot results render --refresh {part}`") from None
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{path}: not JSON ({exc})") from None
+
+
+def refresh(part: str, shared: Path, root: Path = REPO) -> Path:
+    """Re-run ``part`` and write its JSON under ``root/docs/results``; returns the path."""
+    if part not in PARTS:
+        raise InputError(f"--refresh: unknown part {part!r}; known: {', '.join(PARTS)}")
+    name, fn, _ = PARTS[part]
+    data = fn(shared)
+    path = root / "docs" / "results" / name
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(json_safe(data), indent=1) + "\n")
+    return path
