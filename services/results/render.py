@@ -24,8 +24,10 @@ from .parts import REPO, load
 #: Markdown files that may hold blocks (relative to the repository root).
 DOC_GLOBS = ("README.md", "services/*/README.md", "docs/*.md")
 
-BLOCK_RE = re.compile(r"<!-- results:([A-Za-z0-9_]+) -->\n(.*?)<!-- /results -->", re.S)
-OPEN_RE = re.compile(r"<!-- results:([A-Za-z0-9_]+) -->")
+#: markers stand alone on their line (a marker quoted in prose or indented code is not one)
+BLOCK_RE = re.compile(r"^<!-- results:([A-Za-z0-9_]+) -->\n(.*?)^<!-- /results -->$", re.S | re.M)
+OPEN_RE = re.compile(r"^<!-- results:([A-Za-z0-9_]+) -->$", re.M)
+CLOSE_RE = re.compile(r"^<!-- /results -->$", re.M)
 
 
 # --------------------------------------------------------------------------- formatting helpers
@@ -40,7 +42,8 @@ def f(v, fmt: str = ".3f") -> str:
 def span(values, fmt: str = ".3f", unit: str = "") -> str:
     """``a-b`` over ``values`` (``a`` alone when they print the same)."""
     lo, hi = format(min(values), fmt), format(max(values), fmt)
-    return (lo if lo == hi else f"{lo}-{hi}") + unit
+    sep = " to " if lo.startswith("-") or hi.startswith("-") or fmt.startswith("+") else "-"
+    return (lo if lo == hi else f"{lo}{sep}{hi}") + unit
 
 
 def _table(head: list[str], rows: list[list[str]], align: str = "---:") -> str:
@@ -346,7 +349,7 @@ def bench_table(d: dict) -> str:
     b = d["bench"]
     rt = d.get("bench_rt")
     rows = [
-        ["simulator, LIVIC or circuit, dt 10 ms (`sim_realtime_factor_dt10ms`)", _b(b, "sim_realtime_factor_dt10ms", ".0f", "x real time"),
+        [f"simulator, {Path(str(b.get('sim_track', ''))).name or '?'}, dt 10 ms (`sim_realtime_factor_dt10ms`)", _b(b, "sim_realtime_factor_dt10ms", ".0f", "x real time"),
          "plain loop over the same discretisation " + _b(b, "sim_step_loop_realtime_factor_dt10ms", ".0f", "x"), ">= 1000x"],
         ["simulator, dt 1 ms (`sim_realtime_factor_dt1ms`)", _b(b, "sim_realtime_factor_dt1ms", ".0f", "x"),
          "plain loop " + _b(b, "sim_step_loop_realtime_factor_dt1ms", ".0f", "x"), ""],
@@ -366,11 +369,11 @@ def bench_table(d: dict) -> str:
          "p99 <= 1 ms, <= 1.5x floor"],
     ]
     if rt:
-        rows.append([f"same, `--rt-priority {rt.get('rt_priority')}` (`docs/results/bench_rt.json`)", "p50 "
+        rows.append([f"same, `--rt-priority {rt.get('rt_priority')}` (SCHED_FIFO on vehicle, driver, assistance and the floor; `docs/results/bench_rt.json`)", "p50 "
                      + _b(rt, "loop_rtt_p50_ms", ".2f") + ", p99 " + _b(rt, "loop_rtt_p99_ms", ".2f") + ", max "
                      + _b(rt, "loop_rtt_max_ms", ".1f") + " ms, " + _b(rt, "loop_lost", "d") + " lost",
                      "ping-pong p50 " + _b(rt, "zenoh_floor_rtt_p50_ms", ".2f") + ", p99 " + _b(rt, "zenoh_floor_rtt_p99_ms", ".2f") + " ms", ""])
-    rows.append(["lockstep with recorder and metrics, default scheduling (`lockstep_steps_per_s`)",
+    rows.append([f"lockstep with recorder and metrics (nice {b.get('lockstep_observer_nice')}), default scheduling (`lockstep_steps_per_s`)",
                  _b(b, "lockstep_steps_per_s", ".0f", " steps/s"), "", ">= 2000"])
     if rt:
         rows.append([f"same, `--rt-priority {rt.get('rt_priority')}`", _b(rt, "lockstep_steps_per_s", ".0f", " steps/s"), "", ""])
@@ -434,9 +437,10 @@ def render_text(text: str, label: str, root: Path = REPO, cache: dict | None = N
     """``text`` with every block re-rendered, and the names of the blocks whose text changed."""
     opened = OPEN_RE.findall(text)
     closed = BLOCK_RE.findall(text)
-    if len(opened) != len(closed) or text.count("<!-- /results -->") != len(closed):
+    n_close = len(CLOSE_RE.findall(text))
+    if len(opened) != len(closed) or n_close != len(closed):
         raise InputError(f"{label}: a `<!-- results:NAME -->` block is not closed by `<!-- /results -->` "
-                         f"({len(opened)} opened, {text.count('<!-- /results -->')} closed)")
+                         f"({len(opened)} opened, {n_close} closed)")
     changed: list[str] = []
 
     def sub(m: re.Match) -> str:
@@ -468,7 +472,7 @@ def render_all(root: Path = REPO, check: bool = False) -> list[str]:
     problems = []
     for path in doc_files(root):
         text = path.read_text()
-        if "<!-- results:" not in text:
+        if not OPEN_RE.search(text) and not CLOSE_RE.search(text):
             continue
         rel = path.relative_to(root)
         new, changed = render_text(text, str(rel), root, cache)
