@@ -31,9 +31,18 @@ def _revision() -> str | None:
         return None
 
 
-def _stamp(command: str, data: dict) -> dict:
+def _load() -> list[float] | None:
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return None
+
+
+def _stamp(command: str, data: dict, load: list[float] | None = None) -> dict:
+    """``data`` with the command that made it, the date, the git revision and the load average
+    (1, 5, 15 min) when it started: timings on a shared machine depend on it."""
     return {"command": command, "generated_utc": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
-            "revision": _revision(), **data}
+            "revision": _revision(), "load_average_before": load, **data}
 
 
 def _cli(*args: str, timeout: float = 3600.0) -> None:
@@ -78,12 +87,13 @@ def refresh_ident_second(shared: Path) -> dict:
 def refresh_ident_bench(shared: Path) -> dict:
     from ..identification.bench import bench_identification, covariance_check, scaling
 
+    load = _load()
     seeds = [{k: v for k, v in bench_identification(10.0, seed=s, sippy=False).items()
               if k in ("minutes", "samples", "wall_s", "pole_error_percent", "zero_error_percent")} | {"seed": s}
              for s in (0, 1, 2)]
     return _stamp("services.identification.bench: bench_identification(10, seed) for seeds 0-2, "
                   "covariance_check(20), scaling((1, 10, 60))",
-                  {"seeds": seeds, "covariance": covariance_check(runs=20), "scaling": scaling((1, 10, 60))})
+                  {"seeds": seeds, "covariance": covariance_check(runs=20), "scaling": scaling((1, 10, 60))}, load)
 
 
 def refresh_simulate(shared: Path) -> dict:
@@ -121,17 +131,14 @@ def _bench(*args: str) -> dict:
 
 
 def refresh_bench(shared: Path) -> dict:
-    try:
-        load = os.getloadavg()
-    except OSError:
-        load = None
-    data = _bench()
-    return _stamp("ecopilot bench --json out/bench.json", {"load_average_before": load, **data})
+    load = _load()
+    return _stamp("ecopilot bench --json out/bench.json", _bench(), load)
 
 
 def refresh_bench_rt(shared: Path) -> dict:
+    load = _load()
     data = _bench("--rt-priority", "20", "--only", "bench_loop", "bench_lockstep")
-    return _stamp("ecopilot bench --rt-priority 20 --only bench_loop bench_lockstep --json out/bench_rt.json", data)
+    return _stamp("ecopilot bench --rt-priority 20 --only bench_loop bench_lockstep --json out/bench_rt.json", data, load)
 
 
 def refresh_demo(shared: Path) -> dict:

@@ -102,6 +102,11 @@ def ident_second(d: dict) -> str:
     return text
 
 
+def _load_text(data: dict) -> str:
+    load = data.get("load_average_before")
+    return f", load average {load[0]:.1f} at the start" if load else ""
+
+
 def ident_bench(d: dict) -> str:
     b, ib = d["bench"], d["ident_bench"]
     seeds = ib["seeds"]
@@ -110,12 +115,12 @@ def ident_bench(d: dict) -> str:
     naive = [1 - n / m for n, m in zip(cov["naive_sd_a"], cov["mc_sd_a"])]
     text = (f"10 min of data at 100 Hz identified in {span([s['wall_s'] for s in seeds], '.2f')} s with pole errors "
             f"{span([s['pole_error_percent'] for s in seeds], '.2f')} % over seeds 0-2 "
-            f"(`docs/results/ident_bench.json`). In the latest bench run "
+            f"(`docs/results/ident_bench.json`{_load_text(ib)}). In the latest bench run "
             f"(`docs/results/bench.json`): {f(b.get('ident_wall_s_600s_100hz'), '.2f')} s, poles within "
             f"{f(b.get('ident_pole_error_pct'), '.2f')} %")
     if b.get("sippy_wall_s") is not None:
-        text += (f"; SIPPY's discrete OE on the same data took {b['sippy_wall_s']:.0f} s and missed the poles by "
-                 f"{f(b.get('sippy_pole_error_pct'), '.1f')} %")
+        text += (f"; SIPPY's discrete OE on the same data took {b['sippy_wall_s']:.0f} s, its worst output's poles "
+                 f"off by {f(b.get('sippy_pole_error_pct'), '.0f')} %")
     else:
         text += f"; SIPPY did not run ({b.get('notes', {}).get('bench_ident') or b.get('sippy_note')})"
     text += (f". Covariance over {cov['runs']} Monte Carlo runs: the sandwich standard deviation of the denominator "
@@ -338,11 +343,10 @@ def _b(b: dict, key: str, fmt: str = ".3g", unit: str = "") -> str:
 def bench_machine(d: dict) -> str:
     b = d["bench"]
     m = b.get("machine", {})
-    load = b.get("load_average_before")
     return (f"Latest {'quick' if b.get('quick') else 'full'} run (`docs/results/bench.json`, {b['generated_utc'][:10]}, "
             f"revision {b.get('revision')}): {m.get('cpus')} cores ({m.get('cpu')}, "
             f"{(m.get('mem_total_kb') or 0) / 2**20:.0f} GiB, Python {m.get('python')}), shared with other work"
-            + (f" (load average {load[0]:.1f} at the start)" if load else "") + f", {b['bench_wall_s']:.0f} s in all.")
+            f"{_load_text(b)}, {b['bench_wall_s']:.0f} s in all.")
 
 
 def bench_table(d: dict) -> str:
@@ -357,7 +361,7 @@ def bench_table(d: dict) -> str:
          _b(b, "ident_wall_s_600s_100hz", ".2f", " s") + ", poles within " + _b(b, "ident_pole_error_pct", ".2f", " %")
          + " (zeros " + _b(b, "ident_zero_error_pct", ".1f", " %") + ")",
          f"SIPPY OE on {_b(b, 'sippy_data_minutes', 'g', ' min')} of the same data: " + _b(b, "sippy_wall_s", ".0f", " s")
-         + ", poles off by " + _b(b, "sippy_pole_error_pct", ".0f", " %"), "<= 2 s, 2 %"],
+         + ", worst output's poles off by " + _b(b, "sippy_pole_error_pct", ".0f", " %"), "<= 2 s, 2 %"],
         ["synthesis, 10 starts (`design_wall_s_10_starts`)", _b(b, "design_wall_s_10_starts", ".2f", " s") + ", H2 gap "
          + _b(b, "design_h2_gap_pct", ".1f", " %") + " to the best of " + _b(b, "design_reference_starts", "d") + " starts, Mm_i "
          + _b(b, "design_mm_i", ".3f"), _b(b, "design_reference_starts", "d") + " starts " + _b(b, "design_reference_wall_s", ".1f", " s"),
@@ -372,11 +376,11 @@ def bench_table(d: dict) -> str:
         rows.append([f"same, `--rt-priority {rt.get('rt_priority')}` (SCHED_FIFO on vehicle, driver, assistance and the floor; `docs/results/bench_rt.json`)", "p50 "
                      + _b(rt, "loop_rtt_p50_ms", ".2f") + ", p99 " + _b(rt, "loop_rtt_p99_ms", ".2f") + ", max "
                      + _b(rt, "loop_rtt_max_ms", ".1f") + " ms, " + _b(rt, "loop_lost", "d") + " lost",
-                     "ping-pong p50 " + _b(rt, "zenoh_floor_rtt_p50_ms", ".2f") + ", p99 " + _b(rt, "zenoh_floor_rtt_p99_ms", ".2f") + " ms", ""])
+                     "ping-pong p50 " + _b(rt, "zenoh_floor_rtt_p50_ms", ".2f") + ", p99 " + _b(rt, "zenoh_floor_rtt_p99_ms", ".2f") + " ms", "same"])
     rows.append([f"lockstep with recorder and metrics (nice {b.get('lockstep_observer_nice')}), default scheduling (`lockstep_steps_per_s`)",
                  _b(b, "lockstep_steps_per_s", ".0f", " steps/s"), "", ">= 2000"])
     if rt:
-        rows.append([f"same, `--rt-priority {rt.get('rt_priority')}`", _b(rt, "lockstep_steps_per_s", ".0f", " steps/s"), "", ""])
+        rows.append([f"same, `--rt-priority {rt.get('rt_priority')}`", _b(rt, "lockstep_steps_per_s", ".0f", " steps/s"), "", "same"])
     rows += [
         ["recorder, 500 000 messages as fast as the publisher goes (`recorder_msgs_per_s`)",
          _b(b, "recorder_msgs_per_s", ".0f", " msg/s") + ", " + _b(b, "recorder_lost", "d") + " lost",
@@ -389,7 +393,49 @@ def bench_table(d: dict) -> str:
          _b(b, "fault_assist_kill_fade_ms", ".1f") + " ms / " + _b(b, "fault_assist_stop_fade_ms", ".1f") + " ms, bounded and stays zero: "
          + _b(b, "fault_torque_bounded"), "watchdog 20 ms + fade 60 ms", "<= 100 ms"],
     ]
-    return _table(["figure", "value", "baseline in the same run", "goal"], rows, "---")
+    met = _bench_goals(b, rt)
+    for r in rows:
+        keys = [k for k in met if r[0].startswith(k)]
+        r.append(met[keys[0]] if keys and r[3] else "")
+    lock_rt = [r for r in rows if r[0].startswith("same, `--rt-priority") and "steps/s" in r[1]]
+    for r in lock_rt:
+        r[-1] = "yes" if rt and (rt.get("lockstep_steps_per_s") or 0) >= 2000 else "**no**"
+    return _table(["figure", "value", "baseline in the same run", "goal", "met"], rows, "---")
+
+
+def _v(b: dict | None, key: str):
+    return None if b is None else b.get(key)
+
+
+def _bench_goals(b: dict, rt: dict | None) -> dict[str, str]:
+    """figure label prefix -> "yes" / "no" / "" (not measured) against the goal column."""
+    def yes(*conds) -> str:
+        if any(c is None for c in conds):
+            return ""
+        return "yes" if all(conds) else "**no**"
+
+    def cmp(v, op, lim):
+        return None if v is None else (v >= lim if op == ">=" else v <= lim)
+
+    def loop(x):
+        p99, floor = _v(x, "loop_rtt_p99_ms"), _v(x, "zenoh_floor_rtt_p99_ms")
+        return yes(cmp(p99, "<=", 1.0), None if p99 is None or not floor else p99 / floor <= 1.5)
+
+    out = {}
+    for label, value in (
+        ("simulator, ", yes(cmp(_v(b, "sim_realtime_factor_dt10ms"), ">=", 1000))),
+        ("identification, ", yes(cmp(_v(b, "ident_wall_s_600s_100hz"), "<=", 2), cmp(_v(b, "ident_pole_error_pct"), "<=", 2))),
+        ("synthesis, ", yes(cmp(_v(b, "design_wall_s_10_starts"), "<=", 15), cmp(_v(b, "design_h2_gap_pct"), "<=", 1))),
+        ("1 kHz loop", loop(b)),
+        ("same, `--rt-priority", loop(rt)),
+        ("lockstep ", yes(cmp(_v(b, "lockstep_steps_per_s"), ">=", 2000))),
+        ("recorder, ", yes(cmp(_v(b, "recorder_msgs_per_s"), ">=", 20000), None if _v(b, "recorder_lost") is None else _v(b, "recorder_lost") == 0)),
+        ("recorder SIGKILLed", yes(cmp(_v(b, "fault_recorder_kill_lost_ms"), "<=", 100))),
+        ("assistance SIGKILL", yes(cmp(_v(b, "fault_assist_kill_fade_ms"), "<=", 100), cmp(_v(b, "fault_assist_stop_fade_ms"), "<=", 100),
+                                   _v(b, "fault_torque_bounded"))),
+    ):
+        out[label] = value
+    return out
 
 
 #: block name -> (parts it reads, renderer)
