@@ -226,8 +226,8 @@ def assistance_caveats(d: dict) -> str:
                   R("driver alone (integral)"))
     pn, pi = R("shared, paper recipe (nominal)"), R("shared, paper recipe (integral)")
     tuned = [nt, ie, ii]
-    return (f"The nominal driver's mean |y_CG| ({nt['lateral_error_mean_m']:.3f} m) against the driver alone "
-            f"({na['lateral_error_mean_m']:.3f} m); with the integral driver the tuned means are "
+    return (f"Nominal driver: tuned mean |y_CG| {nt['lateral_error_mean_m']:.3f} m against "
+            f"{na['lateral_error_mean_m']:.3f} m for the driver alone. Integral driver: tuned means "
             f"{span([ie['lateral_error_mean_m'], ii['lateral_error_mean_m']])} m against "
             f"{ia['lateral_error_mean_m']:.3f} m, max |y_CG| {span([ie['lateral_error_max_m'], ii['lateral_error_max_m']], '.2f')} m "
             f"against {ia['lateral_error_max_m']:.2f} m, and the peak driver torque "
