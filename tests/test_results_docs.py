@@ -139,3 +139,23 @@ def test_make_bench_installs_the_bench_extra():
 
     extras = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["optional-dependencies"]
     assert any(d.startswith("sippy-unipi") for d in extras["bench"])
+
+
+def test_committed_identification_figures_reproduce_from_the_code():
+    """The issue: README figures no longer reproduced with the code. The cheap, deterministic parts
+    (order 2 of the second experiment, order 3 of the FIT table, about 2 s) are re-run here; when the
+    identification changes, `ecopilot results render --refresh ident_orders ident_second` updates both."""
+    from services.identification.experiments import fit_by_order, second_experiment
+
+    second = json.loads((REPO / "docs/results/ident_second.json").read_text())
+    stored = next(r for r in second["rows"] if r["order"] == 2)
+    now = second_experiment(orders=(2,))["rows"][0]
+    assert now["driver_torque"] == stored["driver_torque"], "refresh ident_second"
+    for k, v in stored["fit_percent"].items():
+        assert abs(now["fit_percent"][k] - v) < 0.05, ("refresh ident_second", k)
+
+    orders = json.loads((REPO / "docs/results/ident_orders.json").read_text())
+    stored = next(r for r in orders["rows"] if r["order"] == 3)
+    now = fit_by_order(orders=(3,))[0]
+    for k, v in stored["fit_percent"].items():
+        assert abs(now["fit_percent"][k] - v) < 0.05, ("refresh ident_orders", k)
