@@ -184,3 +184,58 @@ def test_zero_torque_on_exit_signal_or_crash(tmp_path, mode, sig):
     assert lines[-1] == "close" and any(ln.startswith("erase") for ln in lines)
     if sig is not None:
         assert p.returncode == 128 + sig
+
+
+# A signal arriving while write() holds the source's lock (here: raised from inside the
+# device's upload ioctl, the moment a SIGHUP/SIGQUIT of a closed terminal would land) must still
+# reach zero torque, erase the effect and exit; before the fix the handler waited on that lock.
+CHILD_SIGNAL_IN_UPLOAD = r"""
+import os, signal, sys, time
+from services.adapters.contract import OutputFrame
+from services.adapters.wheel import WheelSource, WheelCalibration, install_exit_guards
+from services.adapters.wheel_fake import FakeFFDevice
+signum, log = int(sys.argv[1]), sys.argv[2]
+class SignalledDevice(FakeFFDevice):
+    armed = False
+    def upload_effect(self, effect):
+        eid = super().upload_effect(effect)
+        if self.armed and effect.u.ff_constant_effect.level != 0:
+            self.armed = False
+            print("SIGNAL", flush=True)
+            os.kill(os.getpid(), signum)   # delivered before upload_effect returns: lock held
+            time.sleep(0.5)                # the handler runs here (between bytecodes)
+        return eid
+dev = SignalledDevice(log_path=log)
+src = WheelSource(dev, WheelCalibration())
+src.open()
+install_exit_guards(src)
+dev.armed = True
+for k in range(100000):
+    src.write(OutputFrame(torque=2.0 if k % 2 else 1.0))
+    time.sleep(0.003)
+print("NOT SIGNALLED", flush=True)
+"""
+
+
+@pytest.mark.parametrize("sig", [signal.SIGHUP, signal.SIGQUIT])
+def test_signal_during_upload_zeroes_and_exits_without_deadlock(tmp_path, sig):
+    log = tmp_path / "ff.log"
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    p = subprocess.Popen([sys.executable, "-c", CHILD_SIGNAL_IN_UPLOAD, str(int(sig)), str(log)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, env=env)
+    try:
+        assert p.stdout.readline().strip() == "SIGNAL"
+        try:
+            p.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"signal {sig.name} during an upload: the adapter hangs in its own handler")
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    lines = log.read_text().splitlines()
+    uploads = [ln.split() for ln in lines if ln.startswith("upload")]
+    assert any(int(u[2]) > 0 for u in uploads), lines
+    assert int(uploads[-1][2]) == 0, lines[-5:]
+    assert any(ln.startswith("erase") for ln in lines) and lines[-1] == "close", lines[-5:]
+    assert p.returncode == 128 + sig
