@@ -50,6 +50,11 @@ def test_calibration_levels_and_angles():
         WheelCalibration(torque_sign=0)
     with pytest.raises(InputError, match="keepalive"):
         WheelCalibration(keepalive=70.0)
+    with pytest.raises(InputError, match="keepalive"):
+        WheelCalibration(keepalive=0.1, replay_length=0.1)
+    with pytest.raises(InputError, match="replay_length"):
+        WheelCalibration(replay_length=0.25)  # a stalled adapter's torque must die within 200 ms
+    assert WheelCalibration().replay_length_ms == 100
     with pytest.raises(InputError, match="'bogus'"):
         WheelCalibration.from_mapping({"bogus": 1})
 
@@ -59,7 +64,7 @@ def test_open_turns_autocentre_off_and_plays_one_effect():
     assert isinstance(src, Source)
     assert dev.autocenter == 0 and dev.gain == 0xFFFF
     assert list(dev.effects) == [src.effect_id] and dev.force() == 0
-    assert dev.effects[src.effect_id]["length"] == MAX_LENGTH_MS
+    assert dev.effects[src.effect_id]["length"] == src.cal.replay_length_ms == 100
 
 
 def test_torque_reuploaded_under_same_id_and_rate_limited():
@@ -85,23 +90,64 @@ def test_hard_cap_at_device_whatever_is_asked():
         assert abs(dev.force()) <= round(LEVEL_MAX * 2.0 / 2.5)
 
 
-def test_keepalive_prevents_expiry():
+def test_loop_refresh_keeps_effect_and_stall_lets_it_expire_within_replay_length():
     clk, dev, src = make()
     clk.t += 0.01
     src.write(OutputFrame(torque=1.0))
     level = dev.force()
-    assert level > 0
-    # without refresh the fake device (like the kernel) stops the effect after 65.535 s
-    assert dev.force(clk.t + 66.0) == 0
-    for _ in range(200):  # 200 s of a constant torque written at 1 Hz
-        clk.t += 1.0
+    assert level == src.cal.level(1.0) > 0
+    # without refresh the fake device (like the kernel) stops the effect after its replay length
+    assert dev.force(clk.t + 0.099) == level and dev.force(clk.t + 0.1) == 0
+    for _ in range(5000):  # 5 s of a constant torque written by a 1 kHz loop
+        clk.t += 0.001
         src.write(OutputFrame(torque=1.0))
         assert dev.force() == level
-    # tick() keeps it alive when nothing is written
-    for _ in range(200):
-        clk.t += 1.0
+    refreshes = sum(1 for c in dev.calls if c[0] == "upload")
+    assert 5 / src.cal.keepalive - 5 <= refreshes <= 5 / src.cal.keepalive + 5
+    # tick() refreshes too when nothing is written
+    for _ in range(500):
+        clk.t += 0.01
         src.tick()
         assert dev.force() == level
+    # the loop stalls: the device stops the effect by itself, replay_length after the last refresh
+    last = clk.t
+    clk.t += 0.5
+    assert dev.force() == 0 and dev.zero_since() == pytest.approx(last + src.cal.replay_length)
+    # the loop resumes: no step back to the old level, the torque restarts from zero at resume_slew
+    levels = []
+    for _ in range(100):
+        clk.t += 0.001
+        src.write(OutputFrame(torque=1.0))
+        levels.append(dev.force())
+    assert src.expiries == 1
+    assert levels[0] <= src.cal.level(src.cal.resume_slew * 0.0011)
+    steps = [b - a for a, b in zip([0] + levels, levels)]
+    assert max(steps) <= src.cal.level(src.cal.resume_slew * 0.0021)  # one 500 Hz upload of ramp
+    assert levels[-1] == level
+
+
+def test_fake_device_models_kernel_expiry_restart_and_flush():
+    clk = Clock()
+    dev = FakeFFDevice(clock=clk)
+    e = dev.upload_effect(make_constant_effect(-1, 1000, 100), owner="a")
+    assert dev.force() == 0 and dev.zero_since() == -math.inf  # uploaded, not playing
+    dev.write(0x15, e, 1, owner="a")
+    clk.t += 0.09
+    dev.upload_effect(make_constant_effect(e, 2000, 100), owner="a")  # restarts a started effect
+    clk.t += 0.09
+    assert dev.force() == 2000 and dev.max_abs == 2000
+    clk.t += 0.02
+    assert dev.force() == 0 and dev.zero_since() == pytest.approx(100.19)
+    dev.upload_effect(make_constant_effect(e, 3000, 100), owner="a")  # expired: stays stopped
+    assert dev.force() == 0
+    with pytest.raises(OSError):
+        dev.erase_effect(e, owner="b")  # another file's effect
+    dev.write(0x15, e, 1, owner="a")
+    assert dev.force() == 3000
+    clk.t += 0.01
+    dev.flush("a")  # the file closes (process death): the kernel erases its effects
+    assert dev.force() == 0 and dev.effects == {} and dev.zero_since() == pytest.approx(clk.t)
+    assert dev.calls[-1] == ("close",)
 
 
 def test_angle_and_rate_left_positive():
@@ -122,7 +168,7 @@ def test_close_zeroes_and_erases():
     eid = src.effect_id
     src.close()
     ups = [c for c in dev.calls if c[0] == "upload"]
-    assert ups[-1] == ("upload", eid, 0, MAX_LENGTH_MS)
+    assert ups[-1] == ("upload", eid, 0, src.cal.replay_length_ms)
     assert ("erase", eid) in dev.calls and dev.closed
     src.close()  # idempotent
     src.write(OutputFrame(torque=1.0))  # after close: ignored, never raises
@@ -133,7 +179,8 @@ def test_effect_built_with_evdev_when_installed():
     from evdev import ff
     e = make_constant_effect(3, -1200)
     assert isinstance(e, ff.Effect) and e.id == 3 and e.u.ff_constant_effect.level == -1200
-    assert e.ff_replay.length == MAX_LENGTH_MS
+    assert e.ff_replay.length == 100
+    assert make_constant_effect(3, 0, 10**6).ff_replay.length == MAX_LENGTH_MS  # clipped to the kernel's range
 
 
 CHILD = r"""

@@ -14,16 +14,21 @@ What it does with the device:
 * uploads one ``FF_CONSTANT`` effect and, for every new torque, re-uploads it *under the
   same id* (no effect leak, no gap); at most ``max_update_hz`` uploads per second
   (wheels take ~500 Hz), a zero torque is always sent at once;
-* keeps the effect from expiring: the replay length is 0xFFFF ms (~65 s), so the effect is
-  re-uploaded and re-played at least every ``keepalive`` seconds (default 10 s) even when the
-  torque does not change;
+* a short replay length as a dead man's switch: the effect is uploaded with a replay length of
+  ``replay_length`` (default 100 ms, at most 200 ms) and the control loop re-uploads and
+  re-plays it at least every ``keepalive`` seconds (default 20 ms) through :meth:`WheelSource.write`.
+  When the loop stalls (SIGSTOP, a blocking call, a deadlock) nothing refreshes the effect and
+  the device stops it by itself at most ``replay_length`` after the last refresh it received.
+  After such an expiry the torque restarts from zero at ``resume_slew`` (no step at the wheel);
 * calibration: N m -> device level ``level = round(32767 * sign * T / full_scale_torque)``,
   clipped to ``device_hard_cap`` [N m] and to the int16 range; raw axis -> rad with the
   lock-to-lock range and the sign of the angle;
 * zero torque on exit, signal or crash: :meth:`WheelSource.close` uploads a zero level,
-  stops and erases the effect; :func:`install_exit_guards` calls it from ``atexit`` and from
-  SIGTERM/SIGINT/SIGHUP/SIGQUIT handlers. SIGKILL cannot be caught: the kernel erases the
-  effects of a closed event file (process death closes it), which stops them.
+  stops and erases the effect; :func:`install_exit_guards` calls it from ``atexit`` and calls
+  :meth:`WheelSource.emergency_close` from SIGTERM/SIGINT/SIGHUP/SIGQUIT handlers. The signal
+  path takes no lock (the interrupted code may hold it: a signal landing inside ``write()``
+  would otherwise deadlock the main thread in its own handler). SIGKILL cannot be caught: the
+  kernel erases the effects of a closed event file (process death closes it), which stops them.
 """
 
 from __future__ import annotations
@@ -48,8 +53,11 @@ FF_CONSTANT = 0x52
 FF_GAIN = 0x60
 FF_AUTOCENTER = 0x61
 ABS_X = 0x00
-#: Longest replay length the kernel accepts [ms] (~65 s); the adapter refreshes before that.
+#: Longest replay length the kernel accepts [ms] (~65 s); the adapter uses a short one.
 MAX_LENGTH_MS = 0xFFFF
+#: Upper bound of ``WheelCalibration.replay_length`` [s]: how long a stalled adapter's last torque
+#: may keep playing.
+MAX_REPLAY_LENGTH = 0.2
 #: Effect direction for a wheel: 0x4000 (the "left" direction of the Linux FF API).
 WHEEL_DIRECTION = 0x4000
 LEVEL_MAX = 32767
@@ -90,9 +98,16 @@ class WheelCalibration:
     max_update_hz : float
         Largest effect upload rate [Hz].
     keepalive : float
-        Longest time between two uploads/plays of the effect [s] (< 65 s).
+        Longest time between two uploads/plays of the effect by the control loop [s]
+        (< ``replay_length``).
     rate_filter_time : float
         Time constant of the low-pass filter on the differentiated angle [s].
+    replay_length : float
+        Replay length of the effect [s], in (0, 0.2]: a torque not refreshed by the loop stops
+        at the device at most this long after the last refresh.
+    resume_slew : float
+        After the effect expired (loop stalled), the torque magnitude restarts from zero and
+        grows at most this fast [N m/s].
     """
 
     full_scale_torque: float = 2.5
@@ -102,12 +117,14 @@ class WheelCalibration:
     angle_sign: int = 1
     axis: int = ABS_X
     max_update_hz: float = 500.0
-    keepalive: float = 10.0
+    keepalive: float = 0.02
     rate_filter_time: float = 0.01
+    replay_length: float = 0.1
+    resume_slew: float = 60.0
 
     def __post_init__(self) -> None:
         for name in ("full_scale_torque", "device_hard_cap", "lock_to_lock", "max_update_hz", "keepalive",
-                     "rate_filter_time"):
+                     "rate_filter_time", "replay_length", "resume_slew"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
                 raise InputError(f"wheel.{name} must be a finite number > 0, got {v!r}")
@@ -115,8 +132,19 @@ class WheelCalibration:
         for name in ("torque_sign", "angle_sign"):
             if getattr(self, name) not in (1, -1):
                 raise InputError(f"wheel.{name} must be 1 or -1, got {getattr(self, name)!r}")
-        if self.keepalive >= MAX_LENGTH_MS / 1000.0:
-            raise InputError(f"wheel.keepalive must be < {MAX_LENGTH_MS / 1000:g} s, got {self.keepalive!r}")
+        if self.replay_length > MAX_REPLAY_LENGTH:
+            raise InputError(f"wheel.replay_length must be <= {MAX_REPLAY_LENGTH:g} s, got {self.replay_length!r}")
+        if self.keepalive >= self.replay_length:
+            raise InputError(f"wheel.keepalive must be < wheel.replay_length ({self.replay_length:g} s), "
+                             f"got {self.keepalive!r}")
+        if 1.0 / self.max_update_hz >= self.keepalive:
+            raise InputError(f"wheel.max_update_hz must allow one upload per keepalive ({self.keepalive:g} s), "
+                             f"got {self.max_update_hz!r}")
+
+    @property
+    def replay_length_ms(self) -> int:
+        """Replay length of the uploaded effect [ms] (at least 1)."""
+        return max(1, int(round(self.replay_length * 1000.0)))
 
     @classmethod
     def from_mapping(cls, data: dict, where: str = "wheel") -> "WheelCalibration":
@@ -177,9 +205,13 @@ class _Effect:
     u: _U
 
 
-def make_constant_effect(effect_id: int, level: int, length_ms: int = MAX_LENGTH_MS,
+def make_constant_effect(effect_id: int, level: int, length_ms: int = 100,
                          direction: int = WHEEL_DIRECTION) -> Any:
-    """An ``FF_CONSTANT`` effect (``evdev.ff.Effect`` when python-evdev is installed)."""
+    """An ``FF_CONSTANT`` effect (``evdev.ff.Effect`` when python-evdev is installed).
+
+    ``length_ms`` is the replay length [ms] (1 .. 0xFFFF); ``level`` the int16 force level.
+    """
+    length_ms = int(max(1, min(MAX_LENGTH_MS, length_ms)))
     try:
         from evdev import ff
     except ImportError:
@@ -238,7 +270,9 @@ class WheelSource:
         self._seq = 0
         self._lock = threading.Lock()
         self._open = False
+        self._resume_t: float | None = None
         self.uploads = 0
+        self.expiries = 0
 
     def open(self) -> None:
         """Autocentre off, full gain, upload the (zero) constant effect and play it."""
@@ -252,11 +286,11 @@ class WheelSource:
         self._upload(0, self.clock())
 
     def _upload(self, level: int, now: float) -> None:
-        eff = make_constant_effect(self.effect_id, level)
+        eff = make_constant_effect(self.effect_id, level, self.cal.replay_length_ms)
         new_id = self.dev.upload_effect(eff)
         if self.effect_id < 0:
             self.effect_id = int(new_id)
-        self.dev.write(EV_FF, self.effect_id, 1)  # (re)play: restarts the 65 s replay length
+        self.dev.write(EV_FF, self.effect_id, 1)  # (re)play: restarts the replay length
         self._level = level
         self._last_upload = now
         self.uploads += 1
@@ -275,50 +309,91 @@ class WheelSource:
         return InputFrame(t=now, angle=ang, rate=self._rate, seq=self._seq)
 
     def write(self, out: OutputFrame) -> None:
-        """Apply a bounded torque [N m]: re-upload under the same id when it changed or is due."""
+        """Apply a bounded torque [N m]: re-upload under the same id when it changed or is due.
+
+        Called by the control loop every step; this is what refreshes the effect (at least every
+        ``keepalive`` s). If the previous refresh is older than ``replay_length`` the device has
+        stopped the effect (the loop stalled): the torque then restarts from zero, its magnitude
+        limited to ``resume_slew * (t - t_resume)`` until it reaches the hard cap.
+        """
         with self._lock:
             if not self._open:
                 return
             now = self.clock()
-            level = self.cal.level(out.torque)
-            due = now - self._last_upload >= self.cal.keepalive
-            fast_enough = now - self._last_upload >= 1.0 / self.cal.max_update_hz
+            since = now - self._last_upload
+            if self._level and since >= self.cal.replay_length:
+                self.expiries += 1
+                self._level = 0  # what the device plays now
+                self._resume_t = now
+                log.warning("wheel: no refresh for %.0f ms, the effect expired at the device; "
+                            "torque restarts from zero at %g N m/s", since * 1e3, self.cal.resume_slew)
+            torque = out.torque
+            if self._resume_t is not None:
+                lim = self.cal.resume_slew * (now - self._resume_t)
+                if lim >= self.cal.device_hard_cap:
+                    self._resume_t = None
+                elif math.isfinite(torque):
+                    torque = max(-lim, min(lim, torque))
+            level = self.cal.level(torque)
+            due = since >= self.cal.keepalive
+            fast_enough = since >= 1.0 / self.cal.max_update_hz
             if due or (level != self._level and (fast_enough or level == 0)):
                 self._upload(level, now)
 
     def tick(self) -> None:
-        """Keep the effect alive when no torque is written (call at least every ``keepalive`` s)."""
+        """Refresh the effect when no torque is written (the loop calls :meth:`write` instead)."""
         with self._lock:
             if self._open and self.clock() - self._last_upload >= self.cal.keepalive:
                 self._upload(self._level or 0, self.clock())
 
     def zero(self) -> None:
-        """Zero torque now (signal-safe enough: a single upload, no allocation of new ids)."""
-        if self._open and self.effect_id >= 0:
+        """Zero torque now (a single upload under the existing id, no new id allocated)."""
+        if self.effect_id >= 0:
             try:
-                self.dev.upload_effect(make_constant_effect(self.effect_id, 0))
+                self.dev.upload_effect(make_constant_effect(self.effect_id, 0, self.cal.replay_length_ms))
                 self._level = 0
             except Exception as exc:  # the device may be gone; nothing else to do
                 log.error("wheel: zeroing the torque failed: %s", exc)
 
-    def close(self) -> None:
-        """Zero the torque, stop and erase the effect, close the device (idempotent)."""
-        with self._lock:
-            if not self._open:
-                return
-            self.zero()
+    def _shutdown(self) -> None:
+        # no lock here: called with it (close) or from a signal handler (emergency_close)
+        if not self._open:
+            return
+        self._open = False  # first: a write() racing on another thread uploads nothing more
+        self.zero()
+        try:
+            if self.effect_id >= 0:
+                self.dev.write(EV_FF, self.effect_id, 0)
+                self.dev.erase_effect(self.effect_id)
+        except Exception as exc:
+            log.error("wheel: stopping the effect failed: %s", exc)
+        finally:
             try:
-                if self.effect_id >= 0:
-                    self.dev.write(EV_FF, self.effect_id, 0)
-                    self.dev.erase_effect(self.effect_id)
-            except Exception as exc:
-                log.error("wheel: stopping the effect failed: %s", exc)
-            finally:
-                self._open = False
-                try:
-                    self.dev.close()
-                except Exception:
-                    pass
+                self.dev.close()
+            except Exception:
+                pass
+
+    def close(self) -> None:
+        """Zero the torque, stop and erase the effect, close the device (idempotent).
+
+        Waits at most 1 s for a ``write()`` in progress on another thread, then proceeds anyway.
+        """
+        got = self._lock.acquire(timeout=1.0)
+        try:
+            self._shutdown()
+        finally:
+            if got:
+                self._lock.release()
+
+    def emergency_close(self) -> None:
+        """:meth:`close` without taking the lock: for signal handlers.
+
+        A handler runs in the main thread between two bytecodes of whatever it interrupted,
+        possibly :meth:`write` holding the lock; waiting for the lock there would never return.
+        The interrupted upload has completed or not at the ioctl level; the zero upload, stop and
+        erase that follow win either way (and the process exits right after, closing the device).
+        """
+        self._shutdown()
 
 
 _GUARDED: list[Any] = []
@@ -328,9 +403,10 @@ def install_exit_guards(source: Any, signals: tuple[int, ...] = (signal.SIGTERM,
                                                                  signal.SIGHUP, signal.SIGQUIT)) -> None:
     """Zero the torque of ``source`` at interpreter exit and on the given signals.
 
-    The signal handler closes the source (zero torque, effect erased) and then
-    exits with status ``128 + signum``; an uncaught exception reaches ``atexit``.
-    Must be called from the main thread.
+    The signal handler calls ``emergency_close()`` (zero torque, effect stopped and erased,
+    device closed; no lock taken, so it cannot wait on the code it interrupted) and then exits
+    with status ``128 + signum``; an uncaught exception reaches ``atexit``. Must be called from
+    the main thread.
     """
     _GUARDED.append(source)
     atexit.register(source.close)
@@ -338,7 +414,7 @@ def install_exit_guards(source: Any, signals: tuple[int, ...] = (signal.SIGTERM,
     def handler(signum, frame):  # noqa: ARG001
         for s in list(_GUARDED):
             try:
-                s.close()
+                getattr(s, "emergency_close", s.close)()
             except Exception:
                 pass
         import os
