@@ -23,8 +23,16 @@ once (about 10 ms after a kill instead of the 20 ms watchdog). A ``SafetyCommand
 supervisor reports both as ``SafetyEvent`` (``EMERGENCY_STOP``, ``RESUMED`` with
 ``source = "command"``) on ``safety/event``. The adapter does not act on ``safety/event``.
 
+Health and liveliness follow the control loop, not a thread: the loop stamps a heartbeat at
+every step and publishes ``health/<service>`` itself; a watchdog thread withdraws the adapter's
+liveliness token ``alive/<service>`` and publishes ``DEGRADED`` (``detail`` starting with
+``loop stalled``) when the heartbeat is older than :data:`LOOP_STALL_S` (a blocking call, a
+deadlock), and declares the token again when the loop beats again. A stopped process (SIGSTOP)
+publishes nothing and its token goes with the session lease (:data:`SESSION_LEASE_MS`).
+
 Prints ``ecopilot-adapter ready service=<name> source=<kind> [udp=<host>:<port>]`` once the
-source is open and the bus declared. Stops on SIGTERM/SIGINT with zero torque.
+source is open and the bus declared. Stops on SIGTERM/SIGINT with zero torque; a wheel source also
+zeroes and erases its effect on SIGHUP/SIGQUIT (:func:`~services.adapters.wheel.install_exit_guards`).
 Configuration tables read from ``--profile`` (e.g. ``deploy/lab.toml``): ``[adapter]``,
 ``[safety]``, ``[wheel]``; command-line options override them.
 """
@@ -48,6 +56,10 @@ from .safety import SafetyConfig, SafetyEvent, SafetyOutput, SafetySupervisor
 log = logging.getLogger("ecopilot.adapter")
 
 SOURCES = ("udp", "wheel", "fake-wheel", "replay")
+#: Heartbeat age [s] beyond which the control loop counts as stalled (token withdrawn, DEGRADED).
+LOOP_STALL_S = 0.2
+#: zenoh session lease of the adapter [ms]: a stopped (SIGSTOP) adapter's token goes within it.
+SESSION_LEASE_MS = 1000
 
 
 def load_tables(profile: str | None) -> dict[str, Any]:
@@ -78,9 +90,10 @@ def build_source(kind: str, args: argparse.Namespace, tables: dict[str, Any]):
                 raise InputError("wheel.device: give --wheel-device /dev/input/eventN or [wheel] device")
             dev = open_evdev(device)
         else:
-            from .wheel_fake import FakeFFDevice
+            from .wheel_fake import FakeFFDevice, RemoteFFDevice
 
-            dev = FakeFFDevice(log_path=args.fake_wheel_log)
+            sock = getattr(args, "fake_wheel_socket", None)
+            dev = RemoteFFDevice(sock) if sock else FakeFFDevice(log_path=args.fake_wheel_log)
         return WheelSource(dev, cal)
     if kind == "replay":
         from .replay import ReplaySource, recording_from_csv, recording_from_mcap
@@ -143,6 +156,10 @@ class AdapterNode:
         self.out_seq = 0
         self.bad_commands = 0
         self.last_frame: InputFrame | None = None
+        self.heartbeat = time.monotonic()  # stamped by the control loop at every step
+        self.loop_stalls = 0
+        self._health_lock = threading.Lock()
+        self._watch_stop = threading.Event()
 
     # ---------------------------------------------------------------- bus callbacks
     def on_assist(self, msg, key, recv_ns) -> None:
@@ -178,14 +195,14 @@ class AdapterNode:
 
     # ---------------------------------------------------------------- run
     def start(self, router: list[str]) -> None:
-        from schemas import assist_pb2, driver_pb2, metrics_pb2, safety_pb2, vehicle_pb2
+        from schemas import assist_pb2, driver_pb2, health_pb2, metrics_pb2, safety_pb2, vehicle_pb2
         from services.bus import keys
         from services.bus.config import open_session
         from services.bus.liveliness import AliveMonitor, declare_alive
         from services.bus.runtime import HealthReporter
         from services.bus.typed import TypedPublisher, TypedSubscriber
 
-        self.session = s = open_session(router)
+        self.session = s = open_session(router, lease_ms=SESSION_LEASE_MS)
         sv = self.service
         self.pub_driver = TypedPublisher(s, keys.driver_input(self.rig), driver_pb2.DriverInput, sender=sv)
         self.pub_road = TypedPublisher(s, keys.road_preview(self.rig), vehicle_pb2.RoadPreview, sender=sv)
@@ -201,7 +218,7 @@ class AdapterNode:
         self.health = HealthReporter(s, self.rig, sv)
         self.token = declare_alive(s, self.rig, sv)
         self.src.open()
-        self.health.start()
+        self.health.msg.state = health_pb2.ServiceHealth.READY  # published by the loop (no thread)
 
     def publish_frame(self, f: InputFrame, now: float) -> None:
         from schemas import driver_pb2, vehicle_pb2
@@ -272,11 +289,56 @@ class AdapterNode:
         m.state = health_pb2.ServiceHealth.READY if mode == "active" else health_pb2.ServiceHealth.DEGRADED
         m.detail = f"mode={mode} bad_datagrams={bad} bad_commands={bad_commands} events={counters}"
 
+    def publish_health(self) -> None:
+        """Update and publish ``health/<service>`` (from the loop; the watchdog when it stalls)."""
+        with self._health_lock:
+            self.update_health()
+            self.health.publish()
+
+    def watch_loop(self, stall: float = LOOP_STALL_S, poll: float = 0.02) -> None:
+        """Watchdog (own thread): liveliness and health follow the loop's heartbeat.
+
+        Heartbeat older than ``stall`` [s]: undeclare ``alive/<service>``, publish ``DEGRADED``
+        with ``detail = "loop stalled <ms> ms; ..."``. Heartbeat fresh again: declare the token,
+        publish the loop's health.
+        """
+        from schemas import health_pb2
+        from services.bus.liveliness import declare_alive
+
+        stalled = False
+        while not self._watch_stop.wait(poll):
+            age = time.monotonic() - self.heartbeat
+            try:
+                if not stalled and age > stall:
+                    stalled = True
+                    self.loop_stalls += 1
+                    tok, self.token = self.token, None
+                    if tok is not None:
+                        tok.undeclare()
+                    log.error("control loop stalled for %.0f ms: liveliness withdrawn", age * 1e3)
+                    with self._health_lock:
+                        self.update_health()
+                        m = self.health.msg
+                        m.state = health_pb2.ServiceHealth.DEGRADED
+                        m.detail = f"loop stalled {age * 1e3:.0f} ms; stalls={self.loop_stalls} {m.detail}"
+                        self.health.publish()
+                elif stalled and age <= stall:
+                    stalled = False
+                    if not self._watch_stop.is_set():
+                        self.token = declare_alive(self.session, self.rig, self.service)
+                        log.warning("control loop beats again: liveliness declared")
+                        self.publish_health()
+            except Exception as exc:  # the bus may be closing; keep watching
+                log.error("loop watchdog: %s", exc)
+
     def run(self, stop: threading.Event) -> None:
         event_driven = getattr(self.src, "name", "") == "udp"
         next_t = time.monotonic() + self.period
         next_health = time.monotonic() + 1.0
+        self.heartbeat = time.monotonic()
+        threading.Thread(target=self.watch_loop, name="loop-watchdog", daemon=True).start()
         while not stop.is_set():
+            self.heartbeat = time.monotonic()
             frame = self.src.read(max(0.0, next_t - time.monotonic()))
             if frame is not None:
                 try:
@@ -287,7 +349,7 @@ class AdapterNode:
             self.step(frame)
             now = time.monotonic()
             if now >= next_health:
-                self.update_health()
+                self.publish_health()
                 self.publish_latency()
                 next_health = now + 1.0
             if now >= next_t:
@@ -306,6 +368,7 @@ class AdapterNode:
 
     def stop(self) -> None:
         """Zero torque at the source, report, close (bus closed by the caller via ``leave``)."""
+        self._watch_stop.set()
         try:
             self.src.write(OutputFrame(torque=0.0, t=time.monotonic(), mode="estop"))
         except Exception:
@@ -341,6 +404,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--udp-send-to", default=None, help="host:port of the simulator (default: reply to sender)")
     p.add_argument("--wheel-device", default=None)
     p.add_argument("--fake-wheel-log", default=None)
+    p.add_argument("--fake-wheel-socket", default=None,
+                   help="fake-wheel: connect to a FakeFFServer on this Unix socket (device observed outside)")
     p.add_argument("--replay", default=None)
     p.add_argument("--replay-speed", type=float, default=1.0)
     p.add_argument("--replay-loop", action="store_true")

@@ -27,6 +27,7 @@ PARTS = (
     ("services.runtime.bench", "bench_lockstep", ("lockstep_steps_per_s",)),
     ("services.recorder.bench", "bench_recorder", ("recorder_msgs_per_s", "recorder_lost", "mcap_read_msgs_per_s")),
     ("services.bench.faults", "bench_faults", ("fault_recorder_kill_lost_ms", "fault_assist_kill_fade_ms")),
+    ("services.bench.faults", "bench_faults_adapter", ("fault_adapter_stop_torque_ms", "fault_adapter_hup_torque_ms")),
 )
 
 

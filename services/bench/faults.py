@@ -253,3 +253,168 @@ def bench_faults(quick: bool = False, seed: int = 1) -> dict:
         "fault_assist_stop_fade_ms": max(f["fade_ms"] for f in fades_stop),
         "fault_torque_bounded": all(f["bounded"] and f["stays_zero"] for f in fades_kill + fades_stop),
     }
+
+
+# ------------------------------------------------------------------ faults of the wheel adapter itself
+WHEEL_ASSIST = r"""
+import sys, time
+from schemas import assist_pb2
+from services.bus import keys
+from services.bus.config import open_session
+from services.bus.liveliness import declare_alive, wait_matching
+from services.bus.typed import TypedPublisher
+rig, router, torque = sys.argv[1], sys.argv[2], float(sys.argv[3])
+s = open_session(router)
+pub = TypedPublisher(s, keys.assist_command(rig), assist_pb2.AssistCommand, sender="assistance")
+tok = declare_alive(s, rig, "assistance")
+wait_matching(pub, 30)
+print("READY", flush=True)
+t_next = time.monotonic()
+while True:
+    pub.put(assist_pb2.AssistCommand(torque=torque))
+    t_next += 0.001
+    d = t_next - time.monotonic()
+    if d > 0:
+        time.sleep(d)
+    else:
+        t_next = time.monotonic()
+"""
+
+
+class WheelFaultRig:
+    """Router, fake FF device server (in this process: the device boundary), the adapter process
+    on ``--source fake-wheel --fake-wheel-socket`` and an assistance asking for more than the cap.
+
+    Use as a context manager; :meth:`at_cap` waits until the device plays the capped torque.
+    Attributes: ``server`` (:class:`~services.adapters.wheel_fake.FakeFFServer`), ``adapter``
+    (Popen), ``level_cap`` (device level of the cap), ``rig``, ``router``, ``service``.
+    """
+
+    def __init__(self, cap: float = 2.0, ask: float = 5.0, rate: float = 500.0, timeout: float = 30.0) -> None:
+        from ..adapters.wheel import WheelCalibration
+
+        self.cap, self.ask, self.rate, self.timeout = cap, ask, rate, timeout
+        self.level_cap = WheelCalibration().level(cap)
+        self.rig = f"wheelfault{os.getpid()}{int(time.time() * 1e3) % 100000}"
+        self.service = "wheel-adapter"
+        self.procs: list[subprocess.Popen] = []
+
+    def __enter__(self) -> "WheelFaultRig":
+        from ..adapters.wheel_fake import FakeFFServer
+        from ..bus.router import spawn_router
+
+        self._tmp = tempfile.TemporaryDirectory()
+        self.router = spawn_router(rig=self.rig, lease_ms=1000)
+        try:
+            self.server = FakeFFServer(str(Path(self._tmp.name) / "ff.sock")).start()
+            self.adapter = subprocess.Popen(
+                [sys.executable, "-m", "services.adapters.node", "--rig", self.rig, "--router", self.router.endpoint,
+                 "--source", "fake-wheel", "--fake-wheel-socket", self.server.path, "--rate", str(self.rate),
+                 "--torque-cap", str(self.cap)], stdout=subprocess.PIPE, text=True, cwd=REPO, env=_env())
+            self.procs.append(self.adapter)
+            _readline(self.adapter, "ecopilot-adapter ready", self.timeout)
+            assist = subprocess.Popen([sys.executable, "-c", WHEEL_ASSIST, self.rig, self.router.endpoint,
+                                       str(self.ask)], stdout=subprocess.PIPE, text=True, cwd=REPO, env=_env())
+            self.procs.append(assist)
+            _readline(assist, "READY", self.timeout)
+        except BaseException:
+            self.__exit__(None, None, None)
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for p in reversed(self.procs):
+            _stop(p)
+        self.server.stop() if hasattr(self, "server") else None
+        self.router.stop()
+        self._tmp.cleanup()
+
+    def at_cap(self, hold: float = 0.1) -> None:
+        """Readiness on the device: it has played the capped level for ``hold`` s (RuntimeError if never)."""
+        deadline = time.monotonic() + self.timeout
+        since = None
+        while time.monotonic() < deadline:
+            if self.server.force() == self.level_cap:
+                since = since or time.monotonic()
+                if time.monotonic() - since >= hold:
+                    return
+            else:
+                since = None
+            self.server.wait(lambda d: False, 0.005)
+        raise RuntimeError(f"device never held level {self.level_cap} (now {self.server.force()})")
+
+    def wait_zero(self, t_fault: float, timeout: float = 5.0) -> float:
+        """Time [ms] from ``t_fault`` (monotonic) to zero force at the device; inf if it never came."""
+        if not self.server.wait(lambda d: d.zero_since() is not None, timeout):
+            return float("inf")
+        return (self.server.zero_since() - t_fault) * 1e3
+
+
+def adapter_fault_trial(sig: int, cap: float = 2.0, timeout: float = 30.0) -> dict:
+    """Inject ``sig`` into the wheel adapter playing the cap; torque measured at the fake device.
+
+    SIGSTOP: time to zero at the device (the effect's replay length runs out), then SIGCONT.
+    SIGHUP/SIGQUIT/SIGTERM/SIGINT: sent while the reply to an upload is withheld (the signal lands
+    inside ``write()``); time to zero, exit code, effect erased. SIGKILL: time to zero (the server
+    sees the 'event file' close and erases the effect, as the kernel does).
+
+    Returns ``zero_ms``, ``bounded`` (the device never exceeded the capped level), and per kind
+    ``exit_code``, ``erased``, ``deadlock`` (did not exit within 5 s), ``stays_zero``.
+    """
+    with WheelFaultRig(cap=cap, timeout=timeout) as rig:
+        srv = rig.server
+        rig.at_cap()
+        out: dict = {"signal": signal.Signals(sig).name}
+        if sig == signal.SIGSTOP:
+            t0 = time.monotonic()
+            rig.adapter.send_signal(sig)
+            out["zero_ms"] = rig.wait_zero(t0)
+            # the stopped adapter refreshes nothing: the device stays at zero while it is stopped
+            srv.wait(lambda d: False, 0.3)
+            out["stays_zero"] = srv.zero_since() is not None
+            t_cont = time.monotonic()
+            rig.adapter.send_signal(signal.SIGCONT)
+            out["resumed"] = srv.wait(lambda d: d.force() == rig.level_cap, timeout)
+            with srv.lock:  # the uploads after SIGCONT: the torque ramps up again from zero
+                ups = [c[2] for t, c in srv.dev.timed if t >= t_cont and c[0] == "upload"]
+            out["resume_levels"] = ups[:ups.index(rig.level_cap) + 1] if rig.level_cap in ups else ups
+        else:
+            catchable = sig != signal.SIGKILL
+            if catchable:
+                srv.hold_next_upload()
+                if not srv.held.wait(timeout):
+                    raise RuntimeError("no upload to hold")
+            t0 = time.monotonic()
+            rig.adapter.send_signal(sig)
+            if catchable:
+                srv.request_while_held.wait(3.0)  # the handler talks to the device (or never does)
+                srv.resume()
+            try:
+                out["exit_code"] = rig.adapter.wait(5.0)
+                out["deadlock"] = False
+            except subprocess.TimeoutExpired:
+                out["exit_code"], out["deadlock"] = None, True
+            out["zero_ms"] = rig.wait_zero(t0)
+            snap = srv.snapshot()
+            calls = [c[0] for c in snap["calls"]]
+            out["erased"] = snap["effects"] == 0 and ("erase" in calls or calls[-1] == "close")
+            out["erased_by_adapter"] = "erase" in calls
+            out["last_calls"] = [" ".join(map(str, c)) for c in snap["calls"][-4:]]
+        out["bounded"] = srv.snapshot()["max_abs"] <= rig.level_cap
+        return out
+
+
+def bench_faults_adapter(quick: bool = False) -> dict:
+    """Figures for ``ecopilot bench`` (part of ``--only bench_faults``): the wheel adapter itself
+    at the cap, SIGSTOP -> zero at the device [ms] and SIGHUP during an upload -> zero [ms], worst
+    over the trials, with the torque bounded and the effect erased."""
+    n = 1 if quick else 3
+    stops = [adapter_fault_trial(signal.SIGSTOP) for _ in range(n)]
+    hups = [adapter_fault_trial(signal.SIGHUP) for _ in range(n)]
+    return {
+        "fault_adapter_stop_torque_ms": max(r["zero_ms"] for r in stops),
+        "fault_adapter_hup_torque_ms": max(r["zero_ms"] for r in hups),
+        "fault_adapter_trials": len(stops) + len(hups),
+        "fault_adapter_ok": all(r["bounded"] for r in stops + hups) and all(r["stays_zero"] for r in stops)
+        and all(r["exit_code"] == 128 + signal.SIGHUP and r["erased_by_adapter"] for r in hups),
+    }

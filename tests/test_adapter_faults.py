@@ -1,0 +1,156 @@
+"""Faults of the wheel adapter itself (issue 10), torque measured at the device boundary.
+
+The adapter runs as a real process (``--source fake-wheel --fake-wheel-socket``) against a
+:class:`~services.adapters.wheel_fake.FakeFFServer` living in the test process: the device
+models replay-length expiry and the kernel's erase when the event file closes (process death
+included), and records the exact instant its force reaches zero.
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+import time
+
+import pytest
+
+from services.adapters.node import LOOP_STALL_S, SESSION_LEASE_MS
+from services.adapters.wheel import MAX_REPLAY_LENGTH, WheelCalibration
+from services.bench.faults import WheelFaultRig, adapter_fault_trial
+
+REPLAY_MS = WheelCalibration().replay_length * 1e3
+# the fake device is served by a thread of this (busy) process: a refresh the adapter sent just
+# before its SIGSTOP may be applied a little later than a kernel ioctl would be
+SERVER_SLACK_MS = 20.0
+
+
+@pytest.mark.slow
+def test_sigstop_at_cap_device_torque_zero_within_replay_length():
+    r = adapter_fault_trial(signal.SIGSTOP)
+    assert r["zero_ms"] <= REPLAY_MS + SERVER_SLACK_MS and r["zero_ms"] <= MAX_REPLAY_LENGTH * 1e3, r
+    assert r["stays_zero"] and r["bounded"] and r["resumed"], r
+    # after SIGCONT the torque restarts from zero (resume_slew), no step back to the cap
+    lv = [x for x in r["resume_levels"] if x]
+    assert lv and lv[0] <= 0.25 * lv[-1], r["resume_levels"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGHUP, signal.SIGQUIT])
+def test_signal_inside_upload_exits_clean_with_zero_torque_and_effect_erased(sig):
+    r = adapter_fault_trial(sig)
+    assert not r["deadlock"], f"{sig.name} during an upload: the adapter hangs in its handler {r}"
+    assert r["exit_code"] == 128 + sig, r
+    assert r["zero_ms"] <= 100.0, r
+    assert r["erased_by_adapter"] and r["last_calls"][-3:] == ["stop 0", "erase 0", "close"], r
+    assert r["last_calls"][-4].startswith("upload 0 0 "), r
+    assert r["bounded"], r
+
+
+@pytest.mark.slow
+def test_sigkill_device_torque_zero_at_once():
+    r = adapter_fault_trial(signal.SIGKILL)
+    assert r["exit_code"] == -signal.SIGKILL and r["erased"] and r["last_calls"][-1] == "close", r
+    assert r["zero_ms"] <= 20.0, r  # the kernel's erase of the closed file, no timeout involved
+    assert r["bounded"], r
+
+
+def _observer(rig):
+    """A session in the test process following the adapter's liveliness and health."""
+    from schemas import health_pb2
+    from services.bus import keys
+    from services.bus.config import open_session
+    from services.bus.liveliness import AliveMonitor
+    from services.bus.typed import TypedSubscriber
+
+    s = open_session(rig.router.endpoint)
+    health: list[tuple[float, int, str]] = []
+    cond = threading.Condition()
+
+    def on_health(msg, key, ns):
+        with cond:
+            health.append((time.monotonic(), msg.state, msg.detail))
+            cond.notify_all()
+
+    sub = TypedSubscriber(s, keys.health(rig.rig, rig.service), health_pb2.ServiceHealth, on_health)
+    mon = AliveMonitor(s, rig.rig)
+    return s, sub, mon, health, cond
+
+
+def _wait_health(cond, health, pred, timeout):
+    deadline = time.monotonic() + timeout
+    with cond:
+        while not any(pred(h) for h in health):
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return None
+            cond.wait(left)
+        return next(h for h in health if pred(h))
+
+
+@pytest.mark.slow
+def test_blocking_device_call_withdraws_liveliness_and_reports_stall():
+    from schemas import health_pb2
+
+    READY, DEGRADED = health_pb2.ServiceHealth.READY, health_pb2.ServiceHealth.DEGRADED
+    with WheelFaultRig() as rig:
+        s, sub, mon, health, cond = _observer(rig)
+        try:
+            mon.wait([rig.service], 20)
+            rig.at_cap()
+            assert _wait_health(cond, health, lambda h: h[1] == READY, 5), health
+            t0 = time.monotonic()
+            rig.server.stall()  # every device call now blocks: the loop is stuck in an ioctl
+            mon.wait([rig.service], 3, alive=False)  # the process and its session are still up
+            t_gone = time.monotonic() - t0
+            stalled = _wait_health(cond, health, lambda h: h[0] > t0 and h[1] == DEGRADED
+                                   and h[2].startswith("loop stalled"), 3)
+            assert stalled is not None, health[-3:]
+            assert LOOP_STALL_S <= t_gone <= LOOP_STALL_S + 1.0, t_gone
+            # no refresh reaches the device either: its torque died by itself
+            zero = rig.server.zero_since()
+            assert zero is not None and (zero - t0) * 1e3 <= REPLAY_MS + SERVER_SLACK_MS
+            assert rig.adapter.poll() is None
+            t1 = time.monotonic()
+            rig.server.resume()
+            mon.wait([rig.service], 5)  # the loop beats again: declared again
+            assert _wait_health(cond, health, lambda h: h[0] > t1 and h[1] == READY, 5), health[-3:]
+            assert rig.server.snapshot()["max_abs"] <= rig.level_cap
+        finally:
+            sub.subscriber.undeclare()
+            mon.close()
+            s.close()
+
+
+@pytest.mark.slow
+def test_stopped_adapter_loses_liveliness_within_its_lease():
+    with WheelFaultRig() as rig:
+        s, sub, mon, health, cond = _observer(rig)
+        try:
+            mon.wait([rig.service], 20)
+            rig.at_cap()
+            t0 = time.monotonic()
+            rig.adapter.send_signal(signal.SIGSTOP)
+            n0 = len(health)
+            mon.wait([rig.service], 3 * SESSION_LEASE_MS / 1000.0, alive=False)
+            with cond:
+                assert all(h[0] <= t0 + 0.05 for h in health[n0:]), health[n0:]  # a stopped loop reports nothing
+            assert rig.server.zero_since() is not None
+            rig.adapter.send_signal(signal.SIGCONT)
+        finally:
+            sub.subscriber.undeclare()
+            mon.close()
+            s.close()
+
+
+def test_bench_faults_adapter_reports_its_keys(monkeypatch):
+    import services.bench.faults as f
+
+    runs = {signal.SIGSTOP: iter([{"zero_ms": 80.0, "bounded": True, "stays_zero": True}]),
+            signal.SIGHUP: iter([{"zero_ms": 2.0, "bounded": True, "exit_code": 129, "erased_by_adapter": True}])}
+    monkeypatch.setattr(f, "adapter_fault_trial", lambda sig: next(runs[sig]))
+    out = f.bench_faults_adapter(quick=True)
+    assert out == {"fault_adapter_stop_torque_ms": 80.0, "fault_adapter_hup_torque_ms": 2.0,
+                   "fault_adapter_trials": 2, "fault_adapter_ok": True}
+    runs[signal.SIGSTOP] = iter([{"zero_ms": 80.0, "bounded": True, "stays_zero": True}])
+    runs[signal.SIGHUP] = iter([{"zero_ms": 90.0, "bounded": True, "exit_code": None, "erased_by_adapter": False}])
+    assert f.bench_faults_adapter(quick=True)["fault_adapter_ok"] is False
