@@ -126,6 +126,31 @@ def test_loop_refresh_keeps_effect_and_stall_lets_it_expire_within_replay_length
     assert levels[-1] == level
 
 
+def test_stall_inside_an_upload_does_not_restart_the_old_level():
+    # SIGSTOP landing inside the upload ioctl: the level uploaded just before the stop has run
+    # out when the process resumes; re-playing it would step back to it without the ramp
+    clk, dev, src = make()
+    for _ in range(50):
+        clk.t += 0.002
+        src.write(OutputFrame(torque=1.0))
+    assert dev.force() == src.cal.level(1.0)
+    real = dev.upload_effect
+
+    def stalled_upload(effect):
+        eid = real(effect)
+        clk.t += 0.3  # the process stops here
+        return eid
+
+    dev.upload_effect = stalled_upload
+    clk.t += 0.019
+    src.write(OutputFrame(torque=1.5))  # a new level decided and uploaded, then the stall
+    dev.upload_effect = real
+    assert dev.force() == 0 and src.expiries == 1
+    clk.t += 0.002
+    src.write(OutputFrame(torque=1.5))
+    assert 0 < dev.force() <= src.cal.level(src.cal.resume_slew * 0.0021)
+
+
 def test_fake_device_models_kernel_expiry_restart_and_flush():
     clk = Clock()
     dev = FakeFFDevice(clock=clk)

@@ -205,6 +205,20 @@ class _Effect:
     u: _U
 
 
+_FF: list[Any] = []
+
+
+def _evdev_ff() -> Any:
+    """``evdev.ff`` or None, looked up once (a failed import costs a path search at every call)."""
+    if not _FF:
+        try:
+            from evdev import ff
+        except ImportError:
+            ff = None
+        _FF.append(ff)
+    return _FF[0]
+
+
 def make_constant_effect(effect_id: int, level: int, length_ms: int = 100,
                          direction: int = WHEEL_DIRECTION) -> Any:
     """An ``FF_CONSTANT`` effect (``evdev.ff.Effect`` when python-evdev is installed).
@@ -212,9 +226,8 @@ def make_constant_effect(effect_id: int, level: int, length_ms: int = 100,
     ``length_ms`` is the replay length [ms] (1 .. 0xFFFF); ``level`` the int16 force level.
     """
     length_ms = int(max(1, min(MAX_LENGTH_MS, length_ms)))
-    try:
-        from evdev import ff
-    except ImportError:
+    ff = _evdev_ff()
+    if ff is None:
         return _Effect(FF_CONSTANT, effect_id, direction, None, _Replay(length_ms), _U(_Constant(level)))
     return ff.Effect(
         FF_CONSTANT, effect_id, direction, ff.Trigger(0, 0), ff.Replay(length_ms, 0),
@@ -285,14 +298,39 @@ class WheelSource:
         self._open = True
         self._upload(0, self.clock())
 
+    def _expired(self, now: float) -> bool:
+        """Whether a non-zero effect may have run out at the device by ``now`` (then arm the ramp)."""
+        since = now - self._last_upload
+        if not self._level or since < self.cal.replay_length:
+            return False
+        self.expiries += 1
+        self._level = 0  # what the device plays now
+        self._resume_t = now
+        log.warning("wheel: no refresh for %.0f ms, the effect expired at the device; "
+                    "torque restarts from zero at %g N m/s", since * 1e3, self.cal.resume_slew)
+        return True
+
     def _upload(self, level: int, now: float) -> None:
-        eff = make_constant_effect(self.effect_id, level, self.cal.replay_length_ms)
+        ms = self.cal.replay_length_ms
+        eff = make_constant_effect(self.effect_id, level, ms)
+        # the clock read right before the ioctl: a stall since the decision (``now``) may have let
+        # the effect run out; the level then waits for the ramp instead of stepping back
+        t = self.clock()
+        if level and self._expired(t):
+            level = 0
+            eff = make_constant_effect(self.effect_id, 0, ms)
         new_id = self.dev.upload_effect(eff)
         if self.effect_id < 0:
             self.effect_id = int(new_id)
+        if level and self.clock() - t >= 0.5 * self.cal.replay_length:
+            # stalled inside the upload: do not restart a level that may have run out meanwhile
+            self.dev.upload_effect(make_constant_effect(self.effect_id, 0, ms))
+            level = 0
+            self.expiries += 1
+            self._resume_t = self.clock()
         self.dev.write(EV_FF, self.effect_id, 1)  # (re)play: restarts the replay length
         self._level = level
-        self._last_upload = now
+        self._last_upload = t  # the device applied it at t or later: expiry no earlier than t + length
         self.uploads += 1
 
     def read(self, timeout: float = 0.0) -> InputFrame | None:
@@ -320,13 +358,8 @@ class WheelSource:
             if not self._open:
                 return
             now = self.clock()
+            self._expired(now)
             since = now - self._last_upload
-            if self._level and since >= self.cal.replay_length:
-                self.expiries += 1
-                self._level = 0  # what the device plays now
-                self._resume_t = now
-                log.warning("wheel: no refresh for %.0f ms, the effect expired at the device; "
-                            "torque restarts from zero at %g N m/s", since * 1e3, self.cal.resume_slew)
             torque = out.torque
             if self._resume_t is not None:
                 lim = self.cal.resume_slew * (now - self._resume_t)
