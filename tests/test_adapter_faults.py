@@ -105,7 +105,8 @@ def test_blocking_device_call_withdraws_liveliness_and_reports_stall():
             stalled = _wait_health(cond, health, lambda h: h[0] > t0 and h[1] == DEGRADED
                                    and h[2].startswith("loop stalled"), 3)
             assert stalled is not None, health[-3:]
-            assert LOOP_STALL_S <= t_gone <= LOOP_STALL_S + 1.0, t_gone
+            assert t_gone <= LOOP_STALL_S + 1.0, t_gone  # (the heartbeat may be older than t0)
+            assert int(stalled[2].split()[2]) > LOOP_STALL_S * 1e3, stalled  # "loop stalled <ms> ms"
             # no refresh reaches the device either: its torque died by itself
             zero = rig.server.zero_since()
             assert zero is not None and (zero - t0) * 1e3 <= REPLAY_MS + SERVER_SLACK_MS
