@@ -336,6 +336,7 @@ class AdapterNode:
         next_t = time.monotonic() + self.period
         next_health = time.monotonic() + 1.0
         self.heartbeat = time.monotonic()
+        self.publish_health()  # READY at once, then once a second from this loop
         threading.Thread(target=self.watch_loop, name="loop-watchdog", daemon=True).start()
         while not stop.is_set():
             self.heartbeat = time.monotonic()
