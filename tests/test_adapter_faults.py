@@ -155,3 +155,17 @@ def test_bench_faults_adapter_reports_its_keys(monkeypatch):
     runs[signal.SIGSTOP] = iter([{"zero_ms": 80.0, "bounded": True, "stays_zero": True}])
     runs[signal.SIGHUP] = iter([{"zero_ms": 90.0, "bounded": True, "exit_code": None, "erased_by_adapter": False}])
     assert f.bench_faults_adapter(quick=True)["fault_adapter_ok"] is False
+
+
+def test_wheel_rate_too_low_to_refresh_the_effect_is_refused():
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    p = subprocess.run([sys.executable, "-m", "services.adapters.node", "--rig", "x", "--router", "tcp/127.0.0.1:9",
+                        "--source", "fake-wheel", "--rate", "20"], capture_output=True, text=True, cwd=repo,
+                       timeout=60)
+    assert p.returncode == 2, p.stderr
+    assert p.stderr.strip().splitlines() == [
+        "adapter: error: adapter.rate must be >= 1 / wheel.keepalive = 50 Hz for a wheel source, got 20.0"]

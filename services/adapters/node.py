@@ -436,6 +436,10 @@ def run(args: argparse.Namespace) -> int:
         if not 1.0 <= rate <= 2000.0:
             raise InputError(f"adapter.rate must be in [1, 2000] Hz, got {rate!r}")
         src = build_source(kind, args, tables)
+        cal = getattr(src, "cal", None)
+        if cal is not None and 1.0 / rate > cal.keepalive:  # the loop is what refreshes the effect
+            raise InputError(f"adapter.rate must be >= 1 / wheel.keepalive = {1.0 / cal.keepalive:g} Hz "
+                             f"for a wheel source, got {rate!r}")
         node = AdapterNode(src, sup, rig=args.rig, service=args.service or f"{kind.replace('fake-', '')}-adapter",
                            assistance=args.assistance, rate=rate)
         node.start(args.router)
