@@ -169,3 +169,23 @@ def test_wheel_rate_too_low_to_refresh_the_effect_is_refused():
     assert p.returncode == 2, p.stderr
     assert p.stderr.strip().splitlines() == [
         "adapter: error: adapter.rate must be >= 1 / wheel.keepalive = 50 Hz for a wheel source, got 20.0"]
+
+
+@pytest.mark.slow
+def test_signal_while_the_device_call_blocks_still_ends_the_adapter():
+    # the handler's own device calls block too: SIGALRM (EXIT_GUARD_TIMEOUT_S) ends the process,
+    # the closed file erases the effect, and the replay length had already stopped it
+    from services.adapters.wheel import EXIT_GUARD_TIMEOUT_S
+
+    with WheelFaultRig() as rig:
+        rig.at_cap()
+        rig.server.stall()
+        t0 = time.monotonic()
+        rig.adapter.send_signal(signal.SIGHUP)
+        code = rig.adapter.wait(10)
+        t_exit = time.monotonic() - t0
+        assert code == -signal.SIGALRM and t_exit <= EXIT_GUARD_TIMEOUT_S + 1.0, (code, t_exit)
+        zero = rig.server.zero_since()
+        assert zero is not None and (zero - t0) * 1e3 <= REPLAY_MS + SERVER_SLACK_MS
+        assert rig.server.wait(lambda d: not d.effects, 5)  # erased when the file closed
+        assert rig.server.snapshot()["max_abs"] <= rig.level_cap

@@ -430,6 +430,8 @@ class WheelSource:
 
 
 _GUARDED: list[Any] = []
+#: Longest a signal handler spends zeroing the wheel before it exits anyway [s].
+EXIT_GUARD_TIMEOUT_S = 0.5
 
 
 def install_exit_guards(source: Any, signals: tuple[int, ...] = (signal.SIGTERM, signal.SIGINT,
@@ -438,19 +440,25 @@ def install_exit_guards(source: Any, signals: tuple[int, ...] = (signal.SIGTERM,
 
     The signal handler calls ``emergency_close()`` (zero torque, effect stopped and erased,
     device closed; no lock taken, so it cannot wait on the code it interrupted) and then exits
-    with status ``128 + signum``; an uncaught exception reaches ``atexit``. Must be called from
-    the main thread.
+    with status ``128 + signum``; when a device call blocks, SIGALRM ends the process after
+    :data:`EXIT_GUARD_TIMEOUT_S`. An uncaught exception reaches ``atexit``. Must be called from the main thread.
     """
     _GUARDED.append(source)
     atexit.register(source.close)
 
     def handler(signum, frame):  # noqa: ARG001
+        import os
+
+        # a device call that blocks (hung USB device) must not keep the process: the kernel ends
+        # it (SIGALRM, default action; no lock, no GIL needed) after EXIT_GUARD_TIMEOUT_S. The
+        # closed event file erases the effect; the short replay length has stopped it already.
+        signal.signal(signal.SIGALRM, signal.SIG_DFL)
+        signal.setitimer(signal.ITIMER_REAL, EXIT_GUARD_TIMEOUT_S)
         for s in list(_GUARDED):
             try:
                 getattr(s, "emergency_close", s.close)()
             except Exception:
                 pass
-        import os
         os._exit(128 + signum)
 
     for sig in signals:

@@ -351,6 +351,8 @@ class FakeFFServer:
                     line, _, rest = bytes(buf).partition(b"\n")
                     buf[:] = rest
                     reply = self._handle(json.loads(line), owner, conn, buf)
+                    if reply is None:  # the client died during a blocked call
+                        return
                     conn.sendall(json.dumps(reply).encode() + b"\n")
         except (OSError, ValueError):
             pass
@@ -361,11 +363,22 @@ class FakeFFServer:
                 self.changed.notify_all()
             conn.close()
 
-    def _handle(self, req: dict, owner: int, conn: socket.socket, buf: bytearray) -> dict:
+    @staticmethod
+    def _peer_closed(conn: socket.socket) -> bool:
+        if not select.select([conn], [], [], 0)[0]:
+            return False
+        try:
+            return conn.recv(1, socket.MSG_PEEK) == b""
+        except OSError:
+            return True
+
+    def _handle(self, req: dict, owner: int, conn: socket.socket, buf: bytearray) -> dict | None:
         rid, op = req.get("id"), req.get("op")
-        while not self._gate.wait(0.05):  # a stalled device: the call blocks
+        while not self._gate.wait(0.01):  # a stalled device: the call blocks
             if self._stopping:
                 break
+            if self._peer_closed(conn):  # the process died inside the call: its file is released
+                return None
         try:
             with self.changed:
                 if op == "absinfo":
@@ -389,6 +402,8 @@ class FakeFFServer:
             self._gate.clear()
             self.held.set()
             while not self._gate.wait(0.001):
+                if self._peer_closed(conn):
+                    return None
                 if buf or select.select([conn], [], [], 0)[0]:
                     self.request_while_held.set()
         return {"id": rid, "result": result}
