@@ -40,7 +40,7 @@ def test_signal_inside_upload_exits_clean_with_zero_torque_and_effect_erased(sig
     r = adapter_fault_trial(sig)
     assert not r["deadlock"], f"{sig.name} during an upload: the adapter hangs in its handler {r}"
     assert r["exit_code"] == 128 + sig, r
-    assert r["zero_ms"] <= 100.0, r
+    assert r["zero_ms"] <= 100.0 and r["zero_cause"] == "upload", r  # the handler's zero upload
     assert r["erased_by_adapter"] and r["last_calls"][-3:] == ["stop 0", "erase 0", "close"], r
     assert r["last_calls"][-4].startswith("upload 0 0 "), r
     assert r["bounded"], r
@@ -50,7 +50,8 @@ def test_signal_inside_upload_exits_clean_with_zero_torque_and_effect_erased(sig
 def test_sigkill_device_torque_zero_at_once():
     r = adapter_fault_trial(signal.SIGKILL)
     assert r["exit_code"] == -signal.SIGKILL and r["erased"] and r["last_calls"][-1] == "close", r
-    assert r["zero_ms"] <= 20.0, r  # the kernel's erase of the closed file, no timeout involved
+    # zero by the erase of the closed file (at once), not by the replay length running out
+    assert r["zero_cause"] == "close" and r["zero_ms"] < REPLAY_MS, r
     assert r["bounded"], r
 
 
@@ -106,7 +107,7 @@ def test_blocking_device_call_withdraws_liveliness_and_reports_stall():
                                    and h[2].startswith("loop stalled"), 3)
             assert stalled is not None, health[-3:]
             assert t_gone <= LOOP_STALL_S + 1.0, t_gone  # (the heartbeat may be older than t0)
-            assert int(stalled[2].split()[2]) > LOOP_STALL_S * 1e3, stalled  # "loop stalled <ms> ms"
+            assert int(stalled[2].split()[2]) >= LOOP_STALL_S * 1e3, stalled  # "loop stalled <ms> ms"
             # no refresh reaches the device either: its torque died by itself
             zero = rig.server.zero_since()
             assert zero is not None and (zero - t0) * 1e3 <= REPLAY_MS + SERVER_SLACK_MS

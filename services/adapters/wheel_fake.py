@@ -82,9 +82,9 @@ class FakeFFDevice:
         self._last_nonzero = -math.inf
         self._log = open(log_path, "a", buffering=1) if log_path else None
 
-    def _record(self, *call: Any) -> None:
+    def _record(self, *call: Any, t: float | None = None) -> None:
         self.calls.append(call)
-        self.timed.append((self.clock(), call))
+        self.timed.append((self.clock() if t is None else t, call))
         if self._log:
             self._log.write(" ".join(str(c) for c in call) + "\n")
             self._log.flush()
@@ -148,7 +148,7 @@ class FakeFFDevice:
             e = self.effects[code]
             e["playing_since"] = now if value else None
             self._after_change(now)
-            self._record("play" if value else "stop", code)
+            self._record("play" if value else "stop", code, t=now)
         else:
             raise OSError(22, f"Invalid argument: effect {code}")
 
@@ -176,23 +176,25 @@ class FakeFFDevice:
             started = e["playing_since"] is not None and now < self._stop_at(e)
             e.update(level=level, length=length, playing_since=now if started else None)
             self._after_change(now)
-        self._record("upload", eid, level, length)
+        self._record("upload", eid, level, length, t=now)
         return eid
 
     def erase_effect(self, ff_id: int, owner: Any = None) -> None:
         if ff_id not in self.effects:
             raise OSError(22, f"Invalid argument: effect {ff_id}")
         self._check_owner(ff_id, owner)
-        self._before_change(self.clock())
+        now = self.clock()
+        self._before_change(now)
         del self.effects[ff_id]
-        self._record("erase", ff_id)
+        self._record("erase", ff_id, t=now)
 
     def flush(self, owner: Any = None) -> None:
         """Erase the effects of ``owner`` (all with None): what the kernel does when a file closes."""
-        self._before_change(self.clock())
+        now = self.clock()
+        self._before_change(now)
         for eid in [k for k, e in self.effects.items() if owner is None or e.get("owner") == owner]:
             del self.effects[eid]
-        self._record("close")
+        self._record("close", t=now)
 
     def close(self) -> None:
         # the kernel erases the effects of a closed file
@@ -365,12 +367,11 @@ class FakeFFServer:
 
     @staticmethod
     def _peer_closed(conn: socket.socket) -> bool:
-        if not select.select([conn], [], [], 0)[0]:
-            return False
-        try:
-            return conn.recv(1, socket.MSG_PEEK) == b""
-        except OSError:
-            return True
+        # POLLHUP/POLLRDHUP: the other end is closed, even with requests still unread before it
+        poller = select.poll()
+        poller.register(conn, select.POLLIN | getattr(select, "POLLRDHUP", 0x2000))
+        return any(ev & (select.POLLHUP | select.POLLERR | getattr(select, "POLLRDHUP", 0x2000))
+                   for _, ev in poller.poll(0))
 
     def _handle(self, req: dict, owner: int, conn: socket.socket, buf: bytearray) -> dict | None:
         rid, op = req.get("id"), req.get("op")

@@ -395,6 +395,9 @@ def adapter_fault_trial(sig: int, cap: float = 2.0, timeout: float = 30.0) -> di
             except subprocess.TimeoutExpired:
                 out["exit_code"], out["deadlock"] = None, True
             out["zero_ms"] = rig.wait_zero(t0)
+            with srv.lock:  # what made it zero: a device call at that instant, else the replay expiry
+                z = srv.dev.zero_since()
+                out["zero_cause"] = next((c[0] for t, c in reversed(srv.dev.timed) if t == z), "expiry")
             snap = srv.snapshot()
             calls = [c[0] for c in snap["calls"]]
             out["erased"] = snap["effects"] == 0 and ("erase" in calls or calls[-1] == "close")
