@@ -381,6 +381,10 @@ class WheelSource:
 
     def zero(self) -> None:
         """Zero torque now (a single upload under the existing id, no new id allocated)."""
+        if self._open:
+            self._zero()
+
+    def _zero(self) -> None:
         if self.effect_id >= 0:
             try:
                 self.dev.upload_effect(make_constant_effect(self.effect_id, 0, self.cal.replay_length_ms))
@@ -393,7 +397,7 @@ class WheelSource:
         if not self._open:
             return
         self._open = False  # first: a write() racing on another thread uploads nothing more
-        self.zero()
+        self._zero()
         try:
             if self.effect_id >= 0:
                 self.dev.write(EV_FF, self.effect_id, 0)
