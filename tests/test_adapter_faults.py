@@ -30,8 +30,8 @@ def test_sigstop_at_cap_device_torque_zero_within_replay_length():
     assert r["zero_ms"] <= REPLAY_MS + SERVER_SLACK_MS and r["zero_ms"] <= MAX_REPLAY_LENGTH * 1e3, r
     assert r["stays_zero"] and r["bounded"] and r["resumed"], r
     # after SIGCONT the torque restarts from zero (resume_slew), no step back to the cap
-    lv = [x for x in r["resume_levels"] if x]
-    assert lv and lv[0] <= 0.25 * lv[-1], r["resume_levels"]
+    lv = [x for x in r["resume_forces"] if x]
+    assert lv and lv[0] <= 0.25 * lv[-1], r["resume_forces"]
 
 
 @pytest.mark.slow

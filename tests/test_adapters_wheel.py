@@ -136,19 +136,28 @@ def test_stall_inside_an_upload_does_not_restart_the_old_level():
     assert dev.force() == src.cal.level(1.0)
     real = dev.upload_effect
 
-    def stalled_upload(effect):
-        eid = real(effect)
-        clk.t += 0.3  # the process stops here
-        return eid
+    for before in (False, True):  # stopped just after / just before the ioctl acts
+        def stalled_upload(effect, before=before):
+            if before:
+                clk.t += 0.3
+            eid = real(effect)
+            if not before:
+                clk.t += 0.3  # the process stops here
+            return eid
 
-    dev.upload_effect = stalled_upload
-    clk.t += 0.019
-    src.write(OutputFrame(torque=1.5))  # a new level decided and uploaded, then the stall
-    dev.upload_effect = real
-    assert dev.force() == 0 and src.expiries == 1
-    clk.t += 0.002
-    src.write(OutputFrame(torque=1.5))
-    assert 0 < dev.force() <= src.cal.level(src.cal.resume_slew * 0.0021)
+        dev.upload_effect = stalled_upload
+        clk.t += 0.019
+        n = src.expiries
+        src.write(OutputFrame(torque=1.5 if before else 1.2))  # a new level decided, then the stall
+        dev.upload_effect = real
+        assert dev.force() == 0 and dev.max_abs <= src.cal.level(1.2) and src.expiries == n + 1
+        clk.t += 0.002
+        src.write(OutputFrame(torque=1.5))
+        assert 0 < dev.force() <= src.cal.level(src.cal.resume_slew * 0.0021)
+        for _ in range(100):
+            clk.t += 0.002
+            src.write(OutputFrame(torque=1.2))
+        assert dev.force() == src.cal.level(1.2)
 
 
 def test_fake_device_models_kernel_expiry_restart_and_flush():

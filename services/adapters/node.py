@@ -306,10 +306,15 @@ class AdapterNode:
         from services.bus.liveliness import declare_alive
 
         stalled = False
+        woke = time.monotonic()
         while not self._watch_stop.wait(poll):
-            age = time.monotonic() - self.heartbeat
+            now = time.monotonic()
+            late, woke = now - woke > stall, now
+            age = now - self.heartbeat
             try:
-                if not stalled and age > stall:
+                if not stalled and age > stall and not late:
+                    # (late: this thread did not run either, the whole process was stopped; the
+                    # loop gets one poll to beat before it counts as stalled)
                     stalled = True
                     self.loop_stalls += 1
                     tok, self.token = self.token, None

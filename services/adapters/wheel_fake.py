@@ -32,6 +32,7 @@ import select
 import socket
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 from typing import Any, Callable
 
@@ -65,6 +66,8 @@ class FakeFFDevice:
         File each call is appended to.
     """
 
+    HISTORY = 200_000
+
     def __init__(self, axis_min: int = 0, axis_max: int = 65535, max_effects: int = 16,
                  clock: Callable[[], float] = time.monotonic, log_path: str | None = None) -> None:
         self.axis = AbsInfo((axis_min + axis_max) // 2, axis_min, axis_max)
@@ -73,9 +76,12 @@ class FakeFFDevice:
         self.effects: dict[int, dict[str, Any]] = {}
         self.autocenter: int | None = None
         self.gain: int | None = None
-        self.calls: list[tuple] = []
+        # bounded histories (a dry run may last hours): the last HISTORY calls
+        self.calls: deque[tuple] = deque(maxlen=self.HISTORY)
         #: ``(t, call)`` for every call, ``t`` on :attr:`clock`.
-        self.timed: list[tuple[float, tuple]] = []
+        self.timed: deque[tuple[float, tuple]] = deque(maxlen=self.HISTORY)
+        #: ``(t, force)`` after every change of a playing effect (upload, play, stop).
+        self.forces: deque[tuple[float, int]] = deque(maxlen=self.HISTORY)
         #: Largest |force| the device ever produced (level).
         self.max_abs = 0
         self.closed = False
@@ -108,7 +114,9 @@ class FakeFFDevice:
                 self._last_nonzero = max(self._last_nonzero, end)
 
     def _after_change(self, now: float) -> None:
-        self.max_abs = max(self.max_abs, abs(self.force(now)))
+        f = self.force(now)
+        self.forces.append((now, f))
+        self.max_abs = max(self.max_abs, abs(f))
 
     def zero_since(self, now: float | None = None) -> float | None:
         """Instant [clock s] since which the force is zero (``-inf`` if never non-zero), None if not zero."""

@@ -375,9 +375,9 @@ def adapter_fault_trial(sig: int, cap: float = 2.0, timeout: float = 30.0) -> di
             t_cont = time.monotonic()
             rig.adapter.send_signal(signal.SIGCONT)
             out["resumed"] = srv.wait(lambda d: d.force() == rig.level_cap, timeout)
-            with srv.lock:  # the uploads after SIGCONT: the torque ramps up again from zero
-                ups = [c[2] for t, c in srv.dev.timed if t >= t_cont and c[0] == "upload"]
-            out["resume_levels"] = ups[:ups.index(rig.level_cap) + 1] if rig.level_cap in ups else ups
+            with srv.lock:  # the device force after SIGCONT: it ramps up again from zero
+                fs = [f for t, f in srv.dev.forces if t >= t_cont]
+            out["resume_forces"] = fs[:fs.index(rig.level_cap) + 1] if rig.level_cap in fs else fs
         else:
             catchable = sig != signal.SIGKILL
             if catchable:
