@@ -147,6 +147,17 @@ def alive(rig: str, service: str) -> str:
     return _key(rig, f"alive/{check_chunk('service', service)}")
 
 
+def received(rig: str, service: str) -> str:
+    """``ecopilot/<rig>/received/<service>``: queryable of a recorder, replies (JSON) the samples per key
+    it has written and flushed; ``ecopilot replay`` waits on it for delivery."""
+    return _key(rig, f"received/{check_chunk('service', service)}")
+
+
+def received_all(rig: str) -> str:
+    """``ecopilot/<rig>/received/*``: every delivery-confirmation queryable of a rig."""
+    return _key(rig, "received/*")
+
+
 def alive_all(rig: str) -> str:
     """``ecopilot/<rig>/alive/*``: every liveliness token of a rig."""
     return _key(rig, "alive/*")

@@ -1,12 +1,19 @@
 """Typed publish/subscribe on the ecopilot schemas.
 
+* Every sample carries the zenoh encoding ``application/protobuf;ecopilot.v1.<Type>``
+  (:func:`encoding_name`), so any client decodes it by its encoding alone (:func:`class_of_encoding`)
+  and a subscriber tells a message of another type from the one it expects, even when both have
+  the same field layout (``DriverInput`` decodes as an ``AssistCommand`` without an error).
 * :class:`TypedPublisher` fills the header (``seq`` +1 per put, ``stamp_ns`` = ``time.time_ns()``,
-  ``sender``, ``sim_time``), encodes and puts with congestion control BLOCK by default (zenoh's
-  default DROP loses samples silently; BLOCK is right for control and recorded data).
+  ``sender``, ``sim_time``), encodes and puts with its type's encoding and congestion control
+  BLOCK by default (zenoh's default DROP loses samples silently; BLOCK is right for control and
+  recorded data). :class:`RawPublisher` puts bytes of no known type (``application/octet-stream``).
 * :class:`TypedSubscriber` decodes in zenoh's callback thread and hands the message to a callback
-  or a queue. Undecodable payloads, wrong message types (no header, unknown fields) and
-  non-finite fields are counted and logged (rate limited), never raised; sequence gaps per
-  sender are counted.
+  or a queue. A sample whose encoding names another type is counted as ``wrong_type`` and not
+  decoded; a sample without a type (``zenoh/bytes``, ``application/octet-stream``: a foreign
+  publisher) is decoded strictly and counted as ``untyped``. Undecodable payloads, wrong message
+  types (no header, unknown fields) and non-finite fields are counted and logged (rate limited),
+  never raised; sequence gaps per sender are counted.
 * :func:`non_finite_fields` lists the NaN/inf float fields of any message.
 """
 
@@ -112,6 +119,68 @@ def all_finite(msg: Message) -> bool:
     return not non_finite_fields(msg)
 
 
+#: Prefix of every ecopilot sample's zenoh encoding; the schema part is the protobuf full name.
+PROTOBUF_ENCODING = "application/protobuf"
+#: Encodings that say nothing about the type: decoded strictly as the key's type (foreign publishers).
+UNTYPED_ENCODINGS = frozenset({"zenoh/bytes", "application/octet-stream", PROTOBUF_ENCODING})
+RAW_ENCODING = "application/octet-stream"
+
+
+def encoding_name(msg_type: type[Message]) -> str:
+    """``application/protobuf;ecopilot.v1.<Type>``: the zenoh encoding of ``msg_type``'s samples."""
+    return f"{PROTOBUF_ENCODING};{msg_type.DESCRIPTOR.full_name}"
+
+
+_ENCODINGS: dict[type, Any] = {}
+
+
+def encoding_of(msg_type: type[Message]):
+    """The ``zenoh.Encoding`` of ``msg_type`` (cached)."""
+    try:
+        return _ENCODINGS[msg_type]
+    except KeyError:
+        import zenoh
+
+        e = _ENCODINGS[msg_type] = zenoh.Encoding(encoding_name(msg_type))
+        return e
+
+
+def type_name_of_encoding(encoding: object) -> str | None:
+    """Protobuf full name named by an encoding (``zenoh.Encoding`` or its string), or None if the
+    encoding names no protobuf type (``zenoh/bytes``, ``application/octet-stream``, ``text/plain``)."""
+    text = str(encoding)
+    head, sep, schema = text.partition(";")
+    if head != PROTOBUF_ENCODING or not sep or not schema:
+        return None
+    return schema
+
+
+_CLASSES: dict[str, type[Message]] | None = None
+
+
+def class_of_encoding(encoding: object) -> type[Message] | None:
+    """The ecopilot protobuf class an encoding names (any message of ``schemas/*.proto``), or None."""
+    global _CLASSES
+    name = type_name_of_encoding(encoding)
+    if name is None:
+        return None
+    if _CLASSES is None:
+        import importlib
+        import pkgutil
+
+        import schemas
+
+        classes: dict[str, type[Message]] = {}
+        for mod in pkgutil.iter_modules(schemas.__path__):
+            if mod.name.endswith("_pb2"):
+                m = importlib.import_module(f"schemas.{mod.name}")
+                for cls_name in m.DESCRIPTOR.message_types_by_name:
+                    cls = getattr(m, cls_name)
+                    classes[cls.DESCRIPTOR.full_name] = cls
+        _CLASSES = classes
+    return _CLASSES.get(name)
+
+
 class DecodeFailure(ValueError):
     """A payload that is not a valid message of the expected type (reason in the message)."""
 
@@ -166,7 +235,9 @@ class SubscriberStats:
 
     received: int = 0
     delivered: int = 0
-    decode_errors: int = 0
+    decode_errors: int = 0      # not delivered for its payload (includes wrong_type)
+    wrong_type: int = 0         # encoding named another type: not decoded
+    untyped: int = 0            # no type in the encoding (foreign publisher): decoded strictly
     non_finite: int = 0
     sequence_gaps: int = 0
     sequence_resets: int = 0
@@ -212,6 +283,7 @@ class TypedPublisher(Generic[M]):
         kwargs: dict[str, Any] = {
             "congestion_control": zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP,
             "express": express,
+            "encoding": encoding_of(msg_type),
         }
         if priority is not None:
             kwargs["priority"] = priority
@@ -244,12 +316,39 @@ class TypedPublisher(Generic[M]):
         return seq
 
     def put_bytes(self, payload: bytes) -> None:
-        """Publish raw bytes (replay of recorded payloads, fault-injection tests)."""
+        """Publish bytes as ``msg_type`` (with its encoding): replay of recorded payloads,
+        fault-injection tests."""
         self.publisher.put(bytes(payload))
 
     @property
     def matching(self) -> bool:
         """True when at least one subscriber matches (``matching_status.matching``)."""
+        return bool(self.publisher.matching_status.matching)
+
+    def undeclare(self) -> None:
+        self.publisher.undeclare()
+
+
+class RawPublisher:
+    """Publisher of bytes of no known type on one key (encoding ``application/octet-stream``):
+    replay of payloads recorded raw. Same options as :class:`TypedPublisher`."""
+
+    def __init__(self, session, key: str, *, block: bool = True, priority=None, express: bool = False) -> None:
+        import zenoh
+
+        self.key = key
+        kwargs: dict[str, Any] = {
+            "congestion_control": zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP,
+            "express": express, "encoding": zenoh.Encoding(RAW_ENCODING)}
+        if priority is not None:
+            kwargs["priority"] = priority
+        self.publisher = session.declare_publisher(key, **kwargs)
+
+    def put_bytes(self, payload: bytes) -> None:
+        self.publisher.put(bytes(payload))
+
+    @property
+    def matching(self) -> bool:
         return bool(self.publisher.matching_status.matching)
 
     def undeclare(self) -> None:
@@ -267,7 +366,8 @@ class TypedSubscriber(Generic[M]):
     callback : ``callback(msg, key, recv_ns)`` run on zenoh's thread (keep it short); if None,
         messages are queued and read with :meth:`recv`.
     drop_non_finite : do not deliver messages with NaN/inf float fields (counted either way).
-    strict : reject wrong types (no header, unknown fields), see :func:`decode`.
+    strict : reject wrong types (no header, unknown fields), see :func:`decode`. Samples whose
+        encoding names another type are rejected either way (``stats.wrong_type``).
     maxsize : queue size when ``callback`` is None (0 = unbounded).
     """
 
@@ -283,6 +383,8 @@ class TypedSubscriber(Generic[M]):
         # a concrete key (no wildcard) is the key of every sample: no per-sample str()
         self._fixed_key = key if ("*" not in key and "$" not in key) else None
         self._header = _has_header(msg_type)
+        self._encoding = encoding_of(msg_type)
+        self._encoding_name = encoding_name(msg_type)
         self._gap_keys: dict[tuple[str, str], str] = {}
         self.subscriber = session.declare_subscriber(key, self._on_sample)
 
@@ -291,6 +393,17 @@ class TypedSubscriber(Generic[M]):
         st = self.stats
         st.received += 1
         key = self._fixed_key or str(sample.key_expr)
+        enc = sample.encoding
+        if enc != self._encoding:
+            text = str(enc)
+            if text not in UNTYPED_ENCODINGS:
+                st.wrong_type += 1
+                st.decode_errors += 1
+                st.last_error = f"{key}: encoding {text}, expected {self._encoding_name}"
+                self._warn(st.wrong_type, "%s: dropped a sample of encoding %s (expected %s)", key, text,
+                           self._encoding_name)
+                return
+            st.untyped += 1
         try:
             msg = decode(self.msg_type, sample.payload.to_bytes(), strict=self._strict)
         except DecodeFailure as exc:

@@ -1,4 +1,5 @@
-"""CLI of the recorder room: ``ecopilot recover IN OUT``, ``ecopilot replay FILE [--rate X|max]`` and the
+"""CLI of the recorder room: ``ecopilot recover IN OUT``, ``ecopilot replay FILE [--rate X|max]`` (exit 1
+when a recorder did not confirm every message) and the
 ``ecopilot rec`` group (``info``, ``export``, ``trim``; see :mod:`services.recorder.tools`)."""
 
 from __future__ import annotations
@@ -29,11 +30,26 @@ def _replay(args: argparse.Namespace) -> int:
     check_recording(args.file)   # a torn or foreign file is an error before any connection
     session = open_session(args.router, lease_ms=1000)
     try:
-        rep = replay(args.file, session, rate=rate, rig=args.rig, include_raw=args.include_raw)
+        rep = replay(args.file, session, rate=rate, rig=args.rig, include_raw=args.include_raw,
+                     wait_s=args.wait, confirm_timeout_s=args.confirm_timeout)
     finally:
         session.close()
     print(f"replayed {rep.messages} messages ({rep.span_s:.3f} s recorded) in {rep.wall_s:.3f} s")
-    return 0
+    for key, n in sorted(rep.per_topic.items()):
+        print(f"  sent {key} {n}")
+    if rep.no_subscriber:
+        print(f"  no subscriber matched: {', '.join(rep.no_subscriber)}")
+    for name, got in sorted(rep.confirmers.items()):
+        short = rep.unconfirmed.get(name)
+        if short:
+            print(f"  NOT confirmed by {name}: missing " + ", ".join(f"{k} {n}" for k, n in sorted(short.items())))
+        else:
+            print(f"  confirmed by {name}: {sum(got.values())} of {rep.messages} in {rep.confirm_s:.3f} s")
+    if not rep.confirmers:
+        print("  delivery not confirmed: no recorder answered on ecopilot/<rig>/received/*")
+    if args.json:
+        print(json.dumps(rep.as_dict()))
+    return 1 if rep.unconfirmed else 0
 
 
 def _rec_info(args: argparse.Namespace) -> int:
@@ -103,6 +119,11 @@ def register(subparsers) -> None:
     p.add_argument("--router", action="append", required=True, help="router endpoint, e.g. tcp/127.0.0.1:7447")
     p.add_argument("--rig", default=None, help="republish under ecopilot/<rig>/ instead of the recorded rig")
     p.add_argument("--include-raw", action="store_true", help="also republish undecodable payloads")
+    p.add_argument("--wait", type=float, default=5.0,
+                   help="[s] to wait for a matching subscriber on every topic before the first message")
+    p.add_argument("--confirm-timeout", type=float, default=10.0,
+                   help="[s] without progress after which the wait for the recorders' confirmation ends (0: no wait)")
+    p.add_argument("--json", action="store_true", help="also print the report as JSON")
     p.set_defaults(func=_replay)
 
     rec = subparsers.add_parser("rec", help="recording tools: info, export, trim",

@@ -3,7 +3,7 @@
 ``python -m services.recorder.node --rig sim --router tcp/127.0.0.1:7447 --out recordings
 [--participant P --condition C --trial N --note TEXT] [--attach FILE ...] [--path FILE]``
 
-The zenoh callback only appends ``(key, payload bytes, receive ns)`` to a list; the main thread
+The zenoh callback only appends ``(key, payload bytes, receive ns, encoding)`` to a list; the main thread
 swaps the list out and writes it at least every ``--flush-ms`` (default 50 ms, never more than
 100 ms), then flushes the chunk to the OS, so a SIGKILL loses at most about one period
 (``ecopilot recover`` repairs the file). SIGTERM/SIGINT: write what is queued, finish the file
@@ -17,7 +17,10 @@ Prints ``ecopilot-recorder ready path=<file>`` once subscribed, and
 ``ecopilot-recorder recorded session_control seq=<n> sender=<s> command=<C>`` once a session
 control message is written and flushed (``ecopilot session`` waits for its STOP_TRIAL before it
 stops the recorder, so the end of a trial is never lost); declares
-``ecopilot/<rig>/alive/<name>`` (default ``recorder``).
+``ecopilot/<rig>/alive/<name>`` (default ``recorder``) and the queryable
+``ecopilot/<rig>/received/<name>``, which answers (JSON) how many samples per key are written and
+flushed to the file (``ecopilot replay`` waits on it before it exits). A sample whose encoding names
+another type than its key's is kept on ``<key>/raw`` and counted ``wrong_type``.
 """
 
 from __future__ import annotations
@@ -92,17 +95,33 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
     lock = threading.Lock()
-    queue: list[tuple[str, bytes, int]] = []
+    queue: list[tuple] = []
     append = queue.append
+    flushed: dict[str, int] = {}       # samples per key written and flushed (the replay's confirmation)
+    flushed_lock = threading.Lock()
 
     def on_sample(sample) -> None:
         recv = time.time_ns()
-        item = (str(sample.key_expr), sample.payload.to_bytes(), recv)
+        item = (str(sample.key_expr), sample.payload.to_bytes(), recv, sample.encoding)
         with lock:
             append(item)
 
+    def on_query(query) -> None:
+        import json
+
+        import zenoh
+
+        with flushed_lock:
+            doc = {"service": args.name, "path": str(path), "received": dict(flushed)}
+        try:
+            query.reply(keys.received(args.rig, args.name), json.dumps(doc).encode(),
+                        encoding=zenoh.Encoding.APPLICATION_JSON)
+        except Exception as exc:   # a closing query must not kill zenoh's thread
+            print(f"recorder: query reply failed: {exc}", file=sys.stderr, flush=True)
+
     session_key = keys.session_control(args.rig)
     sub = session.declare_subscriber(keys.all_topics(args.rig), on_sample)
+    qable = session.declare_queryable(keys.received(args.rig, args.name), on_query)
     token = declare_alive(session, args.rig, args.name)
     print(f"ecopilot-recorder ready path={path}", flush=True)
 
@@ -116,9 +135,9 @@ def main(argv: list[str] | None = None) -> int:
             batch, queue = queue, []
             append = queue.append
         acks = []
-        for key, payload, recv in batch:
-            writer.write(key, payload, recv)
-            if key == session_key:  # trial metadata also as a metadata record
+        for key, payload, recv, enc in batch:
+            typed = writer.write(key, payload, recv, str(enc))
+            if key == session_key and typed:  # trial metadata also as a metadata record
                 try:
                     sc = session_pb2.SessionControl.FromString(payload)
                     writer.add_metadata(f"session_control_{sc.header.seq}", {
@@ -130,6 +149,10 @@ def main(argv: list[str] | None = None) -> int:
                 except Exception:
                     pass
         writer.flush()
+        if batch:
+            received = writer.stats.received()
+            with flushed_lock:
+                flushed.update(received)
         for sc in acks:   # after the flush: whoever waits for it (ecopilot session) may stop us now
             print(f"ecopilot-recorder recorded session_control seq={sc.header.seq} sender={sc.header.sender} "
                   f"command={session_pb2.SessionControl.Command.Name(sc.command)}", flush=True)
@@ -145,9 +168,10 @@ def main(argv: list[str] | None = None) -> int:
 
     sub.undeclare()
     written += drain()
+    qable.undeclare()
     stats = writer.close({"stopped_by": "signal"})
     print(f"ecopilot-recorder finished path={path} messages={stats.messages} raw={stats.raw} "
-          f"gaps={stats.gaps}", flush=True)
+          f"wrong_type={stats.wrong_type} gaps={stats.gaps}", flush=True)
     runtime.leave(0, token, session)
     return 0  # not reached
 

@@ -3,8 +3,11 @@
 * every key of the table (``schemas/README.md``) becomes a channel with its protobuf schema
   (the FileDescriptorSet is embedded, so Foxglove decodes it natively);
 * ``log_time`` = receive time and ``publish_time`` = ``header.stamp_ns``, both Unix epoch ns;
-* payloads that do not decode as the key's type (or keys outside the table) are kept byte for
-  byte on a schemaless channel ``<key>/raw``: nothing received is lost;
+* the sample's zenoh encoding (``application/protobuf;ecopilot.v1.<Type>``) is checked against the
+  key's type: a sample of another type is kept raw (counted ``wrong_type``), never decoded as the
+  key's type; a key outside the table is recorded typed when its encoding names an ecopilot type;
+* payloads that do not decode as the key's type (or keys outside the table without a known type)
+  are kept byte for byte on a schemaless channel ``<key>/raw``: nothing received is lost;
 * per topic and sender, sequence gaps (missing ``header.seq``) are counted;
 * session metadata are MCAP metadata records; configuration/model files are attachments;
 * a file is never overwritten (created with ``O_EXCL``).
@@ -31,7 +34,8 @@ from google.protobuf.message import Message
 from mcap.writer import CompressionType, Writer
 
 from services.bus import keys
-from services.bus.typed import DecodeFailure, count_gap, decode
+from services.bus.typed import (UNTYPED_ENCODINGS, DecodeFailure, class_of_encoding, count_gap, decode,
+                                encoding_name)
 from services.errors import InputError
 
 PROFILE = "ecopilot"
@@ -140,7 +144,8 @@ def file_descriptor_set(msg_type: type[Message]) -> bytes:
 @dataclass
 class TopicStats:
     messages: int = 0
-    raw: int = 0
+    raw: int = 0          # kept on <key>/raw (includes wrong_type)
+    wrong_type: int = 0   # the sample's encoding named another type than the key's
     gaps: int = 0
     resets: int = 0
     bytes: int = 0
@@ -166,8 +171,16 @@ class RecordingStats:
     def gaps(self) -> int:
         return sum(t.gaps for t in self.topics.values())
 
+    @property
+    def wrong_type(self) -> int:
+        return sum(t.wrong_type for t in self.topics.values())
+
+    def received(self) -> dict[str, int]:
+        """Samples written per bus key (typed and raw): what the recorder confirms to a replay."""
+        return {k: t.messages + t.raw for k, t in self.topics.items()}
+
     def as_dict(self) -> dict:
-        return {"messages": self.messages, "raw": self.raw, "gaps": self.gaps,
+        return {"messages": self.messages, "raw": self.raw, "wrong_type": self.wrong_type, "gaps": self.gaps,
                 "topics": {k: vars(v) for k, v in sorted(self.topics.items())}}
 
 
@@ -201,6 +214,7 @@ class RecordingWriter:
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._types: dict[str, type[Message] | None] = {}
+        self._encodings: dict[str, str] = {}
         self._last_seq: dict[str, dict[str, int]] = {}
         self.stats = RecordingStats()
         self.closed = False
@@ -232,9 +246,28 @@ class RecordingWriter:
             self._types[key] = keys.message_type(key)
         return self._types[key]
 
+    def _check_encoding(self, key: str, encoding: str, msg_type: type[Message] | None,
+                        st: TopicStats) -> tuple[type[Message] | None, bool]:
+        """(type to decode with, wrong type?) for a sample of ``encoding`` on ``key``."""
+        ok = self._encodings.get(key)
+        if ok is None and msg_type is not None:
+            ok = self._encodings[key] = encoding_name(msg_type)
+        if encoding == ok or encoding in UNTYPED_ENCODINGS:
+            return msg_type, False
+        named = class_of_encoding(encoding)
+        if msg_type is None and named is not None:   # a key outside the table, typed by its encoding
+            self._types[key] = named
+            self._encodings[key] = encoding
+            return named, False
+        st.wrong_type += 1
+        return None, True
+
     # ------------------------------------------------------------------ data
-    def write(self, key: str, payload: bytes, recv_ns: int) -> bool:
+    def write(self, key: str, payload: bytes, recv_ns: int, encoding: str | None = None) -> bool:
         """Record one payload received on ``key`` at ``recv_ns`` (Unix ns).
+
+        ``encoding`` is the sample's zenoh encoding as a string (None: not known, decode as the
+        key's type). A sample whose encoding names another type goes to ``<key>/raw``.
 
         Returns True if it went to the typed channel, False if to ``<key>/raw``.
         """
@@ -244,6 +277,8 @@ class RecordingWriter:
         st.last_log_ns = recv_ns
         st.bytes += len(payload)
         msg_type = self._type_of(key)
+        if encoding is not None:
+            msg_type, _wrong = self._check_encoding(key, encoding, msg_type, st)
         msg = None
         if msg_type is not None:
             try:
@@ -264,11 +299,11 @@ class RecordingWriter:
                                  publish_time=h.stamp_ns or recv_ns, sequence=h.seq & 0xFFFFFFFF)
         return True
 
-    def write_batch(self, batch: Iterable[tuple[str, bytes, int]]) -> int:
-        """Record ``(key, payload, recv_ns)`` tuples in order; returns how many."""
+    def write_batch(self, batch: Iterable[tuple]) -> int:
+        """Record ``(key, payload, recv_ns[, encoding])`` tuples in order; returns how many."""
         n = 0
-        for key, payload, recv_ns in batch:
-            self.write(key, payload, recv_ns)
+        for item in batch:
+            self.write(*item)
             n += 1
         return n
 
@@ -303,7 +338,7 @@ class RecordingWriter:
         if self.closed:
             return self.stats
         meta = {"stats": json.dumps(self.stats.as_dict()), "messages": self.stats.messages,
-                "raw": self.stats.raw, "gaps": self.stats.gaps, "finished_ns": time.time_ns()}
+                "raw": self.stats.raw, "wrong_type": self.stats.wrong_type, "gaps": self.stats.gaps, "finished_ns": time.time_ns()}
         meta.update(extra_metadata or {})
         self.add_metadata("recorder", meta)
         self._writer.finish()
