@@ -161,7 +161,7 @@ def run(svc: Service) -> int:
             return ident_pb2.IdentReply(ok=False, error=f"identification failed: {exc}"[:500])
 
     def worker() -> None:
-        from ..bus.typed import DecodeFailure, decode
+        from ..bus.typed import DecodeFailure, decode, encoding_of
 
         reply_key = keys.ident_run(rig)
         while True:
@@ -182,7 +182,7 @@ def run(svc: Service) -> int:
                     rep = handle(req)
                 rep.header.seq = version["n"]
                 rep.header.sender = svc.name
-                query.reply(reply_key, rep.SerializeToString())
+                query.reply(reply_key, rep.SerializeToString(), encoding=encoding_of(ident_pb2.IdentReply))
             except Exception:
                 svc.log.exception("cannot answer a query")
             finally:
