@@ -454,7 +454,7 @@ command = {_PROBE}
     for pid in pids.values():
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)
-    (path,) = rec_dir.glob("*_t1_c_1.mcap")
+    (path,) = rec_dir.glob("t1/*_t1_c_t01.mcap")   # recording_path: <out>/<participant>/<date>_<p>_<c>_t<NN>.mcap
     from mcap.reader import make_reader
 
     with open(path, "rb") as f:  # the seeking reader needs a finished file (summary + footer)

@@ -375,15 +375,23 @@ def test_replay_republishes_bytes(router, tmp_path):
         target = RIG + "replay"
         sub = TypedSubscriber(s2, keys.vehicle_state(target), vehicle_pb2.VehicleState)
         raw_sub_payloads: list[bytes] = []
-        raw_sub = s2.declare_subscriber(keys.vehicle_state(target), lambda smp: raw_sub_payloads.append(smp.payload.to_bytes()))
+        raw_sub_encodings: set[str] = set()
+
+        def on_raw(smp) -> None:
+            raw_sub_payloads.append(smp.payload.to_bytes())
+            raw_sub_encodings.add(str(smp.encoding))
+
+        raw_sub = s2.declare_subscriber(keys.vehicle_state(target), on_raw)
         probe = s1.declare_publisher(keys.vehicle_state(target))
         wait_matching(probe, 10)
         probe.undeclare()
-        rep = replay(path, s1, rate=None, rig=target)
+        rep = replay(path, s1, rate=None, rig=target, wait_s=0.5)   # driver/input has no subscriber here
         assert rep.per_topic[keys.vehicle_state(target)] == len(info["seqs"])
         got = [sub.recv(timeout=10) for _ in info["seqs"]]
         assert [g.header.seq for g in got] == info["seqs"]   # original headers kept
         assert all(p == _state(q).SerializeToString() for p, q in zip(raw_sub_payloads, info["seqs"]))
+        assert raw_sub_encodings == {"application/protobuf;ecopilot.v1.VehicleState"}   # typed by its schema
+        assert not rep.confirmers and not rep.confirmed   # no recorder on that rig: said, not assumed
         # paced replay: the recorded span (60 ms between first and last state) at rate 2 takes >= 30 ms
         rep2 = replay(path, s1, rate=2.0, rig=target, topics=[info["key"]])
         assert rep2.wall_s >= rep2.span_s / 2.0 * 0.95 and rep2.span_s > 0.05

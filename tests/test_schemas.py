@@ -109,14 +109,15 @@ def test_key_table_matches_keys_module():
              keys.metrics_latency(rig), keys.ident_model(rig),
              keys.ident_run(rig), keys.session_control(rig), keys.clock_tick(rig),
              keys.health(rig, "<service>".strip("<>")).replace("/service", "/<service>"),
-             keys.alive(rig, "service").replace("/service", "/<service>")}
+             keys.alive(rig, "service").replace("/service", "/<service>"),
+             keys.received(rig, "service").replace("/service", "/<service>")}
     assert documented == built
     # the message type named in the table is the one keys.message_type returns
     for key, cell in rows.items():
         concrete = key.replace("<rig>", rig).replace("<service>", "vehicle")
         cls = keys.message_type(concrete)
         if cls is None:
-            assert "ident/run" in key or "alive/" in key, key
+            assert "ident/run" in key or "alive/" in key or "received/" in key, key
             continue
         assert f"`{cls.DESCRIPTOR.name}`" in cell, (key, cell)
 

@@ -68,6 +68,20 @@ def test_same_layout_types_decode_as_each_other_without_the_encoding():
     assert type_name_of_encoding("zenoh/bytes") is None and class_of_encoding("text/plain;x.y") is None
 
 
+def test_key_table_encoding_column_is_the_encoding_publishers_set():
+    """schemas/README.md: the encoding column of every typed row is encoding_name of its type."""
+    rows = 0
+    for line in (REPO / "schemas" / "README.md").read_text().splitlines():
+        m = re.match(r"^\| `(ecopilot/<rig>/[^`]+)`[^|]*\|[^|]+\| ([^|]+)\|", line)
+        if not m:
+            continue
+        cls = keys.message_type(m.group(1).replace("<rig>", "r").replace("<service>", "vehicle"))
+        if cls is not None:
+            assert m.group(2).strip() == f"`{encoding_name(cls)}`", line
+            rows += 1
+    assert rows == len(keys.TOPICS) + len(keys.SERVICE_TOPICS)
+
+
 def test_subscriber_counts_another_type_on_its_key_and_does_not_decode_it(router):
     """A DriverInput published on assist/command (same layout as AssistCommand) used to reach the
     assistance consumer as a command of the driver's torque; now it is counted and dropped."""
