@@ -376,10 +376,13 @@ def test_replay_republishes_bytes(router, tmp_path):
         sub = TypedSubscriber(s2, keys.vehicle_state(target), vehicle_pb2.VehicleState)
         raw_sub_payloads: list[bytes] = []
         raw_sub_encodings: set[str] = set()
+        raw_cv = threading.Condition()
 
         def on_raw(smp) -> None:
-            raw_sub_payloads.append(smp.payload.to_bytes())
-            raw_sub_encodings.add(str(smp.encoding))
+            with raw_cv:
+                raw_sub_payloads.append(smp.payload.to_bytes())
+                raw_sub_encodings.add(str(smp.encoding))
+                raw_cv.notify_all()
 
         raw_sub = s2.declare_subscriber(keys.vehicle_state(target), on_raw)
         probe = s1.declare_publisher(keys.vehicle_state(target))
@@ -389,6 +392,8 @@ def test_replay_republishes_bytes(router, tmp_path):
         assert rep.per_topic[keys.vehicle_state(target)] == len(info["seqs"])
         got = [sub.recv(timeout=10) for _ in info["seqs"]]
         assert [g.header.seq for g in got] == info["seqs"]   # original headers kept
+        with raw_cv:   # the plain subscriber's callback runs apart from the typed one's
+            assert raw_cv.wait_for(lambda: len(raw_sub_payloads) >= len(info["seqs"]), 10), raw_sub_payloads
         assert all(p == _state(q).SerializeToString() for p, q in zip(raw_sub_payloads, info["seqs"]))
         assert raw_sub_encodings == {"application/protobuf;ecopilot.v1.VehicleState"}   # typed by its schema
         assert not rep.confirmers and not rep.confirmed   # no recorder on that rig: said, not assumed

@@ -100,9 +100,26 @@ def main(argv: list[str] | None = None) -> int:
     flushed: dict[str, int] = {}       # samples per key written and flushed (the replay's confirmation)
     flushed_lock = threading.Lock()
 
+    from services.bus.typed import encoding_name, encoding_of
+
+    expected: dict[str, tuple] = {}   # key -> (zenoh.Encoding, its string) of the key's type
+
+    def encoding_text(key: str, enc) -> str:
+        """The sample's encoding as a string; the common case (the key's own type) by ``==`` on the
+        zenoh object, cheaper than converting it."""
+        exp = expected.get(key)
+        if exp is None:
+            cls = keys.message_type(key)
+            exp = expected[key] = (encoding_of(cls), encoding_name(cls)) if cls is not None else (None, None)
+        if exp[0] is not None and enc == exp[0]:
+            return exp[1]
+        return str(enc)
+
     def on_sample(sample) -> None:
         recv = time.time_ns()
-        item = (str(sample.key_expr), sample.payload.to_bytes(), recv, sample.encoding)
+        key = str(sample.key_expr)
+        # the encoding as a str now: no zenoh object (and the buffers it may share) is kept queued
+        item = (key, sample.payload.to_bytes(), recv, encoding_text(key, sample.encoding))
         with lock:
             append(item)
 
@@ -136,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
             append = queue.append
         acks = []
         for key, payload, recv, enc in batch:
-            typed = writer.write(key, payload, recv, str(enc))
+            typed = writer.write(key, payload, recv, enc)
             if key == session_key and typed:  # trial metadata also as a metadata record
                 try:
                     sc = session_pb2.SessionControl.FromString(payload)
