@@ -444,3 +444,34 @@ def test_foreign_client_decodes_every_sample_of_ecopilot_up_sim_by_its_encoding(
     for key, encs in doc["per_key"].items():
         expected = keys.message_type(key)
         assert expected is not None and encs == [encoding_name(expected)], (key, encs)
+
+
+def test_replay_names_a_recorder_that_does_not_confirm_and_exits_1(router, tmp_path):
+    """A recorder that answers but never gets the messages: the replay waits until no progress for
+    --confirm-timeout, names what is missing, and exits 1."""
+    rig = RIG + "stuck"
+    src = tmp_path / "small.mcap"
+    _big_recording(src, RIG, 100)
+    s = open_session(router.endpoint)
+    asked = threading.Event()
+
+    def on_query(query) -> None:
+        query.reply(keys.received(rig, "stuck"), json.dumps({"service": "stuck", "received": {}}).encode())
+        asked.set()
+
+    qable = s.declare_queryable(keys.received(rig, "stuck"), on_query)
+    sub = s.declare_subscriber(keys.all_topics(rig), lambda smp: None)   # matches, records nothing
+    try:
+        rp = subprocess.run([sys.executable, "-m", "services.cli", "replay", str(src), "--rate", "max", "--router",
+                             router.endpoint, "--rig", rig, "--confirm-timeout", "0.5", "--json"],
+                            capture_output=True, text=True, timeout=120, cwd=REPO)
+    finally:
+        sub.undeclare()
+        qable.undeclare()
+        s.close()
+    assert asked.is_set()
+    assert rp.returncode == 1, rp.stdout + rp.stderr
+    report = json.loads(rp.stdout.strip().splitlines()[-1])
+    vkey, dkey = keys.vehicle_state(rig), keys.driver_input(rig)
+    assert report["unconfirmed"] == {f"{rig}/stuck": {vkey: 100, dkey: 10}} and not report["confirmed"]
+    assert f"NOT confirmed by {rig}/stuck: missing {dkey} 10, {vkey} 100" in rp.stdout
