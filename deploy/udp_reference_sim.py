@@ -85,6 +85,7 @@ class ToyVehicle:
             "curvature": self.curvature_at(self.s), "s": self.s, "vehicle.speed": self.speed,
             "vehicle.yaw_rate": self.speed * self.curvature_at(self.s), "vehicle.lateral_acceleration": ay,
             "vehicle.lateral_offset_cg": 0.0, "vehicle.heading_error": 0.0,
+            "vehicle.slip_angle": 0.0, "vehicle.lateral_offset": 0.0,
         }
 
     def apply(self, torque: float) -> None:

@@ -38,7 +38,8 @@ def _c(exe, *args) -> str:
     return r.stdout.strip()
 
 
-VALUES = [12.345, -1.25, 0.0314159, -0.5, 0.0123, 0.004, -0.002, 123.5, 18.0, 0.2, -1.7, 0.05, -0.0031]
+VALUES = [12.345, -1.25, 0.0314159, -0.5, 0.0123, 0.004, -0.002, 123.5, 18.0, 0.2, -1.7, 0.05, -0.0031,
+          0.0042, 0.061]
 
 
 def test_c_encode_is_byte_identical_and_decodes_in_the_adapter_codec(exe):

@@ -188,7 +188,10 @@ def _source():
     return src, tx
 
 
-def _good(seq, n=13):
+N_INPUTS = len(ChannelMap.from_toml(MAP).inputs)   # channels per datagram of the shipped map
+
+
+def _good(seq, n=N_INPUTS):
     return encode(seq, [seq * 1e-3] + [0.0] * (n - 1))
 
 
@@ -229,7 +232,7 @@ def test_udp_source_counts_what_it_does_not_return():
         sent += 10
         tx.sendto(_good(11)[:10], src.address)                        # short (seq unreadable)
         tx.sendto(_good(12) + b"\0" * 8, src.address)                 # long
-        tx.sendto(encode(13, [math.nan] + [0.0] * 12), src.address)   # non-finite
+        tx.sendto(encode(13, [math.nan] + [0.0] * (N_INPUTS - 1)), src.address)   # non-finite
         sent += 3
         # 14..20 never sent (lost in transit), then 21..120: 100 frames for a queue of 50
         for seq in range(21, 121):
