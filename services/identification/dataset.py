@@ -62,10 +62,30 @@ class Dataset:
     source: str = "arrays"
     sha256: str | None = None
     notes: list[str] = field(default_factory=list)
+    bounds: np.ndarray | None = None
+    sample_time: float | None = None
+    window: dict = field(default_factory=dict)
 
     @property
     def dt(self) -> float:
+        if self.sample_time is not None:
+            return float(self.sample_time)
         return float((self.t[-1] - self.t[0]) / (self.t.size - 1)) if self.t.size > 1 else float("nan")
+
+    @property
+    def segment_bounds(self) -> np.ndarray:
+        """Start index of each segment and the total count, shape (S + 1,): segment k is
+        ``bounds[k]:bounds[k + 1]``; each is uniformly sampled at :attr:`dt`, with its own
+        initial conditions in the fit."""
+        if self.bounds is None:
+            return np.array([0, self.t.size])
+        return np.asarray(self.bounds, int)
+
+    @property
+    def segments(self) -> list[tuple[float, float]]:
+        """Time range [s] of each segment."""
+        b = self.segment_bounds
+        return [(float(self.t[b[k]]), float(self.t[b[k + 1] - 1])) for k in range(b.size - 1)]
 
     @property
     def samples(self) -> int:
@@ -78,7 +98,7 @@ class Dataset:
     def provenance(self) -> dict:
         return {"source": self.source, "sha256": self.sha256, "t_start": self.time_range[0],
                 "t_end": self.time_range[1], "samples": self.samples, "sample_time": self.dt,
-                "notes": list(self.notes)}
+                "segments": self.segments, "window": dict(self.window), "notes": list(self.notes)}
 
 
 def _check_uniform(t: np.ndarray, where: str, resample: str, rows: np.ndarray | None = None):
@@ -262,101 +282,47 @@ def read_csv(path: str | Path, resample: str = "auto",
     return from_arrays(t, u, cols, source=str(p), sha256=_sha256(p), resample=resample, notes=notes)
 
 
-#: MCAP channels (topic suffix, field) for each dataset column.
-MCAP_CHANNELS = {
-    "curvature": ("road/preview", "curvature"),
-    "driver_torque": ("driver/input", "torque"),
-    **{k: ("vehicle/state", k) for k in ("slip_angle", "yaw_rate", "heading_error", "lateral_offset",
-                                         "steering_angle", "steering_rate")},
-}
+from .recording import MCAP_CHANNELS  # noqa: E402  (re-exported)
 
 
-def read_mcap(path: str | Path, outputs: tuple[str, ...] | None = None, resample: str = "auto") -> Dataset:
-    """Read an ecopilot MCAP recording (``road/preview``, ``driver/input``, ``vehicle/state``).
+def read_mcap(path: str | Path, outputs: tuple[str, ...] | None = None, resample: str = "auto",
+              **kw) -> Dataset:
+    """Read an ecopilot MCAP recording (``road/preview``, ``driver/input``, ``vehicle/state``;
+    ``session/control`` and ``safety/event`` when present) into a segmented dataset: see
+    :func:`services.identification.recording.read_recording` for the time base, the trial
+    window, the safety exclusions, the gaps and the decimation (keywords passed on).
+    Raises :class:`DatasetError` naming the missing channels or the bad option."""
+    from .recording import read_recording
 
-    Times are the messages' ``header.sim_time`` (the receive ``log_time`` when sim_time is
-    absent); every channel is linearly interpolated onto the ``vehicle/state`` times (said in
-    ``notes``). Raises :class:`DatasetError` naming the missing channels.
-    """
-    from ..recorder.reader import topic_arrays, topics
-
-    p = Path(path)
-    if not p.is_file():
-        raise DatasetError(f"{p}: recording does not exist")
-    try:
-        have = topics(p)
-    except InputError as exc:
-        raise DatasetError(str(exc)) from None
-    except Exception as exc:  # mcap raises its own errors on non-MCAP files
-        raise DatasetError(f"{p}: not a readable MCAP recording ({type(exc).__name__}: {exc})") from None
-    wanted = ("curvature",) + tuple(outputs or OUTPUT_UNITS)
-    needed_topics = sorted({MCAP_CHANNELS[c][0] for c in wanted} | {"vehicle/state"})
-
-    def present(suffix: str) -> bool:
-        return any(t == suffix or t.endswith("/" + suffix) for t, n in have.items() if n > 0)
-
-    missing = [s for s in needed_topics if not present(s)]
-    if missing:
-        raise DatasetError(f"{p}: recording lacks the channel(s) {', '.join(missing)} needed for "
-                           f"identification (has {', '.join(sorted(have)) or 'none'})")
-    arrays = {}
-    for suffix in needed_topics:
-        try:
-            arrays[suffix] = topic_arrays(p, suffix)
-        except InputError as exc:
-            raise DatasetError(f"{p}: {exc}") from None
-
-    def times(a: dict) -> np.ndarray:
-        st = a.get("header.sim_time")
-        if st is not None and st.size and np.ptp(st) > 0:
-            return np.asarray(st, float)
-        return (a["log_time"] - a["log_time"][0]).astype(float) * 1e-9
-
-    base = arrays["vehicle/state"]
-    t = times(base)
-    cols = {}
-    notes = []
-    for c in wanted:
-        suffix, fld = MCAP_CHANNELS[c]
-        a = arrays[suffix]
-        if fld not in a:
-            raise DatasetError(f"{p}: channel {suffix} has no field {fld!r}")
-        tc = times(a)
-        order = np.argsort(tc, kind="stable")
-        tc, v = tc[order], np.asarray(a[fld], float)[order]
-        keep = np.concatenate([[True], np.diff(tc) > 0])
-        tc, v = tc[keep], v[keep]
-        if suffix != "vehicle/state":
-            if tc.size < 2:
-                raise DatasetError(f"{p}: channel {suffix} has {tc.size} message(s)")
-            if tc[0] > t[0] + 1e-9 or tc[-1] < t[-1] - 1e-9:
-                lo, hi = max(t[0], tc[0]), min(t[-1], tc[-1])
-                sel = (t >= lo) & (t <= hi)
-                t = t[sel]
-                for k in cols:
-                    cols[k] = cols[k][sel]
-                notes.append(f"trimmed to {lo:.3f}..{hi:.3f} s where {suffix} overlaps vehicle/state")
-            cols[c] = np.interp(t, tc, v)
-        else:
-            order_b = np.argsort(times(base), kind="stable")
-            tb = times(base)[order_b]
-            vb = np.asarray(base[fld], float)[order_b]
-            cols[c] = np.interp(t, tb, vb)
-    notes.append("road/preview and driver/input interpolated onto the vehicle/state times")
-    outs = {k: cols[k] for k in wanted if k != "curvature"}
-    return from_arrays(t, cols["curvature"], outs, source=str(p), sha256=_sha256(p), resample=resample,
-                       notes=notes)
+    return read_recording(path, outputs, **kw)
 
 
 def read_dataset(path: str | Path, resample: str = "auto",
-                 progress: Callable[[str, float], None] | None = None) -> Dataset:
-    """Read a ``.csv`` or ``.mcap`` file into a :class:`Dataset` (by extension)."""
+                 progress: Callable[[str, float], None] | None = None, *, window: str = "auto",
+                 start: float | None = None, end: float | None = None, rate: float | None = None,
+                 **kw) -> Dataset:
+    """Read a ``.csv`` or ``.mcap`` file into a :class:`Dataset` (by extension).
+
+    ``window`` (``auto``/``trial``/``all``), ``start``/``end`` [s] and ``rate`` [Hz, decimate to]
+    apply to both formats (a CSV has no trial: ``window="trial"`` raises); other keywords go to
+    :func:`services.identification.recording.read_recording`."""
+    from .recording import IDENT_RATE_HZ, decimate_dataset, window_dataset
+
     p = Path(path)
     suffix = p.suffix.lower()
+    rate = IDENT_RATE_HZ if rate is None else rate
     if suffix == ".csv":
-        return read_csv(p, resample=resample, progress=progress)
+        if window == "trial":
+            raise DatasetError(f"--trial: {p} is a CSV file; only MCAP recordings carry session/control START_TRIAL")
+        ds = read_csv(p, resample=resample, progress=progress)
+        return decimate_dataset(window_dataset(ds, start, end), rate)
     if suffix == ".mcap":
-        return read_mcap(p, resample=resample)
+        if progress:
+            progress("read", 0.0)
+        ds = read_mcap(p, window=window, start=start, end=end, rate=rate, **kw)
+        if progress:
+            progress("read", 1.0)
+        return ds
     raise DatasetError(f"{p}: unknown data format {suffix or '(no extension)'!r}; use .csv or .mcap")
 
 

@@ -240,6 +240,56 @@ def regressors(secs: Sequence[np.ndarray], u: np.ndarray, dt: float) -> tuple[np
     return F, H
 
 
+def check_bounds(bounds, N: int) -> np.ndarray:
+    """Segment bounds ``[0, ..., N]`` (start of each segment, then N) as an int array, checked."""
+    if bounds is None:
+        return np.array([0, N])
+    b = np.asarray(bounds)
+    if b.ndim != 1 or b.size < 2 or b[0] != 0 or b[-1] != N or np.any(np.diff(b) <= 0):
+        raise IdentificationError(f"segments must be increasing start indices from 0 ending with N = {N}, "
+                                  f"got {np.asarray(bounds).tolist()[:8]!r}")
+    return b.astype(int)
+
+
+def seg_regressors(secs: Sequence[np.ndarray], u: np.ndarray, dt: float,
+                   bounds: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Regressors of several segments fitted jointly: forced responses (N, n), each segment
+    started from rest, and free responses (N, n S), segment k's in columns ``k n:(k + 1) n`` and
+    zero outside its rows (one initial state per segment)."""
+    N = u.size
+    b = np.array([0, N]) if bounds is None else np.asarray(bounds, int)
+    S = b.size - 1
+    if S == 1:
+        return regressors(secs, u, dt)
+    n = sum(len(s) for s in secs)
+    F = np.empty((N, n))
+    H = np.zeros((N, n * S))
+    for k in range(S):
+        a, e = b[k], b[k + 1]
+        F[a:e], H[a:e, k * n:(k + 1) * n] = regressors(secs, u[a:e], dt)
+    return F, H
+
+
+def _clip_bounds(b: np.ndarray, n_id: int) -> np.ndarray:
+    """Bounds of the first ``n_id`` samples."""
+    inner = b[(b > 0) & (b < n_id)]
+    return np.concatenate([[0], inner, [n_id]]).astype(int)
+
+
+def _subsample(u: np.ndarray, Y: np.ndarray, b: np.ndarray, q: int, cap: int):
+    """Every q-th sample of each segment (at most ``cap`` in all); returns (u, Y, bounds)."""
+    idx, nb = [], [0]
+    for k in range(b.size - 1):
+        ii = np.arange(b[k], b[k + 1], q)
+        ii = ii[: max(cap - nb[-1], 0)]
+        if ii.size == 0:
+            break
+        idx.append(ii)
+        nb.append(nb[-1] + ii.size)
+    ii = np.concatenate(idx)
+    return u[ii], Y[ii], np.array(nb)
+
+
 # ---------------------------------------------------------------------------------------------
 # result
 # ---------------------------------------------------------------------------------------------
@@ -347,11 +397,13 @@ class OEModel:
         return control.ss(A, B.reshape(-1, 1), C, np.zeros((len(self.outputs), 1)), inputs=["curvature"],
                           outputs=list(self.outputs), name="feedforward")
 
-    def simulate(self, curvature: np.ndarray, ic: np.ndarray | None = None) -> np.ndarray:
+    def simulate(self, curvature: np.ndarray, ic: np.ndarray | None = None,
+                 bounds: np.ndarray | None = None) -> np.ndarray:
         """Outputs (N, m) on a curvature sequence sampled at ``dt`` (exact FOH), from rest or
-        with the free-response coefficients ``ic`` (m, n)."""
+        with the free-response coefficients ``ic`` (m, n S); ``bounds`` (S + 1,) are the segment
+        start indices then N (each segment restarts, with its own initial state)."""
         u = np.asarray(curvature, float)
-        F, H = regressors(self.sections, u, self.dt)
+        F, H = seg_regressors(self.sections, u, self.dt, bounds)
         Y = F @ self.coeffs.T
         if ic is not None:
             Y = Y + H @ np.asarray(ic).T
@@ -513,14 +565,19 @@ def _bounds(n: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
 class _Problem:
     """Variable-projection residuals on the identification part."""
 
-    def __init__(self, u: np.ndarray, Y: np.ndarray, dt: float, n: int):
+    def __init__(self, u: np.ndarray, Y: np.ndarray, dt: float, n: int, bounds: np.ndarray | None = None):
         self.u, self.Y, self.dt, self.n = u, Y, dt, n
+        self.bounds = np.array([0, u.size]) if bounds is None else np.asarray(bounds, int)
         self.w = 1.0 / np.std(Y, axis=0)
         self.nfev = 0
 
+    def regs(self, theta: np.ndarray) -> np.ndarray:
+        F, H = seg_regressors(theta_to_sections(theta, self.n), self.u, self.dt, self.bounds)
+        return np.hstack([F, H])
+
     def solve(self, theta: np.ndarray):
         secs = theta_to_sections(theta, self.n)
-        F, H = regressors(secs, self.u, self.dt)
+        F, H = seg_regressors(secs, self.u, self.dt, self.bounds)
         R = np.hstack([F, H])
         if not np.all(np.isfinite(R)):
             return secs, R, None, None
@@ -559,6 +616,7 @@ def identify(
     provenance: dict | None = None,
     progress: Callable[[str, float], None] | None = None,
     covariance: bool = True,
+    segments: Sequence[int] | np.ndarray | None = None,
 ) -> OEModel:
     """Identify the shared-denominator output-error model.
 
@@ -573,6 +631,10 @@ def identify(
     nw_lag : Newey-West lag [samples]; None chooses it from the residual autocorrelation.
     progress : optional callback ``progress(stage, fraction)``.
     covariance : compute the sandwich covariance (needed for Bode confidence bounds).
+    segments : (S + 1,) start index of each segment then N (default one segment): the segments
+        are fitted jointly, one model and one initial state per segment. The split is on the
+        concatenated samples; a segment that starts in the validation part gets its initial
+        state estimated on its own data with the model fixed (as MATLAB ``compare`` does).
 
     Returns
     -------
@@ -585,11 +647,11 @@ def identify(
     """
     with single_thread_blas():
         return _identify(curvature, outputs, dt, order, split, starts, seed, nw_lag, output_names,
-                         provenance, progress, covariance)
+                         provenance, progress, covariance, segments)
 
 
 def _identify(curvature, outputs, dt, order, split, starts, seed, nw_lag, output_names, provenance,
-              progress, covariance) -> OEModel:
+              progress, covariance, segments=None) -> OEModel:
     t0 = time.perf_counter()
     if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or order not in ORDERS:
         raise IdentificationError(f"order must be an integer in 1..6, got {order!r}")
@@ -627,6 +689,8 @@ def _identify(curvature, outputs, dt, order, split, starts, seed, nw_lag, output
     if n_id < need:
         raise IdentificationError(
             f"too few samples for order {n}: {n_id} identification samples (split {split}) of {N}, need >= {need}")
+    bounds = check_bounds(segments, N)
+    b_id = _clip_bounds(bounds, n_id)
     u_id, Y_id = u[:n_id], Y[:n_id]
     if np.ptp(u_id) <= 1e-9 * max(1.0, float(np.max(np.abs(u_id)))) or np.max(np.abs(u_id)) == 0:
         raise IdentificationError(
@@ -634,10 +698,10 @@ def _identify(curvature, outputs, dt, order, split, starts, seed, nw_lag, output
     for i, k in enumerate(names):
         if np.std(Y_id[:, i]) == 0:
             raise IdentificationError(f"output {k} is constant ({Y_id[0, i]!r}) over the identification part")
-    prob = _Problem(u_id, Y_id, dt, n)
+    prob = _Problem(u_id, Y_id, dt, n, b_id)
     # excitation of order n: the forced regressors at a neutral start must be independent
     secs0 = theta_to_sections(_starts(n, dt, 1, np.random.default_rng(0))[0], n)
-    F0, _ = regressors(secs0, u_id, dt)
+    F0, _ = seg_regressors(secs0, u_id, dt, b_id)
     sv = np.linalg.svd(F0 / np.linalg.norm(F0, axis=0), compute_uv=False)
     if sv[-1] < 1e-7 * sv[0]:
         raise IdentificationError(
@@ -649,8 +713,11 @@ def _identify(curvature, outputs, dt, order, split, starts, seed, nw_lag, output
     # the starts run on a subsampled copy (at most 20 Hz), the best one is refined on all samples
     q = max(1, min(10, int(round(0.05 / dt))))
     n_coarse = min(n_id // q, 12000)          # at most 10 minutes at 20 Hz for the starts
-    coarse = (_Problem(u_id[: n_coarse * q: q], Y_id[: n_coarse * q: q], dt * q, n)
-              if q > 1 and n_coarse >= need else prob)
+    if q > 1 and n_coarse >= need:
+        u_c, Y_c, b_c = _subsample(u_id, Y_id, b_id, q, n_coarse)
+        coarse = _Problem(u_c, Y_c, dt * q, n, b_c)
+    else:
+        coarse = prob
     lo_c, hi_c = _bounds(n, dt * (q if coarse is not prob else 1))
     lo, hi = _bounds(n, dt)
     timing = {}
@@ -698,16 +765,27 @@ def _identify(curvature, outputs, dt, order, split, starts, seed, nw_lag, output
         progress("refine", 1.0)
     secs, R, P, E = prob.solve(theta)
     coeffs = P[:n].T.copy()
-    ic = P[n:].T.copy()
+    ic_id = P[n:].T.copy()
     sigma = np.sqrt(np.mean(E ** 2, axis=0))
     prob.w = 1.0 / sigma
     # the spread of the best costs over starts tells whether they agree
     costs = [c for c, _ in results]
+    S, S_id = bounds.size - 1, b_id.size - 1
+    ic = np.zeros((len(names), n * S))
+    ic[:, :n * S_id] = ic_id
     model = OEModel(outputs=names, sections=secs, coeffs=coeffs, dt=dt, ic=ic,
                     sigma={k: float(sigma[i]) for i, k in enumerate(names)},
                     provenance=dict(provenance or {}))
-    # FIT: simulate the whole record from t = 0 with the estimated initial state
-    Yh = model.simulate(u, ic)
+    # FIT: simulate the whole record with the estimated initial states (segments that start in
+    # the validation part: their initial state from their own data, the model fixed)
+    Fa, Ha = seg_regressors(secs, u, dt, bounds)
+    for k in range(S_id, S):
+        a, e = bounds[k], bounds[k + 1]
+        Hk = Ha[a:e, k * n:(k + 1) * n]
+        Rk = Y[a:e] - Fa[a:e] @ coeffs.T
+        ic[:, k * n:(k + 1) * n] = np.linalg.lstsq(Hk, Rk, rcond=1e-10)[0].T
+    model.ic = ic
+    Yh = Fa @ coeffs.T + Ha @ ic.T
     model.fit_identification = {k: fit_percent(Y_id[:, i], Yh[:n_id, i]) for i, k in enumerate(names)}
     if n_id < N:
         model.fit = {k: fit_percent(Y[n_id:, i], Yh[n_id:, i]) for i, k in enumerate(names)}
@@ -719,6 +797,7 @@ def _identify(curvature, outputs, dt, order, split, starts, seed, nw_lag, output
         "starts_within_1e-6": int(sum(c <= costs[0] * (1 + 1e-6) + 1e-300 for c in costs)),
         "nfev": prob.nfev, "nfev_coarse": coarse.nfev if coarse is not prob else 0, "subsample": q,
         "fit_on": "validation" if n_id < N else "identification",
+        "segments": bounds.tolist(), "segments_validation_ic": int(S - S_id),
     }
     if covariance:
         tic = time.perf_counter()
@@ -739,7 +818,7 @@ def identify_dataset(ds, order: int = 2, split: float = 0.7, outputs: Sequence[s
     if missing:
         raise IdentificationError(f"{ds.source}: no column {', '.join(missing)} (has {', '.join(ds.outputs)})")
     return identify(ds.curvature, {o: ds.outputs[o] for o in names}, ds.dt, order=order, split=split,
-                    provenance=ds.provenance(), **kw)
+                    provenance=ds.provenance(), segments=ds.segment_bounds, **kw)
 
 
 def choose_nw_lag(E: np.ndarray, threshold: float = 0.05) -> int:
@@ -781,18 +860,17 @@ def _covariance(model: OEModel, prob: _Problem, theta, R, P, E, nw_lag) -> None:
         tp, tm = theta.copy(), theta.copy()
         tp[j] += h
         tm[j] -= h
-        Fp, Hp = regressors(theta_to_sections(tp, n), prob.u, prob.dt)
-        Fm, Hm = regressors(theta_to_sections(tm, n), prob.u, prob.dt)
-        dR.append((np.hstack([Fp, Hp]) - np.hstack([Fm, Hm])) / (2 * h))
-    Pn = n + 2 * n * m   # [theta, (coeffs_i, ic_i) for each output]
+        dR.append((prob.regs(tp) - prob.regs(tm)) / (2 * h))
+    pr = R.shape[1]      # n numerator + n S initial-condition coefficients per output
+    Pn = n + pr * m      # [theta, (coeffs_i, ic_i) for each output]
     Hm_ = np.zeros((Pn, Pn))
     G = np.zeros((N, Pn))
     for i in range(m):
-        Ji = np.empty((N, 3 * n))
+        Ji = np.empty((N, n + pr))
         for j in range(n):
             Ji[:, j] = dR[j] @ P[:, i]
         Ji[:, n:] = R
-        idx = list(range(n)) + list(range(n + 2 * n * i, n + 2 * n * (i + 1)))
+        idx = list(range(n)) + list(range(n + pr * i, n + pr * (i + 1)))
         Hm_[np.ix_(idx, idx)] += w2[i] * (Ji.T @ Ji)
         G[:, idx] += w2[i] * Ji * E[:, i:i + 1]
     L = choose_nw_lag(E) if nw_lag is None else int(nw_lag)
@@ -804,10 +882,10 @@ def _covariance(model: OEModel, prob: _Problem, theta, R, P, E, nw_lag) -> None:
     # map phi -> monomial (a_1..a_n, b_i) by central differences (smooth polynomial map)
     def mono(phi: np.ndarray) -> np.ndarray:
         secs = theta_to_sections(phi[:n], n)
-        co = np.array([phi[n + 2 * n * i: n + 2 * n * i + n] for i in range(m)])
+        co = np.array([phi[n + pr * i: n + pr * i + n] for i in range(m)])
         return np.concatenate([denominator(secs)[1:], numerators_from_coeffs(secs, co).ravel()])
 
-    phi0 = np.concatenate([theta] + [np.concatenate([P[:n, i], P[n:, i]]) for i in range(m)])
+    phi0 = np.concatenate([theta] + [P[:, i] for i in range(m)])
     Q = n + n * m
     T = np.zeros((Q, Pn))
     for j in range(Pn):

@@ -30,18 +30,25 @@ def cancelled_poles(model: OEModel, rel_tol: float = 0.05) -> list[complex]:
 def order_report(curvature: np.ndarray, outputs: dict[str, np.ndarray], dt: float,
                  orders: Sequence[int] = range(1, 7), split: float = 0.7, plateau: float = 1.0,
                  rel_tol: float = 0.05, progress: Callable[[str, float], None] | None = None,
-                 **kw) -> dict:
+                 refused: Sequence[str] = (), **kw) -> dict:
     """Identify every order and recommend one.
 
-    The recommendation is the smallest order whose mean validation FIT is within ``plateau``
-    percentage points of the best order's and whose poles are not cancelled by zeros in every
-    output; the report lists FIT per output, the mean, cancelled poles and wall time per order.
+    An order is *eligible* when its model passes the model gates of
+    :func:`services.identification.quality.model_gates` (FIT > 0 % on every output, poles within
+    the Nyquist fraction, every mode decaying within the data). The recommendation is the
+    smallest eligible order whose mean validation FIT is within ``plateau`` percentage points of
+    the best eligible order's and whose poles are not cancelled by zeros in every output. There
+    is none (``recommended`` None, the reason says why) when no order is eligible or when the data
+    were refused (``refused``: the reasons of the failed data gates). The report lists FIT per
+    output, the mean, cancelled poles, the failed gates and wall time per order.
 
     Returns
     -------
     dict with ``orders`` (list of per-order dicts), ``recommended``, ``reason``, ``models``
     (order -> OEModel, not JSON).
     """
+    from .quality import failed, model_gates
+
     rows, models = [], {}
     orders = list(orders)
     for j, n in enumerate(orders):
@@ -49,21 +56,31 @@ def order_report(curvature: np.ndarray, outputs: dict[str, np.ndarray], dt: floa
         m = identify(curvature, outputs, dt, order=n, split=split, covariance=False, **kw)
         models[n] = m
         canc = cancelled_poles(m, rel_tol)
+        bad = failed(model_gates(m, pole_sd=False))
         rows.append({"order": n, "fit_percent": dict(m.fit), "mean_fit": float(np.nanmean(list(m.fit.values()))),
                      "min_fit": float(np.nanmin(list(m.fit.values()))),
                      "poles": [[p.real, p.imag] for p in m.poles], "cancelled_poles": [[p.real, p.imag] for p in canc],
+                     "eligible": not bad, "gates_failed": [g.as_dict() for g in bad],
                      "wall_s": time.perf_counter() - t0})
         if progress:
             progress("orders", (j + 1) / len(orders))
     best = max(r["mean_fit"] for r in rows)
+    ok = [r for r in rows if r["eligible"]]
     rec, reason = None, ""
-    for r in rows:
-        if r["mean_fit"] >= best - plateau and not r["cancelled_poles"]:
-            rec = r["order"]
-            reason = (f"smallest order with mean FIT {r['mean_fit']:.1f} % within {plateau} points of the best "
-                      f"({best:.1f} %) and no pole cancelled by a zero in every output")
-            break
-    if rec is None:
-        r = max(rows, key=lambda r: r["mean_fit"])
-        rec, reason = r["order"], "every order on the plateau has a cancelled pole; best mean FIT taken"
+    if refused:
+        reason = "no recommendation: the data were refused (" + "; ".join(refused) + ")"
+    elif not ok:
+        reason = "no recommendation: no order passes the model gates (" + "; ".join(
+            f"order {r['order']}: {r['gates_failed'][0]['reason']}" for r in rows) + ")"
+    else:
+        best_ok = max(r["mean_fit"] for r in ok)
+        for r in ok:
+            if r["mean_fit"] >= best_ok - plateau and not r["cancelled_poles"]:
+                rec = r["order"]
+                reason = (f"smallest eligible order with mean FIT {r['mean_fit']:.1f} % within {plateau} points of "
+                          f"the best eligible ({best_ok:.1f} %) and no pole cancelled by a zero in every output")
+                break
+        if rec is None:
+            r = max(ok, key=lambda r: r["mean_fit"])
+            rec, reason = r["order"], "every eligible order on the plateau has a cancelled pole; best mean FIT taken"
     return {"orders": rows, "recommended": rec, "reason": reason, "best_mean_fit": best, "models": models}
