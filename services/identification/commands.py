@@ -151,6 +151,12 @@ def run_identify(args: argparse.Namespace) -> int:
     from .plots import residual_tests
 
     doc["residual_tests"] = residual_tests(model, ds.curvature, ds.outputs)
+    for o, r in doc["residual_tests"]["outputs"].items():
+        if not r["independent"]:
+            msg = (f"{o}: residuals correlated with the prewhitened curvature at {100 * r['cross_outside']:.0f} % of "
+                   f"the lags (99 % bound; > 5 %): dynamics left unexplained, try another order")
+            doc["warnings"].append(msg)
+            warnings.append(_Note("residuals", msg))
     doc["wall_s"] = time.perf_counter() - t0
     _write_json(args.json, doc)
     if not args.quiet:
@@ -168,6 +174,11 @@ def run_identify(args: argparse.Namespace) -> int:
             print(f"  recommended order {rec}: {doc['order_report']['reason']}" if rec is not None
                   else f"  {doc['order_report']['reason']}")
     return 0
+
+
+class _Note:
+    def __init__(self, name: str, reason: str):
+        self.name, self.reason = name, reason
 
 
 def _head(ds, model=None, doc=None) -> None:

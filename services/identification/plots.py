@@ -146,38 +146,61 @@ def _acf(x: np.ndarray, y: np.ndarray, maxlag: int) -> np.ndarray:
     return _xcov(x, y, maxlag) / d if d > 0 else np.zeros(2 * maxlag + 1)
 
 
-def residual_tests(model: OEModel, curvature: np.ndarray, outputs: dict[str, np.ndarray],
-                   max_lag_s: float = 5.0, level: float = 2.58) -> dict:
-    """Residual tests on the validation part (identification part if no split).
+def _prewhiten(u: np.ndarray, e: np.ndarray, p: int = 10) -> tuple[np.ndarray, np.ndarray]:
+    """``u`` filtered by its AR(p) whitening filter (least squares) and ``e`` aligned with it.
+    With a white ``u_w`` the cross-correlation of ``u_w`` and any independent ``e``, however
+    coloured, has variance 1/N (Bartlett), so the bound is ``level/sqrt(N)``; ``e`` is not filtered
+    (filtering it by the high-pass whitening filter of a smooth curvature would bury the model
+    error under the amplified noise)."""
+    from scipy.signal import lfilter
 
-    Whiteness: share of the residual autocorrelation lags 1..L outside ``+-level/sqrt(N)``
-    (an output-error model does not model the noise, so coloured residuals are expected and
-    reported, not a failure). Independence of input and residuals: share of the cross-correlation
-    lags -L..L outside ``+-level sqrt(sum_k rho_uu(k) rho_ee(k) / N)`` (Bartlett's variance for two
-    coloured independent series); above 5 % the model leaves curvature dynamics unexplained.
-    ``L = max_lag_s / dt``; ``level`` 2.58 is the 99 % two-sided normal quantile.
-    """
-    b = model.info.get("segments")
-    Yh = model.simulate(curvature, model.ic, b)
+    uc = u - u.mean()
+    if uc.size <= 3 * p:
+        return uc, e - e.mean()
+    X = np.column_stack([uc[p - k - 1: uc.size - k - 1] for k in range(p)])
+    a = np.linalg.lstsq(X, uc[p:], rcond=None)[0]
+    A = np.concatenate([[1.0], -a])
+    return lfilter(A, [1.0], uc)[p:], (e - e.mean())[p:]
+
+
+def _residuals(model: OEModel, curvature: np.ndarray, outputs: dict[str, np.ndarray]):
+    Yh = model.simulate(curvature, model.ic, model.info.get("segments"))
     N = curvature.size
     n_id = int(model.info.get("identification_samples", N))
     lo = n_id if n_id < N else 0
     u = np.asarray(curvature, float)[lo:]
+    E = {o: np.asarray(outputs[o], float)[lo:] - Yh[lo:, model.index(o)] for o in model.outputs}
+    return u, E, ("validation" if lo else "identification")
+
+
+def residual_tests(model: OEModel, curvature: np.ndarray, outputs: dict[str, np.ndarray],
+                   max_lag_s: float = 5.0, level: float = 2.58) -> dict:
+    """Residual tests on the validation part (identification part if no split), lags up to
+    ``max_lag_s``; ``level`` 2.58 is the 99 % two-sided normal quantile.
+
+    * whiteness: share of the residual autocorrelation lags 1..L outside ``+-level/sqrt(N)``.
+      An output-error model does not model the noise: coloured residuals are expected and
+      reported, not a failure.
+    * input-residual independence: cross-correlation of the curvature prewhitened by its AR(10)
+      filter and the residuals (then ``+-level/sqrt(N)`` is the right bound whatever the
+      residuals' colour); share of the lags
+      -L..L outside and the largest ratio to the bound. Above 5 % out, the model leaves
+      curvature dynamics unexplained. With a track's few bend entries the test has little power:
+      a diagnostic, not a gate.
+    """
+    u, E, on = _residuals(model, curvature, outputs)
     L = int(min(max_lag_s / model.dt, max(u.size // 4, 1)))
-    out = {"max_lag_s": L * model.dt, "level": level, "on": "validation" if lo else "identification",
-           "outputs": {}}
-    ruu = _acf(u, u, L)
-    for o in model.outputs:
-        e = np.asarray(outputs[o], float)[lo:] - Yh[lo:, model.index(o)]
+    out = {"max_lag_s": L * model.dt, "level": level, "on": on, "outputs": {}}
+    for o, e in E.items():
         ree = _acf(e, e, L)
-        rue = _acf(u, e, L)
+        uw, ew = _prewhiten(u, e)
+        rue = _acf(uw, ew, L)
         bw = level / np.sqrt(u.size)
-        bx = level * np.sqrt(max(np.sum(ruu * ree), 1e-12) / u.size)
-        white = float(np.mean(np.abs(ree[L + 1:]) > bw))
+        bx = level / np.sqrt(uw.size)
         cross = float(np.mean(np.abs(rue) > bx))
-        out["outputs"][o] = {"whiteness_outside": white, "whiteness_bound": float(bw),
-                             "cross_outside": cross, "cross_bound": float(bx),
-                             "cross_max": float(np.max(np.abs(rue))), "independent": cross <= 0.05}
+        out["outputs"][o] = {"whiteness_outside": float(np.mean(np.abs(ree[L + 1:]) > bw)),
+                             "whiteness_bound": float(bw), "cross_outside": cross, "cross_bound": float(bx),
+                             "cross_max_over_bound": float(np.max(np.abs(rue)) / bx), "independent": cross <= 0.05}
     return out
 
 
@@ -187,26 +210,22 @@ def plot_residuals(model: OEModel, curvature: np.ndarray, outputs: dict[str, np.
     of :func:`residual_tests`."""
     plt = _plt()
     rt = residual_tests(model, curvature, outputs, max_lag_s, level)
-    b = model.info.get("segments")
-    Yh = model.simulate(curvature, model.ic, b)
-    N = curvature.size
-    n_id = int(model.info.get("identification_samples", N))
-    lo = n_id if n_id < N else 0
-    u = np.asarray(curvature, float)[lo:]
+    u, E, _ = _residuals(model, curvature, outputs)
     L = int(round(rt["max_lag_s"] / model.dt))
     lags = np.arange(-L, L + 1) * model.dt
     names = list(model.outputs)
     fig, axes = plt.subplots(2, len(names), figsize=(3.2 * len(names), 5.2), squeeze=False, sharex="row")
     for j, o in enumerate(names):
-        e = np.asarray(outputs[o], float)[lo:] - Yh[lo:, model.index(o)]
+        e = E[o]
         r = rt["outputs"][o]
         a0, a1 = axes[0, j], axes[1, j]
         a0.plot(lags[L:], _acf(e, e, L)[L:], color="C0", lw=0.9)
         a0.axhspan(-r["whiteness_bound"], r["whiteness_bound"], color="C2", alpha=0.25)
         a0.set_title(f"{o}\nwhiteness: {100 * r['whiteness_outside']:.0f} % lags out", fontsize=8)
-        a1.plot(lags, _acf(u, e, L), color="C3", lw=0.9)
+        uw, ew = _prewhiten(u, e)
+        a1.plot(lags, _acf(uw, ew, L), color="C3", lw=0.9)
         a1.axhspan(-r["cross_bound"], r["cross_bound"], color="C2", alpha=0.25)
-        a1.set_title(f"curvature-residual: {100 * r['cross_outside']:.0f} % out", fontsize=8)
+        a1.set_title(f"curvature-residual (prewhitened): {100 * r['cross_outside']:.0f} % out", fontsize=8)
         a0.grid(alpha=0.3)
         a1.grid(alpha=0.3)
         a1.set_xlabel("lag [s]")

@@ -605,6 +605,8 @@ def read_recording(path: str | Path, outputs: tuple[str, ...] | None = None, *, 
     ts, cols, bounds = [], {c: [] for c in wanted}, [0]
     short_gaps, worst = 0, 0.0
     for a, b in pieces:
+        k = int(np.searchsorted(veh.t, a - 1e-9))       # start on a vehicle/state sample
+        a = float(veh.t[min(k, veh.t.size - 1)]) if k < veh.t.size and veh.t[k] <= b else a
         n = int(math.floor((b - a) / dt0 + 1e-6)) + 1
         grid = a + dt0 * np.arange(n)
         seg = {}
