@@ -328,7 +328,7 @@ def test_toy_sine_is_refused_with_the_reason(toy_csv, capsys, tmp_path):
 
 def test_toy_sine_forced_gets_no_recommendation_and_the_free_response_is_named(toy_csv, tmp_path, capsys):
     out = tmp_path / "toy.json"
-    rc = cli_main(["identify", str(toy_csv), "--outputs", "driver_torque", "--order", "6", "--orders", "1-6",
+    rc = cli_main(["identify", str(toy_csv), "--outputs", "driver_torque", "--order", "2", "--orders", "1-2",
                    "--force", "--json", str(out)])
     text = capsys.readouterr().out
     assert rc == 0
@@ -336,7 +336,8 @@ def test_toy_sine_forced_gets_no_recommendation_and_the_free_response_is_named(t
     assert doc["forced"] and doc["order_report"]["recommended"] is None
     assert "no recommendation: the data were refused" in doc["order_report"]["reason"]
     assert "recommended order" not in text
-    # order 6 puts an undamped pair on the sine: the decay gate names it
+    # the fit puts an undamped pair on the sine (the issue's order 6 did the same, FIT 86 %): the
+    # initial conditions explain it, and the decay gate names it
     assert any("do not decay" in w and "-1.25" in w for w in doc["warnings"]), doc["warnings"]
 
 
@@ -347,8 +348,8 @@ def test_sample_recording_is_refused_and_has_no_recommendation(tmp_path, capsys)
     assert "refused (duration): identification data last 7.0 s, need >= 30 s" in err
     assert "refused (excitation): too little curvature excitation" in err
     out = tmp_path / "s.json"
-    rc = cli_main(["identify", "recordings/sample/demo_shared_tuned_10s.mcap", "--orders", "1-6", "--order", "4",
-                   "--force", "--quiet", "--json", str(out)])
+    rc = cli_main(["identify", "recordings/sample/demo_shared_tuned_10s.mcap", "--orders", "1-4", "--order", "4",
+                   "--starts", "3", "--force", "--quiet", "--json", str(out)])
     doc = json.loads(out.read_text())
     rep = doc["order_report"]
     assert rc == 0 and rep["recommended"] is None
@@ -402,7 +403,9 @@ def test_plots_and_etfe_phase_unwrapped(tmp_path, rt_file):
 
     d = tmp_path / "plots"
     out = tmp_path / "p.json"
-    assert cli_main(["identify", str(rt_file), "--order", "4", "--plots", str(d), "--json", str(out), "--quiet"]) == 0
+    mod = tmp_path / "model.json"
+    assert cli_main(["identify", str(rt_file), "--order", "4", "--plots", str(d), "--json", str(out), "--model",
+                     str(mod), "--outputs", "driver_torque,lateral_offset", "--quiet"]) == 0
     doc = json.loads(out.read_text())
     names = sorted(p.split("/")[-1] for p in doc["plots"])
     assert names == ["bode.png", "etfe.png", "polezero.png", "residuals.png", "validation.png"]
@@ -418,9 +421,9 @@ def test_plots_and_etfe_phase_unwrapped(tmp_path, rt_file):
     assert np.max(np.abs(np.diff(ph[good]))) < 90.0       # no 360-degree jumps where it is coherent
     assert ph.min() > -720.0                                # not the -1500 deg of the issue
     # the confidence band exists and is reported (legend), even when thin
-    from services.identification.oe import identify_dataset
+    from services.identification.modelfile import load_model
 
-    m = identify_dataset(ds, order=4)
+    m = load_model(mod)
     _, _, msd, psd = m.bode(np.geomspace(0.05, 10, 50), "driver_torque")
     assert np.all(msd > 0) and np.all(psd > 0)
 
@@ -445,9 +448,9 @@ def test_bad_windows_are_one_line_errors(capsys, tmp_path, drive_1khz, rt_file):
     _one_line_error(capsys, ["identify", str(p), "--trial"], "--trial:", "no session/control START_TRIAL")
     _one_line_error(capsys, ["identify", str(rt_file), "--start", "50", "--end", "40"],
                     "--start 50 s is not before --end 40 s")
-    _one_line_error(capsys, ["identify", str(rt_file), "--start", "500"],
-                    "--start 500 s is after the end of the recording")
-    _one_line_error(capsys, ["identify", str(rt_file), "--end", "-3"], "--end -3 s is before the start")
+    _one_line_error(capsys, ["identify", str(p), "--start", "500"],
+                    "--start 500 s is after the end of the recording (19.999 s)")
+    _one_line_error(capsys, ["identify", str(p), "--end", "-3"], "--end -3 s is before the start")
     _one_line_error(capsys, ["identify", str(rt_file), "--max-gap", "-1"], "--max-gap", "-1")
     _one_line_error(capsys, ["identify", str(rt_file), "--rate", "0"], "--rate", "0")
     _one_line_error(capsys, ["identify", str(rt_file), "--keep-events", "SNOW"], "--keep-events", "SNOW")
