@@ -151,12 +151,13 @@ def run_identify(args: argparse.Namespace) -> int:
     from .plots import residual_tests
 
     doc["residual_tests"] = residual_tests(model, ds.curvature, ds.outputs)
-    for o, r in doc["residual_tests"]["outputs"].items():
-        if not r["independent"]:
-            msg = (f"{o}: residuals correlated with the prewhitened curvature at {100 * r['cross_outside']:.0f} % of "
-                   f"the lags (99 % bound; > 5 %): dynamics left unexplained, try another order")
-            doc["warnings"].append(msg)
-            warnings.append(_Note("residuals", msg))
+    dep = [f"{o} {100 * r['cross_outside']:.0f} %" for o, r in doc["residual_tests"]["outputs"].items()
+           if not r["independent"]]
+    if dep:
+        msg = ("residuals correlated with the prewhitened curvature (share of lags outside the 99 % bound, > 5 %): "
+               + ", ".join(dep) + "; dynamics left unexplained at this order")
+        doc["warnings"].append(msg)
+        warnings.append(_Note("residuals", msg))
     doc["wall_s"] = time.perf_counter() - t0
     _write_json(args.json, doc)
     if not args.quiet:
