@@ -7,8 +7,10 @@ import pytest
 
 from services.driver.model import driver_vehicle_road, dvr_design_ss, driver_ss
 from services.driver.params import DriverParams, INTEGRAL
+from services.driver.stepper import DriverStepper, FastDriver
 from services.vehicle.model import INPUTS, OUTPUTS, vehicle_road_ss
 from services.vehicle.params import LS2N, SCANER, ParameterError, VehicleParams
+from services.vehicle.stepper import FastVehicle, VehicleStepper
 
 
 def steady_state(model, rho=0.01):
@@ -121,3 +123,36 @@ def test_bad_speed():
         DriverParams(T_N=0)
     with pytest.raises(ParameterError, match="unknown driver parameter"):
         DriverParams.from_mapping({"K_x": 1})
+
+
+@pytest.mark.parametrize("dt", [0.01, 0.001])
+def test_fast_steppers_match_numpy_steppers(dt):
+    """The nodes' Python-float step maths (FastVehicle, FastDriver) is the steppers' to rounding."""
+    from services.runtime.profile import RunProfile
+
+    p = RunProfile()
+    vs, ds = VehicleStepper(p.vehicle_params(), p.speed, dt), DriverStepper(p.driver_params(), p.speed, dt)
+    fv, fd = FastVehicle(vs), FastDriver(ds)
+    rng = np.random.default_rng(3)
+    rho = rng.standard_normal(401) * 0.01
+    force = fv.forcing(5.0, rho)
+    x, xf, xd = tuple(vs.x), tuple(vs.x), tuple(ds.x)
+    for k in range(400):
+        tq = float(rng.standard_normal())
+        vs.step(tq, 5.0, rho[k], 5.0, rho[k + 1])
+        x = fv.step(x, tq, 5.0, rho[k], 5.0, rho[k + 1])
+        xf = fv.step_forced(xf, tq, force[k])
+        scale = 1.0 + np.max(np.abs(vs.x))
+        assert np.max(np.abs(np.array(x) - vs.x)) <= 1e-12 * scale
+        assert np.max(np.abs(np.array(xf) - vs.x)) <= 1e-12 * scale
+        out = vs.outputs(5.0)
+        gs, ycg, ay = fv.outputs(x, 5.0)
+        assert gs == pytest.approx(out["aligning_torque"], rel=1e-12, abs=1e-12)
+        assert ycg == pytest.approx(out["lateral_offset_cg"], rel=1e-12, abs=1e-12)
+        assert ay == pytest.approx(out["lateral_acceleration"], rel=1e-12, abs=1e-12)
+        u = rng.standard_normal(4) * 0.1
+        ds.step(*u)
+        xd = fd.step(xd, *u)
+        assert np.max(np.abs(np.array(xd) - ds.x)) <= 1e-12 * (1.0 + np.max(np.abs(ds.x)))
+        assert fd.torque(xd) == pytest.approx(ds.torque, rel=1e-12, abs=1e-12)
+    assert np.max(np.abs(vs.x)) > 0 and np.max(np.abs(ds.x)) > 0

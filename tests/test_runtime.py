@@ -44,41 +44,6 @@ def test_profile_rejects_bad_values(tmp_path, changes, field):
         from_mapping(body)
 
 
-@pytest.mark.parametrize("dt", [0.01, 0.001])
-def test_fastlin_steppers_match_numpy_steppers(dt):
-    """The nodes' Python-float step maths (services.runtime.fastlin) is the steppers' to rounding."""
-    from services.driver.stepper import DriverStepper
-    from services.runtime.fastlin import FastDriver, FastVehicle
-    from services.vehicle.stepper import VehicleStepper
-
-    p = RunProfile()
-    vs, ds = VehicleStepper(p.vehicle_params(), p.speed, dt), DriverStepper(p.driver_params(), p.speed, dt)
-    fv, fd = FastVehicle(vs), FastDriver(ds)
-    rng = np.random.default_rng(3)
-    rho = rng.standard_normal(401) * 0.01
-    force = fv.forcing(5.0, rho)
-    x, xf, xd = tuple(vs.x), tuple(vs.x), tuple(ds.x)
-    for k in range(400):
-        tq = float(rng.standard_normal())
-        vs.step(tq, 5.0, rho[k], 5.0, rho[k + 1])
-        x = fv.step(x, tq, 5.0, rho[k], 5.0, rho[k + 1])
-        xf = fv.step_forced(xf, tq, force[k])
-        scale = 1.0 + np.max(np.abs(vs.x))
-        assert np.max(np.abs(np.array(x) - vs.x)) <= 1e-12 * scale
-        assert np.max(np.abs(np.array(xf) - vs.x)) <= 1e-12 * scale
-        out = vs.outputs(5.0)
-        gs, ycg, ay = fv.outputs(x, 5.0)
-        assert gs == pytest.approx(out["aligning_torque"], rel=1e-12, abs=1e-12)
-        assert ycg == pytest.approx(out["lateral_offset_cg"], rel=1e-12, abs=1e-12)
-        assert ay == pytest.approx(out["lateral_acceleration"], rel=1e-12, abs=1e-12)
-        u = rng.standard_normal(4) * 0.1
-        ds.step(*u)
-        xd = fd.step(xd, *u)
-        assert np.max(np.abs(np.array(xd) - ds.x)) <= 1e-12 * (1.0 + np.max(np.abs(ds.x)))
-        assert fd.torque(xd) == pytest.approx(ds.torque, rel=1e-12, abs=1e-12)
-    assert np.max(np.abs(vs.x)) > 0 and np.max(np.abs(ds.x)) > 0
-
-
 def test_all_finite_agrees_with_non_finite_fields():
     from schemas import vehicle_pb2
 
@@ -153,7 +118,7 @@ def test_online_evaluator_reproduces_the_precomputed_law_on_exact_curvature():
     from services.assistance.controller import SharedController
     from services.assistance.node import OnlineEvaluator, preview_curvature
     from services.simulation import simulate
-    from services.simulation.discrete import Limits
+    from services.lti import Limits
     from services.vehicle.model import STATES
 
     base = RunProfile(duration=8.0, law="shared_tuned", track="circuit")

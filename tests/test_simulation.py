@@ -9,11 +9,10 @@ import pytest
 
 from services.driver.model import driver_vehicle_road
 from services.driver.params import DriverParams
+from services.driver.stepper import remnant
 from services.errors import InputError
 from services.road.tracks import builtin_track, load_track
 from services.simulation import AffineLaw, Scenario, simulate
-from services.simulation.core import remnant
-from services.simulation.discrete import c2d_foh
 
 
 @pytest.fixture(scope="module")
@@ -35,17 +34,6 @@ def test_exact_delay_changes_little(livic):
     exact = simulate(Scenario(track=livic, dt=0.01, delay="exact")).indicators()
     for k in ("lateral_error_max_m", "lateral_error_mean_m", "lateral_error_std_m"):
         assert exact[k] == pytest.approx(pade[k], rel=5e-3)
-
-
-def test_foh_discretisation_is_exact_for_ramps():
-    # x' = -x + u with u = t: x(t) = t - 1 + e^-t from rest
-    A, B = np.array([[-1.0]]), np.array([[1.0]])
-    Phi, G0, G1 = c2d_foh(A, B, 0.5)
-    x, t = 0.0, 0.0
-    for _ in range(10):
-        x = Phi[0, 0] * x + G0[0, 0] * t + G1[0, 0] * (t + 0.5)
-        t += 0.5
-    assert x == pytest.approx(t - 1 + np.exp(-t), rel=1e-12)
 
 
 def test_converges_with_the_sample_time():

@@ -20,8 +20,7 @@ from schemas import assist_pb2, driver_pb2, vehicle_pb2
 
 from ..bus import keys
 from ..runtime.service import Service, guarded_main, start
-from ..simulation.core import RemnantGenerator
-from .stepper import DriverStepper
+from .stepper import DriverStepper, FastDriver, RemnantGenerator
 
 KEEP = 8  # steps of messages kept for late arrivals
 
@@ -33,8 +32,6 @@ class VirtualDriver:
         self.dp = prof.driver_params()
         self.vp = prof.vehicle_params()
         self.v, self.dt = prof.speed, prof.dt
-        from ..runtime.fastlin import FastDriver
-
         self.stepper = DriverStepper(self.dp, self.v, self.dt, delay=prof.delay)
         self.fast = FastDriver(self.stepper)      # the stepper's update in Python floats
         self.x = tuple(float(c) for c in self.stepper.x)

@@ -7,7 +7,9 @@ interpolated for a fractional number of samples), first-order held into the
 neuromuscular part; with ``delay="pade"`` the design model's Pade state is used.
 
 The in-process co-simulation (:mod:`services.simulation.core`, scheme ``cosim``) uses the
-same matrices, so a distributed lockstep run reproduces it.
+same matrices, so a distributed lockstep run reproduces it. :class:`FastDriver` is the same
+update in Python floats (the driver node's per-step maths); :class:`RemnantGenerator` and
+:func:`remnant` are the driver's remnant, sample by sample or in one call.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import math
 import numpy as np
 
 from ..errors import InputError
-from ..simulation.discrete import c2d_foh, c2d_zoh, delay_line
+from ..lti import affine, c2d_foh, c2d_zoh, delay_line, first_order, state_names, unpack
 from .model import driver_matrices
 from .params import DriverParams
 
@@ -70,3 +72,55 @@ class DriverStepper:
 
     def reset(self) -> None:
         self.x = np.zeros(self.n)
+
+
+class FastDriver:
+    """The :class:`DriverStepper` update in Python floats (:func:`services.lti.affine`).
+
+    ``step(x, u0, u1, u2, u3) -> x_next`` (tuples of ``n`` floats); ``torque(x) -> float``
+    (``C_torque @ x`` [N m]).
+    """
+
+    def __init__(self, stepper: DriverStepper) -> None:
+        n = stepper.n
+        xs = state_names(n)
+        pre = [unpack(n)]
+        self.n = n
+        self.step = affine([(stepper.Phi, xs), (stepper.Gu, ["u0", "u1", "u2", "u3"])],
+                           ["x", "u0", "u1", "u2", "u3"], prelude=pre, name="driver_step")
+        self.torque = affine([(stepper.C_torque, xs)], ["x"], prelude=pre, scalar=True, name="driver_torque")
+
+
+class RemnantGenerator:
+    """Seeded driver remnant [N m], sample by sample: white noise through a first-order
+    low-pass at ``cutoff_hz`` [Hz], stationary from the first sample, rms ``rms`` [N m];
+    ``dt`` [s], ``seed`` of :func:`numpy.random.default_rng`.
+
+    :func:`remnant` gives the same sequence in one call.
+    """
+
+    def __init__(self, dt: float, rms: float, cutoff_hz: float, seed: int) -> None:
+        self.a = math.exp(-2.0 * math.pi * cutoff_hz * dt)
+        self.rms = float(rms)
+        self.gain = math.sqrt((1.0 + self.a) / (1.0 - self.a)) * (1.0 - self.a)
+        self.rng = np.random.default_rng(seed)
+        self.y = self.rng.standard_normal()   # stationary start (unit variance)
+
+    def next(self) -> float:
+        """The remnant at the current sample [N m], then advance."""
+        out = self.rms * self.y
+        self.y = self.a * self.y + self.gain * self.rng.standard_normal()
+        return out
+
+
+def remnant(n: int, dt: float, rms: float, cutoff_hz: float, seed: int) -> np.ndarray:
+    """``n`` samples (n,) [N m] of :class:`RemnantGenerator` (vectorised; zeros when ``rms`` is 0)."""
+    if rms == 0.0:
+        return np.zeros(n)
+    gen = RemnantGenerator(dt, rms, cutoff_hz, seed)
+    w = gen.rng.standard_normal(n - 1) * gen.gain
+    y = np.empty(n)
+    y[0] = gen.y
+    if n > 1:
+        y[1:] = first_order(gen.a, w, gen.y)
+    return gen.rms * y

@@ -8,7 +8,7 @@ in-process co-simulation (:mod:`services.simulation.core`, scheme ``"cosim"``):
   ``Gamma_d[k] + a[k]`` zero-order held, curvature first-order held (wind 0);
 * driver (:class:`~services.driver.stepper.DriverStepper`, exact visual delay by default)
   stepped with ``[D_far rho_far[k], theta_near[k], delta_d[k], Gamma_s[k] - a[k]]`` held;
-* remnant :class:`~services.simulation.core.RemnantGenerator` (seeded per participant),
+* remnant :class:`~services.driver.stepper.RemnantGenerator` (seeded per participant),
   added to the driver torque.
 
 ``a`` is the *additive* assistance torque on the steering column, as SCANeR studio applies an
@@ -33,14 +33,12 @@ import numpy as np
 
 from ..adapters.udp import ADAPTER_TO_SIM, HEADER, HEADER_SIZE, MAGIC, VERSION, ChannelMap, encode
 from ..driver.params import NOMINAL, DriverParams
-from ..driver.stepper import DriverStepper
+from ..driver.stepper import DriverStepper, FastDriver, RemnantGenerator
 from ..errors import InputError
 from ..road.tracks import Track
-from ..runtime.fastlin import FastDriver, FastVehicle
-from ..simulation.core import RemnantGenerator
 from ..tomlio import read_toml
 from ..vehicle.params import LS2N, VehicleParams
-from ..vehicle.stepper import VehicleStepper
+from ..vehicle.stepper import FastVehicle, VehicleStepper
 
 #: Keys of a participant TOML file (``[driver]`` holds :class:`DriverParams` fields).
 PARTICIPANT_KEYS = ("participant", "description", "driver", "remnant")

@@ -26,11 +26,14 @@ import numpy as np
 
 from ..driver.model import driver_vehicle_road
 from ..driver.params import NOMINAL, DriverParams
+from ..driver.stepper import DriverStepper, remnant
 from ..errors import InputError
+from ..lti import Limits, c2d_foh, c2d_zoh, delay_line
 from ..road.tracks import Track
 from ..vehicle.model import STATES, vehicle_road_matrices
 from ..vehicle.params import LS2N, VehicleParams
-from .discrete import Limits, c2d_foh, c2d_zoh, delay_line, run_loop
+from ..vehicle.stepper import VehicleStepper
+from .discrete import run_loop
 from .laws import AssistanceLaw, LawContext, NoAssist
 from .signals import SIGNAL_UNITS  # noqa: F401  (re-exported: the units of SimResult.signals)
 
@@ -135,42 +138,6 @@ class SimResult:
         return run_indicators(self.signals, self.scenario.dt, deadband=deadband)
 
 
-class RemnantGenerator:
-    """Seeded driver remnant [N m], sample by sample: white noise through a first-order
-    low-pass at ``cutoff_hz``, stationary from the first sample, rms ``rms``.
-
-    :func:`remnant` gives the same sequence in one call (the driver service streams it).
-    """
-
-    def __init__(self, dt: float, rms: float, cutoff_hz: float, seed: int) -> None:
-        self.a = math.exp(-2.0 * math.pi * cutoff_hz * dt)
-        self.rms = float(rms)
-        self.gain = math.sqrt((1.0 + self.a) / (1.0 - self.a)) * (1.0 - self.a)
-        self.rng = np.random.default_rng(seed)
-        self.y = self.rng.standard_normal()   # stationary start (unit variance)
-
-    def next(self) -> float:
-        """The remnant at the current sample, then advance."""
-        out = self.rms * self.y
-        self.y = self.a * self.y + self.gain * self.rng.standard_normal()
-        return out
-
-
-def remnant(n: int, dt: float, rms: float, cutoff_hz: float, seed: int) -> np.ndarray:
-    """``n`` samples of :class:`RemnantGenerator` (vectorised; zeros when ``rms`` is 0)."""
-    if rms == 0.0:
-        return np.zeros(n)
-    gen = RemnantGenerator(dt, rms, cutoff_hz, seed)
-    w = gen.rng.standard_normal(n - 1) * gen.gain
-    from scipy.signal import lfilter
-
-    y = np.empty(n)
-    y[0] = gen.y
-    if n > 1:
-        y[1:] = lfilter([1.0], [1.0, -gen.a], w, zi=[gen.a * gen.y])[0]
-    return gen.rms * y
-
-
 @dataclass(frozen=True)
 class _Loop:
     """A scheme written as the closed loop of :func:`services.simulation.discrete.run_loop`."""
@@ -212,9 +179,6 @@ def _monolithic(sc: Scenario) -> _Loop:
 def _cosim(sc: Scenario) -> _Loop:
     """Vehicle and driver discretised separately, coupled by samples (see module doc)."""
     vp, dp, v, dt = sc.vehicle, sc.driver, sc.speed, sc.dt
-    from ..driver.stepper import DriverStepper
-    from ..vehicle.stepper import VehicleStepper
-
     veh = VehicleStepper(vp, v, dt)
     vm = veh.m
     Phi_v, Gt, Gv0, Gv1 = veh.Phi, veh.Gt[:, None], veh.G0, veh.G1

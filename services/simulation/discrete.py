@@ -1,4 +1,4 @@
-"""Exact discretisation and the discrete closed loop with torque limits.
+"""The discrete closed loop with torque limits (the discretisation is :mod:`services.lti`'s).
 
 Continuous inputs known in advance (curvature, wind, remnant, delayed commands) are
 held first-order (linear between samples, ``FOH``); the assistance torque, computed
@@ -10,9 +10,10 @@ The closed loop is written once for every scheme::
     a[k]   = limit( K X[k] + g[k] )                      (cap and slew rate)
 
 :func:`run_loop` simulates it fast: while no limit is active the loop is linear, and
-chunks of it are solved in complex Schur coordinates with one ``lfilter`` call per
-state (upper-triangular recursion, exact up to rounding); where a limit acts it
-steps sample by sample until the limits have been idle for a while.
+chunks of it are solved in complex Schur coordinates with one first-order recursion
+(:func:`services.lti.first_order`) per state (upper-triangular recursion, exact up to
+rounding); where a limit acts it steps sample by sample (:func:`services.lti.bound_torque`)
+until the limits have been idle for a while.
 """
 
 from __future__ import annotations
@@ -21,94 +22,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
-from scipy.signal import lfilter
 
-
-def c2d_foh(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """First-order-hold discretisation.
-
-    Returns ``(Phi, G0, G1)`` with ``x[k+1] = Phi x[k] + G0 u[k] + G1 u[k+1]`` exact for
-    inputs linear between samples. ``A`` (n, n), ``B`` (n, m), ``dt`` [s].
-    """
-    n, m = B.shape
-    M = np.zeros((n + 2 * m, n + 2 * m))
-    M[:n, :n] = A * dt
-    M[:n, n:n + m] = B * dt
-    M[n:n + m, n + m:] = np.eye(m)
-    E = scipy.linalg.expm(M)
-    Phi = E[:n, :n]
-    Gam1 = E[:n, n:n + m]
-    Gam2 = E[:n, n + m:]
-    return Phi, Gam1 - Gam2, Gam2
-
-
-def c2d_zoh(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """Zero-order-hold discretisation: ``(Phi, Gamma)``."""
-    n, m = B.shape
-    M = np.zeros((n + m, n + m))
-    M[:n, :n] = A * dt
-    M[:n, n:] = B * dt
-    E = scipy.linalg.expm(M)
-    return E[:n, :n], E[:n, n:]
-
-
-def delay_line(
-    Phi_x: np.ndarray, G_x: np.ndarray, h0: np.ndarray, h1: np.ndarray,
-    c_cmd: np.ndarray, d_cmd: np.ndarray, delay: float, dt: float,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Close a discretised system through an exact delay line of one of its outputs.
-
-    The system ``x[k+1] = Phi_x x[k] + G_x u[k] + h0 w[k] + h1 w[k+1]`` is driven by the
-    delayed command ``w(t) = c(t - delay)`` (first-order held), where the command is the output
-    ``c[k] = c_cmd @ x[k] + d_cmd @ u[k]``. With ``delay = (m + f) dt`` (m >= 1 whole samples, f in
-    [0, 1)), ``w[k] = (1 - f) c[k-m] + f c[k-m-1]``. The delay line ``R[i] = c[k-1-i]``,
-    ``i = 0..m``, is appended to the state.
-
-    Returns ``(Phi, G)``, shapes ``(n + m + 1, n + m + 1)`` and ``(n + m + 1, len(u))``, of
-    ``X[k+1] = Phi X[k] + G u[k]``. Raises ValueError when ``delay < dt``.
-    """
-    n = Phi_x.shape[0]
-    ratio = delay / dt
-    m = int(np.floor(ratio + 1e-9))
-    if m < 1:
-        raise ValueError(f"delay {delay} s is shorter than the sample time {dt} s")
-    f = ratio - m
-    if f < 1e-9:
-        f = 0.0
-    L = m + 1
-    Phi = np.zeros((n + L, n + L))
-    G = np.zeros((n + L, G_x.shape[1]))
-    Phi[:n, :n] = Phi_x
-    G[:n] = G_x
-    # w[k] = (1-f) R[m-1] + f R[m]
-    Phi[:n, n + m - 1] += h0 * (1 - f)
-    Phi[:n, n + m] += h0 * f
-    # w[k+1] = (1-f) c[k+1-m] + f R[m-1], and c[k+1-m] = R[m-2] if m >= 2 else c[k]
-    if m >= 2:
-        Phi[:n, n + m - 2] += h1 * (1 - f)
-    else:
-        Phi[:n, :n] += np.outer(h1 * (1 - f), c_cmd)
-        G[:n] += np.outer(h1 * (1 - f), d_cmd)
-    Phi[:n, n + m - 1] += h1 * f
-    # shift: R'[0] = c[k], R'[i] = R[i-1]
-    Phi[n, :n] = c_cmd
-    G[n] = d_cmd
-    for i in range(1, L):
-        Phi[n + i, n + i - 1] = 1.0
-    return Phi, G
-
-
-@dataclass(frozen=True)
-class Limits:
-    """Torque limits applied to the assistance: ``|a| <= cap`` [N m], ``|da/dt| <= slew`` [N m/s]."""
-
-    cap: float = np.inf
-    slew: float = np.inf
-
-    def apply(self, command: float, previous: float, dt: float) -> float:
-        step = self.slew * dt
-        a = min(max(command, previous - step), previous + step)
-        return min(max(a, -self.cap), self.cap)
+from ..lti import Limits, bound_torque, first_order
+from ..lti import c2d_foh  # noqa: F401  (temporary: until assistance/design_model.py imports it from services.lti)
 
 
 @dataclass
@@ -169,8 +85,7 @@ def run_loop(
                 drive = Wt[k:k + L, i].copy()
                 if i < n - 1:
                     drive += Z[:L, i + 1:] @ T[i, i + 1:]
-                lam = T[i, i]
-                Z[1:, i] = lfilter([1.0], [1.0, -lam], drive, zi=[lam * Z[0, i]])[0]
+                Z[1:, i] = first_order(T[i, i], drive, Z[0, i])
             Xc = (Z @ Q.T).real
             u = Xc[:L] @ K + g[k:k + L]
             if has_limits:
@@ -196,8 +111,7 @@ def run_loop(
         while k < N and (force_steps or idle < idle_steps):
             X[k] = x
             c = float(K @ x + g[k])
-            ak = min(max(c, prev - step_lim), prev + step_lim)
-            ak = min(max(ak, -cap), cap)
+            ak = bound_torque(c, prev, cap, step_lim)[0]
             a[k] = ak
             cmd[k] = c
             if ak != c:

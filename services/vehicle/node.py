@@ -4,7 +4,7 @@
 
 Each step ``k`` it publishes ``road/preview`` and ``vehicle/state`` (step ``k``), takes the
 driver torque and the assistance command of that step, applies the torque cap and slew
-limit (:class:`services.simulation.discrete.Limits`, as the in-process co-simulation does),
+limit (:func:`services.lti.bound_torque`, as the in-process co-simulation does),
 publishes ``assist/applied`` and steps :class:`VehicleStepper` with column torque
 ``Gamma_d + a`` (zero-order held) and curvature/wind first-order held.
 
@@ -17,7 +17,7 @@ publishes ``assist/applied`` and steps :class:`VehicleStepper` with column torqu
   ``late_*``).
 
 The per-step arithmetic is the stepper's, compiled to Python floats
-(:mod:`services.runtime.fastlin`); curvature, preview and forcing are precomputed for the run.
+(:class:`~services.vehicle.stepper.FastVehicle`); curvature, preview and forcing are precomputed for the run.
 
 In a simulation-only rig the vehicle is also the last stage before the (simulated) wheel, so it
 obeys ``safety/command``: EMERGENCY_STOP fades the assistance to zero at the slew rate and holds
@@ -40,8 +40,8 @@ from schemas import assist_pb2, driver_pb2, safety_pb2, session_pb2, vehicle_pb2
 
 from ..bus import keys
 from ..runtime.service import Service, guarded_main, start
-from ..simulation.discrete import Limits
-from .stepper import VehicleStepper
+from ..lti import bound_torque
+from .stepper import FastVehicle, VehicleStepper
 
 SPIN_S = 2e-4
 
@@ -93,8 +93,6 @@ class _Plant:
     """
 
     def __init__(self, svc: Service, prof, n: int, t_pub) -> None:
-        from ..runtime.fastlin import FastVehicle
-
         track = prof.track_obj()
         vp = prof.vehicle_params()
         dp = prof.driver_params()
@@ -102,9 +100,8 @@ class _Plant:
         stepper = VehicleStepper(vp, self.v, self.dt)
         self.fast = FastVehicle(stepper)
         self.x = tuple(float(c) for c in stepper.x)
-        self.limits = Limits(prof.torque_cap, prof.torque_slew)
-        self.step_lim = self.limits.slew * self.dt
-        self.cap = self.limits.cap
+        self.step_lim = prof.torque_slew * self.dt
+        self.cap = prof.torque_cap
         self.wind = float(prof.wind)
         far = self.v * dp.preview_time
         self.distances = ([far] if dp.preview_time else []) + [d for d in prof.preview_distances if d != far]
@@ -162,10 +159,7 @@ class _Plant:
             cmd = 0.0
         if not math.isfinite(gd):
             gd = 0.0
-        step_lim = self.step_lim
-        slewed = min(max(cmd, a_prev - step_lim), a_prev + step_lim)   # Limits.apply, inlined
-        a = min(max(slewed, -self.cap), self.cap)
-        rate_lim, mag_lim = slewed != cmd, a != slewed
+        a, rate_lim, mag_lim = bound_torque(cmd, a_prev, self.cap, self.step_lim)
         self.last_applied = (k, a, requested, mag_lim, rate_lim)
         self.publish_applied(k, a, requested, mag_lim, rate_lim)
         self.x = self.fast.step_forced(self.x, gd + a, self.force[k])

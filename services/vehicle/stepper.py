@@ -2,14 +2,15 @@
 
 Column torque (driver + assistance, as received each step) is zero-order held; wind and
 curvature, known in advance from the scenario, are first-order held. The in-process
-co-simulation (:mod:`services.simulation.core`, scheme ``cosim``) uses the same matrices.
+co-simulation (:mod:`services.simulation.core`, scheme ``cosim``) uses the same matrices;
+:class:`FastVehicle` is the same update in Python floats (the vehicle node's per-step maths).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from ..simulation.discrete import c2d_foh, c2d_zoh
+from ..lti import affine, c2d_foh, c2d_zoh, state_names, unpack
 from .model import STATES, vehicle_road_matrices
 from .params import VehicleParams
 
@@ -53,3 +54,36 @@ class VehicleStepper:
 
     def reset(self) -> None:
         self.x = np.zeros(6)
+
+
+class FastVehicle:
+    """The :class:`VehicleStepper` update and outputs in Python floats (:func:`services.lti.affine`).
+
+    ``step(x, torque, wind, rho, wind_next, rho_next) -> x_next`` (tuples of 6 floats);
+    ``step_forced(x, torque, f)`` with ``f`` from :meth:`forcing` (precomputed per step);
+    ``outputs(x, wind) -> (aligning_torque, lateral_offset_cg, lateral_acceleration)``.
+    """
+
+    def __init__(self, stepper: VehicleStepper) -> None:
+        xs = state_names(6)
+        pre = [unpack(6)]
+        self.step = affine([(stepper.Phi, xs), (stepper.Gt[:, None], ["T"]), (stepper.G0, ["w", "r"]),
+                            (stepper.G1, ["wn", "rn"])], ["x", "T", "w", "r", "wn", "rn"], prelude=pre,
+                           name="vehicle_step")
+        fs = state_names(6, "f")
+        self.step_forced = affine([(stepper.Phi, xs), (stepper.Gt[:, None], ["T"]), (np.eye(6), fs)],
+                                  ["x", "T", "f"], prelude=pre + [unpack(6, "f", "f")], name="vehicle_step_forced")
+        self.G0, self.G1 = np.asarray(stepper.G0, dtype=float), np.asarray(stepper.G1, dtype=float)
+        m = stepper.m
+        C = np.vstack([m.C_gs, m.C_ycg, m.C_ay])
+        D = np.array([[0.0], [0.0], [float(m.D_ay_w)]])
+        self.outputs = affine([(C, xs), (D, ["w"])], ["x", "w"], prelude=pre, name="vehicle_outputs")
+
+    def forcing(self, wind: float | np.ndarray, rho: np.ndarray) -> list[tuple]:
+        """Known forcing ``G0 [w, rho][k] + G1 [w, rho][k+1]`` for each step.
+
+        ``wind`` [N] scalar or (N + 1,), ``rho`` (N + 1,) [1/m]; returns N tuples of 6 floats.
+        """
+        u = np.column_stack([np.broadcast_to(np.asarray(wind, dtype=float), rho.shape), rho])
+        F = u[:-1] @ self.G0.T + u[1:] @ self.G1.T
+        return [tuple(r) for r in F.tolist()]
