@@ -20,12 +20,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-
-
-def _expm(M: np.ndarray) -> np.ndarray:
-    import scipy.linalg
-
-    return scipy.linalg.expm(M)
+import scipy.linalg
+from scipy.signal import lfilter
 
 
 def c2d_zoh(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -44,7 +40,7 @@ def c2d_zoh(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.nda
     M = np.zeros((n + m, n + m))
     M[:n, :n] = A * dt
     M[:n, n:] = B * dt
-    E = _expm(M)
+    E = scipy.linalg.expm(M)
     return E[:n, :n], E[:n, n:]
 
 
@@ -65,7 +61,7 @@ def c2d_foh(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.nda
     M[:n, :n] = A * dt
     M[:n, n:n + m] = B * dt
     M[n:n + m, n + m:] = np.eye(m)
-    E = _expm(M)
+    E = scipy.linalg.expm(M)
     Gam1, Gam2 = E[:n, n:n + m], E[:n, n + m:]
     return E[:n, :n], Gam1 - Gam2, Gam2
 
@@ -131,8 +127,6 @@ def first_order(pole: complex, drive: np.ndarray, x0: complex) -> np.ndarray:
 
     One :func:`scipy.signal.lfilter` call (exact up to rounding); real or complex.
     """
-    from scipy.signal import lfilter
-
     return lfilter([1.0], [1.0, -pole], drive, zi=[pole * x0])[0]
 
 
