@@ -1,4 +1,4 @@
-"""In-process closed loop (vehicle-road + driver + assistance) and its discretisation.
+"""In-process closed loop (vehicle-road + driver + assistance); the discretisation is services.lti's.
 
 The names below are imported lazily, so that ``ecopilot --help`` does not pay for
 python-control and scipy.
