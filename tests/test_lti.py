@@ -157,3 +157,14 @@ def test_affine_compiles_to_numpy_to_rounding():
     assert one((1.5,)) == (3.0,)
     with pytest.raises(ValueError, match="inconsistent group shapes"):
         affine([(M, state_names(6))], ["x"])
+
+
+def test_models_stand_on_the_lti_layer_alone():
+    """The steppers (and their fast forms, the remnant) load neither the simulator nor the runtime."""
+    import subprocess
+    import sys
+
+    code = ("import sys, services.lti, services.vehicle.stepper, services.driver.stepper; "
+            "print(sorted(m for m in sys.modules if m.startswith(('services.simulation', 'services.runtime'))))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
