@@ -244,7 +244,7 @@ class GeneratorStepper:
 
 
 def _foh(A: np.ndarray, B: np.ndarray, dt: float):
-    from ..simulation.discrete import c2d_foh
+    from ..lti import c2d_foh
 
     return c2d_foh(A, B, dt)
 

@@ -58,7 +58,8 @@ import numpy as np
 from ..errors import InputError
 from scipy.signal import lfilter
 
-from ..identification.oe import OEModel, block_matrices, foh_block
+from ..identification.oe import OEModel, block_matrices
+from ..lti import c2d_foh
 
 #: Names of the reference states, in the order of ``x_ref``.
 STATE_NAMES = ("slip_angle", "yaw_rate", "heading_error", "lateral_offset", "steering_angle", "steering_rate")
@@ -123,7 +124,8 @@ class _Discrete:
         for s in model.sections:
             b = len(s)
             sl = slice(i, i + b)
-            Phi, G0, G1 = foh_block(self.A[sl, sl], self.B[sl], dt)
+            Phi, G0, G1 = c2d_foh(self.A[sl, sl], self.B[sl][:, None], dt)
+            G0, G1 = G0[:, 0], G1[:, 0]
             self.blocks.append((sl, Phi, G0, G1))
             self.Phi[sl, sl] = Phi
             self.G0[sl] = G0

@@ -64,7 +64,7 @@ from schemas import assist_pb2, ident_pb2, safety_pb2, vehicle_pb2
 from ..bus import keys
 from ..errors import InputError
 from ..runtime.service import Service, guarded_main, start
-from ..simulation.discrete import Limits
+from ..lti import Limits
 from ..simulation.laws import LawContext, make_law
 
 KEEP = 8
@@ -131,7 +131,7 @@ class Evaluator:
     @staticmethod
     def _compile(K, g, ff):
         """``(K @ x as Python code, g list, ff list)``: no numpy on the per-step path."""
-        from ..runtime.fastlin import affine, state_names, unpack
+        from ..lti import affine, state_names, unpack
 
         dot = affine([(np.asarray(K, dtype=float).reshape(6), state_names(6))], ["x"], prelude=[unpack(6)],
                      scalar=True, name="assist_gain")

@@ -38,6 +38,7 @@ from scipy.optimize import least_squares
 from scipy.signal import lfilter
 
 from ..errors import InputError
+from ..lti import c2d_foh
 from ._blas import single_thread_blas
 
 #: Output names the feedforward uses, in the paper's order.
@@ -171,20 +172,6 @@ def block_matrices(secs: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     return A, B
 
 
-def foh_block(Ab: np.ndarray, Bb: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Exact first-order-hold discretisation ``x[k+1] = Phi x[k] + G0 u[k] + G1 u[k+1]``."""
-    b = Ab.shape[0]
-    M = np.zeros((b + 2, b + 2))
-    M[:b, :b] = Ab * dt
-    M[:b, b] = Bb * dt
-    M[b, b + 1] = 1.0
-    E = scipy.linalg.expm(M)
-    Phi = E[:b, :b]
-    Gam1 = E[:b, b]
-    Gam2 = E[:b, b + 1]
-    return Phi, Gam1 - Gam2, Gam2
-
-
 def block_recursion(Phi: np.ndarray, G: np.ndarray, u: np.ndarray, xi0: np.ndarray) -> np.ndarray:
     """States ``xi[0..N-1]`` (N, b) of ``xi[k+1] = Phi xi[k] + G u[k]``, ``xi[0] = xi0``, for a
     block of size 1 or 2, by :func:`scipy.signal.lfilter` on the block's characteristic
@@ -224,7 +211,8 @@ def regressors(secs: Sequence[np.ndarray], u: np.ndarray, dt: float) -> tuple[np
     for s in secs:
         Ab, Bb = block_matrices([s])
         b = Ab.shape[0]
-        Phi, G0, G1 = foh_block(Ab, Bb, dt)
+        Phi, G0, G1 = c2d_foh(Ab, Bb[:, None], dt)
+        G0, G1 = G0[:, 0], G1[:, 0]
         # xi = x - G1 u ; xi[k+1] = Phi xi[k] + (Phi G1 + G0) u[k] ; x[0] = 0
         xi = block_recursion(Phi, Phi @ G1 + G0, u, -G1 * u[0])
         F[:, i:i + b] = xi + np.outer(u, G1)

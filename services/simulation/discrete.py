@@ -24,7 +24,6 @@ import numpy as np
 import scipy.linalg
 
 from ..lti import Limits, bound_torque, first_order
-from ..lti import c2d_foh  # noqa: F401  (temporary: until assistance/design_model.py imports it from services.lti)
 
 
 @dataclass
