@@ -17,7 +17,7 @@ from .errors import EcopilotError
 #: Rooms searched for a ``commands`` module, in help order.
 ROOMS = (
     "simulation", "identification", "assistance", "bus", "recorder", "metrics",
-    "adapters", "session", "runtime", "liveview", "bench",
+    "adapters", "session", "runtime", "liveview", "bench", "tuning",
 )
 
 

@@ -126,6 +126,14 @@ def _schedule(args: argparse.Namespace) -> int:
 def _compare(args: argparse.Namespace) -> int:
     from .compare import run_compare
 
+    if args.matrix:
+        from .compare import run_matrix_compare
+
+        res = run_matrix_compare(args.matrix, args.json, plots=args.plots, table_path=args.table,
+                                 schedules_dir=args.schedules)
+        print(res["table_markdown"], end="")
+        return 0
+
     res = run_compare(track=args.track, json_path=args.json, plots=args.plots, readme_table=args.table,
                       seed=args.seed, remnant=args.remnant, quick=args.quick)
     print(res["table_markdown"])
@@ -158,4 +166,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     c.add_argument("--remnant", type=float, default=0.2, help="driver remnant [N m rms] (default 0.2)")
     c.add_argument("--seed", type=int, default=1, help="remnant seed (default 1)")
     c.add_argument("--quick", action="store_true", help="fewer sweep points (for tests)")
+    c.add_argument("--matrix", default=None, help="matrix mode: a tuning spec TOML (its scenario matrix, rig cap); "
+                                                  "driver alone against shared_tuned and tuned in every cell")
+    c.add_argument("--schedules", default=None, help="matrix mode: directory of tuned_<driver>.json "
+                                                     "(default the shipped ones)")
     c.set_defaults(func=_compare)

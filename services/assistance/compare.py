@@ -289,3 +289,97 @@ def make_plots(outdir: Path, runs: dict, curves: dict, results) -> None:
 
 
 __all__ = ["run_compare", "default_rows", "markdown_table", "sweep", "preset", "PAPER_TABLE2"]
+
+
+# ----------------------------------------------------------------------------- matrix mode
+
+def matrix_laws(schedules_dir: str | Path | None = None) -> dict:
+    """The laws of the matrix comparison: ``(driver, speed) -> (law, Mm_i, min damping)`` factories.
+
+    ``shared_tuned`` (the hand-tuned 18 m/s preset, re-designed at each speed) and ``tuned``
+    (the shipped schedule of ``ecopilot tune``, or the ones in ``schedules_dir``)."""
+    from ..tuning.core import preset_law_factory, schedule_law_factory
+    from .schedule import SHIPPED, load_tuned_schedule
+
+    d = Path(schedules_dir) if schedules_dir else SHIPPED
+    schedules = {drv: load_tuned_schedule(d / f"tuned_{drv}.json") for drv in ("nominal", "integral")
+                 if (d / f"tuned_{drv}.json").exists()}
+    laws = {"shared_tuned": preset_law_factory()}
+    if schedules:
+        laws["tuned"] = schedule_law_factory(schedules)
+    return laws
+
+
+def run_matrix_compare(spec_path: str | Path, json_path: str | Path, plots: str | Path | None = None,
+                       table_path: str | Path | None = None, schedules_dir: str | Path | None = None,
+                       echo=print) -> dict:
+    """``ecopilot compare --matrix SPEC.toml``: every cell of a tuning spec's scenario matrix (its rig
+    cap, slew, remnant and report seeds), the driver alone against each law of :func:`matrix_laws`;
+    a table (JSON + markdown, the paper's Table 2 quoted as the first row) and heat-maps of the
+    improvement of max and mean |y_CG| (``1 - law / alone``), T_cont and P_m per cell."""
+    from ..tuning.core import TuneSpec, verify_matrix, table
+
+    spec = TuneSpec.from_toml(spec_path)
+    t0 = time.perf_counter()
+    rows = verify_matrix(spec, matrix_laws(schedules_dir), echo=echo)
+    out = {"kind": "ecopilot.assistance.matrix_compare", "version": 1, "spec": spec.as_dict(),
+           "paper_table2_quoted": {"track": "LS2N test track (paper)", "speed": 18.0, **PAPER_TABLE2},
+           "cells": rows, "wall_s": time.perf_counter() - t0}
+    p = PAPER_TABLE2
+    md = ("| quoted: paper, Table 2 (LS2N track, 18 m/s) | max 1.39 / mean 0.22 / T_cont 0.11 / P_m 0.22 / "
+          f"P_c 0.57 / Mm_i {p['input_modulus_margin']:.3f} |\n|---|---|\n\n") + table(out)
+    out["table_markdown"] = md
+    Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+    Path(json_path).write_text(json.dumps(json_safe(out), indent=1) + "\n")
+    if table_path:
+        Path(table_path).write_text(md)
+    if plots:
+        out["figures"] = matrix_heatmaps(out, Path(plots))
+    return out
+
+
+def matrix_heatmaps(result: dict, outdir: Path) -> list[str]:
+    """One figure per driver: rows = law x quantity, a heat-map over track (rows) x speed (columns)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    outdir.mkdir(parents=True, exist_ok=True)
+    cells = result["cells"]
+    laws = list(cells[0]["laws"])
+    qty = [("max_improvement", "max|y_CG| improvement", "RdYlGn", (-0.5, 0.5)),
+           ("mean_improvement", "mean|y_CG| improvement", "RdYlGn", (-0.5, 0.5)),
+           ("T_cont", "T_cont (goal <= 0.11)", "RdYlGn_r", (0.0, 0.22)),
+           ("P_m", "P_m (goal 0.15..0.35)", "viridis", (0.0, 0.5))]
+    files = []
+    for drv in sorted({c["driver"] for c in cells}):
+        sub = [c for c in cells if c["driver"] == drv]
+        tracks = list(dict.fromkeys(c["track"] for c in sub))
+        speeds = sorted({c["speed"] for c in sub})
+        fig, axes = plt.subplots(len(laws), len(qty), figsize=(4.2 * len(qty), 2.2 * len(laws) + 0.6), squeeze=False)
+        for i, law in enumerate(laws):
+            for j, (key, title, cmap, (lo, hi)) in enumerate(qty):
+                M = np.full((len(tracks), len(speeds)), np.nan)
+                for c in sub:
+                    M[tracks.index(c["track"]), speeds.index(c["speed"])] = c["laws"][law][key]
+                ax = axes[i, j]
+                im = ax.imshow(M, cmap=cmap, vmin=lo, vmax=hi, aspect="auto")
+                for (a, b), val in np.ndenumerate(M):
+                    c = next(x for x in sub if x["track"] == tracks[a] and x["speed"] == speeds[b])
+                    mark = "" if c["laws"][law]["meets_goal"] else "*"
+                    ax.text(b, a, f"{val:.2f}{mark}", ha="center", va="center", fontsize=7)
+                ax.set_xticks(range(len(speeds)), [f"{v:g}" + ("h" if v in result["spec"]["matrix"]["heldout_speeds"]
+                                                                else "") for v in speeds], fontsize=7)
+                ax.set_yticks(range(len(tracks)), tracks, fontsize=7)
+                ax.set_title(f"{law}: {title}", fontsize=8)
+                fig.colorbar(im, ax=ax, fraction=0.04)
+        m = result["spec"]["matrix"]
+        fig.suptitle(f"{drv} driver, cap {m['torque_cap']:g} N m, slew {m['torque_slew']:g} N m/s, remnant "
+                     f"{m['remnant']:g} N m; speeds m/s (h = held out), * = goal not met", fontsize=9)
+        fig.tight_layout()
+        f = outdir / f"matrix_{drv}.png"
+        fig.savefig(f, dpi=100)
+        plt.close(fig)
+        files.append(str(f))
+    return files

@@ -121,3 +121,7 @@ register_law("feedforward", feedforward)
 register_law("feedback", feedback)
 register_law("rajamani", rajamani)
 register_law("shared_tuned", shared_tuned)
+
+from .schedule import tuned_law  # noqa: E402  (the shipped schedules of `ecopilot tune`)
+
+register_law("tuned", tuned_law)

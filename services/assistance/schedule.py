@@ -150,3 +150,135 @@ def load_schedule(path: str | Path) -> Schedule:
 
 
 __all__ = ["Schedule", "build_schedule", "load_schedule", "SCHEDULE_KIND", "SCHEDULE_VERSION"]
+
+
+# ----------------------------------------------------------------------------- tuned schedules
+
+TUNED_KIND = "ecopilot.assistance.tuned_schedule"
+TUNED_VERSION = 1
+#: the shipped schedules of the ``tuned`` law, written by ``ecopilot tune`` (docs/results/tuning)
+SHIPPED = Path(__file__).resolve().parent / "schedules"
+
+
+@dataclass(frozen=True)
+class TunedSchedule:
+    """A gain schedule over speed from ``ecopilot tune``: one tuned design per speed node.
+
+    Every node ``i`` holds its own :class:`DesignSpec` (weights, damping floor, preview, sharing
+    level ``alpha_ant = alpha_comp``) and the verified gain ``K[i]`` (6,). Between nodes the
+    gain, the sharing level and the previews are interpolated linearly in speed (clamped outside
+    ``[speeds[0], speeds[-1]]``); the generator is the exact DVR model rebuilt at the run speed.
+
+    File: ``{"kind": "ecopilot.assistance.tuned_schedule", "version": 1, "driver": {...},
+    "nodes": [{"speed": v, "K": [6], "spec": {...}, "input_modulus_margin": m,
+    "min_damping_ratio": z}, ...], "source": {...}}``.
+    """
+
+    speeds: np.ndarray         # (n,) [m/s], increasing
+    K: np.ndarray              # (n, 6)
+    specs: tuple               # n DesignSpec
+    driver: DriverParams = NOMINAL
+    source: dict = dataclasses.field(default_factory=dict)
+
+    def _weights(self, speed: float) -> tuple[int, int, float]:
+        v = float(speed)
+        if not math.isfinite(v) or v <= 0:
+            raise InputError(f"tuned schedule: speed must be finite and > 0, got {speed!r}")
+        sp = self.speeds
+        if sp.size == 1 or v <= sp[0]:
+            return 0, 0, 0.0
+        if v >= sp[-1]:
+            return sp.size - 1, sp.size - 1, 0.0
+        i = int(np.searchsorted(sp, v) - 1)
+        return i, i + 1, float((v - sp[i]) / (sp[i + 1] - sp[i]))
+
+    def gains(self, speed: float) -> np.ndarray:
+        """``K`` (6,) interpolated linearly at ``speed`` [m/s]."""
+        i, j, t = self._weights(speed)
+        return (1 - t) * self.K[i] + t * self.K[j]
+
+    def spec_at(self, speed: float) -> DesignSpec:
+        """The run-time spec at ``speed``: the nearer node's spec with speed, level and previews interpolated."""
+        i, j, t = self._weights(speed)
+        a, b = self.specs[i], self.specs[j]
+        base = a if t <= 0.5 else b
+        lin = lambda x, y: (1 - t) * float(x) + t * float(y)  # noqa: E731
+        rp_a = a.preview if a.ref_preview is None else a.ref_preview
+        rp_b = b.preview if b.ref_preview is None else b.ref_preview
+        return base.replace(speed=float(speed), alpha_ant=lin(a.alpha_ant, b.alpha_ant),
+                            alpha_comp=lin(a.alpha_comp, b.alpha_comp), preview=lin(a.preview, b.preview),
+                            ref_preview=lin(rp_a, rp_b))
+
+    def check(self, speed: float, vp: VehicleParams = LS2N) -> dict:
+        """Re-verify the interpolated gain on the design plant at ``speed``: stability, ``Mm_i``,
+        smallest closed-loop damping ratio of the K-dependent poles."""
+        from .synthesis import min_damping
+
+        spec = self.spec_at(speed)
+        gen = build_generator(spec, vp, self.driver)
+        plant = design_plant(vp, self.driver, spec.speed, gen, spec.weights, spec.alpha_ant, spec.alpha_comp,
+                             *plant_previews(spec))
+        K = self.gains(speed)
+        ver = verify(plant, K)
+        return {"speed": float(speed), "stable": ver.stable, "input_modulus_margin": ver.input_modulus_margin,
+                "min_damping_ratio": min_damping(plant, K) if ver.stable else 0.0,
+                "alpha_ant": spec.alpha_ant, "preview": spec.preview, "K": [float(k) for k in K]}
+
+    def as_dict(self) -> dict:
+        return {"kind": TUNED_KIND, "version": TUNED_VERSION, "driver": dataclasses.asdict(self.driver),
+                "nodes": [{"speed": float(v), "K": [float(k) for k in K], "spec": s.as_dict()}
+                          for v, K, s in zip(self.speeds, self.K, self.specs)],
+                "source": self.source}
+
+    def save(self, path: str | Path) -> None:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(json.dumps(self.as_dict(), indent=1) + "\n")
+
+
+def load_tuned_schedule(path: str | Path) -> TunedSchedule:
+    """Read a tuned schedule file (kind, version, node shapes checked)."""
+    p = Path(path)
+    d = load_versioned(p, TUNED_KIND, TUNED_VERSION, "tuned schedule file")
+    nodes = d.get("nodes")
+    if not isinstance(nodes, list) or not nodes:
+        raise InputError(f"tuned schedule file {p}: nodes must be a non-empty list")
+    try:
+        sp = np.asarray([float(n["speed"]) for n in nodes])
+        K = np.asarray([n["K"] for n in nodes], float)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputError(f"tuned schedule file {p}: bad node ({exc})") from None
+    if K.shape != (sp.size, 6) or not np.all(np.isfinite(K)) or np.any(np.diff(sp) <= 0):
+        raise InputError(f"tuned schedule file {p}: nodes need increasing speeds and 6 finite gains each")
+    specs = tuple(DesignSpec.from_mapping(n.get("spec", {}), f"tuned schedule file {p}") for n in nodes)
+    dp = DriverParams.from_mapping(d["driver"]) if "driver" in d else NOMINAL
+    return TunedSchedule(speeds=sp, K=K, specs=specs, driver=dp, source=d.get("source", {}))
+
+
+def shipped_schedule(driver: DriverParams = NOMINAL) -> TunedSchedule:
+    """The shipped schedule for the virtual driver ``driver`` (integral action or not)."""
+    name = "tuned_integral.json" if driver.integral else "tuned_nominal.json"
+    path = SHIPPED / name
+    if not path.exists():
+        raise InputError(f"tuned: shipped schedule {path} is missing; run `ecopilot tune` (docs/results/tuning)")
+    return load_tuned_schedule(path)
+
+
+def tuned_law(**opts):
+    """The ``tuned`` law: ``shared`` with the shipped schedule of the simulated driver,
+    interpolated at ``speed`` (the schedule sets the sharing level and previews; a ``gains``
+    option naming a tuned schedule file overrides the shipped one)."""
+    from .controller import SharedController
+
+    vp = opts.get("vehicle") or LS2N
+    dp = opts.get("driver") or NOMINAL
+    gains = opts.get("gains")
+    sch = load_tuned_schedule(gains) if gains else shipped_schedule(dp)
+    speed = float(opts.get("speed") or 18.0)
+    spec = sch.spec_at(speed)
+    gen = build_generator(spec, vp, dp)
+    return SharedController(sch.gains(speed), gen, spec.alpha_ant, preview=spec.preview,
+                            ref_preview=spec.ref_preview, cap=float(opts.get("torque_cap") or 10.0),
+                            slew=float(opts.get("torque_slew") or 100.0), name="tuned")
+
+
+__all__ += ["TunedSchedule", "load_tuned_schedule", "shipped_schedule", "tuned_law", "TUNED_KIND", "SHIPPED"]

@@ -24,7 +24,7 @@ from .harness import Collector, launcher_profile
 from .profile import RunProfile
 
 #: law preference when ``shared`` is not registered
-FALLBACK_LAWS = ("shared_tuned", "shared", "feedback", "feedforward", "rajamani", "none")
+FALLBACK_LAWS = ("tuned", "shared_tuned", "shared", "feedback", "feedforward", "rajamani", "none")
 SERVICES = ["recorder", "metrics", "identification", "assistance", "driver", "vehicle"]
 
 

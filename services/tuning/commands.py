@@ -1,0 +1,64 @@
+"""``ecopilot tune``: automated design search over a declared scenario matrix (see :mod:`services.tuning.core`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def _tune(args: argparse.Namespace) -> int:
+    from ..errors import InputError
+    from .core import TuneSpec, run_tune, table
+
+    if args.report:
+        try:
+            result = json.loads(Path(args.report).read_text())
+        except (OSError, ValueError) as exc:
+            raise InputError(f"--report: cannot read {args.report}: {exc}") from None
+        print(table(result), end="")
+        if args.plots:
+            from .core import plot_fronts
+
+            print(f"wrote {plot_fronts(result, args.plots)}")
+        return 0
+    if not args.spec or not args.json:
+        raise InputError("tune: give SPEC.toml and --json OUT (or --report RESULT.json)")
+    spec = TuneSpec.from_toml(args.spec)
+    if args.trials is not None or args.jobs is not None:
+        import dataclasses
+
+        s = spec.search
+        s = dataclasses.replace(s, trials=args.trials if args.trials is not None else s.trials,
+                                jobs=args.jobs if args.jobs is not None else s.jobs)
+        spec = dataclasses.replace(spec, search=s)
+        spec.validate("command line")
+    result = run_tune(spec, args.json, storage=args.storage, schedules_dir=args.schedules, before=not args.no_before,
+                      echo=lambda s: print(s, flush=True))
+    if args.table:
+        Path(args.table).write_text(table(result))
+    if args.plots:
+        from .core import plot_fronts
+
+        print(f"wrote {plot_fronts(result, args.plots)}")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("tune", help="automatic design search over a scenario matrix -> gain schedules",
+                       description="Search the shared controller's design levers (weights, preview, damping floor, "
+                                   "sharing level) per driver and speed node against a declared scenario matrix "
+                                   "(optuna TPE, resumable SQLite studies, parallel), write a tuned schedule per "
+                                   "driver and verify every cell of the matrix (held-out cells included).")
+    p.add_argument("spec", nargs="?", help="tuning spec TOML ([matrix], [space], [goal], [search])")
+    p.add_argument("--json", help="result JSON (nodes, fronts, per-cell verification)")
+    p.add_argument("--storage", default=None, help="directory of the SQLite studies (default OUT.studies); "
+                                                   "a second run with the same one resumes")
+    p.add_argument("--schedules", default=None, help="directory for tuned_<driver>.json (default next to --json)")
+    p.add_argument("--trials", type=int, default=None, help="override [search] trials per node")
+    p.add_argument("--jobs", type=int, default=None, help="override [search] jobs (processes)")
+    p.add_argument("--no-before", action="store_true", help="do not evaluate the previous law (shared_tuned)")
+    p.add_argument("--table", default=None, help="also write the per-cell markdown table here")
+    p.add_argument("--plots", default=None, help="directory for the trade-off chart of every node (tuning_fronts.png)")
+    p.add_argument("--report", default=None, help="print the per-cell table of a result JSON and exit")
+    p.set_defaults(func=_tune)
