@@ -38,9 +38,11 @@ def _tune(args: argparse.Namespace) -> int:
     if args.table:
         Path(args.table).write_text(table(result))
     if args.plots:
+        from ..assistance.compare import matrix_heatmaps
         from .core import plot_fronts
 
-        print(f"wrote {plot_fronts(result, args.plots)}")
+        files = [plot_fronts(result, args.plots)] + matrix_heatmaps(result, Path(args.plots))
+        print(f"wrote {', '.join(files)}")
     return 0
 
 

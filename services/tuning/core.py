@@ -119,6 +119,8 @@ class Search:
     jobs: int = 2
     seed: int = 0
     starts: int = 4
+    select: str = "lane_first"
+    grid_step: float = 2.0
 
 
 @dataclass(frozen=True)
@@ -185,6 +187,10 @@ class TuneSpec:
                              f"[goal] zeta_floor {self.goal.zeta_floor}")
         if not (0 <= self.space.level[0] and self.space.level[1] <= 1):
             raise InputError(f"{source}: [space] level must be within [0, 1]")
+        if s.select not in ("lane_first", "objective"):
+            raise InputError(f"{source}: [search] select must be 'lane_first' or 'objective', got {s.select!r}")
+        if not (s.grid_step >= 0):
+            raise InputError(f"{source}: [search] grid_step must be >= 0 m/s (0 = the searched nodes only)")
         if s.trials < 1 or s.batch < 1 or s.jobs < 1 or s.starts < 1:
             raise InputError(f"{source}: [search] trials, batch, jobs and starts must be >= 1")
 
@@ -238,10 +244,20 @@ def run_cell(law, driver: str, track: str, speed: float, seed: int, m: Matrix) -
     sc = Scenario(track=_track(track), speed=float(speed), dt=m.dt, driver=driver_params(driver),
                   assist=law if law is not None else NoAssist(), remnant_rms=m.remnant, seed=int(seed),
                   torque_cap=m.torque_cap, torque_slew=m.torque_slew)
-    ind = simulate(sc).indicators()
+    r = simulate(sc)
+    ind = r.indicators()
     keys = ("lateral_error_max_m", "lateral_error_mean_m", "T_cont", "P_m", "P_c", "driver_torque_peak_Nm",
             "assist_torque_peak_Nm")
-    return {k: (float(ind[k]) if ind.get(k) is not None else math.nan) for k in keys}
+    out = {k: (float(ind[k]) if ind.get(k) is not None else math.nan) for k in keys}
+    gd = np.abs(np.asarray(r["driver_torque"], float))
+    out["driver_torque_rms_Nm"] = float(np.sqrt(np.mean(gd ** 2)))
+    if law is None:
+        # the P_m an assistance could reach at the cap if it took over min(|Gd|, cap) of the driver
+        # alone's torque at every sample, with the same sign (an estimate: the driver adapts)
+        take = np.minimum(gd, m.torque_cap)
+        rest = float(np.sum((gd - take) ** 2))
+        out["P_m_cap_estimate"] = float(np.sum(take ** 2) / rest) if rest > 0 else math.inf
+    return out
 
 
 _ALONE: dict = {}
@@ -428,12 +444,23 @@ def search(spec: TuneSpec, storage_dir: str | Path, echo: Callable[[str], None] 
     return {n: _study(storage, *n, s.seed) for n in nodes}
 
 
-def best_trial(study):
+def lane_ok(trial) -> bool:
+    """Max |y_CG| below and mean |y_CG| at most the driver alone's in every search cell of a trial."""
+    cells = (trial.user_attrs.get("result") or {}).get("cells") or []
+    return bool(cells) and all(c["max_ratio"] < 1.0 and c["mean_ratio"] <= 1.0 for c in cells)
+
+
+def best_trial(study, select: str = "objective"):
+    """The chosen trial: lowest objective; with ``select = "lane_first"`` the lowest objective among
+    the trials that keep the lane no worse than the driver alone in every search cell (if any),
+    because a lab will not field an assistance that makes lane keeping worse."""
     import optuna
 
     ok = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE and t.value is not None]
     if not ok:
         raise InputError(f"tune: study {study.study_name} has no completed trial")
+    if select == "lane_first" and any(lane_ok(t) for t in ok):
+        ok = [t for t in ok if lane_ok(t)]
     return min(ok, key=lambda t: t.value)
 
 
@@ -463,25 +490,74 @@ def front(study) -> list[dict]:
 
 # ----------------------------------------------------------------------------- schedule + report
 
-def build_schedules(spec: TuneSpec, studies: dict) -> dict:
-    """Per driver, a :class:`TunedSchedule` from each node's best trial (re-synthesised)."""
-    from ..assistance.schedule import TunedSchedule
-
+def _interp_params(pa: Mapping[str, float], pb: Mapping[str, float], t: float) -> dict:
+    """Design parameters between two nodes: geometric for the log-scaled ones, linear otherwise."""
     out = {}
-    for drv in spec.matrix.drivers:
-        specs, Ks = [], []
-        for v in spec.matrix.speeds:
-            bt = best_trial(studies[(drv, v)])
-            ds = design_spec({**_fixed(spec.space), **bt.params}, v, spec.search.starts, spec.goal)
+    for k in pa:
+        a, b = float(pa[k]), float(pb[k])
+        out[k] = a ** (1 - t) * b ** t if (k in Space.LOG and a > 0 and b > 0) else (1 - t) * a + t * b
+    return out
+
+
+def build_schedules(spec: TuneSpec, studies: dict, echo: Callable[[str], None] = print) -> dict:
+    """Per driver, a :class:`TunedSchedule`. The searched nodes take their chosen trial's design
+    (:func:`best_trial` with ``[search] select``) and gain. With ``grid_step > 0`` the schedule also
+    gets designed (not searched) nodes every ``grid_step`` m/s in between: their design parameters
+    are interpolated between the two searched neighbours and their gain synthesised at that speed
+    (margin and damping floor enforced by the synthesis; the neighbour's gain as an extra start), so
+    that the run-time interpolation of K spans designs close to each other."""
+    from ..assistance.design import build_generator, plant_previews
+    from ..assistance.design_model import design_plant
+    from ..assistance.schedule import TunedSchedule
+    from ..assistance.synthesis import synthesize
+
+    m, se = spec.matrix, spec.search
+    out = {}
+    for drv in m.drivers:
+        dp = driver_params(drv)
+        chosen = {}
+        for v in m.speeds:
+            bt = best_trial(studies[(drv, v)], se.select)
             res = bt.user_attrs.get("result") or {}
             if res.get("K") is None:
-                raise InputError(f"tune: best trial of {drv} @ {v:g} m/s has no gain ({res.get('failed')})")
+                raise InputError(f"tune: chosen trial of {drv} @ {v:g} m/s has no gain ({res.get('failed')})")
+            chosen[v] = ({**_fixed(spec.space), **bt.params}, res["K"], bt.number)
+        grid: list[tuple[float, dict, list | None, str]] = []
+        for a, b in zip(m.speeds[:-1], m.speeds[1:]):
+            grid.append((a, chosen[a][0], chosen[a][1], f"searched (trial {chosen[a][2]})"))
+            if se.grid_step > 0:
+                n = int(math.floor((b - a) / se.grid_step + 1e-9))
+                for k in range(1, n + (0 if abs(a + n * se.grid_step - b) < 1e-9 else 1)):
+                    v = a + k * se.grid_step
+                    if v < b - 1e-9:
+                        grid.append((v, _interp_params(chosen[a][0], chosen[b][0], (v - a) / (b - a)), None,
+                                     f"designed (parameters between {a:g} and {b:g} m/s)"))
+        last = m.speeds[-1]
+        grid.append((last, chosen[last][0], chosen[last][1], f"searched (trial {chosen[last][2]})"))
+        specs, Ks, notes = [], [], []
+        for v, params, K, note in grid:
+            ds = design_spec(params, v, se.starts, spec.goal)
+            if K is None:
+                gen = build_generator(ds, dp=dp)
+                plant = design_plant(ds_vp(), dp, ds.speed, gen, ds.weights, ds.alpha_ant, ds.alpha_comp,
+                                     *plant_previews(ds))
+                r = synthesize(plant, mm_min=ds.mm_min, starts=ds.starts, seed=ds.seed, bounds=False,
+                               extra_starts=[np.asarray(Ks[-1])], zeta_min=ds.zeta_min)
+                K = r.K.tolist()
             specs.append(ds)
-            Ks.append(res["K"])
-        out[drv] = TunedSchedule(speeds=np.asarray(spec.matrix.speeds, float), K=np.asarray(Ks, float),
-                                 specs=tuple(specs), driver=driver_params(drv),
-                                 source={"command": "ecopilot tune", "spec": spec.as_dict()})
+            Ks.append(K)
+            notes.append(note)
+        echo(f"tune: {drv} schedule, {len(grid)} nodes ({', '.join(f'{g[0]:g}' for g in grid)} m/s)")
+        out[drv] = TunedSchedule(speeds=np.asarray([g[0] for g in grid], float), K=np.asarray(Ks, float),
+                                 specs=tuple(specs), driver=dp,
+                                 source={"command": "ecopilot tune", "spec": spec.as_dict(), "nodes": notes})
     return out
+
+
+def ds_vp():
+    from ..vehicle.params import LS2N
+
+    return LS2N
 
 
 def _fixed(space: Space) -> dict:
@@ -588,7 +664,7 @@ def run_tune(spec: TuneSpec, out: str | Path, storage: str | Path | None = None,
     t0 = time.perf_counter()
     studies = search(spec, storage, echo)
     t_search = time.perf_counter() - t0
-    schedules = build_schedules(spec, studies)
+    schedules = build_schedules(spec, studies, echo)
     sdir = Path(schedules_dir) if schedules_dir else out.parent
     paths = {}
     for drv, sch in schedules.items():
@@ -603,8 +679,8 @@ def run_tune(spec: TuneSpec, out: str | Path, storage: str | Path | None = None,
     rows = verify_matrix(spec, laws, echo=echo)
     nodes = {}
     for (drv, v), st in studies.items():
-        bt = best_trial(st)
-        nodes[f"{drv}@{v:g}"] = {"driver": drv, "speed": v, "best_trial": bt.number, "objective": bt.value,
+        bt = best_trial(st, spec.search.select)
+        nodes[f"{drv}@{v:g}"] = {"driver": drv, "speed": v, "best_trial": bt.number, "lane_ok": lane_ok(bt), "objective": bt.value,
                                  "params": dict(bt.params), "result": bt.user_attrs.get("result"),
                                  "front": front(st)}
     result = {"kind": RESULT_KIND, "version": 1, "spec": spec.as_dict(), "optimiser": "optuna TPE (SQLite, per node)",
@@ -677,7 +753,7 @@ def table(result: Mapping[str, Any]) -> str:
             x = r["laws"][n]
             verdict = "met" if x["meets_goal"] else "no: " + ", ".join(x["binding"])
             parts.append(f"{x['lateral_error_max_m']:.3f} / {x['lateral_error_mean_m']:.3f} / {x['T_cont']:.3f} / "
-                         f"{x['P_m']:.3f} / {x['P_c']:.2f} / {x['input_modulus_margin']:.2f} / {verdict}")
+                         f"{x['P_m']:.3f} / {x['P_c']:.2f} / {x['input_modulus_margin']:.3f} / {verdict}")
         lines.append("| " + " | ".join(parts) + " |")
     return "\n".join(lines) + "\n" + "\n" + summary(result)
 
