@@ -40,7 +40,7 @@ def choose_law(wanted: str | None = None) -> tuple[str, str]:
         return wanted, "as asked"
     for name in FALLBACK_LAWS:
         if name in names:
-            return name, ("the shared controller" if name.startswith("shared")
+            return name, ("the shared controller" if name.startswith("shared") or name == "tuned"
                           else f"fallback: no shared law registered, used {name!r}")
     return "none", "fallback: no law registered"
 
