@@ -181,3 +181,23 @@ def test_compare_matrix_mode_table_and_heatmaps(tmp_path):
     assert "P_m_cap_estimate" in res["cells"][0]["alone"]
     assert (tmp_path / "matrix_nominal.png").stat().st_size > 10_000
     assert "quoted: paper, Table 2" in (tmp_path / "t.md").read_text()
+
+
+@pytest.mark.shared
+def test_issue_row_livic_18_at_the_rig_cap():
+    """The issue's LIVIC row with the rig's 3 N m cap (nominal driver, remnant 0.2, seed 1, slew 100):
+    shared_tuned max 1.278 m, P_m 0.131, mean worse than the driver alone."""
+    from services.driver.params import NOMINAL
+    from services.simulation.laws import make_law
+    from services.tuning.core import track_path
+
+    try:
+        track_path("livic")
+    except InputError as exc:
+        pytest.skip(str(exc))
+    m = Matrix(torque_cap=3.0, torque_slew=100.0, remnant=0.2)
+    alone = run_cell(None, "nominal", "livic", 18.0, 1, m)
+    before = run_cell(make_law("shared_tuned", speed=18.0, driver=NOMINAL), "nominal", "livic", 18.0, 1, m)
+    assert before["lateral_error_max_m"] == pytest.approx(1.278, abs=5e-4)
+    assert before["P_m"] == pytest.approx(0.131, abs=5e-4)
+    assert before["lateral_error_mean_m"] > 1.2 * alone["lateral_error_mean_m"]
