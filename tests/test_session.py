@@ -127,9 +127,10 @@ def test_lab_profile_is_valid():
 
 @pytest.mark.slow
 def test_session_records_trial_with_metadata_and_shows_indicators(tmp_path):
-    from schemas import metrics_pb2, safety_pb2, session_pb2
+    from schemas import driver_pb2, metrics_pb2, safety_pb2, session_pb2
     from services.bus import keys
     from services.bus.config import open_session
+    from services.bus.liveliness import declare_alive
     from services.bus.router import spawn_router
     from services.bus.typed import TypedPublisher, TypedSubscriber
     from services.recorder.reader import iter_messages, metadata
@@ -146,18 +147,21 @@ def test_session_records_trial_with_metadata_and_shows_indicators(tmp_path):
     sub_cmd = TypedSubscriber(s, keys.safety_command(rig), safety_pb2.SafetyCommand,
                               lambda m, k, n: commands.append(m))
     live = TypedPublisher(s, keys.metrics_live(rig), metrics_pb2.MetricsLive, sender="metrics")
+    drv = TypedPublisher(s, keys.driver_input(rig), driver_pb2.DriverInput, sender="adapter")
+    token = declare_alive(s, rig, "assistance")   # the console watches the assistance's liveliness
     stop = threading.Event()
 
     def feed():
-        while not stop.wait(0.1):
+        while not stop.wait(0.05):
             live.put(metrics_pb2.MetricsLive(indicators=metrics_pb2.Indicators(t_co=0.625, p_c=0.5)))
+            drv.put(driver_pb2.DriverInput(torque=0.2))
 
     th = threading.Thread(target=feed, daemon=True)
     th.start()
     try:
         p = subprocess.run(
             [sys.executable, "-m", "services.cli", "session", "--participant", "P07", "--condition", "shared50",
-             "--trial", "3", "--profile", str(profile), "--duration", "1.5", "--summary-wait", "0",
+             "--trial", "3", "--force", "--profile", str(profile), "--duration", "1.5", "--summary-wait", "0",
              "--operator", "tester"],
             capture_output=True, text=True, timeout=60, cwd=REPO, input="e\nr\n",
             env={**os.environ, "PYTHONPATH": str(REPO)})
@@ -166,18 +170,22 @@ def test_session_records_trial_with_metadata_and_shows_indicators(tmp_path):
         th.join()
     try:
         assert p.returncode == 0, p.stderr
-        assert "trial started: participant P07, condition shared50, sharing 0.5, trial 3" in p.stdout
+        assert "forced: the next trial of P07 is 1 (manual), not 3" in p.stdout
+        assert "trial started: participant P07, condition shared50, assistance on, sharing 0.5" in p.stdout
         assert "T_co 0.62" in p.stdout or "T_co 0.63" in p.stdout
         assert "trial ended (duration)" in p.stdout and "ecopilot-recorder finished" in p.stdout
-        cmds = [(m.command, m.participant, m.condition, m.trial) for m in got]
+        cmds = [(m.command, m.participant, m.condition, m.trial) for m in got
+                if m.command != session_pb2.SessionControl.NOTE]
         assert cmds == [(session_pb2.SessionControl.START_TRIAL, "P07", "shared50", 3),
                         (session_pb2.SessionControl.STOP_TRIAL, "P07", "shared50", 3)]
-        path = tmp_path / "rec" / "P07" / "P07_shared50_t03.mcap"
-        assert path.is_file()
+        prog = json.loads((tmp_path / "rec" / "P07_sharing-levels_progress.json").read_text())
+        path = Path(prog["trials"][0]["path"])
+        assert path.is_file() and prog["trials"][0]["status"] == "done"
         meta = json.dumps(metadata(path))
         assert "P07" in meta and "shared50" in meta
         recs = [r for r in iter_messages(path) if r.topic.endswith("session/control")]
-        assert [r.message.command for r in recs] == [c[0] for c in cmds]
+        assert [r.message.command for r in recs if r.message.command != session_pb2.SessionControl.NOTE] == \
+            [c[0] for c in cmds]
         # operator keys e, r: SafetyCommands on safety/command (not events), recorded with their type
         assert "EMERGENCY STOP sent" in p.stdout and "emergency stop release sent" in p.stdout
         want = [(safety_pb2.SafetyCommand.EMERGENCY_STOP, "tester", "session"),
@@ -187,18 +195,19 @@ def test_session_records_trial_with_metadata_and_shows_indicators(tmp_path):
         assert all(isinstance(r.message, safety_pb2.SafetyCommand) for r in recs)
         assert [(r.message.command, r.message.operator, r.message.header.sender) for r in recs] == want
         assert not [r for r in iter_messages(path) if r.topic.startswith(keys.safety_event(rig))]
-        # a second run with the same trial number refuses to overwrite
+        # a second run of a trial that is done is refused (--force runs it again, in a new file)
         p2 = subprocess.run(
             [sys.executable, "-m", "services.cli", "session", "--participant", "P07", "--condition", "shared50",
              "--trial", "3", "--profile", str(profile), "--duration", "1"],
             capture_output=True, text=True, timeout=60, cwd=REPO, stdin=subprocess.DEVNULL)
-        assert p2.returncode == 2 and "exists already" in p2.stderr
+        assert p2.returncode == 2 and "trial 3 of P07 is done already" in p2.stderr
         p3 = subprocess.run(
             [sys.executable, "-m", "services.cli", "session", "--participant", "P07", "--condition", "shared99",
              "--trial", "1", "--profile", str(profile)],
             capture_output=True, text=True, timeout=60, cwd=REPO, stdin=subprocess.DEVNULL)
         assert p3.returncode == 2 and "'shared99' not in the plan" in p3.stderr
     finally:
+        token.undeclare()
         sub.undeclare()
         sub_cmd.undeclare()
         s.close()

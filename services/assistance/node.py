@@ -34,6 +34,20 @@ Bounded in every path: a non-finite state is dropped by the subscriber, a non-fi
 value is replaced by zero, and the published torque is always within ``run.torque_cap`` and
 changes by at most ``run.torque_slew * dt`` per step.
 
+Conditions (``session/control``): a START_TRIAL that carries ``settings``
+(``SessionControl.ConditionSettings``, :mod:`services.session.conditions`) applies that
+condition at the trial start, bumplessly: the torque is multiplied by an authority factor that
+ramps linearly to the condition's ``scale`` over ``run.swap_time`` s (0 for a manual trial:
+once there, exactly 0.0 N m is published), the condition's ``torque_cap`` (never above
+``run.torque_cap``) moves at the slew rate, and a condition that changes the law (``law``,
+``alpha_ant``, ``alpha_comp``, ``gains``) has it built in a background thread and swapped in like
+an identified model (blended over ``run.swap_time``; the authority ramps up once it is in). Bad
+settings are logged, counted (``bad_conditions``), reported on ``safety/event`` and give
+authority 0. ``--rest-between-trials`` (lab rigs): authority 0 until the first START_TRIAL and
+ramp to 0 after each STOP_TRIAL. ``--condition-file FILE`` (a JSON condition table) applies a
+condition from the start (simulated runs without a session). Without either, and without
+settings in START_TRIAL, the profile's law runs at full authority as before.
+
 Model swap: an ``ident/model`` message whose ``model_json`` is a JSON object with any of
 ``{"driver": {DriverParams fields}, "vehicle": {...}, "law": name, "law_options": {...},
 "model_doc": {model file}}`` (what the identification service publishes), or a bare
@@ -59,7 +73,7 @@ from pathlib import Path
 
 import numpy as np
 
-from schemas import assist_pb2, ident_pb2, safety_pb2, vehicle_pb2
+from schemas import assist_pb2, ident_pb2, safety_pb2, session_pb2, vehicle_pb2
 
 from ..bus import keys
 from ..errors import InputError
@@ -227,6 +241,55 @@ class OnlineEvaluator:
         return a, ff
 
 
+class AuthorityGate:
+    """Authority factor on the law's torque, ramped linearly to a target (bumpless conditions).
+
+    Parameters
+    ----------
+    scale : float
+        Initial factor in [0, 1] [-].
+    ramp_s : float
+        [s] time of a full 0 -> 1 ramp.
+    """
+
+    def __init__(self, scale: float = 1.0, ramp_s: float = 1.0) -> None:
+        self.now = self.target = float(scale)
+        self.ramp_s = max(float(ramp_s), 1e-9)
+
+    def step(self, dt: float) -> float:
+        """Advance by ``dt`` [s]; returns the factor of this step (exactly the target once reached)."""
+        d = self.target - self.now
+        inc = dt / self.ramp_s
+        self.now = self.target if abs(d) <= inc else self.now + math.copysign(inc, d)
+        return self.now
+
+    def apply(self, torque: float, scale: float) -> float:
+        """``scale * torque`` [N m]; exactly 0.0 for a zero factor (also for a non-finite torque)."""
+        if scale == 0.0:
+            return 0.0
+        return scale * torque if scale != 1.0 else torque
+
+
+def _condition_file(path: str):
+    """A :class:`~services.session.conditions.ConditionSettings` from a JSON condition table."""
+    from ..session.conditions import parse_condition
+
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as exc:
+        raise InputError(f"--condition-file {path!r}: cannot read a JSON object: {exc}") from None
+    if isinstance(data, dict):
+        data = {k: v for k, v in data.items() if k != "name"}
+    return parse_condition(data, f"--condition-file {path}").resolved(Path(path).resolve().parent)
+
+
+def _add_args(p) -> None:
+    p.add_argument("--rest-between-trials", action="store_true",
+                   help="authority 0 until the first START_TRIAL and after each STOP_TRIAL (lab rigs)")
+    p.add_argument("--condition-file", default=None,
+                   help="JSON condition table applied from the start (services/session/conditions.py)")
+
+
 def _track_or_none(prof):
     """``(track, None)`` if ``run.track`` loads, else ``(None, the reason)``."""
     if not str(prof.track).strip():
@@ -244,7 +307,31 @@ def run(svc: Service) -> int:
     rig = svc.rig
     dt = prof.dt
     source = prof.assist_source
-    law = prof.make_law()
+    from ..session.conditions import from_message
+    from ..simulation.laws import make_law as _make_law
+
+    args = svc.args
+    cond0 = _condition_file(args.condition_file) if getattr(args, "condition_file", None) else None
+    rest = bool(getattr(args, "rest_between_trials", False))
+
+    def condition_law(settings):
+        """The law of a condition (the profile's law with the condition's options)."""
+        opts = {"speed": prof.speed, "dt": dt, "vehicle": prof.vehicle_params(), "driver": prof.driver_params(),
+                "torque_cap": prof.torque_cap, "torque_slew": prof.torque_slew, **dict(prof.law_options),
+                **settings.law_options()}
+        if settings.gains and settings.gains_sha256:
+            import hashlib
+
+            try:
+                sha = hashlib.sha256(Path(settings.gains).read_bytes()).hexdigest()
+            except OSError as exc:
+                raise InputError(f"condition gains {settings.gains!r}: {exc}") from None
+            if sha != settings.gains_sha256:
+                raise InputError(f"condition gains {settings.gains!r}: sha256 {sha[:12]} differs from the "
+                                 f"session's {settings.gains_sha256[:12]} (another file on this host)")
+        return _make_law(settings.law or prof.law, **opts)
+
+    law = condition_law(cond0) if cond0 is not None and cond0.rebuilds_law else prof.make_law()
     online = source == "live" and isinstance(law, SharedController)
     track = n = ev = None
     if not online:
@@ -267,6 +354,12 @@ def run(svc: Service) -> int:
                 + (f", references {law.ref_preview:g} s" if law.ref_preview != law.preview else "") + ")")
     svc.log.info("assist source: %s", mode)
     limits = Limits(prof.torque_cap, prof.torque_slew)
+    gate = AuthorityGate(cond0.scale if cond0 is not None else (0.0 if rest else 1.0), prof.swap_time)
+    cond = {"cap": prof.torque_cap, "cap_target": prof.torque_cap, "key": cond0.law_key() if cond0 else (),
+            "in_trial": False, "label": "initial", "gen": 0}
+    if cond0 is not None and cond0.torque_cap is not None:
+        cond["cap"] = cond["cap_target"] = min(cond0.torque_cap, prof.torque_cap)
+    pending_cond: list = []   # (generation, law item, settings): a condition's law waiting for the next step
     p_cmd = svc.pub(keys.assist_command(rig), assist_pb2.AssistCommand)
     p_evt = svc.pub(keys.safety_event(rig), safety_pb2.SafetyEvent)
     lock = threading.Lock()
@@ -336,6 +429,22 @@ def run(svc: Service) -> int:
                     ev.swap(K, g, ff, mid, ver, at=k, steps=steps)
                 svc.count("model_swaps")
                 svc.log.info("swapped in model %s v%d at step %d (blend %.2f s)", mid, ver, k, prof.swap_time)
+            if pending_cond:
+                gen, item, settings = pending_cond.pop()
+                pending_cond.clear()
+                if gen == cond["gen"]:      # still the condition in force
+                    steps = round(prof.swap_time / dt)
+                    if online:
+                        ctrl, fed_to, mid, ver = item
+                        ev.swap(ctrl, fed_to, mid, ver, steps=steps)
+                    else:
+                        K, g, ff, mid, ver = item
+                        ev.swap(K, g, ff, mid, ver, at=k, steps=steps)
+                    cond["key"] = settings.law_key()
+                    gate.target = settings.scale
+                    svc.count("condition_laws")
+                    svc.log.info("condition %s: law %s in at step %d, authority -> %g", cond["label"], mid, k,
+                                 settings.scale)
             x = (msg.slip_angle, msg.yaw_rate, msg.heading_error, msg.lateral_offset,
                  msg.steering_angle, msg.steering_rate)
             if online:
@@ -355,7 +464,16 @@ def run(svc: Service) -> int:
                 c = 0.0
             if not math.isfinite(ff):
                 ff = 0.0
+            scale = gate.step(dt)
+            c, ff = gate.apply(c, scale), gate.apply(ff, scale)
             a = limits.apply(c, st["prev"], dt)
+            if cond["cap"] != cond["cap_target"]:    # a condition's cap moves at the slew rate
+                d = cond["cap_target"] - cond["cap"]
+                inc = prof.torque_slew * dt
+                cond["cap"] = cond["cap_target"] if abs(d) <= inc else cond["cap"] + math.copysign(inc, d)
+            a = min(max(a, -cond["cap"]), cond["cap"])
+            if a == 0.0:
+                a = 0.0      # never -0.0 on the wire
             st["prev"], st["last_step"] = a, k
             fields = (a, ff, a - ff, ev.model_id, ev.version)
             cmd.torque, cmd.feedforward_torque, cmd.feedback_torque, cmd.model_id, cmd.model_version = fields
@@ -366,6 +484,73 @@ def run(svc: Service) -> int:
             if not k & 255:
                 for old in [s for s in sent if s < k - KEEP]:
                     del sent[old]
+
+    def reject_condition(label: str, exc: Exception) -> None:
+        with lock:
+            gate.target = 0.0
+        svc.count("bad_conditions")
+        svc.log.warning("condition %s rejected, authority -> 0: %s", label, exc)
+        p_evt.put(safety_pb2.SafetyEvent(kind=safety_pb2.SafetyEvent.BAD_MESSAGE, source=keys.session_control(rig),
+                                         reason=f"condition {label} rejected: {exc}"[:200]))
+
+    def build_condition(gen: int, settings, label: str) -> None:
+        try:
+            new_law = condition_law(settings)
+            mid = f"law:{getattr(new_law, 'name', settings.law or prof.law)}@{label}"
+            if online:
+                if not isinstance(new_law, SharedController):
+                    raise InputError(f"law {getattr(new_law, 'name', new_law)!r} has no stepwise path "
+                                     f"(not a SharedController), cannot run live")
+                item = (new_law, ev.warm(new_law, ev.snapshot()), mid, 0)
+            else:
+                K, g, ff = Evaluator.from_law(new_law, law_context(prof, track, n=n))
+                item = (K, g, ff, mid, 0)
+        except Exception as exc:
+            reject_condition(label, exc)
+            return
+        with lock:
+            pending_cond.append((gen, item, settings))
+
+    def apply_condition(msg) -> None:
+        label = f"{msg.condition or '?'}/t{msg.trial}"
+        try:
+            settings = from_message(msg.settings)
+        except InputError as exc:
+            reject_condition(label, exc)
+            return
+        with lock:
+            cond["gen"] += 1
+            gen = cond["gen"]
+            cond["label"], cond["in_trial"] = label, True
+            pending_cond.clear()
+            cap = prof.torque_cap
+            if settings.torque_cap is not None and settings.torque_cap < cap:
+                cap = settings.torque_cap
+            elif settings.torque_cap is not None and settings.torque_cap > cap:
+                svc.log.warning("condition %s asks torque_cap %g N m above run.torque_cap %g: kept at %g",
+                                label, settings.torque_cap, prof.torque_cap, prof.torque_cap)
+            cond["cap_target"] = cap
+            rebuild = settings.assistance and settings.law_key() != cond["key"]
+            if not rebuild:
+                gate.target = settings.scale
+        svc.count("conditions")
+        svc.log.info("condition %s: %s%s", label, settings.describe(),
+                     " (building its law)" if rebuild else "")
+        if rebuild:
+            threading.Thread(target=build_condition, args=(gen, settings, label), name="condition-build",
+                             daemon=True).start()
+
+    def on_session(msg, key, recv_ns) -> None:  # noqa: ARG001
+        C = session_pb2.SessionControl
+        if msg.command == C.START_TRIAL and msg.HasField("settings"):
+            apply_condition(msg)
+        elif msg.command in (C.STOP_TRIAL, C.SHUTDOWN) and rest:
+            with lock:
+                cond["gen"] += 1
+                pending_cond.clear()
+                gate.target = 0.0
+                cond["in_trial"] = False
+            svc.log.info("trial ended (%s): authority -> 0 between trials", C.Command.Name(msg.command))
 
     def build_model(msg) -> None:
         try:
@@ -427,16 +612,18 @@ def run(svc: Service) -> int:
         threading.Thread(target=build_model, args=(msg,), name="model-build", daemon=True).start()
 
     svc.sub(keys.ident_model(rig), ident_pb2.IdentifiedModel, on_model)
+    svc.sub(keys.session_control(rig), session_pb2.SessionControl, on_session)
     if online:
         svc.sub(keys.road_preview(rig), vehicle_pb2.RoadPreview, on_preview)
     svc.sub(keys.vehicle_state(rig), vehicle_pb2.VehicleState, on_state)
-    svc.ready(f"law={law.name} cap={prof.torque_cap} source={'live' if online else 'track'}")
+    svc.ready(f"law={law.name} cap={prof.torque_cap} source={'live' if online else 'track'} "
+              f"authority={gate.now:g}" + (" rest-between-trials" if rest else ""))
     svc.stop.wait()
     return 0
 
 
 def main(argv: list[str] | None = None) -> int:
-    svc = start("assistance", argv, "Assistance service: a law evaluated stepwise, with safety limits.")
+    svc = start("assistance", argv, "Assistance service: a law evaluated stepwise, with safety limits.", _add_args)
     guarded_main(svc, run)
     return 0
 

@@ -22,6 +22,8 @@ A plan file (TOML, e.g. ``deploy/plans/example.toml``)::
     name = "shared50"
     assistance = true
     sharing = 0.5                   # sharing level in [0, 1] (the assistance's authority)
+    # optional: law, alpha_ant, alpha_comp, gains, torque_cap, torque_scale
+    # (services/session/conditions.py; any other key is an error naming the valid ones)
 
 Designs:
 
@@ -46,6 +48,7 @@ from typing import Any
 
 from ..errors import InputError
 from ..tomlio import read_toml
+from .conditions import ConditionSettings, parse_condition
 
 COUNTERBALANCE = ("williams", "latin", "none")
 _ID = re.compile(r"^[A-Za-z0-9_-]+$")
@@ -91,18 +94,22 @@ class Condition:
     ----------
     name : str
         Label (``[A-Za-z0-9_-]``), recorded in SessionControl.condition.
-    assistance : bool
-        Whether the assistance is on.
-    sharing : float
-        Sharing level in [0, 1] (0 with the assistance off).
-    params : dict
-        Other keys of the table, passed to the assistance as they are.
+    settings : ConditionSettings
+        What the assistance does in this condition (:mod:`services.session.conditions`).
     """
 
     name: str
-    assistance: bool = True
-    sharing: float = 1.0
-    params: dict[str, Any] = field(default_factory=dict)
+    settings: ConditionSettings = field(default_factory=ConditionSettings)
+
+    @property
+    def assistance(self) -> bool:
+        """Whether the assistance is on."""
+        return self.settings.assistance
+
+    @property
+    def sharing(self) -> float:
+        """Sharing level in [0, 1] (0 with the assistance off)."""
+        return self.settings.sharing
 
 
 @dataclass(frozen=True)
@@ -225,19 +232,14 @@ def parse_plan(data: dict[str, Any], source: str = "<plan>") -> Plan:
     conds: list[Condition] = []
     for i, c in enumerate(raw):
         w = f"{source} [[condition]] #{i + 1}"
+        if not isinstance(c, dict):
+            raise InputError(f"{w}: must be a table, got {c!r}")
         name = c.get("name")
         if not isinstance(name, str) or not _ID.match(name):
             raise InputError(f"{w}: name = {name!r} must be letters, digits, '_' or '-'")
         if any(x.name == name for x in conds):
             raise InputError(f"{w}: name = {name!r} used twice")
-        assist = c.get("assistance", True)
-        if not isinstance(assist, bool):
-            raise InputError(f"{w} {name}: assistance = {assist!r} must be true or false")
-        sharing = _num(f"{w} {name}", "sharing", c.get("sharing", 1.0 if assist else 0.0), 0.0, 1.0)
-        if not assist and sharing != 0.0:
-            raise InputError(f"{w} {name}: sharing = {sharing} with assistance = false")
-        params = {k: v for k, v in c.items() if k not in ("name", "assistance", "sharing")}
-        conds.append(Condition(name, assist, sharing, params))
+        conds.append(Condition(name, parse_condition(c, f"{w} {name}")))
 
     pr = data.get("practice", {})
     where = f"{source} [practice]"

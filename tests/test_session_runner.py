@@ -1,0 +1,392 @@
+"""Session runner: conditions that apply, ``session --next`` following the plan, progress that
+survives a crash, Ctrl-C of the whole process group, and the operator console's warnings."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from services.errors import InputError
+from services.session.conditions import CONDITION_KEYS, ConditionSettings, from_message, parse_condition
+from services.session.plan import parse_plan
+
+REPO = Path(__file__).resolve().parents[1]
+
+TWO = """
+[plan]
+name = "two"
+counterbalance = "none"
+trial_duration = 2.0
+[[condition]]
+name = "manual"
+assistance = false
+[[condition]]
+name = "shared50"
+sharing = 0.5
+"""
+
+
+# ---- conditions ----------------------------------------------------------------------------
+def test_misspelt_condition_setting_is_an_error_naming_it_and_the_valid_ones():
+    doc = {"condition": [{"name": "a", "sharing": 0.5, "alpha_antt": 0.3, "torque": 1}]}
+    with pytest.raises(InputError) as ei:
+        parse_plan(doc, "p.toml")
+    msg = str(ei.value)
+    assert "'alpha_antt'" in msg and "'torque'" in msg and "p.toml [[condition]] #1 a" in msg
+    assert "valid: " + ", ".join(CONDITION_KEYS) in msg
+
+
+@pytest.mark.parametrize("table, match", [
+    ({"alpha_ant": 1.5}, r"alpha_ant = 1.5 must be a number in \[0, 1\]"),
+    ({"torque_cap": -1}, r"torque_cap = -1 must be a number > 0"),
+    ({"torque_scale": "x"}, "torque_scale = 'x'"),
+    ({"assistance": False, "alpha_ant": 0.5}, "alpha_ant given with assistance = false"),
+    ({"law": "a b"}, "law = 'a b'"),
+])
+def test_condition_setting_errors_name_field_and_value(table, match):
+    with pytest.raises(InputError, match=match):
+        parse_condition(table, "c")
+
+
+def test_sharing_sets_the_authority_and_manual_is_zero():
+    assert parse_condition({"assistance": False}).scale == 0.0
+    assert [parse_condition({"sharing": s}).scale for s in (0.25, 0.5, 0.75)] == [0.25, 0.5, 0.75]
+    # the law's own alpha settings carry the sharing: no extra scale unless asked
+    assert parse_condition({"sharing": 0.5, "alpha_ant": 0.5}).scale == 1.0
+    assert parse_condition({"sharing": 0.5, "alpha_ant": 0.5, "torque_scale": 0.8}).scale == 0.8
+    assert parse_condition({"sharing": 0.5, "alpha_ant": 0.5}).law_options() == {"alpha_ant": 0.5}
+
+
+def test_settings_round_trip_through_start_trial():
+    from schemas import session_pb2
+
+    s = parse_condition({"sharing": 0.25, "alpha_comp": 0.3, "torque_cap": 2.0, "law": "shared"}).resolved()
+    m = session_pb2.SessionControl(command=session_pb2.SessionControl.START_TRIAL)
+    s.to_message(m.settings)
+    back = from_message(session_pb2.SessionControl.FromString(m.SerializeToString()).settings)
+    assert back == s and back.alpha_ant is None and back.alpha_comp == 0.3 and back.scale == 1.0
+    off = ConditionSettings(assistance=False, sharing=0.0).resolved()
+    m2 = session_pb2.SessionControl()
+    off.to_message(m2.settings)
+    assert m2.HasField("settings") and from_message(m2.settings).scale == 0.0
+
+
+def test_gains_file_resolved_with_digest(tmp_path):
+    g = tmp_path / "g.json"
+    g.write_text("{}")
+    s = parse_condition({"gains": "g.json"}).resolved(tmp_path)
+    assert s.gains == str(g.resolve()) and len(s.gains_sha256) == 64
+    with pytest.raises(InputError, match="gains = 'nope.json': file not found"):
+        parse_condition({"gains": "nope.json"}).resolved(tmp_path)
+
+
+def test_authority_gate_ramps_and_gives_exact_zero():
+    from services.assistance.node import AuthorityGate
+
+    g = AuthorityGate(1.0, ramp_s=0.1)
+    g.target = 0.0
+    seen = [g.step(0.01) for _ in range(15)]
+    assert all(b < a for a, b in zip(seen[:10], seen[1:10])) and seen[-1] == 0.0
+    assert max(abs(a - b) for a, b in zip(seen, seen[1:])) <= 0.1 + 1e-12    # bumpless: 0.01 s / 0.1 s
+    assert g.apply(2.7, 0.0) == 0.0 and g.apply(float("nan"), 0.0) == 0.0
+    assert str(g.apply(-2.7, 0.0)) == "0.0"
+
+
+# ---- progress --------------------------------------------------------------------------------
+def test_progress_next_resume_and_lock(tmp_path):
+    from services.session.progress import Progress
+
+    pf = tmp_path / "two.toml"
+    pf.write_text(TWO)
+    from services.session.plan import load_plan
+
+    plan = load_plan(pf)
+    pr = Progress(tmp_path / "rec", "P01", plan)
+    t = pr.next_trial()
+    assert (t.index, t.condition.name) == (1, "manual")
+    e = pr.begin(t, tmp_path / "a.mcap")
+    # a crashed session leaves "running": a new Progress sees it, the trial is still next
+    pr2 = Progress(tmp_path / "rec", "P01", plan)
+    assert [x["status"] for x in pr2.unfinished()] == ["running"] and pr2.next_trial().index == 1
+    pr.finish(e, "done")
+    pr3 = Progress(tmp_path / "rec", "P01", plan)
+    assert pr3.next_trial().condition.name == "shared50"
+    e = pr3.begin(pr3.next_trial(), None)
+    pr3.finish(e, "invalid", warnings=["driver input stopped at 1.0 s"])
+    assert Progress(tmp_path / "rec", "P01", plan).next_trial().index == 2   # invalid: run again
+    with pr3.lock():
+        with pytest.raises(InputError, match="another session"):
+            with Progress(tmp_path / "rec", "P01", plan).lock():
+                pass
+    pf.write_text(TWO.replace('counterbalance = "none"', 'participants = ["P09", "P01"]\ncounterbalance = "latin"'))
+    with pytest.raises(InputError, match="differs from the plan"):   # the plan changed under the participant
+        Progress(tmp_path / "rec", "P01", load_plan(pf))
+
+
+# ---- operator console (pure) -------------------------------------------------------------------
+def _ev(kind, reason, sender="udp-adapter", source=""):
+    from schemas import safety_pb2
+
+    m = safety_pb2.SafetyEvent(kind=kind, reason=reason, source=source)
+    m.header.sender = sender
+    return m
+
+
+def test_console_warns_within_a_second_when_driver_input_stops():
+    from services.session.console import OperatorConsole
+
+    c = OperatorConsole(100.0, input_stall=0.5, watched=(), alive=())
+    t, lines = 100.0, []
+    while t < 103.0:                               # 100 Hz input for 2 s, then nothing
+        if t < 102.0:
+            c.on_driver(t)
+        for ln in c.tick(t):
+            lines.append((t, ln))
+        t = round(t + 0.01, 6)
+    warn = [(t, ln) for t, ln in lines if "driver input stopped" in ln]
+    assert len(warn) == 1 and warn[0][0] - 102.0 < 1.0, lines
+    assert c.invalid and "driver input stopped at 2.0 s" in c.invalid[0]
+
+
+def test_console_summarises_an_event_flood_and_flags_a_restart():
+    from schemas import safety_pb2
+    from services.session.console import MAX_IMMEDIATE, OperatorConsole
+
+    c = OperatorConsole(0.0, watched=("assistance",), alive={"assistance"})
+    printed = []
+    for i in range(2000):                          # 2000 events in 2 s
+        t = i * 0.001
+        kind = (safety_pb2.SafetyEvent.TORQUE_LIMIT, safety_pb2.SafetyEvent.RATE_LIMIT,
+                safety_pb2.SafetyEvent.STALE_INPUT, safety_pb2.SafetyEvent.NON_FINITE_INPUT,
+                safety_pb2.SafetyEvent.BAD_MESSAGE)[i % 5]
+        c.on_event(_ev(kind, f"event {i}"), t)
+        c.on_driver(t)
+        if i % 100 == 0:
+            printed += c.tick(t)
+    assert len(printed) <= 2 * MAX_IMMEDIATE, printed
+    summ = c.events_summary()
+    assert summ.startswith("safety 2000 (") and "TORQUE_LIMIT 400" in summ and "latest BAD_MESSAGE" in summ
+    assert not c.invalid
+    # a simulator restart, whatever the kind the adapter uses, is warned at once and invalidates
+    c.on_event(_ev(safety_pb2.SafetyEvent.STALE_INPUT, "simulator restarted: sequence went back to 1"), 2.5)
+    c.on_alive("assistance", False, 2.6)
+    c.on_driver(2.6)
+    out = c.tick(2.6)
+    assert any(ln.startswith("WARNING: restart reported by udp-adapter") for ln in out)
+    assert any(ln.startswith("WARNING: assistance is gone") for ln in out)
+    assert len(c.invalid) == 2
+    c.on_alive("assistance", True, 3.0)
+    assert any("assistance is back" in ln for ln in c.tick(3.0))
+
+
+# ---- the session command against a real router ------------------------------------------------
+class FakeRig:
+    """Router, plus this test's own session publishing driver input (100 Hz, switchable), live
+    indicators, and an ``assistance`` liveliness token; collects session control."""
+
+    def __init__(self, tmp_path, rig="runner"):
+        from schemas import driver_pb2, metrics_pb2, session_pb2
+        from services.bus import keys
+        from services.bus.config import open_session
+        from services.bus.liveliness import declare_alive
+        from services.bus.router import spawn_router
+        from services.bus.typed import TypedPublisher, TypedSubscriber
+
+        self.rig = rig
+        self.router = spawn_router(rig=rig)
+        self.s = open_session(self.router.endpoint)
+        self.got = []
+        self.sub = TypedSubscriber(self.s, keys.session_control(rig), session_pb2.SessionControl,
+                                   lambda m, k, n: self.got.append(m))
+        self.drv = TypedPublisher(self.s, keys.driver_input(rig), driver_pb2.DriverInput, sender="udp-adapter")
+        self.live = TypedPublisher(self.s, keys.metrics_live(rig), metrics_pb2.MetricsLive, sender="metrics")
+        self.token = declare_alive(self.s, rig, "assistance")
+        self.driving = threading.Event()
+        self.driving.set()
+        self.stop = threading.Event()
+        self.th = threading.Thread(target=self._feed, daemon=True)
+        self.th.start()
+        self.plan = tmp_path / "two.toml"
+        self.plan.write_text(TWO)
+        self.out = tmp_path / "rec"
+        self.profile = tmp_path / "lab.toml"
+        self.profile.write_text(
+            f'[profile]\nrig = "{rig}"\n[router]\nembedded = false\nendpoint = "{self.router.endpoint}"\n'
+            f'[run]\ntorque_cap = 3.0\n[adapter]\nchannel_map = "{REPO / "deploy" / "udp_channels.toml"}"\n'
+            f'[session]\nplan = "{self.plan}"\nout = "{self.out}"\nwait_for = ["assistance"]\n')
+
+    def _feed(self):
+        from schemas import driver_pb2, metrics_pb2
+
+        k = 0
+        while not self.stop.wait(0.01):
+            if self.driving.is_set():
+                self.drv.put(driver_pb2.DriverInput(torque=0.1), sim_time=k * 0.01)
+            k += 1
+            if k % 10 == 0:
+                self.live.put(metrics_pb2.MetricsLive(indicators=metrics_pb2.Indicators(t_co=0.625, p_m=float("nan")),
+                                                      window_start=0.0, window_end=5.0))
+
+    def session(self, *extra, **kw):
+        cmd = [sys.executable, "-m", "services.cli", "session", "--participant", "P01", "--profile",
+               str(self.profile), "--summary-wait", "0", "--operator", "tester", *extra]
+        return cmd
+
+    def close(self):
+        self.stop.set()
+        self.th.join()
+        self.token.undeclare()
+        self.sub.undeclare()
+        self.s.close()
+        self.router.stop()
+
+
+def _env():
+    return {**os.environ, "PYTHONPATH": str(REPO)}
+
+
+@pytest.fixture
+def rig(tmp_path):
+    r = FakeRig(tmp_path)
+    yield r
+    r.close()
+
+
+def _progress(rig):
+    return json.loads((rig.out / "P01_two_progress.json").read_text())
+
+
+@pytest.mark.slow
+def test_next_runs_the_plan_in_order_with_settings_metadata_and_progress(rig):
+    from schemas import session_pb2
+    from services.recorder.reader import attachments, iter_messages, metadata
+
+    C = session_pb2.SessionControl
+    p = subprocess.run(rig.session("--next", "--duration", "1.5"), capture_output=True, text=True, timeout=90,
+                       cwd=REPO, env=_env(), stdin=subprocess.DEVNULL)
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "trial started: participant P01, condition manual, assistance off (0 N m), trial 1" in p.stdout
+    assert "T_co 0.62" in p.stdout and "P_m n/a" in p.stdout          # NaN indicators shown, not dropped
+    assert "STOP_TRIAL recorded" in p.stdout and "ecopilot-recorder finished" in p.stdout
+    assert "next: trial 2 (shared50)" in p.stdout
+    # out of order / wrong condition: refused without --force
+    bad = subprocess.run(rig.session("--condition", "manual", "--trial", "1"), capture_output=True, text=True,
+                         timeout=60, cwd=REPO, env=_env(), stdin=subprocess.DEVNULL)
+    assert bad.returncode == 2 and "trial 1 of P01 is done already" in bad.stderr and "--force" in bad.stderr
+    p2 = subprocess.run(rig.session("--next", "--duration", "1.5"), capture_output=True, text=True, timeout=90,
+                        cwd=REPO, env=_env(), stdin=subprocess.DEVNULL)
+    assert p2.returncode == 0, p2.stdout + p2.stderr
+    assert "condition shared50, assistance on, sharing 0.5, torque scale 0.5, trial 2" in p2.stdout
+    done = subprocess.run(rig.session("--next"), capture_output=True, text=True, timeout=60, cwd=REPO, env=_env(),
+                          stdin=subprocess.DEVNULL)
+    assert done.returncode == 2 and "has done all 2 trials" in done.stderr
+
+    starts = [m for m in rig.got if m.command == C.START_TRIAL]
+    assert [(m.condition, m.trial, m.settings.assistance, m.settings.torque_scale) for m in starts] == [
+        ("manual", 1, False, 0.0), ("shared50", 2, True, 0.5)]
+    prog = _progress(rig)
+    assert [(e["trial"], e["status"]) for e in prog["trials"]] == [(1, "done"), (2, "done")]
+    path = Path(prog["trials"][1]["path"])
+    assert path.is_file() and rig.out in path.parents and "shared50" in path.name
+    meta = metadata(path)
+    starts_meta = [v for v in meta.values() if v.get("command") == "START_TRIAL"]
+    assert len(starts_meta) == 1 and '"torque_scale":0.5' in starts_meta[0]["operator_note"]
+    stops = [v for v in meta.values() if v.get("command") == "STOP_TRIAL"]
+    assert len(stops) == 1 and "valid=true" in stops[0]["operator_note"]
+    att = attachments(path)
+    names = {Path(n).name for n in att}
+    assert {"lab.toml", "two.toml", "udp_channels.toml"} <= names
+    trial_doc = json.loads(next(v for n, v in att.items() if n.endswith(".trial.json")))
+    assert trial_doc["settings"]["scale"] == 0.5 and trial_doc["software_version"]
+    assert trial_doc["git_commit"] != "" and trial_doc["channel_map"].endswith("udp_channels.toml")
+    recs = [r.message for r in iter_messages(path) if r.topic.endswith("session/control")]
+    assert [m.command for m in recs if m.command != C.NOTE] == [C.START_TRIAL, C.STOP_TRIAL]
+    assert recs[[m.command for m in recs].index(C.START_TRIAL)].settings.sharing == 0.5
+
+
+@pytest.mark.slow
+def test_ctrl_c_of_the_process_group_stops_the_trial_cleanly(rig):
+    """SIGINT to every process of the group (the terminal's Ctrl-C): STOP_TRIAL recorded and
+    confirmed, the file finished, the trial marked interrupted and run again by --next."""
+    from schemas import session_pb2
+    from services.recorder.reader import iter_messages
+
+    C = session_pb2.SessionControl
+    proc = subprocess.Popen(rig.session("--next", "--duration", "60"), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=REPO, env=_env(), stdin=subprocess.DEVNULL,
+                            start_new_session=True)
+    lines = []
+    started = threading.Event()
+
+    def read():
+        for ln in proc.stdout:
+            lines.append(ln)
+            if ln.startswith("trial started"):
+                started.set()
+
+    th = threading.Thread(target=read, daemon=True)
+    th.start()
+    assert started.wait(60), "".join(lines)
+    t_sig = time.monotonic()
+    os.killpg(proc.pid, signal.SIGINT)          # every process of the group, like a terminal
+    rc = proc.wait(30)
+    took = time.monotonic() - t_sig
+    th.join(5)
+    out = "".join(lines)
+    assert rc == 128 + signal.SIGINT, out + proc.stderr.read()
+    assert "SIGINT: stopping the trial" in out and "STOP_TRIAL recorded" in out, out
+    assert "ecopilot-recorder finished" in out and "did not confirm" not in out, out
+    assert took < 8.0, f"stop took {took:.1f} s"
+    prog = _progress(rig)
+    assert [(e["trial"], e["status"], e["ended_by"]) for e in prog["trials"]] == [(1, "interrupted", "SIGINT")]
+    path = Path(prog["trials"][0]["path"])
+    recs = [r.message for r in iter_messages(path) if r.topic.endswith("session/control")]
+    assert [m.command for m in recs if m.command != C.NOTE] == [C.START_TRIAL, C.STOP_TRIAL]
+    assert "ended_by=SIGINT" in recs[-1].operator_note
+
+
+@pytest.mark.slow
+def test_driver_input_stopping_is_warned_recorded_and_not_rc0(rig):
+    from services.recorder.reader import metadata
+
+    proc = subprocess.Popen(rig.session("--next", "--duration", "4"), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=REPO, env=_env(), stdin=subprocess.DEVNULL)
+    lines = []
+    seen = {}
+
+    def read():
+        for ln in proc.stdout:
+            lines.append(ln)
+            for key in ("trial started", "WARNING: driver input stopped"):
+                if ln.startswith(key) and key not in seen:
+                    seen[key] = time.monotonic()
+
+    th = threading.Thread(target=read, daemon=True)
+    th.start()
+    deadline = time.monotonic() + 60
+    while "trial started" not in seen and time.monotonic() < deadline:
+        time.sleep(0.01)
+    # wait until the session saw input (its status line), then the simulator stops sending
+    while not any(ln.startswith("[") for ln in lines) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    rig.driving.clear()
+    t_stop = time.monotonic()
+    rc = proc.wait(60)
+    th.join(5)
+    out = "".join(lines)
+    assert rc == 3, out + proc.stderr.read()
+    assert "WARNING: driver input stopped" in seen, out
+    assert seen["WARNING: driver input stopped"] - t_stop < 1.0, out
+    assert "WARNING: trial INVALID: driver input stopped" in out
+    prog = _progress(rig)
+    assert prog["trials"][0]["status"] == "invalid" and not prog["trials"][0]["valid"]
+    stops = [v for v in metadata(Path(prog["trials"][0]["path"])).values() if v.get("command") == "STOP_TRIAL"]
+    assert "valid=false" in stops[0]["operator_note"] and "driver input stopped" in stops[0]["operator_note"]
