@@ -390,3 +390,39 @@ def test_driver_input_stopping_is_warned_recorded_and_not_rc0(rig):
     assert prog["trials"][0]["status"] == "invalid" and not prog["trials"][0]["valid"]
     stops = [v for v in metadata(Path(prog["trials"][0]["path"])).values() if v.get("command") == "STOP_TRIAL"]
     assert "valid=false" in stops[0]["operator_note"] and "driver input stopped" in stops[0]["operator_note"]
+
+
+# ---- the sharing level changes the authority (distributed sim run, the real assistance node) ---------
+@pytest.mark.slow
+def test_p_m_rises_with_the_sharing_level_and_manual_applies_zero(tmp_path):
+    """The assistance node given each condition (``--condition-file``, the same settings object
+    START_TRIAL carries) in a lockstep sim run with the virtual driver: P_m of the trial summary
+    rises 25 < 50 < 75, and the manual condition applies exactly 0.0 at every step."""
+    from services.runtime.harness import RunHarness
+    from services.runtime.profile import RunProfile
+
+    run = RunProfile(rig="sharing", duration=15.0, law="shared", torque_cap=10.0, remnant_rms=0.0,
+                     wait_for=("driver", "assistance", "metrics"))
+    n = run.steps()
+    p_m = {}
+    for name, table in (("manual", {"assistance": False}), ("shared25", {"sharing": 0.25}),
+                        ("shared50", {"sharing": 0.5}), ("shared75", {"sharing": 0.75})):
+        d = tmp_path / name
+        d.mkdir()
+        f = d / "condition.json"
+        f.write_text(json.dumps({"name": name, **table}))
+        r = RunHarness(d, run, ["metrics", "assistance", "driver", "vehicle"], recorder=False,
+                       extra_args={"assistance": ["--condition-file", str(f)]})
+        try:
+            assert r.col.wait_trial(180), f"{name}: no trial summary"
+            arr = r.col.arrays(n)
+            p_m[name] = r.col.trial.indicators.p_m
+            if name == "manual":
+                assert all(x == 0.0 for x in arr["assist_torque"]), max(abs(arr["assist_torque"]))
+            else:
+                assert abs(arr["assist_torque"]).max() > 0.05
+        finally:
+            r.close()
+    print(f"\nP_m by condition: {p_m}")
+    assert p_m["manual"] == 0.0
+    assert 0.0 < p_m["shared25"] < p_m["shared50"] < p_m["shared75"], p_m

@@ -1,0 +1,176 @@
+"""The real lab path: router, UDP adapter node, the reference simulator as its UDP peer, the
+assistance live (deploy/lab.toml's law and options, ``--rest-between-trials``), and
+``ecopilot session --next`` run non-interactively for a manual then a shared trial. The torque
+the simulator receives is exactly 0.000 N m for every sample of the manual trial, and not in the
+shared one."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SIM = REPO / "deploy" / "udp_reference_sim.py"
+RIG = "labpath"
+
+PLAN = """
+[plan]
+name = "labpath"
+counterbalance = "none"
+trial_duration = 3.0
+[[condition]]
+name = "manual"
+assistance = false
+[[condition]]
+name = "shared50"
+sharing = 0.5
+"""
+
+
+def _env():
+    return {**os.environ, "PYTHONPATH": str(REPO)}
+
+
+def _readline(proc, prefix, timeout=60.0):
+    out: list[str] = []
+
+    def rd():
+        for line in proc.stdout:
+            if line.startswith(prefix):
+                out.append(line)
+                return
+
+    t = threading.Thread(target=rd, daemon=True)
+    t.start()
+    t.join(timeout)
+    assert out, f"no line starting with {prefix!r} within {timeout} s (exit code {proc.poll()})"
+    return out[0]
+
+
+def _rows(path: Path):
+    rows = []
+    for ln in path.read_text().splitlines() if path.exists() else []:
+        parts = ln.split(",")
+        if len(parts) == 2:
+            try:
+                rows.append((float(parts[0]), float(parts[1])))
+            except ValueError:
+                pass
+    return rows
+
+
+def _wait(pred, timeout, what):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        v = pred()
+        if v:
+            return v
+        time.sleep(0.02)
+    raise AssertionError(f"{what} not within {timeout} s")
+
+
+def _stop(p):
+    if p is not None and p.poll() is None:
+        p.terminate()
+        try:
+            p.wait(10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def lab_profile(tmp_path: Path, endpoint: str) -> Path:
+    """deploy/lab.toml for this rig: the test's router, a free UDP port, the test plan and out."""
+    text = (REPO / "deploy" / "lab.toml").read_text()
+    text = text.replace('rig = "lab"', f'rig = "{RIG}"')
+    text = re.sub(r"\[router\]\n(.*\n)*?\n", f'[router]\nembedded = false\nendpoint = "{endpoint}"\n\n', text, count=1)
+    text = text.replace('udp_listen = "127.0.0.1:8192"', 'udp_listen = "127.0.0.1:0"')
+    plan = tmp_path / "plan.toml"
+    plan.write_text(PLAN)
+    text = re.sub(r'\[session\]\n(.*\n)*', f'[session]\nplan = "{plan}"\nout = "{tmp_path / "rec"}"\n'
+                  f'wait_for = ["udp-adapter", "assistance"]\nwait_timeout = 60.0\n', text)
+    p = tmp_path / "lab.toml"
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.slow
+def test_manual_trial_is_exactly_zero_at_the_simulator_and_shared_is_not(tmp_path):
+    from services.bus.router import spawn_router
+    from services.recorder.reader import iter_messages
+
+    router = spawn_router(rig=RIG, lease_ms=1000)
+    prof = lab_profile(tmp_path, router.endpoint)
+    procs = []
+    log = tmp_path / "torque.csv"
+    try:
+        adapter = subprocess.Popen([sys.executable, "-m", "services.adapters.node", "--rig", RIG, "--router",
+                                    router.endpoint, "--profile", str(prof), "--source", "udp"],
+                                   stdout=subprocess.PIPE, text=True, cwd=REPO, env=_env())
+        procs.append(adapter)
+        port = int(re.search(r"udp=[\d.]+:(\d+)", _readline(adapter, "ecopilot-adapter ready")).group(1))
+        sim = subprocess.Popen([sys.executable, str(SIM), "--adapter", f"127.0.0.1:{port}", "--rate", "1000",
+                                "--duration", "600", "--torque-log", str(log)],
+                               stdout=subprocess.PIPE, text=True, cwd=REPO)
+        procs.append(sim)
+        _readline(sim, "READY")
+        assist = subprocess.Popen([sys.executable, "-m", "services.assistance.node", "--rig", RIG, "--router",
+                                   router.endpoint, "--profile", str(prof), "--rest-between-trials"],
+                                  stdout=subprocess.PIPE, stderr=open(tmp_path / "assistance.log", "w"), text=True,
+                                  cwd=REPO, env=_env())
+        procs.append(assist)
+        ready = _readline(assist, "ecopilot-assistance ready", timeout=120)
+        assert "authority=0" in ready and "source=live" in ready, ready
+
+        def session_next():
+            t_a = time.monotonic()
+            p = subprocess.run([sys.executable, "-m", "services.cli", "session", "--participant", "P01", "--next",
+                                "--profile", str(prof), "--summary-wait", "0"],
+                               capture_output=True, text=True, timeout=180, cwd=REPO, env=_env(),
+                               stdin=subprocess.DEVNULL)
+            return p, t_a, time.monotonic()
+
+        # the simulator is answered (the assistance at rest commands zero) before the first trial
+        _wait(lambda: len(_rows(log)) > 500, 60, "adapter datagrams at the simulator")
+        manual, m_a, m_b = session_next()
+        assert manual.returncode == 0, manual.stdout + manual.stderr
+        assert "condition manual, assistance off (0 N m), trial 1" in manual.stdout
+        shared, s_a, s_b = session_next()
+        assert shared.returncode == 0, shared.stdout + shared.stderr
+        assert "condition shared50, assistance on, sharing 0.5, torque scale 0.5, trial 2" in shared.stdout
+
+        rows = _rows(log)
+        in_manual = [tq for t, tq in rows if m_a <= t <= m_b]
+        in_shared = [tq for t, tq in rows if s_a <= t <= s_b]
+        assert len(in_manual) > 1000 and len(in_shared) > 1000, (len(in_manual), len(in_shared))
+        print(f"\nmanual trial: {len(in_manual)} samples at the simulator, max |torque| "
+              f"{max(abs(x) for x in in_manual):.3f} N m; shared50: {len(in_shared)} samples, max |torque| "
+              f"{max(abs(x) for x in in_shared):.3f} N m")
+        assert all(tq == 0.0 for tq in in_manual), max(abs(x) for x in in_manual)
+        assert max(abs(x) for x in in_shared) > 0.01
+        assert all(abs(x) <= 3.0 for _, x in rows)
+
+        prog = json.loads((tmp_path / "rec" / "P01_labpath_progress.json").read_text())
+        assert [(e["trial"], e["condition"], e["status"]) for e in prog["trials"]] == [
+            (1, "manual", "done"), (2, "shared50", "done")]
+        applied = [r.message.torque for r in iter_messages(Path(prog["trials"][0]["path"]))
+                   if r.topic.endswith("assist/applied")]
+        assert len(applied) > 1000 and all(x == 0.0 for x in applied)
+        cmds = [r.message.torque for r in iter_messages(Path(prog["trials"][1]["path"]))
+                if r.topic.endswith("assist/command")]
+        assert max(abs(x) for x in cmds) > 0.01
+        # between trials the assistance rests: the torque at the simulator returns to exactly zero
+        _wait(lambda: (lambda r: len(r) > 200 and all(x == 0.0 for _, x in r[-200:]))(
+            [(t, x) for t, x in _rows(log) if t > s_b]), 30, "zero torque after the shared trial")
+    finally:
+        for p in reversed(procs):
+            _stop(p)
+        router.stop()
