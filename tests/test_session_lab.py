@@ -32,6 +32,10 @@ assistance = false
 [[condition]]
 name = "shared50"
 sharing = 0.5
+[[condition]]
+name = "ant25"
+sharing = 0.25
+alpha_ant = 0.25
 """
 
 
@@ -147,6 +151,16 @@ def test_manual_trial_is_exactly_zero_at_the_simulator_and_shared_is_not(tmp_pat
         assert shared.returncode == 0, shared.stdout + shared.stderr
         assert "condition shared50, assistance on, sharing 0.5, torque scale 0.5, trial 2" in shared.stdout
 
+        # a condition that changes the law's own alpha: rebuilt in the background, swapped in bumplessly
+        ant, a_a, a_b = session_next()
+        assert ant.returncode == 0, ant.stdout + ant.stderr
+        assert "condition ant25, assistance on, sharing 0.25, torque scale 1, alpha_ant 0.25, trial 3" in ant.stdout
+        alog = (tmp_path / "assistance.log").read_text()
+        assert re.search(r"condition ant25/t3: law law:shared_tuned@ant25/t3 in at step \d+, authority -> 1", alog), \
+            alog[-2000:]
+        in_ant = [tq for t, tq in _rows(log) if a_a <= t <= a_b]
+        assert max(abs(x) for x in in_ant) > 0.01
+
         rows = _rows(log)
         in_manual = [tq for t, tq in rows if m_a <= t <= m_b]
         in_shared = [tq for t, tq in rows if s_a <= t <= s_b]
@@ -160,7 +174,7 @@ def test_manual_trial_is_exactly_zero_at_the_simulator_and_shared_is_not(tmp_pat
 
         prog = json.loads((tmp_path / "rec" / "P01_labpath_progress.json").read_text())
         assert [(e["trial"], e["condition"], e["status"]) for e in prog["trials"]] == [
-            (1, "manual", "done"), (2, "shared50", "done")]
+            (1, "manual", "done"), (2, "shared50", "done"), (3, "ant25", "done")]
         applied = [r.message.torque for r in iter_messages(Path(prog["trials"][0]["path"]))
                    if r.topic.endswith("assist/applied")]
         assert len(applied) > 1000 and all(x == 0.0 for x in applied)
@@ -169,7 +183,7 @@ def test_manual_trial_is_exactly_zero_at_the_simulator_and_shared_is_not(tmp_pat
         assert max(abs(x) for x in cmds) > 0.01
         # between trials the assistance rests: the torque at the simulator returns to exactly zero
         _wait(lambda: (lambda r: len(r) > 200 and all(x == 0.0 for _, x in r[-200:]))(
-            [(t, x) for t, x in _rows(log) if t > s_b]), 30, "zero torque after the shared trial")
+            [(t, x) for t, x in _rows(log) if t > a_b]), 30, "zero torque after the last trial")
     finally:
         for p in reversed(procs):
             _stop(p)

@@ -68,6 +68,7 @@ import json
 import math
 import os
 import threading
+import time
 from collections import deque
 from pathlib import Path
 
@@ -283,6 +284,42 @@ def _condition_file(path: str):
     return parse_condition(data, f"--condition-file {path}").resolved(Path(path).resolve().parent)
 
 
+def _prebuild(svc, condition_law) -> dict:
+    """Laws of the conditions of the plan named in the profile's ``[session] plan`` that change
+    the law (built before the service is ready, so a trial start does not wait for a synthesis).
+    A condition that fails is logged and left to fail again, visibly, at its trial start."""
+    from ..session.plan import load_plan
+    from ..tomlio import read_toml
+
+    path = getattr(svc.args, "profile", None)
+    if not path:
+        return {}
+    try:
+        sess = read_toml(path, "profile").get("session", {})
+        plan_path = sess.get("plan") if isinstance(sess, dict) else None
+        if not plan_path:
+            return {}
+        pp = Path(plan_path)
+        if not pp.is_absolute() and not pp.exists():
+            pp = Path(path).resolve().parent.parent / pp
+        plan = load_plan(pp)
+    except InputError as exc:
+        svc.log.warning("cannot read the profile's [session] plan to prebuild condition laws: %s", exc)
+        return {}
+    out: dict = {}
+    for c in plan.conditions:
+        try:
+            s = c.settings.resolved(Path(plan.source).resolve().parent)
+            if not s.rebuilds_law or s.law_key() in out:
+                continue
+            t0 = time.monotonic()
+            out[s.law_key()] = condition_law(s)
+            svc.log.info("prebuilt the law of condition %s in %.2f s", c.name, time.monotonic() - t0)
+        except Exception as exc:  # noqa: BLE001
+            svc.log.warning("condition %s of %s: law not prebuilt: %s", c.name, plan.source, exc)
+    return out
+
+
 def _add_args(p) -> None:
     p.add_argument("--rest-between-trials", action="store_true",
                    help="authority 0 until the first START_TRIAL and after each STOP_TRIAL (lab rigs)")
@@ -360,6 +397,7 @@ def run(svc: Service) -> int:
     if cond0 is not None and cond0.torque_cap is not None:
         cond["cap"] = cond["cap_target"] = min(cond0.torque_cap, prof.torque_cap)
     pending_cond: list = []   # (generation, law item, settings): a condition's law waiting for the next step
+    prebuilt: dict = {}       # law_key -> law of the plan's conditions, built before ready
     p_cmd = svc.pub(keys.assist_command(rig), assist_pb2.AssistCommand)
     p_evt = svc.pub(keys.safety_event(rig), safety_pb2.SafetyEvent)
     lock = threading.Lock()
@@ -495,7 +533,14 @@ def run(svc: Service) -> int:
 
     def build_condition(gen: int, settings, label: str) -> None:
         try:
-            new_law = condition_law(settings)
+            t_b = time.monotonic()
+            cached = prebuilt.get(settings.law_key())
+            if cached is not None:
+                import copy
+
+                new_law = copy.copy(cached) if online else cached   # a fresh stepwise state
+            else:
+                new_law = condition_law(settings)
             mid = f"law:{getattr(new_law, 'name', settings.law or prof.law)}@{label}"
             if online:
                 if not isinstance(new_law, SharedController):
@@ -508,6 +553,8 @@ def run(svc: Service) -> int:
         except Exception as exc:
             reject_condition(label, exc)
             return
+        svc.log.info("condition %s: law ready in %.2f s (%s)", label, time.monotonic() - t_b,
+                     "prebuilt" if cached is not None else "built now")
         with lock:
             pending_cond.append((gen, item, settings))
 
@@ -611,6 +658,7 @@ def run(svc: Service) -> int:
     def on_model(msg, key, recv_ns) -> None:  # noqa: ARG001
         threading.Thread(target=build_model, args=(msg,), name="model-build", daemon=True).start()
 
+    prebuilt.update(_prebuild(svc, condition_law))
     svc.sub(keys.ident_model(rig), ident_pb2.IdentifiedModel, on_model)
     svc.sub(keys.session_control(rig), session_pb2.SessionControl, on_session)
     if online:
