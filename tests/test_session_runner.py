@@ -320,8 +320,9 @@ def test_ctrl_c_of_the_process_group_stops_the_trial_cleanly(rig):
     from services.recorder.reader import iter_messages
 
     C = session_pb2.SessionControl
-    proc = subprocess.Popen(rig.session("--next", "--duration", "60"), stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, cwd=REPO, env=_env(), stdin=subprocess.DEVNULL,
+    # no terminal at all: stdin closed (sh execs the session with fd 0 closed), own process group
+    proc = subprocess.Popen(["sh", "-c", 'exec "$@" 0<&-', "sh", *rig.session("--next", "--duration", "60")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, env=_env(),
                             start_new_session=True)
     lines = []
     started = threading.Event()
