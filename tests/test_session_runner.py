@@ -243,7 +243,8 @@ class FakeRig:
     def close(self):
         self.stop.set()
         self.th.join()
-        self.token.undeclare()
+        if self.token is not None:
+            self.token.undeclare()
         self.sub.undeclare()
         self.s.close()
         self.router.stop()
@@ -366,7 +367,8 @@ def test_driver_input_stopping_is_warned_recorded_and_not_rc0(rig):
     def read():
         for ln in proc.stdout:
             lines.append(ln)
-            for key in ("trial started", "WARNING: driver input stopped"):
+            for key in ("trial started", "WARNING: driver input stopped", "WARNING: restart reported",
+                        "WARNING: assistance is gone"):
                 if ln.startswith(key) and key not in seen:
                     seen[key] = time.monotonic()
 
@@ -380,13 +382,27 @@ def test_driver_input_stopping_is_warned_recorded_and_not_rc0(rig):
         time.sleep(0.01)
     rig.driving.clear()
     t_stop = time.monotonic()
+    # the adapter reports a simulator restart (kind/reason matched generically); the assistance goes
+    from schemas import safety_pb2
+    from services.bus import keys
+    from services.bus.typed import TypedPublisher
+
+    evp = TypedPublisher(rig.s, keys.safety_event(rig.rig), safety_pb2.SafetyEvent, sender="udp-adapter")
+    t_ev = time.monotonic()
+    evp.put(safety_pb2.SafetyEvent(kind=safety_pb2.SafetyEvent.STALE_INPUT, source="udp",
+                                   reason="simulator restarted (sequence went back to 1)"))
+    rig.token.undeclare()
+    rig.token = None
+    t_gone = time.monotonic()
     rc = proc.wait(60)
     th.join(5)
     out = "".join(lines)
     assert rc == 3, out + proc.stderr.read()
     assert "WARNING: driver input stopped" in seen, out
     assert seen["WARNING: driver input stopped"] - t_stop < 1.0, out
-    assert "WARNING: trial INVALID: driver input stopped" in out
+    invalid = [ln for ln in lines if ln.startswith("WARNING: trial INVALID: ")]
+    assert len(invalid) == 1 and "driver input stopped" in invalid[0] and "restart reported" in invalid[0], out
+    assert seen["WARNING: restart reported"] - t_ev < 1.0 and seen["WARNING: assistance is gone"] - t_gone < 1.0, out
     prog = _progress(rig)
     assert prog["trials"][0]["status"] == "invalid" and not prog["trials"][0]["valid"]
     stops = [v for v in metadata(Path(prog["trials"][0]["path"])).values() if v.get("command") == "STOP_TRIAL"]

@@ -28,7 +28,7 @@
        (``metrics/live``) once a second, round trip (``metrics/latency``), safety events
        summarised (first of each kind at once, then counts and the latest), warnings within 1 s
        when driver input stops, a restart is reported, or a watched service (``wait_for`` and the
-       assistance) loses its liveliness; keys (then Enter, when there is a stdin): ``e``
+       assistance, ``[session] assistance`` names it if not "assistance") loses its liveliness; keys (then Enter, when there is a stdin): ``e``
        emergency stop, ``r`` release, ``q`` end the trial. Runs without a terminal (stdin closed
        or /dev/null) for the duration;
     5. at the end of the duration, on ``q`` or on SIGINT/SIGTERM/SIGHUP (Ctrl-C of the whole
@@ -73,14 +73,15 @@ def _plan(args: argparse.Namespace) -> int:
         if args.json:
             print(json.dumps([{"trial": t.index, "condition": t.condition.name, "practice": t.practice,
                                "assistance": t.condition.assistance, "sharing": t.condition.sharing,
-                               "duration": t.duration, "repetition": t.repetition} for t in trials], indent=1))
+                               "duration": t.duration, "repetition": t.repetition,
+                               "settings": t.condition.settings.as_dict()} for t in trials], indent=1))
             return 0
         print(f"plan {plan.name}: participant {args.participant}, design row "
               f"{plan.row_of(args.participant) + 1} of {len(plan.design())} ({plan.counterbalance})")
         for t in trials:
             kind = "practice" if t.practice else "trial"
-            assist = f"assistance on, sharing {t.condition.sharing:g}" if t.condition.assistance else "assistance off"
-            print(f"  {t.index:2d}  {kind:8s}  {t.condition.name:12s}  {assist:32s}  {t.duration:g} s")
+            assist = t.condition.settings.describe()
+            print(f"  {t.index:2d}  {kind:8s}  {t.condition.name:12s}  {assist:48s}  {t.duration:g} s")
         return 0
     rows = plan.design()
     if args.json:

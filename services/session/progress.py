@@ -20,6 +20,7 @@ import datetime as _dt
 import hashlib
 import json
 import os
+import re
 from pathlib import Path
 from typing import Any
 
@@ -46,10 +47,9 @@ class Progress:
     """Progress of ``participant`` in ``plan``, stored in ``out_dir`` (see module doc)."""
 
     def __init__(self, out_dir: str | Path, participant: str, plan: Plan) -> None:
-        from ..recorder.writer import sanitize
-
         self.plan, self.participant = plan, participant
-        self.path = Path(out_dir) / f"{sanitize('participant', participant)}_{sanitize('plan', plan.name)}_progress.json"
+        safe = re.sub(r"[^A-Za-z0-9_-]+", "-", plan.name).strip("-") or "plan"
+        self.path = Path(out_dir) / f"{participant}_{safe}_progress.json"
         self.order = plan.order(participant)
         self.data: dict[str, Any] = {"kind": KIND, "version": VERSION, "participant": participant,
                                      "plan": plan.name, "plan_source": plan.source, "plan_sha256": plan_sha256(plan),
