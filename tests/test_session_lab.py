@@ -97,10 +97,11 @@ def lab_profile(tmp_path: Path, endpoint: str) -> Path:
     text = text.replace('rig = "lab"', f'rig = "{RIG}"')
     text = re.sub(r"\[router\]\n(.*\n)*?\n", f'[router]\nembedded = false\nendpoint = "{endpoint}"\n\n', text, count=1)
     text = text.replace('udp_listen = "127.0.0.1:8192"', 'udp_listen = "127.0.0.1:0"')
+    text = text.replace('law = "shared_tuned"', 'law = "shared_tuned"\nmetrics_window = 1.0', 1)
     plan = tmp_path / "plan.toml"
     plan.write_text(PLAN)
     text = re.sub(r'\[session\]\n(.*\n)*', f'[session]\nplan = "{plan}"\nout = "{tmp_path / "rec"}"\n'
-                  f'wait_for = ["udp-adapter", "assistance"]\nwait_timeout = 60.0\n', text)
+                  f'wait_for = ["udp-adapter", "assistance", "metrics"]\nwait_timeout = 60.0\n', text)
     p = tmp_path / "lab.toml"
     p.write_text(text)
     return p
@@ -131,6 +132,11 @@ def test_manual_trial_is_exactly_zero_at_the_simulator_and_shared_is_not(tmp_pat
                                   stdout=subprocess.PIPE, stderr=open(tmp_path / "assistance.log", "w"), text=True,
                                   cwd=REPO, env=_env())
         procs.append(assist)
+        metrics = subprocess.Popen([sys.executable, "-m", "services.metrics.node", "--rig", RIG, "--router",
+                                    router.endpoint, "--profile", str(prof)], stdout=subprocess.PIPE,
+                                   stderr=subprocess.DEVNULL, text=True, cwd=REPO, env=_env())
+        procs.append(metrics)
+        _readline(metrics, "ecopilot-metrics ready")
         ready = _readline(assist, "ecopilot-assistance ready", timeout=120)
         assert "authority=0" in ready and "source=live" in ready, ready
 
@@ -150,6 +156,9 @@ def test_manual_trial_is_exactly_zero_at_the_simulator_and_shared_is_not(tmp_pat
         shared, s_a, s_b = session_next()
         assert shared.returncode == 0, shared.stdout + shared.stderr
         assert "condition shared50, assistance on, sharing 0.5, torque scale 0.5, trial 2" in shared.stdout
+        # the console shows the metrics service's live indicators after the first window (1 s here)
+        assert re.search(r"T_co \d\.\d\d .* P_m \d\.\d\d", shared.stdout), shared.stdout
+        assert re.search(r"P_m 0\.00 P_c n/a", manual.stdout), manual.stdout
 
         # a condition that changes the law's own alpha: rebuilt in the background, swapped in bumplessly
         ant, a_a, a_b = session_next()
