@@ -443,3 +443,46 @@ def test_p_m_rises_with_the_sharing_level_and_manual_applies_zero(tmp_path):
     print(f"\nP_m by condition: {p_m}")
     assert p_m["manual"] == 0.0
     assert 0.0 < p_m["shared25"] < p_m["shared50"] < p_m["shared75"], p_m
+
+
+@pytest.mark.slow
+def test_a_killed_session_leaves_a_finished_file_and_next_resumes(rig):
+    """SIGKILL the session mid-trial: its recorder (own process session) gets SIGTERM from the
+    kernel (parent-death signal) and finishes the file; the progress file says ``running``, and
+    the next ``--next`` reports it and runs the same trial again, in a new file."""
+    from services.recorder.reader import iter_messages
+
+    proc = subprocess.Popen(rig.session("--next", "--duration", "60"), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, cwd=REPO, env=_env(), stdin=subprocess.DEVNULL)
+    started = threading.Event()
+
+    def read():
+        for ln in proc.stdout:
+            if ln.startswith("trial started"):
+                started.set()
+
+    threading.Thread(target=read, daemon=True).start()
+    assert started.wait(60)
+    prog = _progress(rig)
+    assert [e["status"] for e in prog["trials"]] == ["running"]
+    first = Path(prog["trials"][0]["path"])
+    proc.kill()
+    proc.wait(10)
+    # the recorder finishes the file on its own: the MCAP reader reads it to the end (summary written)
+    _deadline = time.monotonic() + 30
+    while True:
+        try:
+            n = sum(1 for _ in iter_messages(first))
+            break
+        except Exception:
+            if time.monotonic() > _deadline:
+                raise
+            time.sleep(0.1)
+    assert n > 0
+    p = subprocess.run(rig.session("--next", "--duration", "1"), capture_output=True, text=True, timeout=90, cwd=REPO,
+                       env=_env(), stdin=subprocess.DEVNULL)
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "note: trial 1 (manual) was left running by a session that ended without finishing it" in p.stdout
+    prog = _progress(rig)
+    assert [(e["trial"], e["status"]) for e in prog["trials"]] == [(1, "interrupted"), (1, "done")]
+    assert Path(prog["trials"][1]["path"]) != first and first.is_file()

@@ -20,7 +20,7 @@
        trial in order; attached: the profile, the plan, the UDP channel map ([adapter]
        channel_map), the condition's gains file and ``<file stem>.trial.json`` (condition
        settings, software version, git commit, paths and digests); handshake: NOTE messages until
-       the recorder confirms one;
+       the recorder confirms one (its output: ``<stem>.recorder.log``);
     3. publish ``START_TRIAL`` with the condition's settings (``SessionControl.settings``; the
        assistance applies them at the trial start; also as ``settings=<json>`` in the note, so
        the recording's metadata has them);
@@ -182,13 +182,23 @@ _RECORDER_SHIM = (
 
 
 class _Recorder:
-    """The trial's recorder process and what it says on stdout (ready, recorded session control)."""
+    """The trial's recorder process and what it says (ready, recorded session control).
+
+    Its stdout goes to a log file next to the recording (``<stem>.recorder.log``), which this
+    class follows: not a pipe, so a recorder whose session died (killed) still prints, gets its
+    parent-death SIGTERM and finishes the file."""
 
     _ACK = re.compile(r"^ecopilot-recorder recorded session_control seq=(\d+) sender=(\S+) ")
 
-    def __init__(self, args: list[str]) -> None:
-        self.proc = subprocess.Popen([sys.executable, "-c", _RECORDER_SHIM, str(os.getpid()), *args],
-                                     stdout=subprocess.PIPE, text=True, start_new_session=True)
+    def __init__(self, args: list[str], log_path: Path) -> None:
+        self.log_path = Path(log_path)
+        out = open(self.log_path, "w")
+        try:
+            self.proc = subprocess.Popen([sys.executable, "-c", _RECORDER_SHIM, str(os.getpid()), *args],
+                                         stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True,
+                                         start_new_session=True)
+        finally:
+            out.close()
         self.cond = threading.Condition()
         self.lines: list[str] = []
         self.acks: set[tuple[int, str]] = set()
@@ -196,14 +206,32 @@ class _Recorder:
         threading.Thread(target=self._read, daemon=True, name="recorder-out").start()
 
     def _read(self) -> None:
-        for line in self.proc.stdout:
-            m = self._ACK.match(line)
-            with self.cond:
-                self.lines.append(line.rstrip("\n"))
-                if m:
-                    self.acks.add((int(m.group(1)), m.group(2)))
-                self.cond.notify_all()
+        with open(self.log_path) as fh:
+            buf = ""
+            while True:
+                chunk = fh.readline()
+                if chunk:
+                    buf += chunk
+                    if not buf.endswith("\n"):
+                        continue
+                    line, buf = buf.rstrip("\n"), ""
+                    m = self._ACK.match(line)
+                    with self.cond:
+                        self.lines.append(line)
+                        if m:
+                            self.acks.add((int(m.group(1)), m.group(2)))
+                        self.cond.notify_all()
+                    continue
+                if self.proc.poll() is not None:
+                    rest = fh.read()
+                    if not rest:
+                        break
+                    buf += rest
+                    continue
+                time.sleep(0.01)
         with self.cond:
+            if buf:
+                self.lines.append(buf.rstrip("\n"))
             self.eof = True
             self.cond.notify_all()
 
@@ -488,7 +516,7 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
                    "--note", args.note]
             for a in dict.fromkeys(str(x) for x in attach):
                 cmd += ["--attach", a]
-            rec = _Recorder(cmd)
+            rec = _Recorder(cmd, path.with_name(path.stem + ".recorder.log"))
             line = rec.wait_ready(wait_timeout)
             if not line:
                 raise InputError(f"trial recorder did not start (exit {rec.proc.poll()}): "
@@ -527,6 +555,8 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
             settings.to_message(start.settings)
             start.operator_note = (args.note + " " if args.note else "") + "settings=" + json.dumps(
                 settings.as_dict(), separators=(",", ":"), sort_keys=True)
+        start.operator_note = (start.operator_note + f" software_version={software['software_version']} "
+                               f"git_commit={software['git_commit']}").strip()
         t0 = time.monotonic()
         console = OperatorConsole(t0, args.input_stall, watched=watched,
                                   needs_assistance=settings is None or settings.assistance, alive=mon.snapshot())
