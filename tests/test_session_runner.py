@@ -347,6 +347,7 @@ def test_ctrl_c_of_the_process_group_stops_the_trial_cleanly(rig):
     assert "SIGINT: stopping the trial" in out and "STOP_TRIAL recorded" in out, out
     assert "ecopilot-recorder finished" in out and "did not confirm" not in out, out
     assert took < 8.0, f"stop took {took:.1f} s"
+    print(f"\nCtrl-C of the process group -> session exited (STOP_TRIAL recorded, file finished) in {took:.2f} s")
     prog = _progress(rig)
     assert [(e["trial"], e["status"], e["ended_by"]) for e in prog["trials"]] == [(1, "interrupted", "SIGINT")]
     path = Path(prog["trials"][0]["path"])
@@ -400,6 +401,7 @@ def test_driver_input_stopping_is_warned_recorded_and_not_rc0(rig):
     assert rc == 3, out + proc.stderr.read()
     assert "WARNING: driver input stopped" in seen, out
     assert seen["WARNING: driver input stopped"] - t_stop < 1.0, out
+    print(f"\ndriver input stopped -> console warning after {seen['WARNING: driver input stopped'] - t_stop:.2f} s")
     invalid = [ln for ln in lines if ln.startswith("WARNING: trial INVALID: ")]
     assert len(invalid) == 1 and "driver input stopped" in invalid[0] and "restart reported" in invalid[0], out
     assert seen["WARNING: restart reported"] - t_ev < 1.0 and seen["WARNING: assistance is gone"] - t_gone < 1.0, out
@@ -423,7 +425,8 @@ def test_p_m_rises_with_the_sharing_level_and_manual_applies_zero(tmp_path):
     n = run.steps()
     p_m = {}
     for name, table in (("manual", {"assistance": False}), ("shared25", {"sharing": 0.25}),
-                        ("shared50", {"sharing": 0.5}), ("shared75", {"sharing": 0.75})):
+                        ("shared50", {"sharing": 0.5}), ("shared75", {"sharing": 0.75}),
+                        ("capped", {"sharing": 1.0, "torque_cap": 0.05})):
         d = tmp_path / name
         d.mkdir()
         f = d / "condition.json"
@@ -436,6 +439,9 @@ def test_p_m_rises_with_the_sharing_level_and_manual_applies_zero(tmp_path):
             p_m[name] = r.col.trial.indicators.p_m
             if name == "manual":
                 assert all(x == 0.0 for x in arr["assist_torque"]), max(abs(arr["assist_torque"]))
+            elif name == "capped":     # the condition's cap holds, and the run reached it
+                a = abs(arr["assist_torque"])
+                assert a.max() <= 0.05 + 1e-12 and (a >= 0.05 - 1e-9).mean() > 0.05, (a.max(), (a >= 0.0499).mean())
             else:
                 assert abs(arr["assist_torque"]).max() > 0.05
         finally:
