@@ -14,11 +14,21 @@ import sys
 
 from .errors import EcopilotError
 
-#: Rooms searched for a ``commands`` module, in help order.
-ROOMS = (
+#: Help order of the rooms that offer commands; a room not named here is still found
+#: (any ``services/<room>/commands.py``) and listed after these, alphabetically.
+HELP_ORDER = (
     "simulation", "identification", "assistance", "bus", "recorder", "metrics",
-    "adapters", "session", "runtime", "liveview", "bench",
+    "adapters", "labsim", "session", "runtime", "liveview", "bench", "results",
 )
+
+
+def rooms() -> list[str]:
+    """Every room with a ``commands`` module: :data:`HELP_ORDER` first, then the others by name."""
+    from pathlib import Path
+
+    here = Path(__file__).resolve().parent
+    found = {p.parent.name for p in here.glob("*/commands.py")}
+    return [r for r in HELP_ORDER if r in found] + sorted(found - set(HELP_ORDER))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -28,15 +38,8 @@ def build_parser() -> argparse.ArgumentParser:
     from . import __version__
     parser.add_argument("--version", action="version", version=f"ecopilot {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for room in ROOMS:
-        name = f"services.{room}.commands"
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name in (name, f"services.{room}"):
-                continue
-            raise
-        module.register(sub)
+    for room in rooms():
+        importlib.import_module(f"services.{room}.commands").register(sub)
     return parser
 
 

@@ -21,7 +21,9 @@ with ``si = scale * raw + offset`` (so a simulator in degrees or right-positive
 converts at the boundary). Malformed datagrams - too short, too long, bad
 magic, wrong version or direction, a channel count other than the map's, a
 non-finite value, an older sequence number - are counted by reason, logged
-(at most once a second per reason) and ignored.
+(at most once a second per reason) and ignored. A sequence number back at 1 (or
+far below the last) is a restarted simulator: counted in ``UdpCodec.restarts``
+and accepted (the supervisor records the restart and ramps the torque in).
 
 Fields a ``sim_to_adapter`` channel may map to: ``t``, ``driver_torque``,
 ``angle``, ``rate``, ``curvature``, ``s``, ``curvature_ahead`` (with a
@@ -38,6 +40,7 @@ import select
 import socket
 import struct
 import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
@@ -45,6 +48,7 @@ from typing import Any, Mapping
 from ..errors import InputError
 from ..tomlio import read_toml
 from .contract import VEHICLE_FIELDS, InputFrame, OutputFrame
+from .safety import REORDER_WINDOW
 
 log = logging.getLogger(__name__)
 
@@ -186,12 +190,20 @@ class UdpCodec:
         Count of rejected datagrams per reason (:data:`REJECT_REASONS`).
     accepted : int
         Count of decoded datagrams.
+    restarts : int
+        Count of simulator restarts detected: a sequence number back at 1, or more than
+        :data:`~services.adapters.safety.REORDER_WINDOW` below the last one, re-synchronises
+        the stream (a datagram just a few behind is a reordered one and is rejected).
+    last_restart : tuple or None
+        ``(new sequence, last sequence before it)`` of the latest restart.
     """
 
     def __init__(self, cmap: ChannelMap) -> None:
         self.map = cmap
         self.rejected = {r: 0 for r in REJECT_REASONS}
         self.accepted = 0
+        self.restarts = 0
+        self.last_restart: tuple[int, int] | None = None
         self._last_seq = 0
         self._out_seq = 0
         self._last_log: dict[str, float] = {}
@@ -242,8 +254,14 @@ class UdpCodec:
                 return None
             vals.append(v)
         if seq <= self._last_seq:
-            self._reject("reordered", f"sequence {seq} <= last {self._last_seq}")
-            return None
+            if not (seq < self._last_seq and (seq <= 1 or self._last_seq - seq > REORDER_WINDOW)):
+                self._reject("reordered", f"sequence {seq} <= last {self._last_seq}")
+                return None
+            # back at 1 (or far below): a restarted simulator, not a reordered datagram; resync
+            self.restarts += 1
+            self.last_restart = (int(seq), int(self._last_seq))
+            log.warning("udp simulator restarted: sequence %d after %d, re-synchronised [%d restarts]",
+                        seq, self._last_seq, self.restarts)
         self._last_seq = seq
         self.accepted += 1
         f = InputFrame(t=0.0, seq=int(seq))
@@ -283,6 +301,10 @@ def parse_endpoint(text: str, field: str) -> tuple[str, int]:
     return host, p
 
 
+#: A sequence this far below the highest seen (or back to 1) is a sender restart (UdpSource accounting).
+RESTART_GAP = 1000
+
+
 class UdpSource:
     """A simulator reached over UDP; implements :class:`~services.adapters.contract.Source`.
 
@@ -294,11 +316,20 @@ class UdpSource:
         ``"host:port"`` the adapter binds (port 0: any free port, see :attr:`address`).
     send_to : str or None
         ``"host:port"`` of the simulator; None: reply to the sender of the last valid datagram.
+    max_queue : int
+        Frames kept for the caller when it falls behind; older ones are dropped (counted).
+
+    Every datagram received is either returned by :meth:`read` (in arrival order, one per
+    call) or counted in :attr:`dropped`; datagrams the simulator sent that never arrived
+    (kernel buffer overflow, network) are counted from the sequence numbers.
     """
 
     name = "udp"
 
-    def __init__(self, cmap: ChannelMap, listen: str = "127.0.0.1:0", send_to: str | None = None) -> None:
+    def __init__(self, cmap: ChannelMap, listen: str = "127.0.0.1:0", send_to: str | None = None,
+                 max_queue: int = 1000) -> None:
+        if max_queue < 1:
+            raise InputError(f"udp max_queue must be >= 1, got {max_queue!r}")
         self.codec = UdpCodec(cmap)
         self.has_vehicle = cmap.has_vehicle
         self.has_road = cmap.has_road
@@ -307,6 +338,16 @@ class UdpSource:
         self._peer: tuple[str, int] | None = self._send_to
         self._sock: socket.socket | None = None
         self.sent = 0
+        self.max_queue = int(max_queue)
+        self._queue: deque[InputFrame] = deque()
+        self.datagrams = 0      # every datagram received from the socket
+        self.returned = 0       # frames handed to the caller by read()
+        self.invalid = 0        # decoded but failing InputFrame.check()
+        self.overflow = 0       # queued frames discarded: the caller fell max_queue behind, or close()
+        self._epoch_max = 0     # highest sequence seen since the last sender restart
+        self._epoch_count = 0   # datagrams with a readable header seen since then
+        self._lost_before = 0   # lost in earlier epochs
+        self.sender_restarts = 0
 
     @property
     def address(self) -> tuple[str, int]:
@@ -326,27 +367,91 @@ class UdpSource:
         s.setblocking(False)
         self._sock = s
 
-    def read(self, timeout: float) -> InputFrame | None:
-        """Drain the socket and return the newest valid frame (None if none within ``timeout`` s)."""
-        assert self._sock is not None, "open() first"
-        newest = None
-        deadline = time.monotonic() + max(0.0, timeout)
+    @property
+    def lost(self) -> int:
+        """Datagrams the simulator numbered but that never arrived (sequence gaps) [-]."""
+        return self._lost_before + max(0, self._epoch_max - self._epoch_count)
+
+    @property
+    def dropped(self) -> int:
+        """Datagrams never returned by :meth:`read`: rejected by the codec (by reason in
+        ``codec.rejected``), invalid frames, queue overflow, and lost in transit [-]."""
+        return sum(self.codec.rejected.values()) + self.invalid + self.overflow + self.lost
+
+    def drop_counts(self) -> dict[str, int]:
+        """The parts of :attr:`dropped`."""
+        return {"rejected": sum(self.codec.rejected.values()), "invalid": self.invalid,
+                "overflow": self.overflow, "lost": self.lost}
+
+    @property
+    def pending(self) -> int:
+        """Frames received and not yet returned."""
+        return len(self._queue)
+
+    def _count_seq(self, data: bytes) -> None:
+        """Sequence accounting on every datagram (malformed ones included: they used a sequence
+        number at the sender). A sequence far below the highest seen (or 1) is a sender
+        restart: a new epoch starts."""
+        if len(data) >= HEADER_SIZE and data[:4] == MAGIC:
+            seq = HEADER.unpack_from(data)[3]
+            if seq < self._epoch_max and (seq == 1 or self._epoch_max - seq > RESTART_GAP):
+                self._lost_before += max(0, self._epoch_max - self._epoch_count)
+                self._epoch_max = self._epoch_count = 0
+                self.sender_restarts += 1
+            if seq > self._epoch_max:
+                self._epoch_max = seq
+        self._epoch_count += 1   # an unreadable datagram still used a number at the sender
+
+    def _drain(self) -> None:
+        """Receive every datagram waiting in the socket into the queue (decoded, checked)."""
+        sock, q = self._sock, self._queue
         while True:
             try:
-                data, addr = self._sock.recvfrom(65536)
-            except BlockingIOError:
-                if newest is not None:
-                    return newest
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return None
-                select.select([self._sock], [], [], left)
-                continue
+                data, addr = sock.recvfrom(65536)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:   # e.g. ICMP port unreachable after a send to a gone simulator
+                log.debug("udp receive: %s", exc)
+                return
+            self.datagrams += 1
+            self._count_seq(data)
             f = self.codec.decode(data)
-            if f is not None:
-                newest = f
-                if self._send_to is None:
-                    self._peer = addr
+            if f is None:
+                continue
+            try:
+                f.check()
+            except InputError as exc:
+                self.invalid += 1
+                log.warning("udp frame ignored: %s", exc)
+                continue
+            if self._send_to is None:
+                self._peer = addr
+            q.append(f)
+            if len(q) > self.max_queue:
+                q.popleft()
+                self.overflow += 1
+
+    def read(self, timeout: float) -> InputFrame | None:
+        """The oldest frame not yet returned (None if none arrives within ``timeout`` s).
+
+        Drains the socket into a queue first, so every datagram is returned once, in order,
+        or counted in :attr:`dropped`.
+        """
+        assert self._sock is not None, "open() first"
+        self._drain()
+        if self._queue:
+            self.returned += 1
+            return self._queue.popleft()
+        deadline = time.monotonic() + max(0.0, timeout)
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return None
+            select.select([self._sock], [], [], left)
+            self._drain()
+            if self._queue:
+                self.returned += 1
+                return self._queue.popleft()
 
     def write(self, out: OutputFrame) -> None:
         """Send the bounded torque to the simulator (dropped until a peer is known)."""
@@ -365,5 +470,8 @@ class UdpSource:
         try:
             self.write(OutputFrame(torque=0.0, t=time.monotonic(), mode="estop"))
         finally:
+            self._drain()            # what arrived but will never be returned is counted as dropped
+            self.overflow += len(self._queue)
+            self._queue.clear()
             self._sock.close()
             self._sock = None

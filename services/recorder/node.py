@@ -3,17 +3,24 @@
 ``python -m services.recorder.node --rig sim --router tcp/127.0.0.1:7447 --out recordings
 [--participant P --condition C --trial N --note TEXT] [--attach FILE ...] [--path FILE]``
 
-The zenoh callback only appends ``(key, payload bytes, receive ns)`` to a list; the main thread
+The zenoh callback only appends ``(key, payload bytes, receive ns, encoding)`` to a list; the main thread
 swaps the list out and writes it at least every ``--flush-ms`` (default 50 ms, never more than
 100 ms), then flushes the chunk to the OS, so a SIGKILL loses at most about one period
 (``ecopilot recover`` repairs the file). SIGTERM/SIGINT: write what is queued, finish the file
 (summary, footer), leave with ``os._exit(0)``.
 
+Without ``--path`` the file is ``recording_path(--out, --participant, --condition, --trial)``
+(:func:`services.recorder.writer.recording_path`, the one name scheme:
+``<out>/<participant>/<YYYY-MM-DD>_<participant>_<condition>_t<NN>.mcap``, see recordings/README.md).
+
 Prints ``ecopilot-recorder ready path=<file>`` once subscribed, and
 ``ecopilot-recorder recorded session_control seq=<n> sender=<s> command=<C>`` once a session
 control message is written and flushed (``ecopilot session`` waits for its STOP_TRIAL before it
 stops the recorder, so the end of a trial is never lost); declares
-``ecopilot/<rig>/alive/<name>`` (default ``recorder``).
+``ecopilot/<rig>/alive/<name>`` (default ``recorder``) and the queryable
+``ecopilot/<rig>/received/<name>``, which answers (JSON) how many samples per key are written and
+flushed to the file (``ecopilot replay`` waits on it before it exits). A sample whose encoding names
+another type than its key's is kept on ``<key>/raw`` and counted ``wrong_type``.
 """
 
 from __future__ import annotations
@@ -34,7 +41,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--router", action="append", default=None, help="router endpoint (repeatable)")
     p.add_argument("--config", default=None, help="zenoh json5 file (e.g. deploy/lab/zenoh-recording.json5)")
     p.add_argument("--name", default="recorder", help="service name (liveliness token)")
-    p.add_argument("--out", default="recordings", help="directory of recordings")
+    p.add_argument("--out", default="recordings",
+                   help="directory of recordings (file: <out>/<participant>/<date>_<participant>_<condition>_t<NN>.mcap)")
     p.add_argument("--path", default=None, help="explicit output file (must not exist)")
     p.add_argument("--participant", default="anon", help="participant pseudonym (never a real name)")
     p.add_argument("--condition", default="none")
@@ -87,17 +95,50 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
     lock = threading.Lock()
-    queue: list[tuple[str, bytes, int]] = []
+    queue: list[tuple] = []
     append = queue.append
+    flushed: dict[str, int] = {}       # samples per key written and flushed (the replay's confirmation)
+    flushed_lock = threading.Lock()
+
+    from services.bus.typed import encoding_name, encoding_of
+
+    expected: dict[str, tuple] = {}   # key -> (zenoh.Encoding, its string) of the key's type
+
+    def encoding_text(key: str, enc) -> str:
+        """The sample's encoding as a string; the common case (the key's own type) by ``==`` on the
+        zenoh object, cheaper than converting it."""
+        exp = expected.get(key)
+        if exp is None:
+            cls = keys.message_type(key)
+            exp = expected[key] = (encoding_of(cls), encoding_name(cls)) if cls is not None else (None, None)
+        if exp[0] is not None and enc == exp[0]:
+            return exp[1]
+        return str(enc)
 
     def on_sample(sample) -> None:
         recv = time.time_ns()
-        item = (str(sample.key_expr), sample.payload.to_bytes(), recv)
+        key = str(sample.key_expr)
+        # the encoding as a str now: no zenoh object (and the buffers it may share) is kept queued
+        item = (key, sample.payload.to_bytes(), recv, encoding_text(key, sample.encoding))
         with lock:
             append(item)
 
+    def on_query(query) -> None:
+        import json
+
+        import zenoh
+
+        with flushed_lock:
+            doc = {"service": args.name, "path": str(path), "received": dict(flushed)}
+        try:
+            query.reply(keys.received(args.rig, args.name), json.dumps(doc).encode(),
+                        encoding=zenoh.Encoding.APPLICATION_JSON)
+        except Exception as exc:   # a closing query must not kill zenoh's thread
+            print(f"recorder: query reply failed: {exc}", file=sys.stderr, flush=True)
+
     session_key = keys.session_control(args.rig)
     sub = session.declare_subscriber(keys.all_topics(args.rig), on_sample)
+    qable = session.declare_queryable(keys.received(args.rig, args.name), on_query)
     token = declare_alive(session, args.rig, args.name)
     print(f"ecopilot-recorder ready path={path}", flush=True)
 
@@ -111,9 +152,9 @@ def main(argv: list[str] | None = None) -> int:
             batch, queue = queue, []
             append = queue.append
         acks = []
-        for key, payload, recv in batch:
-            writer.write(key, payload, recv)
-            if key == session_key:  # trial metadata also as a metadata record
+        for key, payload, recv, enc in batch:
+            typed = writer.write(key, payload, recv, enc)
+            if key == session_key and typed:  # trial metadata also as a metadata record
                 try:
                     sc = session_pb2.SessionControl.FromString(payload)
                     writer.add_metadata(f"session_control_{sc.header.seq}", {
@@ -125,6 +166,10 @@ def main(argv: list[str] | None = None) -> int:
                 except Exception:
                     pass
         writer.flush()
+        if batch:
+            received = writer.stats.received()
+            with flushed_lock:
+                flushed.update(received)
         for sc in acks:   # after the flush: whoever waits for it (ecopilot session) may stop us now
             print(f"ecopilot-recorder recorded session_control seq={sc.header.seq} sender={sc.header.sender} "
                   f"command={session_pb2.SessionControl.Command.Name(sc.command)}", flush=True)
@@ -140,9 +185,10 @@ def main(argv: list[str] | None = None) -> int:
 
     sub.undeclare()
     written += drain()
+    qable.undeclare()
     stats = writer.close({"stopped_by": "signal"})
     print(f"ecopilot-recorder finished path={path} messages={stats.messages} raw={stats.raw} "
-          f"gaps={stats.gaps}", flush=True)
+          f"wrong_type={stats.wrong_type} gaps={stats.gaps}", flush=True)
     runtime.leave(0, token, session)
     return 0  # not reached
 

@@ -3,8 +3,11 @@
 * every key of the table (``schemas/README.md``) becomes a channel with its protobuf schema
   (the FileDescriptorSet is embedded, so Foxglove decodes it natively);
 * ``log_time`` = receive time and ``publish_time`` = ``header.stamp_ns``, both Unix epoch ns;
-* payloads that do not decode as the key's type (or keys outside the table) are kept byte for
-  byte on a schemaless channel ``<key>/raw``: nothing received is lost;
+* the sample's zenoh encoding (``application/protobuf;ecopilot.v1.<Type>``) is checked against the
+  key's type: a sample of another type is kept raw (counted ``wrong_type``), never decoded as the
+  key's type; a key outside the table is recorded typed when its encoding names an ecopilot type;
+* payloads that do not decode as the key's type (or keys outside the table without a known type)
+  are kept byte for byte on a schemaless channel ``<key>/raw``: nothing received is lost;
 * per topic and sender, sequence gaps (missing ``header.seq``) are counted;
 * session metadata are MCAP metadata records; configuration/model files are attachments;
 * a file is never overwritten (created with ``O_EXCL``).
@@ -31,7 +34,8 @@ from google.protobuf.message import Message
 from mcap.writer import CompressionType, Writer
 
 from services.bus import keys
-from services.bus.typed import DecodeFailure, count_gap, decode
+from services.bus.typed import (UNTYPED_ENCODINGS, DecodeFailure, class_of_encoding, count_gap, decode,
+                                encoding_name)
 from services.errors import InputError
 
 PROFILE = "ecopilot"
@@ -53,16 +57,64 @@ def sanitize(field_name: str, value: object, max_len: int = 40) -> str:
     return text
 
 
-def recording_path(out_dir: str | Path, participant: str, condition: str, trial: int | str,
-                   date: _dt.date | None = None) -> Path:
-    """``<out_dir>/<date>_<participant>_<condition>_<trial>.mcap`` with sanitised parts.
+def trial_part(trial: int | str) -> str:
+    """``t03`` for trial 3 (or ``"3"``, ``"03"``): ``t`` and at least two digits; a label that is not
+    a number is kept sanitised (``tpractice``).
 
-    If that file exists, ``-2``, ``-3``, ... is appended before ``.mcap`` (never overwrites).
+    Raises
+    ------
+    InputError
+        A negative trial number, or a label with no usable character.
     """
+    text = str(trial).strip()
+    if text.lstrip("-").isdigit():
+        n = int(text)
+        if n < 0:
+            raise InputError(f"trial: {trial!r} must be >= 0")
+        return f"t{n:02d}"
+    return "t" + sanitize("trial", text)
+
+
+def recording_path(out_dir: str | Path, participant: str, condition: str, trial: int | str,
+                   date: _dt.date | None = None, *, time_of_day: _dt.time | None = None,
+                   part: int | None = None) -> Path:
+    """THE recording name of every path (recorder node, ``ecopilot session``, ``ecopilot demo``)::
+
+        <out_dir>/<participant>/<YYYY-MM-DD>[T<HHMMSS>]_<participant>_<condition>_t<NN>[_part<K>].mcap
+
+    e.g. ``recordings/P07/2026-12-15_P07_shared50_t03.mcap``. One folder per participant (their
+    data stay together and can be removed together); the name repeats the participant so a file
+    copied out of its folder still says whose it is; date first so names sort by day; the trial as
+    ``t`` + two digits so trials sort numerically. Parts are sanitised (letters, digits, '-':
+    ``"shared 50%"`` -> ``shared-50``).
+
+    Parameters
+    ----------
+    date : the day of the recording (default today, local time).
+    time_of_day : keyword-only; adds ``THHMMSS`` to the date (several runs a day of the same
+        trial, e.g. the demo).
+    part : keyword-only; ``_part<K>`` for the K-th file of one trial (K >= 2; None or 1 adds
+        nothing), e.g. a recorder restarted mid-trial.
+
+    If the file exists, ``-2``, ``-3``, ... is appended before ``.mcap`` (never overwrites).
+
+    Raises
+    ------
+    InputError
+        A part that sanitises to nothing, a negative trial, a part number < 1.
+    """
+    p_name = sanitize("participant", participant)
     d = (date or _dt.date.today()).strftime("%Y-%m-%d")
-    stem = "_".join([d, sanitize("participant", participant), sanitize("condition", condition),
-                     sanitize("trial", trial)])
-    out = Path(out_dir)
+    if time_of_day is not None:
+        d += "T" + time_of_day.strftime("%H%M%S")
+    fields = [d, p_name, sanitize("condition", condition), trial_part(trial)]
+    if part is not None:
+        if isinstance(part, bool) or not isinstance(part, int) or part < 1:
+            raise InputError(f"part: {part!r} must be an integer >= 1")
+        if part > 1:
+            fields.append(f"part{part}")
+    stem = "_".join(fields)
+    out = Path(out_dir) / p_name
     path = out / f"{stem}.mcap"
     n = 1
     while path.exists():
@@ -92,7 +144,8 @@ def file_descriptor_set(msg_type: type[Message]) -> bytes:
 @dataclass
 class TopicStats:
     messages: int = 0
-    raw: int = 0
+    raw: int = 0          # kept on <key>/raw (includes wrong_type)
+    wrong_type: int = 0   # the sample's encoding named another type than the key's
     gaps: int = 0
     resets: int = 0
     bytes: int = 0
@@ -118,8 +171,16 @@ class RecordingStats:
     def gaps(self) -> int:
         return sum(t.gaps for t in self.topics.values())
 
+    @property
+    def wrong_type(self) -> int:
+        return sum(t.wrong_type for t in self.topics.values())
+
+    def received(self) -> dict[str, int]:
+        """Samples written per bus key (typed and raw): what the recorder confirms to a replay."""
+        return {k: t.messages + t.raw for k, t in self.topics.items()}
+
     def as_dict(self) -> dict:
-        return {"messages": self.messages, "raw": self.raw, "gaps": self.gaps,
+        return {"messages": self.messages, "raw": self.raw, "wrong_type": self.wrong_type, "gaps": self.gaps,
                 "topics": {k: vars(v) for k, v in sorted(self.topics.items())}}
 
 
@@ -153,6 +214,7 @@ class RecordingWriter:
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._types: dict[str, type[Message] | None] = {}
+        self._encodings: dict[str, str] = {}
         self._last_seq: dict[str, dict[str, int]] = {}
         self.stats = RecordingStats()
         self.closed = False
@@ -184,9 +246,28 @@ class RecordingWriter:
             self._types[key] = keys.message_type(key)
         return self._types[key]
 
+    def _check_encoding(self, key: str, encoding: str, msg_type: type[Message] | None,
+                        st: TopicStats) -> tuple[type[Message] | None, bool]:
+        """(type to decode with, wrong type?) for a sample of ``encoding`` on ``key``."""
+        ok = self._encodings.get(key)
+        if ok is None and msg_type is not None:
+            ok = self._encodings[key] = encoding_name(msg_type)
+        if encoding == ok or encoding in UNTYPED_ENCODINGS:
+            return msg_type, False
+        named = class_of_encoding(encoding)
+        if msg_type is None and named is not None:   # a key outside the table, typed by its encoding
+            self._types[key] = named
+            self._encodings[key] = encoding
+            return named, False
+        st.wrong_type += 1
+        return None, True
+
     # ------------------------------------------------------------------ data
-    def write(self, key: str, payload: bytes, recv_ns: int) -> bool:
+    def write(self, key: str, payload: bytes, recv_ns: int, encoding: str | None = None) -> bool:
         """Record one payload received on ``key`` at ``recv_ns`` (Unix ns).
+
+        ``encoding`` is the sample's zenoh encoding as a string (None: not known, decode as the
+        key's type). A sample whose encoding names another type goes to ``<key>/raw``.
 
         Returns True if it went to the typed channel, False if to ``<key>/raw``.
         """
@@ -196,6 +277,8 @@ class RecordingWriter:
         st.last_log_ns = recv_ns
         st.bytes += len(payload)
         msg_type = self._type_of(key)
+        if encoding is not None:
+            msg_type, _wrong = self._check_encoding(key, encoding, msg_type, st)
         msg = None
         if msg_type is not None:
             try:
@@ -216,11 +299,11 @@ class RecordingWriter:
                                  publish_time=h.stamp_ns or recv_ns, sequence=h.seq & 0xFFFFFFFF)
         return True
 
-    def write_batch(self, batch: Iterable[tuple[str, bytes, int]]) -> int:
-        """Record ``(key, payload, recv_ns)`` tuples in order; returns how many."""
+    def write_batch(self, batch: Iterable[tuple]) -> int:
+        """Record ``(key, payload, recv_ns[, encoding])`` tuples in order; returns how many."""
         n = 0
-        for key, payload, recv_ns in batch:
-            self.write(key, payload, recv_ns)
+        for item in batch:
+            self.write(*item)
             n += 1
         return n
 
@@ -255,7 +338,7 @@ class RecordingWriter:
         if self.closed:
             return self.stats
         meta = {"stats": json.dumps(self.stats.as_dict()), "messages": self.stats.messages,
-                "raw": self.stats.raw, "gaps": self.stats.gaps, "finished_ns": time.time_ns()}
+                "raw": self.stats.raw, "wrong_type": self.stats.wrong_type, "gaps": self.stats.gaps, "finished_ns": time.time_ns()}
         meta.update(extra_metadata or {})
         self.add_metadata("recorder", meta)
         self._writer.finish()
