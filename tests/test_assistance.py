@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from services.assistance.controller import SharedController, bound_torque
+from services.assistance.controller import SharedController
 from services.assistance.design import DesignSpec, load_gains, run_design, save_gains
 from services.assistance.design_model import (
     Weights, WeightsError, consistent_references, design_plant, exact_generator, steady_state_generator,
@@ -78,15 +78,6 @@ def test_unstable_design_model_rejected():
         design_plant(dp=DriverParams(K_i=3.0))
 
 
-def test_bound_torque():
-    a = 0.0
-    out = []
-    for cmd in (50.0, 50.0, -50.0, float("nan"), 3.0):
-        a = bound_torque(cmd, a, cap=2.0, slew=100.0, dt=0.01)
-        out.append(a)
-    assert out == pytest.approx([1.0, 2.0, 1.0, 0.0, 1.0])
-
-
 def test_controller_stepwise_bounded_and_matches_simulation(design):
     law = SharedController(design.K, exact_generator(), 0.5, cap=0.5, slew=5.0)
     sc = Scenario(track=TRACK, speed=18.0, dt=0.01, assist=law, torque_cap=0.5, torque_slew=5.0,
@@ -106,6 +97,14 @@ def test_controller_stepwise_bounded_and_matches_simulation(design):
         t = law.step(np.full(6, 1e6 * (-1) ** k), 0.05)
         assert abs(t) <= 0.5 and abs(t - prev) <= 5.0 * 0.01 + 1e-12
         prev = t
+    # a non-finite state after the cap: the command is 0, reached at the slew rate, never a NaN
+    for _ in range(30):
+        law.step(np.full(6, 1e6), 0.05)
+    at_cap = law.step(np.full(6, 1e6), 0.05)
+    assert abs(at_cap) == 0.5
+    seen = [law.step(np.full(6, np.nan), 0.05) for _ in range(30)]
+    assert all(np.isfinite(seen)) and np.all(np.abs(np.diff([at_cap] + seen)) <= 5.0 * 0.01 + 1e-12)
+    assert seen[-1] == 0.0
     with pytest.raises(InputError):
         law.step(np.zeros(5), 0.0)
 

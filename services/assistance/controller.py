@@ -23,18 +23,10 @@ import math
 import numpy as np
 
 from ..errors import InputError
+from ..lti import bound_torque
 from ..simulation.laws import AffineLaw, LawContext
 from ..vehicle.model import STATES
 from .design_model import LinearGenerator
-
-
-def bound_torque(command: float, previous: float, cap: float, slew: float, dt: float) -> float:
-    """Apply the slew limit then the cap to one command [N m]."""
-    if not math.isfinite(command):
-        command = 0.0
-    step = slew * dt
-    a = min(max(command, previous - step), previous + step)
-    return min(max(a, -cap), cap)
 
 
 class SharedController:
@@ -127,7 +119,7 @@ class SharedController:
             rr = float(rho_ref) if math.isfinite(rho_ref) else 0.0
             _, x_ref = self._stepper_ref.step(rr)
         cmd = self.alpha_ant * g_ref + float(self.K @ (x - x_ref)) if np.all(np.isfinite(x)) else 0.0
-        self._prev = bound_torque(cmd, self._prev, self.cap, self.slew, self._dt)
+        self._prev = bound_torque(cmd if math.isfinite(cmd) else 0.0, self._prev, self.cap, self.slew * self._dt)[0]
         self._ff = self.alpha_ant * g_ref
         self._ref = (g_ref, x_ref)
         return self._prev
@@ -178,4 +170,4 @@ class SharedController:
         return self._ref
 
 
-__all__ = ["SharedController", "bound_torque"]
+__all__ = ["SharedController"]
