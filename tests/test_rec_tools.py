@@ -304,7 +304,9 @@ def test_rec_trim_keeps_schemas_metadata_attachments(finished, tmp_path, capsys)
     assert msgs and all(t0 + 500 * MS <= t < t0 + 1000 * MS for _c, t in msgs)
     vs = [t for c, t in msgs if c == _key("vehicle/state")]
     assert len(vs) == 47     # steps 50 .. 99 (received 501 .. 991 ms) less the lost 50, 51, 52
-    assert set(meta) == {"session", "recorder", "trim"} and meta["session"]["participant"] == "P07"
+    # gap_<n>: the source's gap markers (services/recorder/writer.py) are kept too
+    assert {n for n in meta if not n.startswith("gap_")} == {"session", "recorder", "trim"}
+    assert meta["session"]["participant"] == "P07"
     assert meta["trim"]["source"] == str(finished) and meta["trim"]["messages"] == str(len(msgs))
     assert atts == {"profile.toml": b"[run]\nspeed = 18.0\n"}
     # the trimmed file is a finished recording the tools read back

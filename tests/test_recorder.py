@@ -106,7 +106,14 @@ def test_writer_channels_times_raw_metadata_with_mcap_reader(tmp_path):
         summary = reader.get_summary()
         chans = {c.topic: c for c in summary.channels.values()}
         key = info["key"]
-        assert set(chans) == {key, key + "/raw", f"ecopilot/{RIG}/not/in/table/raw", f"ecopilot/{RIG}/driver/input"}
+        gap_topic = f"ecopilot/{RIG}/recorder/gap"
+        assert set(chans) == {key, key + "/raw", f"ecopilot/{RIG}/not/in/table/raw", f"ecopilot/{RIG}/driver/input",
+                              gap_topic}
+        # the gap (seq 3 -> 6) is stated where it happened: a JSON marker and a metadata record
+        markers = [json.loads(m.data) for _s, _c, m in reader.iter_messages(topics=[gap_topic])]
+        assert [(g["topic"], g["last_seq_before"], g["first_seq_after"], g["missing"]) for g in markers] == \
+            [(key, 3, 6, 2)]
+        assert markers[0]["last_log_ns_before"] == info["base"] + 3 * 10_000_000 + 123
         assert chans[key].message_encoding == "protobuf"
         assert summary.schemas[chans[key].schema_id].name == "ecopilot.v1.VehicleState"
         assert chans[key + "/raw"].schema_id == 0
@@ -121,6 +128,7 @@ def test_writer_channels_times_raw_metadata_with_mcap_reader(tmp_path):
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
         assert meta["session"]["participant"] == "P07" and meta["session"]["trial"] == "3"
         assert json.loads(meta["recorder"]["stats"])["topics"][key]["gaps"] == 2
+        assert meta["recorder"]["gap_markers"] == "1" and meta["gap_1"]["missing"] == "2"
         att = {a.name: a for a in reader.iter_attachments()}
         assert att["config.toml"].data == b'[run]\nspeed = 18.0\n'
     assert len(info["sha"]) == 64

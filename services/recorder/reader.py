@@ -39,7 +39,11 @@ from services.errors import InputError
 MAGIC = b"\x89MCAP0\r\n"
 #: What mcap's readers raise on a damaged file (a truncated record surfaces as struct.error,
 #: a bad compressed chunk as the decompressor's error, a bad CRC as McapError).
-_READ_ERRORS = (McapError, struct.error, EOFError, ValueError, KeyError, RuntimeError, OSError)
+try:   # a zeroed zstd frame raises zstandard's own error, not one of the above
+    from zstandard import ZstdError as _ZstdError
+except ImportError:  # pragma: no cover - zstandard is a dependency of mcap's zstd support
+    _ZstdError = McapError
+_READ_ERRORS = (McapError, struct.error, EOFError, ValueError, KeyError, RuntimeError, OSError, _ZstdError)
 
 
 class RecordingError(InputError):

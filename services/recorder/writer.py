@@ -5,7 +5,10 @@
 * ``log_time`` = receive time and ``publish_time`` = ``header.stamp_ns``, both Unix epoch ns;
 * payloads that do not decode as the key's type (or keys outside the table) are kept byte for
   byte on a schemaless channel ``<key>/raw``: nothing received is lost;
-* per topic and sender, sequence gaps (missing ``header.seq``) are counted;
+* per topic and sender, sequence gaps (missing ``header.seq``) are counted, and each gap is stated
+  where it happened: a metadata record ``gap_<n>`` and a JSON marker message on the channel
+  ``ecopilot/<rig>/recorder/gap`` (:data:`GAP_SUFFIX`; topic, sender, last seq before, first seq
+  after, missing count, receive times either side), so a partition is never a silent hole;
 * session metadata are MCAP metadata records; configuration/model files are attachments;
 * a file is never overwritten (created with ``O_EXCL``).
 
@@ -37,6 +40,8 @@ from services.errors import InputError
 PROFILE = "ecopilot"
 RAW_ENCODING = "application/octet-stream"
 _UNSAFE = re.compile(r"[^A-Za-z0-9-]+")
+#: channel (``ecopilot/<rig>/<GAP_SUFFIX>``) of the JSON gap markers
+GAP_SUFFIX = "recorder/gap"
 
 
 def sanitize(field_name: str, value: object, max_len: int = 40) -> str:
@@ -202,6 +207,7 @@ class RecordingWriter:
         self._channels: dict[str, int] = {}
         self._types: dict[str, type[Message] | None] = {}
         self._last_seq: dict[str, dict[str, int]] = {}
+        self.gap_markers: list[dict] = []
         self.stats = RecordingStats()
         self.closed = False
         if metadata:
@@ -241,6 +247,7 @@ class RecordingWriter:
         st = self.stats.topics.get(key)
         if st is None:
             st = self.stats.topics[key] = TopicStats(first_log_ns=recv_ns)
+        prev_log_ns = st.last_log_ns
         st.last_log_ns = recv_ns
         st.bytes += len(payload)
         msg_type = self._type_of(key)
@@ -256,13 +263,34 @@ class RecordingWriter:
                                      data=payload, publish_time=recv_ns, sequence=st.raw & 0xFFFFFFFF)
             return False
         h = msg.header
-        gap, reset = count_gap(self._last_seq.setdefault(key, {}), h.sender, h.seq)
+        last = self._last_seq.setdefault(key, {})
+        prev_seq = last.get(h.sender)
+        gap, reset = count_gap(last, h.sender, h.seq)
+        if gap:
+            self._gap_marker(key, h.sender, prev_seq, h.seq, gap, prev_log_ns, recv_ns)
         st.gaps += gap
         st.resets += reset
         st.messages += 1
         self._writer.add_message(self._channel(key, msg_type), log_time=recv_ns, data=payload,
                                  publish_time=h.stamp_ns or recv_ns, sequence=h.seq & 0xFFFFFFFF)
         return True
+
+    def _gap_marker(self, key: str, sender: str, prev_seq: int, seq: int, missing: int, prev_log_ns: int,
+                    recv_ns: int) -> None:
+        marker = {"topic": key, "sender": sender, "last_seq_before": prev_seq, "first_seq_after": seq,
+                  "missing": missing, "last_log_ns_before": prev_log_ns, "first_log_ns_after": recv_ns,
+                  "silent_s": (recv_ns - prev_log_ns) / 1e9}
+        self.gap_markers.append(marker)
+        self.add_metadata(f"gap_{len(self.gap_markers)}", marker)
+        topic = f"{keys.ROOT}/{keys.split(key)[0]}/{GAP_SUFFIX}"
+        cid = self._channels.get(topic)
+        if cid is None:
+            sid = self._writer.register_schema(name="ecopilot.RecordingGap", encoding="jsonschema",
+                                               data=json.dumps({"type": "object"}).encode())
+            cid = self._channels[topic] = self._writer.register_channel(topic=topic, message_encoding="json",
+                                                                        schema_id=sid)
+        self._writer.add_message(cid, log_time=recv_ns, publish_time=prev_log_ns or recv_ns,
+                                 data=json.dumps(marker).encode(), sequence=len(self.gap_markers))
 
     def write_batch(self, batch: Iterable[tuple[str, bytes, int]]) -> int:
         """Record ``(key, payload, recv_ns)`` tuples in order; returns how many."""
@@ -303,7 +331,8 @@ class RecordingWriter:
         if self.closed:
             return self.stats
         meta = {"stats": json.dumps(self.stats.as_dict()), "messages": self.stats.messages,
-                "raw": self.stats.raw, "gaps": self.stats.gaps, "finished_ns": time.time_ns()}
+                "raw": self.stats.raw, "gaps": self.stats.gaps, "gap_markers": len(self.gap_markers),
+                "finished_ns": time.time_ns()}
         meta.update(extra_metadata or {})
         self.add_metadata("recorder", meta)
         self._writer.finish()

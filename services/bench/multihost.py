@@ -1,0 +1,274 @@
+"""The lab of three hosts, run as shipped in ``deploy/lab/`` on network namespaces, with faults.
+
+:func:`run_lab` builds a :class:`~services.bench.netlab.NetLab` (simulator, control and recording
+host), starts ``ecopilot up --profile deploy/lab/<host>.toml`` in each host's namespace (from a
+per-host directory holding a link to ``deploy/``, as a checkout on that PC would), the simulator
+stand-in ``python -m services.labsim`` on the simulator host, and an observer (the probe below)
+on the recording host. It then runs the phases:
+
+1. ``clean``: no impairment;
+2. ``impaired``: every uplink 5 ms +- 2 ms delay and 1 % loss (:func:`NetLab.impair`);
+3. ``control partition``: the control host cut off for 2 s, then healed;
+4. ``recording partition``: the recording host cut off for 2 s, then healed;
+
+stops everything (the recorder finishes its file) and measures from what the processes wrote:
+labsim's per-step log (the torque applied at the simulator, monotonic time, which the namespaces
+share), the MCAP file (read with mcap's reader), the probe's round trips and clock offsets, and
+the switch's counters. Used by ``tests/test_multihost.py`` and ``ecopilot bench`` (part
+``multihost``).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+from .netlab import NetLab
+
+RIG = "lab"
+PROFILES = {"sim": "simulator", "ctl": "control", "rec": "recording"}
+LOOP_KEYS = ("vehicle/state", "driver/input", "assist/command", "assist/applied", "road/preview")
+
+
+# --------------------------------------------------------------------------------------------
+# the observer process (runs on a host, prints JSON lines)
+def probe_main(router: str, rig: str) -> int:
+    """Subscribe to the rig; print ``{"seen": key}`` on the first sample of each key,
+    ``{"resumed": key, "silent_s": s}`` when a loop key comes back after > 0.3 s of silence;
+    answer stdin commands ``rtt N`` (N zenoh get round trips to every clock queryable, ms) and
+    ``clock`` (offsets of every host's clock, :func:`services.bus.clock.measure_offsets`)."""
+    from services.bus import clock, keys
+    from services.bus.config import open_session
+
+    session = open_session(router)
+    lock = threading.Lock()
+    last: dict[str, float] = {}
+    out_lock = threading.Lock()
+
+    def say(obj: dict) -> None:
+        with out_lock:
+            sys.stdout.write(json.dumps(obj) + "\n")
+            sys.stdout.flush()
+
+    prefix = f"{keys.ROOT}/{rig}/"
+
+    def on_sample(sample) -> None:
+        k = str(sample.key_expr)[len(prefix):]
+        now = time.monotonic()
+        with lock:
+            prev = last.get(k)
+            last[k] = now
+        if prev is None:
+            say({"seen": k, "t": now})
+        elif k in LOOP_KEYS and now - prev > 0.3:
+            say({"resumed": k, "silent_s": now - prev, "t": now})
+
+    sub = session.declare_subscriber(keys.all_topics(rig), on_sample)
+    say({"ready": True})
+    for line in sys.stdin:
+        words = line.split()
+        if not words:
+            continue
+        if words[0] == "rtt":
+            n = int(words[1])
+            rtts: dict[str, list[float]] = {}
+            for _ in range(n):
+                t0 = time.perf_counter_ns()
+                for reply in session.get(clock.clock_key(rig), timeout=2.0):
+                    t = time.perf_counter_ns()
+                    if reply.ok is not None:
+                        host = json.loads(reply.ok.payload.to_bytes())["host"]
+                        rtts.setdefault(host, []).append((t - t0) / 1e6)
+            say({"rtt_ms": rtts})
+        elif words[0] == "clock":
+            res = clock.measure_offsets(session, rig, rounds=8)
+            say({"clock": {h: e.as_dict() for h, e in res.items()}})
+        elif words[0] == "quit":
+            break
+    sub.undeclare()
+    os._exit(0)
+
+
+# --------------------------------------------------------------------------------------------
+class _Lines:
+    """JSON lines of a child's stdout, collected by a thread; wait for one matching a predicate."""
+
+    def __init__(self, proc: subprocess.Popen) -> None:
+        self.proc = proc
+        self.items: list[dict] = []
+        self.cond = threading.Condition()
+        threading.Thread(target=self._pump, daemon=True).start()
+
+    def _pump(self) -> None:
+        for line in self.proc.stdout:
+            try:
+                obj = json.loads(line)
+            except ValueError:
+                continue
+            with self.cond:
+                self.items.append(obj)
+                self.cond.notify_all()
+
+    def wait(self, pred, timeout: float, start: int = 0) -> dict:
+        with self.cond:
+            ok = self.cond.wait_for(lambda: any(pred(o) for o in self.items[start:]), timeout)
+            if not ok:
+                raise TimeoutError(f"no line matching within {timeout:g} s; got {self.items[-5:]}")
+            return next(o for o in self.items[start:] if pred(o))
+
+    def send(self, line: str) -> int:
+        with self.cond:
+            n = len(self.items)
+        self.proc.stdin.write(line + "\n")
+        self.proc.stdin.flush()
+        return n
+
+
+def _wait_file_line(path: Path, text: str, timeout: float, proc: subprocess.Popen | None = None) -> None:
+    """Wait until ``text`` appears in the file ``path`` (a ready line written by another process)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if path.is_file() and text in path.read_text(errors="replace"):
+            return
+        if proc is not None and proc.poll() is not None:
+            raise RuntimeError(f"{path.name}: process exited with {proc.returncode} before {text!r}:\n"
+                               + path.read_text(errors="replace")[-3000:])
+        time.sleep(0.05)
+    raise TimeoutError(f"{path}: no {text!r} within {timeout:g} s:\n" + (path.read_text(errors="replace")[-3000:]
+                                                                           if path.is_file() else "(no file)"))
+
+
+def _read_log(path: Path) -> list[dict]:
+    with open(path, newline="") as f:
+        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
+
+
+def _wait_log(path: Path, pred, timeout: float) -> dict:
+    """Wait until a row of labsim's log (flushed every 0.1 s) satisfies ``pred``."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if path.is_file():
+            try:
+                rows = _read_log(path)
+            except (ValueError, KeyError):
+                rows = []   # a row being written
+            for r in rows:
+                if pred(r):
+                    return r
+        time.sleep(0.05)
+    raise TimeoutError(f"{path}: no step matching within {timeout:g} s")
+
+
+def run_lab(workdir: str | Path, repo: str | Path, *, rate: float = 1000.0, clean_s: float = 2.0,
+            impaired_s: float = 4.0, partition_s: float = 2.0, delay_ms: float = 5.0, jitter_ms: float = 2.0,
+            loss: float = 0.01, seed: int = 1, say=None) -> dict:
+    """Run the three-host lab through its phases; returns the raw observations (see :func:`analyse`).
+
+    Parameters
+    ----------
+    workdir : a new directory for the hosts' checkouts, logs and files.
+    repo : the repository root (its ``deploy/`` is linked into each host directory).
+    rate : simulator rate [Hz]; durations in s; ``delay_ms``, ``jitter_ms`` per uplink; ``loss`` in [0, 1].
+    """
+    say = say or (lambda s: None)
+    workdir, repo = Path(workdir), Path(repo).resolve()
+    env = {"PYTHONPATH": str(repo)}
+    py = sys.executable
+    obs: dict = {"rate": rate, "delay_ms": delay_ms, "jitter_ms": jitter_ms, "loss": loss,
+                 "partition_s": partition_s, "phases": {}}
+    with NetLab(seed=seed) as lab:
+        ups = {}
+        for h, prof in PROFILES.items():
+            d = workdir / prof
+            d.mkdir(parents=True)
+            (d / "deploy").symlink_to(repo / "deploy")
+            ups[h] = lab.spawn(h, [py, "-m", "services.cli", "up", "--profile", f"deploy/lab/{prof}.toml"],
+                               cwd=d, log=d / "up.log", env=env)
+        for h, prof in PROFILES.items():
+            _wait_file_line(workdir / prof / "up.log", "services up on rig", 90.0, ups[h])
+        say("three hosts up")
+        sim_dir = workdir / "simulator"
+        labsim_log = sim_dir / "labsim.csv"
+        labsim = lab.spawn("sim", [py, "-m", "services.labsim", "--adapter", "127.0.0.1:8192", "--rate", str(rate),
+                                   "--track", "circuit", "--log", str(labsim_log),
+                                   "--summary", str(sim_dir / "labsim.json")],
+                           cwd=sim_dir, log=sim_dir / "labsim.out", env=env)
+        probe = lab.spawn("rec", [py, "-m", "services.bench.multihost", "probe", "--router", "tcp/127.0.0.1:7447",
+                                  "--rig", RIG], cwd=workdir / "recording", env=env, stdout=subprocess.PIPE,
+                          stdin=subprocess.PIPE)
+        lines = _Lines(probe)
+        lines.wait(lambda o: o.get("ready"), 30.0)
+        lines.wait(lambda o: o.get("seen") == "assist/applied", 60.0)
+        # engaged: the torque applied at the simulator is not zero (the whole loop goes round)
+        _wait_log(labsim_log, lambda r: abs(r["assist_torque"]) > 1e-6, 60.0)
+        say("loop engaged")
+        t = time.monotonic()
+        time.sleep(clean_s)   # the phase's length (what is measured is in the logs), not a readiness wait
+        obs["phases"]["clean"] = (t, time.monotonic())
+        t = time.monotonic()
+        for h in lab.hosts:
+            lab.impair(h, delay_ms, jitter_ms, loss)
+        time.sleep(impaired_s)
+        for h in lab.hosts:
+            lab.impair(h, 0.0, 0.0, 0.0)
+        obs["phases"]["impaired"] = (t, time.monotonic())
+        obs["switch_impaired"] = lab.stats()
+        say("impaired phase done")
+        # control host partition
+        n = len(lines.items)
+        t_cut = lab.partition("ctl")
+        time.sleep(partition_s)
+        t_heal = lab.heal("ctl")
+        obs["phases"]["control_partition"] = (t_cut, t_heal)
+        _wait_log(labsim_log, lambda r: r["t_mono"] > t_heal and abs(r["assist_torque"]) > 1e-6, 30.0)
+        say("control host healed, torque back")
+        # recording host partition
+        t_cut = lab.partition("rec")
+        time.sleep(partition_s)
+        t_heal = lab.heal("rec")
+        obs["phases"]["recording_partition"] = (t_cut, t_heal)
+        n = len(lines.items)
+        lines.wait(lambda o: o.get("resumed") == "vehicle/state" and o["t"] > t_heal, 30.0, start=n - 5 if n > 5 else 0)
+        say("recording host healed, data back")
+        obs["probe_lines"] = list(lines.items)
+        obs["switch"] = lab.stats()
+        # stop: the simulator, then each host (the recorder finishes its file)
+        labsim.send_signal(signal.SIGTERM)
+        labsim.wait(20)
+        for h in ("sim", "ctl", "rec"):
+            os.killpg(ups[h].pid, signal.SIGINT)
+        for h in ("sim", "ctl", "rec"):
+            try:
+                ups[h].wait(30)
+            except subprocess.TimeoutExpired:
+                os.killpg(ups[h].pid, signal.SIGKILL)
+    obs["labsim_log"] = str(labsim_log)
+    obs["labsim_summary"] = json.loads((sim_dir / "labsim.json").read_text()) if (sim_dir / "labsim.json").is_file() else None
+    recs = sorted((workdir / "recording" / "recordings").rglob("*.mcap"))
+    obs["recording"] = str(recs[-1]) if recs else None
+    return obs
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m services.bench.multihost")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    pr = sub.add_parser("probe")
+    pr.add_argument("--router", required=True)
+    pr.add_argument("--rig", default=RIG)
+    args = p.parse_args(argv)
+    if args.cmd == "probe":
+        return probe_main(args.router, args.rig)
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
