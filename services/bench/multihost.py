@@ -39,7 +39,7 @@ LOOP_KEYS = ("vehicle/state", "driver/input", "assist/command", "assist/applied"
 
 # --------------------------------------------------------------------------------------------
 # the observer process (runs on a host, prints JSON lines)
-def probe_main(router: str, rig: str) -> int:
+def probe_main(router: str, rig: str, echo: tuple = ()) -> int:
     """Subscribe to the rig; print ``{"seen": key}`` on the first sample of each key,
     ``{"resumed": key, "silent_s": s}`` when a loop key comes back after > 0.3 s of silence;
     answer stdin commands ``rtt N`` (N zenoh get round trips to every clock queryable, ms) and
@@ -65,6 +65,8 @@ def probe_main(router: str, rig: str) -> int:
         with lock:
             prev = last.get(k)
             last[k] = now
+        if k in echo:
+            say({"sample": k, "payload": sample.payload.to_bytes()[:80].decode(errors="replace"), "t": now})
         if prev is None:
             say({"seen": k, "t": now})
         elif k in LOOP_KEYS and now - prev > 0.3:
@@ -209,13 +211,18 @@ def run_lab(workdir: str | Path, repo: str | Path, *, rate: float = 1000.0, clea
         # engaged: the torque applied at the simulator is not zero (the whole loop goes round)
         _wait_log(labsim_log, lambda r: abs(r["assist_torque"]) > 1e-6, 60.0)
         say("loop engaged")
+        lines.send("clock")
+        obs["clock"] = lines.wait(lambda o: "clock" in o, 30.0)["clock"]
         t = time.monotonic()
         time.sleep(clean_s)   # the phase's length (what is measured is in the logs), not a readiness wait
         obs["phases"]["clean"] = (t, time.monotonic())
         t = time.monotonic()
         for h in lab.hosts:
             lab.impair(h, delay_ms, jitter_ms, loss)
-        time.sleep(impaired_s)
+        time.sleep(impaired_s / 2)
+        n = lines.send("rtt 50")
+        obs["rtt_impaired_ms"] = lines.wait(lambda o: "rtt_ms" in o, 30.0, start=n)["rtt_ms"]
+        time.sleep(max(0.0, impaired_s - (time.monotonic() - t)))
         for h in lab.hosts:
             lab.impair(h, 0.0, 0.0, 0.0)
         obs["phases"]["impaired"] = (t, time.monotonic())
@@ -249,11 +256,157 @@ def run_lab(workdir: str | Path, repo: str | Path, *, rate: float = 1000.0, clea
                 ups[h].wait(30)
             except subprocess.TimeoutExpired:
                 os.killpg(ups[h].pid, signal.SIGKILL)
+    obs["mono_to_wall_ns"] = time.time_ns() - time.monotonic_ns()
     obs["labsim_log"] = str(labsim_log)
     obs["labsim_summary"] = json.loads((sim_dir / "labsim.json").read_text()) if (sim_dir / "labsim.json").is_file() else None
     recs = sorted((workdir / "recording" / "recordings").rglob("*.mcap"))
     obs["recording"] = str(recs[-1]) if recs else None
     return obs
+
+
+def _safety_config(repo: Path):
+    from services.adapters.safety import SafetyConfig
+    from services.tomlio import read_toml
+
+    return SafetyConfig.from_mapping(read_toml(repo / "deploy" / "lab" / "simulator.toml", "profile")["safety"])
+
+
+def analyse(obs: dict, repo: str | Path) -> dict:
+    """Figures of a :func:`run_lab` run (times in ms unless named otherwise).
+
+    Returns
+    -------
+    dict with, among others: ``partition_zero_torque_ms`` (control host cut -> torque applied at
+    the simulator 0 and staying 0 until the heal), ``heal_reengage_ms`` (heal -> first non-zero
+    torque), ``reengage_max_rate_nm_s`` (steepest rise over the first 0.3 s after it, against the
+    supervisor's ``ramp_rate``), ``impaired``: per loop topic the messages missing in the recording
+    (by sequence number) against those the recording counted and marked, the switch's dropped
+    frames; ``recording_gap``: the gap markers of the recording-host partition; ``rtt_p99_ms``
+    (round trip of the adapter's latency probe under impairment, the emulated delay subtracted);
+    ``clock``: the hosts' offsets to the recording host at trial start.
+    """
+    import numpy as np
+    from mcap.reader import make_reader
+
+    from schemas import metrics_pb2
+
+    cfg = _safety_config(Path(repo))
+    rows = _read_log(Path(obs["labsim_log"]))
+    t = np.array([r["t_mono"] for r in rows])
+    tq = np.array([r["assist_torque"] for r in rows])
+    res: dict = {"steps": len(rows), "labsim": obs.get("labsim_summary"), "ramp_rate_nm_s": cfg.ramp_rate,
+                 "torque_cap_nm": cfg.torque_cap, "clock": obs.get("clock")}
+    # --- control host partition: torque at the simulator
+    cut, heal = obs["phases"]["control_partition"]
+    inside = (t >= cut) & (t < heal)
+    nz = np.nonzero(inside & (np.abs(tq) > 0.0))[0]
+    last_nz = t[nz[-1]] if len(nz) else cut
+    zero_after = t[(t > last_nz) & inside]
+    res["partition_zero_torque_ms"] = float((zero_after[0] - cut) * 1e3) if len(zero_after) else None
+    res["partition_torque_before_nm"] = float(np.max(np.abs(tq[(t >= cut - 0.1) & (t < cut)]), initial=0.0))
+    res["partition_max_torque_after_cut_nm"] = float(np.max(np.abs(tq[inside]), initial=0.0))
+    after = np.nonzero((t >= heal) & (np.abs(tq) > 0.0))[0]
+    if len(after):
+        k0 = after[0]
+        t_eng = t[k0]
+        res["heal_reengage_ms"] = float((t_eng - heal) * 1e3)
+        res["reengage_first_torque_nm"] = float(abs(tq[k0]))
+        win = (t >= t_eng) & (t <= t_eng + 0.3)
+        a, tw = np.abs(tq[win]), t[win]
+        # envelope: |T(t)| - |T(t_eng)| over (t - t_eng), the steepest rise from the engagement
+        rates = (a[1:] - a[0]) / np.maximum(tw[1:] - tw[0], 1e-3)
+        res["reengage_max_rate_nm_s"] = float(np.max(rates, initial=0.0))
+    else:
+        res["heal_reengage_ms"] = None
+    # --- recording: sequence holes against the recorder's counts and markers
+    to_wall = obs["mono_to_wall_ns"]
+    seqs: dict[str, list[tuple[int, int]]] = {}
+    markers: list[dict] = []
+    meta: dict = {}
+    latency: list[tuple[int, object]] = []
+    with open(obs["recording"], "rb") as f:
+        r = make_reader(f)
+        for _sch, ch, m in r.iter_messages():
+            if ch.topic.endswith("/recorder/gap"):
+                markers.append(json.loads(m.data))
+            elif ch.message_encoding == "protobuf":
+                seqs.setdefault(ch.topic, []).append((m.sequence, m.log_time))
+                if ch.topic.endswith("/metrics/latency"):
+                    latency.append((m.log_time, metrics_pb2.LatencyStats.FromString(m.data)))
+        meta = {md.name: dict(md.metadata) for md in r.iter_metadata()}
+
+    def holes(topic: str, lo_ns: int, hi_ns: int) -> int:
+        s = sorted(seqs.get(topic, []))
+        return int(sum(b[0] - a[0] - 1 for a, b in zip(s, s[1:]) if b[0] > a[0] + 1 and lo_ns <= b[1] < hi_ns))
+
+    def marked(topic: str, lo_ns: int, hi_ns: int) -> int:
+        return int(sum(g["missing"] for g in markers if g["topic"] == topic and lo_ns <= g["first_log_ns_after"] < hi_ns))
+
+    i0, i1 = obs["phases"]["impaired"]
+    lo, hi = int(i0 * 1e9) + to_wall, int(i1 * 1e9) + to_wall + int(2e9)   # late arrivals of the phase
+    res["impaired"] = {
+        "seconds": i1 - i0,
+        "switch_frames_dropped": int(sum(p["dropped_loss"] for p in obs["switch_impaired"].values())),
+        "switch_frames_in": int(sum(p["frames_in"] for p in obs["switch_impaired"].values())),
+        "labsim_steps": int(np.sum((t >= i0) & (t < i1))),
+        "topics": {k.split("/", 2)[2]: {"messages": int(sum(1 for _s, lt in seqs[k] if lo <= lt < hi)),
+                                        "missing": holes(k, lo, hi), "marked": marked(k, lo, hi)}
+                   for k in sorted(seqs) if k.split("/", 2)[2] in LOOP_KEYS},
+    }
+    rc, rh = obs["phases"]["recording_partition"]
+    lo, hi = int(rc * 1e9) + to_wall, int(rh * 1e9) + to_wall + int(30e9)
+    res["recording_gap"] = {
+        "markers": [g for g in markers if lo <= g["first_log_ns_after"] < hi and g["topic"].split("/", 2)[2] in LOOP_KEYS],
+        "missing": {k.split("/", 2)[2]: holes(k, lo, hi) for k in seqs if k.split("/", 2)[2] in LOOP_KEYS},
+    }
+    total_holes = sum(holes(k, 0, 1 << 62) for k in seqs)
+    rec = meta.get("recorder", {})
+    res["recording"] = {"total_missing_by_seq": total_holes, "recorder_gaps": int(rec.get("gaps", -1)),
+                        "gap_markers": int(rec.get("gap_markers", -1)), "markers_missing_sum": int(sum(g["missing"] for g in markers)),
+                        "messages": int(rec.get("messages", -1))}
+    # --- round trip under impairment: the adapter's probe (simulator -> assistance -> simulator)
+    i0w, i1w = int(i0 * 1e9) + to_wall, int(i1 * 1e9) + to_wall
+    lat = [m for lt, m in latency if i0w + int(2e9) <= lt <= i1w + int(0.5e9)]
+    if lat:
+        m = lat[-1]
+        res["rtt_p99_raw_ms"] = float(m.p99_ms) if hasattr(m, "p99_ms") else None
+    res["emulated_rtt_ms"] = 2.0 * obs["delay_ms"]
+    if res.get("rtt_p99_raw_ms") is not None:
+        res["rtt_p99_ms"] = res["rtt_p99_raw_ms"] - res["emulated_rtt_ms"]
+    rq = obs.get("rtt_impaired_ms") or {}
+    res["query_rtt_p99_ms"] = {h: float(np.percentile(v, 99)) - res["emulated_rtt_ms"] for h, v in rq.items()
+                               if h != "recording" and v}
+    return res
+
+
+def put_main(connect: str, mode: str, overrides: list[str], puts: list[str], period: float, count: int) -> int:
+    """Open a session (``mode``, connected to ``connect``, json5 ``KEY=VALUE`` overrides) and put
+    ``KEY=PAYLOAD`` pairs round-robin, ``count`` rounds every ``period`` s; prints ``{"opened": true}``
+    once the session is open (or ``{"error": ...}``) and ``{"done": n}`` at the end."""
+    import zenoh
+
+    from services.bus.config import config_dict, to_zenoh
+
+    cfg = config_dict(mode, connect=connect, gossip=False)
+    conf = to_zenoh(cfg)
+    for item in overrides:
+        k, v = item.split("=", 1)
+        conf.insert_json5(k, v)
+    try:
+        session = zenoh.open(conf)
+    except Exception as exc:   # refused (e.g. a certificate the lab CA did not sign)
+        print(json.dumps({"error": str(exc)[:300]}), flush=True)
+        os._exit(1)
+    print(json.dumps({"opened": True}), flush=True)
+    pairs = [p.split("=", 1) for p in puts]
+    n = 0
+    for i in range(count):
+        for k, v in pairs:
+            session.put(k, f"{v}-{i}".encode())
+            n += 1
+        time.sleep(period)
+    print(json.dumps({"done": n}), flush=True)
+    os._exit(0)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -264,9 +417,19 @@ def main(argv: list[str] | None = None) -> int:
     pr = sub.add_parser("probe")
     pr.add_argument("--router", required=True)
     pr.add_argument("--rig", default=RIG)
+    pr.add_argument("--echo", nargs="*", default=[], help="key suffixes whose every sample is printed")
+    pu = sub.add_parser("put")
+    pu.add_argument("--connect", required=True)
+    pu.add_argument("--mode", default="peer", choices=("peer", "client"))
+    pu.add_argument("--set", action="append", default=[], help="json5 override KEY=VALUE")
+    pu.add_argument("--put", action="append", default=[], help="KEY=PAYLOAD (repeatable)")
+    pu.add_argument("--period", type=float, default=0.02)
+    pu.add_argument("--count", type=int, default=100)
     args = p.parse_args(argv)
     if args.cmd == "probe":
-        return probe_main(args.router, args.rig)
+        return probe_main(args.router, args.rig, tuple(args.echo))
+    if args.cmd == "put":
+        return put_main(args.connect, args.mode, args.set, args.put, args.period, args.count)
     return 2
 
 

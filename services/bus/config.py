@@ -111,7 +111,11 @@ def peer_config(router: str | Sequence[str], *, listen: str | Sequence[str] | No
     """Service peer: gossip on, connects to the router(s), listens on loopback with an OS port."""
     if not _endpoints("router", router):
         raise InputError("router: a peer needs the endpoint of a router to connect to")
-    return config_dict("peer", listen=listen, connect=router, gossip=True, lease_ms=lease_ms)
+    cfg = config_dict("peer", listen=listen, connect=router, gossip=True, lease_ms=lease_ms)
+    # gossip finds the other peers of this host; never a router of another host (a lab's routers
+    # bridge the hosts, deploy/lab/): a peer linked to several routers loses its routes when one goes
+    cfg["scouting/gossip/autoconnect"] = {"peer": ["peer"]}
+    return cfg
 
 
 def client_config(router: str | Sequence[str], *, lease_ms: int | None = None) -> dict[str, Any]:

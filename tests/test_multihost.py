@@ -1,0 +1,99 @@
+"""The lab of three hosts as shipped in deploy/lab/, on Linux network namespaces, with faults.
+
+One run (services.bench.multihost.run_lab, ~40 s): simulator, control and recording host each in a
+namespace with its own router (`ecopilot up --profile deploy/lab/<host>.toml`), labsim on the
+simulator host, joined by an emulated switch (5 ms +- 2 ms delay and 1 % loss per uplink, then a 2 s
+partition of the control host, then of the recording host). The tests below check what the
+processes wrote: labsim's per-step torque log, the MCAP recording, the probe's clock offsets.
+Skips with the reason where namespaces are not permitted.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from services.bench.netlab import namespaces_permitted
+
+REPO = Path(__file__).resolve().parents[1]
+OK, WHY = namespaces_permitted()
+pytestmark = pytest.mark.skipif(not OK, reason=f"network namespaces not permitted here: {WHY}")
+
+
+@pytest.fixture(scope="module")
+def lab_run(tmp_path_factory):
+    from services.bench.multihost import analyse, run_lab
+
+    d = tmp_path_factory.mktemp("multihost")
+    obs = run_lab(d / "hosts", REPO)
+    res = analyse(obs, REPO)
+    (d / "figures.json").write_text(json.dumps(res, indent=1, default=str))
+    print("\nmultihost figures:", json.dumps({k: res.get(k) for k in (
+        "partition_zero_torque_ms", "heal_reengage_ms", "reengage_max_rate_nm_s", "ramp_rate_nm_s",
+        "rtt_p99_ms", "recording")}, default=str))
+    print("impaired:", json.dumps(res["impaired"]))
+    print("recording gap markers:", json.dumps([(g["topic"], g["missing"], round(g["silent_s"], 3))
+                                                for g in res["recording_gap"]["markers"]]))
+    return obs, res
+
+
+def test_profiles_as_shipped_parse_and_name_their_hosts():
+    from services.bus.profile import load_profile
+
+    hosts = {"simulator": "10.10.0.10", "control": "10.10.0.20", "recording": "10.10.0.30"}
+    for name, addr in hosts.items():
+        p = load_profile(REPO / "deploy" / "lab" / f"{name}.toml")
+        assert p.rig == "lab" and p.router.embedded
+        assert f"tcp/{addr}:7447" in p.router.listen and "tcp/127.0.0.1:7447" in p.router.listen
+        assert p.router.config == f"deploy/lab/zenoh-{name}.json5"
+        assert f"clock-{name}" in [s.name for s in p.services]
+    assert "udp-adapter" in [s.name for s in load_profile(REPO / "deploy/lab/simulator.toml").services]
+    assert "assistance" in [s.name for s in load_profile(REPO / "deploy/lab/control.toml").services]
+    assert "recorder" in [s.name for s in load_profile(REPO / "deploy/lab/recording.toml").services]
+
+
+def test_impaired_loop_keeps_running_and_every_lost_message_is_counted(lab_run):
+    obs, res = lab_run
+    imp = res["impaired"]
+    assert imp["switch_frames_dropped"] > 0, "the 1 % loss did not act"
+    # the loop kept running: labsim stepped through the phase and got torques back
+    assert imp["labsim_steps"] >= 0.5 * obs["rate"] * imp["seconds"]
+    for topic, t in imp["topics"].items():
+        assert t["messages"] > 0, topic
+        assert t["missing"] == t["marked"], f"{topic}: {t['missing']} missing by sequence, {t['marked']} marked"
+    rec = res["recording"]
+    assert rec["total_missing_by_seq"] == rec["recorder_gaps"] == rec["markers_missing_sum"]
+
+
+def test_control_partition_zero_torque_within_100ms_then_ramps_in(lab_run):
+    _obs, res = lab_run
+    assert res["partition_torque_before_nm"] > 0.0, "the assistance was not engaged before the cut"
+    assert res["partition_zero_torque_ms"] is not None and res["partition_zero_torque_ms"] <= 100.0
+    assert res["partition_max_torque_after_cut_nm"] <= res["partition_torque_before_nm"] + 1e-9
+    assert res["heal_reengage_ms"] is not None, "no torque after the heal"
+    ramp = res["ramp_rate_nm_s"]
+    assert res["reengage_first_torque_nm"] <= ramp * 0.005
+    assert res["reengage_max_rate_nm_s"] <= 1.5 * ramp, "re-engaged without the ramp"
+
+
+def test_recording_partition_states_the_gap(lab_run):
+    _obs, res = lab_run
+    gap = res["recording_gap"]
+    by_topic: dict[str, int] = {}
+    for g in gap["markers"]:
+        by_topic[g["topic"].split("/", 2)[2]] = by_topic.get(g["topic"].split("/", 2)[2], 0) + g["missing"]
+    assert by_topic.get("vehicle/state", 0) > 0, "no gap marker for the partition"
+    assert any(g["silent_s"] >= 1.0 for g in gap["markers"])
+    for topic, missing in gap["missing"].items():
+        assert by_topic.get(topic, 0) == missing, f"{topic}: {missing} missing, {by_topic.get(topic, 0)} marked"
+
+
+def test_clock_offsets_measured_at_trial_start(lab_run):
+    _obs, res = lab_run
+    clk = res["clock"]
+    assert {"simulator", "control", "recording"} <= set(clk)
+    for host, e in clk.items():   # the namespaces share one clock: the true offset is 0
+        assert e["samples"] >= 1
+        assert abs(e["offset_ns"]) <= e["error_ns"] + 0.5e6, (host, e)
