@@ -97,3 +97,27 @@ def test_clock_offsets_measured_at_trial_start(lab_run):
     for host, e in clk.items():   # the namespaces share one clock: the true offset is 0
         assert e["samples"] >= 1
         assert abs(e["offset_ns"]) <= e["error_ns"] + 0.5e6, (host, e)
+
+
+def test_lockstep_loop_across_hosts_reproduces_cosim_under_delay_and_loss(tmp_path):
+    """vehicle (simulator host), driver and assistance (control host), recorder (recording host),
+    every uplink 5 ms +- 2 ms and 1 % loss: the lockstep run equals simulate(cosim) to 1e-9."""
+    import numpy as np
+
+    from services.bench.multihost import run_lockstep
+    from services.metrics.recording import loop_signals
+    from services.simulation import simulate
+
+    out = run_lockstep(tmp_path, REPO)
+    assert out["recorder_exit"] == 0
+    assert sum(p["dropped_loss"] for p in out["switch"].values()) > 0, "the loss did not act"
+    run = out["run"]
+    n = run.steps()
+    sim = simulate(run.scenario())
+    rec = loop_signals(out["recording"])
+    assert rec["step"].size == n and rec["step"][-1] == n - 1
+    for name in ("lateral_offset_cg", "driver_torque", "assist_torque"):
+        err = float(np.max(np.abs(rec[name] - sim[name])))
+        assert err <= 1e-9, (name, err)
+    assert np.max(np.abs(sim["assist_torque"])) > 0.01
+    print(f"\nlockstep across hosts: {n} steps in {out['wall_s']:.2f} s under 5 +- 2 ms, 1 % loss")

@@ -27,6 +27,8 @@ PARTS = (
     ("services.runtime.bench", "bench_lockstep", ("lockstep_steps_per_s",)),
     ("services.recorder.bench", "bench_recorder", ("recorder_msgs_per_s", "recorder_lost", "mcap_read_msgs_per_s")),
     ("services.bench.faults", "bench_faults", ("fault_recorder_kill_lost_ms", "fault_assist_kill_fade_ms")),
+    ("services.bench.soak", "bench_soak", ("soak_rss_growth_pct", "soak_lost")),
+    ("services.bench.soak", "bench_multihost", ("multihost_partition_zero_torque_ms", "multihost_rtt_p99_ms")),
 )
 
 
@@ -84,6 +86,12 @@ def _run(args: argparse.Namespace) -> int:
     if args.rt_priority:
         # the loop benchmarks start vehicle, driver, assistance and the ping-pong floor with SCHED_FIFO
         os.environ["ECOPILOT_BENCH_RT_PRIORITY"] = str(int(args.rt_priority))
+    if args.soak is not None:
+        if not args.soak > 0:
+            from ..errors import InputError
+
+            raise InputError(f"--soak: {args.soak!r} must be > 0 minutes")
+        os.environ["ECOPILOT_BENCH_SOAK_MINUTES"] = str(float(args.soak))
     t0 = time.perf_counter()
     results = run_parts(args.quick, args.only)
     results["rt_priority"] = int(args.rt_priority or 0)
@@ -107,4 +115,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rt-priority", type=int, default=0,
                    help="SCHED_FIFO priority for the loop processes and their floor (0: default scheduling); "
                         "refused priorities are reported, never fatal")
+    p.add_argument("--soak", type=float, default=None, metavar="MINUTES",
+                   help="length of the soak part (1 kHz lab loop with recorder, metrics, live view; "
+                        "default 1 minute, 0.5 with --quick)")
     p.set_defaults(func=_run)

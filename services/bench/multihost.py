@@ -264,6 +264,59 @@ def run_lab(workdir: str | Path, repo: str | Path, *, rate: float = 1000.0, clea
     return obs
 
 
+def run_lockstep(workdir: str | Path, repo: str | Path, run=None, *, delay_ms: float = 5.0, jitter_ms: float = 2.0,
+                 loss: float = 0.01, seed: int = 1, timeout: float = 120.0) -> dict:
+    """The lockstep loop across the three hosts, every uplink impaired.
+
+    Routers from ``deploy/lab/zenoh-<host>.json5`` as shipped; the vehicle on the simulator host,
+    driver and assistance on the control host, the recorder on the recording host. Returns
+    ``{"recording": path, "run": RunProfile, "wall_s": s}`` once the recorder has written the
+    vehicle's STOP_TRIAL (the whole run is in the file).
+    """
+    from services.runtime.profile import RunProfile
+
+    workdir, repo = Path(workdir), Path(repo).resolve()
+    run = run or RunProfile(rig=RIG, duration=3.0, law="shared", torque_cap=0.04, torque_slew=0.5, remnant_rms=0.3,
+                            seed=7, delay="exact", wait_for=("driver", "assistance", "recorder"))
+    env = {"PYTHONPATH": str(repo)}
+    py = sys.executable
+    with NetLab(seed=seed) as lab:
+        dirs = {}
+        for h, prof in PROFILES.items():
+            d = dirs[h] = workdir / prof
+            d.mkdir(parents=True)
+            (d / "deploy").symlink_to(repo / "deploy")
+            (d / "run.toml").write_text(run.to_toml())
+            p = lab.spawn(h, [py, "-m", "services.bus.router", "--config", f"deploy/lab/zenoh-{prof}.json5",
+                              "--rig", RIG], cwd=d, log=d / "router.log", env=env)
+            _wait_file_line(d / "router.log", "ecopilot-router ready", 30.0, p)
+        for h in lab.hosts:
+            lab.impair(h, delay_ms, jitter_ms, loss)
+        rec_path = dirs["rec"] / "lockstep.mcap"
+        node = [py, "-m", "{mod}", "--rig", RIG, "--router", "tcp/127.0.0.1:7447"]
+        rec = lab.spawn("rec", [a.replace("{mod}", "services.recorder.node") for a in node]
+                        + ["--path", str(rec_path), "--flush-ms", "20"], cwd=dirs["rec"], log=dirs["rec"] / "recorder.log",
+                        env=env)
+        _wait_file_line(dirs["rec"] / "recorder.log", "ecopilot-recorder ready", 30.0, rec)
+        procs = {}
+        for h, svc in (("ctl", "assistance"), ("ctl", "driver"), ("sim", "vehicle")):
+            procs[svc] = lab.spawn(h, [a.replace("{mod}", f"services.{svc}.node") for a in node]
+                                   + ["--profile", "run.toml"], cwd=dirs[h], log=dirs[h] / f"{svc}.log", env=env)
+        t0 = time.monotonic()
+        _wait_file_line(dirs["rec"] / "recorder.log", "command=STOP_TRIAL", timeout, rec)
+        wall = time.monotonic() - t0
+        for p in list(procs.values()) + [rec]:
+            p.send_signal(signal.SIGTERM)
+        for p in list(procs.values()) + [rec]:
+            try:
+                p.wait(20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        switch = lab.stats()
+    return {"recording": str(rec_path), "run": run, "wall_s": wall, "switch": switch,
+            "recorder_exit": rec.returncode}
+
+
 def _safety_config(repo: Path):
     from services.adapters.safety import SafetyConfig
     from services.tomlio import read_toml
