@@ -127,6 +127,19 @@ def measure_offsets(session, rig: str, hosts: list[str] | None = None, rounds: i
     return {h: best_offset(h, e) for h, e in exch.items()}
 
 
+def offsets_metadata(estimates: dict[str, OffsetEstimate], reference: str, measured_ns: int | None = None) -> dict:
+    """The offsets as an MCAP metadata record (string values), e.g. ``clock_offsets`` of a trial.
+
+    Keys: ``reference_host`` (the measuring host, whose clock ``log_time`` is on), ``measured_ns``,
+    and per host ``<host>_offset_ns``, ``<host>_error_ns``, ``<host>_delay_ns``, ``<host>_samples``.
+    """
+    meta = {"reference_host": reference, "measured_ns": str(measured_ns if measured_ns is not None else time.time_ns())}
+    for h, e in sorted(estimates.items()):
+        meta.update({f"{h}_offset_ns": f"{e.offset_ns:.0f}", f"{h}_error_ns": f"{e.error_ns:.0f}",
+                     f"{h}_delay_ns": f"{e.delay_ns:.0f}", f"{h}_samples": str(e.samples)})
+    return meta
+
+
 def main(argv: list[str] | None = None) -> int:
     import argparse
 
