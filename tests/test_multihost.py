@@ -73,6 +73,9 @@ def test_control_partition_zero_torque_within_100ms_then_ramps_in(lab_run):
     assert res["partition_zero_torque_ms"] is not None and res["partition_zero_torque_ms"] <= 100.0
     assert res["partition_max_torque_after_cut_nm"] <= res["partition_torque_before_nm"] + 1e-9
     assert res["heal_reengage_ms"] is not None, "no torque after the heal"
+    # links back within ~1 s of the heal (without wait_before_close in deploy/lab/zenoh-*.json5 the
+    # simulator's router blocked for zenoh's default 5 s on the dead link: 6.8 s here)
+    assert res["heal_reengage_ms"] <= 3000.0
     ramp = res["ramp_rate_nm_s"]
     assert res["reengage_first_torque_nm"] <= ramp * 0.005
     assert res["reengage_max_rate_nm_s"] <= 1.5 * ramp, "re-engaged without the ramp"
@@ -86,6 +89,8 @@ def test_recording_partition_states_the_gap(lab_run):
         by_topic[g["topic"].split("/", 2)[2]] = by_topic.get(g["topic"].split("/", 2)[2], 0) + g["missing"]
     assert by_topic.get("vehicle/state", 0) > 0, "no gap marker for the partition"
     assert any(g["silent_s"] >= 1.0 for g in gap["markers"])
+    # the partition (2 s) plus the reconnection, not a router stalled on the dead link
+    assert max(g["silent_s"] for g in gap["markers"]) <= _obs["partition_s"] + 3.0
     for topic, missing in gap["missing"].items():
         assert by_topic.get(topic, 0) == missing, f"{topic}: {missing} missing, {by_topic.get(topic, 0)} marked"
 
