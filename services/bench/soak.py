@@ -198,5 +198,8 @@ def bench_multihost(quick: bool = False) -> dict:
         "multihost_impaired_marked": int(sum(t["marked"] for t in imp.values())),
         "multihost_switch_frames_dropped": res["impaired"]["switch_frames_dropped"],
         "multihost_recording_gap_markers": len(res["recording_gap"]["markers"]),
+        "multihost_recording_gap_max_silent_s": max((g["silent_s"] for g in res["recording_gap"]["markers"]), default=None),
+        "multihost_reengage_max_rate_nm_s": res.get("reengage_max_rate_nm_s"),
+        "multihost_ramp_rate_nm_s": res["ramp_rate_nm_s"],
         "multihost_clock_offsets_ns": {h: e["offset_ns"] for h, e in (res.get("clock") or {}).items()},
     }
