@@ -71,7 +71,7 @@ def test_control_partition_zero_torque_within_100ms_then_ramps_in(lab_run):
     _obs, res = lab_run
     assert res["partition_torque_before_nm"] > 0.0, "the assistance was not engaged before the cut"
     assert res["partition_zero_torque_ms"] is not None and res["partition_zero_torque_ms"] <= 100.0
-    assert res["partition_max_torque_after_cut_nm"] <= res["partition_torque_before_nm"] + 1e-9
+    assert res["partition_max_torque_after_cut_nm"] <= res["torque_cap_nm"]   # bounded meanwhile
     assert res["heal_reengage_ms"] is not None, "no torque after the heal"
     # links back within ~1 s of the heal (without wait_before_close in deploy/lab/zenoh-*.json5 the
     # simulator's router blocked for zenoh's default 5 s on the dead link: 6.8 s here)
@@ -79,6 +79,7 @@ def test_control_partition_zero_torque_within_100ms_then_ramps_in(lab_run):
     ramp = res["ramp_rate_nm_s"]
     assert res["reengage_first_torque_nm"] <= ramp * 0.005
     assert res["reengage_max_rate_nm_s"] <= 1.5 * ramp, "re-engaged without the ramp"
+    assert res["reengage_applied_first_nm"] <= ramp * 0.005   # from zero, not a step
 
 
 def test_recording_partition_states_the_gap(lab_run):

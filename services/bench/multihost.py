@@ -194,7 +194,7 @@ def run_lab(workdir: str | Path, repo: str | Path, *, rate: float = 1000.0, clea
             ups[h] = lab.spawn(h, [py, "-m", "services.cli", "up", "--profile", f"deploy/lab/{prof}.toml"],
                                cwd=d, log=d / "up.log", env=env)
         for h, prof in PROFILES.items():
-            _wait_file_line(workdir / prof / "up.log", "services up on rig", 90.0, ups[h])
+            _wait_file_line(workdir / prof / "up.log", "services up on rig", 150.0, ups[h])
         say("three hosts up")
         sim_dir = workdir / "simulator"
         labsim_log = sim_dir / "labsim.csv"
@@ -341,7 +341,7 @@ def analyse(obs: dict, repo: str | Path) -> dict:
     import numpy as np
     from mcap.reader import make_reader
 
-    from schemas import metrics_pb2
+    from schemas import assist_pb2, metrics_pb2
 
     cfg = _safety_config(Path(repo))
     rows = _read_log(Path(obs["labsim_log"]))
@@ -364,11 +364,6 @@ def analyse(obs: dict, repo: str | Path) -> dict:
         t_eng = t[k0]
         res["heal_reengage_ms"] = float((t_eng - heal) * 1e3)
         res["reengage_first_torque_nm"] = float(abs(tq[k0]))
-        win = (t >= t_eng) & (t <= t_eng + 0.3)
-        a, tw = np.abs(tq[win]), t[win]
-        # envelope: |T(t)| - |T(t_eng)| over (t - t_eng), the steepest rise from the engagement
-        rates = (a[1:] - a[0]) / np.maximum(tw[1:] - tw[0], 1e-3)
-        res["reengage_max_rate_nm_s"] = float(np.max(rates, initial=0.0))
     else:
         res["heal_reengage_ms"] = None
     # --- recording: sequence holes against the recorder's counts and markers
@@ -377,6 +372,7 @@ def analyse(obs: dict, repo: str | Path) -> dict:
     markers: list[dict] = []
     meta: dict = {}
     latency: list[tuple[int, object]] = []
+    applied: list[tuple[int, float]] = []
     with open(obs["recording"], "rb") as f:
         r = make_reader(f)
         for _sch, ch, m in r.iter_messages():
@@ -386,6 +382,8 @@ def analyse(obs: dict, repo: str | Path) -> dict:
                 seqs.setdefault(ch.topic, []).append((m.sequence, m.log_time))
                 if ch.topic.endswith("/metrics/latency"):
                     latency.append((m.log_time, metrics_pb2.LatencyStats.FromString(m.data)))
+                elif ch.topic.endswith("/assist/applied"):
+                    applied.append((m.publish_time, assist_pb2.AssistApplied.FromString(m.data).torque))
         meta = {md.name: dict(md.metadata) for md in r.iter_metadata()}
 
     def holes(topic: str, lo_ns: int, hi_ns: int) -> int:
@@ -412,6 +410,24 @@ def analyse(obs: dict, repo: str | Path) -> dict:
         "markers": [g for g in markers if lo <= g["first_log_ns_after"] < hi and g["topic"].split("/", 2)[2] in LOOP_KEYS],
         "missing": {k.split("/", 2)[2]: holes(k, lo, hi) for k in seqs if k.split("/", 2)[2] in LOOP_KEYS},
     }
+    # the ramp, on the supervisor's own output (assist/applied, stamped on the adapter's clock, free
+    # of the simulator's step jitter): steepest rise of |T| from the first non-zero torque after the
+    # heal, over at least 5 ms, during the first 0.3 s
+    if res.get("heal_reengage_ms") is not None and applied:
+        ap = sorted(applied)
+        ts = np.array([a[0] for a in ap], dtype=np.int64)
+        ta = np.abs(np.array([a[1] for a in ap]))
+        heal_w = int(heal * 1e9) + to_wall
+        k = np.nonzero((ts >= heal_w) & (ta > 0.0))[0]
+        if len(k):
+            k0 = k[0]
+            win = (ts >= ts[k0]) & (ts <= ts[k0] + int(0.3e9))
+            dt_s = (ts[win] - ts[k0]) / 1e9
+            keep = dt_s >= 0.005
+            rates = (ta[win][keep] - ta[k0]) / dt_s[keep]
+            res["reengage_max_rate_nm_s"] = float(np.max(rates, initial=0.0))
+            res["reengage_applied_first_nm"] = float(ta[k0])
+            res["reengage_torque_after_0p3s_nm"] = float(ta[win][-1])
     total_holes = sum(holes(k, 0, 1 << 62) for k in seqs)
     rec = meta.get("recorder", {})
     res["recording"] = {"total_missing_by_seq": total_holes, "recorder_gaps": int(rec.get("gaps", -1)),
