@@ -189,24 +189,26 @@ def test_rec_info_rates_gaps_drops_trials_safety(finished, capsys):
     assert vs["receive_rate_hz"] == pytest.approx(196 / 1.99)
     assert vs["drop_ratio"] == pytest.approx(3 / 200)
     assert dr["messages"] == 98 and dr["gaps"] == 2 and dr["rate_hz"] == pytest.approx(50.0)
-    assert rep["gaps_total"] == 5 and rep["messages"] == 303
+    # each gap is also stated where it happened: one marker message per gap on recorder/gap
+    markers = rep["topics"][_key("recorder/gap")]["messages"]
+    assert rep["gaps_total"] == 5 and markers == 2 and rep["messages"] == 303 + markers
     assert rep["duration_s"] == pytest.approx(1.99)    # first receive at 1 ms, last at 1991 ms
     assert [m["command"] for m in rep["trial_markers"]] == ["START_TRIAL", "STOP_TRIAL"]
     (trial,) = rep["trials"]
     assert trial["trial"] == 4 and trial["stopped"] and trial["duration_s"] == pytest.approx(1.0)
     assert rep["safety_events"]["by_kind"] == {"STALE_INPUT": 1, "TORQUE_LIMIT": 1}
-    # drop counters: the last report of each health/latency topic; no drop field in ServiceHealth -> None
+    # drop counters: the last report of each health/latency topic (ServiceHealth.dropped: 0 here)
     health = rep["drop_counters"][_key("health/udp-adapter")]
-    assert health["sequence_gaps"] == 7 and health["dropped"] is None
+    assert health["sequence_gaps"] == 7 and health["dropped"] == 0
     assert rep["drop_counters"][_key("metrics/latency")]["lost"] == 5
-    assert rep["torn"] is False and rep["metadata"] == ["session", "recorder"]
+    assert rep["torn"] is False and rep["metadata"] == ["session", "gap_1", "gap_2", "recorder"]
     assert [a["name"] for a in rep["attachments"]] == ["profile.toml"]
     # the CLI: text and --json
     assert cli_main(["rec", "info", str(finished), "--json", "-"]) == 0
     assert json.loads(capsys.readouterr().out) == json.loads(json.dumps(rep))
     assert cli_main(["rec", "info", str(finished)]) == 0
     text = capsys.readouterr().out
-    assert "trial 4 P07/shared: 1.000 s, stopped" in text and "dropped=null" in text and "lost=5" in text
+    assert "trial 4 P07/shared: 1.000 s, stopped" in text and "dropped=0" in text and "lost=5" in text
 
 
 def test_rec_info_reads_a_drop_field_when_the_schema_has_one(monkeypatch):
@@ -214,11 +216,13 @@ def test_rec_info_reads_a_drop_field_when_the_schema_has_one(monkeypatch):
     from services.recorder import tools
 
     h = health_pb2.ServiceHealth(service="udp-adapter", sequence_gaps=2)
-    assert tools._drop_counters(h, "udp-adapter", 0.0)["dropped"] is None
+    assert tools._drop_counters(h, "udp-adapter", 0.0)["dropped"] == 0
+    assert tools._drop_counters(metrics_pb2.MetricsLive(), "x", 0.0).get("dropped") is None  # no such field
     lat = metrics_pb2.LatencyStats(lost=9)
     assert tools._drop_counters(lat, "udp-adapter", 0.0)["lost"] == 9
     names = [fd.name for fd in health_pb2.ServiceHealth.DESCRIPTOR.fields if tools.DROP_FIELD.search(fd.name)]
-    for n in names:   # present once the adapter helper's field lands: reported by value, not None
+    assert "dropped" in names
+    for n in names:   # every drop-like field is reported by value
         setattr(h, n, 11)
         assert tools._drop_counters(h, "udp-adapter", 0.0)[n] == 11
 
