@@ -1,0 +1,308 @@
+"""The lab path end to end, in real time, as a lab runs it (issue 11).
+
+``ecopilot up --profile deploy/lab.toml`` (router, rig recorder, metrics, live view, assistance live,
+UDP adapter: the shipped profile, only ports, folders and rate changed), the simulator stand-in
+``ecopilot labsim`` driving the LIVIC road with virtual participant P01, and ``ecopilot session
+--next`` for the example plan, non-interactively. What a study needs from it:
+
+* the manual trial's torque at the simulator (labsim's own log) is exactly 0.000 N m for every sample;
+* P_m (from the recordings, ``ecopilot metrics``) rises with the sharing level 25 < 50 < 75;
+* every recording re-identifies with ``ecopilot identify FILE --trial --order 4``: FIT >= 85 % on the
+  driver torque; the manual trial's poles within 10 % of the same participant identified from an
+  in-process (lockstep) run of the same simulator core;
+* at 1 kHz: zero uncounted drops (published + counted dropped == sent by the simulator), identify
+  succeeds, and Ctrl-C to the session's process group leaves STOP_TRIAL in the file.
+
+Readiness comes from the other processes (launcher's "services up", the simulator's datagrams
+answered, files written), never from fixed sleeps.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+LIVIC = REPO.parent / "shared" / "data" / "tracks" / "livic_satory.csv"
+PARTICIPANT = REPO / "deploy" / "participants" / "P01.toml"
+SPEED = 18.0
+
+pytestmark = [pytest.mark.slow, pytest.mark.shared,
+              pytest.mark.skipif(not LIVIC.exists(), reason=f"{LIVIC} absent (../shared not beside the repo)")]
+
+
+def _env():
+    return {**os.environ, "PYTHONPATH": str(REPO)}
+
+
+def _free_port(kind=socket.SOCK_STREAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as so:
+        so.bind(("127.0.0.1", 0))
+        return so.getsockname()[1]
+
+
+def _wait(pred, timeout, what):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        v = pred()
+        if v:
+            return v
+        time.sleep(0.05)
+    raise AssertionError(f"{what}: not within {timeout} s")
+
+
+class Lines:
+    """A process's text stream read by a thread; ``wait(pattern)`` returns the first matching line."""
+
+    def __init__(self, stream):
+        self.lines: list[str] = []
+        self._t = threading.Thread(target=self._read, args=(stream,), daemon=True)
+        self._t.start()
+
+    def _read(self, stream):
+        for line in stream:
+            self.lines.append(line)
+
+    def wait(self, pattern: str, timeout: float, proc=None) -> str:
+        rx = re.compile(pattern)
+
+        def found():
+            if proc is not None and proc.poll() is not None and not any(rx.search(x) for x in self.lines):
+                raise AssertionError(f"exited {proc.returncode} before {pattern!r}:\n" + "".join(self.lines[-40:]))
+            return next((x for x in list(self.lines) if rx.search(x)), None)
+
+        return _wait(found, timeout, f"{pattern!r} in\n" + "".join(self.lines[-40:]))
+
+    def text(self) -> str:
+        return "".join(self.lines)
+
+
+def lab_profile(tmp: Path, rate: float) -> tuple[Path, int]:
+    """deploy/lab.toml with this run's ports, folders and rate; everything else as shipped."""
+    text = (REPO / "deploy" / "lab.toml").read_text()
+    port, udp, ws = _free_port(), _free_port(socket.SOCK_DGRAM), _free_port()
+    subs = [
+        ('rig = "lab"', 'rig = "e2e"'),
+        ('log_dir = "out/logs"', f'log_dir = "{tmp / "logs"}"'),
+        ('listen = ["tcp/127.0.0.1:7447"]', f'listen = ["tcp/127.0.0.1:{port}"]'),
+        ('"--out", "recordings/lab"', f'"--out", "{tmp / "rig"}"'),
+        ('"--port", "8765"', f'"--port", "{ws}"'),
+        ("dt = 0.001", f"dt = {1.0 / rate!r}"),
+        ("rate = 1000.0 ", f"rate = {rate!r} "),
+        ('udp_listen = "127.0.0.1:8192"', f'udp_listen = "127.0.0.1:{udp}"'),
+        ('channel_map = "deploy/udp_channels.toml"', f'channel_map = "{REPO / "deploy" / "udp_channels.toml"}"'),
+        ('plan = "deploy/plans/example.toml"', f'plan = "{REPO / "deploy" / "plans" / "example.toml"}"'),
+        ('out = "recordings"', f'out = "{tmp / "rec"}"'),
+    ]
+    for a, b in subs:
+        assert a in text, f"deploy/lab.toml no longer has {a!r}: update this test's substitutions"
+        text = text.replace(a, b, 1)
+    p = tmp / "lab.toml"
+    p.write_text(text)
+    return p, udp
+
+
+class Rig:
+    """``ecopilot up`` on the lab profile plus labsim, started and stopped by the test."""
+
+    def __init__(self, tmp: Path, rate: float):
+        self.tmp, self.rate = tmp, rate
+        self.profile, self.udp = lab_profile(tmp, rate)
+        self.log = tmp / "labsim.csv"
+        self.summary = tmp / "labsim.json"
+        self.up = self.sim = None
+
+    def __enter__(self):
+        self.up = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--profile", str(self.profile)],
+                                   stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, cwd=REPO,
+                                   env=_env(), start_new_session=True)
+        self.up_lines = Lines(self.up.stderr)
+        self.up_lines.wait(r"services up", 180, self.up)
+        self.sim = subprocess.Popen(
+            [sys.executable, "-m", "services.cli", "labsim", "--adapter", f"127.0.0.1:{self.udp}",
+             "--track", str(LIVIC), "--speed", str(SPEED), "--rate", str(self.rate), "--participant",
+             str(PARTICIPANT), "--log", str(self.log), "--summary", str(self.summary)],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO, env=_env(),
+            start_new_session=True)
+        self.sim_lines = Lines(self.sim.stdout)
+        self.sim_lines.wait(r"labsim ready", 60, self.sim)
+        # the adapter answers the simulator (the assistance at rest commands exactly zero)
+        _wait(lambda: any(0.0 <= float(r["rx_age"]) < 0.05 for r in self.rows()[-50:]),
+              60, "torque datagrams from the adapter at the simulator")
+        return self
+
+    def rows(self) -> list[dict]:
+        if not self.log.exists():
+            return []
+        with open(self.log, newline="") as f:
+            rows = list(csv.DictReader(f))
+        return rows[:-1]  # the last line may be half written
+
+    def session(self, participant: str, duration: float, **kw) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "services.cli", "session", "--participant", participant,
+                               "--next", "--profile", str(self.profile), "--duration", str(duration)],
+                              capture_output=True, text=True, timeout=duration + 180, cwd=REPO, env=_env(),
+                              stdin=subprocess.DEVNULL, **kw)
+
+    def __exit__(self, *exc):
+        for p in (self.sim, self.up):
+            if p is not None and p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+                try:
+                    p.wait(30)
+                except subprocess.TimeoutExpired:
+                    os.killpg(p.pid, signal.SIGKILL)
+                    p.wait()
+        return False
+
+
+def _progress(tmp: Path, participant: str) -> dict:
+    (p,) = (tmp / "rec").glob(f"{participant}_*progress.json")
+    return json.loads(p.read_text())
+
+
+def _cli_json(args: list[str], out: Path, ok=(0,)) -> dict:
+    r = subprocess.run([sys.executable, "-m", "services.cli", *args, "--json", str(out)], capture_output=True,
+                       text=True, timeout=600, cwd=REPO, env=_env())
+    assert r.returncode in ok, f"{args}: rc {r.returncode}\n{r.stdout}\n{r.stderr}"
+    return json.loads(out.read_text())
+
+
+def _identify(path: Path, out: Path, ok=(0,)) -> dict:
+    return _cli_json(["identify", str(path), "--trial", "--order", "4", "--quiet"], out, ok=ok)
+
+
+def _reference_poles(rate: float, duration: float) -> np.ndarray:
+    """P01 on LIVIC identified from labsim's own core run in lockstep (no clock, no bus)."""
+    from services.identification.dataset import from_arrays
+    from services.identification.oe import identify_dataset
+    from services.labsim.core import LabSimCore, Participant, run_offline
+    from services.road.tracks import load_track
+
+    core = LabSimCore(load_track(LIVIC), speed=SPEED, dt=1.0 / rate, participant=Participant.from_toml(PARTICIPANT))
+    n = int(duration * rate)
+    a = run_offline(core, n)
+    outs = {k: a[k] for k in ("driver_torque", "slip_angle", "yaw_rate", "heading_error", "lateral_offset",
+                              "steering_angle")}
+    ds = from_arrays(a["t"], a["curvature"], outs)
+    return np.sort_complex(identify_dataset(ds, order=4).poles)
+
+
+def _poles(doc: dict) -> np.ndarray:
+    return np.sort_complex(np.array([complex(*p) if isinstance(p, list) else complex(p) for p in doc["poles"]]))
+
+
+def _trial_torques(rows: list[dict], t_a: float, t_b: float) -> list[float]:
+    return [float(r["assist_torque"]) for r in rows if t_a <= float(r["t_mono"]) <= t_b]
+
+
+def test_example_plan_in_real_time_conditions_apply_and_every_trial_reidentifies(tmp_path):
+    trial_s = 45.0
+    with Rig(tmp_path, rate=100.0) as rig:
+        # practice trials first (the plan's), then the four conditions in P01's counterbalanced order
+        windows = {}
+        for i in range(6):
+            t_a = time.monotonic()
+            r = rig.session("P01", duration=trial_s if i >= 2 else 5.0)   # the two practice trials short
+            t_b = time.monotonic()
+            assert r.returncode == 0, r.stdout + r.stderr
+            trial = _progress(tmp_path, "P01")["trials"][-1]
+            windows[trial["trial"]] = (trial, t_a, t_b, r.stdout)
+        rows = rig.rows()
+    prog = _progress(tmp_path, "P01")
+    done = [(e["condition"], e["status"]) for e in prog["trials"]]
+    conditions = [c for c, _ in done]
+    assert sorted(set(conditions) - {"manual"}) == ["shared25", "shared50", "shared75"], done
+    assert all(s == "done" for _, s in done), done
+
+    # the torque at the simulator: exactly zero in every manual trial (practice included), bounded always
+    for trial, t_a, t_b, out in windows.values():
+        tq = _trial_torques(rows, t_a, t_b)
+        assert len(tq) > 0.8 * 100 * (5.0 if trial["practice"] else trial_s), (trial, len(tq))
+        if trial["condition"] == "manual":
+            assert all(x == 0.0 for x in tq), (trial, max(map(abs, tq)))
+        else:
+            assert max(map(abs, tq)) > 0.05, trial
+    assert all(abs(float(r["assist_torque"])) <= 3.0 for r in rows)
+
+    # sharing indicators from the recordings, and re-identification of every recording
+    ref = _reference_poles(100.0, 180.0)
+    pm, report, fits, pole_err = {}, {}, {}, None
+    for trial, *_ in windows.values():
+        if trial["practice"]:
+            continue
+        path = Path(trial["path"])
+        m = _cli_json(["metrics", str(path)], tmp_path / f"m{trial['trial']}.json")
+        ident = _identify(path, tmp_path / f"i{trial['trial']}.json", ok=(0, 3))
+        fit = ident["outputs"]["driver_torque"]["fit_percent"] if not ident.get("refused") else None
+        fits[trial["trial"]] = fit
+        report[trial["trial"]] = {"condition": trial["condition"], "fit_driver_torque": fit,
+                                  "P_m": m["indicators"].get("P_m"), "refused": ident.get("reasons")}
+        if trial["condition"].startswith("shared"):
+            pm[trial["condition"]] = m["indicators"]["P_m"]
+        if trial["condition"] == "manual" and fit is not None:   # the plan's manual condition
+            poles = _poles(ident)
+            pole_err = np.abs(poles - ref) / np.abs(ref)
+            report["manual_pole_errors_pct"] = [round(100 * e, 1) for e in pole_err]
+    print("\n", json.dumps(report, indent=1, default=str))
+    assert all(f is not None and f >= 85.0 for f in fits.values()), report
+    assert pole_err is not None and np.all(pole_err <= 0.10), report
+    assert pm["shared25"] < pm["shared50"] < pm["shared75"], pm
+
+
+def test_one_khz_trial_no_uncounted_drop_identifies_and_ctrl_c_keeps_stop_trial(tmp_path):
+    from services.recorder.reader import iter_messages
+
+    with Rig(tmp_path, rate=1000.0) as rig:
+        for _ in range(2):   # the plan's two practice trials, short
+            assert rig.session("P02", duration=2.0).returncode == 0
+        proc = subprocess.Popen([sys.executable, "-m", "services.cli", "session", "--participant", "P02", "--next",
+                                 "--profile", str(rig.profile), "--duration", "120"], stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, text=True, cwd=REPO, env=_env(),
+                                stdin=subprocess.DEVNULL, start_new_session=True)
+        lines = Lines(proc.stdout)
+        lines.wait(r"condition \S+, assistance", 120, proc)
+        n0 = len(rig.rows())
+        _wait(lambda: len(rig.rows()) > n0 + 40_000, 200, "40 s of the trial at the simulator")
+        os.killpg(proc.pid, signal.SIGINT)          # the terminal's Ctrl-C: every process of the group
+        rc = proc.wait(60)
+        assert rc == 128 + signal.SIGINT, lines.text()
+        assert "STOP_TRIAL recorded" in lines.text(), lines.text()
+    summary = json.loads(rig.summary.read_text())
+    trial = _progress(tmp_path, "P02")["trials"][-1]
+    assert trial["status"] == "interrupted", trial
+    path = Path(trial["path"])
+    cmds = [r.message.command for r in iter_messages(path) if r.topic.endswith("session/control")]
+    from schemas import session_pb2
+
+    assert session_pb2.SessionControl.STOP_TRIAL in cmds, cmds
+    # every datagram the simulator sent was published or counted dropped (adapter health, recorded)
+    info = _cli_json(["rec", "info", str(path)], tmp_path / "info.json")
+    ident = _identify(path, tmp_path / "ident.json")
+    fit = ident["outputs"]["driver_torque"]["fit_percent"]
+    print(f"\n1 kHz: labsim sent {summary.get('sent')}, late {summary.get('late_steps')}; "
+          f"drop counters {info.get('drop_counters')}; FIT driver torque {fit:.1f} %")
+    assert fit >= 85.0
+    # the rig recorder (started before the simulator, stopped last) holds every published driver
+    # input and the adapter's last health, whose ``dropped`` counts what was not published
+    (rig_file,) = (tmp_path / "rig").rglob("*.mcap")
+    published, dropped = 0, None
+    for r in iter_messages(rig_file):
+        if r.topic.endswith("driver/input"):
+            published += 1
+        elif r.topic.endswith("health/udp-adapter"):
+            dropped = r.message.dropped
+    print(f"1 kHz rig recording: published {published} + dropped {dropped} vs sent {summary['sent']}")
+    assert dropped is not None and published + dropped == summary["sent"], (published, dropped, summary)
