@@ -141,6 +141,11 @@ def refresh_bench_rt(shared: Path) -> dict:
     return _stamp("ecopilot bench --rt-priority 20 --only bench_loop bench_lockstep --json out/bench_rt.json", data, load)
 
 
+def refresh_bench_faults(shared: Path) -> dict:
+    load = _load()
+    return _stamp("ecopilot bench --only bench_faults --json out/bench_faults.json", _bench("--only", "bench_faults"), load)
+
+
 def refresh_demo(shared: Path) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         _cli("demo", "--out", tmp)
@@ -158,6 +163,7 @@ PARTS: dict[str, tuple[str, Callable[[Path], dict], str]] = {
     "assistance": ("assistance_compare.json", refresh_assistance, "3-5 min"),
     "bench": ("bench.json", refresh_bench, "6-10 min"),
     "bench_rt": ("bench_rt.json", refresh_bench_rt, "2-3 min"),
+    "bench_faults": ("bench_faults.json", refresh_bench_faults, "3-5 min"),
     "demo": ("demo_summary.json", refresh_demo, "1 min"),
 }
 

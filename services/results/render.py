@@ -349,6 +349,33 @@ def bench_machine(d: dict) -> str:
             f"{_load_text(b)}, {b['bench_wall_s']:.0f} s in all.")
 
 
+#: fault-injection figures of docs/safety.md: bench key -> (what it measures, unit)
+SAFETY_FIGURES = (
+    ("fault_assist_kill_fade_ms", "assistance SIGKILL -> torque 0 at the simulator", " ms"),
+    ("fault_assist_stop_fade_ms", "assistance SIGSTOP -> torque 0 at the simulator", " ms"),
+    ("fault_adapter_stop_torque_ms", "wheel adapter SIGSTOP at the cap -> device torque 0", " ms"),
+    ("fault_adapter_hup_torque_ms", "SIGHUP inside an effect upload -> device torque 0, effect erased", " ms"),
+    ("fault_assist_restart_fade_ms", "assistance SIGKILL before its restart -> torque 0", " ms"),
+    ("fault_assist_restart_resume_ms", "restarted assistance: first new command -> torque again", " ms"),
+    ("fault_assist_restart_ramp_ms", "restarted assistance: ramp from zero to the request", " ms"),
+    ("fault_sim_restart_resync_ms", "restarted simulator (seq back to 1) -> resynchronised", " ms"),
+    ("fault_sim_restart_resume_ms", "restarted simulator -> torque again", " ms"),
+    ("fault_false_rejections", "BAD_MESSAGE events in a clean 10 s real-time run", ""),
+    ("fault_recorder_kill_lost_ms", "recorder SIGKILL -> data lost before the kill", " ms"),
+    ("fault_torque_bounded", "torque within cap and slew in every kill/stop trial", ""),
+    ("fault_restart_torque_bounded", "torque within cap and slew in every restart trial", ""),
+    ("fault_adapter_ok", "adapter trials: bounded, zero while stopped, clean exit, effect erased", ""),
+)
+
+
+def safety_faults(d: dict) -> str:
+    b = d["bench_faults"]
+    rows = [[f"`{k}`", what, _b(b, k, ".1f" if unit else ".0f", unit)] for k, what, unit in SAFETY_FIGURES]
+    head = (f"Worst of the trials of `ecopilot bench --only bench_faults` (`docs/results/bench_faults.json`, "
+            f"{b['generated_utc'][:10]}, revision {b.get('revision')}{_load_text(b)}):\n\n")
+    return head + _table(["bench key", "what", "measured"], rows, align="---")
+
+
 def bench_table(d: dict) -> str:
     b = d["bench"]
     rt = d.get("bench_rt")
@@ -455,6 +482,7 @@ BLOCKS: dict[str, tuple[tuple[str, ...], Callable[[dict], str]]] = {
     "demo_summary": (("demo",), demo_summary),
     "bench_machine": (("bench",), bench_machine),
     "bench_table": (("bench",), bench_table),
+    "safety_faults": (("bench_faults",), safety_faults),
 }
 
 
