@@ -9,9 +9,8 @@ import pytest
 
 from services.assistance.controller import SharedController
 from services.assistance.design import DesignSpec, load_gains, run_design, save_gains
-from services.assistance.design_model import (
-    Weights, WeightsError, consistent_references, design_plant, exact_generator, steady_state_generator,
-)
+from services.assistance.design_model import Weights, WeightsError, design_plant
+from services.assistance.generator import consistent_references, exact_generator, steady_state_generator
 from services.assistance.schedule import build_schedule, load_schedule
 from services.cli import main
 from services.driver.params import DriverParams
@@ -66,7 +65,7 @@ def test_generator_run_matches_stepper():
 
 
 def test_unstable_generator_rejected():
-    from services.assistance.design_model import LinearGenerator
+    from services.assistance.generator import LinearGenerator
 
     bad = LinearGenerator(A=np.array([[0.5]]), B=np.array([1.0]), C=np.ones((7, 1)), D=np.zeros(7), name="bad")
     with pytest.raises(InputError, match="unstable"):

@@ -492,7 +492,7 @@ def test_live_source_model_swap_from_identification(tmp_path):
     import json
 
     from schemas import ident_pb2
-    from services.assistance.feedforward import default_model
+    from services.assistance.generator import default_model
     from services.bus import keys
     from services.bus.liveliness import wait_matching
     from services.bus.typed import TypedPublisher

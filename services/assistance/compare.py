@@ -24,7 +24,7 @@ from ..simulation import Scenario, simulate
 from ..simulation.laws import NoAssist
 from .controller import SharedController
 from .design import DesignSpec, build_generator, cached_design
-from .design_model import steady_state_generator
+from .generator import steady_state_generator
 
 PRESETS = Path(__file__).resolve().parent / "presets"
 PAPER_TABLE2 = {"lateral_error_max_m": 1.39, "lateral_error_mean_m": 0.22, "lateral_error_std_m": 0.31,
@@ -114,7 +114,7 @@ def default_rows() -> list[Row]:
     try:
         rows.append(Row("shared, tuned, identified generator (integral)", integ, "shared",
                         preset("integral_identified")))
-    except Exception:  # noqa: BLE001 - the identified generator needs services.assistance.feedforward
+    except Exception:  # noqa: BLE001 - a preset that does not load is left out
         pass
     return rows
 

@@ -9,7 +9,9 @@ Two ways to run it, with identical numbers:
   ``x_vr`` and the curvature the generator reads (previewed by ``preview`` seconds if the design
   used preview) and returns the bounded torque; :meth:`SharedController.reset` restarts it.
   :meth:`SharedController.advance` runs the generator over curvature samples without a torque
-  (warm start of a controller swapped in while running), :meth:`SharedController.set_last_torque`
+  (warm start of a controller swapped in while running), :meth:`SharedController.take_over` continues
+  the references of the controller it replaces bumplessly (:meth:`.generator.GeneratorStepper.blend_from`),
+  :meth:`SharedController.set_last_torque`
   sets the torque the next slew limit starts from, and :attr:`SharedController.last_feedforward`
   / :attr:`SharedController.last_reference` give the parts of the last step.
 
@@ -26,7 +28,7 @@ from ..errors import InputError
 from ..lti import bound_torque
 from ..simulation.laws import AffineLaw, LawContext
 from ..vehicle.model import STATES
-from .design_model import LinearGenerator
+from .generator import LinearGenerator
 
 
 class SharedController:
@@ -134,21 +136,29 @@ class SharedController:
         if self._stepper is None:
             raise InputError("SharedController.advance called before reset(dt)")
         rp = np.asarray(rho_preview, dtype=float).ravel()
-        rr = None
+        if rp.size == 0:
+            return
+        g_ref, x_ref = self._stepper.run(np.where(np.isfinite(rp), rp, 0.0))
         if self._stepper_ref is not None:
             if rho_ref is None:
                 raise InputError("SharedController.advance: rho_ref is required when ref_preview != preview")
             rr = np.asarray(rho_ref, dtype=float).ravel()
             if rr.size != rp.size:
                 raise InputError(f"SharedController.advance: rho_ref has {rr.size} samples, rho_preview {rp.size}")
-        for i in range(rp.size):
-            v = float(rp[i]) if math.isfinite(rp[i]) else 0.0
-            g_ref, x_ref = self._stepper.step(v)
-            if rr is not None:
-                w = float(rr[i]) if math.isfinite(rr[i]) else 0.0
-                _, x_ref = self._stepper_ref.step(w)
-            self._ff = self.alpha_ant * g_ref
-            self._ref = (g_ref, x_ref)
+            x_ref = self._stepper_ref.run(np.where(np.isfinite(rr), rr, 0.0))[1]
+        self._ff = self.alpha_ant * float(g_ref[-1])
+        self._ref = (float(g_ref[-1]), x_ref[-1].copy())
+
+    def take_over(self, old: "SharedController", blend_time: float) -> None:
+        """Continue the references of ``old`` (the controller this one replaces) without a bump:
+        value, slope and second derivative of ``Gamma_ref`` and ``x_ref`` are matched at the last
+        sample and the difference decays over ``blend_time`` [s]. Both must have been reset at the
+        same ``dt`` and fed the same samples (see :meth:`advance`)."""
+        if self._stepper is None or old._stepper is None:
+            raise InputError("SharedController.take_over called before reset(dt)")
+        self._stepper.blend_from(old._stepper, blend_time)
+        if self._stepper_ref is not None:
+            self._stepper_ref.blend_from(old._stepper_ref or old._stepper, blend_time)
 
     def set_last_torque(self, torque: float) -> None:
         """Set the torque [N m] the slew limit of the next :meth:`step` starts from (bounded by the cap)."""

@@ -23,10 +23,10 @@ from ..errors import InputError
 from ..tomlio import read_toml
 from ..jsonio import load_versioned
 from ..vehicle.params import LS2N, VehicleParams
-from .design_model import (
-    GENERATOR_OUTPUTS, PAPER_WEIGHTS, DesignPlant, LinearGenerator, Weights, consistent_references, design_plant,
-    exact_generator, steady_state_generator,
-)
+from ..vehicle.model import STATES
+from .design_model import PAPER_WEIGHTS, DesignPlant, Weights, design_plant
+from .generator import (LinearGenerator, consistent_references, default_model, exact_generator, from_oe,
+                        steady_state_generator)
 from .synthesis import SynthesisResult, synthesize
 
 GAINS_KIND = "ecopilot.assistance.gains"
@@ -117,60 +117,27 @@ def plant_previews(spec: DesignSpec) -> tuple[float, float | None]:
 
 
 def build_generator(spec: DesignSpec, vp: VehicleParams = LS2N, dp: DriverParams = NOMINAL) -> LinearGenerator:
-    """The trajectory generator a spec asks for (consistent references applied if asked)."""
+    """The trajectory generator a spec asks for (consistent references applied if asked).
+
+    ``generator = "model"``: the model file ``spec.model`` (``services.identification.modelfile``,
+    kind and version checked there), or with no file :func:`.generator.default_model` identified
+    from the virtual driver ``dp`` alone on ``spec.model_track`` at ``spec.model_order``.
+    """
     if spec.generator == "exact":
         gen = exact_generator(vp, dp, spec.speed)
     elif spec.generator == "steady_state":
         gen = steady_state_generator(vp, spec.speed)
+    elif spec.model is not None:
+        from ..identification.modelfile import load_model
+
+        gen = from_oe(load_model(spec.model), spec.consistent, str(spec.model))
     else:
-        gen = model_generator(spec.model, vp, dp, spec.speed, spec.model_order, spec.model_track,
-                              spec.consistent)
+        gen = from_oe(default_model(speed=spec.speed, vehicle=vp, driver=dp, order=spec.model_order,
+                                    track=spec.model_track),
+                      spec.consistent, f"default(order={spec.model_order}, track={spec.model_track})")
     if spec.consistent and spec.generator != "steady_state":
         gen = consistent_references(gen, vp.l_s)
     return gen
-
-
-def model_generator(path: str | None, vp: VehicleParams, dp: DriverParams, speed: float,
-                    order: int = 2, track: str = "circuit", consistent: bool = False) -> LinearGenerator:
-    """An identified feedforward model as a :class:`LinearGenerator`.
-
-    ``path``: a model file (``services.identification.modelfile``, kind and version checked
-    there); ``None``: :func:`services.assistance.feedforward.default_model` identified from
-    the virtual driver ``dp`` alone on ``track`` at ``order``. Outputs are matched by name; a
-    model without ``heading_error``/``lateral_offset``/``steering_rate`` needs ``consistent``.
-    """
-    if path is not None:
-        from ..identification.modelfile import load_model
-
-        model = load_model(path)
-        src = str(path)
-    else:
-        try:
-            from .feedforward import default_model
-        except ModuleNotFoundError as exc:
-            raise InputError("model: services.assistance.feedforward (default identified model) is not "
-                             "available in this checkout; give a model file or use generator 'exact'") from exc
-        model = default_model(speed=speed, vehicle=vp, driver=dp, order=order, track=track)
-        src = f"default(order={order}, track={track})"
-    sys = model.ss()
-    A = np.asarray(sys.A, float)
-    B = np.asarray(sys.B, float).ravel()
-    Cm = np.asarray(sys.C, float)
-    Dm = np.asarray(sys.D, float).ravel()
-    names = list(model.outputs)
-    C = np.zeros((7, A.shape[0]))
-    D = np.zeros(7)
-    derivable = {"heading_error", "lateral_offset", "steering_rate"}
-    for i, nm in enumerate(GENERATOR_OUTPUTS):
-        if nm in names:
-            C[i], D[i] = Cm[names.index(nm)], Dm[names.index(nm)]
-        elif not (consistent and nm in derivable):
-            raise InputError(f"model {src}: output {nm!r} missing (has {names}); "
-                             "use consistent references or a model with all 7 outputs")
-    fit = getattr(model, "fit", {}) or {}
-    return LinearGenerator(A=A, B=B, C=C, D=D, name=f"identified:{src}",
-                           meta={"kind": "model", "path": path, "order": int(A.shape[0]),
-                                 "fit": {k: float(v) for k, v in fit.items()}})
 
 
 @dataclass
@@ -192,8 +159,7 @@ class Design:
         return {
             "kind": GAINS_KIND, "version": GAINS_VERSION,
             "K": [float(k) for k in r.K],
-            "state_order": ["slip_angle", "yaw_rate", "heading_error", "lateral_offset", "steering_angle",
-                            "steering_rate"],
+            "state_order": list(STATES),
             "h2_norm": r.h2_norm, "input_modulus_margin": r.input_modulus_margin,
             "closed_loop_stable": r.closed_loop_stable,
             "spec": self.spec.as_dict(),

@@ -5,7 +5,7 @@ Blocks, all continuous time:
 * the Pade driver-vehicle-road model (:func:`services.driver.model.dvr_design_ss`), 9 states
   for the nominal driver, 10 for the integral ("adaptive") one;
 * the trajectory generator, a linear model ``rho -> [Gamma_ref, x_ref]`` (7 outputs in the
-  order :data:`GENERATOR_OUTPUTS`), see :class:`LinearGenerator`; by default the exact
+  order :data:`.generator.OUTPUTS`), see :class:`.generator.LinearGenerator`; by default the exact
   driver-alone DVR model ("perfect identification limit");
 * optionally preview: the exogenous curvature is the one ``preview`` seconds ahead; the
   feedforward generator reads it directly, the references ``x_ref`` come from a copy of the
@@ -29,7 +29,7 @@ wind is left out of ``z`` so that ``T_zw`` is strictly proper (its H2 norm finit
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -41,10 +41,8 @@ from ..driver.params import NOMINAL, DriverParams
 from ..errors import InputError
 from ..tomlio import read_toml
 from ..vehicle.params import LS2N, VehicleParams, check_speed
+from .generator import LinearGenerator, exact_generator
 
-#: Outputs of every trajectory generator, in order (REFERENCE section 3).
-GENERATOR_OUTPUTS = ("driver_torque", "slip_angle", "yaw_rate", "heading_error", "lateral_offset",
-                     "steering_angle", "steering_rate")
 #: Names of the performance outputs before weighting.
 Z_NAMES = ("heading_error", "lateral_offset_cg", "lateral_acceleration", "sharing_error",
            "driver_torque", "assist_torque")
@@ -130,175 +128,6 @@ class Weights:
 
 
 PAPER_WEIGHTS = Weights()
-
-
-@dataclass(frozen=True)
-class LinearGenerator:
-    """A trajectory generator ``x_g' = A x_g + B rho``, ``[Gamma_ref, x_ref] = C x_g + D rho``.
-
-    ``A`` (n, n), ``B`` (n,), ``C`` (7, n), ``D`` (7,); outputs in :data:`GENERATOR_OUTPUTS`
-    order (``Gamma_ref`` [N m], then ``x_ref`` in SI units). ``name`` says where it comes from.
-    """
-
-    A: np.ndarray
-    B: np.ndarray
-    C: np.ndarray
-    D: np.ndarray
-    name: str = "generator"
-    meta: dict = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        A = np.atleast_2d(np.asarray(self.A, dtype=float))
-        n = A.shape[0]
-        B = np.asarray(self.B, dtype=float).reshape(n)
-        C = np.asarray(self.C, dtype=float).reshape(7, n)
-        D = np.asarray(self.D, dtype=float).reshape(7)
-        for nm, M in (("A", A), ("B", B), ("C", C), ("D", D)):
-            if not np.all(np.isfinite(M)):
-                raise InputError(f"generator {self.name}: matrix {nm} has non-finite entries")
-        object.__setattr__(self, "A", A)
-        object.__setattr__(self, "B", B)
-        object.__setattr__(self, "C", C)
-        object.__setattr__(self, "D", D)
-
-    @property
-    def order(self) -> int:
-        return self.A.shape[0]
-
-    def is_stable(self) -> bool:
-        return self.order == 0 or bool(np.max(np.linalg.eigvals(self.A).real) < 0)
-
-    def ss(self) -> control.StateSpace:
-        return control.ss(self.A, self.B[:, None], self.C, self.D[:, None], inputs=["curvature"],
-                          outputs=list(GENERATOR_OUTPUTS), name=self.name)
-
-    def dc_gain(self) -> np.ndarray:
-        """Static gains (7,) from curvature to the outputs."""
-        if self.order == 0:
-            return self.D.copy()
-        return self.D - self.C @ np.linalg.solve(self.A, self.B)
-
-    def run(self, rho: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        """Run on a sampled curvature (N,) [1/m] (first-order hold, zero initial state).
-
-        Returns ``Gamma_ref`` (N,) [N m] and ``x_ref`` (N, 6).
-        """
-        rho = np.asarray(rho, dtype=float).ravel()
-        if self.order == 0:
-            Y = rho[:, None] * self.D
-            return Y[:, 0], Y[:, 1:]
-        Phi, G0, G1 = _foh(self.A, self.B[:, None], dt)
-        from scipy.signal import lfilter
-
-        n = self.order
-        # X[k+1] = Phi X[k] + G0 rho[k] + G1 rho[k+1]: stack as a state recursion via Schur-free loop
-        X = np.zeros((rho.size, n))
-        drive = np.zeros((rho.size, n))
-        drive[1:] = rho[:-1, None] * G0[:, 0] + rho[1:, None] * G1[:, 0]
-        # diagonalise when possible for speed; fall back to a plain loop
-        w, V = np.linalg.eig(Phi)
-        if np.linalg.cond(V) < 1e8:
-            Vi = np.linalg.inv(V)
-            Dm = drive @ Vi.T
-            Z = np.empty_like(Dm, dtype=complex)
-            for i in range(n):
-                Z[:, i] = lfilter([1.0], [1.0, -w[i]], Dm[:, i])
-            X = (Z @ V.T).real
-        else:
-            x = np.zeros(n)
-            for k in range(rho.size):
-                x = Phi @ x + drive[k]
-                X[k] = x
-        Y = X @ self.C.T + rho[:, None] * self.D
-        return Y[:, 0], Y[:, 1:]
-
-    def stepper(self, dt: float) -> "GeneratorStepper":
-        return GeneratorStepper(self, dt)
-
-
-class GeneratorStepper:
-    """Stepwise run of a :class:`LinearGenerator` (same first-order hold as :meth:`LinearGenerator.run`).
-
-    ``step(rho)`` takes the curvature at the current sample and returns ``(Gamma_ref, x_ref (6,))``
-    at that sample; the state then advances when the next sample arrives.
-    """
-
-    def __init__(self, gen: LinearGenerator, dt: float) -> None:
-        self.gen = gen
-        self.Phi, G0, G1 = _foh(gen.A, gen.B[:, None], dt)
-        self.G0, self.G1 = G0[:, 0], G1[:, 0]
-        self.x = np.zeros(gen.order)
-        self.prev: float | None = None
-
-    def reset(self) -> None:
-        self.x = np.zeros(self.gen.order)
-        self.prev = None
-
-    def step(self, rho: float) -> tuple[float, np.ndarray]:
-        rho = float(rho)
-        if self.prev is not None:
-            self.x = self.Phi @ self.x + self.G0 * self.prev + self.G1 * rho
-        self.prev = rho
-        y = self.gen.C @ self.x + self.gen.D * rho
-        return float(y[0]), y[1:].copy()
-
-
-def _foh(A: np.ndarray, B: np.ndarray, dt: float):
-    from ..lti import c2d_foh
-
-    return c2d_foh(A, B, dt)
-
-
-def exact_generator(vp: VehicleParams = LS2N, dp: DriverParams = NOMINAL, speed: float = 18.0) -> LinearGenerator:
-    """The driver-alone Pade DVR model as trajectory generator (perfect identification limit)."""
-    sys = dvr_design_ss(vp, dp, speed)
-    outs = list(sys.output_labels)
-    rows = [outs.index(nm) for nm in GENERATOR_OUTPUTS]
-    return LinearGenerator(A=sys.A, B=sys.B[:, 1], C=sys.C[rows], D=sys.D[rows, 1],
-                           name=f"exact_dvr_{'integral' if dp.integral else 'nominal'}",
-                           meta={"kind": "exact", "speed": float(speed), "driver_K_i": dp.K_i})
-
-
-def steady_state_generator(vp: VehicleParams = LS2N, speed: float = 18.0) -> LinearGenerator:
-    """Classical steady-state (Rajamani-style) references: a static map of the curvature.
-
-    For a steady turn ``r = v rho`` of the bicycle model, ``beta`` and ``delta_d`` solve
-    ``beta' = r' = 0``; the column torque holding ``delta_d`` equals the self-aligning torque
-    ``Gamma_s``; ``psi_L = -beta``, ``y_L = -l_s beta`` (``y_CG = 0``), ``delta_d_dot = 0``.
-    Order 0: ``Gamma_ref = D[0] rho``, ``x_ref = D[1:] rho``.
-    """
-    from ..vehicle.model import vehicle_road_matrices
-
-    m = vehicle_road_matrices(vp, speed)
-    A = m.A
-    v = float(speed)
-    # unknowns beta, delta_d for rho = 1, r = v
-    M = np.array([[A[0, 0], A[0, 4]], [A[1, 0], A[1, 4]]])
-    rhs = -np.array([A[0, 1] * v, A[1, 1] * v])
-    beta, delta = np.linalg.solve(M, rhs)
-    x = np.array([beta, v, -beta, -vp.l_s * beta, delta, 0.0])
-    gs = float(m.C_gs @ x)
-    D = np.concatenate([[gs], x])
-    return LinearGenerator(A=np.zeros((0, 0)), B=np.zeros(0), C=np.zeros((7, 0)), D=D,
-                           name="steady_state", meta={"kind": "steady_state", "speed": v})
-
-
-def consistent_references(gen: LinearGenerator, l_s: float) -> LinearGenerator:
-    """Make the references geometrically consistent (REFERENCE section 4).
-
-    ``psi_L_ref = -beta_ref``, ``y_L_ref = -l_s beta_ref`` (so ``y_CG_ref = 0``) and
-    ``delta_d_dot_ref`` the exact derivative of ``delta_d_ref`` (its feedthrough from the
-    curvature is kept in :attr:`LinearGenerator.D`; the design plant uses the strictly proper part).
-    """
-    C = gen.C.copy()
-    D = gen.D.copy()
-    ib, ip, iy, idd, idr = 1, 3, 4, 5, 6
-    C[ip], D[ip] = -gen.C[ib], -gen.D[ib]
-    C[iy], D[iy] = -l_s * gen.C[ib], -l_s * gen.D[ib]
-    C[idr] = gen.C[idd] @ gen.A
-    D[idr] = gen.C[idd] @ gen.B
-    return LinearGenerator(A=gen.A, B=gen.B, C=C, D=D, name=gen.name + "+consistent",
-                           meta={**gen.meta, "consistent": True})
 
 
 @dataclass(frozen=True)
@@ -531,6 +360,4 @@ def s_input_ss(plant: DesignPlant, K: np.ndarray) -> control.StateSpace:
     return control.ss(A, plant.B_io, K @ plant.C_io, np.ones((1, 1)), name="S_input")
 
 
-__all__ = ["Weights", "WeightsError", "PAPER_WEIGHTS", "LinearGenerator", "GeneratorStepper",
-           "exact_generator", "steady_state_generator", "consistent_references", "DesignPlant", "design_plant", "s_input_ss",
-           "GENERATOR_OUTPUTS", "Z_NAMES"]
+__all__ = ["Weights", "WeightsError", "PAPER_WEIGHTS", "DesignPlant", "design_plant", "s_input_ss", "Z_NAMES"]

@@ -25,7 +25,7 @@ from ..simulation.laws import register_law
 from ..vehicle.params import LS2N
 from .controller import SharedController
 from .design import DesignSpec, build_generator, cached_design, load_gains
-from .design_model import steady_state_generator
+from .generator import steady_state_generator
 from .schedule import SCHEDULE_KIND, load_schedule
 
 

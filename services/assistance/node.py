@@ -216,6 +216,7 @@ class OnlineEvaluator:
             rest = [h for h in self.hist if h[0] > fed_to]
         if rest:
             ctrl.advance([h[1] for h in rest], [h[2] for h in rest] if ctrl.ref_preview != ctrl.preview else None)
+        ctrl.take_over(self.ctrl, max(int(steps), 1) * self.dt)   # references: value, slope, curvature matched
         self.old = self.ctrl
         self.ctrl = ctrl
         self.model_id, self.version = model_id, version
