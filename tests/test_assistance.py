@@ -17,7 +17,8 @@ from services.cli import main
 from services.driver.params import DriverParams
 from services.errors import InputError
 from services.road.tracks import track_from_segments
-from services.simulation import Scenario, make_law, simulate
+from services.assistance.laws import make_law
+from services.simulation import Scenario, simulate
 
 TRACK = track_from_segments("test", [(60.0, 0.0, 0.0), (80.0, 0.0, 0.02), (80.0, 0.02, 0.02), (60.0, 0.02, 0.0),
                                      (80.0, 0.0, -0.015), (60.0, -0.015, 0.0), (50.0, 0.0, 0.0)])
@@ -114,7 +115,7 @@ def test_laws_registered_and_distinct(design, tmp_path):
     save_gains(design, g)
     res = {}
     for name in ("shared", "feedforward", "feedback", "rajamani"):
-        law = make_law(name, speed=18.0, alpha_ant=0.5, alpha_comp=0.5, gains=str(g), unknown_option=1)
+        law = make_law(name, speed=18.0, alpha_ant=0.5, alpha_comp=0.5, gains=str(g))
         r = simulate(Scenario(track=TRACK, speed=18.0, dt=0.01, assist=law, remnant_rms=0.2, seed=2))
         res[name] = r["assist_torque"]
         if name == "feedback":

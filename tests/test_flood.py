@@ -26,7 +26,7 @@ def test_flood_and_malformed_payloads_change_nothing_and_lose_nothing(tmp_path):
     from services.bus.typed import TypedPublisher
     from services.recorder.reader import iter_messages, topics
     from services.simulation import simulate
-    from services.simulation.laws import law_names
+    from services.laws import law_names
 
     law = "shared" if "shared" in law_names() else "none"
     run = RunProfile(rig="flood", duration=60.0, law=law, torque_cap=2.0,

@@ -194,7 +194,7 @@ def test_online_swap_warm_starts_the_new_generator():
 # ---------------------------------------------------------------- processes
 @pytest.fixture
 def shared_law():
-    from services.simulation.laws import law_names
+    from services.laws import law_names
 
     return "shared" if "shared" in law_names() else "none"
 

@@ -12,7 +12,8 @@ from services.driver.params import DriverParams
 from services.driver.stepper import remnant
 from services.errors import InputError
 from services.road.tracks import builtin_track, load_track
-from services.simulation import AffineLaw, Scenario, simulate
+from services.laws import AffineLaw
+from services.simulation import Scenario, simulate
 
 
 @pytest.fixture(scope="module")

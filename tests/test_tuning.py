@@ -124,7 +124,7 @@ def test_shipped_schedule_reverified_at_every_matrix_speed(driver):
 def test_tuned_law_picks_the_schedule_by_driver_and_speed():
     from services.driver.params import INTEGRAL, NOMINAL
     from services.assistance.schedule import shipped_schedule
-    from services.simulation.laws import make_law
+    from services.assistance.laws import make_law
 
     a = make_law("tuned", speed=21.0, driver=NOMINAL)
     b = make_law("tuned", speed=21.0, driver=INTEGRAL)
@@ -142,7 +142,7 @@ def _demo_cell(law):
 def test_issue_reproduced_preset_worse_than_driver_alone_on_the_circuit():
     """The issue's table, demo cell (circuit, 18 m/s, nominal driver, 3 N m cap, remnant 0.2):
     the hand-tuned preset makes mean and max |y_CG| worse than the driver alone."""
-    from services.simulation.laws import make_law
+    from services.assistance.laws import make_law
     from services.driver.params import NOMINAL
 
     alone = _demo_cell(None)
@@ -154,7 +154,7 @@ def test_issue_reproduced_preset_worse_than_driver_alone_on_the_circuit():
 def test_tuned_law_on_the_demo_cell_lowers_max_and_keeps_mean():
     """Demo cell at the rig's cap: the shipped schedule cuts max |y_CG| by more than 10 % and keeps
     mean |y_CG| within 1 % of the driver alone (it is not below it on every seed: README, tuning)."""
-    from services.simulation.laws import make_law
+    from services.assistance.laws import make_law
     from services.driver.params import NOMINAL
 
     alone = _demo_cell(None)
@@ -188,7 +188,7 @@ def test_issue_row_livic_18_at_the_rig_cap():
     """The issue's LIVIC row with the rig's 3 N m cap (nominal driver, remnant 0.2, seed 1, slew 100):
     shared_tuned max 1.278 m, P_m 0.131, mean worse than the driver alone."""
     from services.driver.params import NOMINAL
-    from services.simulation.laws import make_law
+    from services.assistance.laws import make_law
     from services.tuning.core import track_path
 
     try:

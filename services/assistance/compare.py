@@ -21,7 +21,7 @@ from ..driver.params import DriverParams
 from ..jsonio import json_safe
 from ..road.tracks import get_track
 from ..simulation import Scenario, simulate
-from ..simulation.laws import NoAssist
+from ..laws import NoAssist
 from .controller import SharedController
 from .design import DesignSpec, build_generator, cached_design
 from .design_model import steady_state_generator

@@ -24,7 +24,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..lti import bound_torque
-from ..simulation.laws import AffineLaw, LawContext
+from ..laws import AffineLaw, LawContext
 from ..vehicle.model import STATES
 from .design_model import LinearGenerator
 

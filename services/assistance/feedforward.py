@@ -90,7 +90,7 @@ class ReferenceSeq:
 
     def parts(self) -> dict[str, np.ndarray]:
         """Named (N,) arrays: ``feedforward_torque`` (= gamma_a_ref), ``ref_driver_torque`` and
-        ``ref_<state>`` for each state (the convention of :class:`services.simulation.laws.AffineLaw`)."""
+        ``ref_<state>`` for each state (the convention of :class:`services.laws.AffineLaw`)."""
         out = {"feedforward_torque": self.gamma_a_ref, "ref_driver_torque": self.gamma_ref}
         for j, name in enumerate(STATE_NAMES):
             out[f"ref_{name}"] = self.x_ref[:, j]

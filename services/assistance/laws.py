@@ -1,37 +1,39 @@
-"""Assistance laws of this room, registered with :func:`services.simulation.laws.register_law`.
+"""The assistance laws, built by name (the options of each are typed in :mod:`services.laws`).
 
+``none``         no torque
 ``shared``       ``alpha_ant Gamma_ref + K (x_vr - x_ref)`` (paper)
 ``feedforward``  ``alpha_ant Gamma_ref`` only
 ``feedback``     ``K (x_vr - x_ref)`` only (same K and references)
 ``shared_tuned`` ``shared`` with the tuned preset for the simulated driver (README)
 ``rajamani``     classical steady-state feedforward ``alpha_ant Gamma_ss(rho)`` with the same
                  feedback ``K`` on ``x_vr - x_ss(rho)``
+``tuned``        ``shared`` with the shipped schedule of ``ecopilot tune`` (:func:`.schedule.tuned_law`)
 
-Every factory takes keyword options (unknown ones ignored): ``speed`` [m/s], ``alpha_ant``,
-``alpha_comp``, ``vehicle``, ``driver`` (the parameters the design model uses; default those
-of the simulated driver when the simulator passes them), ``gains`` (a gains file from
-``ecopilot design --gains`` or a schedule from ``ecopilot schedule``, interpolated at ``speed``
-and ``alpha_ant``; no synthesis then), ``model`` (an identified feedforward model
-file, the generator), ``design`` (a design TOML: weights, preview, consistency...). Without
-``gains`` the gain is synthesised at start-up (about 1 s, memoised in-process).
+:func:`make_law` takes the run's context (``speed`` [m/s], ``dt`` [s], ``vehicle``, ``driver``,
+``torque_cap`` [N m], ``torque_slew`` [N m/s]) and the law's options; an option the law does not
+have is an error naming it and the valid ones. This room sits above :mod:`services.laws` and
+:mod:`services.simulation`; nothing below imports it (no circle).
 """
 
 from __future__ import annotations
 
-from typing import Any
+from pathlib import Path
+from typing import Any, Callable
 
 from ..driver.params import NOMINAL
-from ..simulation.laws import register_law
+from ..laws import NoAssist, SharedOptions, law_names, parse_law_options
 from ..vehicle.params import LS2N
 from .controller import SharedController
 from .design import DesignSpec, build_generator, cached_design, load_gains
 from .design_model import steady_state_generator
-from .schedule import SCHEDULE_KIND, load_schedule
+from .schedule import SCHEDULE_KIND, load_schedule, tuned_law
+
+#: the run's context a builder receives besides the law's options
+CONTEXT_KEYS = ("speed", "dt", "vehicle", "driver", "torque_cap", "torque_slew")
 
 
 def _file_kind(path) -> str | None:
     import json
-    from pathlib import Path
 
     try:
         d = json.loads(Path(path).read_text())
@@ -40,88 +42,78 @@ def _file_kind(path) -> str | None:
     return d.get("kind") if isinstance(d, dict) else None
 
 
-def _spec_and_K(opts: dict[str, Any]):
-    vp = opts.get("vehicle") or LS2N
-    dp = opts.get("driver") or NOMINAL
-    gains = opts.get("gains")
-    if gains:
-        if _file_kind(gains) == SCHEDULE_KIND:
-            sch = load_schedule(gains)
-            speed = float(opts.get("speed") or sch.spec.speed)
-            level = float(opts["alpha_ant"]) if opts.get("alpha_ant") is not None else sch.spec.alpha_ant
-            spec = sch.spec_at(speed, level)
-            if opts.get("model"):
-                spec = spec.replace(generator="model", model=str(opts["model"]))
-            return spec, sch.gains(speed, level), vp, dp
-        gf = load_gains(gains)
-        spec = gf.spec
-        if opts.get("model"):
-            spec = spec.replace(generator="model", model=str(opts["model"]))
-        return spec, gf.K, vp, dp
-    spec = DesignSpec.from_toml(opts["design"]) if opts.get("design") else DesignSpec()
-    changes: dict[str, Any] = {}
-    for key in ("speed", "alpha_ant", "alpha_comp"):
-        if opts.get(key) is not None:
-            changes[key] = float(opts[key])
-    if opts.get("model"):
-        changes.update(generator="model", model=str(opts["model"]))
-    spec = spec.replace(**changes) if changes else spec
-    d = cached_design(spec, vp, dp)
-    return spec, d.K, vp, dp
+def _spec_and_K(o: SharedOptions, speed, vp, dp):
+    """The design spec (its ``alpha_ant`` the one the law applies) and the gain K (6,)."""
+    model = {"generator": "model", "model": o.model} if o.model else {}
+    if o.gains and _file_kind(o.gains) == SCHEDULE_KIND:
+        sch = load_schedule(o.gains)
+        speed = float(speed or sch.spec.speed)
+        level = o.alpha_ant if o.alpha_ant is not None else sch.spec.alpha_ant
+        return sch.spec_at(speed, level).replace(**model), sch.gains(speed, level)
+    if o.gains:
+        gf = load_gains(o.gains)
+        alpha = {"alpha_ant": o.alpha_ant} if o.alpha_ant is not None else {}
+        return gf.spec.replace(**model, **alpha), gf.K
+    spec = DesignSpec.from_toml(o.design) if o.design else DesignSpec()
+    changes = {k: v for k, v in (("speed", speed), ("alpha_ant", o.alpha_ant), ("alpha_comp", o.alpha_comp))
+               if v is not None}
+    spec = spec.replace(**{k: float(v) for k, v in changes.items()}, **model)
+    return spec, cached_design(spec, vp, dp).K
 
 
-def _make(kind: str, **opts: Any) -> SharedController:
-    spec, K, vp, dp = _spec_and_K(opts)
-    alpha_ant = float(opts["alpha_ant"]) if opts.get("alpha_ant") is not None else spec.alpha_ant
-    cap = float(opts.get("torque_cap") or 10.0)
-    slew = float(opts.get("torque_slew") or 100.0)
-    if kind == "rajamani":
-        gen = steady_state_generator(vp, spec.speed)
-        return SharedController(K, gen, alpha_ant, preview=spec.preview, ref_preview=spec.ref_preview, cap=cap,
-                                slew=slew, name="rajamani")
-    gen = build_generator(spec, vp, dp)
-    return SharedController(K, gen, alpha_ant, preview=spec.preview, ref_preview=spec.ref_preview,
-                            feedforward=kind != "feedback",
-                            feedback=kind != "feedforward", cap=cap, slew=slew, name=kind)
+def _shared(kind: str, o: SharedOptions, speed=None, vehicle=None, driver=None, torque_cap=None,
+            torque_slew=None, dt=None) -> SharedController:
+    vp, dp = vehicle or LS2N, driver or NOMINAL
+    spec, K = _spec_and_K(o, speed, vp, dp)
+    gen = steady_state_generator(vp, spec.speed) if kind == "rajamani" else build_generator(spec, vp, dp)
+    return SharedController(K, gen, spec.alpha_ant, preview=spec.preview, ref_preview=spec.ref_preview,
+                            feedforward=kind != "feedback", feedback=kind != "feedforward",
+                            cap=float(torque_cap or 10.0), slew=float(torque_slew or 100.0), name=kind)
 
 
-def shared_tuned(**opts: Any) -> SharedController:
+def _shared_tuned(o: SharedOptions, **ctx: Any) -> SharedController:
     """``shared`` with the tuned preset of the simulated driver (``presets/integral_tuned.toml``
     for a driver with integral action, ``presets/nominal_tuned.toml`` otherwise), unless a
     ``design`` or ``gains`` file is given."""
-    from pathlib import Path
-
-    if not opts.get("design") and not opts.get("gains"):
-        dp = opts.get("driver") or NOMINAL
-        name = "integral_tuned" if dp.integral else "nominal_tuned"
-        opts = {**opts, "design": str(Path(__file__).resolve().parent / "presets" / f"{name}.toml")}
-    law = _make("shared", **opts)
+    if not o.design and not o.gains:
+        name = "integral_tuned" if (ctx.get("driver") or NOMINAL).integral else "nominal_tuned"
+        o = SharedOptions(o.alpha_ant, o.alpha_comp, o.gains, o.model,
+                          str(Path(__file__).resolve().parent / "presets" / f"{name}.toml"))
+    law = _shared("shared", o, **ctx)
     law.name = "shared_tuned"
     return law
 
 
-def shared(**opts: Any) -> SharedController:
-    return _make("shared", **opts)
+#: registered law name -> builder ``(options record, **context) -> law``
+BUILDERS: dict[str, Callable[..., Any]] = {
+    "none": lambda o, **ctx: NoAssist(),
+    "shared": lambda o, **ctx: _shared("shared", o, **ctx),
+    "feedforward": lambda o, **ctx: _shared("feedforward", o, **ctx),
+    "feedback": lambda o, **ctx: _shared("feedback", o, **ctx),
+    "rajamani": lambda o, **ctx: _shared("rajamani", o, **ctx),
+    "shared_tuned": _shared_tuned,
+    "tuned": tuned_law,
+}
 
 
-def feedforward(**opts: Any) -> SharedController:
-    return _make("feedforward", **opts)
+def make_law(name: str, where: str = "law_options", **kwargs: Any):
+    """Build the registered law ``name``.
+
+    Parameters
+    ----------
+    name : a name of :func:`services.laws.law_names`.
+    where : what the options came from, for the error message (``"profile run.law_options"``...).
+    **kwargs : the run's context (:data:`CONTEXT_KEYS`) and the law's options (its record in
+        :data:`services.laws.LAW_OPTIONS`); a ``None`` option is the law's default.
+
+    Raises
+    ------
+    InputError
+        An unknown law or option (named, with the valid ones) or a bad value.
+    """
+    ctx = {k: kwargs.pop(k) for k in CONTEXT_KEYS if k in kwargs}
+    opts = parse_law_options(name, {k: v for k, v in kwargs.items() if v is not None}, where)
+    return BUILDERS[name](opts, **ctx)
 
 
-def feedback(**opts: Any) -> SharedController:
-    return _make("feedback", **opts)
-
-
-def rajamani(**opts: Any) -> SharedController:
-    return _make("rajamani", **opts)
-
-
-register_law("shared", shared)
-register_law("feedforward", feedforward)
-register_law("feedback", feedback)
-register_law("rajamani", rajamani)
-register_law("shared_tuned", shared_tuned)
-
-from .schedule import tuned_law  # noqa: E402  (the shipped schedules of `ecopilot tune`)
-
-register_law("tuned", tuned_law)
+__all__ = ["BUILDERS", "CONTEXT_KEYS", "law_names", "make_law"]

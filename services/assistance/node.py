@@ -6,7 +6,7 @@ Two sources of the road, chosen by the run profile key ``[run] assist_source`` (
 operator at start-up, in the log and the ready line):
 
 ``"track"`` (default; simulated rigs)
-    Every law of :mod:`services.simulation.laws` is affine in the vehicle-road state,
+    Every law of :mod:`services.laws` is affine in the vehicle-road state,
     ``command[k] = K @ x_vr[k] + g[k]``; the node precomputes ``(K, g)`` with ``law.affine(ctx)``
     for the run from the profile's track (the same context the in-process simulator builds), then
     on each ``vehicle/state`` of step ``k`` publishes ``assist/command`` (step ``k``). Exact for
@@ -80,7 +80,8 @@ from ..bus import keys
 from ..errors import InputError
 from ..runtime.service import Service, guarded_main, start
 from ..lti import Limits
-from ..simulation.laws import LawContext, make_law
+from ..laws import LawContext
+from .laws import make_law
 
 KEEP = 8
 #: [s] curvature history kept in live mode to warm-start a swapped-in generator
@@ -345,7 +346,6 @@ def run(svc: Service) -> int:
     dt = prof.dt
     source = prof.assist_source
     from ..session.conditions import from_message
-    from ..simulation.laws import make_law as _make_law
 
     args = svc.args
     cond0 = _condition_file(args.condition_file) if getattr(args, "condition_file", None) else None
@@ -366,7 +366,7 @@ def run(svc: Service) -> int:
             if sha != settings.gains_sha256:
                 raise InputError(f"condition gains {settings.gains!r}: sha256 {sha[:12]} differs from the "
                                  f"session's {settings.gains_sha256[:12]} (another file on this host)")
-        return _make_law(settings.law or prof.law, **opts)
+        return make_law(settings.law or prof.law, "condition law options", **opts)
 
     law = condition_law(cond0) if cond0 is not None and cond0.rebuilds_law else prof.make_law()
     online = source == "live" and isinstance(law, SharedController)
@@ -629,7 +629,7 @@ def run(svc: Service) -> int:
                     json.dump(spec["model_doc"], fh)
                 opts["model"] = tmp
             if "law" in spec or "law_options" in spec or "model_doc" in spec:
-                new_law = make_law(spec.get("law", prof.law), **opts)
+                new_law = make_law(spec.get("law", prof.law), f"ident/model {msg.model_id!r} law_options", **opts)
             elif online:
                 import copy
 

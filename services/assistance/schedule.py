@@ -263,22 +263,21 @@ def shipped_schedule(driver: DriverParams = NOMINAL) -> TunedSchedule:
     return load_tuned_schedule(path)
 
 
-def tuned_law(**opts):
+def tuned_law(options, speed=None, vehicle=None, driver=None, torque_cap=None, torque_slew=None, dt=None):
     """The ``tuned`` law: ``shared`` with the shipped schedule of the simulated driver,
-    interpolated at ``speed`` (the schedule sets the sharing level and previews; a ``gains``
-    option naming a tuned schedule file overrides the shipped one)."""
+    interpolated at ``speed`` [m/s] (the schedule sets the sharing level and previews;
+    ``options.gains``, a :class:`services.laws.TunedOptions`, naming a tuned schedule file
+    overrides the shipped one)."""
     from .controller import SharedController
 
-    vp = opts.get("vehicle") or LS2N
-    dp = opts.get("driver") or NOMINAL
-    gains = opts.get("gains")
-    sch = load_tuned_schedule(gains) if gains else shipped_schedule(dp)
-    speed = float(opts.get("speed") or 18.0)
+    vp, dp = vehicle or LS2N, driver or NOMINAL
+    sch = load_tuned_schedule(options.gains) if options.gains else shipped_schedule(dp)
+    speed = float(speed or 18.0)
     spec = sch.spec_at(speed)
     gen = build_generator(spec, vp, dp)
     return SharedController(sch.gains(speed), gen, spec.alpha_ant, preview=spec.preview,
-                            ref_preview=spec.ref_preview, cap=float(opts.get("torque_cap") or 10.0),
-                            slew=float(opts.get("torque_slew") or 100.0), name="tuned")
+                            ref_preview=spec.ref_preview, cap=float(torque_cap or 10.0),
+                            slew=float(torque_slew or 100.0), name="tuned")
 
 
 __all__ += ["TunedSchedule", "load_tuned_schedule", "shipped_schedule", "tuned_law", "TUNED_KIND", "SHIPPED"]

@@ -10,6 +10,10 @@ def _up(args: argparse.Namespace) -> int:
     from .profile import load_profile
 
     profile = load_profile(args.profile)
+    from ..laws import check_run_law  # a misspelt law option fails here, before any service starts
+    from ..tomlio import read_toml
+
+    check_run_law(read_toml(args.profile, "profile").get("run", {}), str(args.profile))
     if args.log_dir:
         from dataclasses import replace
         from pathlib import Path

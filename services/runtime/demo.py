@@ -31,7 +31,7 @@ SERVICES = ["recorder", "metrics", "identification", "assistance", "driver", "ve
 def choose_law(wanted: str | None = None) -> tuple[str, str]:
     """(law name, note): ``wanted`` if registered, else the first of :data:`FALLBACK_LAWS` available."""
     from ..errors import InputError
-    from ..simulation.laws import law_names
+    from ..laws import law_names
 
     names = law_names()
     if wanted:
@@ -175,7 +175,8 @@ def _in_process_reference(run, got: dict | None) -> dict:
     lockstep run, the largest difference between the distributed run and its in-process twin."""
     import numpy as np
 
-    from ..simulation import NoAssist, simulate
+    from ..laws import NoAssist
+    from ..simulation import simulate
 
     sc = run.scenario()
     alone = simulate(dataclasses.replace(sc, assist=NoAssist())).indicators()

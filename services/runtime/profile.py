@@ -8,7 +8,7 @@ A profile is a TOML file; the nodes read its ``[run]`` table (``--profile FILE``
     dt = 0.01                # s, the loop step (real time: 1/rate)
     duration = 20.0          # s of simulated time (omit: drive the track once)
     mode = "lockstep"        # or "realtime"
-    law = "none"             # registered assistance law (services.simulation.laws)
+    law = "none"             # registered assistance law (services.laws)
     torque_cap = 10.0        # N m
     torque_slew = 100.0      # N m/s
     remnant_rms = 0.0        # N m
@@ -55,7 +55,8 @@ class RunProfile:
     delay : driver delay form, "exact" (default) or "pade".
     vehicle : vehicle parameter set name ("ls2n", "scaner"); ``vehicle_overrides`` keys of it.
     driver_overrides : DriverParams fields changed from NOMINAL.
-    law : registered assistance law name; ``law_options`` passed to its factory.
+    law : registered assistance law name; ``law_options`` its options, checked against the law's
+        typed record (:data:`services.laws.LAW_OPTIONS`) when the profile is read.
     torque_cap [N m], torque_slew [N m/s] : assistance limits (applied by assistance and vehicle).
     wind : constant side wind [N].
     remnant_rms [N m], remnant_cutoff_hz [Hz], seed : driver remnant.
@@ -132,6 +133,9 @@ class RunProfile:
         for name in ("vehicle_overrides", "driver_overrides", "law_options"):
             if not isinstance(getattr(self, name), Mapping):
                 raise InputError(f"profile run.{name} must be a table, got {getattr(self, name)!r}")
+        from ..laws import check_run_law
+
+        check_run_law({"law": self.law, "law_options": self.law_options})
         try:
             dists = tuple(float(d) for d in self.preview_distances)
         except (TypeError, ValueError):
@@ -173,12 +177,12 @@ class RunProfile:
         return max(int(round(duration / self.dt)), 1)
 
     def make_law(self):
-        from ..simulation.laws import make_law
+        from ..assistance.laws import make_law
 
         opts = {"speed": self.speed, "dt": self.dt, "vehicle": self.vehicle_params(), "driver": self.driver_params(),
                 "torque_cap": self.torque_cap, "torque_slew": self.torque_slew}
         opts.update(dict(self.law_options))
-        return make_law(self.law, **opts)
+        return make_law(self.law, "profile run.law_options", **opts)
 
     def scenario(self, track=None, scheme: str = "cosim"):
         """The in-process scenario this run reproduces (driver delay as in the profile)."""

@@ -400,13 +400,11 @@ def _run_table(data: dict) -> dict:
 
 def _check_settings(settings, prof_run: dict, profile: str) -> None:
     """The condition's law must exist and its cap must not exceed the profile's (never loosened)."""
-    if settings.law:
-        from services.simulation.laws import law_names
+    from services.laws import parse_law_options
 
-        import services.assistance.laws  # noqa: F401  registers the room's laws
-        if settings.law not in law_names():
-            raise InputError(f"condition law = {settings.law!r} is not a registered law; known: "
-                             f"{', '.join(law_names())}")
+    law = settings.law or prof_run.get("law", "none")
+    opts = prof_run.get("law_options") if isinstance(prof_run.get("law_options"), dict) else {}
+    parse_law_options(law, {**opts, **settings.law_options()}, f"condition (law {law!r})")
     cap = prof_run.get("torque_cap")
     if settings.torque_cap is not None and isinstance(cap, (int, float)) and settings.torque_cap > cap:
         raise InputError(f"condition torque_cap = {settings.torque_cap:g} N m exceeds {profile} run.torque_cap = "

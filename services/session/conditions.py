@@ -229,8 +229,13 @@ def parse_condition(table: dict[str, Any], where: str = "condition") -> Conditio
             extra.append("torque_scale")
         if extra:
             raise InputError(f"{where}: {', '.join(extra)} given with assistance = false (no assistance to set)")
-    return ConditionSettings(assist, sharing, law, alpha["alpha_ant"], alpha["alpha_comp"], gains, "",
-                             float(cap) if cap is not None else None, scale)
+    out = ConditionSettings(assist, sharing, law, alpha["alpha_ant"], alpha["alpha_comp"], gains, "",
+                            float(cap) if cap is not None else None, scale)
+    if law:    # the law and the options the condition gives it (the profile's law: checked by the session)
+        from ..laws import check_law, parse_law_options
+
+        parse_law_options(check_law(law, f"{where}: law"), out.law_options(), where)
+    return out
 
 
 __all__ = ["CONDITION_KEYS", "ConditionSettings", "from_message", "parse_condition"]

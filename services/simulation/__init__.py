@@ -10,7 +10,6 @@ from typing import Any
 
 _EXPORTS = {
     "Scenario": "core", "SimResult": "core", "simulate": "core",
-    "AffineLaw": "laws", "LawContext": "laws", "NoAssist": "laws", "make_law": "laws", "register_law": "laws",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -51,10 +51,14 @@ def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--delay", default="pade", help="driver delay: pade | exact")
     p.add_argument("--scheme", default="monolithic", help="monolithic | cosim (as the distributed services)")
     p.add_argument("--assist", default="none", help="assistance law (none, shared, feedforward, feedback, ...)")
-    p.add_argument("--alpha-ant", type=float, default=0.5, help="feedforward sharing level alpha_ant")
-    p.add_argument("--alpha-comp", type=float, default=0.5, help="design sharing level alpha_comp")
-    p.add_argument("--gains", default=None, help="gain file (a design or a schedule JSON)")
-    p.add_argument("--model", default=None, help="feedforward model JSON (identified)")
+    p.add_argument("--alpha-ant", type=float, default=None,
+                   help="law option alpha_ant, feedforward sharing level (default 0.5 for the laws that have it)")
+    p.add_argument("--alpha-comp", type=float, default=None,
+                   help="law option alpha_comp, design sharing level (default 0.5 for the laws that have it)")
+    p.add_argument("--gains", default=None, help="law option gains: a gain file (a design or a schedule JSON)")
+    p.add_argument("--model", default=None, help="law option model: feedforward model JSON (identified)")
+    p.add_argument("--law-option", action="append", default=[], metavar="KEY=VALUE",
+                   help="any other law option (services/laws.py), repeatable; an unknown key is an error")
     p.add_argument("--torque-cap", type=float, default=10.0, help="assistance torque bound [N m]")
     p.add_argument("--torque-slew", type=float, default=100.0, help="assistance torque rate bound [N m/s]")
     p.add_argument("--wind", type=float, default=0.0, help="constant side wind [N]")
@@ -65,18 +69,37 @@ def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="remnant seed")
 
 
+def law_options_from_args(args: argparse.Namespace) -> dict[str, Any]:
+    """The law options of the command line: ``--alpha-ant``, ``--alpha-comp`` (0.5 when not given
+    and the law ``--assist`` has them), ``--gains``, ``--model`` and every ``--law-option KEY=VALUE``
+    (a number if it reads as one). Checked against the law's record (:func:`services.laws.parse_law_options`)."""
+    import dataclasses
+
+    from ..laws import LAW_OPTIONS, check_law
+
+    fields = {f.name for f in dataclasses.fields(LAW_OPTIONS[check_law(args.assist, "--assist")])}
+    opts: dict[str, Any] = {k: 0.5 for k in ("alpha_ant", "alpha_comp") if k in fields}
+    for text in args.law_option:
+        key, eq, value = text.partition("=")
+        if not eq or not key.strip():
+            raise InputError(f"--law-option {text!r} must be KEY=VALUE")
+        try:
+            opts[key.strip()] = float(value)
+        except ValueError:
+            opts[key.strip()] = value
+    opts.update({k: getattr(args, k) for k in ("alpha_ant", "alpha_comp", "gains", "model")
+                 if getattr(args, k) is not None})
+    return opts
+
+
 def scenario_from_args(args: argparse.Namespace):
     """Build (and validate) a :class:`Scenario` from the options of :func:`add_scenario_arguments`."""
     import numpy as np
 
     from ..road.tracks import get_track
     from .core import Scenario
-    from .laws import make_law
+    from ..assistance.laws import make_law
 
-    for name in ("alpha_ant", "alpha_comp"):
-        v = getattr(args, name)
-        if not (math.isfinite(v) and 0.0 <= v <= 1.0):
-            raise InputError(f"--{name.replace('_', '-')} must be within [0, 1], got {v!r}")
     track = get_track(args.track)
     vehicle = _vehicle(args.vehicle)
     driver = _driver(args)
@@ -86,8 +109,8 @@ def scenario_from_args(args: argparse.Namespace):
     if args.wind and (args.wind_start > 0 or math.isfinite(args.wind_end)):
         w, a, b = float(args.wind), float(args.wind_start), float(args.wind_end)
         wind = lambda t: np.where((t >= a) & (t < b), w, 0.0)  # noqa: E731
-    law = make_law(args.assist, speed=args.speed, alpha_ant=args.alpha_ant, alpha_comp=args.alpha_comp,
-                   vehicle=vehicle, driver=driver, gains=args.gains, model=args.model, dt=args.dt)
+    law = make_law(args.assist, "--law-option", **law_options_from_args(args), speed=args.speed, vehicle=vehicle,
+                   driver=driver, dt=args.dt)
     sc = Scenario(track=track, speed=args.speed, dt=args.dt, duration=args.duration, vehicle=vehicle,
                   driver=driver, assist=law, delay=args.delay, scheme=args.scheme,
                   torque_cap=args.torque_cap, torque_slew=args.torque_slew, wind=wind,
@@ -124,8 +147,8 @@ def _run(args: argparse.Namespace) -> int:
         "realtime_factor": result.steps * sc.dt / result.wall_s if result.wall_s > 0 else None,
         "linear_fraction": result.linear_fraction,
         "track": sc.track.summary(),
-        "scenario": {"speed": sc.speed, "dt": sc.dt, "assist": args.assist, "alpha_ant": args.alpha_ant,
-                     "alpha_comp": args.alpha_comp, "delay": sc.delay, "scheme": sc.scheme,
+        "scenario": {"speed": sc.speed, "dt": sc.dt, "assist": args.assist, **law_options_from_args(args),
+                     "delay": sc.delay, "scheme": sc.scheme,
                      "driver": args.driver, "remnant_rms": sc.remnant_rms, "seed": sc.seed,
                      "torque_cap": sc.torque_cap, "torque_slew": sc.torque_slew},
         "notes": [] if args.assist != "none" else ["P_c is undefined (null) without assistance torque"],
@@ -156,5 +179,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", default=None, help="write the indicators as JSON here")
     p.add_argument("--csv", default=None, help="write every signal as CSV here (units in the header)")
     p.set_defaults(func=_run)
-    p.epilog = ("laws: none (built in); shared, feedforward, feedback, rajamani (services/assistance); "
-                "an unknown name lists the registered ones")
+    p.epilog = ("laws: none, shared, shared_tuned, feedforward, feedback, rajamani, tuned "
+                "(services/assistance/laws.py; options typed in services/laws.py); an unknown name or option "
+                "lists the valid ones")

@@ -34,7 +34,7 @@ from ..vehicle.model import STATES, vehicle_road_matrices
 from ..vehicle.params import LS2N, VehicleParams
 from ..vehicle.stepper import VehicleStepper
 from .discrete import run_loop
-from .laws import AssistanceLaw, LawContext, NoAssist
+from ..laws import AssistanceLaw, LawContext, NoAssist
 from .signals import SIGNAL_UNITS  # noqa: F401  (re-exported: the units of SimResult.signals)
 
 SCHEMES = ("monolithic", "cosim")

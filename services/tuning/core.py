@@ -239,7 +239,7 @@ def _track(name: str):
 def run_cell(law, driver: str, track: str, speed: float, seed: int, m: Matrix) -> dict:
     """Indicators of one cell (``law`` an AssistanceLaw or None for the driver alone)."""
     from ..simulation import Scenario, simulate
-    from ..simulation.laws import NoAssist
+    from ..laws import NoAssist
 
     sc = Scenario(track=_track(track), speed=float(speed), dt=m.dt, driver=driver_params(driver),
                   assist=law if law is not None else NoAssist(), remnant_rms=m.remnant, seed=int(seed),

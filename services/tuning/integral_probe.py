@@ -15,7 +15,8 @@ def run(track: str, v: float, drv: str, kI: float, seed: int = 1) -> tuple[float
     from ..metrics.indicators import run_indicators
     from ..simulation.core import Scenario, _signals, build_loop, known_inputs
     from ..simulation.discrete import Limits, run_loop
-    from ..simulation.laws import LawContext, make_law
+    from ..assistance.laws import make_law
+    from ..laws import LawContext
     from .core import _track, driver_params
 
     dp = driver_params(drv)
