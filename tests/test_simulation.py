@@ -150,7 +150,8 @@ def test_cli_simulate_json_and_csv(tmp_path):
     (["--speed", "-1"], "speed must be finite, > 0.0; got -1.0"),
     (["--track", "missing.csv"], "track file 'missing.csv' does not exist"),
     (["--assist", "nope"], "unknown law 'nope'"),
-    (["--alpha-ant", "2"], "--alpha-ant must be within [0, 1], got 2.0"),
+    (["--assist", "shared", "--alpha-ant", "2"], "alpha_ant = 2.0 must be a number in [0, 1]"),
+    (["--alpha-ant", "0.3"], "unknown option(s) 'alpha_ant' of law 'none'; valid: (none)"),
 ])
 def test_cli_bad_input_is_one_line(args, needle):
     p = subprocess.run([sys.executable, "-m", "services.cli", "simulate", *args], capture_output=True, text=True)

@@ -109,8 +109,8 @@ def scenario_from_args(args: argparse.Namespace):
     if args.wind and (args.wind_start > 0 or math.isfinite(args.wind_end)):
         w, a, b = float(args.wind), float(args.wind_start), float(args.wind_end)
         wind = lambda t: np.where((t >= a) & (t < b), w, 0.0)  # noqa: E731
-    law = make_law(args.assist, "--law-option", **law_options_from_args(args), speed=args.speed, vehicle=vehicle,
-                   driver=driver, dt=args.dt)
+    law = make_law(args.assist, f"--assist {args.assist} options", **law_options_from_args(args), speed=args.speed,
+                   vehicle=vehicle, driver=driver, dt=args.dt)
     sc = Scenario(track=track, speed=args.speed, dt=args.dt, duration=args.duration, vehicle=vehicle,
                   driver=driver, assist=law, delay=args.delay, scheme=args.scheme,
                   torque_cap=args.torque_cap, torque_slew=args.torque_slew, wind=wind,
