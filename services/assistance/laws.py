@@ -17,6 +17,7 @@ have is an error naming it and the valid ones. This room sits above :mod:`servic
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import Any, Callable
 
@@ -65,6 +66,11 @@ def _shared(kind: str, o: SharedOptions, speed=None, vehicle=None, driver=None, 
             torque_slew=None, dt=None) -> SharedController:
     vp, dp = vehicle or LS2N, driver or NOMINAL
     spec, K = _spec_and_K(o, speed, vp, dp)
+    if spec.generator == "model" and not spec.model and kind != "rajamani":
+        logging.getLogger(__name__).info(
+            "law %s: no model file, the generator is the default identified model (virtual driver alone on %s, "
+            "order %d, %.1f m/s), identified once and cached as a model file under $ECOPILOT_CACHE or "
+            "~/.cache/ecopilot/feedforward", kind, spec.model_track, spec.model_order, spec.speed)
     gen = steady_state_generator(vp, spec.speed) if kind == "rajamani" else build_generator(spec, vp, dp)
     return SharedController(K, gen, spec.alpha_ant, preview=spec.preview, ref_preview=spec.ref_preview,
                             feedforward=kind != "feedback", feedback=kind != "feedforward",
