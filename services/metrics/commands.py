@@ -10,18 +10,9 @@ from pathlib import Path
 from ..jsonio import json_safe
 
 
-
-def metrics_of(path: str | Path, deadband: float = 0.0) -> dict:
-    """Indicators of the loop in a recording plus its message counts, gaps and restarts."""
-    from .recording import recording_indicators, recording_report
-
-    out = recording_indicators(path, deadband=deadband)
-    out.update(recording_report(path))
-    return out
-
-
 def _metrics(args: argparse.Namespace) -> int:
     from ..errors import InputError
+    from .recording import metrics_of
 
     if not (args.deadband >= 0 and math.isfinite(args.deadband)):
         raise InputError(f"--deadband must be >= 0 N m, got {args.deadband!r}")

@@ -120,3 +120,24 @@ def recording_indicators(path: str | Path, deadband: float = 0.0) -> dict:
     missing = int(steps[-1] - steps[0] + 1 - steps.size)
     return {"indicators": ind, "steps": int(steps.size), "first_step": int(steps[0]), "last_step": int(steps[-1]),
             "missing_steps": missing, "dt": dt}
+
+
+def metrics_of(path: str | Path, deadband: float = 0.0) -> dict:
+    """Indicators of the loop recorded in ``path`` plus its bookkeeping.
+
+    Parameters
+    ----------
+    path : str or Path
+        MCAP recording.
+    deadband : float, default 0.0
+        Dead-band of the torque time ratios [N m], >= 0.
+
+    Returns
+    -------
+    dict
+        :func:`recording_indicators` (``indicators``, ``steps``, ``dt`` [s], ...) updated with
+        :func:`recording_report` (message counts, sequence gaps, restarts).
+    """
+    out = recording_indicators(path, deadband=deadband)
+    out.update(recording_report(path))
+    return out

@@ -68,7 +68,7 @@ def run_demo(out: str | Path = "out/demo", *, duration: float | None = None, rea
     from ..bus.launcher import Launcher
     from ..bus.liveliness import declare_alive
     from ..errors import InputError
-    from ..metrics.commands import metrics_of
+    from ..metrics.recording import metrics_of
 
     if duration is not None and not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
         raise InputError(f"--duration must be > 0 s, got {duration!r}")
