@@ -48,9 +48,7 @@ from __future__ import annotations
 import argparse
 import getpass
 import json
-import os
 import queue
-import re
 import signal
 import subprocess
 import sys
@@ -61,6 +59,7 @@ from typing import Any
 
 from ..errors import InputError
 from ..tomlio import read_toml
+from .client import SENDER, Recorder, TrialBus, recorder_args, start_control, stop_note, trial_status
 from .console import OperatorConsole, fmt_indicators
 from .plan import check_participant, load_plan
 from .progress import Progress
@@ -165,111 +164,6 @@ class _Stopper:
     @property
     def name(self) -> str:
         return signal.Signals(self.signals[0]).name if self.signals else ""
-
-
-#: the recorder is started through this shim: its own session (the terminal's Ctrl-C does not
-#: reach it; the session stops it after STOP_TRIAL is recorded) and SIGTERM when the session dies
-_RECORDER_SHIM = (
-    "import ctypes, os, signal, sys\n"
-    "try:\n"
-    "    ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG\n"
-    "except Exception:\n"
-    "    pass\n"
-    "if os.getppid() != int(sys.argv[1]):\n"
-    "    sys.exit(3)  # the session is gone already\n"
-    "os.execv(sys.executable, [sys.executable, '-m', 'services.recorder.node', *sys.argv[2:]])\n"
-)
-
-
-class _Recorder:
-    """The trial's recorder process and what it says (ready, recorded session control).
-
-    Its stdout goes to a log file next to the recording (``<stem>.recorder.log``), which this
-    class follows: not a pipe, so a recorder whose session died (killed) still prints, gets its
-    parent-death SIGTERM and finishes the file."""
-
-    _ACK = re.compile(r"^ecopilot-recorder recorded session_control seq=(\d+) sender=(\S+) ")
-
-    def __init__(self, args: list[str], log_path: Path) -> None:
-        self.log_path = Path(log_path)
-        out = open(self.log_path, "w")
-        try:
-            self.proc = subprocess.Popen([sys.executable, "-c", _RECORDER_SHIM, str(os.getpid()), *args],
-                                         stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True,
-                                         start_new_session=True)
-        finally:
-            out.close()
-        self.cond = threading.Condition()
-        self.lines: list[str] = []
-        self.acks: set[tuple[int, str]] = set()
-        self.eof = False
-        threading.Thread(target=self._read, daemon=True, name="recorder-out").start()
-
-    def _read(self) -> None:
-        with open(self.log_path) as fh:
-            buf = ""
-            while True:
-                chunk = fh.readline()
-                if chunk:
-                    buf += chunk
-                    if not buf.endswith("\n"):
-                        continue
-                    line, buf = buf.rstrip("\n"), ""
-                    m = self._ACK.match(line)
-                    with self.cond:
-                        self.lines.append(line)
-                        if m:
-                            self.acks.add((int(m.group(1)), m.group(2)))
-                        self.cond.notify_all()
-                    continue
-                if self.proc.poll() is not None:
-                    rest = fh.read()
-                    if not rest:
-                        break
-                    buf += rest
-                    continue
-                time.sleep(0.01)
-        with self.cond:
-            if buf:
-                self.lines.append(buf.rstrip("\n"))
-            self.eof = True
-            self.cond.notify_all()
-
-    def _wait(self, pred, timeout: float):
-        deadline = time.monotonic() + timeout
-        with self.cond:
-            while True:
-                r = pred()
-                if r or self.eof:
-                    return r
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return r
-                self.cond.wait(left)
-
-    def wait_ready(self, timeout: float) -> str | None:
-        return self._wait(lambda: next((ln for ln in self.lines if ln.startswith("ecopilot-recorder ready")), None),
-                          timeout)
-
-    def wait_ack(self, seq: int, sender: str, timeout: float) -> bool:
-        """True once the recorder wrote and flushed our session-control message ``seq``."""
-        return bool(self._wait(lambda: (seq, sender) in self.acks, timeout))
-
-    def alive(self) -> bool:
-        return self.proc.poll() is None
-
-    def stop(self, timeout: float = 10.0) -> str:
-        """SIGTERM (the recorder finishes its file), wait; the ``finished`` line or the exit code."""
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self._wait(lambda: False, 2.0)   # until EOF of its stdout
-        fin = [ln for ln in self.lines if ln.startswith("ecopilot-recorder finished")]
-        return fin[-1] if fin else f"recorder exited with {self.proc.returncode}"
 
 
 def _default_operator() -> str:
@@ -415,71 +309,25 @@ def _check_settings(settings, prof_run: dict, profile: str) -> None:
 
 def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, condition, index, settings, duration,
                operator, router, out_dir, notes, stopper) -> int:
-    import zenoh
-
-    from schemas import driver_pb2, metrics_pb2, safety_pb2, session_pb2
     from services import __version__
-    from services.bus import keys
-    from services.bus.config import open_session
-    from services.bus.liveliness import AliveMonitor, wait_for_services, wait_matching
-    from services.bus.typed import TypedPublisher, TypedSubscriber
     from services.jsonio import write_json
     from services.recorder.writer import recording_path
 
-    C = session_pb2.SessionControl
     rig = prof.rig
     participant = args.participant
+    ids = dict(participant=participant, condition=condition, trial=index)
     for n in notes:
         print(f"note: {n}", flush=True)
-    session = open_session(router)
+    wait_for = list(sess.get("wait_for", []))
+    wait_timeout = float(sess.get("wait_timeout", 30.0))
+    bus = TrialBus(router, rig)
     rec = None
     entry = None
-    subs: list[Any] = []
-    mon = None
-    ended_by = "startup"
     try:
-        wait_for = list(sess.get("wait_for", []))
-        wait_timeout = float(sess.get("wait_timeout", 30.0))
         if wait_for:
             print(f"waiting for {', '.join(wait_for)} on rig {rig} ...", flush=True)
-            _interruptible(lambda: wait_for_services(session, rig, wait_for, wait_timeout), stopper)
-        ctl = TypedPublisher(session, keys.session_control(rig), C, sender="session")
-        cmdp = TypedPublisher(session, keys.safety_command(rig), safety_pb2.SafetyCommand, sender="session",
-                              priority=zenoh.Priority.REAL_TIME, express=True)
-        live: list[Any] = []
-        latency: list[Any] = []
-        summary: list[Any] = []
-        console_box: list[Any] = []
-        early_events: list[Any] = []
-
-        def on_event(m, k, n):  # noqa: ARG001
-            if console_box:
-                console_box[0].on_event(m, time.monotonic())
-            else:
-                early_events.append(m)
-
-        def on_driver(m, k, n):  # noqa: ARG001
-            if console_box:
-                console_box[0].on_driver(time.monotonic())
-
-        def on_alive(name, up):
-            if console_box:
-                console_box[0].on_alive(name, up, time.monotonic())
-
-        subs = [
-            TypedSubscriber(session, keys.metrics_live(rig), metrics_pb2.MetricsLive, lambda m, k, n: live.append(m),
-                            drop_non_finite=False),
-            TypedSubscriber(session, keys.metrics_trial(rig), metrics_pb2.TrialSummary,
-                            lambda m, k, n: summary.append(m), drop_non_finite=False),
-            TypedSubscriber(session, keys.safety_event(rig), safety_pb2.SafetyEvent, on_event,
-                            drop_non_finite=False),
-            TypedSubscriber(session, keys.metrics_latency(rig), metrics_pb2.LatencyStats,
-                            lambda m, k, n: latency.append(m)),
-            TypedSubscriber(session, keys.driver_input(rig), driver_pb2.DriverInput, on_driver,
-                            drop_non_finite=False),
-        ]
-        mon = AliveMonitor(session, rig, on_alive)
-        watched = [s for s in dict.fromkeys([*wait_for, str(sess.get("assistance", "assistance"))])]
+            bus.wait_for(wait_for, wait_timeout, stopper.event)
+        watched = list(dict.fromkeys([*wait_for, str(sess.get("assistance", "assistance"))]))
 
         path = None
         meta_path = None
@@ -511,37 +359,14 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
                 "recording": str(path)}
             write_json(meta_path, trial_doc)
             attach.append(meta_path)
-            cmd = ["--rig", rig, "--router", router, "--name", f"recorder-{participant}", "--path", str(path),
-                   "--participant", participant, "--condition", condition, "--trial", str(index),
-                   "--note", args.note]
-            for a in dict.fromkeys(str(x) for x in attach):
-                cmd += ["--attach", a]
-            rec = _Recorder(cmd, path.with_name(path.stem + ".recorder.log"))
-            line = rec.wait_ready(wait_timeout)
-            if not line:
+            rec = Recorder(recorder_args(rig=rig, router=router, path=path, note=args.note, attach=attach, **ids),
+                           path.with_name(path.stem + ".recorder.log"))
+            if not rec.wait_ready(wait_timeout):
                 raise InputError(f"trial recorder did not start (exit {rec.proc.poll()}): "
                                  f"{' | '.join(rec.lines[-3:])!r}")
-            # handshake: a NOTE until the trial recorder confirms it (its subscription is up)
-            deadline = time.monotonic() + wait_timeout
-            while True:
-                seq = ctl.put(C(command=C.NOTE, participant=participant, condition=condition, trial=index,
-                                operator_note="session: preparing trial"))
-                if rec.wait_ack(seq, "session", 0.25):
-                    break
-                if stopper.event.is_set():
-                    raise KeyboardInterrupt
-                if time.monotonic() > deadline or not rec.alive():
-                    raise InputError(f"the trial recorder did not record our session control within "
-                                     f"{wait_timeout:g} s (exit {rec.proc.poll()})")
+            bus.handshake(rec, timeout=wait_timeout, event=stopper.event, **ids)
         else:
-            try:
-                _interruptible(lambda: wait_matching(ctl, wait_timeout), stopper)
-            except InputError:
-                raise
-            except KeyboardInterrupt:
-                raise
-            except Exception as exc:
-                raise InputError(f"nobody listens on {keys.session_control(rig)} (no recorder?): {exc}") from None
+            bus.wait_listener(wait_timeout, stopper.event)
         if stopper.event.is_set():
             raise KeyboardInterrupt
         if progress is not None:
@@ -549,26 +374,18 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
 
         keys_thread = _Keys()
         keys_thread.start()
-        start = C(command=C.START_TRIAL, participant=participant, condition=condition, trial=index,
-                  operator_note=args.note)
-        if settings is not None:
-            settings.to_message(start.settings)
-            start.operator_note = (args.note + " " if args.note else "") + "settings=" + json.dumps(
-                settings.as_dict(), separators=(",", ":"), sort_keys=True)
-        start.operator_note = (start.operator_note + f" software_version={software['software_version']} "
-                               f"git_commit={software['git_commit']}").strip()
+        start = start_control(note=args.note, settings=settings, software=software, **ids)
         t0 = time.monotonic()
         console = OperatorConsole(t0, args.input_stall, watched=watched,
-                                  needs_assistance=settings is None or settings.assistance, alive=mon.snapshot())
-        console_box.append(console)
-        for ev in early_events:
-            console.on_event(ev, t0)
-        start_seq = ctl.put(start)
+                                  needs_assistance=settings is None or settings.assistance,
+                                  alive=bus.alive_snapshot())
+        bus.attach(console, t0)
+        start_seq = bus.put(start)
         what = f", {settings.describe()}" if settings is not None else " (no plan: the condition is a label only)"
         kind = "practice trial" if trial is not None and trial.practice else "trial"
         print(f"{kind} started: participant {participant}, condition {condition}{what}, trial {index}, "
               f"{duration:g} s; rig {rig}" + (f"; recording {path}" if path else ""), flush=True)
-        if rec is not None and not rec.wait_ack(start_seq, "session", 5.0):
+        if rec is not None and not rec.wait_ack(start_seq, SENDER, 5.0):
             print("WARNING: the trial recorder did not confirm START_TRIAL within 5 s", flush=True)
         print("keys (then Enter): e = emergency stop, r = release, q = end trial", flush=True)
         next_print = t0 + 1.0
@@ -583,15 +400,7 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
             except queue.Empty:
                 k = None
             if k in ("e", "r"):
-                estop = k == "e"
-                cmdp.put(safety_pb2.SafetyCommand(
-                    command=safety_pb2.SafetyCommand.EMERGENCY_STOP if estop else safety_pb2.SafetyCommand.RELEASE,
-                    reason="operator key" if estop else "operator released the emergency stop",
-                    operator=operator))
-                what = "EMERGENCY STOP sent" if estop else "emergency stop release sent"
-                if not cmdp.matching:
-                    what += f" -- WARNING: nobody subscribes to {keys.safety_command(rig)} (no adapter running?)"
-                print(what, flush=True)
+                print(bus.safety(k == "e", operator), flush=True)
             elif k == "q":
                 ended_by = "operator"
                 break
@@ -599,16 +408,15 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
             for line in console.tick(now):
                 print(line, flush=True)
                 if line.startswith("WARNING"):
-                    ctl.put(C(command=C.NOTE, participant=participant, condition=condition, trial=index,
-                              operator_note=line[:300]))
+                    bus.note(text=line[:300], **ids)
             if rec is not None and not rec.alive() and not rec_warned:
                 rec_warned = True
                 print(f"WARNING: the trial recorder exited with {rec.proc.returncode}: the file ends here",
                       flush=True)
                 console.invalid.append(f"trial recorder exited with {rec.proc.returncode}")
             if now >= next_print:
-                print(console.status(now, duration, live[-1] if live else None, latency[-1] if latency else None),
-                      flush=True)
+                print(console.status(now, duration, bus.live[-1] if bus.live else None,
+                                     bus.latency[-1] if bus.latency else None), flush=True)
                 next_print += 1.0
         if stopper.event.is_set():
             ended_by = stopper.name or "signal"
@@ -616,25 +424,21 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
         for line in console.tick(time.monotonic()):
             print(line, flush=True)
         valid = not console.invalid
-        note = f"ended_by={ended_by} valid={'true' if valid else 'false'}"
-        if not valid:
-            note += " invalid=" + json.dumps("; ".join(console.invalid))
-        stop_seq = ctl.put(C(command=C.STOP_TRIAL, participant=participant, condition=condition, trial=index,
-                             operator_note=note))
+        stop_seq = bus.stop(note=stop_note(ended_by, console.invalid), **ids)
         elapsed = time.monotonic() - t0
         print(f"trial ended ({ended_by}) after {elapsed:.1f} s", flush=True)
         confirmed = True
         if rec is not None:
-            confirmed = rec.wait_ack(stop_seq, "session", 10.0)
+            confirmed = rec.wait_ack(stop_seq, SENDER, 10.0)
             if confirmed:
                 print("STOP_TRIAL recorded", flush=True)
             else:
                 print("WARNING: the trial recorder did not confirm the STOP_TRIAL within 10 s", flush=True)
         deadline = time.monotonic() + args.summary_wait
-        while not summary and time.monotonic() < deadline and not (len(stopper.signals) > 1):
+        while not bus.summary and time.monotonic() < deadline and not (len(stopper.signals) > 1):
             time.sleep(0.05)
-        if summary:
-            print(f"trial summary: {fmt_indicators(summary[-1])}", flush=True)
+        if bus.summary:
+            print(f"trial summary: {fmt_indicators(bus.summary[-1])}", flush=True)
         ev = console.events_summary()
         if ev:
             print(ev, flush=True)
@@ -644,8 +448,7 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
         if not valid:
             print("WARNING: trial INVALID: " + "; ".join(console.invalid), flush=True)
         if entry is not None:
-            status = "done" if valid and ended_by in ("duration", "operator") else (
-                "invalid" if not valid else "interrupted")
+            status = trial_status(valid, ended_by)
             progress.finish(entry, status, ended_by=ended_by, elapsed_s=round(elapsed, 3), valid=valid,
                             warnings=list(console.invalid), stop_recorded=confirmed)
             nxt = progress.next_trial()
@@ -668,41 +471,13 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
     finally:
         if rec is not None:
             print(rec.stop(), flush=True)
-        for s in subs:
-            try:
-                s.undeclare()
-            except Exception:
-                pass
-        if mon is not None:
-            try:
-                mon.close()
-            except Exception:
-                pass
-        session.close()
+        bus.close()
 
 
 #: exit code of a trial that ran to its end but is invalid (driver input stopped, a restart, ...)
 EXIT_INVALID = 3
 
 
-def _interruptible(fn, stopper) -> None:
-    """Run a blocking wait in a thread so that a signal interrupts it (KeyboardInterrupt)."""
-    box: list[BaseException] = []
-
-    def body():
-        try:
-            fn()
-        except BaseException as exc:  # noqa: BLE001
-            box.append(exc)
-
-    th = threading.Thread(target=body, daemon=True)
-    th.start()
-    while th.is_alive():
-        th.join(0.1)
-        if stopper.event.is_set():
-            raise KeyboardInterrupt
-    if box:
-        raise box[0]
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("plan", help="show an experiment plan's counterbalanced orders",

@@ -1,0 +1,351 @@
+"""Bus client of a trial: the recorder handshake, the session-control and e-stop messages, the
+subscriptions the operator console reads.
+
+Pure parts (testable without zenoh): :func:`parse_ack` (the recorder's confirmation line),
+:func:`recorder_args`, :func:`start_control`, :func:`stop_note`, :func:`trial_status`.
+:class:`Recorder` runs and follows the trial's recorder process; :class:`TrialBus` is the thin
+zenoh wiring (publishers of ``session/control`` and ``safety/command``, subscribers of
+``metrics/live``, ``metrics/trial``, ``metrics/latency``, ``safety/event``, ``driver/input`` and
+the services' liveliness).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+from ..errors import InputError
+
+#: ``sender`` of every message the session publishes (the recorder confirms per (seq, sender))
+SENDER = "session"
+
+_ACK = re.compile(r"^ecopilot-recorder recorded session_control seq=(\d+) sender=(\S+) ")
+
+
+def parse_ack(line: str) -> tuple[int, str] | None:
+    """``(seq, sender)`` of a recorder line confirming a recorded session-control message, else None."""
+    m = _ACK.match(line)
+    return (int(m.group(1)), m.group(2)) if m else None
+
+
+def interruptible(fn: Callable[[], Any], event: threading.Event) -> None:
+    """Run a blocking wait in a thread; ``KeyboardInterrupt`` as soon as ``event`` is set."""
+    box: list[BaseException] = []
+
+    def body():
+        try:
+            fn()
+        except BaseException as exc:  # noqa: BLE001
+            box.append(exc)
+
+    th = threading.Thread(target=body, daemon=True)
+    th.start()
+    while th.is_alive():
+        th.join(0.1)
+        if event.is_set():
+            raise KeyboardInterrupt
+    if box:
+        raise box[0]
+
+
+#: the recorder is started through this shim: its own session (the terminal's Ctrl-C does not
+#: reach it; the session stops it after STOP_TRIAL is recorded) and SIGTERM when the session dies
+RECORDER_SHIM = (
+    "import ctypes, os, signal, sys\n"
+    "try:\n"
+    "    ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG\n"
+    "except Exception:\n"
+    "    pass\n"
+    "if os.getppid() != int(sys.argv[1]):\n"
+    "    sys.exit(3)  # the session is gone already\n"
+    "os.execv(sys.executable, [sys.executable, '-m', 'services.recorder.node', *sys.argv[2:]])\n"
+)
+
+
+def recorder_args(*, rig: str, router: str, participant: str, condition: str, trial: int, path: Path | str,
+                  note: str, attach: list[Path | str]) -> list[str]:
+    """Command line of the trial's recorder (``services.recorder.node``); attachments once each, in order."""
+    cmd = ["--rig", rig, "--router", router, "--name", f"recorder-{participant}", "--path", str(path),
+           "--participant", participant, "--condition", condition, "--trial", str(trial), "--note", note]
+    for a in dict.fromkeys(str(x) for x in attach):
+        cmd += ["--attach", a]
+    return cmd
+
+
+class Recorder:
+    """The trial's recorder process and what it says (ready, recorded session control).
+
+    Its stdout goes to a log file next to the recording (``<stem>.recorder.log``), which this
+    class follows: not a pipe, so a recorder whose session died (killed) still prints, gets its
+    parent-death SIGTERM and finishes the file. ``command`` replaces the recorder (tests)."""
+
+    def __init__(self, args: list[str], log_path: Path, command: list[str] | None = None) -> None:
+        self.log_path = Path(log_path)
+        argv = command if command is not None else [sys.executable, "-c", RECORDER_SHIM, str(os.getpid())]
+        out = open(self.log_path, "w")
+        try:
+            self.proc = subprocess.Popen([*argv, *args], stdout=out, stderr=subprocess.STDOUT,
+                                         stdin=subprocess.DEVNULL, text=True, start_new_session=True)
+        finally:
+            out.close()
+        self.cond = threading.Condition()
+        self.lines: list[str] = []
+        self.acks: set[tuple[int, str]] = set()
+        self.eof = False
+        threading.Thread(target=self._read, daemon=True, name="recorder-out").start()
+
+    def _read(self) -> None:
+        with open(self.log_path) as fh:
+            buf = ""
+            while True:
+                chunk = fh.readline()
+                if chunk:
+                    buf += chunk
+                    if not buf.endswith("\n"):
+                        continue
+                    line, buf = buf.rstrip("\n"), ""
+                    ack = parse_ack(line)
+                    with self.cond:
+                        self.lines.append(line)
+                        if ack:
+                            self.acks.add(ack)
+                        self.cond.notify_all()
+                    continue
+                if self.proc.poll() is not None:
+                    rest = fh.read()
+                    if not rest:
+                        break
+                    buf += rest
+                    continue
+                time.sleep(0.01)
+        with self.cond:
+            if buf:
+                self.lines.append(buf.rstrip("\n"))
+            self.eof = True
+            self.cond.notify_all()
+
+    def _wait(self, pred, timeout: float):
+        deadline = time.monotonic() + timeout
+        with self.cond:
+            while True:
+                r = pred()
+                if r or self.eof:
+                    return r
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return r
+                self.cond.wait(left)
+
+    def wait_ready(self, timeout: float) -> str | None:
+        """The recorder's ``ready`` line, or None if it did not come within ``timeout`` s (or it exited)."""
+        return self._wait(lambda: next((ln for ln in self.lines if ln.startswith("ecopilot-recorder ready")), None),
+                          timeout)
+
+    def wait_ack(self, seq: int, sender: str, timeout: float) -> bool:
+        """True once the recorder wrote and flushed our session-control message ``seq``."""
+        return bool(self._wait(lambda: (seq, sender) in self.acks, timeout))
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def stop(self, timeout: float = 10.0) -> str:
+        """SIGTERM (the recorder finishes its file), wait; the ``finished`` line or the exit code."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self._wait(lambda: False, 2.0)   # until EOF of its stdout
+        fin = [ln for ln in self.lines if ln.startswith("ecopilot-recorder finished")]
+        return fin[-1] if fin else f"recorder exited with {self.proc.returncode}"
+
+
+def start_control(*, participant: str, condition: str, trial: int, note: str, settings, software: dict):
+    """The ``START_TRIAL`` message: the condition's settings (also as ``settings=<json>`` in the note,
+    so the recording's metadata has them) and the software version and commit in the note."""
+    from schemas import session_pb2
+
+    C = session_pb2.SessionControl
+    msg = C(command=C.START_TRIAL, participant=participant, condition=condition, trial=trial, operator_note=note)
+    if settings is not None:
+        settings.to_message(msg.settings)
+        msg.operator_note = (note + " " if note else "") + "settings=" + json.dumps(
+            settings.as_dict(), separators=(",", ":"), sort_keys=True)
+    msg.operator_note = (msg.operator_note + f" software_version={software['software_version']} "
+                         f"git_commit={software['git_commit']}").strip()
+    return msg
+
+
+def stop_note(ended_by: str, invalid: list[str]) -> str:
+    """Note of the ``STOP_TRIAL`` message: ``ended_by=.. valid=..`` (and ``invalid="<reasons>"``)."""
+    note = f"ended_by={ended_by} valid={'false' if invalid else 'true'}"
+    if invalid:
+        note += " invalid=" + json.dumps("; ".join(invalid))
+    return note
+
+
+def trial_status(valid: bool, ended_by: str) -> str:
+    """Progress status of a trial that ran: ``done``, ``invalid`` or ``interrupted`` (by a signal)."""
+    if not valid:
+        return "invalid"
+    return "done" if ended_by in ("duration", "operator") else "interrupted"
+
+
+class TrialBus:
+    """zenoh side of a trial on ``rig`` through ``router``.
+
+    Collects ``live``, ``latency`` and ``summary`` messages; safety events, driver input and
+    liveliness go to the console once :meth:`attach` gave it (events before that are kept and
+    replayed)."""
+
+    def __init__(self, router: str, rig: str) -> None:
+        from services.bus.config import open_session
+
+        self.rig = rig
+        self.session = open_session(router)
+        self.live: list[Any] = []
+        self.latency: list[Any] = []
+        self.summary: list[Any] = []
+        self.console = None
+        self._early: list[Any] = []
+        self._subs: list[Any] = []
+        self._mon = None
+        try:
+            self._declare()
+        except BaseException:
+            self.close()
+            raise
+
+    def _declare(self) -> None:
+        import zenoh
+
+        from schemas import driver_pb2, metrics_pb2, safety_pb2, session_pb2
+        from services.bus import keys
+        from services.bus.liveliness import AliveMonitor
+        from services.bus.typed import TypedPublisher, TypedSubscriber
+
+        rig = self.rig
+        self.control_key = keys.session_control(rig)
+        self.command_key = keys.safety_command(rig)
+        self._ctl = TypedPublisher(self.session, self.control_key, session_pb2.SessionControl, sender=SENDER)
+        self._cmd = TypedPublisher(self.session, self.command_key, safety_pb2.SafetyCommand, sender=SENDER,
+                                   priority=zenoh.Priority.REAL_TIME, express=True)
+        sub = lambda key, typ, fn, **kw: self._subs.append(TypedSubscriber(self.session, key, typ, fn, **kw))  # noqa: E731
+        sub(keys.metrics_live(rig), metrics_pb2.MetricsLive, lambda m, k, n: self.live.append(m),
+            drop_non_finite=False)
+        sub(keys.metrics_trial(rig), metrics_pb2.TrialSummary, lambda m, k, n: self.summary.append(m),
+            drop_non_finite=False)
+        sub(keys.safety_event(rig), safety_pb2.SafetyEvent, self._on_event, drop_non_finite=False)
+        sub(keys.metrics_latency(rig), metrics_pb2.LatencyStats, lambda m, k, n: self.latency.append(m))
+        sub(keys.driver_input(rig), driver_pb2.DriverInput, self._on_driver, drop_non_finite=False)
+        self._mon = AliveMonitor(self.session, rig, self._on_alive)
+
+    def _on_event(self, m, k, n) -> None:  # noqa: ARG002
+        if self.console is not None:
+            self.console.on_event(m, time.monotonic())
+        else:
+            self._early.append(m)
+
+    def _on_driver(self, m, k, n) -> None:  # noqa: ARG002
+        if self.console is not None:
+            self.console.on_driver(time.monotonic())
+
+    def _on_alive(self, name: str, up: bool) -> None:
+        if self.console is not None:
+            self.console.on_alive(name, up, time.monotonic())
+
+    def alive_snapshot(self):
+        return self._mon.snapshot()
+
+    def attach(self, console, t0: float) -> None:
+        """From now on the console gets events, driver input and liveliness; earlier events replayed at ``t0``."""
+        self.console = console
+        for ev in self._early:
+            console.on_event(ev, t0)
+        self._early.clear()
+
+    def wait_for(self, names: list[str], timeout: float, event: threading.Event) -> None:
+        """Until every named service is alive (liveliness); ``KeyboardInterrupt`` once ``event`` is set."""
+        from services.bus.liveliness import wait_for_services
+
+        interruptible(lambda: wait_for_services(self.session, self.rig, names, timeout), event)
+
+    def wait_listener(self, timeout: float, event: threading.Event) -> None:
+        """Until somebody (a recorder) subscribes to the session control (no-record trials)."""
+        from services.bus.liveliness import wait_matching
+
+        try:
+            interruptible(lambda: wait_matching(self._ctl, timeout), event)
+        except (InputError, KeyboardInterrupt):
+            raise
+        except Exception as exc:
+            raise InputError(f"nobody listens on {self.control_key} (no recorder?): {exc}") from None
+
+    def put(self, msg) -> int:
+        """Publish a session-control message; its sequence number."""
+        return self._ctl.put(msg)
+
+    def note(self, *, participant: str, condition: str, trial: int, text: str) -> int:
+        from schemas import session_pb2
+
+        C = session_pb2.SessionControl
+        return self.put(C(command=C.NOTE, participant=participant, condition=condition, trial=trial,
+                          operator_note=text))
+
+    def stop(self, *, participant: str, condition: str, trial: int, note: str) -> int:
+        from schemas import session_pb2
+
+        C = session_pb2.SessionControl
+        return self.put(C(command=C.STOP_TRIAL, participant=participant, condition=condition, trial=trial,
+                          operator_note=note))
+
+    def handshake(self, rec: Recorder, *, participant: str, condition: str, trial: int, timeout: float,
+                  event: threading.Event) -> None:
+        """NOTE messages until the trial recorder confirms one (its subscription is up)."""
+        deadline = time.monotonic() + timeout
+        while True:
+            seq = self.note(participant=participant, condition=condition, trial=trial,
+                            text="session: preparing trial")
+            if rec.wait_ack(seq, SENDER, 0.25):
+                return
+            if event.is_set():
+                raise KeyboardInterrupt
+            if time.monotonic() > deadline or not rec.alive():
+                raise InputError(f"the trial recorder did not record our session control within "
+                                 f"{timeout:g} s (exit {rec.proc.poll()})")
+
+    def safety(self, estop: bool, operator: str) -> str:
+        """Send an emergency stop (``estop``) or its release; what to tell the operator."""
+        from schemas import safety_pb2
+
+        S = safety_pb2.SafetyCommand
+        self._cmd.put(S(command=S.EMERGENCY_STOP if estop else S.RELEASE,
+                        reason="operator key" if estop else "operator released the emergency stop",
+                        operator=operator))
+        what = "EMERGENCY STOP sent" if estop else "emergency stop release sent"
+        if not self._cmd.matching:
+            what += f" -- WARNING: nobody subscribes to {self.command_key} (no adapter running?)"
+        return what
+
+    def close(self) -> None:
+        for s in self._subs:
+            try:
+                s.undeclare()
+            except Exception:
+                pass
+        if self._mon is not None:
+            try:
+                self._mon.close()
+            except Exception:
+                pass
+        self.session.close()

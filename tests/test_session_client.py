@@ -1,0 +1,186 @@
+"""Session bus client (:mod:`services.session.client`): the recorder's confirmation lines, the
+recorder process follower, the START/STOP_TRIAL messages, and the zenoh wiring on a real router."""
+
+from __future__ import annotations
+
+import json
+import sys
+import threading
+import time
+
+import pytest
+
+from services.errors import InputError
+from services.session.client import (SENDER, Recorder, TrialBus, parse_ack, recorder_args, start_control, stop_note,
+                                     trial_status)
+from services.session.conditions import from_message, parse_condition
+
+SOFTWARE = {"software_version": "9.9", "git_commit": "abc123"}
+
+#: a stand-in recorder speaking the real one's protocol: ready, one confirmation per stdin-free
+#: step, a partial last line, ``finished`` on SIGTERM
+FAKE = r"""
+import signal, sys, time
+done = []
+signal.signal(signal.SIGTERM, lambda *a: done.append(1))
+print("ecopilot-recorder ready path=x.mcap args=" + " ".join(sys.argv[1:]), flush=True)
+print("ecopilot-recorder recorded session_control seq=1 sender=session command=NOTE", flush=True)
+print("ecopilot-recorder recorded session_control seq=2 sender=other command=NOTE", flush=True)
+sys.stdout.write("ecopilot-recorder recorded session_control seq=3 ")   # no newline yet: not an ack
+sys.stdout.flush()
+while not done:
+    time.sleep(0.01)
+print("sender=session command=STOP_TRIAL", flush=True)
+print("ecopilot-recorder finished path=x.mcap messages=3", flush=True)
+"""
+
+
+def test_parse_ack_reads_the_recorders_confirmation_only():
+    assert parse_ack("ecopilot-recorder recorded session_control seq=12 sender=session command=START_TRIAL") == (
+        12, "session")
+    assert parse_ack("ecopilot-recorder ready path=x.mcap") is None
+    assert parse_ack("ecopilot-recorder recorded session_control seq=x sender=session command=NOTE") is None
+    assert parse_ack("note: ecopilot-recorder recorded session_control seq=1 sender=session ") is None
+
+
+def test_recorder_follows_its_log_acks_and_finished_line(tmp_path):
+    rec = Recorder(["--path", "x.mcap"], tmp_path / "r.log", command=[sys.executable, "-c", FAKE])
+    try:
+        assert rec.wait_ready(30).endswith("args=--path x.mcap")
+        assert rec.wait_ack(1, SENDER, 30)
+        assert (2, "other") in rec.acks and not rec.wait_ack(2, SENDER, 0.2)
+        assert not rec.wait_ack(3, SENDER, 0.2)      # the line is not complete: not confirmed
+        assert rec.alive()
+    finally:
+        fin = rec.stop()
+    assert fin == "ecopilot-recorder finished path=x.mcap messages=3"
+    assert not rec.alive() and rec.eof
+    assert (3, "session") in rec.acks                   # completed before the end of file
+    assert (tmp_path / "r.log").read_text().count("\n") == 5
+
+
+def test_recorder_that_dies_is_seen_at_once(tmp_path):
+    rec = Recorder([], tmp_path / "r.log", command=[sys.executable, "-c", "print('boom'); raise SystemExit(3)"])
+    t = time.monotonic()
+    assert rec.wait_ready(30) is None and time.monotonic() - t < 20     # end of file, not the timeout
+    assert not rec.wait_ack(1, SENDER, 30)
+    assert rec.stop() == "recorder exited with 3" and rec.lines == ["boom"]
+
+
+def test_recorder_args_attach_each_file_once_in_order():
+    cmd = recorder_args(rig="lab", router="tcp/127.0.0.1:7447", participant="P07", condition="shared50", trial=3,
+                        path="rec/P07.mcap", note="", attach=["a.toml", "b.toml", "a.toml"])
+    assert cmd[:cmd.index("--attach")] == ["--rig", "lab", "--router", "tcp/127.0.0.1:7447", "--name", "recorder-P07",
+                                           "--path", "rec/P07.mcap", "--participant", "P07", "--condition",
+                                           "shared50", "--trial", "3", "--note", ""]
+    assert cmd[cmd.index("--attach"):] == ["--attach", "a.toml", "--attach", "b.toml"]
+
+
+def test_start_trial_carries_settings_in_the_message_and_the_note():
+    from schemas import session_pb2
+
+    s = parse_condition({"sharing": 0.25, "torque_cap": 2.0}).resolved()
+    m = start_control(participant="P07", condition="c", trial=2, note="hello", settings=s, software=SOFTWARE)
+    assert m.command == session_pb2.SessionControl.START_TRIAL and (m.participant, m.trial) == ("P07", 2)
+    assert from_message(m.settings) == s
+    head, rest = m.operator_note.split(" settings=", 1)
+    js, sw = rest.split(" software_version=", 1)
+    assert head == "hello" and json.loads(js) == s.as_dict() and sw == "9.9 git_commit=abc123"
+    bare = start_control(participant="P07", condition="c", trial=2, note="", settings=None, software=SOFTWARE)
+    assert not bare.HasField("settings") and bare.operator_note == "software_version=9.9 git_commit=abc123"
+
+
+def test_stop_note_and_status():
+    assert stop_note("duration", []) == "ended_by=duration valid=true"
+    assert stop_note("operator", ["a", "b"]) == 'ended_by=operator valid=false invalid="a; b"'
+    assert [trial_status(True, e) for e in ("duration", "operator", "SIGINT")] == ["done", "done", "interrupted"]
+    assert trial_status(False, "duration") == trial_status(False, "SIGTERM") == "invalid"
+
+
+class _Console:
+    def __init__(self):
+        self.events, self.drivers = [], []
+
+    def on_event(self, m, t):
+        self.events.append((m.reason, t))
+
+    def on_driver(self, t):
+        self.drivers.append(t)
+
+    def on_alive(self, name, up, t):
+        pass
+
+
+def _until(pred, timeout=30.0):
+    deadline = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() > deadline:
+            raise AssertionError("timed out")
+        time.sleep(0.01)
+
+
+@pytest.mark.slow
+def test_trial_bus_on_a_real_router():
+    from schemas import driver_pb2, metrics_pb2, safety_pb2, session_pb2
+    from services.bus import keys
+    from services.bus.config import open_session
+    from services.bus.liveliness import declare_alive, wait_matching
+    from services.bus.router import spawn_router
+    from services.bus.typed import TypedPublisher, TypedSubscriber
+
+    rig = "sessclienttest"
+    router = spawn_router(rig=rig)
+    other = open_session(router.endpoint)
+    bus = TrialBus(router.endpoint, rig)
+    try:
+        stop = threading.Event()
+        # no listener yet: waiting for one times out with the key named
+        with pytest.raises(InputError, match="nobody listens on .*session/control"):
+            bus.wait_listener(0.3, stop)
+        # nobody subscribes to the e-stop: the operator is told so
+        assert "WARNING: nobody subscribes" in bus.safety(True, "op")
+        ctl, cmds = [], []
+        subs = [TypedSubscriber(other, keys.session_control(rig), session_pb2.SessionControl,
+                                lambda m, k, n: ctl.append(m)),
+                TypedSubscriber(other, keys.safety_command(rig), safety_pb2.SafetyCommand,
+                                lambda m, k, n: cmds.append(m))]
+        bus.wait_listener(30, stop)
+        assert bus.note(participant="P07", condition="c", trial=1, text="hi") == 1
+        assert bus.stop(participant="P07", condition="c", trial=1, note=stop_note("duration", [])) == 2
+        _until(lambda: len(ctl) == 2)
+        assert [(m.command, m.operator_note, m.header.sender) for m in ctl] == [
+            (session_pb2.SessionControl.NOTE, "hi", SENDER),
+            (session_pb2.SessionControl.STOP_TRIAL, "ended_by=duration valid=true", SENDER)]
+        _until(lambda: bus._cmd.matching)
+        assert bus.safety(False, "op") == "emergency stop release sent"
+        _until(lambda: len(cmds) == 1)
+        assert cmds[0].command == safety_pb2.SafetyCommand.RELEASE and cmds[0].operator == "op"
+        # events before the console are kept and replayed; driver input only once attached
+        ev = TypedPublisher(other, keys.safety_event(rig), safety_pb2.SafetyEvent, sender="adapter")
+        live = TypedPublisher(other, keys.metrics_live(rig), metrics_pb2.MetricsLive, sender="metrics")
+        drv = TypedPublisher(other, keys.driver_input(rig), driver_pb2.DriverInput, sender="adapter")
+        for p in (ev, live, drv):
+            wait_matching(p, 30)
+        ev.put(safety_pb2.SafetyEvent(reason="early"))
+        live.put(metrics_pb2.MetricsLive(indicators=metrics_pb2.Indicators(p_c=0.5)))
+        _until(lambda: bus._early and bus.live)
+        con = _Console()
+        bus.attach(con, 123.0)
+        assert con.events == [("early", 123.0)] and bus.live[-1].indicators.p_c == 0.5
+        ev.put(safety_pb2.SafetyEvent(reason="late"))
+        drv.put(driver_pb2.DriverInput(torque=0.1))
+        _until(lambda: len(con.events) == 2 and con.drivers)
+        assert con.events[1][0] == "late"
+        # the liveliness wait returns once the service is alive and stops on the event
+        token = declare_alive(other, rig, "assistance")
+        bus.wait_for(["assistance"], 30, stop)
+        stop.set()
+        with pytest.raises(KeyboardInterrupt):
+            bus.wait_for(["nobody"], 30, stop)
+        token.undeclare()
+        for s in subs:
+            s.undeclare()
+    finally:
+        bus.close()
+        other.close()
+        router.stop()
