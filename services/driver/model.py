@@ -51,8 +51,24 @@ DVR_OUTPUTS = VEHICLE_STATES + (
 class DriverMatrices:
     """Driver state space ``x_d' = A x_d + B u``, ``[Gamma_d, u_v, delta_sw] = C x_d + D u``.
 
-    Inputs ``u = [theta_far, theta_near, delta_d, Gamma_s - Gamma_a]`` plus, in the
-    split form, ``delta_sw`` (the delayed command) as a fifth input.
+    Inputs ``u = [theta_far, theta_near, delta_d, Gamma_s - Gamma_a]`` ([rad], [rad], [rad],
+    [N m]) plus, in the split form, ``delta_sw`` [rad] (the delayed command) as a fifth input;
+    ``n`` states (3 or 4 with the integral, one fewer in the split form), ``m`` inputs (4 or 5).
+
+    Parameters
+    ----------
+    A : ndarray, shape (n, n)
+        State matrix [1/s].
+    B : ndarray, shape (n, m)
+        Input matrix.
+    C : ndarray, shape (3, n)
+        Output matrix of ``[driver_torque [N m], command [rad], steering_command [rad]]``.
+    D : ndarray, shape (3, m)
+        Feedthrough matrix.
+    states, inputs : tuple of str
+        Names of the n states and the m inputs.
+    outputs : tuple of str, default ("driver_torque", "command", "steering_command")
+        Names of the 3 outputs.
     """
 
     A: np.ndarray
@@ -65,7 +81,26 @@ class DriverMatrices:
 
 
 def driver_matrices(dp: DriverParams = NOMINAL, speed: float = 18.0, delay: str = "pade") -> DriverMatrices:
-    """Return the driver model matrices at speed ``speed`` [m/s] (see module doc)."""
+    """The driver model matrices at one speed (see the module doc).
+
+    Parameters
+    ----------
+    dp : DriverParams, default NOMINAL
+        Driver parameters (SI units: gains, time constants [s], delay tau_p [s]).
+    speed : float, default 18.0
+        Longitudinal speed [m/s], > 0.
+    delay : {"pade", "split"}, default "pade"
+        Form of the driver's delay (see the module doc).
+
+    Returns
+    -------
+    DriverMatrices
+
+    Raises
+    ------
+    ParameterError
+        If ``delay`` is unknown or ``speed`` is not > 0.
+    """
     v = check_speed(speed)
     if delay not in DELAYS:
         raise ParameterError(f"delay must be one of {DELAYS}, got {delay!r}")
@@ -118,7 +153,22 @@ def driver_matrices(dp: DriverParams = NOMINAL, speed: float = 18.0, delay: str 
 
 
 def driver_ss(dp: DriverParams = NOMINAL, speed: float = 18.0, delay: str = "pade") -> control.StateSpace:
-    """The driver alone as a named state-space system (outputs driver_torque, command, steering_command)."""
+    """The driver alone as a named python-control state-space system.
+
+    Parameters
+    ----------
+    dp : DriverParams, default NOMINAL
+        Driver parameters (SI units: gains, time constants [s], delay tau_p [s]).
+    speed : float, default 18.0
+        Longitudinal speed [m/s], > 0.
+    delay : {"pade", "split"}, default "pade"
+        Form of the driver's delay (see the module doc).
+
+    Returns
+    -------
+    control.StateSpace
+        Continuous time; outputs ``driver_torque`` [N m], ``command`` and ``steering_command`` [rad].
+    """
     m = driver_matrices(dp, speed, delay)
     return control.ss(m.A, m.B, m.C, m.D, inputs=list(m.inputs), outputs=list(m.outputs),
                       states=list(m.states), name="driver")
@@ -128,8 +178,26 @@ def driver_ss(dp: DriverParams = NOMINAL, speed: float = 18.0, delay: str = "pad
 class DVRModel:
     """Continuous driver-vehicle-road model ``x' = A x + B u``, ``y = C x + D u``.
 
-    ``states``/``inputs``/``outputs`` name every row and column; see :data:`DVR_INPUTS`
-    and :data:`DVR_OUTPUTS`. ``vehicle_states`` are the indices of ``x_vr`` in ``x``.
+    ``states``/``inputs``/``outputs`` name every row and column (see :data:`DVR_INPUTS` and
+    :data:`DVR_OUTPUTS`; units of the vehicle names in :data:`services.vehicle.model.UNITS`); the
+    first 6 states are the vehicle-road state ``x_vr``.
+
+    Parameters
+    ----------
+    A : ndarray, shape (n, n)
+        State matrix (n = 6 vehicle + driver states, 9 with the nominal Pade driver).
+    B : ndarray, shape (n, m)
+        Input matrix (m = 5, 6 in the split form).
+    C : ndarray, shape (p, n)
+        Output matrix (p = 12, 13 in the split form).
+    D : ndarray, shape (p, m)
+        Feedthrough matrix.
+    states, inputs, outputs : tuple of str
+        Names of the n states, m inputs and p outputs.
+    speed : float
+        Longitudinal speed [m/s].
+    delay : {"pade", "split"}
+        Form of the driver's delay.
     """
 
     A: np.ndarray
@@ -143,14 +211,42 @@ class DVRModel:
     delay: str
 
     def ss(self) -> control.StateSpace:
-        """As a named python-control system."""
+        """As a named python-control system.
+
+        Returns
+        -------
+        control.StateSpace
+            Continuous time, named ``dvr``.
+        """
         return control.ss(self.A, self.B, self.C, self.D, inputs=list(self.inputs),
                           outputs=list(self.outputs), states=list(self.states), name="dvr")
 
     def output_index(self, name: str) -> int:
+        """Row of an output.
+
+        Parameters
+        ----------
+        name : str
+            One of ``outputs``.
+
+        Returns
+        -------
+        int
+        """
         return self.outputs.index(name)
 
     def input_index(self, name: str) -> int:
+        """Column of an input.
+
+        Parameters
+        ----------
+        name : str
+            One of ``inputs``.
+
+        Returns
+        -------
+        int
+        """
         return self.inputs.index(name)
 
 
@@ -161,9 +257,18 @@ def driver_vehicle_road(
 
     Parameters
     ----------
-    vp, dp : vehicle and driver parameters.
-    speed : longitudinal speed [m/s], > 0.
-    delay : ``"pade"`` or ``"split"`` (see module doc).
+    vp : VehicleParams, default LS2N
+        Vehicle parameters (SI units).
+    dp : DriverParams, default NOMINAL
+        Driver parameters (SI units: gains, time constants [s], delay tau_p [s]).
+    speed : float, default 18.0
+        Longitudinal speed [m/s], > 0.
+    delay : {"pade", "split"}, default "pade"
+        Form of the driver's delay (see the module doc).
+
+    Returns
+    -------
+    DVRModel
     """
     vm = vehicle_road_matrices(vp, speed)
     dm = driver_matrices(dp, speed, delay)
@@ -225,8 +330,23 @@ def driver_vehicle_road(
 
 
 def dvr_design_ss(vp: VehicleParams = LS2N, dp: DriverParams = NOMINAL, speed: float = 18.0) -> control.StateSpace:
-    """The Pade DVR model for synthesis: inputs ``[assist_torque, curvature, wind_force]``
-    (theta_far from the curvature at the vehicle, no remnant), all DVR outputs."""
+    """The Pade DVR model for synthesis.
+
+    Parameters
+    ----------
+    vp : VehicleParams, default LS2N
+        Vehicle parameters (SI units).
+    dp : DriverParams, default NOMINAL
+        Driver parameters.
+    speed : float, default 18.0
+        Longitudinal speed [m/s], > 0.
+
+    Returns
+    -------
+    control.StateSpace
+        Inputs ``[assist_torque [N m], curvature [1/m], wind_force [N]]`` (theta_far from the
+        curvature at the vehicle, no remnant), all :data:`DVR_OUTPUTS`.
+    """
     m = driver_vehicle_road(vp, dp, speed, "pade")
     B = m.B[:, [0, 2, 1]].copy()
     B[:, 1] += m.B[:, 3]

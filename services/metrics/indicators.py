@@ -39,10 +39,28 @@ def _arr(name: str, x) -> np.ndarray:
 
 
 def sharing_indicators(assist_torque, driver_torque, deadband: float = 0.0) -> dict[str, float]:
-    """T_co, T_res, T_cont, P_m, P_c of two equally long torque series [N m].
+    """T_co, T_res, T_cont, P_m, P_c of two equally long torque series.
 
-    ``deadband`` [N m] >= 0: samples where both |torques| are below it are ignored for
-    the three time ratios (not for P_m, P_c). Returns also ``samples_counted``.
+    Parameters
+    ----------
+    assist_torque : array_like, shape (N,)
+        Assistance torque Gamma_a [N m], finite.
+    driver_torque : array_like, shape (N,)
+        Driver torque Gamma_d [N m], finite, as many samples as ``assist_torque``.
+    deadband : float, default 0.0
+        Dead-band [N m], >= 0: samples where both |torques| are below it are ignored for the
+        three time ratios (not for P_m, P_c).
+
+    Returns
+    -------
+    dict
+        ``T_co``, ``T_res``, ``T_cont`` (fractions of the counted samples, NaN if none), ``P_m``,
+        ``P_c`` (dimensionless, NaN when a torque is identically zero) and ``samples_counted``.
+
+    Raises
+    ------
+    InputError
+        If a series is empty, non-finite or the lengths differ, or ``deadband`` is invalid.
     """
     ga = _arr("assist_torque", assist_torque)
     gd = _arr("driver_torque", driver_torque)
@@ -69,7 +87,19 @@ def sharing_indicators(assist_torque, driver_torque, deadband: float = 0.0) -> d
 
 
 def lateral_error(y_cg) -> dict[str, float]:
-    """max |y_CG|, mean |y_CG|, std(y_CG) [m] and SDLP [m] (std of lateral position, J2944)."""
+    """Lateral error indicators of the centre of gravity.
+
+    Parameters
+    ----------
+    y_cg : array_like, shape (N,)
+        Lateral offset of the centre of gravity from the lane centre [m], finite.
+
+    Returns
+    -------
+    dict
+        ``lateral_error_max_m`` (max |y_CG|), ``lateral_error_mean_m`` (mean |y_CG|),
+        ``lateral_error_std_m`` (std y_CG) and ``sdlp_m`` (std with ddof 1, SAE J2944) [m].
+    """
     y = _arr("lateral_offset_cg", y_cg)
     return {
         "lateral_error_max_m": float(np.max(np.abs(y))),
@@ -82,10 +112,26 @@ def lateral_error(y_cg) -> dict[str, float]:
 def steering_reversal_rate(steering_angle, dt: float, cutoff_hz: float = 0.6, gap_rad: float = math.radians(3.0)) -> float:
     """Steering reversals per minute (SAE J2944).
 
-    The steering-wheel angle [rad] is low-passed by a 2nd-order Butterworth run forwards and
+    The steering-wheel angle is low-passed by a 2nd-order Butterworth run forwards and
     backwards at ``cutoff_hz`` (0.6 Hz with a 3 deg gap, or 2 Hz with 0.1 deg); stationary
     points of the filtered signal are found, and a reversal is counted each time the angle
     moves by at least ``gap_rad`` from the last retained extremum in the opposite direction.
+
+    Parameters
+    ----------
+    steering_angle : array_like, shape (N,)
+        Steering-wheel angle [rad], uniformly sampled, finite.
+    dt : float
+        Sample time [s], > 0.
+    cutoff_hz : float, default 0.6
+        Low-pass cut-off [Hz], below the Nyquist frequency ``0.5 / dt``.
+    gap_rad : float, default 3 deg
+        Smallest counted reversal [rad].
+
+    Returns
+    -------
+    float
+        Reversals per minute [1/min] (0 for a run without stationary points).
     """
     x = _arr("steering_angle", steering_angle)
     if not (dt > 0):
@@ -123,9 +169,27 @@ def steering_reversal_rate(steering_angle, dt: float, cutoff_hz: float = 0.6, ga
 
 
 def run_indicators(signals: Mapping[str, np.ndarray], dt: float, deadband: float = 0.0) -> dict[str, float]:
-    """Every indicator of a run from its named signals (``assist_torque``, ``driver_torque``,
-    ``lateral_offset_cg``, ``steering_angle``). T_cont is reported both raw and with ``deadband``
-    (``T_cont_deadband``, default dead-band 0.05 N m when ``deadband`` is 0)."""
+    """Every indicator of a run from its named signals.
+
+    Parameters
+    ----------
+    signals : mapping of str to ndarray, each shape (N,)
+        ``assist_torque`` [N m], ``driver_torque`` [N m], ``lateral_offset_cg`` [m] and
+        ``steering_angle`` [rad], sampled every ``dt``.
+    dt : float
+        Sample time [s], > 0.
+    deadband : float, default 0.0
+        Dead-band of the ``*_deadband`` time ratios [N m]; 0 means 0.05 N m (T_cont is
+        reported both raw and with the dead-band).
+
+    Returns
+    -------
+    dict
+        :func:`lateral_error` and :func:`sharing_indicators` keys, ``deadband_Nm``,
+        ``T_co_deadband``, ``T_res_deadband``, ``T_cont_deadband``, ``driver_torque_peak_Nm``,
+        ``assist_torque_peak_Nm`` [N m], ``steering_reversal_rate_per_min`` (0.6 Hz, 3 deg) and
+        ``steering_reversal_rate_fine_per_min`` (2 Hz, 0.1 deg) [1/min].
+    """
     ga, gd = signals["assist_torque"], signals["driver_torque"]
     out: dict[str, float] = {}
     out.update(lateral_error(signals["lateral_offset_cg"]))

@@ -34,17 +34,18 @@ class TrackError(InputError):
 class Track:
     """A road centre line.
 
-    Attributes
+    Parameters
     ----------
     name : str
+        Track name (file stem or built-in name).
     s, x, y, heading, curvature : ndarray, shape (N,)
         Path abscissa [m] (strictly increasing, starting anywhere), centre line [m],
-        heading [rad], curvature [1/m].
-    closed : bool
+        heading [rad], curvature [1/m] (left positive).
+    closed : bool, default False
         True when the end joins the start (curvature then wraps around).
-    source : str
+    source : str, default ""
         Where it came from (file path or ``builtin:<name>``).
-    notes : tuple of str
+    notes : tuple of str, default ()
         What the loader did to the data (merged repeated points, ...).
     """
 
@@ -64,7 +65,19 @@ class Track:
         return float(self.s[-1] - self.s[0])
 
     def curvature_at(self, s: float | np.ndarray) -> np.ndarray:
-        """Curvature [1/m] at path distance(s) ``s`` [m] from the track start (vectorised)."""
+        """Curvature at path distances from the track start (vectorised).
+
+        Parameters
+        ----------
+        s : float or ndarray, any shape
+            Distance along the path from the track start [m].
+
+        Returns
+        -------
+        ndarray, shape of ``s``
+            Curvature [1/m], linearly interpolated; 0 past the ends of an open track, wrapped on a
+            closed one.
+        """
         q = np.asarray(s, dtype=float) + self.s[0]
         if self.closed:
             q = self.s[0] + np.mod(q - self.s[0], self.length)
@@ -72,12 +85,32 @@ class Track:
         return np.interp(q, self.s, self.curvature, left=0.0, right=0.0)
 
     def preview(self, s: float | np.ndarray, distances: Iterable[float]) -> np.ndarray:
-        """Curvature ahead: shape ``(len(s), len(distances))`` at ``s + d`` for each distance ``d`` [m]."""
+        """Curvature ahead of path positions.
+
+        Parameters
+        ----------
+        s : float or ndarray, shape (M,)
+            Distances along the path from the track start [m].
+        distances : iterable of float, length P
+            Look-ahead distances [m].
+
+        Returns
+        -------
+        ndarray, shape (M, P)
+            Curvature [1/m] at ``s[i] + distances[j]``.
+        """
         d = np.asarray(list(distances), dtype=float)
         return self.curvature_at(np.add.outer(np.atleast_1d(np.asarray(s, dtype=float)), d))
 
     def summary(self) -> dict:
-        """Length and curvature range, for reports."""
+        """Length and curvature range, for reports.
+
+        Returns
+        -------
+        dict
+            ``name``, ``source``, ``length_m`` [m], ``points``, ``curvature_min``,
+            ``curvature_max`` [1/m], ``closed`` and ``notes``.
+        """
         return {
             "name": self.name, "source": self.source, "length_m": self.length, "points": int(self.s.size),
             "curvature_min": float(self.curvature.min()), "curvature_max": float(self.curvature.max()),
@@ -96,7 +129,25 @@ def _float(text: str, path: str, line: int, column: str) -> float:
 
 
 def load_track(path: str | Path, name: str | None = None) -> Track:
-    """Load a track CSV file (see module doc). Errors name the file, line and column."""
+    """Load a track CSV file (see the module doc).
+
+    Parameters
+    ----------
+    path : str or Path
+        CSV file with the columns ``s,x,y,heading,curvature`` ([m], [m], [m], [rad], [1/m]).
+    name : str, optional
+        Track name (default: the file stem).
+
+    Returns
+    -------
+    Track
+        Repeated points merged (noted in ``notes``); ``closed`` when the ends are within 1 m.
+
+    Raises
+    ------
+    TrackError
+        Naming the file, line and column of the first bad value.
+    """
     p = Path(path)
     if not p.is_file():
         raise TrackError(f"track file {str(p)!r} does not exist")
@@ -157,7 +208,15 @@ def load_track(path: str | Path, name: str | None = None) -> Track:
 
 
 def save_track(track: Track, path: str | Path) -> None:
-    """Write a track as CSV with a units comment."""
+    """Write a track as CSV with a units comment.
+
+    Parameters
+    ----------
+    track : Track
+        The track to write.
+    path : str or Path
+        Output CSV file (overwritten).
+    """
     with Path(path).open("w", encoding="utf-8") as fh:
         fh.write(f"# {track.name}: s [m], x [m], y [m], heading [rad], curvature [1/m] (left positive)\n")
         fh.write(",".join(COLUMNS) + "\n")
@@ -188,11 +247,26 @@ CIRCUIT_SEGMENTS: tuple[tuple[float, float, float], ...] = (
 
 
 def track_from_segments(name: str, segments: Iterable[tuple[float, float, float]], step: float = 0.5) -> Track:
-    """Build a track from (length, curvature_start, curvature_end) segments, sampled every ``step`` m.
+    """Build a track from piecewise-linear curvature segments.
 
     Heading and position are integrated exactly for the piecewise-linear curvature
     (heading by the trapezoid rule, which is exact for linear curvature; position by
     Simpson's rule on each step).
+
+    Parameters
+    ----------
+    name : str
+        Track name (``source`` becomes ``builtin:<name>``).
+    segments : iterable of (float, float, float)
+        ``(length [m], curvature at start [1/m], curvature at end [1/m])``; lengths > 0, the
+        curvature continuous from one segment to the next.
+    step : float, default 0.5
+        Sampling step along the path [m].
+
+    Returns
+    -------
+    Track
+        Open track starting at the origin heading along x.
     """
     s_nodes = [0.0]
     k_nodes = []
@@ -234,14 +308,34 @@ _CACHE: dict[str, Track] = {}
 
 
 def builtin_track(name: str) -> Track:
-    """One of :data:`BUILTIN`."""
+    """A built-in track (cached).
+
+    Parameters
+    ----------
+    name : str
+        One of :data:`BUILTIN`.
+
+    Returns
+    -------
+    Track
+    """
     if name not in _CACHE:
         _CACHE[name] = _builtin(name)
     return _CACHE[name]
 
 
 def get_track(name_or_path: str | Path) -> Track:
-    """A built-in track by name, or a CSV file by path."""
+    """A built-in track by name, or a CSV file by path.
+
+    Parameters
+    ----------
+    name_or_path : str or Path
+        A name of :data:`BUILTIN` or a CSV file.
+
+    Returns
+    -------
+    Track
+    """
     text = str(name_or_path)
     if text in BUILTIN:
         return builtin_track(text)

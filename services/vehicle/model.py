@@ -33,10 +33,31 @@ UNITS = {
 class VehicleRoadMatrices:
     """Matrices of the vehicle-road model at one speed.
 
-    ``x' = A x + B_t T + B_w F_w + B_rho rho`` with ``T`` the column torque;
-    output rows ``C_gs`` (self-aligning torque), ``C_ycg`` (y_CG) and
-    ``C_ay, D_ay_w`` (lateral acceleration ``v (beta' + r)``).
-    Shapes: A (6, 6); B_* (6,); C_* (6,).
+    ``x' = A x + B_t T + B_w F_w + B_rho rho`` with ``T`` the column torque [N m], ``F_w`` the
+    side wind [N] and ``rho`` the road curvature [1/m]; the state is :data:`STATES` (SI units).
+
+    Parameters
+    ----------
+    A : ndarray, shape (6, 6)
+        State matrix [1/s and mixed SI units of :data:`STATES`].
+    B_t : ndarray, shape (6,)
+        Input column of the column torque [per N m].
+    B_w : ndarray, shape (6,)
+        Input column of the side wind [per N].
+    B_rho : ndarray, shape (6,)
+        Input column of the road curvature [per 1/m].
+    C_gs : ndarray, shape (6,)
+        Output row of the self-aligning torque Gamma_s [N m].
+    C_ycg : ndarray, shape (6,)
+        Output row of the lateral offset of the centre of gravity y_CG [m].
+    C_ay : ndarray, shape (6,)
+        Output row of the lateral acceleration ``v (beta' + r)`` [m/s^2].
+    D_ay_w : float
+        Feedthrough of the side wind to the lateral acceleration [m/s^2 per N].
+    D_ay_rho : float
+        Feedthrough of the curvature to the lateral acceleration [m/s^2 per 1/m].
+    speed : float
+        Longitudinal speed the matrices hold at [m/s].
     """
 
     A: np.ndarray
@@ -52,7 +73,19 @@ class VehicleRoadMatrices:
 
 
 def vehicle_road_matrices(p: VehicleParams = LS2N, speed: float = 18.0) -> VehicleRoadMatrices:
-    """Return the vehicle-road matrices at longitudinal speed ``speed`` [m/s]."""
+    """The vehicle-road matrices (paper eq. 1) at one longitudinal speed.
+
+    Parameters
+    ----------
+    p : VehicleParams, default LS2N
+        Vehicle parameters (SI units).
+    speed : float, default 18.0
+        Longitudinal speed [m/s], > 0.
+
+    Returns
+    -------
+    VehicleRoadMatrices
+    """
     v = check_speed(speed)
     cf, cr = p.c_f, p.c_r
     a11 = -2.0 * (cf + cr) / (p.M * v)
@@ -89,7 +122,18 @@ def vehicle_road_matrices(p: VehicleParams = LS2N, speed: float = 18.0) -> Vehic
 def vehicle_road_ss(p: VehicleParams = LS2N, speed: float = 18.0) -> control.StateSpace:
     """The vehicle-road model as a named python-control state-space system.
 
-    Inputs :data:`INPUTS`, states :data:`STATES`, outputs :data:`OUTPUTS`.
+    Parameters
+    ----------
+    p : VehicleParams, default LS2N
+        Vehicle parameters (SI units).
+    speed : float, default 18.0
+        Longitudinal speed [m/s], > 0.
+
+    Returns
+    -------
+    control.StateSpace
+        Continuous time; 3 inputs :data:`INPUTS` ([N m], [N], [1/m]), 6 states :data:`STATES`,
+        9 outputs :data:`OUTPUTS` (units in :data:`UNITS`).
     """
     m = vehicle_road_matrices(p, speed)
     B = np.column_stack([m.B_t, m.B_w, m.B_rho])
