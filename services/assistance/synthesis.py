@@ -42,7 +42,17 @@ from .design_model import DesignPlant, s_input_ss
 
 
 class InfeasibleMarginError(InputError):
-    """No stabilising gain met the requested input modulus margin."""
+    """No stabilising gain met the requested input modulus margin.
+
+    Parameters
+    ----------
+    message : str
+        The error text (states the best margin found).
+    best_margin : float
+        Best input modulus margin reached by a verified gain (dimensionless).
+    best_K : ndarray, shape (6,), or None
+        The gain reaching it [N m per unit], None if no start gave a stable loop.
+    """
 
     def __init__(self, message: str, best_margin: float, best_K: np.ndarray | None):
         super().__init__(message)
@@ -53,7 +63,25 @@ class InfeasibleMarginError(InputError):
 # ----------------------------------------------------------------------------- norms and gradients
 
 def h2_cost(plant: DesignPlant, K: np.ndarray, grad: bool = True) -> tuple[float, np.ndarray | None]:
-    """``J = ||T_zw||_2^2`` and ``dJ/dK`` (6,); ``(inf, None)`` if the closed loop is unstable."""
+    """H2 cost ``J = ||T_zw||_2^2`` and its exact gradient.
+
+    Parameters
+    ----------
+    plant : DesignPlant
+        The partitioned design plant (DVR model, H2 weights, measurements ``x_vr``).
+    K : array_like, shape (6,) or (1, 6)
+        Static gain of ``u = K y`` [N m per unit of each measurement: rad, rad/s, rad, m, rad,
+        rad/s].
+    grad : bool, default True
+        Also compute the gradient.
+
+    Returns
+    -------
+    J : float
+        The cost (``inf`` if the closed loop is unstable).
+    dJ : ndarray, shape (6,), or None
+        ``dJ/dK``; None without ``grad`` or when unstable.
+    """
     K = np.asarray(K, dtype=float).reshape(1, -1)
     Acl, Bcl, Ccl = plant.closed_loop(K)
     if np.max(np.linalg.eigvals(Acl).real) >= 0:
@@ -68,7 +96,32 @@ def h2_cost(plant: DesignPlant, K: np.ndarray, grad: bool = True) -> tuple[float
 
 
 def h2_cost_generic(A, B1, B2, C1, D12, C2, K) -> tuple[float, np.ndarray]:
-    """Same formulas for a generic plant (used by the tests on small systems)."""
+    """The H2 cost formulas for a generic plant (used by the tests on small systems).
+
+    Parameters
+    ----------
+    A : ndarray, shape (n, n)
+        State matrix.
+    B1 : ndarray, shape (n, nw)
+        Disturbance input matrix.
+    B2 : ndarray, shape (n, nu)
+        Control input matrix.
+    C1 : ndarray, shape (nz, n)
+        Performance output matrix.
+    D12 : ndarray, shape (nz, nu)
+        Control feedthrough to the performance output.
+    C2 : ndarray, shape (ny, n)
+        Measurement matrix.
+    K : array_like, shape (nu, ny)
+        Static output feedback ``u = K y``; the closed loop must be stable.
+
+    Returns
+    -------
+    J : float
+        ``||T_zw||_2^2``.
+    dJ : ndarray, shape (nu, ny)
+        ``dJ/dK``.
+    """
     K = np.atleast_2d(np.asarray(K, dtype=float))
     Acl = A + B2 @ K @ C2
     Ccl = C1 + D12 @ K @ C2
@@ -79,7 +132,26 @@ def h2_cost_generic(A, B1, B2, C1, D12, C2, K) -> tuple[float, np.ndarray]:
 
 
 def hinf_norm(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray) -> tuple[float, float]:
-    """H-infinity norm and peak frequency [rad/s] of a stable continuous system (slycot ``ab13dd``)."""
+    """H-infinity norm and peak frequency of a stable continuous system (slycot ``ab13dd``).
+
+    Parameters
+    ----------
+    A : ndarray, shape (n, n)
+        State matrix (stable).
+    B : ndarray, shape (n, m)
+        Input matrix.
+    C : ndarray, shape (p, n)
+        Output matrix.
+    D : ndarray, shape (p, m)
+        Feedthrough matrix.
+
+    Returns
+    -------
+    gpeak : float
+        The norm (gain, in the system's units).
+    fpeak : float
+        Frequency of the peak [rad/s] (``inf`` when reached at infinite frequency).
+    """
     A = np.asarray(A, float); B = np.asarray(B, float); C = np.asarray(C, float); D = np.asarray(D, float)
     n, m = B.shape
     p = C.shape[0]
@@ -88,7 +160,27 @@ def hinf_norm(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray) -> tup
 
 
 def sinput_norm(plant: DesignPlant, K: np.ndarray, grad: bool = True) -> tuple[float, np.ndarray | None, float]:
-    """``||S_input||_inf``, its gradient (6,) at the peak frequency, and the peak frequency [rad/s]."""
+    """``||S_input||_inf`` of the loop closed by ``K`` and its gradient at the peak.
+
+    Parameters
+    ----------
+    plant : DesignPlant
+        The partitioned design plant (DVR model, H2 weights, measurements ``x_vr``).
+    K : array_like, shape (6,) or (1, 6)
+        Static gain of ``u = K y`` [N m per unit of each measurement: rad, rad/s, rad, m, rad,
+        rad/s].
+    grad : bool, default True
+        Also compute the gradient.
+
+    Returns
+    -------
+    norm : float
+        ``||S_input||_inf`` (dimensionless; ``inf`` if unstable).
+    grad : ndarray, shape (6,), or None
+        Gradient at the peak frequency; None without ``grad`` or when unstable.
+    w0 : float
+        Peak frequency [rad/s] (NaN when unstable).
+    """
     K = np.asarray(K, dtype=float).reshape(1, 6)
     A = plant.A_io + plant.B_io @ K @ plant.C_io
     if np.max(np.linalg.eigvals(A).real) >= 0:
@@ -108,7 +200,23 @@ def sinput_norm(plant: DesignPlant, K: np.ndarray, grad: bool = True) -> tuple[f
 
 
 def spectral_abscissa(plant: DesignPlant, K: np.ndarray) -> tuple[float, np.ndarray]:
-    """Rightmost real part of the K-dependent poles (DVR block) and its gradient (6,)."""
+    """Rightmost real part of the K-dependent poles (DVR block) and its gradient.
+
+    Parameters
+    ----------
+    plant : DesignPlant
+        The partitioned design plant (DVR model, H2 weights, measurements ``x_vr``).
+    K : array_like, shape (6,) or (1, 6)
+        Static gain of ``u = K y`` [N m per unit of each measurement: rad, rad/s, rad, m, rad,
+        rad/s].
+
+    Returns
+    -------
+    alpha : float
+        Spectral abscissa [1/s].
+    grad : ndarray, shape (6,)
+        ``d alpha / dK``.
+    """
     K = np.asarray(K, dtype=float).reshape(1, 6)
     A = plant.A_io + plant.B_io @ K @ plant.C_io
     w, vl, vr = scipy.linalg.eig(A, left=True, right=True)
@@ -121,8 +229,25 @@ def spectral_abscissa(plant: DesignPlant, K: np.ndarray) -> tuple[float, np.ndar
 
 
 def damping_margin(plant: DesignPlant, K: np.ndarray, zeta: float) -> tuple[float, np.ndarray]:
-    """``min_i (-Re l_i - zeta |l_i|)`` over the K-dependent poles and its gradient (6,) at the
-    minimising pole; >= 0 means every pole has a damping ratio >= ``zeta``."""
+    """Damping margin ``min_i (-Re l_i - zeta |l_i|)`` over the K-dependent poles.
+
+    Parameters
+    ----------
+    plant : DesignPlant
+        The partitioned design plant (DVR model, H2 weights, measurements ``x_vr``).
+    K : array_like, shape (6,) or (1, 6)
+        Static gain of ``u = K y`` [N m per unit of each measurement: rad, rad/s, rad, m, rad,
+        rad/s].
+    zeta : float
+        Required damping ratio, in [0, 1].
+
+    Returns
+    -------
+    margin : float
+        [1/s]; >= 0 means every pole has a damping ratio >= ``zeta``.
+    grad : ndarray, shape (6,)
+        Gradient at the minimising pole.
+    """
     K = np.asarray(K, dtype=float).reshape(1, 6)
     A = plant.A_io + plant.B_io @ K @ plant.C_io
     w, vl, vr = scipy.linalg.eig(A, left=True, right=True)
@@ -136,7 +261,21 @@ def damping_margin(plant: DesignPlant, K: np.ndarray, zeta: float) -> tuple[floa
 
 
 def min_damping(plant: DesignPlant, K: np.ndarray) -> float:
-    """Smallest damping ratio of the K-dependent closed-loop poles (1 if all are real)."""
+    """Smallest damping ratio of the K-dependent closed-loop poles.
+
+    Parameters
+    ----------
+    plant : DesignPlant
+        The partitioned design plant (DVR model, H2 weights, measurements ``x_vr``).
+    K : array_like, shape (6,) or (1, 6)
+        Static gain of ``u = K y`` [N m per unit of each measurement: rad, rad/s, rad, m, rad,
+        rad/s].
+
+    Returns
+    -------
+    float
+        Damping ratio (dimensionless), 1 if all poles are real.
+    """
     K = np.asarray(K, dtype=float).reshape(1, 6)
     w = np.linalg.eigvals(plant.A_io + plant.B_io @ K @ plant.C_io)
     w = w[np.abs(w.imag) > 1e-9]
@@ -144,6 +283,21 @@ def min_damping(plant: DesignPlant, K: np.ndarray) -> float:
 
 
 def closed_loop_poles(plant: DesignPlant, K: np.ndarray) -> np.ndarray:
+    """Poles of the full closed loop, rightmost first.
+
+    Parameters
+    ----------
+    plant : DesignPlant
+        The partitioned design plant (DVR model, H2 weights, measurements ``x_vr``).
+    K : array_like, shape (6,) or (1, 6)
+        Static gain of ``u = K y`` [N m per unit of each measurement: rad, rad/s, rad, m, rad,
+        rad/s].
+
+    Returns
+    -------
+    ndarray of complex, shape (n,)
+        Eigenvalues of the closed-loop state matrix [1/s].
+    """
     Acl, _, _ = plant.closed_loop(K)
     ev = np.linalg.eigvals(Acl)
     return ev[np.argsort(-ev.real)]
@@ -153,6 +307,23 @@ def closed_loop_poles(plant: DesignPlant, K: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Verification:
+    """Independent check of a gain (see :func:`verify`).
+
+    Parameters
+    ----------
+    stable : bool
+        The rebuilt closed loop is stable.
+    h2_norm : float
+        ``||T_zw||_2`` from ``control.norm`` (``inf`` if unstable).
+    hinf_sinput : float
+        ``||S_input||_inf`` from ``control.norm`` (dimensionless).
+    input_modulus_margin : float
+        ``1 / hinf_sinput`` (0 if unstable).
+    spectral_abscissa : float
+        Rightmost pole real part of the rebuilt loop [1/s].
+    h2_rel_gap : float
+        Relative gap between the Lyapunov and the python-control H2 norms.
+    """
     stable: bool
     h2_norm: float
     hinf_sinput: float
@@ -162,9 +333,24 @@ class Verification:
 
 
 def verify(plant: DesignPlant, K: np.ndarray) -> Verification:
-    """Independent check of a gain: the closed loop rebuilt with python-control from the plant's
-    system (``feedback`` of the partitioned plant), ``control.norm`` for H2 and H-infinity,
-    eigenvalues of the rebuilt loop."""
+    """Independent check of a gain.
+
+    The closed loop is rebuilt with python-control from the plant's system (lower linear
+    fractional transformation of the partitioned plant), ``control.norm`` gives H2 and
+    H-infinity, and the eigenvalues of the rebuilt loop its stability.
+
+    Parameters
+    ----------
+    plant : DesignPlant
+        The partitioned design plant (DVR model, H2 weights, measurements ``x_vr``).
+    K : array_like, shape (6,) or (1, 6)
+        Static gain of ``u = K y`` [N m per unit of each measurement: rad, rad/s, rad, m, rad,
+        rad/s].
+
+    Returns
+    -------
+    Verification
+    """
     K = np.asarray(K, dtype=float).reshape(1, 6)
     cl = _close(plant.ss(), K)
     ev = np.linalg.eigvals(cl.A)
@@ -199,6 +385,29 @@ def _close(P: control.StateSpace, K: np.ndarray) -> control.StateSpace:
 
 @dataclass
 class StartResult:
+    """Outcome of one start of :func:`synthesize`.
+
+    Parameters
+    ----------
+    index : int
+        Position of the start.
+    kind : str
+        ``given<i>``, ``zero``, ``lqr`` or ``random``.
+    K : ndarray, shape (6,), or None
+        Gain found [N m per unit], None when the start failed.
+    h2_norm : float
+        ``||T_zw||_2`` of that gain.
+    input_modulus_margin : float
+        Its input modulus margin (dimensionless).
+    accepted : bool
+        Verified and meeting the margin.
+    iterations : int
+        SLSQP iterations.
+    wall_s : float
+        Wall time of the start [s].
+    message : str
+        Optimiser or verification message.
+    """
     index: int
     kind: str
     K: np.ndarray | None
@@ -212,7 +421,45 @@ class StartResult:
 
 @dataclass
 class SynthesisResult:
-    """Outcome of :func:`synthesize` (the best verified start)."""
+    """Outcome of :func:`synthesize` (the best verified start).
+
+    Parameters
+    ----------
+    K : ndarray, shape (6,)
+        The gain [N m per unit of rad, rad/s, rad, m, rad, rad/s].
+    h2_norm : float
+        ``||T_zw||_2`` (verified).
+    h2_cost : float
+        ``J = h2_norm**2``.
+    input_modulus_margin : float
+        ``1 / ||S_input||_inf`` (dimensionless).
+    closed_loop_stable : bool
+        The verified loop is stable.
+    closed_loop_poles : ndarray of complex, shape (n,)
+        Closed-loop poles [1/s].
+    spectral_abscissa : float
+        Rightmost pole real part [1/s].
+    mm_min : float
+        Required margin.
+    starts, accepted_starts : int
+        Starts tried and accepted.
+    seed : int
+        Seed of the random starts.
+    wall_s : float
+        Wall time [s].
+    h2_open_loop : float
+        ``||T_zw||_2`` with K = 0 (driver alone).
+    h2syn_lower_bound, lqr_lower_bound : float or None
+        Full-order output feedback and state-feedback H2 optima (None when not computed).
+    margin_active : bool
+        The margin constraint is active at the optimum.
+    min_damping_ratio : float, default 1.0
+        Smallest damping ratio of the K-dependent poles.
+    zeta_min : float, default 0.0
+        Required damping ratio.
+    per_start : list of StartResult, default []
+        Every start, in order.
+    """
 
     K: np.ndarray
     h2_norm: float
@@ -235,6 +482,12 @@ class SynthesisResult:
     per_start: list[StartResult] = field(default_factory=list)
 
     def as_dict(self) -> dict:
+        """JSON-ready form (lists of floats; poles as ``[re, im]``).
+
+        Returns
+        -------
+        dict
+        """
         return {
             "K": [float(k) for k in self.K],
             "h2_norm": self.h2_norm,
@@ -264,7 +517,18 @@ class SynthesisResult:
 
 
 def lqr_start(plant: DesignPlant) -> np.ndarray:
-    """The LQR gain of the full plant for the H2 weights, projected on the measurements (least squares)."""
+    """The LQR gain of the full plant for the H2 weights, projected on the measurements.
+
+    Parameters
+    ----------
+    plant : DesignPlant
+        The design plant.
+
+    Returns
+    -------
+    ndarray, shape (6,)
+        Least-squares ``K`` with ``K C2 ~ -K_lqr`` [N m per unit].
+    """
     Q = plant.C1.T @ plant.C1
     R = plant.D12.T @ plant.D12
     N = plant.C1.T @ plant.D12
@@ -275,8 +539,21 @@ def lqr_start(plant: DesignPlant) -> np.ndarray:
 
 
 def gain_scale(plant: DesignPlant) -> np.ndarray:
-    """Natural scale of each gain entry (6,) [N m per unit]: the driver-alone rms driver torque
-    over the rms of each measurement (both from the K = 0 Lyapunov solution)."""
+    """Natural scale of each gain entry.
+
+    The driver-alone rms driver torque over the rms of each measurement (both from the K = 0
+    Lyapunov solution).
+
+    Parameters
+    ----------
+    plant : DesignPlant
+        The design plant.
+
+    Returns
+    -------
+    ndarray, shape (6,)
+        [N m per unit of each measurement].
+    """
     Acl, Bcl, _ = plant.closed_loop(np.zeros(6))
     P = scipy.linalg.solve_continuous_lyapunov(Acl, -Bcl @ Bcl.T)
     std_y = np.sqrt(np.maximum(np.diag(plant.C2 @ P @ plant.C2.T), 1e-300))
@@ -286,10 +563,22 @@ def gain_scale(plant: DesignPlant) -> np.ndarray:
 
 
 def lower_bounds(plant: DesignPlant) -> tuple[float | None, float | None]:
-    """``(h2syn, lqr)``: the full-order dynamic output feedback optimum from ``control.h2syn``
-    (with a 1e-4 measurement-noise regularisation it requires, the resulting controller
-    evaluated on the noise-free plant), and the
-    full-state-feedback optimum (a strict lower bound for any output feedback)."""
+    """Lower bounds of the H2 norm a static output feedback can reach.
+
+    Parameters
+    ----------
+    plant : DesignPlant
+        The design plant.
+
+    Returns
+    -------
+    h2syn : float or None
+        Full-order dynamic output feedback optimum from ``control.h2syn`` (with the 1e-4
+        measurement-noise regularisation it requires, the controller evaluated on the
+        noise-free plant); None when it fails.
+    lqr : float or None
+        Full-state-feedback optimum (a strict lower bound for any output feedback).
+    """
     lqr_val = None
     try:
         Q = plant.C1.T @ plant.C1
@@ -417,26 +706,39 @@ def synthesize(
     bounds: bool = True,
     extra_starts: list[np.ndarray] | None = None,
 ) -> SynthesisResult:
-    """Solve problem P1 (see module doc) and return the best verified gain.
+    """Solve problem P1 (see the module doc) and return the best verified gain.
 
     Parameters
     ----------
-    plant : the design plant.
-    mm_min : required input modulus margin > 0 (``||S_input||_inf <= 1/mm_min``). Since
+    plant : DesignPlant
+        The design plant.
+    mm_min : float, default 0.5
+        Required input modulus margin > 0 (``||S_input||_inf <= 1/mm_min``). Since
         ``S_input(inf) = 1``, no gain reaches a margin above 1; K = 0 (driver alone, stable)
         has exactly 1.
-    starts : number of starts (>= 1): ``K = 0``, the projected LQR gain, then seeded random ones.
-    seed : seed of the random starts (the result is deterministic given it).
-    maxiter : SLSQP iterations per start.
-    abscissa_margin : required closed-loop stability degree [1/s].
-    bounds : also compute the full-order ``h2syn`` and state-feedback lower bounds.
-    zeta_min : optional lower bound on the damping ratio of the closed-loop DVR poles (0 = none).
-    extra_starts : gains tried first (for instance a previous design, a schedule neighbour).
+    starts : int, default 10
+        Number of starts (>= 1): ``K = 0``, the projected LQR gain, then seeded random ones.
+    seed : int, default 0
+        Seed of the random starts (the result is deterministic given it).
+    maxiter : int, default 200
+        SLSQP iterations per start.
+    abscissa_margin : float, default 1e-3
+        Required closed-loop stability degree [1/s].
+    zeta_min : float, default 0.0
+        Lower bound on the damping ratio of the closed-loop DVR poles (0 = none).
+    bounds : bool, default True
+        Also compute the full-order ``h2syn`` and state-feedback lower bounds.
+    extra_starts : list of ndarray, shape (6,), optional
+        Gains tried first (for instance a previous design, a schedule neighbour) [N m per unit].
+
+    Returns
+    -------
+    SynthesisResult
 
     Raises
     ------
     InfeasibleMarginError
-        when no start gives a verified gain meeting the margin; the message states the best
+        When no start gives a verified gain meeting the margin; the message states the best
         margin found.
     """
     if not (isinstance(mm_min, (int, float)) and math.isfinite(mm_min) and mm_min > 0.0):
