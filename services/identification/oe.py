@@ -58,7 +58,18 @@ class IdentificationError(InputError):
 def theta_to_sections(theta: np.ndarray, n: int) -> list[np.ndarray]:
     """Section coefficients from the search parameters.
 
-    Returns a list of arrays: ``[a1, a2]`` for ``s^2 + a1 s + a2`` and ``[c]`` for ``s + c``.
+    Parameters
+    ----------
+    theta : ndarray, shape (n,)
+        Search parameters: per second-order section ``log w`` [log rad/s] and ``log 2 zeta``,
+        then ``log c`` [log 1/s] for the first-order one.
+    n : int
+        Denominator order.
+
+    Returns
+    -------
+    list of ndarray
+        ``[a1, a2]`` for ``s^2 + a1 s + a2`` and ``[c]`` for ``s + c`` (stable by construction).
     """
     secs = []
     for k in range(n // 2):
@@ -71,6 +82,18 @@ def theta_to_sections(theta: np.ndarray, n: int) -> list[np.ndarray]:
 
 
 def sections_to_theta(secs: Sequence[np.ndarray]) -> np.ndarray:
+    """Search parameters of denominator sections (inverse of :func:`theta_to_sections`).
+
+    Parameters
+    ----------
+    secs : sequence of ndarray, each shape (2,) or (1,)
+        Denominator factors: ``[a1, a2]`` for ``s^2 + a1 s + a2`` [1/s, 1/s^2] and ``[c]`` for
+        ``s + c`` [1/s]; total order n.
+
+    Returns
+    -------
+    ndarray, shape (n,)
+    """
     out = []
     for s in secs:
         if len(s) == 2:
@@ -82,11 +105,35 @@ def sections_to_theta(secs: Sequence[np.ndarray]) -> np.ndarray:
 
 
 def section_poly(sec: np.ndarray) -> np.ndarray:
+    """Monic polynomial of one section, highest power first.
+
+    Parameters
+    ----------
+    sec : ndarray, shape (2,) or (1,)
+        ``[a1, a2]`` or ``[c]``.
+
+    Returns
+    -------
+    ndarray, shape (3,) or (2,)
+        ``[1, a1, a2]`` or ``[1, c]``.
+    """
     return np.concatenate([[1.0], sec])
 
 
 def denominator(secs: Sequence[np.ndarray]) -> np.ndarray:
-    """Monic denominator coefficients, highest power first, shape (n + 1,)."""
+    """Monic denominator of the sections.
+
+    Parameters
+    ----------
+    secs : sequence of ndarray, each shape (2,) or (1,)
+        Denominator factors: ``[a1, a2]`` for ``s^2 + a1 s + a2`` [1/s, 1/s^2] and ``[c]`` for
+        ``s + c`` [1/s]; total order n.
+
+    Returns
+    -------
+    ndarray, shape (n + 1,)
+        Coefficients, highest power first.
+    """
     a = np.array([1.0])
     for s in secs:
         a = np.polymul(a, section_poly(s))
@@ -110,7 +157,21 @@ def _basis_polys(secs: Sequence[np.ndarray]) -> list[np.ndarray]:
 
 
 def numerators_from_coeffs(secs: Sequence[np.ndarray], coeffs: np.ndarray) -> np.ndarray:
-    """Monomial numerators (m, n), highest power first, from section-basis coefficients (m, n)."""
+    """Monomial numerators from section-basis coefficients.
+
+    Parameters
+    ----------
+    secs : sequence of ndarray, each shape (2,) or (1,)
+        Denominator factors: ``[a1, a2]`` for ``s^2 + a1 s + a2`` [1/s, 1/s^2] and ``[c]`` for
+        ``s + c`` [1/s]; total order n.
+    coeffs : ndarray, shape (m, n)
+        Coefficients in the parallel basis ``{1, s}/F_k`` (output units per 1/m).
+
+    Returns
+    -------
+    ndarray, shape (m, n)
+        Numerator coefficients, highest power first.
+    """
     n = sum(len(s) for s in secs)
     polys = _basis_polys(secs)
     M = np.zeros((n, n))
@@ -120,7 +181,21 @@ def numerators_from_coeffs(secs: Sequence[np.ndarray], coeffs: np.ndarray) -> np
 
 
 def coeffs_from_numerators(secs: Sequence[np.ndarray], nums: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`numerators_from_coeffs` (partial fractions over the sections)."""
+    """Inverse of :func:`numerators_from_coeffs` (partial fractions over the sections).
+
+    Parameters
+    ----------
+    secs : sequence of ndarray, each shape (2,) or (1,)
+        Denominator factors: ``[a1, a2]`` for ``s^2 + a1 s + a2`` [1/s, 1/s^2] and ``[c]`` for
+        ``s + c`` [1/s]; total order n.
+    nums : ndarray, shape (m, n)
+        Numerator coefficients, highest power first.
+
+    Returns
+    -------
+    ndarray, shape (m, n)
+        Coefficients in the parallel basis.
+    """
     n = sum(len(s) for s in secs)
     polys = _basis_polys(secs)
     M = np.zeros((n, n))
@@ -130,8 +205,21 @@ def coeffs_from_numerators(secs: Sequence[np.ndarray], nums: np.ndarray) -> np.n
 
 
 def sections_from_denominator(den: Sequence[float]) -> list[np.ndarray]:
-    """Group the roots of a monic stable denominator into second-order factors (complex pairs,
-    then real roots paired in increasing magnitude) and one first-order factor if n is odd."""
+    """Sections of a monic stable denominator.
+
+    The roots are grouped into second-order factors (complex pairs, then real roots paired in
+    increasing magnitude) and one first-order factor if n is odd.
+
+    Parameters
+    ----------
+    den : sequence of float, length n + 1
+        Monic denominator, highest power first.
+
+    Returns
+    -------
+    list of ndarray
+        Sections as in :func:`theta_to_sections`.
+    """
     den = np.asarray(den, float)
     den = den / den[0]
     n = den.size - 1
@@ -153,7 +241,21 @@ def sections_from_denominator(den: Sequence[float]) -> list[np.ndarray]:
 
 
 def block_matrices(secs: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """Block-diagonal ``(A, B)`` of the parallel realisation (states ``{1, s}/F_k rho``)."""
+    """Block-diagonal realisation of the parallel basis (states ``{1, s}/F_k rho``).
+
+    Parameters
+    ----------
+    secs : sequence of ndarray, each shape (2,) or (1,)
+        Denominator factors: ``[a1, a2]`` for ``s^2 + a1 s + a2`` [1/s, 1/s^2] and ``[c]`` for
+        ``s + c`` [1/s]; total order n.
+
+    Returns
+    -------
+    A : ndarray, shape (n, n)
+        State matrix [1/s].
+    B : ndarray, shape (n,)
+        Input vector (input: curvature [1/m]).
+    """
     n = sum(len(s) for s in secs)
     A = np.zeros((n, n))
     B = np.zeros(n)
@@ -173,9 +275,27 @@ def block_matrices(secs: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
 
 
 def block_recursion(Phi: np.ndarray, G: np.ndarray, u: np.ndarray, xi0: np.ndarray) -> np.ndarray:
-    """States ``xi[0..N-1]`` (N, b) of ``xi[k+1] = Phi xi[k] + G u[k]``, ``xi[0] = xi0``, for a
-    block of size 1 or 2, by :func:`scipy.signal.lfilter` on the block's characteristic
-    recursion (vectorised, exact up to rounding)."""
+    """States of ``xi[k+1] = Phi xi[k] + G u[k]``, ``xi[0] = xi0``, for one block.
+
+    By :func:`scipy.signal.lfilter` on the block's characteristic recursion (vectorised,
+    exact up to rounding).
+
+    Parameters
+    ----------
+    Phi : ndarray, shape (b, b)
+        Discrete state matrix of a block of size b = 1 or 2.
+    G : ndarray, shape (b,)
+        Input vector.
+    u : ndarray, shape (N,)
+        Input samples.
+    xi0 : ndarray, shape (b,)
+        Initial state.
+
+    Returns
+    -------
+    ndarray, shape (N, b)
+        ``xi[0..N-1]``.
+    """
     N = u.size
     b = Phi.shape[0]
     out = np.empty((N, b))
@@ -200,7 +320,25 @@ def block_recursion(Phi: np.ndarray, G: np.ndarray, u: np.ndarray, xi0: np.ndarr
 
 
 def regressors(secs: Sequence[np.ndarray], u: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """Forced regressors (N, n) from rest (exact FOH) and free-response regressors (N, n)."""
+    """Forced and free-response regressors of the parallel basis.
+
+    Parameters
+    ----------
+    secs : sequence of ndarray, each shape (2,) or (1,)
+        Denominator factors: ``[a1, a2]`` for ``s^2 + a1 s + a2`` [1/s, 1/s^2] and ``[c]`` for
+        ``s + c`` [1/s]; total order n.
+    u : ndarray, shape (N,)
+        Curvature [1/m], uniformly sampled.
+    dt : float
+        Sample time [s].
+
+    Returns
+    -------
+    forced : ndarray, shape (N, n)
+        Responses from rest (exact FOH) of the basis states.
+    free : ndarray, shape (N, n)
+        Free responses of the basis states.
+    """
     N = u.size
     n = sum(len(s) for s in secs)
     F = np.empty((N, n))
@@ -229,7 +367,25 @@ def regressors(secs: Sequence[np.ndarray], u: np.ndarray, dt: float) -> tuple[np
 
 
 def check_bounds(bounds, N: int) -> np.ndarray:
-    """Segment bounds ``[0, ..., N]`` (start of each segment, then N) as an int array, checked."""
+    """Checked segment bounds.
+
+    Parameters
+    ----------
+    bounds : sequence of int or None
+        Start index of each segment then N; None for one segment.
+    N : int
+        Number of samples.
+
+    Returns
+    -------
+    ndarray of int, shape (S + 1,)
+        ``[0, ..., N]``, strictly increasing.
+
+    Raises
+    ------
+    IdentificationError
+        If the bounds are not ``0 < ... < N`` in order.
+    """
     if bounds is None:
         return np.array([0, N])
     b = np.asarray(bounds)
@@ -241,9 +397,28 @@ def check_bounds(bounds, N: int) -> np.ndarray:
 
 def seg_regressors(secs: Sequence[np.ndarray], u: np.ndarray, dt: float,
                    bounds: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Regressors of several segments fitted jointly: forced responses (N, n), each segment
-    started from rest, and free responses (N, n S), segment k's in columns ``k n:(k + 1) n`` and
-    zero outside its rows (one initial state per segment)."""
+    """Regressors of several segments fitted jointly.
+
+    Parameters
+    ----------
+    secs : sequence of ndarray, each shape (2,) or (1,)
+        Denominator factors: ``[a1, a2]`` for ``s^2 + a1 s + a2`` [1/s, 1/s^2] and ``[c]`` for
+        ``s + c`` [1/s]; total order n.
+    u : ndarray, shape (N,)
+        Curvature [1/m], uniformly sampled.
+    dt : float
+        Sample time [s].
+    bounds : ndarray of int, shape (S + 1,), optional
+        Segment start indices then N (default: one segment).
+
+    Returns
+    -------
+    forced : ndarray, shape (N, n)
+        Forced responses, each segment started from rest.
+    free : ndarray, shape (N, n S)
+        Free responses, segment k's in columns ``k n:(k + 1) n`` and zero outside its rows (one
+        initial state per segment).
+    """
     N = u.size
     b = np.array([0, N]) if bounds is None else np.asarray(bounds, int)
     S = b.size - 1
@@ -283,7 +458,20 @@ def _subsample(u: np.ndarray, Y: np.ndarray, b: np.ndarray, q: int, cap: int):
 # ---------------------------------------------------------------------------------------------
 
 def fit_percent(y: np.ndarray, yhat: np.ndarray) -> float:
-    """``(1 - ||y - yhat|| / ||y - mean(y)||) * 100`` [%]."""
+    """Normalised fit ``(1 - ||y - yhat|| / ||y - mean(y)||) * 100``.
+
+    Parameters
+    ----------
+    y : ndarray, shape (N,)
+        Measured output (any unit).
+    yhat : ndarray, shape (N,)
+        Simulated output (same unit).
+
+    Returns
+    -------
+    float
+        FIT [%] (100 is perfect; can be negative).
+    """
     d = np.linalg.norm(y - np.mean(y))
     if d == 0.0:
         return float("nan")
@@ -294,20 +482,33 @@ def fit_percent(y: np.ndarray, yhat: np.ndarray) -> float:
 class OEModel:
     """An identified (or loaded) curvature-to-outputs model with a shared denominator.
 
-    Attributes
+    Parameters
     ----------
-    outputs : output names, length m.
-    sections : denominator factors (see :func:`theta_to_sections`), total order n.
-    coeffs : (m, n) numerator coefficients in the parallel basis ``{1, s}/F_k``.
-    dt : sample time of the data [s].
-    cov : (n + m n, n + m n) covariance of the monomial parameters
-        ``[a_1..a_n, b_1 (n, highest power first), ..., b_m]`` (Newey-West sandwich), or None.
-    cov_naive : the same from ``(J'WJ)^-1`` (white-noise assumption), or None.
-    fit : FIT [%] per output on validation data (or identification data if no split).
-    sigma : residual rms per output (units of the output).
-    ic : (m, n) initial-condition coefficients (free-response regressors) of the fit.
-    info : settings and diagnostics (starts, cost, wall time, NW lag, samples, split...).
-    provenance : source path, sha256, time range of the data.
+    outputs : tuple of str
+        Output names, length m.
+    sections : list of ndarray
+        Denominator factors (see :func:`theta_to_sections`), total order n.
+    coeffs : ndarray, shape (m, n)
+        Numerator coefficients in the parallel basis ``{1, s}/F_k`` (output SI units per 1/m).
+    dt : float
+        Sample time of the data [s].
+    cov : ndarray, shape (n + m n, n + m n), optional
+        Covariance of the monomial parameters ``[a_1..a_n, b_1 (n, highest power first), ...,
+        b_m]`` (Newey-West sandwich).
+    cov_naive : ndarray, shape (n + m n, n + m n), optional
+        The same from ``(J'WJ)^-1`` (white-noise assumption).
+    fit : dict of str to float
+        FIT [%] per output on validation data (or identification data if no split).
+    fit_identification : dict of str to float
+        FIT [%] per output on the identification data.
+    sigma : dict of str to float
+        Residual rms per output (units of the output).
+    ic : ndarray, shape (m, n S), optional
+        Initial-condition coefficients (free-response regressors) of the fit.
+    info : dict
+        Settings and diagnostics (starts, cost, wall time, NW lag, samples, split...).
+    provenance : dict
+        Source path, sha256, time range of the data.
     """
 
     outputs: tuple[str, ...]
@@ -340,13 +541,44 @@ class OEModel:
         return np.sort_complex(np.roots(self.denominator))
 
     def index(self, output: str) -> int:
+        """Position of an output.
+
+        Parameters
+        ----------
+        output : str
+            One of :attr:`outputs`.
+
+        Returns
+        -------
+        int
+
+        Raises
+        ------
+        InputError
+            Naming the known outputs if ``output`` is not one.
+        """
         try:
             return self.outputs.index(output)
         except ValueError:
             raise InputError(f"output {output!r} is not in the model; it has {', '.join(self.outputs)}") from None
 
     def zpk(self, output: str) -> tuple[np.ndarray, np.ndarray, float]:
-        """Zeros, poles and gain (leading numerator coefficient) of one output."""
+        """Zeros, poles and gain of one output.
+
+        Parameters
+        ----------
+        output : str
+            One of :attr:`outputs`.
+
+        Returns
+        -------
+        zeros : ndarray of complex, shape (<= n - 1,)
+            [1/s].
+        poles : ndarray of complex, shape (n,)
+            [1/s].
+        gain : float
+            Leading numerator coefficient (output units per 1/m, times s^(n - 1 - nz)).
+        """
         b = np.trim_zeros(self.numerators[self.index(output)], "f")
         scale = np.max(np.abs(b)) if b.size else 0.0
         while b.size > 1 and abs(b[0]) < 1e-12 * scale:
@@ -356,16 +588,51 @@ class OEModel:
         return zeros, self.poles, gain
 
     def zpk_string(self, output: str, digits: int = 4) -> str:
-        """The transfer function as text, ``k (s + z1)... / ((s + p1)(s^2 + a s + b)...)``."""
+        """The transfer function as text, ``k (s + z1)... / ((s + p1)(s^2 + a s + b)...)``.
+
+        Parameters
+        ----------
+        output : str
+            One of :attr:`outputs`.
+        digits : int, default 4
+            Significant digits.
+
+        Returns
+        -------
+        str
+        """
         z, p, k = self.zpk(output)
         return f"{k:.{digits}g}{_factors(z, digits)}/{_factors(p, digits, paren=True)}"
 
     def dc_gain(self, output: str) -> float:
+        """Steady-state gain of one output.
+
+        Parameters
+        ----------
+        output : str
+            One of :attr:`outputs`.
+
+        Returns
+        -------
+        float
+            Output SI units per 1/m of curvature.
+        """
         den = self.denominator
         return float(self.numerators[self.index(output)][-1] / den[-1])
 
     def tf(self, output: str | None = None):
-        """python-control TransferFunction of one output (or a SIMO MIMO TF of all)."""
+        """python-control transfer function of one output, or of all.
+
+        Parameters
+        ----------
+        output : str, optional
+            One of :attr:`outputs`; None for the single-input, m-output system.
+
+        Returns
+        -------
+        control.TransferFunction
+            Continuous time, input curvature [1/m].
+        """
         import control
 
         den = self.denominator
@@ -377,7 +644,13 @@ class OEModel:
         return control.tf(nums, dens, inputs=["curvature"], outputs=list(self.outputs), name="feedforward")
 
     def ss(self):
-        """python-control StateSpace in the (well-conditioned) parallel block realisation."""
+        """python-control state space in the (well-conditioned) parallel block realisation.
+
+        Returns
+        -------
+        control.StateSpace
+            Continuous time; 1 input (curvature [1/m]), n states, m outputs (:attr:`outputs`).
+        """
         import control
 
         A, B = block_matrices(self.sections)
@@ -387,9 +660,22 @@ class OEModel:
 
     def simulate(self, curvature: np.ndarray, ic: np.ndarray | None = None,
                  bounds: np.ndarray | None = None) -> np.ndarray:
-        """Outputs (N, m) on a curvature sequence sampled at ``dt`` (exact FOH), from rest or
-        with the free-response coefficients ``ic`` (m, n S); ``bounds`` (S + 1,) are the segment
-        start indices then N (each segment restarts, with its own initial state)."""
+        """Outputs on a curvature sequence sampled at :attr:`dt` (exact FOH).
+
+        Parameters
+        ----------
+        curvature : ndarray, shape (N,)
+            Road curvature [1/m].
+        ic : ndarray, shape (m, n S), optional
+            Free-response coefficients (default: from rest).
+        bounds : ndarray of int, shape (S + 1,), optional
+            Segment start indices then N; each segment restarts with its own initial state.
+
+        Returns
+        -------
+        ndarray, shape (N, m)
+            Outputs (SI units of each output).
+        """
         u = np.asarray(curvature, float)
         F, H = seg_regressors(self.sections, u, self.dt, bounds)
         Y = F @ self.coeffs.T
@@ -398,6 +684,13 @@ class OEModel:
         return Y
 
     def param_names(self) -> list[str]:
+        """Names of the monomial parameters, in the order of :attr:`cov`.
+
+        Returns
+        -------
+        list of str
+            ``a1..an`` then ``<output>.b0..b(n-1)`` for each output.
+        """
         n = self.order
         names = [f"a{j}" for j in range(1, n + 1)]
         for o in self.outputs:
@@ -405,8 +698,30 @@ class OEModel:
         return names
 
     def bode(self, omega: np.ndarray, output: str, sd: float = 1.96):
-        """Magnitude [dB], phase [deg] and their +-``sd`` standard-deviation half-widths
-        (delta method on the sandwich covariance; zeros when there is none) at ``omega`` [rad/s]."""
+        """Bode data of one output with confidence half-widths.
+
+        Delta method on the sandwich covariance (zero half-widths when there is none).
+
+        Parameters
+        ----------
+        omega : ndarray, shape (F,)
+            Angular frequencies [rad/s].
+        output : str
+            One of :attr:`outputs`.
+        sd : float, default 1.96
+            Half-width in standard deviations.
+
+        Returns
+        -------
+        mag_db : ndarray, shape (F,)
+            Magnitude [dB].
+        phase_deg : ndarray, shape (F,)
+            Phase [deg].
+        mag_hw : ndarray, shape (F,)
+            Half-width of the magnitude [dB].
+        phase_hw : ndarray, shape (F,)
+            Half-width of the phase [deg].
+        """
         n = self.order
         i = self.index(output)
         a = self.denominator
@@ -436,8 +751,15 @@ class OEModel:
         return mag, ph, mag_sd, ph_sd
 
     def pole_sd(self) -> np.ndarray:
-        """Standard deviations (n, 2) of the real and imaginary parts of :attr:`poles` (same order),
-        by the delta method on the sandwich covariance (zeros when there is none)."""
+        """Standard deviations of the poles' real and imaginary parts.
+
+        By the delta method on the sandwich covariance (zeros when there is none).
+
+        Returns
+        -------
+        ndarray, shape (n, 2)
+            ``[sd Re, sd Im]`` [1/s] of :attr:`poles`, same order.
+        """
         n = self.order
         a = self.denominator
         p = self.poles
@@ -454,8 +776,14 @@ class OEModel:
         return out
 
     def summary(self) -> dict:
-        """JSON-ready summary: ``order``, ``denominator``, ``poles``, ``outputs`` with
-        ``numerator``, ``zeros``, ``gain``, ``dc_gain``, ``fit_percent``, ``zpk``."""
+        """JSON-ready summary.
+
+        Returns
+        -------
+        dict
+            ``order``, ``denominator``, ``poles``, ``outputs`` with ``numerator``, ``zeros``,
+            ``gain``, ``dc_gain``, ``fit_percent``, ``zpk``.
+        """
         outs = {}
         for o in self.outputs:
             z, p, k = self.zpk(o)
@@ -610,19 +938,36 @@ def identify(
 
     Parameters
     ----------
-    curvature : (N,) input [1/m], uniformly sampled at ``dt`` [s].
-    outputs : mapping name -> (N,) array (SI units), or an (N, m) array with ``output_names``.
-    order : denominator order n, 1..6.
-    split : fraction of the samples (from the start) used for identification, in (0, 1];
-        the rest is the validation part on which FIT is computed (identification data if 1).
-    starts : number of starting points (one deterministic spread, the rest seeded random).
-    nw_lag : Newey-West lag [samples]; None chooses it from the residual autocorrelation.
-    progress : optional callback ``progress(stage, fraction)``.
-    covariance : compute the sandwich covariance (needed for Bode confidence bounds).
-    segments : (S + 1,) start index of each segment then N (default one segment): the segments
-        are fitted jointly, one model and one initial state per segment. The split is on the
-        concatenated samples; a segment that starts in the validation part gets its initial
-        state estimated on its own data with the model fixed (as MATLAB ``compare`` does).
+    curvature : ndarray, shape (N,)
+        Input: road curvature [1/m], uniformly sampled at ``dt``.
+    outputs : dict of str to ndarray, each shape (N,), or ndarray, shape (N, m)
+        Measured outputs (SI units); an array needs ``output_names``.
+    dt : float
+        Sample time [s], > 0.
+    order : int, default 2
+        Denominator order n, 1..6.
+    split : float, default 0.7
+        Fraction of the samples (from the start) used for identification, in (0, 1]; the rest
+        is the validation part on which FIT is computed (identification data if 1).
+    starts : int, default 6
+        Number of starting points (one deterministic spread, the rest seeded random).
+    seed : int, default 0
+        Seed of the random starts.
+    nw_lag : int, optional
+        Newey-West lag [samples]; None chooses it from the residual autocorrelation.
+    output_names : sequence of str, optional
+        Names of the columns of an array ``outputs``.
+    provenance : dict, optional
+        Source path, sha256, time range, kept in the model.
+    progress : callable, optional
+        ``progress(stage, fraction)``.
+    covariance : bool, default True
+        Compute the sandwich covariance (needed for Bode confidence bounds).
+    segments : sequence of int, shape (S + 1,), optional
+        Start index of each segment then N (default one segment): the segments are fitted
+        jointly, one model and one initial state per segment. The split is on the concatenated
+        samples; a segment that starts in the validation part gets its initial state estimated
+        on its own data with the model fixed (as MATLAB ``compare`` does).
 
     Returns
     -------
@@ -800,7 +1145,25 @@ def _identify(curvature, outputs, dt, order, split, starts, seed, nw_lag, output
 
 def identify_dataset(ds, order: int = 2, split: float = 0.7, outputs: Sequence[str] | None = None,
                      **kw) -> OEModel:
-    """:func:`identify` on a :class:`services.identification.dataset.Dataset` (provenance kept)."""
+    """:func:`identify` on a dataset (provenance kept).
+
+    Parameters
+    ----------
+    ds : Dataset
+        A :class:`services.identification.dataset.Dataset` (its segment bounds are used).
+    order : int, default 2
+        Denominator order, 1..6.
+    split : float, default 0.7
+        Identification fraction, in (0, 1].
+    outputs : sequence of str, optional
+        Outputs to fit (default: all of the dataset's).
+    **kw
+        Further :func:`identify` arguments.
+
+    Returns
+    -------
+    OEModel
+    """
     names = [o for o in (outputs or ds.outputs) if o in ds.outputs]
     missing = [o for o in (outputs or []) if o not in ds.outputs]
     if missing:
@@ -810,8 +1173,23 @@ def identify_dataset(ds, order: int = 2, split: float = 0.7, outputs: Sequence[s
 
 
 def choose_nw_lag(E: np.ndarray, threshold: float = 0.05) -> int:
-    """Newey-West lag: twice the largest lag at which an output's residual autocorrelation
-    first falls below ``threshold`` (at least 1, at most N/4)."""
+    """Newey-West lag from the residuals' autocorrelation.
+
+    Twice the largest lag at which an output's residual autocorrelation first falls below
+    ``threshold`` (at least 1, at most N/4).
+
+    Parameters
+    ----------
+    E : ndarray, shape (N, m)
+        Residuals per output.
+    threshold : float, default 0.05
+        Autocorrelation level (dimensionless).
+
+    Returns
+    -------
+    int
+        Lag [samples].
+    """
     N = E.shape[0]
     nfft = 1 << int(math.ceil(math.log2(2 * N)))
     lags = []
@@ -826,9 +1204,22 @@ def choose_nw_lag(E: np.ndarray, threshold: float = 0.05) -> int:
 
 
 def newey_west(G: np.ndarray, L: int) -> np.ndarray:
-    """Bartlett-weighted long-run covariance ``sum_l (1 - |l|/(L+1)) sum_t g_t g_(t-l)'`` of the
-    score rows ``G`` (N, P), computed exactly as ``(1/(L+1)) sum_k W_k W_k'`` with ``W_k`` the
-    zero-padded moving sums of ``L + 1`` rows (O(N P^2))."""
+    """Bartlett-weighted long-run covariance of score rows.
+
+    ``sum_l (1 - |l|/(L+1)) sum_t g_t g_(t-l)'``, computed exactly as ``(1/(L+1)) sum_k W_k W_k'``
+    with ``W_k`` the zero-padded moving sums of ``L + 1`` rows (O(N P^2)).
+
+    Parameters
+    ----------
+    G : ndarray, shape (N, P)
+        Score rows.
+    L : int
+        Lag [samples], >= 0.
+
+    Returns
+    -------
+    ndarray, shape (P, P)
+    """
     N, P = G.shape
     C = np.zeros((N + 2 * L + 1, P))
     C[L + 1:N + L + 1] = G
