@@ -44,16 +44,28 @@ class DatasetError(InputError):
 
 @dataclass
 class Dataset:
-    """Uniformly sampled identification data.
+    """Uniformly sampled identification data, possibly in segments.
 
-    Attributes
+    Parameters
     ----------
-    t : (N,) sample times [s], uniform.
-    curvature : (N,) road curvature input [1/m].
-    outputs : name -> (N,) array, names among :data:`OUTPUT_UNITS`.
-    source : where the data came from (a path, or ``"arrays"``).
-    sha256 : SHA-256 of the source file (None for arrays).
-    notes : what the reader did (resampling, channel alignment).
+    t : ndarray, shape (N,)
+        Sample times [s], uniform within each segment.
+    curvature : ndarray, shape (N,)
+        Road curvature input [1/m].
+    outputs : dict of str to ndarray, each shape (N,)
+        Outputs named among :data:`OUTPUT_UNITS` (SI units).
+    source : str, default "arrays"
+        Where the data came from (a path, or ``"arrays"``).
+    sha256 : str, optional
+        SHA-256 of the source file (None for arrays).
+    notes : list of str
+        What the reader did (resampling, channel alignment).
+    bounds : ndarray of int, shape (S + 1,), optional
+        Segment start indices then N (default: one segment).
+    sample_time : float, optional
+        Sample time [s] (default: from ``t``, for one uniform segment).
+    window : dict
+        The time window the reader kept (trial, start/end [s]).
     """
 
     t: np.ndarray
@@ -96,6 +108,14 @@ class Dataset:
         return float(self.t[0]), float(self.t[-1])
 
     def provenance(self) -> dict:
+        """Where the data came from, for a model's provenance.
+
+        Returns
+        -------
+        dict
+            ``source``, ``sha256``, ``t_start``/``t_end`` [s], ``samples``, ``sample_time`` [s],
+            ``segments`` (time ranges [s]), ``window`` and ``notes``.
+        """
         return {"source": self.source, "sha256": self.sha256, "t_start": self.time_range[0],
                 "t_end": self.time_range[1], "samples": self.samples, "sample_time": self.dt,
                 "segments": self.segments, "window": dict(self.window), "notes": list(self.notes)}
@@ -137,9 +157,35 @@ def _check_uniform(t: np.ndarray, where: str, resample: str, rows: np.ndarray | 
 def from_arrays(t, curvature, outputs: Mapping[str, np.ndarray] | None = None, *, source: str = "arrays",
                 sha256: str | None = None, resample: str = "auto", notes: list[str] | None = None,
                 **more: np.ndarray) -> Dataset:
-    """Dataset from arrays. ``outputs`` (or keyword arrays) named among :data:`OUTPUT_UNITS`.
+    """Dataset from arrays.
 
-    ``resample``: ``"auto"`` resamples non-uniform time linearly (with a note), ``"reject"`` raises.
+    Parameters
+    ----------
+    t : array_like, shape (N,)
+        Sample times [s], increasing.
+    curvature : array_like, shape (N,)
+        Road curvature [1/m].
+    outputs : mapping of str to array_like, each shape (N,), optional
+        Outputs named among :data:`OUTPUT_UNITS` (SI units).
+    source : str, default "arrays"
+        Where the data came from.
+    sha256 : str, optional
+        SHA-256 of the source file.
+    resample : {"auto", "reject"}, default "auto"
+        Non-uniform time: ``"auto"`` resamples linearly (with a note), ``"reject"`` raises.
+    notes : list of str, optional
+        Notes carried into the dataset.
+    **more : array_like, each shape (N,)
+        Further outputs by keyword.
+
+    Returns
+    -------
+    Dataset
+
+    Raises
+    ------
+    DatasetError
+        Unknown output names, lengths that differ, non-finite values, time not increasing.
     """
     if resample not in ("auto", "reject"):
         raise DatasetError(f"resample must be 'auto' or 'reject', got {resample!r}")
@@ -217,6 +263,19 @@ def read_csv(path: str | Path, resample: str = "auto",
              progress: Callable[[str, float], None] | None = None) -> Dataset:
     """Read an identification CSV (see the module docstring).
 
+    Parameters
+    ----------
+    path : str or Path
+        CSV file with SI units in the header.
+    resample : {"auto", "reject"}, default "auto"
+        Non-uniform time: ``"auto"`` resamples linearly (with a note), ``"reject"`` raises.
+    progress : callable, optional
+        ``progress(stage, fraction)``.
+
+    Returns
+    -------
+    Dataset
+
     Raises
     ------
     DatasetError
@@ -287,11 +346,32 @@ from .recording import MCAP_CHANNELS  # noqa: E402  (re-exported)
 
 def read_mcap(path: str | Path, outputs: tuple[str, ...] | None = None, resample: str = "auto",
               **kw) -> Dataset:
-    """Read an ecopilot MCAP recording (``road/preview``, ``driver/input``, ``vehicle/state``;
-    ``session/control`` and ``safety/event`` when present) into a segmented dataset: see
-    :func:`services.identification.recording.read_recording` for the time base, the trial
-    window, the safety exclusions, the gaps and the decimation (keywords passed on).
-    Raises :class:`DatasetError` naming the missing channels or the bad option."""
+    """Read an ecopilot MCAP recording into a segmented dataset.
+
+    Reads ``road/preview``, ``driver/input``, ``vehicle/state`` (``session/control`` and
+    ``safety/event`` when present): see :func:`services.identification.recording.read_recording`
+    for the time base, the trial window, the safety exclusions, the gaps and the decimation.
+
+    Parameters
+    ----------
+    path : str or Path
+        MCAP recording.
+    outputs : tuple of str, optional
+        Outputs to read (default: all available of :data:`OUTPUT_UNITS`).
+    resample : str, default "auto"
+        Accepted for the same call as :func:`read_csv`; a recording is put on its own time base.
+    **kw
+        :func:`~services.identification.recording.read_recording` keywords.
+
+    Returns
+    -------
+    Dataset
+
+    Raises
+    ------
+    DatasetError
+        Naming the missing channels or the bad option.
+    """
     from .recording import read_recording
 
     return read_recording(path, outputs, **kw)
@@ -303,9 +383,27 @@ def read_dataset(path: str | Path, resample: str = "auto",
                  **kw) -> Dataset:
     """Read a ``.csv`` or ``.mcap`` file into a :class:`Dataset` (by extension).
 
-    ``window`` (``auto``/``trial``/``all``), ``start``/``end`` [s] and ``rate`` [Hz, decimate to]
-    apply to both formats (a CSV has no trial: ``window="trial"`` raises); other keywords go to
-    :func:`services.identification.recording.read_recording`."""
+    Parameters
+    ----------
+    path : str or Path
+        ``.csv`` or ``.mcap`` file.
+    resample : {"auto", "reject"}, default "auto"
+        Non-uniform time: ``"auto"`` resamples linearly (with a note), ``"reject"`` raises.
+    progress : callable, optional
+        ``progress(stage, fraction)``.
+    window : {"auto", "trial", "all"}, default "auto"
+        Time window (a CSV has no trial: ``"trial"`` raises).
+    start, end : float, optional
+        Window limits [s].
+    rate : float, optional
+        Decimate to this rate [Hz].
+    **kw
+        Further :func:`~services.identification.recording.read_recording` keywords.
+
+    Returns
+    -------
+    Dataset
+    """
     from .recording import IDENT_RATE_HZ, decimate_dataset, window_dataset
 
     p = Path(path)
@@ -327,7 +425,20 @@ def read_dataset(path: str | Path, resample: str = "auto",
 
 
 def write_csv(ds: Dataset, path: str | Path) -> Path:
-    """Write ``ds`` as an identification CSV with SI units in the header."""
+    """Write ``ds`` as an identification CSV with SI units in the header.
+
+    Parameters
+    ----------
+    ds : Dataset
+        The data (one segment).
+    path : str or Path
+        Output file (overwritten).
+
+    Returns
+    -------
+    Path
+        The written file.
+    """
     p = Path(path)
     names = ["t", "curvature"] + list(ds.outputs)
     head = ",".join(f"{n} [{COLUMN_UNITS[n]}]" for n in names)

@@ -20,10 +20,25 @@ from .oe import IdentificationError
 
 @dataclass
 class ETFE:
-    """``omega`` (F,) [rad/s]; ``response`` name -> (F,) complex; ``dt`` decimated sample time [s];
-    ``gamma`` lag window width [samples of the decimated data]; ``factor`` decimation factor;
-    ``coherence`` name -> (F,) squared coherence in [0, 1]; ``input_spectrum`` (F,) the curvature's
-    smoothed spectrum [(1/m)^2 s]."""
+    """Empirical transfer function estimate (see :func:`etfe`).
+
+    Parameters
+    ----------
+    omega : ndarray, shape (F,)
+        Angular frequencies [rad/s], log-spaced.
+    response : dict of str to ndarray of complex, each shape (F,)
+        Frequency response per output (output SI units per 1/m).
+    dt : float
+        Decimated sample time [s].
+    gamma : int
+        Lag window width [samples of the decimated data].
+    factor : int
+        Decimation factor.
+    coherence : dict of str to ndarray, each shape (F,), optional
+        Squared coherence per output, in [0, 1].
+    input_spectrum : ndarray, shape (F,), optional
+        The curvature's smoothed spectrum [(1/m)^2 s].
+    """
 
     omega: np.ndarray
     response: dict[str, np.ndarray]
@@ -34,9 +49,24 @@ class ETFE:
     input_spectrum: np.ndarray | None = None
 
     def phase_deg(self, output: str, min_coherence: float = 0.3) -> np.ndarray:
-        """Unwrapped phase [deg] of one output: unwrapped along the frequencies where the squared
-        coherence is at least ``min_coherence``; elsewhere (noise, where unwrapping would count
-        spurious turns) the phase is wrapped to within 180 deg of the last coherent one."""
+        """Unwrapped phase of one output.
+
+        Unwrapped along the frequencies where the squared coherence is at least ``min_coherence``;
+        elsewhere (noise, where unwrapping would count spurious turns) the phase is wrapped to
+        within 180 deg of the last coherent one.
+
+        Parameters
+        ----------
+        output : str
+            One of the keys of ``response``.
+        min_coherence : float, default 0.3
+            Squared coherence threshold, in [0, 1].
+
+        Returns
+        -------
+        ndarray, shape (F,)
+            Phase [deg].
+        """
         G = self.response[output]
         ph = np.angle(G)
         coh = self.coherence[output] if self.coherence is not None else np.ones(ph.size)
@@ -53,9 +83,23 @@ class ETFE:
 
 
 def weighted_coherence(e: ETFE, output: str) -> float:
-    """Mean squared coherence of one output weighted by the curvature's power per frequency
-    (``Phi_uu(w) dw`` on the log grid): 1 for a noise-free linear response, about the estimate's
-    bias (~ gamma / N) for an output unrelated to the curvature."""
+    """Mean squared coherence of one output weighted by the curvature's power.
+
+    Weighted by ``Phi_uu(w) dw`` on the log grid: 1 for a noise-free linear response, about the
+    estimate's bias (~ gamma / N) for an output unrelated to the curvature.
+
+    Parameters
+    ----------
+    e : ETFE
+        Estimate with ``coherence`` and ``input_spectrum``.
+    output : str
+        One of its outputs.
+
+    Returns
+    -------
+    float
+        Weighted squared coherence, in [0, 1].
+    """
     P = np.maximum(e.input_spectrum, 0.0) * e.omega
     if not P.sum() > 0:
         return 0.0
@@ -81,12 +125,25 @@ def etfe(curvature: np.ndarray, outputs: dict[str, np.ndarray], dt: float, gamma
 
     Parameters
     ----------
-    curvature : (N,) input [1/m]; outputs : name -> (N,).
-    dt : sample time [s]. gamma : lag window width (paper: 30).
-    target_dt : the data are decimated by ``round(target_dt / dt)`` (>= 1) first.
-    n_freq : number of log-spaced frequencies up to the decimated Nyquist frequency.
-    bounds : (S + 1,) segment start indices then N: covariances are summed over the segments
-        (never across a segment boundary).
+    curvature : ndarray, shape (N,)
+        Input [1/m], uniformly sampled.
+    outputs : dict of str to ndarray, each shape (N,)
+        Outputs (SI units).
+    dt : float
+        Sample time [s].
+    gamma : int, default 30
+        Lag window width (paper: 30) [samples of the decimated data].
+    target_dt : float, default 0.25
+        The data are decimated by ``round(target_dt / dt)`` (>= 1) first [s].
+    n_freq : int, default 200
+        Number of log-spaced frequencies up to the decimated Nyquist frequency.
+    bounds : ndarray of int, shape (S + 1,), optional
+        Segment start indices then N: covariances are summed over the segments (never across a
+        segment boundary).
+
+    Returns
+    -------
+    ETFE
     """
     from .recording import fir_decimate
 

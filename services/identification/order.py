@@ -12,8 +12,20 @@ from .oe import OEModel, identify
 
 
 def cancelled_poles(model: OEModel, rel_tol: float = 0.05) -> list[complex]:
-    """Poles that a zero cancels (within ``rel_tol`` relative distance) in *every* output:
-    the shared denominator does not need them."""
+    """Poles that a zero cancels in *every* output (the shared denominator does not need them).
+
+    Parameters
+    ----------
+    model : OEModel
+        A fitted model.
+    rel_tol : float, default 0.05
+        Relative pole-zero distance counted as a cancellation.
+
+    Returns
+    -------
+    list of complex
+        The cancelled poles [1/s].
+    """
     out = []
     zeros = {o: model.zpk(o)[0] for o in model.outputs}
     for p in model.poles:
@@ -39,13 +51,37 @@ def order_report(curvature: np.ndarray, outputs: dict[str, np.ndarray], dt: floa
     smallest eligible order whose mean validation FIT is within ``plateau`` percentage points of
     the best eligible order's and whose poles are not cancelled by zeros in every output. There
     is none (``recommended`` None, the reason says why) when no order is eligible or when the data
-    were refused (``refused``: the reasons of the failed data gates). The report lists FIT per
-    output, the mean, cancelled poles, the failed gates and wall time per order.
+    were refused. The report lists FIT per output, the mean, cancelled poles, the failed gates
+    and wall time per order.
+
+    Parameters
+    ----------
+    curvature : ndarray, shape (N,)
+        Road curvature [1/m], uniformly sampled.
+    outputs : dict of str to ndarray, each shape (N,)
+        Outputs (SI units).
+    dt : float
+        Sample time [s].
+    orders : sequence of int, default range(1, 7)
+        Orders to identify, each 1..6.
+    split : float, default 0.7
+        Identification fraction, in (0, 1].
+    plateau : float, default 1.0
+        FIT plateau [percentage points].
+    rel_tol : float, default 0.05
+        Pole-zero cancellation tolerance (relative).
+    progress : callable, optional
+        ``progress(stage, fraction)``.
+    refused : sequence of str, default ()
+        Reasons of the failed data gates (no recommendation then).
+    **kw
+        Further :func:`services.identification.oe.identify` arguments.
 
     Returns
     -------
-    dict with ``orders`` (list of per-order dicts), ``recommended``, ``reason``, ``models``
-    (order -> OEModel, not JSON).
+    dict
+        ``orders`` (list of per-order dicts), ``recommended``, ``reason``, ``models`` (order ->
+        OEModel, not JSON).
     """
     from .quality import failed, model_gates
 

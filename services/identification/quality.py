@@ -52,8 +52,23 @@ MIN_REL_POLE_SD = 1e-6
 
 @dataclass
 class Gate:
-    """One check: ``name``, ``level`` (``"refuse"``, ``"warn"`` or ``"ok"``), ``reason``, the
-    measured ``value`` and the ``threshold``; ``output`` when it concerns one output."""
+    """One quality check of the data or of a model.
+
+    Parameters
+    ----------
+    name : str
+        Check name.
+    level : {"refuse", "warn", "ok"}
+        Outcome.
+    reason : str
+        Why, in words.
+    value : float, optional
+        The measured value (unit of the check).
+    threshold : float, optional
+        The threshold it was compared to.
+    output : str, optional
+        The output it concerns, if one.
+    """
 
     name: str
     level: str
@@ -63,6 +78,12 @@ class Gate:
     output: str | None = None
 
     def as_dict(self) -> dict:
+        """JSON-ready form without the None fields.
+
+        Returns
+        -------
+        dict
+        """
         return {k: v for k, v in asdict(self).items() if v is not None}
 
 
@@ -78,7 +99,31 @@ def _id_part(bounds: np.ndarray, n_id: int) -> list[tuple[int, int]]:
 def data_gates(curvature: np.ndarray, outputs: dict[str, np.ndarray], dt: float,
                bounds: np.ndarray | None = None, split: float = 0.7, gamma: int = 30,
                primary: str = "driver_torque") -> tuple[list[Gate], object | None]:
-    """Data gates on the identification part; returns (gates, the ETFE used for coherence or None)."""
+    """Data gates on the identification part of the data.
+
+    Parameters
+    ----------
+    curvature : ndarray, shape (N,)
+        Road curvature [1/m].
+    outputs : dict of str to ndarray, each shape (N,)
+        Outputs (SI units).
+    dt : float
+        Sample time [s].
+    bounds : ndarray of int, shape (S + 1,), optional
+        Segment start indices then N.
+    split : float, default 0.7
+        Identification fraction of the samples, in (0, 1].
+    gamma : int, default 30
+        ETFE lag window width [samples].
+    primary : str, default "driver_torque"
+        Output held to the stricter coherence threshold (too low refuses; others only warn).
+
+    Returns
+    -------
+    gates : list of Gate
+    etfe : ETFE or None
+        The estimate used for the coherence (None if not computed).
+    """
     from .etfe import etfe, weighted_coherence
     from .oe import IdentificationError
 
@@ -125,7 +170,19 @@ def data_gates(curvature: np.ndarray, outputs: dict[str, np.ndarray], dt: float,
 
 
 def model_gates(model, pole_sd: bool = True) -> list[Gate]:
-    """Model gates of one fitted :class:`~services.identification.oe.OEModel` (see the module)."""
+    """Model gates of one fitted model (see the module doc).
+
+    Parameters
+    ----------
+    model : OEModel
+        A fitted :class:`~services.identification.oe.OEModel`.
+    pole_sd : bool, default True
+        Also check the poles' standard deviations.
+
+    Returns
+    -------
+    list of Gate
+    """
     gates: list[Gate] = []
     p = model.poles
     nyq = math.pi / model.dt
@@ -165,7 +222,19 @@ def model_gates(model, pole_sd: bool = True) -> list[Gate]:
 
 
 def failed(gates: list[Gate], level: str | None = None) -> list[Gate]:
-    """Gates that did not pass (of ``level`` if given)."""
+    """Gates that did not pass.
+
+    Parameters
+    ----------
+    gates : list of Gate
+        Checked gates.
+    level : {"refuse", "warn"}, optional
+        Only those of this level (default: every level but ``ok``).
+
+    Returns
+    -------
+    list of Gate
+    """
     return [g for g in gates if g.level != "ok" and (level is None or g.level == level)]
 
 
