@@ -86,13 +86,24 @@ def _err(msg: str) -> InputError:
 class Channel:
     """One topic on the common time base.
 
-    Attributes
+    Parameters
     ----------
-    t : (K,) sample times [s] on the session time base (see the module docstring).
-    values : field -> (K,) values.
-    runs : (start, stop) index ranges of the runs (no restart inside).
-    base : ``"sim_time"`` or ``"receive"``.
-    offsets : per run, ``log_time - sim_time`` [s].
+    suffix : str
+        Topic suffix (``vehicle/state``, ...).
+    t : ndarray, shape (K,)
+        Sample times [s] on the session time base (see the module docstring).
+    values : dict of str to ndarray, each shape (K,)
+        Field values (SI units).
+    runs : list of (int, int)
+        ``(start, stop)`` index ranges of the runs (no restart inside).
+    base : {"sim_time", "receive"}
+        Clock the times come from.
+    offsets : list of float
+        Per run, ``log_time - sim_time`` [s].
+    reordered : int, default 0
+        Samples that arrived out of order (sorted).
+    duplicates : int, default 0
+        Repeated samples dropped.
     """
 
     suffix: str
@@ -105,6 +116,13 @@ class Channel:
     duplicates: int = 0
 
     def step(self) -> float:
+        """Median sample step within the runs.
+
+        Returns
+        -------
+        float
+            [s], snapped to the nanosecond; NaN with fewer than 2 samples per run.
+        """
         d = np.concatenate([np.diff(self.t[a:b]) for a, b in self.runs]) if self.runs else np.array([])
         if not d.size:
             return float("nan")
@@ -132,11 +150,20 @@ def _sorted_run(sim: np.ndarray, a: int, b: int) -> tuple[np.ndarray, int, int]:
 
 
 class TimeBase:
-    """The session time base, defined by ``vehicle/state``: its ``header.sim_time`` in the first
-    run; each later run (after a restart) placed after the previous one, the receive-time gap
-    scaled by the previous run's sim-to-receive rate (1 in real time, faster in lockstep).
-    Messages without a usable sim_time (events, other clocks) are mapped through their receive
-    time (:meth:`of_log`)."""
+    """The session time base, defined by ``vehicle/state``.
+
+    Its ``header.sim_time`` in the first run; each later run (after a restart) placed after the
+    previous one, the receive-time gap scaled by the previous run's sim-to-receive rate (1 in real
+    time, faster in lockstep). Messages without a usable sim_time (events, other clocks) are
+    mapped through their receive time (:meth:`of_log`).
+
+    Parameters
+    ----------
+    arrays : dict of str to ndarray, each shape (K,)
+        ``vehicle/state`` columns: ``log_time`` [Unix ns], ``header.sim_time`` [s] and ``fields``.
+    fields : list of str
+        Fields kept in :attr:`channel` (the vehicle-state :class:`Channel`).
+    """
 
     def __init__(self, arrays: dict, fields: list[str]):
         log = np.asarray(arrays["log_time"], np.int64)
@@ -186,14 +213,41 @@ class TimeBase:
         self.L, self.tau = Lc[o], np.maximum.accumulate(self.channel.t[o])
 
     def of_log(self, log_ns) -> np.ndarray:
-        """Session time [s] of receive times [Unix ns] (interpolated on vehicle/state, clamped)."""
+        """Session time of receive times (interpolated on vehicle/state, clamped).
+
+        Parameters
+        ----------
+        log_ns : array_like of int, shape (K,)
+            Receive times [Unix ns].
+
+        Returns
+        -------
+        ndarray, shape (K,)
+            Session time [s].
+        """
         x = (np.asarray(log_ns, np.int64) - self.t0_ns).astype(float) * 1e-9
         return np.interp(x, self.L, self.tau)
 
     def join(self, arrays: dict, suffix: str, fields: list[str]) -> Channel:
-        """Another topic on this base: its sim_time with the vehicle run's offset when it runs on
-        the same clock (offsets within SAME_CLOCK_TOL_S: aligned to the sample), else with its own
-        offset from the receive-time mapping."""
+        """Another topic on this base.
+
+        Its sim_time with the vehicle run's offset when it runs on the same clock (offsets within
+        :data:`SAME_CLOCK_TOL_S`: aligned to the sample), else with its own offset from the
+        receive-time mapping.
+
+        Parameters
+        ----------
+        arrays : dict of str to ndarray, each shape (K,)
+            The topic's columns: ``log_time`` [Unix ns], ``header.sim_time`` [s] and ``fields``.
+        suffix : str
+            Topic suffix.
+        fields : list of str
+            Fields kept.
+
+        Returns
+        -------
+        Channel
+        """
         log = np.asarray(arrays["log_time"], np.int64)
         vals = {f: np.asarray(arrays[f], float) for f in fields}
         tau_L = self.of_log(log)
@@ -276,8 +330,25 @@ def _messages(path: Path, suffix: str, have: dict[str, int]) -> list:
 
 
 def trial_window(path: Path, have: dict[str, int], tb: "TimeBase") -> tuple[tuple[float, float] | None, list[str]]:
-    """(start, stop) [s, session time base] of the first START_TRIAL..STOP_TRIAL pair of
-    ``session/control`` (stop = end of file if no STOP_TRIAL follows), or None without a START_TRIAL."""
+    """Time range of the first START_TRIAL..STOP_TRIAL pair of ``session/control``.
+
+    Parameters
+    ----------
+    path : Path
+        MCAP recording.
+    have : dict of str to int
+        Message count per topic key in the file (from its summary).
+    tb : TimeBase
+        The session time base.
+
+    Returns
+    -------
+    window : (float, float) or None
+        ``(start, stop)`` [s, session time base] (stop = end of file if no STOP_TRIAL follows),
+        None without a START_TRIAL.
+    notes : list of str
+        What was found (several trials, a missing stop).
+    """
     from schemas import session_pb2
 
     SC = session_pb2.SessionControl
@@ -299,8 +370,26 @@ def trial_window(path: Path, have: dict[str, int], tb: "TimeBase") -> tuple[tupl
 
 def safety_intervals(path: Path, have: dict[str, int], tb: "TimeBase", margin: float = SAFETY_MARGIN_S,
                      keep: tuple[str, ...] = ()) -> list[dict]:
-    """Excluded intervals from ``safety/event``: ``{"kind", "source", "start", "stop"}`` [s, session
-    time base], widened by ``margin`` [s]; kinds in ``keep`` are not excluded."""
+    """Intervals excluded because of ``safety/event`` messages.
+
+    Parameters
+    ----------
+    path : Path
+        MCAP recording.
+    have : dict of str to int
+        Message count per topic key in the file (from its summary).
+    tb : TimeBase
+        The session time base.
+    margin : float, default SAFETY_MARGIN_S
+        Widening of each interval on both sides [s].
+    keep : tuple of str, default ()
+        Event kinds not excluded.
+
+    Returns
+    -------
+    list of dict
+        ``{"kind", "source", "start", "stop"}``, times [s, session time base].
+    """
     from schemas import safety_pb2
 
     K = safety_pb2.SafetyEvent.Kind
@@ -325,13 +414,26 @@ def safety_intervals(path: Path, have: dict[str, int], tb: "TimeBase", margin: f
 # ------------------------------------------------------------------------------------------- fast read
 
 def fast_arrays(path: Path, wanted: dict[str, list[str]]) -> dict[str, dict[str, np.ndarray]] | None:
-    """One pass over the chunks of an indexed recording: for each topic suffix, ``log_time``
-    (int64 ns), ``header.sim_time`` and the ``wanted`` fields as arrays, in file order.
+    """Columns of an indexed recording in one pass over its chunks.
 
     The mcap reader parses every record of a chunk once per topic asked and orders messages
     through a heap (9 s for 2 minutes at 1 kHz); here the chunk records are scanned once with
-    :mod:`struct` and only the wanted channels' payloads decoded. Returns None when the file
-    has no chunk index or an unknown compression (the caller then uses the mcap reader)."""
+    :mod:`struct` and only the wanted channels' payloads decoded.
+
+    Parameters
+    ----------
+    path : Path
+        MCAP recording.
+    wanted : dict of str to list of str
+        Topic suffix -> message fields to extract.
+
+    Returns
+    -------
+    dict of str to dict of str to ndarray, or None
+        Per topic suffix: ``log_time`` (int64 ns), ``header.sim_time`` [s] and the wanted fields,
+        each shape (K,), in file order. None when the file has no chunk index or an unknown
+        compression (the caller then uses the mcap reader).
+    """
     import struct
 
     from mcap.reader import make_reader
@@ -410,9 +512,24 @@ def fast_arrays(path: Path, wanted: dict[str, list[str]]) -> dict[str, dict[str,
 # ------------------------------------------------------------------------------------------- decimation
 
 def fir_decimate(x: np.ndarray, q: int) -> np.ndarray:
-    """Anti-aliased decimation by ``q`` of one segment (N,) -> (ceil(N / q),): a linear-phase FIR
-    (``20 q + 1`` Hamming taps, cut-off 0.8 of the new Nyquist frequency) centred on each kept
-    sample (zero phase), the edges extended by odd reflection (levels and slopes pass)."""
+    """Anti-aliased decimation of one segment.
+
+    A linear-phase FIR (``20 q + 1`` Hamming taps, cut-off 0.8 of the new Nyquist frequency)
+    centred on each kept sample (zero phase), the edges extended by odd reflection (levels and
+    slopes pass).
+
+    Parameters
+    ----------
+    x : ndarray, shape (N,)
+        Uniformly sampled signal (any unit).
+    q : int
+        Decimation factor, >= 1.
+
+    Returns
+    -------
+    ndarray, shape (ceil(N / q),)
+        Samples ``0, q, 2q, ...`` of the filtered signal (unit of ``x``).
+    """
     from scipy.signal import firwin, upfirdn
 
     x = np.asarray(x, float)
@@ -438,15 +555,30 @@ def read_recording(path: str | Path, outputs: tuple[str, ...] | None = None, *, 
 
     Parameters
     ----------
-    path : the MCAP file.
-    outputs : output columns (default every one of the recording's).
-    window : ``"auto"`` (the trial if the file has a START_TRIAL, else the whole file),
-        ``"trial"`` (the trial; an error without a START_TRIAL) or ``"all"``.
-    start, end : window bounds [s, session time base], intersected with the trial.
-    max_gap : longest gap interpolated [s]. margin : safety exclusion margin [s].
-    keep_events : safety event kinds not excluded.
-    rate : identification rate [Hz]; faster data are decimated to it (None: never).
-    min_segment : shortest segment kept [s].
+    path : str or Path
+        The MCAP file.
+    outputs : tuple of str, optional
+        Output columns (default every one of the recording's).
+    window : {"auto", "trial", "all"}, default "auto"
+        ``"auto"``: the trial if the file has a START_TRIAL, else the whole file; ``"trial"``: the
+        trial (an error without a START_TRIAL); ``"all"``: the whole file.
+    start, end : float, optional
+        Window bounds [s, session time base], intersected with the trial.
+    max_gap : float, default MAX_GAP_S
+        Longest gap interpolated [s]; longer ones split segments.
+    margin : float, default SAFETY_MARGIN_S
+        Safety exclusion margin [s].
+    keep_events : tuple of str, default ()
+        Safety event kinds not excluded.
+    rate : float or None, default IDENT_RATE_HZ
+        Identification rate [Hz]; faster data are decimated to it (None: never).
+    min_segment : float, default MIN_SEGMENT_S
+        Shortest segment kept [s].
+
+    Returns
+    -------
+    Dataset
+        Curvature [1/m] and outputs (SI units) in segments, with notes and the window.
 
     Raises
     ------
@@ -650,7 +782,25 @@ def read_recording(path: str | Path, outputs: tuple[str, ...] | None = None, *, 
 
 
 def window_dataset(ds, start: float | None = None, end: float | None = None):
-    """Restrict an array/CSV dataset to ``start <= t <= end`` [s of its own t column]."""
+    """Restrict an array/CSV dataset to ``start <= t <= end``.
+
+    Parameters
+    ----------
+    ds : Dataset
+        The data.
+    start, end : float, optional
+        Bounds [s of its own t column] (default: its ends).
+
+    Returns
+    -------
+    Dataset
+        ``ds`` itself when neither bound is given.
+
+    Raises
+    ------
+    DatasetError
+        Naming ``--start``/``--end`` when they are out of order or outside the data.
+    """
     from .dataset import Dataset
 
     if start is None and end is None:
@@ -676,7 +826,19 @@ def window_dataset(ds, start: float | None = None, end: float | None = None):
 
 
 def decimate_dataset(ds, rate: float | None = IDENT_RATE_HZ):
-    """Decimate a dataset sampled faster than ``rate`` [Hz] (per segment, :func:`fir_decimate`)."""
+    """Decimate a dataset sampled faster than ``rate`` (per segment, :func:`fir_decimate`).
+
+    Parameters
+    ----------
+    ds : Dataset
+        The data.
+    rate : float or None, default IDENT_RATE_HZ
+        Target rate [Hz]; None, or data not faster than 4/3 of it, returns ``ds`` unchanged.
+
+    Returns
+    -------
+    Dataset
+    """
     from .dataset import Dataset
 
     if rate is None or not ds.dt < 0.75 / rate:
