@@ -1,0 +1,153 @@
+"""Personal assistance: the shared controller designed from one participant's identified model.
+
+``ecopilot study design --participant P07 --from practice`` takes that participant's identified
+models of the trials of a condition (``practice``: the practice trials; any condition name
+works), keeps the best one (highest mean validation FIT among the accepted identifications),
+and designs the shared controller with it as the trajectory generator (the preset
+``nominal_tuned`` with ``generator = "model"``): the feedforward torque and the references are
+then the participant's own. The gain is re-verified independently
+(:func:`services.assistance.synthesis.verify`: closed loop rebuilt with python-control,
+stability and the input modulus margin Mm_i >= ``mm_min``) before the gains file is accepted
+(written to ``<study>/personal/<participant>.gains.json``, with a ``personal`` section naming the
+model, the recording and the verification).
+
+A plan names it for the later conditions of each participant with ``assistance_setting =
+"personal"`` in a ``[[condition]]`` table (optionally ``personal_dir = "personal"``, relative
+to the recordings folder). :func:`resolve_condition` turns a plan condition and a participant
+into the effective settings (assistance on/off, law, alpha, gains file, torque cap): the one
+call the session room needs before START_TRIAL.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from ..errors import InputError
+
+PRESET = Path(__file__).resolve().parents[1] / "assistance" / "presets" / "nominal_tuned.toml"
+SETTINGS = ("one_size", "personal")
+
+
+def personal_gains_path(study_dir: str | Path, participant: str, personal_dir: str = "personal") -> Path:
+    from ..session.plan import check_participant
+
+    return Path(study_dir) / personal_dir / f"{check_participant(participant)}.gains.json"
+
+
+def resolve_condition(cond, participant: str, study_dir: str | Path = ".") -> dict[str, Any]:
+    """Effective settings of plan condition ``cond`` for ``participant``.
+
+    Returns ``{"assistance", "law", "alpha", "gains_file", "torque_cap", "assistance_setting"}``;
+    ``gains_file`` is the participant's accepted personal gains file when the condition says
+    ``assistance_setting = "personal"`` (InputError naming the file when it is missing or was not
+    accepted), else None (one-size ``shared_tuned``).
+    """
+    params = dict(getattr(cond, "params", {}) or {})
+    setting = params.get("assistance_setting", "one_size")
+    if setting not in SETTINGS:
+        raise InputError(f"condition {cond.name}: assistance_setting = {setting!r} is not one of "
+                         f"{', '.join(SETTINGS)}")
+    cap = params.get("torque_cap", 10.0)
+    if isinstance(cap, bool) or not isinstance(cap, (int, float)) or not 0 < cap <= 20:
+        raise InputError(f"condition {cond.name}: torque_cap = {cap!r} must be a number in (0, 20] N m")
+    out = {"assistance": bool(cond.assistance), "law": str(params.get("law", "shared_tuned")) if cond.assistance
+           else "none", "alpha": float(cond.sharing), "gains_file": None, "torque_cap": float(cap),
+           "assistance_setting": setting if cond.assistance else "off"}
+    if cond.assistance and setting == "personal":
+        p = personal_gains_path(study_dir, participant, str(params.get("personal_dir", "personal")))
+        if not p.is_file():
+            raise InputError(f"condition {cond.name}: assistance_setting = 'personal' but {participant} has no "
+                             f"personal gains file {str(p)!r} (run `ecopilot study design --participant "
+                             f"{participant}`)")
+        doc = json.loads(p.read_text())
+        if not doc.get("personal", {}).get("accepted"):
+            raise InputError(f"{p}: personal gains file was not accepted by the verification")
+        out["gains_file"] = str(p)
+        out["law"] = "shared"
+    return out
+
+
+def design_personal(con, participant: str, source: str = "practice", study_dir: str | Path = ".",
+                    out: str | Path | None = None, mm_min: float | None = None) -> dict:
+    """Design, verify and write the participant's personal gains file; returns its report.
+
+    ``con`` is the catalogue's DuckDB connection (:mod:`services.study.catalog`).
+    """
+    from ..assistance.design import DesignSpec, run_design
+    from ..assistance.design_model import GENERATOR_OUTPUTS
+    from ..assistance.synthesis import verify
+    from ..driver.params import NOMINAL
+    from ..identification.modelfile import load_model
+
+    where = "practice" if source == "practice" else "condition"
+    sql = ("SELECT r.path, i.model_path, i.mean_fit, i.order_used FROM identifications i JOIN recordings r "
+           "ON r.sha256 = i.sha256 WHERE r.participant = ? AND i.status = 'ok' AND r.status = 'ok' AND "
+           + ("r.practice" if where == "practice" else "r.condition = ?") + " ORDER BY i.mean_fit DESC")
+    args = [participant] if where == "practice" else [participant, source]
+    rows = con.execute(sql, args).fetchall()
+    if not rows:
+        raise InputError(f"--participant {participant}: no accepted identification of a {source!r} trial in the "
+                         "catalogue (run `ecopilot study index` and `ecopilot study identify` first)")
+    rec_path, model_path, fit, order = rows[0]
+    model = load_model(model_path)
+    missing = [o for o in GENERATOR_OUTPUTS if o not in model.outputs]
+    spec = DesignSpec.from_toml(PRESET).replace(generator="model", model=str(model_path), consistent=bool(missing))
+    if mm_min is not None:
+        spec = spec.replace(mm_min=float(mm_min))
+    design = run_design(spec, dp=NOMINAL)
+    ver = verify(design.plant, design.K)
+    accepted = bool(ver.stable and ver.input_modulus_margin >= spec.mm_min * (1 - 1e-6))
+    doc = design.gains_dict()
+    doc["personal"] = {"participant": participant, "from": source, "model": str(model_path),
+                       "recording": rec_path, "model_order": order, "model_mean_fit_percent": fit,
+                       "verification": {"stable": ver.stable, "input_modulus_margin": ver.input_modulus_margin,
+                                        "mm_min": spec.mm_min, "h2_norm": ver.h2_norm,
+                                        "spectral_abscissa": ver.spectral_abscissa},
+                       "accepted": accepted}
+    p = Path(out) if out else personal_gains_path(study_dir, participant)
+    if accepted:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        tmp = p.with_name(p.name + ".tmp")
+        tmp.write_text(json.dumps(doc, indent=1) + "\n")
+        tmp.replace(p)
+        con.execute("DELETE FROM personal_designs WHERE participant = ?", [participant])
+        con.execute("INSERT INTO personal_designs VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                    [participant, source, str(p), str(model_path), rec_path, bool(ver.stable),
+                     float(ver.input_modulus_margin), [float(k) for k in design.K], accepted])
+    return {"participant": participant, "gains_file": str(p) if accepted else None, **doc["personal"],
+            "K": [float(k) for k in design.K]}
+
+
+def compare_designs(driver: dict, gains_file: str, alpha: float = 0.5, duration: float = 120.0,
+                    seed: int = 7) -> dict:
+    """Simulate a (virtual) participant's true driver with the one-size and the personal design.
+
+    Returns ``{"one_size": indicators, "personal": indicators}`` (T_cont, P_m, P_c, max and mean
+    |y_CG|), same track, remnant and seed for both.
+    """
+    from ..driver.params import NOMINAL, DriverParams
+    from ..road.tracks import builtin_track
+    from ..simulation.core import Scenario, simulate
+    from ..simulation.laws import make_law
+    from .virtual import DT, SPEED
+
+    import services.assistance.laws  # noqa: F401
+
+    dp = DriverParams(K_a=driver["K_a"], K_c=driver["K_c"], tau_p=driver["tau_p"])
+    laws = {"one_size": make_law("shared_tuned", alpha_ant=alpha, alpha_comp=alpha, driver=NOMINAL, speed=SPEED),
+            "personal": make_law("shared", gains=gains_file, alpha_ant=alpha, driver=NOMINAL, speed=SPEED)}
+    out = {}
+    for name, law in laws.items():
+        r = simulate(Scenario(track=builtin_track("circuit"), speed=SPEED, dt=DT, duration=duration, driver=dp,
+                              assist=law, delay="exact", scheme="cosim", remnant_rms=driver["remnant_rms"],
+                              seed=seed))
+        ind = r.indicators()
+        out[name] = {k: float(ind[k]) for k in ("T_cont", "T_cont_deadband", "P_m", "P_c", "lateral_error_max_m",
+                                                "lateral_error_mean_m")}
+    a, b = out["one_size"], out["personal"]
+    better = (b["T_cont"] < a["T_cont"] or b["P_m"] > a["P_m"])
+    no_worse = b["lateral_error_max_m"] <= a["lateral_error_max_m"] * 1.0 + 1e-9
+    out["personal_better"] = bool(better and no_worse)
+    return out
