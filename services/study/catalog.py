@@ -126,10 +126,83 @@ def _plan_of(attachments: dict[str, bytes]):
     return None
 
 
+_SMALL = ("/session/control", "/safety/event", "/metrics/latency")
+
+
+def summarize(path: Path) -> tuple[dict, Any]:
+    """What the catalogue needs of a finished recording, in one cheap pass: the file's summary
+    section, the recorder's own statistics record (sequence gaps counted while recording) and the
+    low-rate topics only (session control, safety events, health and latency reports), so the
+    high-rate topics are never decoded. Falls back to :func:`services.recorder.tools.info` (every
+    message decoded) for a file without the recorder's statistics (e.g. recovered or foreign).
+    Returns ``(report, START_TRIAL message or None)``; the report has the keys of ``info`` used here.
+    """
+    from mcap.reader import make_reader
+
+    from schemas import health_pb2, metrics_pb2, safety_pb2, session_pb2
+
+    from ..recorder import reader
+    from ..recorder.tools import DROP_FIELD, info
+
+    p = reader.check_recording(path)
+    meta = reader.metadata(p)
+    rec = meta.get("recorder", {})
+    with open(p, "rb") as f:
+        summ = make_reader(f).get_summary()
+    st = summ.statistics
+    topics = [ch.topic for ch in summ.channels.values()]
+    small = [t for t in topics if t.endswith(_SMALL) or "/health/" in t]
+    start_msg = None
+    if "gaps" not in rec:
+        rep = info(p)
+        if any(m["command"] == "START_TRIAL" for m in rep["trial_markers"]):
+            for r in reader.iter_messages(p, [t for t in small if t.endswith("/session/control")]):
+                if r.message.command == session_pb2.SessionControl.START_TRIAL:
+                    start_msg = r.message
+                    break
+        return rep, start_msg
+    start = st.message_start_time if st and st.message_count else None
+    end = st.message_end_time if st and st.message_count else None
+    markers, kinds, drops = [], {}, {}
+    for r in (reader.iter_messages(p, small) if small else []):
+        m = r.message
+        if isinstance(m, session_pb2.SessionControl):
+            markers.append({"command": session_pb2.SessionControl.Command.Name(m.command), "trial": m.trial,
+                            "participant": m.participant, "condition": m.condition, "log_time_ns": r.log_time})
+            if m.command == session_pb2.SessionControl.START_TRIAL and start_msg is None:
+                start_msg = m
+        elif isinstance(m, safety_pb2.SafetyEvent):
+            k = safety_pb2.SafetyEvent.Kind.Name(m.kind)
+            kinds[k] = kinds.get(k, 0) + 1
+        elif isinstance(m, (health_pb2.ServiceHealth, metrics_pb2.LatencyStats)):
+            drops[r.topic] = {fd.name: int(getattr(m, fd.name)) for fd in m.DESCRIPTOR.fields
+                              if DROP_FIELD.search(fd.name)}
+    trials, cur = [], None
+    for mk in markers:   # START_TRIAL .. the next STOP_TRIAL (or the end of the file), as rec info pairs them
+        if mk["command"] == "START_TRIAL":
+            if cur is not None:
+                trials.append(cur)
+            cur = {"trial": mk["trial"], "participant": mk["participant"], "condition": mk["condition"],
+                   "start_ns": mk["log_time_ns"], "end_ns": end, "stopped": False}
+        elif mk["command"] == "STOP_TRIAL" and cur is not None:
+            cur.update(end_ns=mk["log_time_ns"], stopped=True)
+            trials.append(cur)
+            cur = None
+    if cur is not None:
+        trials.append(cur)
+    for t in trials:
+        t["duration_s"] = (t["end_ns"] - t["start_ns"]) / 1e9 if t["end_ns"] is not None else None
+    rep = {"messages": int(st.message_count) if st else 0, "start_ns": start, "end_ns": end,
+           "duration_s": (end - start) / 1e9 if start is not None else 0.0, "gaps_total": int(rec["gaps"]),
+           "safety_events": {"count": sum(kinds.values()), "by_kind": kinds}, "drop_counters": drops,
+           "trial_markers": markers, "trials": trials}
+    return rep, start_msg
+
+
 def read_recording(path: Path) -> dict[str, Any]:
     """Catalogue row of one file (without path/sha/size/mtime); never raises for a bad file."""
     from ..recorder import reader
-    from ..recorder.tools import flatten, info
+    from ..recorder.tools import flatten
 
     row: dict[str, Any] = {"status": "ok", "reason": None}
     extra: dict[str, Any] = {}
@@ -141,7 +214,7 @@ def read_recording(path: Path) -> dict[str, Any]:
             row.update(status="not_mcap", reason=f"not an MCAP recording (extension {path.suffix or 'none'})")
         return row
     try:
-        rep = info(path)
+        rep, start_msg = summarize(path)
         meta = reader.metadata(path)
         atts = reader.attachments(path)
     except reader.TornRecordingError as exc:
@@ -199,16 +272,10 @@ def read_recording(path: Path) -> dict[str, Any]:
         if row["status"] == "ok":
             row.update(reason="no START_TRIAL marker: the whole file is the trial window")
     # the START_TRIAL message itself, flattened: new fields (condition settings) become columns
-    if any(m["command"] == "START_TRIAL" for m in rep["trial_markers"]):
-        from schemas import session_pb2
-
-        for rec in reader.iter_messages(path, ["session/control"]):
-            if isinstance(rec.message, session_pb2.SessionControl) and \
-                    rec.message.command == session_pb2.SessionControl.START_TRIAL:
-                for k, v in flatten(rec.message).items():
-                    if not k.startswith("header."):
-                        extra[_col("start_", k)] = v
-                break
+    if start_msg is not None:
+        for k, v in flatten(start_msg).items():
+            if not k.startswith("header."):
+                extra[_col("start_", k)] = v
     cs = meta.get("condition")
     settings: dict[str, Any] = {}
     if cs:
@@ -345,7 +412,7 @@ def _mark_duplicates(con) -> None:
     con.execute("UPDATE recordings SET status = 'ok', duplicate_of = NULL, reason = NULL "
                 "WHERE status = 'duplicate'")
     rows = con.execute("SELECT path, trial_key, coalesce(part, 1), coalesce(trial_start_ns, start_ns) FROM recordings "
-                       "WHERE status = 'ok' AND trial_key IS NOT NULL ORDER BY 2, 3, 4, 1").fetchall()
+                       "WHERE status = 'ok' AND trial_key IS NOT NULL ORDER BY 2, 3, 4, length(path), 1").fetchall()
     first: dict[tuple, str] = {}
     for path, key, part, _t in rows:
         k = (key, part)
