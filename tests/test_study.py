@@ -27,11 +27,11 @@ def cli(*args: str, check: bool = True) -> subprocess.CompletedProcess:
 
 @pytest.fixture(scope="module")
 def study(tmp_path_factory) -> Path:
-    """One virtual participant (P01) through the example plan: 2 practice + 4 conditions, 25 s trials."""
+    """One virtual participant (P01) through the example plan: 2 practice trials of 40 s, 4 conditions of 21 s."""
     from services.study.virtual import simulate_study
 
     out = tmp_path_factory.mktemp("study") / "rec"
-    simulate_study(PLAN, 2, out, trial_duration=25.0, practice_duration=25.0, only=["P01"])
+    simulate_study(PLAN, 2, out, trial_duration=21.0, practice_duration=40.0, only=["P01"])
     return out
 
 
@@ -48,26 +48,29 @@ def test_simulated_recordings_read_like_session_recordings(study):
     rep = info(files[0])
     assert [t["stopped"] for t in rep["trials"]] == [True]
     for topic in ("road/preview", "vehicle/state", "driver/input", "assist/command", "assist/applied"):
-        assert rep["topics"][f"ecopilot/sim/{topic}"]["messages"] == 2500
+        assert rep["topics"][f"ecopilot/sim/{topic}"]["messages"] == 4000
     assert rep["gaps_total"] == 0
 
 
-def test_index_list_identify_design_report(study, tmp_path):
+def test_index_list_identify_export(study, tmp_path):
+    from services.study.analysis import export_long
+    from services.study.batch import identify_catalogue
+    from services.study.catalog import index, list_recordings
+
     db = tmp_path / "study.duckdb"
-    r = cli("study", "index", str(study), "--db", str(db), "--quiet", "--json", str(tmp_path / "i.json"))
-    idx = json.loads((tmp_path / "i.json").read_text())
-    assert idx["new"] == 6 and idx["by_status"] == {"ok": 6}, (idx, r.stdout)   # the manifest is the study's own
-    r2 = cli("study", "index", str(study), "--db", str(db), "--quiet")
-    assert "0 new, 0 changed, 6 unchanged" in r2.stdout
-    rows = json.loads(cli("study", "list", "--db", str(db), "--participant", "P01", "--json").stdout)
+    idx = index(study, db)
+    assert idx["new"] == 6 and idx["by_status"] == {"ok": 6}, idx   # the manifest is the study's own output
+    idx = index(study, db)
+    assert (idx["new"], idx["changed"], idx["unchanged"]) == (0, 0, 6)
+    rows = list_recordings(db, participant="P01")
     assert len(rows) == 6 and {r["condition"] for r in rows} == {"manual", "shared25", "shared50", "shared75"}
     assert sum(bool(r["practice"]) for r in rows) == 2
     assert all(r["start_condition"] == r["condition"] for r in rows)   # START_TRIAL fields as columns
     assert json.loads(rows[-1]["condition_settings"])["assistance_setting"] in ("one_size", "off")
     # batch identification of the practice trials and one condition, resumable
-    cli("study", "identify", "--db", str(db), "--orders", "2", "--limit", "2", "--quiet", "--starts", "2")
-    r3 = cli("study", "identify", "--db", str(db), "--orders", "2", "--limit", "1", "--quiet", "--starts", "2")
-    assert "2 already done" in r3.stdout
+    identify_catalogue(db, orders="2", limit=2, starts=2)
+    r3 = identify_catalogue(db, orders="2", limit=1, starts=2)
+    assert r3["skipped_already_done"] == 2 and r3["identified"] == 1
     import duckdb
 
     con = duckdb.connect(str(db), read_only=True)
@@ -81,7 +84,7 @@ def test_index_list_identify_design_report(study, tmp_path):
     prov = json.loads(Path(ok[0][1]).read_text())["provenance"]
     assert prov["by"] == "ecopilot study identify" and len(prov["sha256"]) == 64
     # long-format export
-    out = cli("study", "export", "--db", str(db), "--out", str(tmp_path / "exp")).stdout.split()
+    out = export_long(db, tmp_path / "exp")
     assert {Path(f).name for f in out} == {"indicators_long.csv", "indicators_long.parquet", "models_long.csv",
                                           "models_long.parquet"}
     import pyarrow.parquet as pq
@@ -104,11 +107,13 @@ def test_bad_input_indexed_with_a_reason_each(study, tmp_path):
     (d / "P01" / "empty.mcap").write_bytes(b"")
     w = RecordingWriter(d / "P01" / "nometa.mcap")                                    # no session metadata
     w.close()
+    from services.study.catalog import index, list_recordings
+
     db = tmp_path / "bad.duckdb"
-    r = cli("study", "index", str(d), "--db", str(db), "--quiet")
-    rows = json.loads(cli("study", "list", "--db", str(db), "--json").stdout)
+    index(d, db)
+    rows = json.loads(cli("study", "list", "--db", str(db), "--json").stdout)   # as a user lists it
     by = {Path(x["path"]).name: x for x in rows}
-    assert len(rows) == 7, r.stdout
+    assert len(rows) == 7, rows
     assert by[good[0].name]["status"] == "ok"
     assert by[good[0].stem + "-2.mcap"]["status"] == "duplicate"
     assert by[good[1].name]["status"] == "torn" and "ecopilot recover" in by[good[1].name]["reason"]
@@ -120,10 +125,9 @@ def test_bad_input_indexed_with_a_reason_each(study, tmp_path):
     assert all(x["reason"] for x in rows if x["status"] != "ok")
     # a changed file is re-read: repair the torn one
     shutil.copy(good[1], d / "P01" / good[1].name)
-    r = cli("study", "index", str(d), "--db", str(db), "--quiet")
-    assert "0 new, 1 changed, 6 unchanged" in r.stdout
-    rows = json.loads(cli("study", "list", "--db", str(db), "--status", "ok", "--json").stdout)
-    assert len(rows) == 2
+    idx = index(d, db)
+    assert (idx["new"], idx["changed"], idx["unchanged"]) == (0, 1, 6)
+    assert len(list_recordings(db, status="ok")) == 2
 
 
 def test_personal_setting_resolves_to_the_participant_gains_file(tmp_path):
@@ -141,3 +145,58 @@ def test_personal_setting_resolves_to_the_participant_gains_file(tmp_path):
     assert resolve_condition(Condition("manual", False, 0.0), "P07", tmp_path)["assistance"] is False
     with pytest.raises(InputError, match="assistance_setting"):
         resolve_condition(Condition("x", True, 0.5, {"assistance_setting": "mine"}), "P07", tmp_path)
+
+
+@pytest.fixture(scope="module")
+def catalogue(study, tmp_path_factory) -> Path:
+    """The tiny study indexed, its two practice trials identified (order 2)."""
+    from services.study.batch import identify_catalogue
+    from services.study.catalog import index
+
+    db = tmp_path_factory.mktemp("cat") / "study.duckdb"
+    index(study, db)
+    identify_catalogue(db, orders="2", limit=2, starts=2)
+    return db
+
+
+def test_personal_design_is_verified_and_written(catalogue, study):
+    from services.assistance.design import load_gains
+    from services.study.catalog import connect
+    from services.study.personal import design_personal
+
+    con = connect(catalogue)
+    r = design_personal(con, "P01", "practice", study)
+    rows = con.execute("SELECT participant, accepted, input_modulus_margin FROM personal_designs").fetchall()
+    con.close()
+    assert r["accepted"] and r["verification"]["stable"] and r["verification"]["input_modulus_margin"] >= 0.5 - 1e-6
+    assert rows == [("P01", True, pytest.approx(r["verification"]["input_modulus_margin"]))]
+    gf = load_gains(r["gains_file"])                        # a gains file the assistance laws read
+    assert gf.spec.generator == "model" and Path(gf.spec.model).is_file()
+    assert Path(r["gains_file"]) == study / "personal" / "P01.gains.json"
+
+
+def test_report_renders_in_headless_chromium(catalogue, study, tmp_path):
+    from services.study.report import write_report
+
+    out = tmp_path / "report.html"
+    r = write_report(catalogue, out, manifest=study / "virtual_study.json", compare=False)
+    text = out.read_text()
+    assert r["figures"] == 2 and text.count("data:image/png;base64,") == 2
+    assert "src='http" not in text and "href='http" not in text      # self-contained
+    assert "Data quality" in text and "Software versions" in text and "P01" in text
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    if chromium is None:
+        pytest.skip("chromium not installed (apt-get update && apt-get install -y chromium)")
+    base = [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
+            f"--user-data-dir={tmp_path / 'profile'}", "--virtual-time-budget=10000"]
+    dom = subprocess.run(base + ["--dump-dom", out.as_uri()], capture_output=True, text=True, timeout=300)
+    import re
+
+    m = re.search(r"data-check=\"([^\"]*)\"", dom.stdout)
+    assert m, dom.stderr[-2000:]
+    check = json.loads(m.group(1).replace("&quot;", '"'))
+    assert check == {"images": 2, "broken": 0, "errors": []}, check
+    png = tmp_path / "report.png"
+    subprocess.run(base + [f"--screenshot={png}", "--window-size=1300,2400", out.as_uri()], capture_output=True,
+                   timeout=300)
+    assert png.is_file() and png.stat().st_size > 20_000            # something was drawn

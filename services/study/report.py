@@ -23,6 +23,22 @@ from pathlib import Path
 import numpy as np
 
 
+#: Records script errors, console errors and broken images into ``body[data-check]`` once the page
+#: has loaded (read back by the headless-browser test); adds nothing visible.
+_SELF_CHECK = """<script>
+window.__errs = [];
+window.addEventListener('error', function (e) {
+  window.__errs.push(String(e.message || (e.target && e.target.tagName) || e.type)); }, true);
+(function () { var ce = console.error; console.error = function () {
+  window.__errs.push(Array.prototype.join.call(arguments, ' ')); ce.apply(console, arguments); }; })();
+window.addEventListener('load', function () {
+  var imgs = Array.prototype.slice.call(document.images);
+  var broken = imgs.filter(function (i) { return !(i.complete && i.naturalWidth > 0); }).length;
+  document.body.setAttribute('data-check', JSON.stringify({images: imgs.length, broken: broken, errors: window.__errs}));
+});
+</script>"""
+
+
 def _png(fig) -> str:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
@@ -153,7 +169,7 @@ def write_report(db: str | Path, out: str | Path, manifest: str | Path | None = 
     parts = ["<!doctype html><html><head><meta charset='utf-8'><title>ecopilot study report</title><style>"
              "body{font-family:sans-serif;margin:2em;max-width:1300px}table{border-collapse:collapse;margin:1em 0}"
              "td,th{border:1px solid #bbb;padding:2px 6px;font-size:12px}th{background:#eee}img{max-width:100%}"
-             "</style></head><body><h1>Study report</h1>",
+             "</style>", _SELF_CHECK, "</head><body><h1>Study report</h1>",
              f"<p>catalogue {html.escape(str(db))} of {html.escape(str(root))}; generated "
              f"{time.strftime('%Y-%m-%d %H:%M:%S UTC', time.gmtime())}</p>",
              "<h2>Recordings</h2>", _table(["status", "files"], [list(s) for s in status]),
