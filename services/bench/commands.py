@@ -27,6 +27,9 @@ PARTS = (
     ("services.runtime.bench", "bench_lockstep", ("lockstep_steps_per_s",)),
     ("services.recorder.bench", "bench_recorder", ("recorder_msgs_per_s", "recorder_lost", "mcap_read_msgs_per_s")),
     ("services.bench.faults", "bench_faults", ("fault_recorder_kill_lost_ms", "fault_assist_kill_fade_ms")),
+    ("services.bench.study", "bench_study",
+     ("study_index_recordings_per_s", "study_identify_recordings_per_s_jobs1", "study_identify_recordings_per_s_jobs2",
+      "study_identify_jobs2_over_jobs1", "study_report_wall_s")),
 )
 
 

@@ -149,6 +149,29 @@ def refresh_demo(shared: Path) -> dict:
     return _stamp("ecopilot demo --out out/demo", data)
 
 
+STUDY_SEQUENCE = (
+    "ecopilot study simulate --plan deploy/plans/example.toml --participants 12 --out out/study --trial-duration 60",
+    "ecopilot study index out/study --db out/study/study.duckdb",
+    "ecopilot study identify --db out/study/study.duckdb --orders 2-4 --jobs 2",
+    "ecopilot study report --db out/study/study.duckdb --out out/study/report.html "
+    "--manifest out/study/virtual_study.json --json out/study/report.json",
+)
+
+
+def refresh_study(shared: Path) -> dict:
+    """The README's virtual study, end to end (:data:`STUDY_SEQUENCE`), each command timed."""
+    load = _load()
+    steps = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for cmd in STUDY_SEQUENCE:
+            args = cmd.replace("out/study", tmp).split()[1:]
+            t0 = _dt.datetime.now()
+            _cli(*args, timeout=7200.0)
+            steps.append({"command": cmd, "wall_s": (_dt.datetime.now() - t0).total_seconds()})
+        report = json.loads((Path(tmp) / "report.json").read_text())
+    return _stamp(" && ".join(STUDY_SEQUENCE), {"steps": steps, "report": report}, load)
+
+
 #: part name -> (JSON file under docs/results, refresher, rough wall time)
 PARTS: dict[str, tuple[str, Callable[[Path], dict], str]] = {
     "ident_orders": ("ident_orders.json", refresh_ident_orders, "1-2 min"),
@@ -159,6 +182,7 @@ PARTS: dict[str, tuple[str, Callable[[Path], dict], str]] = {
     "bench": ("bench.json", refresh_bench, "6-10 min"),
     "bench_rt": ("bench_rt.json", refresh_bench_rt, "2-3 min"),
     "demo": ("demo_summary.json", refresh_demo, "1 min"),
+    "study": ("study/virtual_study_12.json", refresh_study, "10-25 min"),
 }
 
 

@@ -438,6 +438,35 @@ def _bench_goals(b: dict, rt: dict | None) -> dict[str, str]:
     return out
 
 
+def study_virtual(d: dict) -> str:
+    """The README's virtual study: the command sequence with its times, the ranking, personal vs one size."""
+    s = d["study"]
+    rep = s["report"]
+    out = [_table(["step", "wall [s]"], [[f"`{st['command'].split(' --')[0]}`", f(st["wall_s"], ".0f")]
+                                          for st in s["steps"]]), ""]
+    out.append(f"Load average (1, 5, 15 min) when it started: {', '.join(map(str, s.get('load_average_before') or []))} "
+               "on 2 cores.")
+    rk = rep.get("ranking", {})
+    for key, label in (("dc_gain_lateral_offset", "identified DC gain curvature -> lateral offset"),
+                       ("dominant_pole_real", "identified dominant pole (real part)")):
+        if key in rk:
+            out.append(f"- {label} against the true {rk['parameter']} of the {len(rk['participants'])} participants: "
+                       f"Spearman rho = {rk[key]['spearman']:.3f} (p = {rk[key]['p']:.2g})")
+    rows = []
+    for e in rep.get("personal", []):
+        for kind in ("one_size", "personal"):
+            if kind in e:
+                v = e[kind]
+                rows.append([e["participant"], f(e["K_a"], ".2f"), kind.replace("_", " "), f(v["T_cont"], ".4f"),
+                             f(v["P_m"], ".3f"), f(v["P_c"], ".3f"), f(v["lateral_error_max_m"], ".3f"),
+                             f(v["lateral_error_mean_m"], ".3f"),
+                             ("yes" if e.get("personal_better") else "no") if kind == "personal" else ""])
+    if rows:
+        out += ["", _table(["participant", "true K_a", "design", "T_cont", "P_m", "P_c", "max \\|y_CG\\| [m]",
+                             "mean \\|y_CG\\| [m]", "personal better"], rows)]
+    return "\n".join(out) + "\n"
+
+
 #: block name -> (parts it reads, renderer)
 BLOCKS: dict[str, tuple[tuple[str, ...], Callable[[dict], str]]] = {
     "sim_driver_alone": (("simulate",), sim_driver_alone),
@@ -455,6 +484,7 @@ BLOCKS: dict[str, tuple[tuple[str, ...], Callable[[dict], str]]] = {
     "demo_summary": (("demo",), demo_summary),
     "bench_machine": (("bench",), bench_machine),
     "bench_table": (("bench",), bench_table),
+    "study_virtual": (("study",), study_virtual),
 }
 
 
