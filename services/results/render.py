@@ -445,7 +445,7 @@ def study_virtual(d: dict) -> str:
     out = [_table(["step", "wall [s]"], [[f"`{st['command'].split(' --')[0]}`", f(st["wall_s"], ".0f")]
                                           for st in s["steps"]]), ""]
     out.append(f"Load average (1, 5, 15 min) when it started: {', '.join(map(str, s.get('load_average_before') or []))} "
-               "on 2 cores.")
+               "on 2 cores." + (f" {s['load_note'][0].upper()}{s['load_note'][1:]}." if s.get("load_note") else ""))
     rk = rep.get("ranking", {})
     for key, label in (("dc_gain_lateral_offset", "identified DC gain curvature -> lateral offset"),
                        ("dominant_pole_real", "identified dominant pole (real part)")):
