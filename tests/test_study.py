@@ -100,6 +100,7 @@ def test_bad_input_indexed_with_a_reason_each(study, tmp_path):
     good = sorted(study.rglob("*.mcap"))
     shutil.copy(good[0], d / "P01" / good[0].name)
     shutil.copy(good[0], d / "P01" / (good[0].stem + "-2.mcap"))                      # duplicate trial
+    shutil.copy(good[0], d / "P01" / (good[0].stem + "_part2.mcap"))                  # 2nd part of that trial
     data = good[1].read_bytes()
     (d / "P01" / good[1].name).write_bytes(data[: len(data) // 2])                    # torn
     (d / "notes.txt").write_text("operator notes\n")                                  # not MCAP
@@ -113,8 +114,16 @@ def test_bad_input_indexed_with_a_reason_each(study, tmp_path):
     index(d, db)
     rows = json.loads(cli("study", "list", "--db", str(db), "--json").stdout)   # as a user lists it
     by = {Path(x["path"]).name: x for x in rows}
-    assert len(rows) == 7, rows
+    assert len(rows) == 8, rows
     assert by[good[0].name]["status"] == "ok"
+    assert by[good[0].stem + "_part2.mcap"]["status"] == "ok" and by[good[0].stem + "_part2.mcap"]["part"] == 2
+    import duckdb
+
+    con = duckdb.connect(str(db), read_only=True)
+    parts = con.execute("SELECT parts, len(paths) FROM trials WHERE trial_key = ?",
+                        [by[good[0].name]["trial_key"]]).fetchall()
+    con.close()
+    assert parts == [(2, 2)]                                                         # parts joined into one trial
     assert by[good[0].stem + "-2.mcap"]["status"] == "duplicate"
     assert by[good[1].name]["status"] == "torn" and "ecopilot recover" in by[good[1].name]["reason"]
     assert by[good[1].name]["participant"] == "P01"          # from the file name
@@ -126,8 +135,8 @@ def test_bad_input_indexed_with_a_reason_each(study, tmp_path):
     # a changed file is re-read: repair the torn one
     shutil.copy(good[1], d / "P01" / good[1].name)
     idx = index(d, db)
-    assert (idx["new"], idx["changed"], idx["unchanged"]) == (0, 1, 6)
-    assert len(list_recordings(db, status="ok")) == 2
+    assert (idx["new"], idx["changed"], idx["unchanged"]) == (0, 1, 7)
+    assert len(list_recordings(db, status="ok")) == 3
 
 
 def test_personal_setting_resolves_to_the_participant_gains_file(tmp_path):
@@ -200,3 +209,26 @@ def test_report_renders_in_headless_chromium(catalogue, study, tmp_path):
     subprocess.run(base + [f"--screenshot={png}", "--window-size=1300,2400", out.as_uri()], capture_output=True,
                    timeout=300)
     assert png.is_file() and png.stat().st_size > 20_000            # something was drawn
+
+
+def test_condition_summary_within_subject_statistics():
+    import numpy as np
+
+    from services.study.analysis import condition_summary
+
+    rng = np.random.default_rng(0)
+    rows = []
+    for i in range(8):
+        base = rng.normal(0.3, 0.05)
+        for j, (c, sh) in enumerate((("manual", 0.0), ("s25", 0.25), ("s50", 0.5), ("s75", 0.75))):
+            rows.append({"participant": f"P{i:02d}", "condition": c, "sharing": sh, "practice": False,
+                         "assistance": sh > 0, "indicators": {"SDLP_m": base + 0.05 * j + rng.normal(0, 0.005),
+                                                              "T_cont": 0.02 * j + rng.normal(0, 0.002)}})
+    s = condition_summary(rows, indicators=("SDLP_m", "T_cont"))
+    sd = s["indicators"]["SDLP_m"]
+    assert sd["friedman"]["n"] == 8 and sd["friedman"]["p"] < 1e-3 and sd["friedman"]["kendall_w"] > 0.8
+    assert [(p["a"], p["b"]) for p in sd["pairwise"]] == [("manual", "s25"), ("s25", "s50"), ("s50", "s75")]
+    assert all(p["rank_biserial"] == 1.0 and p["ci95_mean_diff"][0] > 0 for p in sd["pairwise"])
+    tc = s["indicators"]["T_cont"]
+    assert "manual" not in tc["by_condition"]           # a sharing indicator: undefined without assistance
+    assert tc["friedman"]["conditions"] == ["s25", "s50", "s75"]

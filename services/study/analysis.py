@@ -22,6 +22,8 @@ import numpy as np
 
 from ..errors import InputError
 
+#: Sharing indicators: defined only while the assistance acts (not summarised for conditions without it).
+SHARING = ("T_co", "T_res", "T_cont", "P_m", "P_c")
 INDICATORS = ("T_co", "T_res", "T_cont", "P_m", "P_c", "lateral_error_max_m", "lateral_error_mean_m", "SDLP_m",
               "steering_reversal_rate_per_min", "driver_torque_peak_Nm")
 
@@ -95,7 +97,8 @@ def condition_summary(rows: list[dict], indicators=INDICATORS, seed: int = 0) ->
         M = np.full((len(parts), len(names)), np.nan)
         for i, p in enumerate(parts):
             for j, c in enumerate(names):
-                v = [r["indicators"].get(ind) for r in data if r["participant"] == p and r["condition"] == c]
+                v = [r["indicators"].get(ind) for r in data if r["participant"] == p and r["condition"] == c
+                     and (r["assistance"] is not False or ind not in SHARING)]
                 v = [x for x in v if x is not None and math.isfinite(x)]
                 if v:
                     M[i, j] = float(np.mean(v))

@@ -185,8 +185,8 @@ def write_report(db: str | Path, out: str | Path, manifest: str | Path | None = 
              _table(["path", "status", "reason"], failed) if failed else "<p>none</p>",
              f"<p>{len(not_done)} clean recordings not identified yet</p>",
              "<h2>Per participant (practice models; Table 1 of the paper, per participant)</h2>",
-             _table(["participant", "models", "orders", "mean FIT %", "FIT torque %", "DC torque [N m m]",
-                     "DC lateral offset [m m]", "dominant pole real [1/s]"],
+             _table(["participant", "models", "orders", "mean FIT %", "FIT torque %", "DC torque [N m^2]",
+                     "DC lateral offset [m^2]", "dominant pole real [1/s]"],
                     [[t["participant"], t["models"], t.get("orders"), t.get("mean_fit_percent"),
                       t.get("fit_driver_torque_percent"), (t.get("dc_gain") or {}).get("driver_torque"),
                       (t.get("dc_gain") or {}).get("lateral_offset"), t.get("dominant_pole_real")] for t in table])]
