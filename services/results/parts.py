@@ -172,6 +172,11 @@ def refresh_study(shared: Path) -> dict:
     return _stamp(" && ".join(STUDY_SEQUENCE), {"steps": steps, "report": report}, load)
 
 
+def refresh_study_bench(shared: Path) -> dict:
+    load = _load()
+    return _stamp("ecopilot bench --only bench_study --json out/bench_study.json", _bench("--only", "bench_study"), load)
+
+
 #: part name -> (JSON file under docs/results, refresher, rough wall time)
 PARTS: dict[str, tuple[str, Callable[[Path], dict], str]] = {
     "ident_orders": ("ident_orders.json", refresh_ident_orders, "1-2 min"),
@@ -183,6 +188,7 @@ PARTS: dict[str, tuple[str, Callable[[Path], dict], str]] = {
     "bench_rt": ("bench_rt.json", refresh_bench_rt, "2-3 min"),
     "demo": ("demo_summary.json", refresh_demo, "1 min"),
     "study": ("study/virtual_study_12.json", refresh_study, "10-25 min"),
+    "study_bench": ("study/bench_study.json", refresh_study_bench, "3-5 min"),
 }
 
 

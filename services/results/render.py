@@ -467,6 +467,22 @@ def study_virtual(d: dict) -> str:
     return "\n".join(out) + "\n"
 
 
+def study_bench(d: dict) -> str:
+    b = d["study_bench"]
+    rows = [["catalogue index (`study_index_recordings_per_s`)", f(b.get("study_index_recordings_per_s"), ".2f")
+             + " recordings/s"],
+            ["batch identification, orders 2-3, `--jobs 1` (`study_identify_recordings_per_s_jobs1`)",
+             f(b.get("study_identify_recordings_per_s_jobs1"), ".3f") + " recordings/s"],
+            ["same, `--jobs 2` (`study_identify_recordings_per_s_jobs2`)",
+             f(b.get("study_identify_recordings_per_s_jobs2"), ".3f") + " recordings/s, "
+             + f(b.get("study_identify_jobs2_over_jobs1"), ".2f") + "x `--jobs 1` in the same run"],
+            ["report, no personal-design simulations (`study_report_wall_s`)", f(b.get("study_report_wall_s"), ".1f") + " s"]]
+    return (_table(["figure", "value"], rows) + f"\n\n`{b['command']}` ({b.get('study_index_recordings')} recordings "
+            f"of 30-40 s, {b['generated_utc'][:10]}, 2 shared cores; load average "
+            + (", ".join(map(str, b["load_average_before"])) + " at the start" if b.get("load_average_before")
+               else b.get("load_note", "not recorded")) + ").\n")
+
+
 #: block name -> (parts it reads, renderer)
 BLOCKS: dict[str, tuple[tuple[str, ...], Callable[[dict], str]]] = {
     "sim_driver_alone": (("simulate",), sim_driver_alone),
@@ -485,6 +501,7 @@ BLOCKS: dict[str, tuple[tuple[str, ...], Callable[[dict], str]]] = {
     "bench_machine": (("bench",), bench_machine),
     "bench_table": (("bench",), bench_table),
     "study_virtual": (("study",), study_virtual),
+    "study_bench": (("study_bench",), study_bench),
 }
 
 
