@@ -35,6 +35,18 @@ def study(tmp_path_factory) -> Path:
     return out
 
 
+@pytest.fixture(scope="module")
+def catalogue(study, tmp_path_factory):
+    """The tiny study indexed, its two practice trials identified (order 2)."""
+    from services.study.batch import identify_catalogue
+    from services.study.catalog import index
+
+    db = tmp_path_factory.mktemp("cat") / "study.duckdb"
+    idx = index(study, db)
+    first = identify_catalogue(db, orders="2", limit=2, starts=2)
+    return db, study, idx, first
+
+
 def test_simulated_recordings_read_like_session_recordings(study):
     from services.recorder import reader
     from services.recorder.tools import info
@@ -52,14 +64,14 @@ def test_simulated_recordings_read_like_session_recordings(study):
     assert rep["gaps_total"] == 0
 
 
-def test_index_list_identify_export(study, tmp_path):
+def test_index_list_identify_export(catalogue, tmp_path):
     from services.study.analysis import export_long
     from services.study.batch import identify_catalogue
     from services.study.catalog import index, list_recordings
 
-    db = tmp_path / "study.duckdb"
-    idx = index(study, db)
+    db, study, idx, first = catalogue
     assert idx["new"] == 6 and idx["by_status"] == {"ok": 6}, idx   # the manifest is the study's own output
+    assert first["identified"] == 2
     idx = index(study, db)
     assert (idx["new"], idx["changed"], idx["unchanged"]) == (0, 0, 6)
     rows = list_recordings(db, participant="P01")
@@ -68,7 +80,6 @@ def test_index_list_identify_export(study, tmp_path):
     assert all(r["start_condition"] == r["condition"] for r in rows)   # START_TRIAL fields as columns
     assert json.loads(rows[-1]["condition_settings"])["assistance_setting"] in ("one_size", "off")
     # batch identification of the practice trials and one condition, resumable
-    identify_catalogue(db, orders="2", limit=2, starts=2)
     r3 = identify_catalogue(db, orders="2", limit=1, starts=2)
     assert r3["skipped_already_done"] == 2 and r3["identified"] == 1
     import duckdb
@@ -156,24 +167,13 @@ def test_personal_setting_resolves_to_the_participant_gains_file(tmp_path):
         resolve_condition(Condition("x", True, 0.5, {"assistance_setting": "mine"}), "P07", tmp_path)
 
 
-@pytest.fixture(scope="module")
-def catalogue(study, tmp_path_factory) -> Path:
-    """The tiny study indexed, its two practice trials identified (order 2)."""
-    from services.study.batch import identify_catalogue
-    from services.study.catalog import index
-
-    db = tmp_path_factory.mktemp("cat") / "study.duckdb"
-    index(study, db)
-    identify_catalogue(db, orders="2", limit=2, starts=2)
-    return db
-
-
-def test_personal_design_is_verified_and_written(catalogue, study):
+def test_personal_design_is_verified_and_written(catalogue):
     from services.assistance.design import load_gains
     from services.study.catalog import connect
     from services.study.personal import design_personal
 
-    con = connect(catalogue)
+    db, study, _idx, _first = catalogue
+    con = connect(db)
     r = design_personal(con, "P01", "practice", study)
     rows = con.execute("SELECT participant, accepted, input_modulus_margin FROM personal_designs").fetchall()
     con.close()
@@ -184,11 +184,12 @@ def test_personal_design_is_verified_and_written(catalogue, study):
     assert Path(r["gains_file"]) == study / "personal" / "P01.gains.json"
 
 
-def test_report_renders_in_headless_chromium(catalogue, study, tmp_path):
+def test_report_renders_in_headless_chromium(catalogue, tmp_path):
     from services.study.report import write_report
 
+    db, study, _idx, _first = catalogue
     out = tmp_path / "report.html"
-    r = write_report(catalogue, out, manifest=study / "virtual_study.json", compare=False)
+    r = write_report(db, out, manifest=study / "virtual_study.json", compare=False)
     text = out.read_text()
     assert r["figures"] == 2 and text.count("data:image/png;base64,") == 2
     assert "src='http" not in text and "href='http" not in text      # self-contained
