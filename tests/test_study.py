@@ -90,6 +90,13 @@ def test_index_list_identify_export(catalogue, tmp_path):
     con.close()
     assert len(got) == 3 and all(g[0] in ("ok", "rejected") for g in got)
     assert n_ind >= 10
+    from services.metrics.commands import metrics_of          # the metrics room's own reading of the same file
+
+    con = duckdb.connect(str(db), read_only=True)
+    path, tc = con.execute("SELECT r.path, x.value FROM indicators x JOIN recordings r USING (sha256) "
+                           "WHERE x.indicator = 'T_cont' LIMIT 1").fetchone()
+    con.close()
+    assert tc == pytest.approx(metrics_of(study / path)["indicators"]["T_cont"], abs=1e-12)
     ok = [g for g in got if g[0] == "ok"]
     assert ok and all(Path(g[1]).is_file() and g[2] == 2 for g in ok)
     prov = json.loads(Path(ok[0][1]).read_text())["provenance"]

@@ -57,22 +57,59 @@ def parse_orders(text: str) -> list[int]:
     return orders
 
 
+#: topic suffix -> fields read (one pass over the trial window, time-bounded)
+FIELDS = {
+    "vehicle/state": ("step", "slip_angle", "yaw_rate", "heading_error", "lateral_offset", "steering_angle",
+                      "steering_rate", "lateral_offset_cg"),
+    "road/preview": ("curvature",),
+    "driver/input": ("torque",),
+    "assist/applied": ("step", "torque"),
+}
+
+
+def read_window(path: str | Path, start_ns: int | None, end_ns: int | None) -> dict[str, dict[str, np.ndarray]]:
+    """The fields of :data:`FIELDS` (and ``header.sim_time``, ``log_time``) of the messages with log time
+    in ``[start_ns, end_ns]``, in one pass (the recorder room's reader, chunks outside the window
+    skipped). Raises InputError naming a missing topic."""
+    from ..recorder.reader import check_recording, iter_raw, message_classes, topics
+
+    p = check_recording(path)
+    have = topics(p)
+    full = {}
+    for suffix in FIELDS:
+        m = [t for t in have if t.endswith("/" + suffix) and not t.endswith("/raw")]
+        if len(m) != 1:
+            if suffix == "assist/applied":
+                continue
+            raise InputError(f"{p}: {suffix} is {'missing' if not m else 'on several rigs'} "
+                             f"(has {', '.join(sorted(have)) or 'none'})")
+        full[m[0]] = suffix
+    classes = message_classes()
+    cols: dict[str, dict[str, list]] = {s: {f: [] for f in FIELDS[s] + ("header.sim_time", "log_time")}
+                                        for s in full.values()}
+    with open(p, "rb") as f:
+        for schema, channel, msg in iter_raw(p, f, list(full), start_ns, None if end_ns is None else end_ns + 1):
+            suffix = full[channel.topic]
+            m = classes[schema.name].FromString(msg.data)
+            c = cols[suffix]
+            c["log_time"].append(msg.log_time)
+            c["header.sim_time"].append(m.header.sim_time)
+            for fld in FIELDS[suffix]:
+                c[fld].append(getattr(m, fld))
+    out = {s: {k: np.asarray(v, np.int64 if k in ("log_time", "step") else float) for k, v in c.items()}
+           for s, c in cols.items()}
+    for s in ("vehicle/state", "road/preview", "driver/input"):
+        n = out[s]["log_time"].size
+        if n < 2:
+            raise InputError(f"{p}: {s} has {n} message(s) in the trial window")
+    return out
+
+
 def window_dataset(path: str | Path, start_ns: int | None, end_ns: int | None):
     """The identification Dataset of one trial window; returns ``(dataset, arrays)``."""
-    from ..identification.dataset import from_arrays, _sha256
-    from ..recorder.reader import topic_arrays
+    from ..identification.dataset import _sha256, from_arrays
 
-    arrays = {s: topic_arrays(path, s) for s in ("vehicle/state", "road/preview", "driver/input")}
-    for s, a in arrays.items():
-        lt = a["log_time"]
-        keep = np.ones(lt.size, bool)
-        if start_ns is not None:
-            keep &= lt >= start_ns
-        if end_ns is not None:
-            keep &= lt <= end_ns
-        arrays[s] = {k: v[keep] for k, v in a.items()}
-        if keep.sum() < 2:
-            raise InputError(f"{path}: {s} has {int(keep.sum())} message(s) in the trial window")
+    arrays = read_window(path, start_ns, end_ns)
     base = arrays["vehicle/state"]
     t = np.asarray(base["header.sim_time"], float)
     order = np.argsort(t, kind="stable")
@@ -110,20 +147,41 @@ def fit(ds, orders: list[int], starts: int = 4):
     return rep, model
 
 
-def _indicators(path: str, arrays: dict, start_ns, end_ns) -> dict[str, float]:
-    from ..metrics.indicators import run_indicators
-    from ..metrics.recording import loop_signals
+def _last_by_step(steps: np.ndarray, *cols: np.ndarray):
+    o = np.argsort(steps, kind="stable")
+    st = steps[o]
+    last = np.ones(st.size, bool)
+    last[:-1] = st[1:] != st[:-1]
+    return (st[last],) + tuple(c[o][last] for c in cols)
 
-    sig = loop_signals(path)
-    steps_in = set(np.asarray(arrays["vehicle/state"]["step"], np.int64).tolist())
-    mask = np.array([int(s) in steps_in for s in sig["step"]], bool)
-    dt = float(sig["dt"])
-    if mask.sum() < 10:
+
+def _indicators(path: str, arrays: dict, start_ns, end_ns) -> dict[str, float]:
+    """Indicators of the trial window, the loop aligned by step as ``services.metrics.recording.loop_signals``
+    aligns it (state and applied carry ``step``; the driver input's step is ``round(sim_time / dt)``)."""
+    from ..metrics.indicators import run_indicators
+
+    st, dr, ap = arrays["vehicle/state"], arrays["driver/input"], arrays.get("assist/applied")
+    if ap is None or ap["step"].size < 10:
+        raise InputError(f"{path}: no assist/applied messages in the trial window")
+    s_step, s_t, y, delta = _last_by_step(st["step"], st["header.sim_time"], st["lateral_offset_cg"],
+                                          st["steering_angle"])
+    dt = float(np.median(np.diff(s_t) / np.maximum(np.diff(s_step), 1)))
+    if not dt > 0:
+        raise InputError(f"{path}: cannot infer the step dt from sim_time")
+    d_step, d_tq = _last_by_step(np.rint(dr["header.sim_time"] / dt).astype(np.int64), dr["torque"])
+    a_step, a_tq = _last_by_step(ap["step"], ap["torque"])
+    common = np.intersect1d(np.intersect1d(s_step, d_step), a_step)
+    if common.size < 10:
         raise InputError(f"{path}: fewer than 10 loop steps in the trial window")
-    sel = {k: v[mask] for k, v in sig.items() if k != "dt"}
-    ind = run_indicators(sel, dt)
+
+    def pick(steps, vals):
+        return vals[np.searchsorted(steps, common)]
+
+    sig = {"lateral_offset_cg": pick(s_step, y), "steering_angle": pick(s_step, delta),
+           "driver_torque": pick(d_step, d_tq), "assist_torque": pick(a_step, a_tq)}
+    ind = run_indicators(sig, dt)
     ind["SDLP_m"] = ind["lateral_error_std_m"]
-    ind["duration_s"] = float(mask.sum() * dt)
+    ind["duration_s"] = float(common.size * dt)
     return {k: float(v) for k, v in ind.items() if isinstance(v, (int, float))}
 
 
