@@ -30,6 +30,9 @@ PARTS = (
     ("services.bench.faults", "bench_faults_adapter", ("fault_adapter_stop_torque_ms", "fault_adapter_hup_torque_ms")),
     ("services.bench.soak", "bench_soak", ("soak_rss_growth_pct", "soak_lost")),
     ("services.bench.soak", "bench_multihost", ("multihost_partition_zero_torque_ms", "multihost_rtt_p99_ms")),
+    ("services.bench.study", "bench_study",
+     ("study_index_recordings_per_s", "study_identify_recordings_per_s_jobs1", "study_identify_recordings_per_s_jobs2",
+      "study_identify_jobs2_over_jobs1", "study_report_wall_s")),
 )
 
 
