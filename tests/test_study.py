@@ -90,7 +90,7 @@ def test_index_list_identify_export(catalogue, tmp_path):
     con.close()
     assert len(got) == 3 and all(g[0] in ("ok", "rejected") for g in got)
     assert n_ind >= 10
-    from services.metrics.commands import metrics_of          # the metrics room's own reading of the same file
+    from services.metrics.recording import metrics_of          # the metrics room's own reading of the same file
 
     con = duckdb.connect(str(db), read_only=True)
     path, tc = con.execute("SELECT r.path, x.value FROM indicators x JOIN recordings r USING (sha256) "
@@ -159,19 +159,20 @@ def test_bad_input_indexed_with_a_reason_each(study, tmp_path):
 
 def test_personal_setting_resolves_to_the_participant_gains_file(tmp_path):
     from services.errors import InputError
+    from services.session.conditions import ConditionSettings
     from services.session.plan import Condition
     from services.study.personal import resolve_condition
 
-    c = Condition("personal50", True, 0.5, {"assistance_setting": "personal"})
+    c = Condition("personal50", ConditionSettings(assistance=True, sharing=0.5, gains="personal"))
     with pytest.raises(InputError, match="no personal gains file"):
         resolve_condition(c, "P07", tmp_path)
     (tmp_path / "personal").mkdir()
     (tmp_path / "personal" / "P07.gains.json").write_text(json.dumps({"personal": {"accepted": True}}))
     s = resolve_condition(c, "P07", tmp_path)
     assert s["gains_file"].endswith("P07.gains.json") and s["law"] == "shared" and s["alpha"] == 0.5
-    assert resolve_condition(Condition("manual", False, 0.0), "P07", tmp_path)["assistance"] is False
-    with pytest.raises(InputError, match="assistance_setting"):
-        resolve_condition(Condition("x", True, 0.5, {"assistance_setting": "mine"}), "P07", tmp_path)
+    assert resolve_condition(Condition("manual", ConditionSettings(assistance=False, sharing=0.0)), "P07",
+                             tmp_path)["assistance"] is False
+    assert resolve_condition(Condition("one", ConditionSettings(sharing=0.5)), "P07", tmp_path)["gains_file"] is None
 
 
 def test_personal_design_is_verified_and_written(catalogue):

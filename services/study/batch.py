@@ -133,6 +133,10 @@ def window_dataset(path: str | Path, start_ns: int | None, end_ns: int | None):
     return ds, arrays
 
 
+class NoOrder(InputError):
+    """No order of the report passes the quality gates (the recording is rejected, with the reason)."""
+
+
 def fit(ds, orders: list[int], starts: int = 4):
     """``(order report without models, model of the recommended order with covariance)``."""
     from ..identification.oe import identify
@@ -142,6 +146,8 @@ def fit(ds, orders: list[int], starts: int = 4):
     outs = {o: ds.outputs[o] for o in ds.outputs}
     rep = order_report(ds.curvature, outs, ds.dt, orders=orders, split=split, starts=starts)
     rep.pop("models")
+    if rep["recommended"] is None:   # no order passes the identification room's model gates
+        raise NoOrder(f"no order recommended: {rep.get('reason')}")
     model = identify(ds.curvature, outs, ds.dt, order=rep["recommended"], split=split, starts=starts,
                      provenance=ds.provenance())
     return rep, model
@@ -212,7 +218,7 @@ def identify_job(job: dict) -> dict:
             raise InputError(f"curvature std {q['curvature_std']:.2e} 1/m: the input does not excite the driver")
         if q["gap_ratio"] > GATES["max_gap_ratio"]:
             raise InputError(f"sequence gaps {q['gap_ratio']:.1%} of the messages (> {GATES['max_gap_ratio']:.0%})")
-        rep, model = fit(ds, job["orders"], job.get("starts", 4))
+        rep, model = fit(ds, job["orders"], job.get("starts", 4))   # NoOrder: rejected, below
         mean_fit = float(np.nanmean(list(model.fit.values())))
         out.update(order_report=rep, order_used=model.order, recommended_order=rep["recommended"],
                    mean_fit=mean_fit, fit=dict(model.fit), samples=ds.samples)
@@ -234,6 +240,8 @@ def identify_job(job: dict) -> dict:
             mp = Path(job["models_dir"]) / (Path(job["path"]).stem + f".o{''.join(map(str, job['orders']))}.model.json")
             save_model(model, mp)
             out.update(status="ok", model_path=str(mp))
+    except NoOrder as exc:
+        out.update(status="rejected", reason=str(exc))
     except InputError as exc:
         out["reason"] = str(exc)
     except Exception as exc:   # a numerical failure of one recording is that recording's result

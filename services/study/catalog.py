@@ -27,6 +27,8 @@ hashed, and a file whose SHA-256 is unchanged is skipped too; a changed file is 
 
 from __future__ import annotations
 
+import dataclasses
+
 import hashlib
 import json
 import re
@@ -295,7 +297,8 @@ def read_recording(path: Path) -> dict[str, Any]:
             row.update(sharing=cond.sharing, assistance=cond.assistance)
             settings.setdefault("assistance", cond.assistance)
             settings.setdefault("alpha", cond.sharing)
-            settings.update({k: v for k, v in cond.params.items() if k not in settings})
+            settings.update({k: v for k, v in dataclasses.asdict(cond.settings).items()
+                             if k not in settings and v not in (None, "")})
         if row.get("participant") and row.get("trial"):
             try:
                 order = plan.order(row["participant"])

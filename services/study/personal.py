@@ -11,9 +11,8 @@ stability and the input modulus margin Mm_i >= ``mm_min``) before the gains file
 (written to ``<study>/personal/<participant>.gains.json``, with a ``personal`` section naming the
 model, the recording and the verification).
 
-A plan names it for the later conditions of each participant with ``assistance_setting =
-"personal"`` in a ``[[condition]]`` table (optionally ``personal_dir = "personal"``, relative
-to the recordings folder). :func:`resolve_condition` turns a plan condition and a participant
+A plan names it for the later conditions of each participant with ``gains = "personal"`` in a
+``[[condition]]`` table (the file ``<recordings>/personal/<participant>.gains.json``). :func:`resolve_condition` turns a plan condition and a participant
 into the effective settings (assistance on/off, law, alpha, gains file, torque cap): the one
 call the session room needs before START_TRIAL.
 """
@@ -28,6 +27,8 @@ from ..errors import InputError
 
 PRESET = Path(__file__).resolve().parents[1] / "assistance" / "presets" / "nominal_tuned.toml"
 SETTINGS = ("one_size", "personal")
+#: the plan's ``gains`` value that names the participant's own accepted personal gains file
+PERSONAL = "personal"
 
 
 def personal_gains_path(study_dir: str | Path, participant: str, personal_dir: str = "personal") -> Path:
@@ -41,24 +42,20 @@ def resolve_condition(cond, participant: str, study_dir: str | Path = ".") -> di
 
     Returns ``{"assistance", "law", "alpha", "gains_file", "torque_cap", "assistance_setting"}``;
     ``gains_file`` is the participant's accepted personal gains file when the condition says
-    ``assistance_setting = "personal"`` (InputError naming the file when it is missing or was not
+    ``gains = "personal"`` (InputError naming the file when it is missing or was not
     accepted), else None (one-size ``shared_tuned``).
     """
-    params = dict(getattr(cond, "params", {}) or {})
-    setting = params.get("assistance_setting", "one_size")
-    if setting not in SETTINGS:
-        raise InputError(f"condition {cond.name}: assistance_setting = {setting!r} is not one of "
-                         f"{', '.join(SETTINGS)}")
-    cap = params.get("torque_cap", 10.0)
-    if isinstance(cap, bool) or not isinstance(cap, (int, float)) or not 0 < cap <= 20:
-        raise InputError(f"condition {cond.name}: torque_cap = {cap!r} must be a number in (0, 20] N m")
+    st = cond.settings   # services.session.conditions.ConditionSettings
+    setting = "personal" if st.gains == PERSONAL else "one_size"
+    cap = st.torque_cap if st.torque_cap is not None else 10.0
+    params = {"law": st.law} if st.law else {}
     out = {"assistance": bool(cond.assistance), "law": str(params.get("law", "shared_tuned")) if cond.assistance
            else "none", "alpha": float(cond.sharing), "gains_file": None, "torque_cap": float(cap),
            "assistance_setting": setting if cond.assistance else "off"}
     if cond.assistance and setting == "personal":
-        p = personal_gains_path(study_dir, participant, str(params.get("personal_dir", "personal")))
+        p = personal_gains_path(study_dir, participant)
         if not p.is_file():
-            raise InputError(f"condition {cond.name}: assistance_setting = 'personal' but {participant} has no "
+            raise InputError(f"condition {cond.name}: gains = 'personal' but {participant} has no "
                              f"personal gains file {str(p)!r} (run `ecopilot study design --participant "
                              f"{participant}`)")
         doc = json.loads(p.read_text())
@@ -76,7 +73,7 @@ def design_personal(con, participant: str, source: str = "practice", study_dir: 
     ``con`` is the catalogue's DuckDB connection (:mod:`services.study.catalog`).
     """
     from ..assistance.design import DesignSpec, run_design
-    from ..assistance.design_model import GENERATOR_OUTPUTS
+    from ..assistance.generator import OUTPUTS as GENERATOR_OUTPUTS
     from ..assistance.synthesis import verify
     from ..driver.params import NOMINAL
     from ..identification.modelfile import load_model
@@ -118,36 +115,3 @@ def design_personal(con, participant: str, source: str = "practice", study_dir: 
                      float(ver.input_modulus_margin), [float(k) for k in design.K], accepted])
     return {"participant": participant, "gains_file": str(p) if accepted else None, **doc["personal"],
             "K": [float(k) for k in design.K]}
-
-
-def compare_designs(driver: dict, gains_file: str, alpha: float = 0.5, duration: float = 120.0,
-                    seed: int = 7) -> dict:
-    """Simulate a (virtual) participant's true driver with the one-size and the personal design.
-
-    Returns ``{"one_size": indicators, "personal": indicators}`` (T_cont, P_m, P_c, max and mean
-    |y_CG|), same track, remnant and seed for both.
-    """
-    from ..driver.params import NOMINAL, DriverParams
-    from ..road.tracks import builtin_track
-    from ..simulation.core import Scenario, simulate
-    from ..simulation.laws import make_law
-    from .virtual import DT, SPEED
-
-    import services.assistance.laws  # noqa: F401
-
-    dp = DriverParams(K_a=driver["K_a"], K_c=driver["K_c"], tau_p=driver["tau_p"])
-    laws = {"one_size": make_law("shared_tuned", alpha_ant=alpha, alpha_comp=alpha, driver=NOMINAL, speed=SPEED),
-            "personal": make_law("shared", gains=gains_file, alpha_ant=alpha, driver=NOMINAL, speed=SPEED)}
-    out = {}
-    for name, law in laws.items():
-        r = simulate(Scenario(track=builtin_track("circuit"), speed=SPEED, dt=DT, duration=duration, driver=dp,
-                              assist=law, delay="exact", scheme="cosim", remnant_rms=driver["remnant_rms"],
-                              seed=seed))
-        ind = r.indicators()
-        out[name] = {k: float(ind[k]) for k in ("T_cont", "T_cont_deadband", "P_m", "P_c", "lateral_error_max_m",
-                                                "lateral_error_mean_m")}
-    a, b = out["one_size"], out["personal"]
-    better = (b["T_cont"] < a["T_cont"] or b["P_m"] > a["P_m"])
-    no_worse = b["lateral_error_max_m"] <= a["lateral_error_max_m"] * 1.0 + 1e-9
-    out["personal_better"] = bool(better and no_worse)
-    return out

@@ -115,7 +115,8 @@ def ranking(rows: list[dict], manifest: dict, table: list[dict]) -> dict:
 
 
 def personal_vs_onesize(con, rows, manifest: dict, study_dir: str, k: int = 2) -> list[dict]:
-    from .personal import compare_designs, design_personal
+    from .personal import design_personal
+    from .virtual import compare_designs
 
     truth = manifest["participants"]
     have = {r["participant"] for r in rows if r["practice"] and r["ident_status"] == "ok"}

@@ -21,7 +21,7 @@ python, started_ns), the plan attached, ``session/control`` START_TRIAL and STOP
 from :func:`services.recorder.writer.recording_path`. The effective condition settings go in a
 ``condition`` metadata record. Assistance: the ``shared_tuned`` law designed for the nominal
 driver (one size for all) at ``alpha_ant = alpha_comp = sharing``, or the participant's personal
-gains file when the condition says ``assistance_setting = "personal"``
+gains file when the condition says ``gains = "personal"``
 (:func:`services.study.personal.resolve_condition`).
 """
 
@@ -71,7 +71,7 @@ def draw_participant(number: int, seed: int = 0) -> dict[str, float]:
 def _law(cond, driver_truth, participant: str, study_dir: Path):
     """The assistance law object of a condition for this participant (None: assistance off)."""
     from ..driver.params import NOMINAL
-    from ..simulation.laws import make_law
+    from ..assistance.laws import make_law
     from .personal import resolve_condition
 
     import services.assistance.laws  # noqa: F401  (registers the laws)
@@ -241,3 +241,35 @@ def simulate_study(plan_path: str | Path, participants: int, out: str | Path, *,
     manifest["wall_s"] = time.perf_counter() - t0
     manifest_path.write_text(json.dumps(manifest, indent=1) + "\n")
     return manifest
+
+
+def compare_designs(driver: dict, gains_file: str, alpha: float = 0.5, duration: float = 120.0,
+                    seed: int = 7) -> dict:
+    """Simulate a (virtual) participant's true driver with the one-size and the personal design.
+
+    Returns ``{"one_size": indicators, "personal": indicators}`` (T_cont, P_m, P_c, max and mean
+    |y_CG|), same track, remnant and seed for both.
+    """
+    from ..driver.params import NOMINAL, DriverParams
+    from ..road.tracks import builtin_track
+    from ..simulation.core import Scenario, simulate
+    from ..assistance.laws import make_law
+
+    import services.assistance.laws  # noqa: F401
+
+    dp = DriverParams(K_a=driver["K_a"], K_c=driver["K_c"], tau_p=driver["tau_p"])
+    laws = {"one_size": make_law("shared_tuned", alpha_ant=alpha, alpha_comp=alpha, driver=NOMINAL, speed=SPEED),
+            "personal": make_law("shared", gains=gains_file, alpha_ant=alpha, driver=NOMINAL, speed=SPEED)}
+    out = {}
+    for name, law in laws.items():
+        r = simulate(Scenario(track=builtin_track("circuit"), speed=SPEED, dt=DT, duration=duration, driver=dp,
+                              assist=law, delay="exact", scheme="cosim", remnant_rms=driver["remnant_rms"],
+                              seed=seed))
+        ind = r.indicators()
+        out[name] = {k: float(ind[k]) for k in ("T_cont", "T_cont_deadband", "P_m", "P_c", "lateral_error_max_m",
+                                                "lateral_error_mean_m")}
+    a, b = out["one_size"], out["personal"]
+    better = (b["T_cont"] < a["T_cont"] or b["P_m"] > a["P_m"])
+    no_worse = b["lateral_error_max_m"] <= a["lateral_error_max_m"] * 1.0 + 1e-9
+    out["personal_better"] = bool(better and no_worse)
+    return out
