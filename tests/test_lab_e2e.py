@@ -2,7 +2,9 @@
 
 ``ecopilot up --profile deploy/lab.toml`` (router, rig recorder, metrics, live view, assistance live,
 UDP adapter: the shipped profile, only ports, folders and rate changed), the simulator stand-in
-``ecopilot labsim`` driving the LIVIC road with virtual participant P01, and ``ecopilot session
+``ecopilot labsim`` driving the built-in circuit (curving nearly everywhere, so every 45 s trial
+excites the driver; LIVIC's long straights leave a short trial's validation part unexcited) with
+virtual participant P01, and ``ecopilot session
 --next`` for the example plan, non-interactively. What a study needs from it:
 
 * the manual trial's torque at the simulator (labsim's own log) is exactly 0.000 N m for every sample;
@@ -35,12 +37,11 @@ import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-LIVIC = REPO.parent / "shared" / "data" / "tracks" / "livic_satory.csv"
+TRACK = "circuit"
 PARTICIPANT = REPO / "deploy" / "participants" / "P01.toml"
 SPEED = 18.0
 
-pytestmark = [pytest.mark.slow, pytest.mark.shared,
-              pytest.mark.skipif(not LIVIC.exists(), reason=f"{LIVIC} absent (../shared not beside the repo)")]
+pytestmark = [pytest.mark.slow]
 
 
 def _env():
@@ -132,7 +133,7 @@ class Rig:
         self.up_lines.wait(r"services up", 180, self.up)
         self.sim = subprocess.Popen(
             [sys.executable, "-m", "services.cli", "labsim", "--adapter", f"127.0.0.1:{self.udp}",
-             "--track", str(LIVIC), "--speed", str(SPEED), "--rate", str(self.rate), "--participant",
+             "--track", TRACK, "--speed", str(SPEED), "--rate", str(self.rate), "--participant",
              str(PARTICIPANT), "--log", str(self.log), "--summary", str(self.summary)],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO, env=_env(),
             start_new_session=True)
@@ -185,13 +186,13 @@ def _identify(path: Path, out: Path, ok=(0,)) -> dict:
 
 
 def _reference_poles(rate: float, duration: float) -> np.ndarray:
-    """P01 on LIVIC identified from labsim's own core run in lockstep (no clock, no bus)."""
+    """P01 on the circuit identified from labsim's own core run in lockstep (no clock, no bus)."""
     from services.identification.dataset import from_arrays
     from services.identification.oe import identify_dataset
     from services.labsim.core import LabSimCore, Participant, run_offline
-    from services.road.tracks import load_track
+    from services.road.tracks import get_track
 
-    core = LabSimCore(load_track(LIVIC), speed=SPEED, dt=1.0 / rate, participant=Participant.from_toml(PARTICIPANT))
+    core = LabSimCore(get_track(TRACK), speed=SPEED, dt=1.0 / rate, participant=Participant.from_toml(PARTICIPANT))
     n = int(duration * rate)
     a = run_offline(core, n)
     outs = {k: a[k] for k in ("driver_torque", "slip_angle", "yaw_rate", "heading_error", "lateral_offset",

@@ -261,11 +261,14 @@ class AdapterNode:
         self.out_seq += 1
         self.src.write(OutputFrame(torque=out.torque, t=now, mode=out.mode, seq=self.out_seq))
         self.steps += 1
-        if frame is not None or out.events or self.steps % 10 == 0:
+        # one AssistApplied per source sample (the torque applied after it); a step without a new
+        # sample publishes only when the supervisor acted, stamped with the last sample it follows
+        # (never step 0 / time 0, which subscribers would join to the wrong sample)
+        last = frame or self.last_frame
+        if frame is not None or (out.events and last is not None):
             self.pub_applied.put(assist_pb2.AssistApplied(
                 torque=out.torque, requested_torque=out.requested, magnitude_limited=out.magnitude_limited,
-                rate_limited=out.rate_limited, cut=out.cut, step=frame.seq if frame else 0),
-                sim_time=frame.t if frame else 0.0)
+                rate_limited=out.rate_limited, cut=out.cut, step=last.seq), sim_time=last.t)
         for ev in out.events:
             self.pub_event.put(event_message(ev))
         return out

@@ -411,6 +411,30 @@ def safety_intervals(path: Path, have: dict[str, int], tb: "TimeBase", margin: f
     return sorted(out, key=lambda d: d["start"])
 
 
+def applied_nonzero_times(path: Path, have: dict[str, int], tb: "TimeBase") -> np.ndarray | None:
+    """Session times [s] of the ``assist/applied`` samples whose torque is not 0.
+
+    Parameters
+    ----------
+    path : Path
+        MCAP recording.
+    have : dict of str to int
+        Message count per topic key in the file (from its summary).
+    tb : TimeBase
+        The session time base.
+
+    Returns
+    -------
+    ndarray or None
+        (n,) times [s, session time base] (receive time of each sample); None when the file has no
+        ``assist/applied`` channel (then every intervention counts as a change of the loop).
+    """
+    recs = _messages(path, "assist/applied", have)
+    if not recs:
+        return None
+    return np.asarray([float(tb.of_log(r.log_time)) for r in recs if r.message.torque != 0.0])
+
+
 # ------------------------------------------------------------------------------------------- fast read
 
 def fast_arrays(path: Path, wanted: dict[str, list[str]]) -> dict[str, dict[str, np.ndarray]] | None:
@@ -688,6 +712,13 @@ def read_recording(path: str | Path, outputs: tuple[str, ...] | None = None, *, 
     # exclusions ---------------------------------------------------------------------------
     excl = safety_intervals(p, have, tb, margin, tuple(keep_events))
     inside = [e for e in excl if e["stop"] > lo and e["start"] < hi]
+    nz = applied_nonzero_times(p, have, tb) if inside else None
+    if nz is not None:   # an intervention while the applied torque stayed 0 changed nothing in the loop
+        idle = [e for e in inside if not np.any((nz >= e["start"]) & (nz <= e["stop"]))]
+        if idle:
+            notes.append(f"kept {len(idle)} safety intervention interval(s) during which the applied assistance "
+                         f"torque stayed 0 (the loop was not changed)")
+            inside = [e for e in inside if e not in idle]
     if inside:
         allowed = _subtract(allowed, [(e["start"], e["stop"]) for e in inside])
         kinds = sorted({e["kind"] for e in inside})
