@@ -99,7 +99,7 @@ def test_live_indicators_windows_match_batch():
 
 # ---------------------------------------------------------------- assistance, live source (pure parts)
 def test_preview_curvature_interpolates_and_clamps():
-    from services.assistance.node import preview_curvature
+    from services.assistance.service_core import preview_curvature
 
     # points (0, 1), (10, 2), (20, 4); unsorted and a non-finite pair are tolerated
     d, c = [20.0, float("nan"), 10.0], [4.0, 9.0, 2.0]
@@ -116,7 +116,7 @@ def test_online_evaluator_reproduces_the_precomputed_law_on_exact_curvature():
     simulator's torque to rounding (one generator + K arithmetic), also with ref_preview != preview;
     fed the curvature interpolated in a 10/20 m preview it differs (what the live test bounds)."""
     from services.assistance.controller import SharedController
-    from services.assistance.node import OnlineEvaluator, preview_curvature
+    from services.assistance.service_core import OnlineEvaluator, preview_curvature
     from services.simulation import simulate
     from services.lti import Limits
     from services.vehicle.model import STATES
@@ -162,7 +162,7 @@ def test_online_swap_warm_starts_the_new_generator():
     curvature history, so its reference is the one it would have had); a cold one would jump."""
     import copy
 
-    from services.assistance.node import OnlineEvaluator
+    from services.assistance.service_core import OnlineEvaluator
 
     run = RunProfile(duration=8.0, law="shared_tuned", track="bend")
     law = run.make_law()
@@ -347,8 +347,10 @@ def test_identification_queryable_and_model_swap(tmp_path, shared_law):
         while len(r.col.command) < 50:
             assert time.monotonic() < deadline, "the run did not start"
             time.sleep(0.01)
-        pm.put(ident_pb2.IdentifiedModel(model_id="bad", version=1, model_json="{not json"))
-        pm.put(ident_pb2.IdentifiedModel(model_id="drv", version=2, model_json='{"driver": {"K_a": 4.0}}'))
+        bad = ident_pb2.IdentifiedModel(model_id="bad", version=1, order=2, sample_time=0.01, continuous=False)
+        bad.outputs.add(name="driver_torque")
+        pm.put(bad)   # a model that is not s-domain: rejected, named
+        pm.put(ident_pb2.IdentifiedModel(model_id="drv", version=2, driver={"K_a": 4.0}))
         assert r.col.wait_applied(n, 120)
 
         def ask(req: ident_pb2.IdentRequest):
@@ -485,20 +487,23 @@ def test_live_source_in_lockstep_is_close_to_the_precomputed_law(tmp_path):
 
 
 def test_live_source_model_swap_from_identification(tmp_path):
-    """assist_source = "live": an identified feedforward model file (kind ecopilot.feedforward) on
+    """assist_source = "live": an identified feedforward model (typed IdentifiedModel) on
     ident/model replaces the generator (and the law's gain synthesised for it) bumplessly: the torque
     stays within the slew bound, the feedforward has no jump at the swap, and health counts the swap,
     the bad model and the preview horizon clamped once (12.6 m needed, 10 m published)."""
-    import json
 
     from schemas import ident_pb2
     from services.assistance.feedforward import default_model
     from services.bus import keys
     from services.bus.liveliness import wait_matching
     from services.bus.typed import TypedPublisher
-    from services.identification.modelfile import model_to_dict
+    from services.identification.modelfile import to_message
 
-    doc = model_to_dict(default_model(speed=18.0, order=2, cache_dir=tmp_path / "cache"))
+    good = to_message(default_model(speed=18.0, order=2, cache_dir=tmp_path / "cache"),
+                      model_id="feedforward-liveswap", version=2)
+    wrong = ident_pb2.IdentifiedModel(model_id="wrong", version=1, order=1, sample_time=0.01, continuous=True)
+    wrong.sections.add().coefficients.append(-1.0)   # an unstable denominator: rejected
+    wrong.outputs.add(name="driver_torque").section_coefficients.append(1.0)
     run = RunProfile(rig="liveswap", track="circuit", duration=16.0, law="shared_tuned", assist_source="live",
                      swap_time=0.5, mode="realtime", preview_distances=(5.0, 10.0),
                      wait_for=("driver", "assistance", "tester"))
@@ -512,8 +517,8 @@ def test_live_source_model_swap_from_identification(tmp_path):
         while 550 not in r.col.command:   # 5.5 s: the swap (build ~1-3 s) falls in the bend after 6 s
             assert time.monotonic() < deadline, "the run did not start"
             time.sleep(0.005)
-        pm.put(ident_pb2.IdentifiedModel(model_id="wrong", version=1, model_json='{"kind": "ecopilot.gains"}'))
-        pm.put(ident_pb2.IdentifiedModel(model_id="feedforward-liveswap", version=2, model_json=json.dumps(doc)))
+        pm.put(wrong)
+        pm.put(good)
         detail = _wait_detail(box, cond, ["model_swaps=1", "bad_models=1"], 60)
         assert r.col.wait_applied(n, 120), f"only {len(r.col.applied)} of {n} steps"
         detail = _wait_detail(box, cond, ["model_swaps=1", "bad_models=1", "preview_clamped=1"], 10)

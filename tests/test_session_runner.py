@@ -89,7 +89,7 @@ def test_gains_file_resolved_with_digest(tmp_path):
 
 
 def test_authority_gate_ramps_and_gives_exact_zero():
-    from services.assistance.node import AuthorityGate
+    from services.assistance.service_core import AuthorityGate
 
     g = AuthorityGate(1.0, ramp_s=0.1)
     g.target = 0.0

@@ -193,13 +193,15 @@ def model_from_dict(doc: Any, where: str = "model") -> OEModel:
 
 
 def load_model(path: str | Path) -> OEModel:
-    """Read a model file written by :func:`save_model`.
+    """Read a model file written by :func:`save_model` (or the model of a :func:`model_ref`).
 
     Raises
     ------
     ModelFileError
         Missing file, invalid JSON, wrong ``kind``, unsupported ``schema_version``, bad fields.
     """
+    if str(path) in _MEMORY:
+        return _MEMORY[str(path)]
     p = Path(path)
     try:
         text = p.read_text()
@@ -222,3 +224,161 @@ def state_space(model_or_path: OEModel | str | Path):
     """python-control ``StateSpace`` (parallel block realisation, input ``curvature``)."""
     m = model_or_path if isinstance(model_or_path, OEModel) else load_model(model_or_path)
     return m.ss()
+
+
+# --- the model as a typed bus message (ident/model) -------------------------------------------
+
+_PROV_TYPED = ("source", "sha256", "t_start", "t_end", "software_version")
+
+
+def _matrix(msg, a: np.ndarray | None) -> None:
+    if a is not None:
+        a = np.asarray(a, float)
+        msg.rows, msg.cols = a.shape
+        msg.values.extend(a.ravel().tolist())
+
+
+def to_message(model: OEModel, model_id: str = "", version: int = 0, source: str = ""):
+    """The :class:`schemas.ident_pb2.IdentifiedModel` carrying ``model`` whole (no file).
+
+    Lossless: :func:`from_message` gives back the same sections, numerator coefficients (parallel
+    basis), sample time, covariances, FIT, sigma, initial conditions, provenance and diagnostics
+    (the diagnostics as JSON). The denominator, the numerators (highest power of s first) and the
+    pole standard deviations are written too, for readers of the recording.
+
+    Parameters
+    ----------
+    model : the identified model; m outputs, order n.
+    model_id, version : identifier and version of the message.
+    source : where the data came from (default ``model.provenance["source"]``).
+    """
+    from schemas import ident_pb2
+
+    msg = ident_pb2.IdentifiedModel(model_id=model_id, version=int(version), input="curvature",
+                                    order=model.order, sample_time=float(model.dt), continuous=True,
+                                    source=source or str(model.provenance.get("source", "")))
+    msg.denominator.extend(np.asarray(model.denominator, float).tolist())
+    for s in model.sections:
+        msg.sections.add().coefficients.extend(np.asarray(s, float).tolist())
+    nums = model.numerators
+    ic = None if model.ic is None else np.asarray(model.ic, float)
+    msg.has_initial_conditions = ic is not None
+    for i, name in enumerate(model.outputs):
+        o = msg.outputs.add(name=name)
+        o.numerator.extend(np.asarray(nums[i], float).tolist())
+        o.section_coefficients.extend(np.asarray(model.coeffs[i], float).tolist())
+        if ic is not None:
+            o.initial_conditions.extend(ic[i].tolist())
+        if name in model.fit:
+            o.fit_percent = float(model.fit[name])
+        if name in model.fit_identification:
+            o.fit_identification_percent = float(model.fit_identification[name])
+        if name in model.sigma:
+            o.sigma = float(model.sigma[name])
+        msg.fits.append(float(model.fit.get(name, float("nan"))))
+    _matrix(msg.covariance, model.cov)
+    _matrix(msg.covariance_naive, model.cov_naive)
+    msg.pole_sd.extend(model.pole_sd().ravel().tolist())
+    pv = msg.provenance
+    typed = {k: v for k, v in model.provenance.items() if k in _PROV_TYPED
+             and (isinstance(v, str) if k in ("source", "sha256", "software_version")
+                  else isinstance(v, (int, float, np.floating, np.integer)) and not isinstance(v, bool))}
+    for k, v in typed.items():
+        setattr(pv, k, v if isinstance(v, str) else float(v))
+    extra = {k: v for k, v in model.provenance.items() if k not in typed}
+    pv.extra_json = json.dumps(_jsonable(extra)) if extra else ""
+    msg.identification_json = json.dumps(_jsonable(model.info)) if model.info else ""
+    return msg
+
+
+def _unmatrix(msg, P: int, where: str) -> np.ndarray | None:
+    if msg.rows == 0 and msg.cols == 0 and not msg.values:
+        return None
+    if (msg.rows, msg.cols) != (P, P) or len(msg.values) != P * P:
+        raise ModelFileError(f"{where}: has shape ({msg.rows}, {msg.cols}) with {len(msg.values)} values, "
+                             f"expected ({P}, {P})")
+    return np.asarray(msg.values, float).reshape(P, P)
+
+
+def _json_object(text: str, where: str) -> dict:
+    if not text:
+        return {}
+    try:
+        doc = json.loads(text)
+    except ValueError as exc:
+        raise ModelFileError(f"{where}: not JSON ({exc})") from None
+    if not isinstance(doc, dict):
+        raise ModelFileError(f"{where}: must be a JSON object, got {text!r:.60}")
+    return doc
+
+
+def from_message(msg, where: str | None = None) -> OEModel:
+    """The :class:`OEModel` an ``IdentifiedModel`` message carries (inverse of :func:`to_message`).
+
+    Raises
+    ------
+    ModelFileError
+        A message without a model, or with a bad field (named, with its value).
+    """
+    where = where or f"ident/model {msg.model_id!r} v{msg.version}"
+    if not msg.outputs:
+        raise ModelFileError(f"{where}: carries no model (outputs is empty)")
+    if not msg.continuous:
+        raise ModelFileError(f"{where}: continuous is false; only s-domain models are supported")
+    if msg.input not in ("", "curvature"):
+        raise ModelFileError(f"{where}: input {msg.input!r} is not 'curvature'")
+    dt = msg.sample_time
+    if not (dt > 0 and math.isfinite(dt)):
+        raise ModelFileError(f"{where}: sample_time must be a number > 0, got {dt!r}")
+    secs = [np.asarray(s.coefficients, float) for s in msg.sections]
+    n = sum(s.size for s in secs)
+    if not secs or any(s.size not in (1, 2) for s in secs) or not 1 <= n <= 6 or msg.order != n:
+        raise ModelFileError(f"{where}: sections {[list(s) for s in secs]} do not make an order-{msg.order} "
+                             "denominator (order 1..6, factors of 1 or 2 coefficients)")
+    if not all(np.all(np.isfinite(s)) for s in secs) or np.any(np.roots(denominator(secs)).real >= 0):
+        raise ModelFileError(f"{where}: sections {[list(s) for s in secs]} are not a stable denominator")
+    names = tuple(o.name for o in msg.outputs)
+    if len(set(names)) != len(names) or not all(names):
+        raise ModelFileError(f"{where}: output names must be distinct and non-empty, got {list(names)}")
+    coeffs = np.array([np.asarray(o.section_coefficients, float) for o in msg.outputs]
+                      if all(len(o.section_coefficients) == n for o in msg.outputs) else [[np.nan]])
+    if coeffs.shape != (len(names), n) or not np.all(np.isfinite(coeffs)):
+        bad = next(o for o in msg.outputs if len(o.section_coefficients) != n
+                   or not np.all(np.isfinite(o.section_coefficients)))
+        raise ModelFileError(f"{where}: output {bad.name!r}: section_coefficients must be {n} finite numbers, "
+                             f"got {list(bad.section_coefficients)}")
+    ic = None
+    if msg.has_initial_conditions:
+        lens = {len(o.initial_conditions) for o in msg.outputs}
+        if len(lens) != 1:
+            raise ModelFileError(f"{where}: initial_conditions have different lengths {sorted(lens)} per output")
+        ic = np.array([np.asarray(o.initial_conditions, float) for o in msg.outputs])
+    P = n + n * len(names)
+    prov = _json_object(msg.provenance.extra_json, f"{where}: provenance.extra_json")
+    for k in _PROV_TYPED:
+        if msg.provenance.HasField(k):
+            prov[k] = getattr(msg.provenance, k)
+    return OEModel(
+        outputs=names, sections=secs, coeffs=coeffs, dt=float(dt),
+        cov=_unmatrix(msg.covariance, P, f"{where}: covariance"),
+        cov_naive=_unmatrix(msg.covariance_naive, P, f"{where}: covariance_naive"),
+        fit={o.name: o.fit_percent for o in msg.outputs if o.HasField("fit_percent")},
+        fit_identification={o.name: o.fit_identification_percent for o in msg.outputs
+                            if o.HasField("fit_identification_percent")},
+        sigma={o.name: o.sigma for o in msg.outputs if o.HasField("sigma")},
+        ic=ic, info=_json_object(msg.identification_json, f"{where}: identification_json"), provenance=prov,
+    )
+
+
+#: models handed over in memory (content reference -> model), see :func:`model_ref`
+_MEMORY: dict[str, OEModel] = {}
+
+
+def model_ref(model: OEModel) -> str:
+    """A content reference ``"sha256:<hex>"`` to ``model`` that :func:`load_model` resolves in this
+    process (a law option ``model`` takes it like a path; no file is written)."""
+    import hashlib
+
+    ref = "sha256:" + hashlib.sha256(to_message(model).SerializeToString(deterministic=True)).hexdigest()
+    _MEMORY.setdefault(ref, model)
+    return ref

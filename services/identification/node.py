@@ -7,16 +7,17 @@ path, or ``last_seconds`` of the live buffer (this node keeps the last ``--buffe
 ``road/preview``, ``vehicle/state`` and ``driver/input`` joined by step). It identifies the
 curvature-to-``[Gamma_d, beta, r, psi_L, y_L, delta_d, delta_d_dot]`` feedforward model with the
 identification room's :func:`services.identification.oe.identify`, saves it as a model file in
-``--models``, replies an ``IdentReply`` and, if ``publish`` is set, publishes an
-``IdentifiedModel`` on ``ident/model`` whose ``model_json`` is
-``{"law_options": {"model": <file>}, "model_doc": <the model document>}`` (what the
-assistance service swaps in). Queries run one at a time on a worker thread (a fit takes seconds);
+``--models`` (a record for the lab), replies an ``IdentReply`` and, if ``publish`` is set,
+publishes the model itself on ``ident/model`` as a typed ``IdentifiedModel``
+(:func:`services.identification.modelfile.to_message`: sections, numerators, FIT, pole sd,
+provenance with the data's source, SHA-256, time range and the software version), which the
+assistance service swaps in. Queries run one at a time on a worker thread (a fit takes seconds);
 a bad request is answered with ``ok = false`` and the error, never a crash.
 """
 
 from __future__ import annotations
 
-import json
+import hashlib
 import threading
 from collections import OrderedDict
 from pathlib import Path
@@ -107,7 +108,8 @@ def recording_arrays(path: str) -> tuple[np.ndarray, dict[str, np.ndarray], floa
 
 
 def run(svc: Service) -> int:
-    from ..identification.modelfile import model_to_dict, save_model
+    from .. import __version__
+    from ..identification.modelfile import save_model, to_message
     from ..identification.oe import identify
 
     prof = svc.profile
@@ -133,21 +135,19 @@ def run(svc: Service) -> int:
             if req.recording:
                 rho, outs, ddt = recording_arrays(req.recording)
                 source = req.recording
+                prov = {"sha256": hashlib.sha256(Path(req.recording).read_bytes()).hexdigest()}
             else:
                 if not (req.last_seconds > 0):
                     raise InputError(f"last_seconds: {req.last_seconds!r} must be > 0 when no recording is given")
                 rho, outs = buf.arrays(req.last_seconds)
                 ddt = dt
                 source = f"last {req.last_seconds:g} s"
-            model = identify(rho, outs, ddt, order=svc.args.order, provenance={"source": source})
+                prov = {}
+            model = identify(rho, outs, ddt, order=svc.args.order,
+                             provenance={**prov, "source": source, "software_version": f"ecopilot {__version__}"})
             version["n"] += 1
-            path = models / f"feedforward_{rig}_v{version['n']}.json"
-            save_model(model, path)
-            doc = model_to_dict(model)
-            im = ident_pb2.IdentifiedModel(model_id=f"feedforward-{rig}", version=version["n"], source=source,
-                                           model_json=json.dumps({"law_options": {"model": str(path.resolve())},
-                                                                  "model_doc": doc}))
-            im.fits.extend(float(model.fit.get(o, float("nan"))) for o in model.outputs)
+            save_model(model, models / f"feedforward_{rig}_v{version['n']}.json")
+            im = to_message(model, model_id=f"feedforward-{rig}", version=version["n"], source=source)
             if req.publish:
                 p_model.put(im)
             svc.count("fits")
