@@ -25,33 +25,27 @@ _sym_db = _symbol_database.Default()
 from schemas import header_pb2 as schemas_dot_header__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x13schemas/ident.proto\x12\x0b\x65\x63opilot.v1\x1a\x14schemas/header.proto\"\xcf\n\n\x0fIdentifiedModel\x12#\n\x06header\x18\x01 \x01(\x0b\x32\x13.ecopilot.v1.Header\x12\x10\n\x08model_id\x18\x02 \x01(\t\x12\x0f\n\x07version\x18\x03 \x01(\x04\x12\x0c\n\x04\x66its\x18\x05 \x03(\x01\x12\x0e\n\x06source\x18\x06 \x01(\t\x12\r\n\x05input\x18\x07 \x01(\t\x12\r\n\x05order\x18\x08 \x01(\r\x12\x13\n\x0bsample_time\x18\t \x01(\x01\x12\x12\n\ncontinuous\x18\n \x01(\x08\x12\x13\n\x0b\x64\x65nominator\x18\x0b \x03(\x01\x12\x36\n\x08sections\x18\x0c \x03(\x0b\x32$.ecopilot.v1.IdentifiedModel.Section\x12\x34\n\x07outputs\x18\r \x03(\x0b\x32#.ecopilot.v1.IdentifiedModel.Output\x12\x1e\n\x16has_initial_conditions\x18\x0e \x01(\x08\x12\x37\n\ncovariance\x18\x0f \x01(\x0b\x32#.ecopilot.v1.IdentifiedModel.Matrix\x12=\n\x10\x63ovariance_naive\x18\x10 \x01(\x0b\x32#.ecopilot.v1.IdentifiedModel.Matrix\x12\x0f\n\x07pole_sd\x18\x11 \x03(\x01\x12;\n\nprovenance\x18\x12 \x01(\x0b\x32\'.ecopilot.v1.IdentifiedModel.Provenance\x12\x1b\n\x13identification_json\x18\x13 \x01(\t\x12\x38\n\x06\x64river\x18\x14 \x03(\x0b\x32(.ecopilot.v1.IdentifiedModel.DriverEntry\x12:\n\x07vehicle\x18\x15 \x03(\x0b\x32).ecopilot.v1.IdentifiedModel.VehicleEntry\x1a\x1f\n\x07Section\x12\x14\n\x0c\x63oefficients\x18\x01 \x03(\x01\x1a\xf3\x01\n\x06Output\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x11\n\tnumerator\x18\x02 \x03(\x01\x12\x1c\n\x14section_coefficients\x18\x03 \x03(\x01\x12\x1a\n\x12initial_conditions\x18\x04 \x03(\x01\x12\x18\n\x0b\x66it_percent\x18\x05 \x01(\x01H\x00\x88\x01\x01\x12\'\n\x1a\x66it_identification_percent\x18\x06 \x01(\x01H\x01\x88\x01\x01\x12\x12\n\x05sigma\x18\x07 \x01(\x01H\x02\x88\x01\x01\x42\x0e\n\x0c_fit_percentB\x1d\n\x1b_fit_identification_percentB\x08\n\x06_sigma\x1a\x34\n\x06Matrix\x12\x0c\n\x04rows\x18\x01 \x01(\r\x12\x0c\n\x04\x63ols\x18\x02 \x01(\r\x12\x0e\n\x06values\x18\x03 \x03(\x01\x1a\xd4\x01\n\nProvenance\x12\x13\n\x06source\x18\x01 \x01(\tH\x00\x88\x01\x01\x12\x13\n\x06sha256\x18\x02 \x01(\tH\x01\x88\x01\x01\x12\x14\n\x07t_start\x18\x03 \x01(\x01H\x02\x88\x01\x01\x12\x12\n\x05t_end\x18\x04 \x01(\x01H\x03\x88\x01\x01\x12\x1d\n\x10software_version\x18\x05 \x01(\tH\x04\x88\x01\x01\x12\x12\n\nextra_json\x18\x06 \x01(\tB\t\n\x07_sourceB\t\n\x07_sha256B\n\n\x08_t_startB\x08\n\x06_t_endB\x13\n\x11_software_version\x1a-\n\x0b\x44riverEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\x1a.\n\x0cVehicleEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01J\x04\x08\x04\x10\x05R\nmodel_json\"\x80\x01\n\x0cIdentRequest\x12#\n\x06header\x18\x01 \x01(\x0b\x32\x13.ecopilot.v1.Header\x12\x11\n\trecording\x18\x02 \x01(\t\x12\x14\n\x0clast_seconds\x18\x03 \x01(\x01\x12\x11\n\tstructure\x18\x04 \x01(\t\x12\x0f\n\x07publish\x18\x05 \x01(\x08\"y\n\nIdentReply\x12#\n\x06header\x18\x01 \x01(\x0b\x32\x13.ecopilot.v1.Header\x12\n\n\x02ok\x18\x02 \x01(\x08\x12\r\n\x05\x65rror\x18\x03 \x01(\t\x12+\n\x05model\x18\x04 \x01(\x0b\x32\x1c.ecopilot.v1.IdentifiedModelb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x13schemas/ident.proto\x12\x0b\x65\x63opilot.v1\x1a\x14schemas/header.proto\"\x95\n\n\x0fIdentifiedModel\x12#\n\x06header\x18\x01 \x01(\x0b\x32\x13.ecopilot.v1.Header\x12\x10\n\x08model_id\x18\x02 \x01(\t\x12\x0f\n\x07version\x18\x03 \x01(\x04\x12\x0c\n\x04\x66its\x18\x05 \x03(\x01\x12\x0e\n\x06source\x18\x06 \x01(\t\x12\r\n\x05input\x18\x07 \x01(\t\x12\r\n\x05order\x18\x08 \x01(\r\x12\x13\n\x0bsample_time\x18\t \x01(\x01\x12\x12\n\ncontinuous\x18\n \x01(\x08\x12\x13\n\x0b\x64\x65nominator\x18\x0b \x03(\x01\x12\x36\n\x08sections\x18\x0c \x03(\x0b\x32$.ecopilot.v1.IdentifiedModel.Section\x12\x34\n\x07outputs\x18\r \x03(\x0b\x32#.ecopilot.v1.IdentifiedModel.Output\x12\x1e\n\x16has_initial_conditions\x18\x0e \x01(\x08\x12\x37\n\ncovariance\x18\x0f \x01(\x0b\x32#.ecopilot.v1.IdentifiedModel.Matrix\x12=\n\x10\x63ovariance_naive\x18\x10 \x01(\x0b\x32#.ecopilot.v1.IdentifiedModel.Matrix\x12\x0f\n\x07pole_sd\x18\x11 \x03(\x01\x12;\n\nprovenance\x18\x12 \x01(\x0b\x32\'.ecopilot.v1.IdentifiedModel.Provenance\x12\x1b\n\x13identification_json\x18\x13 \x01(\t\x12\x36\n\x06\x64river\x18\x14 \x03(\x0b\x32&.ecopilot.v1.IdentifiedModel.Parameter\x12\x37\n\x07vehicle\x18\x15 \x03(\x0b\x32&.ecopilot.v1.IdentifiedModel.Parameter\x1a\x1f\n\x07Section\x12\x14\n\x0c\x63oefficients\x18\x01 \x03(\x01\x1a\xf3\x01\n\x06Output\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x11\n\tnumerator\x18\x02 \x03(\x01\x12\x1c\n\x14section_coefficients\x18\x03 \x03(\x01\x12\x1a\n\x12initial_conditions\x18\x04 \x03(\x01\x12\x18\n\x0b\x66it_percent\x18\x05 \x01(\x01H\x00\x88\x01\x01\x12\'\n\x1a\x66it_identification_percent\x18\x06 \x01(\x01H\x01\x88\x01\x01\x12\x12\n\x05sigma\x18\x07 \x01(\x01H\x02\x88\x01\x01\x42\x0e\n\x0c_fit_percentB\x1d\n\x1b_fit_identification_percentB\x08\n\x06_sigma\x1a\x34\n\x06Matrix\x12\x0c\n\x04rows\x18\x01 \x01(\r\x12\x0c\n\x04\x63ols\x18\x02 \x01(\r\x12\x0e\n\x06values\x18\x03 \x03(\x01\x1a\xd4\x01\n\nProvenance\x12\x13\n\x06source\x18\x01 \x01(\tH\x00\x88\x01\x01\x12\x13\n\x06sha256\x18\x02 \x01(\tH\x01\x88\x01\x01\x12\x14\n\x07t_start\x18\x03 \x01(\x01H\x02\x88\x01\x01\x12\x12\n\x05t_end\x18\x04 \x01(\x01H\x03\x88\x01\x01\x12\x1d\n\x10software_version\x18\x05 \x01(\tH\x04\x88\x01\x01\x12\x12\n\nextra_json\x18\x06 \x01(\tB\t\n\x07_sourceB\t\n\x07_sha256B\n\n\x08_t_startB\x08\n\x06_t_endB\x13\n\x11_software_version\x1a(\n\tParameter\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01J\x04\x08\x04\x10\x05R\nmodel_json\"\x80\x01\n\x0cIdentRequest\x12#\n\x06header\x18\x01 \x01(\x0b\x32\x13.ecopilot.v1.Header\x12\x11\n\trecording\x18\x02 \x01(\t\x12\x14\n\x0clast_seconds\x18\x03 \x01(\x01\x12\x11\n\tstructure\x18\x04 \x01(\t\x12\x0f\n\x07publish\x18\x05 \x01(\x08\"y\n\nIdentReply\x12#\n\x06header\x18\x01 \x01(\x0b\x32\x13.ecopilot.v1.Header\x12\n\n\x02ok\x18\x02 \x01(\x08\x12\r\n\x05\x65rror\x18\x03 \x01(\t\x12+\n\x05model\x18\x04 \x01(\x0b\x32\x1c.ecopilot.v1.IdentifiedModelb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'schemas.ident_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_IDENTIFIEDMODEL_DRIVERENTRY']._loaded_options = None
-  _globals['_IDENTIFIEDMODEL_DRIVERENTRY']._serialized_options = b'8\001'
-  _globals['_IDENTIFIEDMODEL_VEHICLEENTRY']._loaded_options = None
-  _globals['_IDENTIFIEDMODEL_VEHICLEENTRY']._serialized_options = b'8\001'
   _globals['_IDENTIFIEDMODEL']._serialized_start=59
-  _globals['_IDENTIFIEDMODEL']._serialized_end=1418
-  _globals['_IDENTIFIEDMODEL_SECTION']._serialized_start=759
-  _globals['_IDENTIFIEDMODEL_SECTION']._serialized_end=790
-  _globals['_IDENTIFIEDMODEL_OUTPUT']._serialized_start=793
-  _globals['_IDENTIFIEDMODEL_OUTPUT']._serialized_end=1036
-  _globals['_IDENTIFIEDMODEL_MATRIX']._serialized_start=1038
-  _globals['_IDENTIFIEDMODEL_MATRIX']._serialized_end=1090
-  _globals['_IDENTIFIEDMODEL_PROVENANCE']._serialized_start=1093
-  _globals['_IDENTIFIEDMODEL_PROVENANCE']._serialized_end=1305
-  _globals['_IDENTIFIEDMODEL_DRIVERENTRY']._serialized_start=1307
-  _globals['_IDENTIFIEDMODEL_DRIVERENTRY']._serialized_end=1352
-  _globals['_IDENTIFIEDMODEL_VEHICLEENTRY']._serialized_start=1354
-  _globals['_IDENTIFIEDMODEL_VEHICLEENTRY']._serialized_end=1400
-  _globals['_IDENTREQUEST']._serialized_start=1421
-  _globals['_IDENTREQUEST']._serialized_end=1549
-  _globals['_IDENTREPLY']._serialized_start=1551
-  _globals['_IDENTREPLY']._serialized_end=1672
+  _globals['_IDENTIFIEDMODEL']._serialized_end=1360
+  _globals['_IDENTIFIEDMODEL_SECTION']._serialized_start=754
+  _globals['_IDENTIFIEDMODEL_SECTION']._serialized_end=785
+  _globals['_IDENTIFIEDMODEL_OUTPUT']._serialized_start=788
+  _globals['_IDENTIFIEDMODEL_OUTPUT']._serialized_end=1031
+  _globals['_IDENTIFIEDMODEL_MATRIX']._serialized_start=1033
+  _globals['_IDENTIFIEDMODEL_MATRIX']._serialized_end=1085
+  _globals['_IDENTIFIEDMODEL_PROVENANCE']._serialized_start=1088
+  _globals['_IDENTIFIEDMODEL_PROVENANCE']._serialized_end=1300
+  _globals['_IDENTIFIEDMODEL_PARAMETER']._serialized_start=1302
+  _globals['_IDENTIFIEDMODEL_PARAMETER']._serialized_end=1342
+  _globals['_IDENTREQUEST']._serialized_start=1363
+  _globals['_IDENTREQUEST']._serialized_end=1491
+  _globals['_IDENTREPLY']._serialized_start=1493
+  _globals['_IDENTREPLY']._serialized_end=1614
 # @@protoc_insertion_point(module_scope)

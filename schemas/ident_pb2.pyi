@@ -55,20 +55,13 @@ class IdentifiedModel(_message.Message):
         software_version: str
         extra_json: str
         def __init__(self, source: _Optional[str] = ..., sha256: _Optional[str] = ..., t_start: _Optional[float] = ..., t_end: _Optional[float] = ..., software_version: _Optional[str] = ..., extra_json: _Optional[str] = ...) -> None: ...
-    class DriverEntry(_message.Message):
-        __slots__ = ("key", "value")
-        KEY_FIELD_NUMBER: _ClassVar[int]
+    class Parameter(_message.Message):
+        __slots__ = ("name", "value")
+        NAME_FIELD_NUMBER: _ClassVar[int]
         VALUE_FIELD_NUMBER: _ClassVar[int]
-        key: str
+        name: str
         value: float
-        def __init__(self, key: _Optional[str] = ..., value: _Optional[float] = ...) -> None: ...
-    class VehicleEntry(_message.Message):
-        __slots__ = ("key", "value")
-        KEY_FIELD_NUMBER: _ClassVar[int]
-        VALUE_FIELD_NUMBER: _ClassVar[int]
-        key: str
-        value: float
-        def __init__(self, key: _Optional[str] = ..., value: _Optional[float] = ...) -> None: ...
+        def __init__(self, name: _Optional[str] = ..., value: _Optional[float] = ...) -> None: ...
     HEADER_FIELD_NUMBER: _ClassVar[int]
     MODEL_ID_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
@@ -107,9 +100,9 @@ class IdentifiedModel(_message.Message):
     pole_sd: _containers.RepeatedScalarFieldContainer[float]
     provenance: IdentifiedModel.Provenance
     identification_json: str
-    driver: _containers.ScalarMap[str, float]
-    vehicle: _containers.ScalarMap[str, float]
-    def __init__(self, header: _Optional[_Union[_header_pb2.Header, _Mapping]] = ..., model_id: _Optional[str] = ..., version: _Optional[int] = ..., fits: _Optional[_Iterable[float]] = ..., source: _Optional[str] = ..., input: _Optional[str] = ..., order: _Optional[int] = ..., sample_time: _Optional[float] = ..., continuous: _Optional[bool] = ..., denominator: _Optional[_Iterable[float]] = ..., sections: _Optional[_Iterable[_Union[IdentifiedModel.Section, _Mapping]]] = ..., outputs: _Optional[_Iterable[_Union[IdentifiedModel.Output, _Mapping]]] = ..., has_initial_conditions: _Optional[bool] = ..., covariance: _Optional[_Union[IdentifiedModel.Matrix, _Mapping]] = ..., covariance_naive: _Optional[_Union[IdentifiedModel.Matrix, _Mapping]] = ..., pole_sd: _Optional[_Iterable[float]] = ..., provenance: _Optional[_Union[IdentifiedModel.Provenance, _Mapping]] = ..., identification_json: _Optional[str] = ..., driver: _Optional[_Mapping[str, float]] = ..., vehicle: _Optional[_Mapping[str, float]] = ...) -> None: ...
+    driver: _containers.RepeatedCompositeFieldContainer[IdentifiedModel.Parameter]
+    vehicle: _containers.RepeatedCompositeFieldContainer[IdentifiedModel.Parameter]
+    def __init__(self, header: _Optional[_Union[_header_pb2.Header, _Mapping]] = ..., model_id: _Optional[str] = ..., version: _Optional[int] = ..., fits: _Optional[_Iterable[float]] = ..., source: _Optional[str] = ..., input: _Optional[str] = ..., order: _Optional[int] = ..., sample_time: _Optional[float] = ..., continuous: _Optional[bool] = ..., denominator: _Optional[_Iterable[float]] = ..., sections: _Optional[_Iterable[_Union[IdentifiedModel.Section, _Mapping]]] = ..., outputs: _Optional[_Iterable[_Union[IdentifiedModel.Output, _Mapping]]] = ..., has_initial_conditions: _Optional[bool] = ..., covariance: _Optional[_Union[IdentifiedModel.Matrix, _Mapping]] = ..., covariance_naive: _Optional[_Union[IdentifiedModel.Matrix, _Mapping]] = ..., pole_sd: _Optional[_Iterable[float]] = ..., provenance: _Optional[_Union[IdentifiedModel.Provenance, _Mapping]] = ..., identification_json: _Optional[str] = ..., driver: _Optional[_Iterable[_Union[IdentifiedModel.Parameter, _Mapping]]] = ..., vehicle: _Optional[_Iterable[_Union[IdentifiedModel.Parameter, _Mapping]]] = ...) -> None: ...
 
 class IdentRequest(_message.Message):
     __slots__ = ("header", "recording", "last_seconds", "structure", "publish")

@@ -15,6 +15,7 @@ from services.errors import InputError
 from services.runtime.profile import RunProfile
 from services.session.conditions import parse_condition
 
+P = ident_pb2.IdentifiedModel.Parameter
 FIELDS = ("slip_angle", "yaw_rate", "heading_error", "lateral_offset", "steering_angle", "steering_rate")
 
 
@@ -83,13 +84,13 @@ def test_a_parameter_model_goes_in_at_the_next_step_and_a_bad_model_is_reported(
     core, spy = _core(prof)
     for k in range(10):
         core.step(_state(k))
-    core.build_model(ident_pb2.IdentifiedModel(model_id="drv", version=2, driver={"K_a": 4.0}))
+    core.build_model(ident_pb2.IdentifiedModel(model_id="drv", version=2, driver=[P(name="K_a", value=4.0)]))
     assert spy.counts.get("model_swaps") is None and len(core.pending) == 1
     assert core.step(_state(10))[3:] == ("drv", 2) and spy.counts["model_swaps"] == 1
     bad = ident_pb2.IdentifiedModel(model_id="bad", version=3, order=2, sample_time=0.01, continuous=False)
     bad.outputs.add(name="driver_torque")
     core.build_model(bad)
-    core.build_model(ident_pb2.IdentifiedModel(model_id="typo", version=4, driver={"K_nope": 1.0}))
+    core.build_model(ident_pb2.IdentifiedModel(model_id="typo", version=4, driver=[P(name="K_nope", value=1.0)]))
     assert spy.counts["bad_models"] == 2 and not core.pending
     assert [s for s, _ in spy.events] == ["ecopilot/core/ident/model"] * 2
     assert "continuous is false" in spy.events[0][1] and "K_nope" in spy.events[1][1]

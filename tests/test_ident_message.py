@@ -118,3 +118,26 @@ def test_a_model_reference_resolves_in_memory_without_a_file(fitted, tmp_path, m
     assert load_model(ref).coeffs is not None and list(tmp_path.iterdir()) == []
     with pytest.raises(ModelFileError, match="cannot read model file"):
         load_model("sha256:" + "0" * 64)
+
+
+def test_the_recorder_writes_the_model_as_a_typed_channel_and_reads_it_back(fitted, tmp_path):
+    from services.bus import keys
+    from services.bus.typed import make_header_fields
+    from services.recorder.reader import iter_messages
+    from services.recorder.writer import RecordingWriter
+
+    key = keys.ident_model("rigA")
+    assert keys.message_type(key) is ident_pb2.IdentifiedModel
+    msg = make_header_fields(to_message(fitted, model_id="feedforward-rigA", version=1), seq=1, sender="identification")
+    w = RecordingWriter(tmp_path / "r.mcap")
+    assert w.write(key, msg.SerializeToString(), 1)
+    w.close()
+    (topic, back), = [(r.topic, r.message) for r in iter_messages(tmp_path / "r.mcap")]
+    assert topic == key and back == msg
+    _assert_same(fitted, from_message(back))
+
+
+def test_a_non_finite_number_cannot_go_on_the_bus():
+    m = OEModel(outputs=("a",), sections=[np.array([2.0])], coeffs=np.array([[1.0]]), dt=0.01, fit={"a": float("nan")})
+    with pytest.raises(ModelFileError, match=r"model m1: non-finite fits\[0\], outputs\[0\]\.fit_percent"):
+        to_message(m, model_id="m1")

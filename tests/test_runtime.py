@@ -350,7 +350,9 @@ def test_identification_queryable_and_model_swap(tmp_path, shared_law):
         bad = ident_pb2.IdentifiedModel(model_id="bad", version=1, order=2, sample_time=0.01, continuous=False)
         bad.outputs.add(name="driver_torque")
         pm.put(bad)   # a model that is not s-domain: rejected, named
-        pm.put(ident_pb2.IdentifiedModel(model_id="drv", version=2, driver={"K_a": 4.0}))
+        drv = ident_pb2.IdentifiedModel(model_id="drv", version=2)
+        drv.driver.add(name="K_a", value=4.0)   # a driver-parameter update, no model
+        pm.put(drv)
         assert r.col.wait_applied(n, 120)
 
         def ask(req: ident_pb2.IdentRequest):
@@ -363,6 +365,11 @@ def test_identification_queryable_and_model_swap(tmp_path, shared_law):
         assert not rep.ok and "nope.mcap" in rep.error
         rep = ask(ident_pb2.IdentRequest(last_seconds=10.0, publish=False))
         assert rep.ok or rep.error, rep   # a fit on 10 s may be refused, but with a reason
+        if rep.ok:   # the model itself, typed, with its provenance (no file path)
+            from services.identification.modelfile import from_message
+
+            assert from_message(rep.model).order == 2 and rep.model.provenance.source == "last 10 s"
+            assert rep.model.provenance.software_version.startswith("ecopilot ")
         deadline = time.monotonic() + 10
         with cond:
             while time.monotonic() < deadline and not (

@@ -510,8 +510,8 @@ class AssistCore:
 
         try:
             prof = self.prof
-            dp = prof.driver_params().replace(**dict(msg.driver))
-            vp = prof.vehicle_params().replace(**dict(msg.vehicle))
+            dp = prof.driver_params().replace(**{q.name: q.value for q in msg.driver})
+            vp = prof.vehicle_params().replace(**{q.name: q.value for q in msg.vehicle})
             if msg.outputs:      # the model itself: the law's generator (and its gain synthesised for it)
                 opts = {**self._base_options(vp, dp), "model": model_ref(from_message(msg))}
                 new_law = make_law(prof.law, **opts)

@@ -251,6 +251,11 @@ def to_message(model: OEModel, model_id: str = "", version: int = 0, source: str
     model : the identified model; m outputs, order n.
     model_id, version : identifier and version of the message.
     source : where the data came from (default ``model.provenance["source"]``).
+
+    Raises
+    ------
+    ModelFileError
+        A non-finite number in the model (named): subscribers drop such messages.
     """
     from schemas import ident_pb2
 
@@ -275,7 +280,8 @@ def to_message(model: OEModel, model_id: str = "", version: int = 0, source: str
             o.fit_identification_percent = float(model.fit_identification[name])
         if name in model.sigma:
             o.sigma = float(model.sigma[name])
-        msg.fits.append(float(model.fit.get(name, float("nan"))))
+    if all(o in model.fit for o in model.outputs):
+        msg.fits.extend(float(model.fit[o]) for o in model.outputs)
     _matrix(msg.covariance, model.cov)
     _matrix(msg.covariance_naive, model.cov_naive)
     msg.pole_sd.extend(model.pole_sd().ravel().tolist())
@@ -288,6 +294,12 @@ def to_message(model: OEModel, model_id: str = "", version: int = 0, source: str
     extra = {k: v for k, v in model.provenance.items() if k not in typed}
     pv.extra_json = json.dumps(_jsonable(extra)) if extra else ""
     msg.identification_json = json.dumps(_jsonable(model.info)) if model.info else ""
+    from ..bus.typed import non_finite_fields
+
+    bad = non_finite_fields(msg)
+    if bad:
+        raise ModelFileError(f"model {model_id or '?'}: non-finite {', '.join(bad[:4])} (a bus message "
+                             "carries finite numbers only)")
     return msg
 
 
