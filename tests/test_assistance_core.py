@@ -101,3 +101,34 @@ def test_a_live_source_without_a_stepwise_law_or_track_is_an_error_naming_the_ke
     p = RunProfile(rig="core", duration=1.0, law="none", track="", assist_source="live")
     with pytest.raises(InputError, match="run.assist_source = 'live'"):
         AssistCore(p)
+
+
+def test_an_identified_model_message_becomes_the_law_generator_in_memory(prof, tmp_path, monkeypatch):
+    """The typed model is applied without a file: the swapped law runs the message's model (by
+    content reference) with a gain synthesised for it; no temporary file is written."""
+    import tempfile
+
+    from services.assistance.feedforward import default_model
+    from services.identification.modelfile import from_message, model_ref, to_message
+
+    model = default_model(speed=prof.speed, order=2, cache_dir=tmp_path / "cache")
+    msg = ident_pb2.IdentifiedModel.FromString(
+        to_message(model, model_id="feedforward-core", version=5).SerializeToString())
+    core, spy = _core(prof)
+    for k in range(5):
+        core.step(_state(k))
+
+    def no_files(*a, **kw):
+        raise AssertionError("a temporary file was written")
+
+    monkeypatch.setattr(tempfile, "mkstemp", no_files)
+    monkeypatch.setattr(tempfile, "NamedTemporaryFile", no_files)
+    core.build_model(msg)
+    assert spy.counts.get("bad_models") is None, spy.events
+    K_new = core.pending[0][0]
+    assert core.step(_state(5))[3:] == ("feedforward-core", 5) and spy.counts["model_swaps"] == 1
+    assert not (K_new == core.ev.old[0]).all()         # a gain synthesised for the identified generator
+    from services.simulation.laws import make_law
+
+    law = make_law("shared", **{**core._base_options(), "model": model_ref(from_message(msg))})
+    assert law.generator.name == f"identified:{model_ref(model)}"

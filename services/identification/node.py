@@ -53,8 +53,9 @@ class LiveBuffer:
                     self.rows.popitem(last=False)
             row.update(values)
 
-    def arrays(self, seconds: float) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        """Curvature (N,) and outputs over the last ``seconds`` of complete, consecutive steps."""
+    def arrays(self, seconds: float) -> tuple[np.ndarray, dict[str, np.ndarray], tuple[float, float]]:
+        """Curvature (N,), outputs and the time range [s] of the last ``seconds`` of complete,
+        consecutive steps."""
         need = {"curvature", *OUTPUTS}
         with self.lock:
             steps = [k for k, r in self.rows.items() if need <= set(r)]
@@ -71,11 +72,11 @@ class LiveBuffer:
             steps = steps[cut:]
             rho = np.array([self.rows[k]["curvature"] for k in steps])
             outs = {o: np.array([self.rows[k][o] for k in steps]) for o in OUTPUTS}
-        return rho, outs
+        return rho, outs, (steps[0] * self.dt, steps[-1] * self.dt)
 
 
-def recording_arrays(path: str) -> tuple[np.ndarray, dict[str, np.ndarray], float]:
-    """Curvature, outputs and dt of the loop in a recording, joined by step."""
+def recording_arrays(path: str) -> tuple[np.ndarray, dict[str, np.ndarray], float, tuple[float, float]]:
+    """Curvature, outputs, dt and the time range [s] of the loop in a recording, joined by step."""
     from ..recorder.reader import topic_arrays
 
     p = Path(path)
@@ -104,7 +105,7 @@ def recording_arrays(path: str) -> tuple[np.ndarray, dict[str, np.ndarray], floa
         raise InputError(f"recording {path!r}: fewer than 10 steps with curvature, state and driver torque")
     rho = np.array([table[k]["curvature"] for k in steps])
     outs = {o: np.array([table[k][o] for k in steps]) for o in OUTPUTS}
-    return rho, outs, dt
+    return rho, outs, dt, (steps[0] * dt, steps[-1] * dt)
 
 
 def run(svc: Service) -> int:
@@ -133,18 +134,17 @@ def run(svc: Service) -> int:
             if req.structure not in ("", "feedforward"):
                 raise InputError(f"structure: {req.structure!r} is not supported (only 'feedforward')")
             if req.recording:
-                rho, outs, ddt = recording_arrays(req.recording)
-                source = req.recording
-                prov = {"sha256": hashlib.sha256(Path(req.recording).read_bytes()).hexdigest()}
+                rho, outs, ddt, span = recording_arrays(req.recording)
+                prov = {"source": req.recording, "sha256": hashlib.sha256(Path(req.recording).read_bytes()).hexdigest()}
             else:
                 if not (req.last_seconds > 0):
                     raise InputError(f"last_seconds: {req.last_seconds!r} must be > 0 when no recording is given")
-                rho, outs = buf.arrays(req.last_seconds)
+                rho, outs, span = buf.arrays(req.last_seconds)
                 ddt = dt
-                source = f"last {req.last_seconds:g} s"
-                prov = {}
-            model = identify(rho, outs, ddt, order=svc.args.order,
-                             provenance={**prov, "source": source, "software_version": f"ecopilot {__version__}"})
+                prov = {"source": f"last {req.last_seconds:g} s"}
+            source = prov["source"]
+            prov.update(t_start=span[0], t_end=span[1], software_version=f"ecopilot {__version__}")
+            model = identify(rho, outs, ddt, order=svc.args.order, provenance=prov)
             version["n"] += 1
             save_model(model, models / f"feedforward_{rig}_v{version['n']}.json")
             im = to_message(model, model_id=f"feedforward-{rig}", version=version["n"], source=source)
