@@ -54,7 +54,8 @@ itself, typed: :func:`services.identification.modelfile.from_message`; and/or ``
 ``vehicle`` parameter maps) rebuilds the law in a background thread (the model becomes the law's
 generator, handed over in memory, no file). Track source: the new ``(K, g)`` replaces the old one
 blended linearly over ``run.swap_time`` seconds. Live source: the new controller's generator is
-warm-started on the curvature samples received so far (up to :data:`~services.assistance.service_core.HISTORY_S` s), so its
+warm-started on the curvature samples received so far (up to
+:data:`~services.assistance.service_core.HISTORY_S` s), so its
 reference is the one it would have had running all along, then the old and new controllers'
 torques are blended linearly over ``run.swap_time`` (no jump in the reference; both are
 slew-limited from the published torque). A bad model is logged, counted (``bad_models``) and

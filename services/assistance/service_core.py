@@ -253,7 +253,8 @@ class AssistCore:
         A law without a stepwise path whose track does not load (names ``run.assist_source``).
     """
 
-    def __init__(self, prof, cond0=None, rest: bool = False, rig: str | None = None, count: Callable[[str], None] = _nothing,
+    def __init__(self, prof, cond0=None, rest: bool = False, rig: str | None = None,
+                 count: Callable[[str], None] = _nothing,
                  log: logging.Logger | None = None, event: Callable[[str, str], None] = _nothing) -> None:
         from .controller import SharedController
 
