@@ -9,15 +9,15 @@ import pytest
 
 from services.assistance.controller import SharedController
 from services.assistance.design import DesignSpec, load_gains, run_design, save_gains
-from services.assistance.design_model import (
-    Weights, WeightsError, consistent_references, design_plant, exact_generator, steady_state_generator,
-)
+from services.assistance.design_model import Weights, WeightsError, design_plant
+from services.assistance.generator import consistent_references, exact_generator, steady_state_generator
 from services.assistance.schedule import build_schedule, load_schedule
 from services.cli import main
 from services.driver.params import DriverParams
 from services.errors import InputError
 from services.road.tracks import track_from_segments
-from services.simulation import Scenario, make_law, simulate
+from services.assistance.laws import make_law
+from services.simulation import Scenario, simulate
 
 TRACK = track_from_segments("test", [(60.0, 0.0, 0.0), (80.0, 0.0, 0.02), (80.0, 0.02, 0.02), (60.0, 0.02, 0.0),
                                      (80.0, 0.0, -0.015), (60.0, -0.015, 0.0), (50.0, 0.0, 0.0)])
@@ -66,7 +66,7 @@ def test_generator_run_matches_stepper():
 
 
 def test_unstable_generator_rejected():
-    from services.assistance.design_model import LinearGenerator
+    from services.assistance.generator import LinearGenerator
 
     bad = LinearGenerator(A=np.array([[0.5]]), B=np.array([1.0]), C=np.ones((7, 1)), D=np.zeros(7), name="bad")
     with pytest.raises(InputError, match="unstable"):
@@ -114,7 +114,7 @@ def test_laws_registered_and_distinct(design, tmp_path):
     save_gains(design, g)
     res = {}
     for name in ("shared", "feedforward", "feedback", "rajamani"):
-        law = make_law(name, speed=18.0, alpha_ant=0.5, alpha_comp=0.5, gains=str(g), unknown_option=1)
+        law = make_law(name, speed=18.0, alpha_ant=0.5, alpha_comp=0.5, gains=str(g))
         r = simulate(Scenario(track=TRACK, speed=18.0, dt=0.01, assist=law, remnant_rms=0.2, seed=2))
         res[name] = r["assist_torque"]
         if name == "feedback":

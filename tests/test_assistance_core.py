@@ -108,7 +108,7 @@ def test_an_identified_model_message_becomes_the_law_generator_in_memory(prof, t
     content reference) with a gain synthesised for it; no temporary file is written."""
     import tempfile
 
-    from services.assistance.feedforward import default_model
+    from services.assistance.generator import default_model
     from services.identification.modelfile import from_message, model_ref, to_message
 
     model = default_model(speed=prof.speed, order=2, cache_dir=tmp_path / "cache")
@@ -128,7 +128,7 @@ def test_an_identified_model_message_becomes_the_law_generator_in_memory(prof, t
     K_new = core.pending[0][0]
     assert core.step(_state(5))[3:] == ("feedforward-core", 5) and spy.counts["model_swaps"] == 1
     assert not (K_new == core.ev.old[0]).all()         # a gain synthesised for the identified generator
-    from services.simulation.laws import make_law
+    from services.assistance.laws import make_law
 
     law = make_law("shared", **{**core._base_options(), "model": model_ref(from_message(msg))})
     assert law.generator.name == f"identified:{model_ref(model)}"

@@ -194,7 +194,7 @@ def test_online_swap_warm_starts_the_new_generator():
 # ---------------------------------------------------------------- processes
 @pytest.fixture
 def shared_law():
-    from services.simulation.laws import law_names
+    from services.laws import law_names
 
     return "shared" if "shared" in law_names() else "none"
 
@@ -500,7 +500,7 @@ def test_live_source_model_swap_from_identification(tmp_path):
     the bad model and the preview horizon clamped once (12.6 m needed, 10 m published)."""
 
     from schemas import ident_pb2
-    from services.assistance.feedforward import default_model
+    from services.assistance.generator import default_model
     from services.bus import keys
     from services.bus.liveliness import wait_matching
     from services.bus.typed import TypedPublisher

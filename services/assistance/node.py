@@ -6,7 +6,7 @@ Two sources of the road, chosen by the run profile key ``[run] assist_source`` (
 operator at start-up, in the log and the ready line):
 
 ``"track"`` (default; simulated rigs)
-    Every law of :mod:`services.simulation.laws` is affine in the vehicle-road state,
+    Every law of :mod:`services.laws` is affine in the vehicle-road state,
     ``command[k] = K @ x_vr[k] + g[k]``; the node precomputes ``(K, g)`` with ``law.affine(ctx)``
     for the run from the profile's track (the same context the in-process simulator builds), then
     on each ``vehicle/state`` of step ``k`` publishes ``assist/command`` (step ``k``). Exact for

@@ -26,7 +26,8 @@ import numpy as np
 from ..bus import keys
 from ..errors import InputError
 from ..lti import Limits
-from ..simulation.laws import LawContext, make_law
+from ..laws import LawContext
+from .laws import make_law
 
 KEEP = 8
 #: [s] curvature history kept in live mode to warm-start a swapped-in generator
@@ -160,6 +161,7 @@ class OnlineEvaluator:
             rest = [h for h in self.hist if h[0] > fed_to]
         if rest:
             ctrl.advance([h[1] for h in rest], [h[2] for h in rest] if ctrl.ref_preview != ctrl.preview else None)
+        ctrl.take_over(self.ctrl, max(int(steps), 1) * self.dt)   # references: value, slope, curvature matched
         self.old = self.ctrl
         self.ctrl = ctrl
         self.model_id, self.version = model_id, version
@@ -318,7 +320,7 @@ class AssistCore:
             if sha != settings.gains_sha256:
                 raise InputError(f"condition gains {settings.gains!r}: sha256 {sha[:12]} differs from the "
                                  f"session's {settings.gains_sha256[:12]} (another file on this host)")
-        return make_law(settings.law or self.prof.law, **opts)
+        return make_law(settings.law or self.prof.law, "condition law options", **opts)
 
     def _item(self, new_law, mid: str, ver: int, what: str, vehicle=None, driver=None) -> tuple:
         """What :meth:`step` swaps in: a warm-started controller (live) or ``(K, g, ff)`` (track)."""
@@ -515,7 +517,7 @@ class AssistCore:
             vp = prof.vehicle_params().replace(**{q.name: q.value for q in msg.vehicle})
             if msg.outputs:      # the model itself: the law's generator (and its gain synthesised for it)
                 opts = {**self._base_options(vp, dp), "model": model_ref(from_message(msg))}
-                new_law = make_law(prof.law, **opts)
+                new_law = make_law(prof.law, "ident/model law options", **opts)
             elif self.online:
                 new_law = copy.copy(self.law)   # same law: a fresh stepwise state
             else:

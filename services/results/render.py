@@ -349,6 +349,33 @@ def bench_machine(d: dict) -> str:
             f"{_load_text(b)}, {b['bench_wall_s']:.0f} s in all.")
 
 
+#: fault-injection figures of docs/safety.md: bench key -> (what it measures, unit)
+SAFETY_FIGURES = (
+    ("fault_assist_kill_fade_ms", "assistance SIGKILL -> torque 0 at the simulator", " ms"),
+    ("fault_assist_stop_fade_ms", "assistance SIGSTOP -> torque 0 at the simulator", " ms"),
+    ("fault_adapter_stop_torque_ms", "wheel adapter SIGSTOP at the cap -> device torque 0", " ms"),
+    ("fault_adapter_hup_torque_ms", "SIGHUP inside an effect upload -> device torque 0, effect erased", " ms"),
+    ("fault_assist_restart_fade_ms", "assistance SIGKILL before its restart -> torque 0", " ms"),
+    ("fault_assist_restart_resume_ms", "restarted assistance: first new command -> torque again", " ms"),
+    ("fault_assist_restart_ramp_ms", "restarted assistance: ramp from zero to the request", " ms"),
+    ("fault_sim_restart_resync_ms", "restarted simulator (seq back to 1) -> resynchronised", " ms"),
+    ("fault_sim_restart_resume_ms", "restarted simulator -> torque again", " ms"),
+    ("fault_false_rejections", "BAD_MESSAGE events in a clean 10 s real-time run", ""),
+    ("fault_recorder_kill_lost_ms", "recorder SIGKILL -> data lost before the kill", " ms"),
+    ("fault_torque_bounded", "torque within cap and slew in every kill/stop trial", ""),
+    ("fault_restart_torque_bounded", "torque within cap and slew in every restart trial", ""),
+    ("fault_adapter_ok", "adapter trials: bounded, zero while stopped, clean exit, effect erased", ""),
+)
+
+
+def safety_faults(d: dict) -> str:
+    b = d["bench_faults"]
+    rows = [[f"`{k}`", what, _b(b, k, ".1f" if unit else ".0f", unit)] for k, what, unit in SAFETY_FIGURES]
+    head = (f"Worst of the trials of `ecopilot bench --only bench_faults` (`docs/results/bench_faults.json`, "
+            f"{b['generated_utc'][:10]}, revision {b.get('revision')}{_load_text(b)}):\n\n")
+    return head + _table(["bench key", "what", "measured"], rows, align="---")
+
+
 def bench_table(d: dict) -> str:
     b = d["bench"]
     rt = d.get("bench_rt")
@@ -438,6 +465,51 @@ def _bench_goals(b: dict, rt: dict | None) -> dict[str, str]:
     return out
 
 
+def study_virtual(d: dict) -> str:
+    """The README's virtual study: the command sequence with its times, the ranking, personal vs one size."""
+    s = d["study"]
+    rep = s["report"]
+    out = [_table(["step", "wall [s]"], [[f"`{st['command'].split(' --')[0]}`", f(st["wall_s"], ".0f")]
+                                          for st in s["steps"]]), ""]
+    out.append(f"Load average (1, 5, 15 min) when it started: {', '.join(map(str, s.get('load_average_before') or []))} "
+               "on 2 cores." + (f" {s['load_note'][0].upper()}{s['load_note'][1:]}." if s.get("load_note") else ""))
+    rk = rep.get("ranking", {})
+    for key, label in (("dc_gain_lateral_offset", "identified DC gain curvature -> lateral offset"),
+                       ("dominant_pole_real", "identified dominant pole (real part)")):
+        if key in rk:
+            out.append(f"- {label} against the true {rk['parameter']} of the {len(rk['participants'])} participants: "
+                       f"Spearman rho = {rk[key]['spearman']:.3f} (p = {rk[key]['p']:.2g})")
+    rows = []
+    for e in rep.get("personal", []):
+        for kind in ("one_size", "personal"):
+            if kind in e:
+                v = e[kind]
+                rows.append([e["participant"], f(e["K_a"], ".2f"), kind.replace("_", " "), f(v["T_cont"], ".4f"),
+                             f(v["P_m"], ".3f"), f(v["P_c"], ".3f"), f(v["lateral_error_max_m"], ".3f"),
+                             f(v["lateral_error_mean_m"], ".3f"),
+                             ("yes" if e.get("personal_better") else "no") if kind == "personal" else ""])
+    if rows:
+        out += ["", _table(["participant", "true K_a", "design", "T_cont", "P_m", "P_c", "max \\|y_CG\\| [m]",
+                             "mean \\|y_CG\\| [m]", "personal better"], rows)]
+    return "\n".join(out) + "\n"
+
+
+def study_bench(d: dict) -> str:
+    b = d["study_bench"]
+    rows = [["catalogue index (`study_index_recordings_per_s`)", f(b.get("study_index_recordings_per_s"), ".2f")
+             + " recordings/s"],
+            ["batch identification, orders 2-3, `--jobs 1` (`study_identify_recordings_per_s_jobs1`)",
+             f(b.get("study_identify_recordings_per_s_jobs1"), ".3f") + " recordings/s"],
+            ["same, `--jobs 2` (`study_identify_recordings_per_s_jobs2`)",
+             f(b.get("study_identify_recordings_per_s_jobs2"), ".3f") + " recordings/s, "
+             + f(b.get("study_identify_jobs2_over_jobs1"), ".2f") + "x `--jobs 1` in the same run"],
+            ["report, no personal-design simulations (`study_report_wall_s`)", f(b.get("study_report_wall_s"), ".1f") + " s"]]
+    return (_table(["figure", "value"], rows) + f"\n\n`{b['command']}` ({b.get('study_index_recordings')} recordings "
+            f"of 30-40 s, {b['generated_utc'][:10]}, 2 shared cores; load average "
+            + (", ".join(map(str, b["load_average_before"])) + " at the start" if b.get("load_average_before")
+               else b.get("load_note", "not recorded")) + ").\n")
+
+
 #: block name -> (parts it reads, renderer)
 BLOCKS: dict[str, tuple[tuple[str, ...], Callable[[dict], str]]] = {
     "sim_driver_alone": (("simulate",), sim_driver_alone),
@@ -455,6 +527,9 @@ BLOCKS: dict[str, tuple[tuple[str, ...], Callable[[dict], str]]] = {
     "demo_summary": (("demo",), demo_summary),
     "bench_machine": (("bench",), bench_machine),
     "bench_table": (("bench",), bench_table),
+    "safety_faults": (("bench_faults",), safety_faults),
+    "study_virtual": (("study",), study_virtual),
+    "study_bench": (("study_bench",), study_bench),
 }
 
 

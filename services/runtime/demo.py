@@ -31,7 +31,7 @@ SERVICES = ["recorder", "metrics", "identification", "assistance", "driver", "ve
 def choose_law(wanted: str | None = None) -> tuple[str, str]:
     """(law name, note): ``wanted`` if registered, else the first of :data:`FALLBACK_LAWS` available."""
     from ..errors import InputError
-    from ..simulation.laws import law_names
+    from ..laws import law_names
 
     names = law_names()
     if wanted:
@@ -68,7 +68,7 @@ def run_demo(out: str | Path = "out/demo", *, duration: float | None = None, rea
     from ..bus.launcher import Launcher
     from ..bus.liveliness import declare_alive
     from ..errors import InputError
-    from ..metrics.commands import metrics_of
+    from ..metrics.recording import metrics_of
 
     if duration is not None and not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
         raise InputError(f"--duration must be > 0 s, got {duration!r}")
@@ -175,7 +175,8 @@ def _in_process_reference(run, got: dict | None) -> dict:
     lockstep run, the largest difference between the distributed run and its in-process twin."""
     import numpy as np
 
-    from ..simulation import NoAssist, simulate
+    from ..laws import NoAssist
+    from ..simulation import simulate
 
     sc = run.scenario()
     alone = simulate(dataclasses.replace(sc, assist=NoAssist())).indicators()
