@@ -126,6 +126,13 @@ class Rig:
         self.up = self.sim = None
 
     def __enter__(self):
+        try:
+            return self._start()
+        except BaseException:
+            self.__exit__(None, None, None)   # a failed start leaves no process behind
+            raise
+
+    def _start(self):
         self.up = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--profile", str(self.profile)],
                                    stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, cwd=REPO,
                                    env=_env(), start_new_session=True)

@@ -485,6 +485,8 @@ def test_a_killed_session_leaves_a_finished_file_and_next_resumes(rig):
                 raise
             time.sleep(0.1)
     assert n > 0
+    # (known defect: that recorder finishes its file but may not exit; the test does not leave it behind)
+    subprocess.run(["pkill", "-KILL", "-f", f"--path {first}"], check=False)
     p = subprocess.run(rig.session("--next", "--duration", "1"), capture_output=True, text=True, timeout=90, cwd=REPO,
                        env=_env(), stdin=subprocess.DEVNULL)
     assert p.returncode == 0, p.stdout + p.stderr
