@@ -257,7 +257,7 @@ def info(path: str | Path) -> dict:
         "start_ns": start, "end_ns": end, "duration_s": (end - start) / 1e9 if start is not None else 0.0,
         "topics": topics_out, "gaps_total": sum(v["gaps"] for v in topics_out.values()),
         "raw_channels": sorted(t for t in topics_out if t.endswith("/raw")),
-        "trial_markers": markers, "trials": _pair_trials(markers, end),
+        "trial_markers": markers, "trials": pair_trials(markers, end),
         "safety_events": {"count": len(events), "by_kind": _count(e["kind"] for e in events), "events": events},
         "drop_counters": drops, "metadata": meta_names, "attachments": att,
     }
@@ -286,8 +286,22 @@ def _count(items) -> dict[str, int]:
     return dict(sorted(out.items()))
 
 
-def _pair_trials(markers: list[dict], end_ns: int | None) -> list[dict]:
-    """START_TRIAL .. the next STOP_TRIAL (or the end of the file: ``stopped`` False)."""
+def pair_trials(markers: list[dict], end_ns: int | None) -> list[dict]:
+    """START_TRIAL .. the next STOP_TRIAL (or the end of the file: ``stopped`` False).
+
+    Parameters
+    ----------
+    markers : list of dict
+        ``session/control`` markers in file order (``command``, ``trial``, ``participant``,
+        ``condition``, ``log_time_ns``).
+    end_ns : int or None
+        Log time of the file's last message [Unix ns] (the end of a trial never stopped).
+
+    Returns
+    -------
+    list of dict
+        ``{trial, participant, condition, start_ns, end_ns, stopped, duration_s}`` per trial.
+    """
     trials: list[dict] = []
     cur = None
     for mk in markers:

@@ -144,7 +144,7 @@ def summarize(path: Path) -> tuple[dict, Any]:
     from schemas import health_pb2, metrics_pb2, safety_pb2, session_pb2
 
     from ..recorder import reader
-    from ..recorder.tools import DROP_FIELD, info
+    from ..recorder.tools import DROP_FIELD, info, pair_trials
 
     p = reader.check_recording(path)
     meta = reader.metadata(p)
@@ -179,21 +179,7 @@ def summarize(path: Path) -> tuple[dict, Any]:
         elif isinstance(m, (health_pb2.ServiceHealth, metrics_pb2.LatencyStats)):
             drops[r.topic] = {fd.name: int(getattr(m, fd.name)) for fd in m.DESCRIPTOR.fields
                               if DROP_FIELD.search(fd.name)}
-    trials, cur = [], None
-    for mk in markers:   # START_TRIAL .. the next STOP_TRIAL (or the end of the file), as rec info pairs them
-        if mk["command"] == "START_TRIAL":
-            if cur is not None:
-                trials.append(cur)
-            cur = {"trial": mk["trial"], "participant": mk["participant"], "condition": mk["condition"],
-                   "start_ns": mk["log_time_ns"], "end_ns": end, "stopped": False}
-        elif mk["command"] == "STOP_TRIAL" and cur is not None:
-            cur.update(end_ns=mk["log_time_ns"], stopped=True)
-            trials.append(cur)
-            cur = None
-    if cur is not None:
-        trials.append(cur)
-    for t in trials:
-        t["duration_s"] = (t["end_ns"] - t["start_ns"]) / 1e9 if t["end_ns"] is not None else None
+    trials = pair_trials(markers, end)   # as rec info pairs them
     rep = {"messages": int(st.message_count) if st else 0, "start_ns": start, "end_ns": end,
            "duration_s": (end - start) / 1e9 if start is not None else 0.0, "gaps_total": int(rec["gaps"]),
            "safety_events": {"count": sum(kinds.values()), "by_kind": kinds}, "drop_counters": drops,
