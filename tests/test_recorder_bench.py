@@ -37,7 +37,8 @@ def test_read_back_counts_a_missing_message(tmp_path):
     w.close()
     rb = read_back(path, key, end_key, 6)
     assert rb["distinct"] == 5 and rb["decoded"] == 7 and rb["end_marker"] == 0
-    assert rb["counts"][key] == 7 and rb["total"] == 7
+    # the two sequence gaps (4; 7-10) are stated in the file: one marker each on recorder/gap
+    assert rb["counts"][key] == 7 and rb["counts"]["ecopilot/rb/recorder/gap"] == 2 and rb["total"] == 9
     assert abs(rb["log_span_s"] - 10e-6) < 1e-12
 
     path2 = tmp_path / "y.mcap"
