@@ -18,7 +18,7 @@ from services.bus import keys
 from services.bus.config import check_endpoint, config_dict, open_session, peer_config
 from services.bus.launcher import Launcher
 from services.bus.liveliness import AliveMonitor, BusTimeout, declare_alive, wait_for_services, wait_matching
-from services.bus.profile import load_profile, parse_profile
+from services.runtime.profile import load_launch_profile as load_profile, parse_profile
 from services.bus.router import spawn_router
 from services.bus.typed import TypedPublisher, TypedSubscriber, count_gap, decode, DecodeFailure, non_finite_fields
 from services.errors import InputError

@@ -116,7 +116,7 @@ def test_lab_profile_is_valid():
     from services.adapters.node import load_tables
     from services.adapters.safety import SafetyConfig
     from services.adapters.wheel import WheelCalibration
-    from services.bus.profile import load_profile
+    from services.runtime.profile import load_launch_profile as load_profile
 
     prof = load_profile(REPO / "deploy" / "lab.toml")
     assert "udp-adapter" in [s.name for s in prof.services]

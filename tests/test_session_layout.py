@@ -59,6 +59,6 @@ def test_operator_layout_panels_and_paths_are_real():
               "ecopilot/lab/safety/event.kind", "ecopilot/lab/session/control"}
     assert needed <= set(paths), needed - set(paths)
     # the layout's rig is the lab profile's
-    from services.bus.profile import load_profile
+    from services.runtime.profile import load_launch_profile as load_profile
 
     assert load_profile(REPO / "deploy" / "lab.toml").rig == "lab"

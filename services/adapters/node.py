@@ -206,7 +206,7 @@ class AdapterNode:
         from services.bus import keys
         from services.bus.config import open_session
         from services.bus.liveliness import AliveMonitor, declare_alive
-        from services.bus.runtime import HealthReporter
+        from services.runtime.service import HealthReporter
         from services.bus.typed import TypedPublisher, TypedSubscriber
 
         self.session = s = open_session(router, lease_ms=SESSION_LEASE_MS)
@@ -435,7 +435,7 @@ def main(argv: list[str] | None = None) -> int:
 def run(args: argparse.Namespace) -> int:
     """Run the adapter until SIGTERM/SIGINT (or the end of a replay); leaves with ``os._exit``."""
     logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
-    from services.bus import runtime
+    from services.runtime import service as runtime
 
     sys.setswitchinterval(1e-4)
     stop = runtime.stop_event()

@@ -132,6 +132,7 @@ def _stop(proc: subprocess.Popen | None) -> None:
 def recorder_kill_trial(workdir: Path, rng: random.Random, rate: float = 1000.0) -> dict:
     """One SIGKILL of the recorder at a random moment; returns the loss figures."""
     from ..bus.router import spawn_router
+    from ..runtime.harness import service_command
     from ..recorder.reader import iter_messages
     from ..recorder.recover import recover
 
@@ -140,9 +141,8 @@ def recorder_kill_trial(workdir: Path, rng: random.Random, rate: float = 1000.0)
     router = spawn_router(rig=rig)
     rec = pub = None
     try:
-        rec = subprocess.Popen([sys.executable, "-m", "services.recorder.node", "--rig", rig, "--router",
-                                router.endpoint, "--path", str(raw)], stdout=subprocess.PIPE, text=True,
-                               cwd=REPO, env=_env())
+        rec = subprocess.Popen(service_command("recorder", rig, router.endpoint, "--path", str(raw)),
+                               stdout=subprocess.PIPE, text=True, cwd=REPO, env=_env())
         _readline(rec, "ecopilot-recorder ready")
         pub = subprocess.Popen([sys.executable, "-c", PUBLISHER, rig, router.endpoint, str(rate), str(log)],
                                stdout=subprocess.PIPE, text=True, cwd=REPO, env=_env())

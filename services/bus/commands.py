@@ -7,7 +7,7 @@ import argparse
 
 def _up(args: argparse.Namespace) -> int:
     from .launcher import up
-    from .profile import load_profile
+    from ..runtime.profile import load_launch_profile as load_profile
 
     profile = load_profile(args.profile)
     if args.log_dir:

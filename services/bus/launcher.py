@@ -28,7 +28,7 @@ from schemas import safety_pb2
 from services.errors import EcopilotError
 
 from . import keys
-from .profile import Profile, ServiceSpec, expand, placeholder_values
+from ..runtime.profile import Profile, ServiceSpec, expand, placeholder_values
 from .router import parse_ready_line
 
 log = logging.getLogger("ecopilot.launcher")
@@ -89,7 +89,7 @@ class Launcher:
 
     Typical use::
 
-        la = Launcher(load_profile("deploy/sim.toml"))
+        la = Launcher(load_launch_profile("deploy/sim.toml"))
         la.start()            # router ready, services spawned
         la.wait_ready()       # every alive=true service has its liveliness token
         ...                   # la.supervise_once() periodically, or la.run(stop_event)

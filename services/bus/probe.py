@@ -24,7 +24,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lease-ms", type=int, default=1000, help="transport lease [ms]")
     args = p.parse_args(argv)
 
-    from . import runtime
+    from ..runtime import service as runtime
     from .config import open_session
     from .liveliness import declare_alive
 

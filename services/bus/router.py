@@ -43,7 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from . import runtime
+    from ..runtime import service as runtime
     from .config import open_session, router_config, router_locators, to_zenoh
     from .liveliness import declare_alive
 

@@ -58,7 +58,8 @@ def publisher_main(argv: list[str] | None = None) -> int:
     p.add_argument("--timeout", type=float, default=30.0, help="wait for the recorder to match [s]")
     args = p.parse_args(argv)
     from schemas import session_pb2, vehicle_pb2
-    from services.bus import keys, runtime
+    from services.bus import keys
+    from services.runtime import service as runtime
     from services.bus.config import open_session
     from services.bus.liveliness import wait_matching
     from services.bus.typed import TypedPublisher
@@ -184,6 +185,7 @@ def bench_recorder(quick: bool = False, count: int | None = None, quiet_s: float
     """Recorder and MCAP read figures (see the module doc). ``count`` overrides the message count."""
     from services.bus import keys
     from services.bus.router import spawn_router
+    from services.runtime.harness import service_command
 
     n = int(count or (QUICK_COUNT if quick else FULL_COUNT))
     rig = f"bench{os.getpid()}"
@@ -197,8 +199,8 @@ def bench_recorder(quick: bool = False, count: int | None = None, quiet_s: float
     try:
         router = spawn_router(lease_ms=1000)
         with open(tmp / "recorder.err", "w") as rec_err:
-            rec = subprocess.Popen([py, "-m", "services.recorder.node", "--rig", rig, "--router", router.endpoint,
-                                    "--path", str(path), "--participant", "bench", "--condition", "bench"],
+            rec = subprocess.Popen(service_command("recorder", rig, router.endpoint, "--path", str(path),
+                                                   "--participant", "bench", "--condition", "bench"),
                                    stdout=subprocess.PIPE, stderr=rec_err, text=True, env=env)
         rec_lines = _Lines(rec)
         rec_lines.wait("ecopilot-recorder ready", 30, rec, "recorder")

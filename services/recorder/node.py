@@ -59,10 +59,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from services import __version__
-    from services.bus import keys, runtime
-    from services.bus.config import open_session
-    from services.bus.liveliness import declare_alive
+    from services.bus import keys
     from services.errors import EcopilotError, InputError
+    from services.runtime import service as runtime
+    from services.runtime.profile import RunProfile
 
     from .writer import RecordingWriter, recording_path
 
@@ -88,7 +88,8 @@ def main(argv: list[str] | None = None) -> int:
         writer.flush()
         if not args.router and not args.config:
             raise InputError("--router: missing; give --router tcp/<host>:<port> or --config FILE")
-        session = open_session(args.router, lease_ms=args.lease_ms, config_file=args.config)
+        svc = runtime.Service("recorder", args, RunProfile(rig=args.rig))
+        session = svc.session
     except EcopilotError as exc:
         print(f"recorder: error: {exc}", file=sys.stderr, flush=True)
         runtime.leave(2)
@@ -139,8 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     session_key = keys.session_control(args.rig)
     sub = session.declare_subscriber(keys.all_topics(args.rig), on_sample)
     qable = session.declare_queryable(keys.received(args.rig, args.name), on_query)
-    token = declare_alive(session, args.rig, args.name)
-    print(f"ecopilot-recorder ready path={path}", flush=True)
+    svc.ready(line=f"ecopilot-recorder ready path={path}")
 
     period = args.flush_ms / 1000.0
     written = 0
@@ -181,7 +181,9 @@ def main(argv: list[str] | None = None) -> int:
         next_t += period
         if next_t < time.monotonic():  # fell behind: do not try to catch up with a burst
             next_t = time.monotonic() + period
-        written += drain()
+        n = drain()
+        written += n
+        svc.count("written", n)
 
     sub.undeclare()
     written += drain()
@@ -189,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
     stats = writer.close({"stopped_by": "signal"})
     print(f"ecopilot-recorder finished path={path} messages={stats.messages} raw={stats.raw} "
           f"wrong_type={stats.wrong_type} gaps={stats.gaps}", flush=True)
-    runtime.leave(0, token, session)
+    svc.leave(0)
     return 0  # not reached
 
 

@@ -94,8 +94,7 @@ def run_demo(out: str | Path = "out/demo", *, duration: float | None = None, rea
 
     now = datetime.datetime.now()
     rec = recording_path(out / "recordings", "demo", law_name, 1, now.date(), time_of_day=now.time())
-    rec_args = ["--path", str(rec), "--participant", "demo", "--condition", law_name, "--trial", "1",
-                "--attach", str(out / "run.toml")]
+    rec_args = ["--path", str(rec), "--participant", "demo", "--condition", law_name, "--trial", "1"]
     ident_args = {"identification": ["--models", str(out / "models")]}
     ident_args.update(extra_args or {})
     # observers at nice 19 (REFERENCE section 7: the loop keeps its cores, observers catch up)

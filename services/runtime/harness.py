@@ -1,8 +1,10 @@
 """Start a distributed run through the infra launcher (:mod:`services.bus.launcher`).
 
-:func:`launch_profile` writes the run profile (``run.toml``) and builds a launcher profile
-whose services are the node modules of this platform, an embedded router on a free
-loopback port (``tcp/127.0.0.1:0``), one log per service in ``<out>/logs``.
+:func:`launcher_profile` writes the run profile (``run.toml``) and builds the launcher profile
+from the process graph of ``deploy/sim.toml`` (the one place it is written): the services asked
+for, in the file's order, with overrides for a run in a test, the demo or a benchmark (an
+embedded router on a free loopback port ``tcp/127.0.0.1:0``, one log per service in
+``<out>/logs``, restart policy, niceness, extra arguments).
 :class:`Collector` listens to the loop topics from its own session and keeps every sample
 by step (for tests, the demo and the benchmarks).
 """
@@ -18,42 +20,46 @@ from schemas import assist_pb2, driver_pb2, metrics_pb2, safety_pb2, vehicle_pb2
 from ..bus import keys
 from .profile import RunProfile
 
-#: node modules by service name (started as ``python -m <module>``)
-MODULES = {
-    "vehicle": "services.vehicle.node",
-    "driver": "services.driver.node",
-    "assistance": "services.assistance.node",
-    "metrics": "services.metrics.node",
-    "identification": "services.identification.node",
-    "recorder": "services.recorder.node",
-}
-#: start order (the launcher stops in reverse order: the recorder last)
-ORDER = ("recorder", "metrics", "identification", "assistance", "driver", "vehicle")
+#: the profile whose [[service]] tables are the process graph the harness starts
+SIM_PROFILE = Path(__file__).resolve().parents[2] / "deploy" / "sim.toml"
+#: observers (niced with ``nice_observers``)
+OBSERVERS = ("recorder", "metrics", "identification")
 
 
 def launcher_profile(run: RunProfile, out: Path, services: list[str], *, recorder_args: list[str] | None = None,
                      restart: str = "on-failure", max_restarts: int = 3, ready_timeout: float = 60.0,
-                     nice_observers: int = 0, extra_args: dict[str, list[str]] | None = None):
-    """The :class:`services.bus.profile.Profile` that starts ``services`` for ``run``."""
-    from ..bus.profile import parse_profile
+                     nice_observers: int = 0, extra_args: dict[str, list[str]] | None = None,
+                     base: str | Path = SIM_PROFILE):
+    """The :class:`services.runtime.profile.Profile` that starts ``services`` of ``base`` for ``run``.
+
+    Each service's command is the one in ``base`` with ``{profile}`` bound to ``<out>/run.toml``
+    (``run`` as a ``[run]`` table), then ``recorder_args`` (recorder) or ``extra_args[name]``
+    appended (the nodes' parsers keep the last value of an option).
+    """
+    from ..errors import InputError
+    from ..tomlio import read_toml
+    from .profile import load_launch_profile, parse_profile
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     run_file = out / "run.toml"
     run_file.write_text(run.to_toml())
+    graph = {s.name: s for s in load_launch_profile(base).services}
+    unknown = [s for s in services if s not in graph]
+    if unknown:
+        raise InputError(f"{base}: no [[service]] named {', '.join(map(repr, unknown))}; "
+                         f"known: {', '.join(graph)}")
+    extra = dict(extra_args or {})
+    if recorder_args:
+        extra["recorder"] = list(recorder_args) + extra.get("recorder", [])
     specs = []
-    for name in [s for s in ORDER if s in services]:
-        cmd = ["{python}", "-m", MODULES[name], "--rig", "{rig}", "--router", "{router}"]
-        if name == "recorder":
-            cmd += list(recorder_args or [])
-        else:
-            cmd += ["--profile", str(run_file)]
-        cmd += list((extra_args or {}).get(name, []))
-        spec = {"name": name, "command": cmd, "restart": restart, "max_restarts": max_restarts,
-                "restart_delay": 0.1}
-        if nice_observers and name in ("recorder", "metrics", "identification"):
-            spec["nice"] = int(nice_observers)
-        specs.append(spec)
+    for name, spec in graph.items():
+        if name not in services:
+            continue
+        cmd = [a.replace("{profile}", str(run_file)) for a in spec.command] + list(extra.get(name, []))
+        specs.append({"name": name, "command": cmd, "restart": restart, "max_restarts": max_restarts,
+                      "restart_delay": 0.1, "env": dict(spec.env),
+                      "nice": int(nice_observers) if name in OBSERVERS else spec.nice})
     data = {
         "profile": {"name": "run", "rig": run.rig, "log_dir": str(out / "logs"), "ready_timeout": ready_timeout,
                     "stop_timeout": 10.0},
@@ -61,6 +67,21 @@ def launcher_profile(run: RunProfile, out: Path, services: list[str], *, recorde
         "service": specs,
     }
     return parse_profile(data, str(out / "launch.toml"))
+
+
+def service_command(name: str, rig: str, router: str, *extra: str, base: str | Path = SIM_PROFILE) -> list[str]:
+    """The command of service ``name`` of ``base`` (placeholders bound, ``extra`` appended), for code
+    that starts one process outside the launcher (benchmarks, fault injection): the command line
+    stays in the profile. ``{profile}`` is ``base`` itself."""
+    from ..errors import InputError
+    from .profile import load_launch_profile, placeholder_values, expand
+
+    prof = load_launch_profile(base)
+    spec = next((s for s in prof.services if s.name == name), None)
+    if spec is None:
+        raise InputError(f"{base}: no [[service]] named {name!r}; known: {', '.join(s.name for s in prof.services)}")
+    values = placeholder_values(prof, router, name) | {"rig": rig}
+    return expand(spec.command, values, f"{base} [[service]] {name} command") + list(extra)
 
 
 class Collector:

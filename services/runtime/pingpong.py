@@ -135,7 +135,7 @@ def summarize(rtt_ms: np.ndarray, lost: int, count: int) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from ..bus import runtime
+    from . import service as runtime
     from ..bus.config import open_session
     from ..bus.liveliness import declare_alive
 

@@ -1,12 +1,20 @@
-"""Scaffolding every service node shares: arguments, session, liveliness, health, counters, leaving.
+"""The one node scaffold: arguments, session, stop signals, liveliness, health, ready line, leaving.
+
+Every process of the platform (the nodes, the recorder, the adapters, the live view, the router)
+stops through :func:`stop_event` (SIGTERM/SIGINT set an event; with a zenoh session open, SIGINT
+may not stop a process and ``sys.exit()`` can hang, REFERENCE.md section 7), reports through
+:class:`HealthReporter` and leaves through :func:`leave` (bounded close, then ``os._exit``).
 
 A node calls :func:`start` with its name and ``argv``; it gets a :class:`Service` with the
 session open on the router, the profile loaded and the stop event installed. It declares
 its subscribers and publishers through :meth:`Service.sub` / :meth:`Service.pub` (so the
 health report counts them), then calls :meth:`Service.ready` (liveliness token
 ``ecopilot/<rig>/alive/<service>``, health READY, a ``ecopilot-<service> ready`` line on
-stdout), waits on :attr:`Service.stop`, and leaves with :meth:`Service.leave`
-(``os._exit`` after cleanup, REFERENCE section 7).
+stdout), waits on :attr:`Service.stop`, and leaves with :meth:`Service.leave`.
+The recorder (its own command line) constructs a :class:`Service` directly; the adapters (a
+liveliness token that follows the control loop's heartbeat, health published by the loop, a
+1 s lease) and the router (a router session) use its parts: :func:`stop_event`,
+:class:`HealthReporter`, :func:`leave`.
 """
 
 from __future__ import annotations
@@ -14,12 +22,90 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import signal
 import sys
 import threading
+import time
 from typing import Any, Callable
 
 from ..errors import EcopilotError, InputError
 from .profile import RunProfile, load_profile
+
+_STOP = threading.Event()
+
+#: Longest a process spends closing its zenoh objects on the way out [s].
+LEAVE_TIMEOUT_S = 3.0
+
+
+def stop_event() -> threading.Event:
+    """Install SIGTERM/SIGINT handlers (main thread only) that set and return the stop event."""
+
+    def handler(signum, frame) -> None:  # noqa: ARG001
+        _STOP.set()
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+    return _STOP
+
+
+def leave(code: int = 0, *closables) -> None:
+    """Close ``closables`` (sessions, tokens; errors ignored), flush stdio, ``os._exit(code)``.
+
+    Closing a zenoh session can hang (REFERENCE section 7); a timer leaves with the same code
+    after :data:`LEAVE_TIMEOUT_S`, so a stop never needs the supervisor's SIGKILL.
+    """
+    timer = threading.Timer(LEAVE_TIMEOUT_S, os._exit, args=(code,))
+    timer.daemon = True
+    timer.start()
+    for c in closables:
+        try:
+            c.close() if hasattr(c, "close") else c.undeclare()
+        except Exception:
+            pass
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
+class HealthReporter:
+    """Publishes ``ServiceHealth`` on ``ecopilot/<rig>/health/<service>`` from a thread every
+    ``period`` seconds; the node updates the counters in :attr:`msg` as it runs."""
+
+    def __init__(self, session, rig: str, service: str, period: float = 1.0) -> None:
+        from schemas import health_pb2
+
+        from ..bus import keys
+        from ..bus.typed import TypedPublisher
+
+        self.pub = TypedPublisher(session, keys.health(rig, service), health_pb2.ServiceHealth, sender=service)
+        self.msg = health_pb2.ServiceHealth(service=service, pid=os.getpid(),
+                                            state=health_pb2.ServiceHealth.STARTING)
+        self.period = period
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"health-{service}", daemon=True)
+
+    def start(self, state: int | None = None) -> "HealthReporter":
+        self.msg.state = self.msg.READY if state is None else state
+        self._thread.start()
+        return self
+
+    def publish(self) -> None:
+        self.pub.put(self.msg)
+
+    def _run(self) -> None:
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            try:
+                self.publish()
+            except Exception:
+                pass
+            next_t += self.period
+            self._stop.wait(max(0.0, next_t - time.monotonic()))
+
+    def stop(self) -> None:
+        self._stop.set()
+
 
 READY_SUFFIX = "ready"
 
@@ -39,10 +125,14 @@ def build_parser(name: str, description: str) -> argparse.ArgumentParser:
 
 
 class Service:
-    """A running node (see module doc)."""
+    """A running node (see module doc).
+
+    ``args`` needs ``name``, ``rig``, ``router`` (one endpoint or a list) and ``lease_ms``; an
+    optional ``config`` is a zenoh json5 file (the recorder's ``--config``). Nodes with their own
+    command line (the recorder) build ``args`` themselves and construct a Service directly.
+    """
 
     def __init__(self, name: str, args: argparse.Namespace, profile: RunProfile) -> None:
-        from ..bus import runtime
         from ..bus.config import open_session
 
         self.name = args.name or name
@@ -54,8 +144,8 @@ class Service:
         check_chunk("rig", self.rig)
         check_chunk("name", self.name)
         self.log = logging.getLogger(f"ecopilot.{self.name}")
-        self.stop = runtime.stop_event()
-        self.session = open_session(args.router, lease_ms=args.lease_ms)
+        self.stop = stop_event()
+        self.session = open_session(args.router, lease_ms=args.lease_ms, config_file=getattr(args, "config", None))
         self.subs: list[Any] = []
         self.pubs: list[Any] = []
         self.extra: dict[str, int] = {}     # node-specific counters (logged at exit)
@@ -95,10 +185,11 @@ class Service:
         t.update(self.extra)
         return t
 
-    def ready(self, detail: str = "") -> None:
-        """Declare the liveliness token, start the health heartbeat, print the ready line."""
+    def ready(self, detail: str = "", *, line: str | None = None) -> None:
+        """Declare the liveliness token, start the health heartbeat, print the ready line
+        (``ecopilot-<name> ready rig=.. pid=.. sched=.. <detail>``, or ``line`` if given: a node
+        whose ready line tools parse, e.g. the recorder's ``ecopilot-recorder ready path=<file>``)."""
         from ..bus.liveliness import declare_alive
-        from ..bus.runtime import HealthReporter
 
         rep = HealthReporter(self.session, self.rig, self.name)
         base_publish = rep.publish
@@ -115,17 +206,16 @@ class Service:
         rep.publish = publish  # type: ignore[method-assign]
         self.health = rep.start()
         self.token = declare_alive(self.session, self.rig, self.name)
-        print(f"ecopilot-{self.name} {READY_SUFFIX} rig={self.rig} pid={os.getpid()} sched={self.sched} {detail}".rstrip(),
-              flush=True)
+        if line is None:
+            line = f"ecopilot-{self.name} {READY_SUFFIX} rig={self.rig} pid={os.getpid()} sched={self.sched} {detail}"
+        print(line.rstrip(), flush=True)
 
     def leave(self, code: int = 0) -> None:
         """Log the counters, close the token and session, ``os._exit(code)``."""
-        from ..bus import runtime
-
         self.log.info("exit counters %s", self.totals())
         if self.health is not None:
             self.health.stop()
-        runtime.leave(code, *([self.token] if self.token is not None else []), self.session)
+        leave(code, *([self.token] if self.token is not None else []), self.session)
 
 
 def start(name: str, argv: list[str] | None, description: str,

@@ -94,7 +94,7 @@ def _plan(args: argparse.Namespace) -> int:
 
 
 def _load_profile_tables(path: str) -> tuple[Any, dict[str, Any]]:
-    from services.bus.profile import load_profile
+    from services.runtime.profile import load_launch_profile as load_profile
 
     prof = load_profile(path)
     data = read_toml(path, "profile")   # load_profile validated it already
