@@ -17,7 +17,7 @@ from .errors import EcopilotError
 #: Help order of the rooms that offer commands; a room not named here is still found
 #: (any ``services/<room>/commands.py``) and listed after these, alphabetically.
 HELP_ORDER = (
-    "simulation", "identification", "assistance", "bus", "recorder", "metrics",
+    "simulation", "identification", "assistance", "recorder", "metrics",
     "adapters", "labsim", "session", "runtime", "liveview", "tuning", "bench", "results",
 )
 

@@ -102,7 +102,7 @@ def _stop(p):
 
 @pytest.mark.slow
 def test_assistance_kill_fades_torque_within_100ms(tmp_path):
-    from services.bus.router import spawn_router
+    from services.runtime.router import spawn_router
 
     router = spawn_router(rig=RIG, lease_ms=1000)
     ep = router.endpoint
@@ -158,7 +158,7 @@ def test_estop_command_latency_topic_and_events(tmp_path):
     from services.bus import keys
     from services.bus.config import open_session
     from services.bus.liveliness import wait_for_services, wait_matching
-    from services.bus.router import spawn_router
+    from services.runtime.router import spawn_router
     from services.bus.typed import TypedPublisher, TypedSubscriber
 
     router = spawn_router(rig=RIG, lease_ms=1000)
@@ -254,7 +254,7 @@ def test_estop_command_latency_topic_and_events(tmp_path):
 @pytest.mark.slow
 def test_wheel_adapter_node_applies_torque_and_zeroes_on_sigterm(tmp_path):
     """fake-wheel source: the FF level follows the assistance; SIGTERM leaves a zero level, effect erased."""
-    from services.bus.router import spawn_router
+    from services.runtime.router import spawn_router
     from services.adapters.wheel import WheelCalibration
 
     router = spawn_router(rig=RIG, lease_ms=1000)

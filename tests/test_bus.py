@@ -16,10 +16,10 @@ import pytest
 from schemas import driver_pb2, safety_pb2, vehicle_pb2
 from services.bus import keys
 from services.bus.config import check_endpoint, config_dict, open_session, peer_config
-from services.bus.launcher import Launcher
+from services.runtime.launcher import Launcher
 from services.bus.liveliness import AliveMonitor, BusTimeout, declare_alive, wait_for_services, wait_matching
 from services.runtime.profile import load_launch_profile as load_profile, parse_profile
-from services.bus.router import spawn_router
+from services.runtime.router import spawn_router
 from services.bus.typed import TypedPublisher, TypedSubscriber, count_gap, decode, DecodeFailure, non_finite_fields
 from services.errors import InputError
 
@@ -169,7 +169,7 @@ def test_wait_matching_times_out_without_subscriber(two_sessions):
 
 # ---------------------------------------------------------------- liveliness with real processes
 def _probe(router_endpoint: str, name: str, *extra: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "services.bus.probe", "--rig", RIG, "--router",
+    return subprocess.Popen([sys.executable, "-m", "services.runtime.probe", "--rig", RIG, "--router",
                              router_endpoint, "--name", name, *extra],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
 
@@ -252,12 +252,12 @@ def test_deploy_json5_files_parse_and_local_router_config_runs():
     for f in files:
         zenoh.Config.from_file(str(f))  # zenoh's own parser and validation
     # the one-machine router file, with the port overridden by a free one
-    proc = subprocess.Popen([sys.executable, "-m", "services.bus.router", "--config",
+    proc = subprocess.Popen([sys.executable, "-m", "services.runtime.router", "--config",
                              str(REPO / "deploy" / "zenoh-local.json5"), "--listen", "tcp/127.0.0.1:0",
                              "--rig", RIG + "c"], stdout=subprocess.PIPE, text=True)
     try:
         line = proc.stdout.readline()
-        from services.bus.router import parse_ready_line
+        from services.runtime.router import parse_ready_line
 
         zid, locs = parse_ready_line(line)
         assert locs and locs[0].startswith("tcp/127.0.0.1:") and not locs[0].endswith(":7447")
@@ -289,7 +289,7 @@ lease_ms = 1000
     return p
 
 
-_PROBE = '["{python}", "-m", "services.bus.probe", "--rig", "{rig}", "--router", "{router}", "--name", "{name}"]'
+_PROBE = '["{python}", "-m", "services.runtime.probe", "--rig", "{rig}", "--router", "{router}", "--name", "{name}"]'
 
 
 def test_profile_validation_names_the_field():
@@ -330,7 +330,7 @@ restart = "no"
 
 [[service]]
 name = "p3"
-command = ["{{python}}", "-m", "services.bus.probe", "--rig", "{{rig}}", "--router", "{{router}}", "--name", "{{name}}", "--exit-after", "0.5", "--exit-code", "3"]
+command = ["{{python}}", "-m", "services.runtime.probe", "--rig", "{{rig}}", "--router", "{{router}}", "--name", "{{name}}", "--exit-after", "0.5", "--exit-code", "3"]
 restart = "on-failure"
 max_restarts = 1
 restart_delay = 0.0

@@ -102,7 +102,7 @@ class Rig:
     """Router, adapter node and a bus observer in this process (vehicle/state steps, adapter health)."""
 
     def __init__(self, rig: str) -> None:
-        from services.bus.router import spawn_router
+        from services.runtime.router import spawn_router
 
         self.rig = rig
         self.router = spawn_router(rig=rig, lease_ms=1000)

@@ -28,7 +28,7 @@ from schemas import assist_pb2, health_pb2, metrics_pb2, vehicle_pb2
 from services.bus import keys
 from services.bus.config import open_session
 from services.bus.liveliness import AliveMonitor, wait_matching
-from services.bus.router import spawn_router
+from services.runtime.router import spawn_router
 from services.bus.typed import TypedPublisher
 from services.liveview.wsclient import FoxgloveWSClient, MessageData
 

@@ -335,7 +335,7 @@ def test_file_of_a_running_recorder_is_refused_then_read_once_finished(tmp_path,
     from services.bus import keys
     from services.bus.config import open_session
     from services.bus.liveliness import wait_for_services, wait_matching
-    from services.bus.router import spawn_router
+    from services.runtime.router import spawn_router
     from services.bus.typed import TypedPublisher
 
     rig = f"rt{os.getpid()}"

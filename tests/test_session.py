@@ -131,7 +131,7 @@ def test_session_records_trial_with_metadata_and_shows_indicators(tmp_path):
     from services.bus import keys
     from services.bus.config import open_session
     from services.bus.liveliness import declare_alive
-    from services.bus.router import spawn_router
+    from services.runtime.router import spawn_router
     from services.bus.typed import TypedPublisher, TypedSubscriber
     from services.recorder.reader import iter_messages, metadata
 

@@ -109,7 +109,7 @@ def lab_profile(tmp_path: Path, endpoint: str) -> Path:
 
 @pytest.mark.slow
 def test_manual_trial_is_exactly_zero_at_the_simulator_and_shared_is_not(tmp_path):
-    from services.bus.router import spawn_router
+    from services.runtime.router import spawn_router
     from services.recorder.reader import iter_messages
 
     router = spawn_router(rig=RIG, lease_ms=1000)

@@ -197,7 +197,7 @@ class FakeRig:
         from services.bus import keys
         from services.bus.config import open_session
         from services.bus.liveliness import declare_alive
-        from services.bus.router import spawn_router
+        from services.runtime.router import spawn_router
         from services.bus.typed import TypedPublisher, TypedSubscriber
 
         self.rig = rig

@@ -31,7 +31,7 @@ from schemas import assist_pb2, driver_pb2, metrics_pb2, session_pb2, vehicle_pb
 from services.bus import keys
 from services.bus.config import open_session
 from services.bus.liveliness import wait_for_services, wait_matching
-from services.bus.router import spawn_router
+from services.runtime.router import spawn_router
 from services.bus.typed import (TypedPublisher, TypedSubscriber, class_of_encoding, decode, encoding_name,
                                 type_name_of_encoding)
 from services.recorder.writer import RecordingWriter

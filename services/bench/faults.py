@@ -131,7 +131,7 @@ def _stop(proc: subprocess.Popen | None) -> None:
 
 def recorder_kill_trial(workdir: Path, rng: random.Random, rate: float = 1000.0) -> dict:
     """One SIGKILL of the recorder at a random moment; returns the loss figures."""
-    from ..bus.router import spawn_router
+    from ..runtime.router import spawn_router
     from ..runtime.harness import service_command
     from ..recorder.reader import iter_messages
     from ..recorder.recover import recover
@@ -176,7 +176,7 @@ def recorder_kill_trial(workdir: Path, rng: random.Random, rate: float = 1000.0)
 
 def assist_fault_trial(sig: int, torque: float = 2.0, timeout: float = 20.0) -> dict:
     """Start adapter + simulator + assistance, inject ``sig`` into the assistance, measure the fade."""
-    from ..bus.router import spawn_router
+    from ..runtime.router import spawn_router
 
     rig = f"assistfault{os.getpid()}{int(time.time() * 1e3) % 100000}"
     router = spawn_router(rig=rig, lease_ms=1000)
@@ -383,7 +383,7 @@ def assist_restart_trial(torque: float = 2.0, timeout: float = 30.0) -> dict:
     (``ramp_ms``: the ramp from zero at the ISO rise rate, longer when the loaded machine makes
     the watchdogs cut meanwhile), and the largest rise per received sample (a ramp, not a step)."""
     from ..adapters.safety import SafetyConfig
-    from ..bus.router import spawn_router
+    from ..runtime.router import spawn_router
 
     rig = f"assistrestart{os.getpid()}{int(time.time() * 1e3) % 100000}"
     router = spawn_router(rig=rig, lease_ms=1000)
@@ -435,7 +435,7 @@ def sim_restart_trial(torque: float = 1.0, timeout: float = 30.0) -> dict:
     port): the time from its first datagram until it receives the adapter's datagrams again
     (resync) and until the assistance torque is applied again; the adapter's restart events."""
     from ..adapters.safety import SafetyConfig
-    from ..bus.router import spawn_router
+    from ..runtime.router import spawn_router
 
     rig = f"simrestart{os.getpid()}{int(time.time() * 1e3) % 100000}"
     router = spawn_router(rig=rig, lease_ms=1000)
@@ -480,7 +480,7 @@ def clean_run_trial(duration: float = 10.0, torque: float = 1.5, timeout: float 
     """A clean real-time run (UDP simulator at 1 kHz, an assistance answering each vehicle state)
     of ``duration`` seconds once the torque is applied: the adapter's SafetyEvents by kind
     (``BAD_MESSAGE`` must be 0: nothing in a clean run is a bad message)."""
-    from ..bus.router import spawn_router
+    from ..runtime.router import spawn_router
 
     rig = f"cleanrun{os.getpid()}{int(time.time() * 1e3) % 100000}"
     router = spawn_router(rig=rig, lease_ms=1000)
@@ -583,7 +583,7 @@ class WheelFaultRig:
 
     def __enter__(self) -> "WheelFaultRig":
         from ..adapters.wheel_fake import FakeFFServer
-        from ..bus.router import spawn_router
+        from ..runtime.router import spawn_router
 
         self._tmp = tempfile.TemporaryDirectory()
         self.router = spawn_router(rig=self.rig, lease_ms=1000)

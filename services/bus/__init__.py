@@ -1,7 +1,7 @@
-"""The ecopilot bus: zenoh configuration, typed publish/subscribe on the schemas, liveliness,
-the embedded router and the launcher/supervisor. The profile parser is
-:mod:`services.runtime.profile`, the node scaffold (signals, health, leaving)
-:mod:`services.runtime.service`.
+"""The ecopilot bus (transport only): zenoh configuration, typed publish/subscribe on the schemas,
+liveliness. It imports nothing of the other rooms. The processes built on it (the profile parser,
+the node scaffold, the embedded router, the launcher and ``ecopilot up``) are in
+:mod:`services.runtime`.
 
 Modules (``keys`` imports no zenoh):
 
@@ -14,8 +14,4 @@ Modules (``keys`` imports no zenoh):
   ``class_of_encoding``, ``decode``, ``non_finite_fields``. Every publisher goes through it.
 - ``bench``: ``python -m services.bus.bench``, the cost of the encoding check.
 - ``liveliness``: ``declare_alive``, ``AliveMonitor``, ``wait_for_services``, ``wait_matching``, ``BusTimeout``.
-- ``router``: ``python -m services.bus.router``; ``spawn_router()`` -> ``RouterProcess``.
-- ``launcher``: ``Launcher``, ``up()`` (``ecopilot up``) of a profile read by
-  :func:`services.runtime.profile.load_launch_profile`.
-- ``probe``: a minimal alive + health service.
 """

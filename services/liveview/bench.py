@@ -33,7 +33,7 @@ def bench_liveview(quick: bool = False, seconds: float | None = None, rate: floa
     from services.bus import keys
     from services.bus.config import open_session
     from services.bus.liveliness import wait_for_services, wait_matching
-    from services.bus.router import spawn_router
+    from services.runtime.router import spawn_router
     from services.bus.typed import TypedPublisher
 
     from .wsclient import FoxgloveWSClient, MessageData

@@ -184,7 +184,7 @@ def read_back(path: Path, key: str, end_key: str, n: int) -> dict:
 def bench_recorder(quick: bool = False, count: int | None = None, quiet_s: float = 0.5) -> dict:
     """Recorder and MCAP read figures (see the module doc). ``count`` overrides the message count."""
     from services.bus import keys
-    from services.bus.router import spawn_router
+    from services.runtime.router import spawn_router
     from services.runtime.harness import service_command
 
     n = int(count or (QUICK_COUNT if quick else FULL_COUNT))

@@ -1,2 +1,5 @@
-"""Runtime room: the run profile shared by the service nodes, node scaffolding, process
-group for the demo, the ``ecopilot demo`` command and the loop benchmarks."""
+"""Runtime room: the processes of the platform. ``profile`` (the one profile parser: launcher
+tables and ``[run]``), ``service`` (the one node scaffold), ``router`` (``python -m
+services.runtime.router``, ``spawn_router()``), ``launcher`` (``Launcher``, ``ecopilot up``),
+``probe`` (a minimal alive + health service), ``harness`` (runs built from ``deploy/sim.toml``),
+``demo`` (``ecopilot demo``) and the loop benchmarks."""

@@ -25,7 +25,7 @@ from .profile import RunProfile
 
 def _launch(run: RunProfile, out: Path, services: list[str], nice: int, extra: dict | None = None):
     from ..bus.config import open_session
-    from ..bus.launcher import Launcher
+    from .launcher import Launcher
     from ..bus.liveliness import declare_alive
 
     rec_args = ["--path", str(out / "bench.mcap")]

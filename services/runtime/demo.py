@@ -1,6 +1,6 @@
 """``ecopilot demo``: the whole platform as separate processes on the built-in circuit.
 
-The infra launcher (:mod:`services.bus.launcher`) starts an embedded router on a free loopback
+The infra launcher (:mod:`services.runtime.launcher`) starts an embedded router on a free loopback
 port, the recorder, metrics, identification, assistance, driver and vehicle services (one log
 each in ``<out>/logs``), supervises them (a killed service is restarted and the restart is
 published on ``safety/event``, so the recording says when). The vehicle waits for every other
@@ -65,7 +65,7 @@ def run_demo(out: str | Path = "out/demo", *, duration: float | None = None, rea
     import signal
 
     from ..bus.config import open_session
-    from ..bus.launcher import Launcher
+    from .launcher import Launcher
     from ..bus.liveliness import declare_alive
     from ..errors import InputError
     from ..metrics.commands import metrics_of

@@ -1,4 +1,4 @@
-"""Start a distributed run through the infra launcher (:mod:`services.bus.launcher`).
+"""Start a distributed run through the infra launcher (:mod:`services.runtime.launcher`).
 
 :func:`launcher_profile` writes the run profile (``run.toml``) and builds the launcher profile
 from the process graph of ``deploy/sim.toml`` (the one place it is written): the services asked
@@ -203,7 +203,7 @@ class RunHarness:
 
     def __init__(self, tmp_path, run: RunProfile, services, recorder=True, extra_args=None):
         from ..bus.config import open_session
-        from ..bus.launcher import Launcher
+        from .launcher import Launcher
         from ..bus.liveliness import declare_alive
 
         tmp_path = Path(tmp_path)

@@ -1,38 +1,10 @@
 """The one profile parser (pure, no zenoh): the launcher tables and the ``[run]`` table of a
 TOML profile such as ``deploy/sim.toml``. Every error names the file, the table and the field.
 
-Launcher tables (:func:`load_launch_profile`, :func:`parse_profile`; read by ``ecopilot up``), the
-process graph; the format is documented in ``deploy/README.md``::
-
-    [profile]
-    name = "sim"
-    rig = "sim"
-    log_dir = "out/logs"        # relative to the current directory
-    ready_timeout = 30.0        # s, all services alive
-    stop_timeout = 5.0          # s, per service between SIGTERM and SIGKILL
-
-    [router]
-    embedded = true             # start python -m services.bus.router
-    listen = ["tcp/127.0.0.1:7447"]   # ":0" = any free port (tests)
-    connect = []                # other routers to bridge to
-    lease_ms = 1000
-    # endpoint = "tcp/10.0.0.1:7447"  # with embedded = false: an existing router (zenohd)
-
-    [[service]]
-    name = "recorder"
-    command = ["{python}", "-m", "services.recorder.node", "--rig", "{rig}", "--router", "{router}"]
-    restart = "on-failure"      # "no" | "on-failure" | "always"
-    max_restarts = 3
-    restart_delay = 0.5         # s
-    alive = true                # health from ecopilot/<rig>/alive/<name>
-    env = { }                   # extra environment variables
-    nice = 0                    # added niceness (observers may run at 19)
-    health_timeout = 0.0        # s; > 0: a running process whose token is gone this long
-                                # (frozen: its lease expired) is SIGKILLed, then restarted by policy
-
-Placeholders in commands: ``{python}`` (this interpreter), ``{rig}``, ``{router}`` (the endpoint
-services connect to, resolved after the router is up), ``{name}``, ``{log_dir}``, ``{profile}``
-(absolute path of this profile file, for nodes that read its other tables such as ``[run]``).
+Launcher tables ``[profile]``, ``[router]``, ``[[service]]`` (:func:`load_launch_profile`,
+:func:`parse_profile`; read by ``ecopilot up``): the process graph, format and placeholders
+(``{python}``, ``{rig}``, ``{router}``, ``{name}``, ``{log_dir}``, ``{profile}``) in
+``deploy/README.md``.
 
 The run every service node reads (:func:`load_profile`, :func:`from_mapping`)::
 

@@ -27,8 +27,8 @@ from typing import IO
 from schemas import safety_pb2
 from services.errors import EcopilotError
 
-from . import keys
-from ..runtime.profile import Profile, ServiceSpec, expand, placeholder_values
+from ..bus import keys
+from .profile import Profile, ServiceSpec, expand, placeholder_values
 from .router import parse_ready_line
 
 log = logging.getLogger("ecopilot.launcher")
@@ -126,7 +126,7 @@ class Launcher:
     # ----- router ---------------------------------------------------------------------------
     def _start_router(self, listen: list[str]) -> str:
         rt = self.profile.router
-        cmd = [sys.executable, "-m", "services.bus.router", "--rig", self.profile.rig]
+        cmd = [sys.executable, "-m", "services.runtime.router", "--rig", self.profile.rig]
         for ep in listen:
             cmd += ["--listen", ep]
         for ep in rt.connect:
@@ -187,9 +187,9 @@ class Launcher:
 
     def start(self) -> None:
         """Start the router (embedded) and every service; returns once they are spawned."""
-        from .config import open_session
-        from .liveliness import AliveMonitor
-        from .typed import TypedPublisher
+        from ..bus.config import open_session
+        from ..bus.liveliness import AliveMonitor
+        from ..bus.typed import TypedPublisher
 
         rt = self.profile.router
         if rt.embedded:

@@ -1,6 +1,6 @@
 """Embedded zenoh router process.
 
-``python -m services.bus.router --listen tcp/127.0.0.1:7447 [--connect EP ...] [--rig sim]``
+``python -m services.runtime.router --listen tcp/127.0.0.1:7447 [--connect EP ...] [--rig sim]``
 
 Prints one ready line on stdout once listening, with the locators actually bound (a ``:0`` port
 is resolved)::
@@ -31,7 +31,7 @@ def parse_ready_line(line: str) -> tuple[str, list[str]] | None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m services.bus.router", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m services.runtime.router", description=__doc__.splitlines()[0])
     p.add_argument("--listen", action="append", required=False,
                    help="endpoint to listen on (repeatable), e.g. tcp/127.0.0.1:7447; :0 = any free port")
     p.add_argument("--connect", action="append", default=None, help="another router to bridge to (repeatable)")
@@ -43,16 +43,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from ..runtime import service as runtime
-    from .config import open_session, router_config, router_locators, to_zenoh
-    from .liveliness import declare_alive
+    from . import service as runtime
+    from ..bus.config import open_session, router_config, router_locators, to_zenoh
+    from ..bus.liveliness import declare_alive
 
     stop = runtime.stop_event()
     try:
         if args.config:
             import zenoh
 
-            from .config import _endpoints
+            from ..bus.config import _endpoints
 
             cfg: dict = {"mode": "router", "adminspace/enabled": True}
             if args.listen:
@@ -113,7 +113,7 @@ class RouterProcess:
 def spawn_router(listen: str | list[str] = "tcp/127.0.0.1:0", *, connect: str | list[str] | None = None,
                  rig: str | None = None, lease_ms: int | None = None, timeout: float = 20.0,
                  stderr=None) -> RouterProcess:
-    """Start ``python -m services.bus.router`` and wait for its ready line.
+    """Start ``python -m services.runtime.router`` and wait for its ready line.
 
     ``listen`` defaults to a free loopback port chosen by the OS (no fixed port).
 
@@ -125,7 +125,7 @@ def spawn_router(listen: str | list[str] = "tcp/127.0.0.1:0", *, connect: str | 
     import subprocess
     import threading
 
-    cmd = [sys.executable, "-m", "services.bus.router"]
+    cmd = [sys.executable, "-m", "services.runtime.router"]
     for ep in [listen] if isinstance(listen, str) else listen:
         cmd += ["--listen", ep]
     for ep in ([connect] if isinstance(connect, str) else connect or []):

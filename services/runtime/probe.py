@@ -1,6 +1,6 @@
 """A minimal bus service: declares its liveliness token and publishes ServiceHealth.
 
-``python -m services.bus.probe --rig sim --router tcp/127.0.0.1:7447 --name probe``
+``python -m services.runtime.probe --rig sim --router tcp/127.0.0.1:7447 --name probe``
 
 Useful to check a deployment (a host that runs only the probe shows up as alive on the rig) and
 to exercise the launcher's supervision. ``--exit-after S --exit-code C`` makes it leave on its
@@ -14,7 +14,7 @@ import sys
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m services.bus.probe", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m services.runtime.probe", description=__doc__.splitlines()[0])
     p.add_argument("--rig", required=True)
     p.add_argument("--router", required=True, action="append")
     p.add_argument("--name", default="probe")
@@ -24,9 +24,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lease-ms", type=int, default=1000, help="transport lease [ms]")
     args = p.parse_args(argv)
 
-    from ..runtime import service as runtime
-    from .config import open_session
-    from .liveliness import declare_alive
+    from . import service as runtime
+    from ..bus.config import open_session
+    from ..bus.liveliness import declare_alive
 
     stop = runtime.stop_event()
     session = open_session(args.router, lease_ms=args.lease_ms)
