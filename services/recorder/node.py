@@ -140,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     session_key = keys.session_control(args.rig)
     sub = session.declare_subscriber(keys.all_topics(args.rig), on_sample)
     qable = session.declare_queryable(keys.received(args.rig, args.name), on_query)
-    svc.ready(line=f"ecopilot-recorder ready path={path}")
+    svc.ready(line=f"ecopilot-recorder ready path={path}", health=False)
 
     period = args.flush_ms / 1000.0
     written = 0
@@ -181,9 +181,7 @@ def main(argv: list[str] | None = None) -> int:
         next_t += period
         if next_t < time.monotonic():  # fell behind: do not try to catch up with a burst
             next_t = time.monotonic() + period
-        n = drain()
-        written += n
-        svc.count("written", n)
+        written += drain()
 
     sub.undeclare()
     written += drain()

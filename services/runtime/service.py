@@ -185,26 +185,29 @@ class Service:
         t.update(self.extra)
         return t
 
-    def ready(self, detail: str = "", *, line: str | None = None) -> None:
-        """Declare the liveliness token, start the health heartbeat, print the ready line
+    def ready(self, detail: str = "", *, line: str | None = None, health: bool = True) -> None:
+        """Start the health heartbeat, declare the liveliness token, print the ready line
         (``ecopilot-<name> ready rig=.. pid=.. sched=.. <detail>``, or ``line`` if given: a node
-        whose ready line tools parse, e.g. the recorder's ``ecopilot-recorder ready path=<file>``)."""
+        whose ready line tools parse, e.g. the recorder's ``ecopilot-recorder ready path=<file>``).
+        ``health=False``: no heartbeat (the recorder, whose file holds only what others publish)."""
         from ..bus.liveliness import declare_alive
 
-        rep = HealthReporter(self.session, self.rig, self.name)
-        base_publish = rep.publish
+        if health:
+            rep = HealthReporter(self.session, self.rig, self.name)
+            base_publish = rep.publish
 
-        def publish() -> None:
-            t = self.totals()
-            m = rep.msg
-            m.received, m.published = t["received"], t["published"]
-            m.decode_errors, m.non_finite, m.sequence_gaps = t["decode_errors"], t["non_finite"], t["sequence_gaps"]
-            m.restarts = int(os.environ.get("ECOPILOT_RESTARTS", "0") or 0)
-            m.detail = " ".join(f"{k}={v}" for k, v in sorted(self.extra.items()))[:200]
-            base_publish()
+            def publish() -> None:
+                t = self.totals()
+                m = rep.msg
+                m.received, m.published = t["received"], t["published"]
+                m.decode_errors, m.non_finite, m.sequence_gaps = (t["decode_errors"], t["non_finite"],
+                                                                  t["sequence_gaps"])
+                m.restarts = int(os.environ.get("ECOPILOT_RESTARTS", "0") or 0)
+                m.detail = " ".join(f"{k}={v}" for k, v in sorted(self.extra.items()))[:200]
+                base_publish()
 
-        rep.publish = publish  # type: ignore[method-assign]
-        self.health = rep.start()
+            rep.publish = publish  # type: ignore[method-assign]
+            self.health = rep.start()
         self.token = declare_alive(self.session, self.rig, self.name)
         if line is None:
             line = f"ecopilot-{self.name} {READY_SUFFIX} rig={self.rig} pid={os.getpid()} sched={self.sched} {detail}"
