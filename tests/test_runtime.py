@@ -542,3 +542,34 @@ def test_live_source_model_swap_from_identification(tmp_path):
           f"at the swap, {before:.3g} before")
     assert abs(ff[k_swap]) > 0.02, ("swap out of the bend, the check below would prove nothing", ff[k_swap])
     assert around <= 3.0 * before + 1e-6, (around, before)
+
+
+def test_harness_builds_the_process_graph_from_the_profile_file(tmp_path):
+    """The harness starts the [[service]] commands of a profile file (deploy/sim.toml by default), not
+    a list in code: a command changed in the file is the command started; {profile} is the run's
+    own [run] table; an unknown service is an error naming the file."""
+    from services.errors import InputError
+    from services.runtime.harness import SIM_PROFILE, launcher_profile, service_command
+    from services.runtime.profile import load_launch_profile, load_profile
+
+    base = tmp_path / "graph.toml"
+    base.write_text('[[service]]\nname = "driver"\n'
+                    'command = ["{python}", "-m", "services.driver.node", "--router", "{router}", '
+                    '"--profile", "{profile}", "--marker"]\nnice = 7\n'
+                    '[[service]]\nname = "vehicle"\ncommand = ["{python}", "-m", "services.vehicle.node"]\n')
+    run = RunProfile(rig="graph", speed=12.5)
+    prof = launcher_profile(run, tmp_path / "out", ["vehicle", "driver"], base=base, extra_args={"vehicle": ["--y"]})
+    assert [s.name for s in prof.services] == ["driver", "vehicle"]        # the file's order
+    drv, veh = prof.services
+    run_file = str(tmp_path / "out" / "run.toml")
+    assert drv.command[-3:] == ("--profile", run_file, "--marker") and drv.nice == 7
+    assert veh.command[-1] == "--y"
+    assert load_profile(run_file).speed == 12.5
+    with pytest.raises(InputError, match="graph.toml.*'labsim'"):
+        launcher_profile(run, tmp_path / "out", ["labsim"], base=base)
+    # the default graph is deploy/sim.toml's; the recorder's command line is written only there
+    sim = {s.name: s.command for s in load_launch_profile(SIM_PROFILE).services}
+    assert set(sim) >= {"recorder", "metrics", "identification", "assistance", "driver", "vehicle"}
+    cmd = service_command("recorder", "r1", "tcp/127.0.0.1:1", "--path", "x.mcap")
+    assert cmd[1:3] == ["-m", "services.recorder.node"] and cmd[-2:] == ["--path", "x.mcap"]
+    assert len(cmd) == len(sim["recorder"]) + 2 and "{" not in " ".join(cmd)
