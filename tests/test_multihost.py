@@ -40,7 +40,7 @@ def lab_run(tmp_path_factory):
 
 
 def test_profiles_as_shipped_parse_and_name_their_hosts():
-    from services.bus.profile import load_profile
+    from services.runtime.profile import load_launch_profile as load_profile
 
     hosts = {"simulator": "10.10.0.10", "control": "10.10.0.20", "recording": "10.10.0.30"}
     for name, addr in hosts.items():

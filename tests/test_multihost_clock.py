@@ -64,7 +64,7 @@ def test_queryable_answers_with_its_clock_over_a_router():
     """Two processes' worth of sessions on one router: a skewed host clock is measured back."""
     from services.bus.clock import measure_offsets, serve
     from services.bus.config import open_session
-    from services.bus.router import spawn_router
+    from services.runtime.router import spawn_router
 
     skew = 3_250_000_000   # the served host's clock runs 3.25 s ahead
     import time

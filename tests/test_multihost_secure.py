@@ -83,7 +83,7 @@ def secure_lab(tmp_path_factory):
         dirs = {}
         for h, name in HOSTS.items():
             dirs[h] = _host_dir(root, name, certs)
-            p = lab.spawn(h, [PY, "-m", "services.bus.router", "--config", f"deploy/lab/zenoh-{name}-tls.json5",
+            p = lab.spawn(h, [PY, "-m", "services.runtime.router", "--config", f"deploy/lab/zenoh-{name}-tls.json5",
                               "--rig", "lab"], cwd=dirs[h], env=env, stdout=subprocess.PIPE)
             line = p.stdout.readline()
             assert line.startswith("ecopilot-router ready"), f"{name} router: {line!r}"

@@ -116,7 +116,7 @@ def test_lab_profile_is_valid():
     from services.adapters.node import load_tables
     from services.adapters.safety import SafetyConfig
     from services.adapters.wheel import WheelCalibration
-    from services.bus.profile import load_profile
+    from services.runtime.profile import load_launch_profile as load_profile
 
     prof = load_profile(REPO / "deploy" / "lab.toml")
     assert "udp-adapter" in [s.name for s in prof.services]
@@ -131,7 +131,7 @@ def test_session_records_trial_with_metadata_and_shows_indicators(tmp_path):
     from services.bus import keys
     from services.bus.config import open_session
     from services.bus.liveliness import declare_alive
-    from services.bus.router import spawn_router
+    from services.runtime.router import spawn_router
     from services.bus.typed import TypedPublisher, TypedSubscriber
     from services.recorder.reader import iter_messages, metadata
 

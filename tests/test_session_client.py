@@ -125,7 +125,7 @@ def test_trial_bus_on_a_real_router():
     from services.bus import keys
     from services.bus.config import open_session
     from services.bus.liveliness import declare_alive, wait_matching
-    from services.bus.router import spawn_router
+    from services.runtime.router import spawn_router
     from services.bus.typed import TypedPublisher, TypedSubscriber
 
     rig = "sessclienttest"

@@ -287,7 +287,7 @@ def run_lockstep(workdir: str | Path, repo: str | Path, run=None, *, delay_ms: f
             d.mkdir(parents=True)
             (d / "deploy").symlink_to(repo / "deploy")
             (d / "run.toml").write_text(run.to_toml())
-            p = lab.spawn(h, [py, "-m", "services.bus.router", "--config", f"deploy/lab/zenoh-{prof}.json5",
+            p = lab.spawn(h, [py, "-m", "services.runtime.router", "--config", f"deploy/lab/zenoh-{prof}.json5",
                               "--rig", RIG], cwd=d, log=d / "router.log", env=env)
             _wait_file_line(d / "router.log", "ecopilot-router ready", 30.0, p)
         for h in lab.hosts:

@@ -53,8 +53,8 @@ def run_soak(minutes: float, workdir: str | Path | None = None, rate: float = 10
 
     from schemas import metrics_pb2
 
-    from ..bus.launcher import Launcher
-    from ..bus.profile import parse_profile
+    from ..runtime.launcher import Launcher
+    from ..runtime.profile import parse_profile
     from ..tomlio import read_toml
     from .multihost import _read_log
 

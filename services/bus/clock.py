@@ -1,6 +1,6 @@
 """Clock offsets between lab hosts, measured over zenoh (NTP-style round trips).
 
-Every host runs a clock queryable (``python -m services.bus.clock serve --rig R --host H --router EP``)
+Every host runs a clock queryable (``python -m services.runtime.clock serve --rig R --host H --router EP``)
 on ``ecopilot/<rig>/clock/host/<H>`` that answers a query with its wall clock (``time.time_ns()``)
 at receipt (``t1``) and at reply (``t2``). The recording host sends the query at ``t0`` and takes
 the reply at ``t3`` on its own wall clock; per round trip
@@ -9,7 +9,7 @@ the reply at ``t3`` on its own wall clock; per round trip
     delay  = (t3 - t0) - (t2 - t1)            (the network round trip, the host's time excluded)
 
 and, as NTP's clock filter does, the round trip of least delay gives the estimate (its error is
-at most half that delay, plus the asymmetry of the path). ``python -m services.bus.clock measure``
+at most half that delay, plus the asymmetry of the path). ``python -m services.runtime.clock measure``
 prints the offsets of every host that answers as JSON, for the trial's metadata.
 
 The core (:func:`ntp_offset`, :func:`best_offset`) is pure; :func:`measure_offsets` and
@@ -19,7 +19,6 @@ The core (:func:`ntp_offset`, :func:`best_offset`) is pure; :func:`measure_offse
 from __future__ import annotations
 
 import json
-import sys
 import time
 from dataclasses import dataclass
 
@@ -138,46 +137,3 @@ def offsets_metadata(estimates: dict[str, OffsetEstimate], reference: str, measu
         meta.update({f"{h}_offset_ns": f"{e.offset_ns:.0f}", f"{h}_error_ns": f"{e.error_ns:.0f}",
                      f"{h}_delay_ns": f"{e.delay_ns:.0f}", f"{h}_samples": str(e.samples)})
     return meta
-
-
-def main(argv: list[str] | None = None) -> int:
-    import argparse
-
-    p = argparse.ArgumentParser(prog="python -m services.bus.clock", description=__doc__.splitlines()[0])
-    sub = p.add_subparsers(dest="cmd", required=True)
-    for name in ("serve", "measure"):
-        s = sub.add_parser(name)
-        s.add_argument("--rig", required=True)
-        s.add_argument("--router", action="append", required=True)
-    sub.choices["serve"].add_argument("--host", required=True, help="this host's name (key chunk)")
-    sub.choices["serve"].add_argument("--name", default=None, help="liveliness name (default clock-<host>)")
-    sub.choices["measure"].add_argument("--rounds", type=int, default=8)
-    sub.choices["measure"].add_argument("--hosts", nargs="*", default=None)
-    args = p.parse_args(argv)
-    from services.errors import EcopilotError
-
-    from . import runtime
-    from .config import open_session
-    from .liveliness import declare_alive
-
-    try:
-        session = open_session(args.router)
-        if args.cmd == "measure":
-            res = measure_offsets(session, args.rig, args.hosts, args.rounds)
-            print(json.dumps({h: e.as_dict() for h, e in sorted(res.items())}), flush=True)
-            runtime.leave(0, session)
-            return 0
-        stop = runtime.stop_event()
-        q = serve(session, args.rig, args.host)
-        token = declare_alive(session, args.rig, args.name or f"clock-{args.host}")
-    except EcopilotError as exc:
-        print(f"clock: error: {exc}", file=sys.stderr, flush=True)
-        return 2
-    print(f"ecopilot-clock ready host={args.host} key={clock_key(args.rig, args.host)}", flush=True)
-    stop.wait()
-    runtime.leave(0, token, q, session)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,6 +1,6 @@
 """``ecopilot demo``: the whole platform as separate processes on the built-in circuit.
 
-The infra launcher (:mod:`services.bus.launcher`) starts an embedded router on a free loopback
+The infra launcher (:mod:`services.runtime.launcher`) starts an embedded router on a free loopback
 port, the recorder, metrics, identification, assistance, driver and vehicle services (one log
 each in ``<out>/logs``), supervises them (a killed service is restarted and the restart is
 published on ``safety/event``, so the recording says when). The vehicle waits for every other
@@ -65,7 +65,7 @@ def run_demo(out: str | Path = "out/demo", *, duration: float | None = None, rea
     import signal
 
     from ..bus.config import open_session
-    from ..bus.launcher import Launcher
+    from .launcher import Launcher
     from ..bus.liveliness import declare_alive
     from ..errors import InputError
     from ..metrics.recording import metrics_of
@@ -94,8 +94,7 @@ def run_demo(out: str | Path = "out/demo", *, duration: float | None = None, rea
 
     now = datetime.datetime.now()
     rec = recording_path(out / "recordings", "demo", law_name, 1, now.date(), time_of_day=now.time())
-    rec_args = ["--path", str(rec), "--participant", "demo", "--condition", law_name, "--trial", "1",
-                "--attach", str(out / "run.toml")]
+    rec_args = ["--path", str(rec), "--participant", "demo", "--condition", law_name, "--trial", "1"]
     ident_args = {"identification": ["--models", str(out / "models")]}
     ident_args.update(extra_args or {})
     # observers at nice 19 (REFERENCE section 7: the loop keeps its cores, observers catch up)
