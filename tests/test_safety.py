@@ -198,6 +198,40 @@ def test_iso_measured_lateral_acceleration_fades_assistance():
     assert "LATERAL_ACCELERATION" not in kinds(outs)
 
 
+def test_iso_monitor_counts_only_the_assistance_share_of_a_bend():
+    """A driver cornering at 4 m/s^2 is not an ISO 11270 fault of a 0.5 N m assistance.
+
+    The lab e2e found it: on the built-in circuit the total a_y exceeds 3 m/s^2 on every bend,
+    and a monitor of the total faded the assistance there (P_m 0.0004 at 25 % authority).
+    ISO 11270 limits the *induced* acceleration; the vehicle-steering system is linear in the
+    column torque (driver + assistance), so the induced share of the measured a_y is
+    ``a_y * T_a / (T_a + T_d)``.
+    """
+    # the driver provides 2.5 N m of the 3 N m that hold the bend: induced 4 * 0.5 / 3 = 0.67
+    sup = SafetySupervisor()
+    outs = run(sup, 0.0, 1.0, assist=0.5, driver=2.5, ay=4.0)
+    assert "LATERAL_ACCELERATION" not in kinds(outs)
+    assert outs[-1][1].mode == "active" and sup.torque == pytest.approx(0.5)
+    # the same bend on a vehicle whose torque-to-a_y gain the model did not foresee
+    # (2 m/s^2 per N m): the assistance alone induces 4 m/s^2 -> faded
+    sup = SafetySupervisor()
+    run(sup, 0.0, 0.6, assist=2.0, driver=0.0, ay=1.0)
+    outs = run(sup, 0.601, 1.0, assist=2.0, driver=0.0, ay=4.0)
+    assert "LATERAL_ACCELERATION" in kinds(outs) and outs[-1][1].torque == 0.0
+    # a driver holding back part of it (T_d = -0.5 N m): the assistance induces more than the
+    # total (4 * 2 / 1.5 = 5.3 m/s^2) -> faded
+    sup = SafetySupervisor()
+    run(sup, 0.0, 0.6, assist=2.0, driver=-0.5, ay=1.0)
+    outs = run(sup, 0.601, 1.0, assist=2.0, driver=-0.5, ay=4.0)
+    assert "LATERAL_ACCELERATION" in kinds(outs) and outs[-1][1].torque == 0.0
+    # driver and assistance balanced (total 0.1 N m): the share is bounded, the estimate stays
+    # conservative (a_y of 1 m/s^2 in the push direction counts as 4 m/s^2 induced)
+    sup = SafetySupervisor()
+    run(sup, 0.0, 0.6, assist=1.0, driver=-0.9, ay=0.2)
+    outs = run(sup, 0.601, 1.0, assist=1.0, driver=-0.9, ay=1.0)
+    assert "LATERAL_ACCELERATION" in kinds(outs)
+
+
 def test_iso_measured_jerk():
     sup = SafetySupervisor()
     run(sup, 0.0, 0.1, assist=2.0, ay=0.0)

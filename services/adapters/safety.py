@@ -32,9 +32,10 @@ Guarantees (whatever the inputs: NaN, inf, huge, stale, reordered, duplicated):
 * ISO 11270: the torque the assistance may apply is bounded so that the
   lateral acceleration it induces (``accel_per_torque * torque``, a steady-state
   gain from torque to a_y) stays within ``max_lateral_accel`` (3 m/s^2) and the
-  rate at which it raises it within ``max_lateral_jerk`` (5 m/s^3); the measured
-  lateral acceleration and jerk are monitored too, and the assistance fades out
-  while a measured limit is exceeded in the direction the assistance pushes.
+  rate at which it raises it within ``max_lateral_jerk`` (5 m/s^3); the share of the
+  measured lateral acceleration and jerk that the assistance induces
+  (:func:`induced_share`: the driver's torque causes the rest) is monitored too, and
+  the assistance fades out while it exceeds a limit in the direction the assistance pushes.
 
 Time is the supervisor's own clock in seconds (the adapter's
 ``time.monotonic()``); sample stamps are on the same clock (the adapter stamps
@@ -318,6 +319,44 @@ def accel_per_torque_from_vehicle(vp: Any = None, speed: float = 18.0) -> float:
     a = m.A[np.ix_(idx, idx)]
     x = -np.linalg.solve(a, m.B_t[idx])
     return float(abs(m.C_ay[idx] @ x))
+
+
+#: Largest share of the measured a_y attributed to the assistance (see :func:`induced_share`).
+MAX_INDUCED_SHARE = 4.0
+
+
+def induced_share(assist: float, driver: float) -> float:
+    """Share of the measured lateral acceleration that the assistance induces.
+
+    The vehicle-steering system is linear in the torque at the column, driver's and
+    assistance's alike (``services.vehicle.model``: both enter through ``B_t``), so by
+    superposition the assistance's part of a measured ``a_y`` (and of its jerk) is
+    ``a_y * T_a / (T_a + T_d)``. ISO 11270 limits that induced part, not the total: a driver
+    cornering at 4 m/s^2 with 0.5 N m of help is within the standard. The share is bounded by
+    :data:`MAX_INDUCED_SHARE` in magnitude: when driver and assistance nearly cancel, the
+    quotient is ill-conditioned and the bound keeps the estimate conservative (at least as
+    large as a quarter of the total torque would justify).
+
+    Parameters
+    ----------
+    assist : float
+        Assistance torque applied [N m] (the supervisor's output).
+    driver : float
+        Driver torque measured at the column [N m].
+
+    Returns
+    -------
+    float
+        The share [-]: 0 without assistance; negative when the driver overpowers the
+        assistance (the assistance then reduces the a_y it is measured against).
+    """
+    if assist == 0.0 or not math.isfinite(driver):
+        return 0.0 if assist == 0.0 else 1.0
+    total = assist + driver
+    floor = abs(assist) / MAX_INDUCED_SHARE
+    if abs(total) < floor:  # nearly cancelling, on either side: count the largest share
+        total = math.copysign(floor, assist)
+    return assist / total
 
 
 @dataclass
@@ -715,11 +754,13 @@ class SafetySupervisor:
 
     def _update_lateral(self, now: float) -> None:
         c = self.config
+        push = self._torque
         if not self._fresh(self._vehicle, now, max(c.input_timeout, 0.1)) or self._ay_filt is None:
             ay, jerk = 0.0, 0.0
         else:
-            ay, jerk = self._vehicle.value, self._jerk
-        push = self._torque
+            # the assistance's share of what is measured: ISO 11270 limits the induced a_y
+            share = induced_share(push, self._driver.value)
+            ay, jerk = share * self._vehicle.value, share * self._jerk
         over_a = abs(ay) > c.max_lateral_accel and ay * push > 0.0
         over_j = abs(jerk) > c.max_lateral_jerk and jerk * push > 0.0
         if over_a or over_j:
@@ -728,11 +769,11 @@ class SafetySupervisor:
                 self._lateral = True
                 if over_a:
                     self._event(now, "LATERAL_ACCELERATION",
-                                "ISO 11270: lateral acceleration over the limit in the assistance's direction",
+                                "ISO 11270: induced lateral acceleration over the limit in the assistance's direction",
                                 value=ay, limit=c.max_lateral_accel, source="vehicle")
                 else:
                     self._event(now, "LATERAL_JERK",
-                                "ISO 11270: lateral jerk over the limit in the assistance's direction",
+                                "ISO 11270: induced lateral jerk over the limit in the assistance's direction",
                                 value=jerk, limit=c.max_lateral_jerk, source="vehicle")
         elif self._lateral:
             within = abs(ay) <= c.max_lateral_accel and abs(jerk) <= c.max_lateral_jerk
@@ -741,7 +782,7 @@ class SafetySupervisor:
                     self._lateral_ok_since = now
                 if now - self._lateral_ok_since >= c.lateral_hold_time:
                     self._lateral = False
-                    self._event(now, "RESUMED", "lateral acceleration and jerk within ISO 11270 limits",
+                    self._event(now, "RESUMED", "induced lateral acceleration and jerk within ISO 11270 limits",
                                 value=ay, limit=c.max_lateral_accel, source="vehicle")
             else:
                 self._lateral_ok_since = None
