@@ -12,6 +12,7 @@ import json
 import math
 import shutil
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import pytest
@@ -43,6 +44,8 @@ class Artefacts:
     after_stop_garbage: bool = True       # after STOP_TRIAL the curvature reads 0 (track reset)
     jitter_s: float = 0.002               # receive latency, uniform in [0, jitter]
     seed: int = 0
+    stale: tuple[float, float] | None = None   # STALE_INPUT .. RESUMED of the assistance (supervisor)
+    applied: Any = None                   # assist/applied torque per sample [N m] (None: no channel)
 
 
 def simulate_driver(track, dt: float, duration: float, remnant: float = 0.2, seed: int = 1):
@@ -56,7 +59,7 @@ def simulate_driver(track, dt: float, duration: float, remnant: float = 0.2, see
 
 def write_recording(path, sig: dict, art: Artefacts, rig: str = "rt"):
     """Write ``sig`` (simulation signals) as the recorder would receive them in real time."""
-    from schemas import driver_pb2, safety_pb2, session_pb2, vehicle_pb2
+    from schemas import assist_pb2, driver_pb2, safety_pb2, session_pb2, vehicle_pb2
     from services.bus import keys
     from services.recorder.writer import RecordingWriter
 
@@ -88,10 +91,14 @@ def write_recording(path, sig: dict, art: Artefacts, rig: str = "rt"):
         events.append((art.stop_trial, "stop"))
     if art.estop is not None:
         events += [(art.estop[0], "estop"), (art.estop[1], "resume")]
+    if art.stale is not None:
+        events += [(art.stale[0], "stale"), (art.stale[1], "resume_stale")]
     events.sort()
     ev = 0
     seq = 0
     vs, rp, di = vehicle_pb2.VehicleState(), vehicle_pb2.RoadPreview(), driver_pb2.DriverInput()
+    ap, ka = assist_pb2.AssistApplied(), keys.assist_applied(rig)
+    ap.header.sender = "udp-adapter"
     for m, s in ((vs, "vehicle"), (rp, "vehicle"), (di, "driver")):
         m.header.sender = s
     for k in range(n):
@@ -105,8 +112,10 @@ def write_recording(path, sig: dict, art: Artefacts, rig: str = "rt"):
                 c.header.sender = "session"
                 w.write(keys.session_control(rig), c.SerializeToString(), ns)
             else:
-                e = safety_pb2.SafetyEvent(kind=safety_pb2.SafetyEvent.EMERGENCY_STOP if what == "estop"
-                                           else safety_pb2.SafetyEvent.RESUMED, reason=what, source="command")
+                kind = {"estop": safety_pb2.SafetyEvent.EMERGENCY_STOP, "stale": safety_pb2.SafetyEvent.STALE_INPUT,
+                        "resume": safety_pb2.SafetyEvent.RESUMED, "resume_stale": safety_pb2.SafetyEvent.RESUMED}[what]
+                e = safety_pb2.SafetyEvent(kind=kind, reason=what,
+                                           source="assist" if what in ("stale", "resume_stale") else "command")
                 e.header.sender = "udp-adapter"
                 w.write(keys.safety_event(rig), e.SerializeToString(), ns)
             ev += 1
@@ -127,6 +136,11 @@ def write_recording(path, sig: dict, art: Artefacts, rig: str = "rt"):
         di.header.sim_time = float(sim[k])
         di.header.seq = seq
         w.write(kd, di.SerializeToString(), base + int(lat[k, 2] * 1e9))
+        if art.applied is not None:
+            ap.torque = float(art.applied[k])
+            ap.header.sim_time = float(sim[k])
+            ap.header.seq = seq
+            w.write(ka, ap.SerializeToString(), base + int(lat[k, 2] * 1e9))
     w.close()
     return path
 
@@ -244,6 +258,30 @@ def test_restart_alone_splits_without_a_gap(tmp_path, drive_1khz):
     assert abs(ds.segments[0][1] - 60.0) < 0.011 and abs(ds.segments[1][0] - 60.0) < 0.011
     assert any("sim-time restart" in n for n in ds.notes)
     assert ds.samples == pytest.approx(11500, abs=3)
+
+
+@pytest.mark.parametrize("applied", ["zero", "active"])
+def test_intervention_is_excluded_only_when_the_applied_torque_moved(tmp_path, drive_1khz, applied):
+    """A manual trial's assistance at rest is reported STALE_INPUT by the supervisor while the
+    torque it applies stays exactly 0: the loop is the driver's alone, so the interval is kept
+    (the newcomer trial lost most of a manual trial to it). With a torque applied inside the
+    same interval the loop changed, and the interval is excluded with its margin."""
+    from services.identification.recording import read_recording
+
+    t = drive_1khz["t"]
+    torque = np.zeros(t.size)
+    if applied == "active":
+        torque[(t >= 30.0) & (t < 32.0)] = 0.8
+    p = write_recording(tmp_path / f"{applied}.mcap", drive_1khz,
+                        Artefacts(stale=(30.0, 36.0), applied=torque))
+    ds = read_recording(p, window="trial")
+    notes = " | ".join(ds.notes)
+    if applied == "zero":
+        assert "kept 1 safety intervention" in notes and "excluded" not in notes, notes
+        assert len(ds.segments) == 1
+    else:
+        assert "excluded 1 safety intervention interval(s) (STALE_INPUT)" in notes, notes
+        assert len(ds.segments) == 2 and ds.segments[0][1] <= 29.0 + 0.011, ds.segments
 
 
 def test_lockstep_recording_uses_sim_time(tmp_path):
