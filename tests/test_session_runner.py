@@ -175,6 +175,11 @@ def test_console_summarises_an_event_flood_and_flags_a_restart():
     summ = c.events_summary()
     assert summ.startswith("safety 2000 (") and "TORQUE_LIMIT 400" in summ and "latest BAD_MESSAGE" in summ
     assert not c.invalid
+    # a long reason is cut at a word, marked, never mid-word
+    c.on_event(_ev(safety_pb2.SafetyEvent.LATERAL_ACCELERATION, "ISO 11270: induced lateral acceleration "
+                   "over the limit in the assistance's direction, measured 3.4 m/s^2"), 2.1)
+    tail = c.events_summary().split(": ", 1)[1]
+    assert tail.endswith("assistance's...") and len(tail) <= 80, tail
     # a simulator restart, whatever the kind the adapter uses, is warned at once and invalidates
     c.on_event(_ev(safety_pb2.SafetyEvent.STALE_INPUT, "simulator restarted: sequence went back to 1"), 2.5)
     c.on_alive("assistance", False, 2.6)

@@ -28,6 +28,15 @@ MAX_IMMEDIATE = 3
 _RESTART = re.compile(r"restart|reset|rewound|went back|re-?started|reconnect", re.I)
 
 
+
+def _clip(text: str, width: int) -> str:
+    """``text`` cut to at most ``width`` characters at a word boundary, marked with "..."."""
+    if len(text) <= width:
+        return text
+    cut = text[:width - 3]
+    head = cut.rsplit(" ", 1)[0] if " " in cut else cut
+    return head.rstrip(" ,;:") + "..."
+
 def kind_name(kind: int) -> str:
     from schemas import safety_pb2
 
@@ -175,7 +184,7 @@ class OperatorConsole:
         total = sum(self.counts.values())
         parts = ", ".join(f"{k} {n}" for k, n in self.counts.most_common())
         t, name, sender, reason = self.latest
-        return f"safety {total} ({parts}); latest {name} from {sender} at {t - self.t0:.1f} s: {reason[:80]}"
+        return f"safety {total} ({parts}); latest {name} from {sender} at {t - self.t0:.1f} s: {_clip(reason, 80)}"
 
     def status(self, t: float, duration: float, live=None, latency=None) -> str:
         """The once-a-second progress line."""
