@@ -184,18 +184,63 @@ def test_iso_model_bound_limits_torque_and_rise_rate():
     assert max(rates) * g <= 5.0 + 1e-6
 
 
+def _vehicle_gain(g, lag=0.1):
+    """a_y of a vehicle with steady gain ``g`` [m/s^2 per N m] from column torque, first-order
+    lag ``lag`` [s]: a stand-in fed by the supervisor's own output and the driver's torque."""
+    state = {"ay": 0.0, "g": g}
+
+    def ay(sup, driver, dt=DT):
+        state["ay"] += dt / (lag + dt) * (state["g"] * (sup.torque + driver) - state["ay"])
+        return state["ay"]
+
+    ay.state = state
+    return ay
+
+
+def drive(sup, t0, t1, assist, driver, vehicle):
+    """Like :func:`run`, the a_y from ``vehicle`` (closed on the supervisor's output)."""
+    outs = []
+    n = int(round((t1 - t0) / DT))
+    for k in range(n + 1):
+        t = t0 + k * DT
+        d = driver(t) if callable(driver) else driver
+        sup.on_driver(d, t)
+        sup.on_assist(assist(t) if callable(assist) else assist, t)
+        sup.on_vehicle(vehicle(sup, d), t)
+        outs.append((t, sup.step(t)))
+    return outs
+
+
 def test_iso_measured_lateral_acceleration_fades_assistance():
+    """The vehicle's torque-to-a_y gain becomes 2.2 times the model's (another simulator
+    vehicle, a steering ratio changed): the assistance's 2 N m then induce 3.5 m/s^2."""
     sup = SafetySupervisor()
-    run(sup, 0.0, 0.4, assist=2.0, ay=1.0)
-    outs = run(sup, 0.401, 0.6, assist=2.0, ay=3.5)  # over the limit, same direction as the torque
-    assert "LATERAL_ACCELERATION" in kinds(outs)
-    assert outs[-1][1].torque == 0.0 and outs[-1][1].mode == "lateral"
-    outs = run(sup, 0.601, 1.6, assist=2.0, ay=1.0)
-    assert "RESUMED" in kinds(outs) and sup.torque == pytest.approx(2.0)
-    # against the torque: the assistance is not the cause, no intervention
-    sup = SafetySupervisor()
-    outs = run(sup, 0.0, 0.3, assist=2.0, ay=-3.5)
-    assert "LATERAL_ACCELERATION" not in kinds(outs)
+    veh = _vehicle_gain(0.79)
+    outs = drive(sup, 0.0, 1.0, assist=2.0, driver=0.0, vehicle=veh)
+    assert not {"LATERAL_ACCELERATION", "LATERAL_JERK"} & set(kinds(outs)), kinds(outs)
+    veh.state["g"] = 1.75
+    outs = drive(sup, 1.001, 2.0, assist=2.0, driver=0.0, vehicle=veh)
+    ev = [(t, e) for t, o in outs for e in o.events if e.kind == "LATERAL_ACCELERATION"]
+    assert ev, kinds(outs)
+    assert ev[0][1].value > 3.0 and "measured gain" in ev[0][1].reason
+    assert ev[0][0] - 1.0 < 0.6                        # detected within 0.6 s
+    assert next(t for t, o in outs if t > ev[0][0] and o.torque == 0.0) - ev[0][0] <= 0.061 + 2 * DT
+    # the nominal vehicle (gain 0.79: the model's): 3 N m induce 2.4 m/s^2, no intervention
+    sup = SafetySupervisor(SafetyConfig(accel_per_torque=0.79))
+    outs = drive(sup, 0.0, 3.0, assist=3.0, driver=0.0, vehicle=_vehicle_gain(0.79))
+    assert not {"LATERAL_ACCELERATION", "LATERAL_JERK"} & set(kinds(outs)), kinds(outs)
+    assert sup.torque == pytest.approx(3.0)
+    assert sup.measured_gain() == pytest.approx(0.79, rel=0.02)
+
+
+def test_iso_measured_jerk():
+    """The ramp-in at the model's ISO rise rate on a vehicle of twice the gain induces 10 m/s^3."""
+    sup = SafetySupervisor(SafetyConfig(accel_per_torque=0.79))
+    veh = _vehicle_gain(1.6)
+    drive(sup, 0.0, 1.5, assist=0.0, driver=1.0, vehicle=veh)    # the gain is learnt from the driver
+    assert sup.measured_gain() == pytest.approx(1.6, rel=0.05)
+    outs = drive(sup, 1.501, 2.0, assist=1.8, driver=1.0, vehicle=veh)
+    assert "LATERAL_JERK" in kinds(outs)
 
 
 def test_iso_monitor_counts_only_the_assistance_share_of_a_bend():
@@ -203,40 +248,25 @@ def test_iso_monitor_counts_only_the_assistance_share_of_a_bend():
 
     The lab e2e found it: on the built-in circuit the total a_y exceeds 3 m/s^2 on every bend,
     and a monitor of the total faded the assistance there (P_m 0.0004 at 25 % authority).
-    ISO 11270 limits the *induced* acceleration; the vehicle-steering system is linear in the
-    column torque (driver + assistance), so the induced share of the measured a_y is
-    ``a_y * T_a / (T_a + T_d)``.
+    ISO 11270 limits the *induced* acceleration: the gain measured from the total column
+    torque times the assistance's torque.
     """
-    # the driver provides 2.5 N m of the 3 N m that hold the bend: induced 4 * 0.5 / 3 = 0.67
-    sup = SafetySupervisor()
-    outs = run(sup, 0.0, 1.0, assist=0.5, driver=2.5, ay=4.0)
-    assert "LATERAL_ACCELERATION" not in kinds(outs)
+    veh = _vehicle_gain(1.33)   # 3 N m in all hold the bend at 4 m/s^2
+    sup = SafetySupervisor(SafetyConfig(accel_per_torque=0.79))
+    outs = drive(sup, 0.0, 2.0, assist=0.5, driver=2.5, vehicle=veh)
+    assert not {"LATERAL_ACCELERATION", "LATERAL_JERK"} & set(kinds(outs)), kinds(outs)
     assert outs[-1][1].mode == "active" and sup.torque == pytest.approx(0.5)
-    # the same bend on a vehicle whose torque-to-a_y gain the model did not foresee
-    # (2 m/s^2 per N m): the assistance alone induces 4 m/s^2 -> faded
-    sup = SafetySupervisor()
-    run(sup, 0.0, 0.6, assist=2.0, driver=0.0, ay=1.0)
-    outs = run(sup, 0.601, 1.0, assist=2.0, driver=0.0, ay=4.0)
-    assert "LATERAL_ACCELERATION" in kinds(outs) and outs[-1][1].torque == 0.0
-    # a driver holding back part of it (T_d = -0.5 N m): the assistance induces more than the
-    # total (4 * 2 / 1.5 = 5.3 m/s^2) -> faded
-    sup = SafetySupervisor()
-    run(sup, 0.0, 0.6, assist=2.0, driver=-0.5, ay=1.0)
-    outs = run(sup, 0.601, 1.0, assist=2.0, driver=-0.5, ay=4.0)
-    assert "LATERAL_ACCELERATION" in kinds(outs) and outs[-1][1].torque == 0.0
-    # driver and assistance balanced (total 0.1 N m): the share is bounded, the estimate stays
-    # conservative (a_y of 1 m/s^2 in the push direction counts as 4 m/s^2 induced)
-    sup = SafetySupervisor()
-    run(sup, 0.0, 0.6, assist=1.0, driver=-0.9, ay=0.2)
-    outs = run(sup, 0.601, 1.0, assist=1.0, driver=-0.9, ay=1.0)
-    assert "LATERAL_ACCELERATION" in kinds(outs)
-
-
-def test_iso_measured_jerk():
-    sup = SafetySupervisor()
-    run(sup, 0.0, 0.1, assist=2.0, ay=0.0)
-    outs = run(sup, 0.101, 0.5, assist=2.0, ay=lambda t: 20.0 * (t - 0.1) if t < 0.2 else 2.0)
-    assert "LATERAL_JERK" in kinds(outs)
+    # a driver holding back part of the assistance's push on the same vehicle: the assistance's
+    # 2.4 N m induce 3.2 m/s^2 -> faded
+    sup = SafetySupervisor(SafetyConfig(accel_per_torque=0.79))
+    outs = drive(sup, 0.0, 2.0, assist=2.4, driver=-0.5, vehicle=_vehicle_gain(1.33))
+    assert {"LATERAL_ACCELERATION", "LATERAL_JERK"} & set(kinds(outs))   # the ramp's jerk first
+    # driver and assistance balanced (no torque at the column to measure a gain from): the
+    # model's gain stands in, 1 N m induce 0.79 m/s^2, no intervention
+    sup = SafetySupervisor(SafetyConfig(accel_per_torque=0.79))
+    outs = drive(sup, 0.0, 2.0, assist=1.0, driver=-0.95, vehicle=_vehicle_gain(1.33))
+    assert sup.measured_gain() is None
+    assert not {"LATERAL_ACCELERATION", "LATERAL_JERK"} & set(kinds(outs)), kinds(outs)
 
 
 def test_rejections_non_finite_future_duplicate_reordered():

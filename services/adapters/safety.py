@@ -32,10 +32,13 @@ Guarantees (whatever the inputs: NaN, inf, huge, stale, reordered, duplicated):
 * ISO 11270: the torque the assistance may apply is bounded so that the
   lateral acceleration it induces (``accel_per_torque * torque``, a steady-state
   gain from torque to a_y) stays within ``max_lateral_accel`` (3 m/s^2) and the
-  rate at which it raises it within ``max_lateral_jerk`` (5 m/s^3); the share of the
-  measured lateral acceleration and jerk that the assistance induces
-  (:func:`induced_share`: the driver's torque causes the rest) is monitored too, and
-  the assistance fades out while it exceeds a limit in the direction the assistance pushes.
+  rate at which it raises it within ``max_lateral_jerk`` (5 m/s^3). A monitor checks
+  the model against the vehicle: the gain from column torque (driver's plus
+  assistance's) to the measured a_y is estimated online (:meth:`SafetySupervisor.measured_gain`,
+  least squares over ``GAIN_WINDOW_S``), and the acceleration and jerk the assistance
+  induces through it are held to the limits; the assistance fades out while one is
+  exceeded. The driver's own cornering is not the assistance's: a bend at 4 m/s^2
+  with 0.5 N m of help is within the standard.
 
 Time is the supervisor's own clock in seconds (the adapter's
 ``time.monotonic()``); sample stamps are on the same clock (the adapter stamps
@@ -321,42 +324,15 @@ def accel_per_torque_from_vehicle(vp: Any = None, speed: float = 18.0) -> float:
     return float(abs(m.C_ay[idx] @ x))
 
 
-#: Largest share of the measured a_y attributed to the assistance (see :func:`induced_share`).
-MAX_INDUCED_SHARE = 4.0
-
-
-def induced_share(assist: float, driver: float) -> float:
-    """Share of the measured lateral acceleration that the assistance induces.
-
-    The vehicle-steering system is linear in the torque at the column, driver's and
-    assistance's alike (``services.vehicle.model``: both enter through ``B_t``), so by
-    superposition the assistance's part of a measured ``a_y`` (and of its jerk) is
-    ``a_y * T_a / (T_a + T_d)``. ISO 11270 limits that induced part, not the total: a driver
-    cornering at 4 m/s^2 with 0.5 N m of help is within the standard. The share is bounded by
-    :data:`MAX_INDUCED_SHARE` in magnitude: when driver and assistance nearly cancel, the
-    quotient is ill-conditioned and the bound keeps the estimate conservative (at least as
-    large as a quarter of the total torque would justify).
-
-    Parameters
-    ----------
-    assist : float
-        Assistance torque applied [N m] (the supervisor's output).
-    driver : float
-        Driver torque measured at the column [N m].
-
-    Returns
-    -------
-    float
-        The share [-]: 0 without assistance; negative when the driver overpowers the
-        assistance (the assistance then reduces the a_y it is measured against).
-    """
-    if assist == 0.0 or not math.isfinite(driver):
-        return 0.0 if assist == 0.0 else 1.0
-    total = assist + driver
-    floor = abs(assist) / MAX_INDUCED_SHARE
-    if abs(total) < floor:  # nearly cancelling, on either side: count the largest share
-        total = math.copysign(floor, assist)
-    return assist / total
+#: Time constant of the online torque-to-a_y gain estimate of the ISO 11270 monitor [s].
+GAIN_WINDOW_S = 0.3
+#: RMS column torque over the gain window below which the estimate is not trusted [N m]
+#: (the model's gain stands in for it).
+GAIN_MIN_TORQUE = 0.3
+#: The induced jerk estimate may exceed ``max_lateral_jerk`` by this share before the monitor
+#: acts: the ramp and the rise rate are sized at the limit with the model's gain, so the
+#: estimate's noise alone would trip it; a gain error beyond this share does.
+JERK_MONITOR_TOLERANCE = 0.2
 
 
 @dataclass
@@ -413,6 +389,13 @@ class SafetySupervisor:
         self._release_since: float | None = None
         self._lateral = False
         self._lateral_ok_since: float | None = None
+        # online gain estimate (exponentially weighted sums of a_y * T and T^2) and the
+        # induced-acceleration filter of the jerk estimate
+        self._gain_t: float | None = None
+        self._sxy = 0.0
+        self._sxx = 0.0
+        self._a_ind: float | None = None
+        self._j_ind = 0.0
         self._mode = "input_stale"
         self._mag_limited = False
         self._rate_limited = False
@@ -752,29 +735,71 @@ class SafetySupervisor:
             else:
                 self._release_since = None
 
+    def measured_gain(self) -> float | None:
+        """Online estimate of the steady gain from column torque to lateral acceleration.
+
+        Least squares of the measured a_y on the total column torque (assistance output plus
+        driver torque; the vehicle-steering system is linear in it), exponentially weighted
+        over :data:`GAIN_WINDOW_S`.
+
+        Returns
+        -------
+        float or None
+            Gain [m/s^2 per N m], at least 0; None while the torque's RMS over the window is
+            below :data:`GAIN_MIN_TORQUE` (not enough excitation to tell).
+        """
+        if self._sxx < GAIN_MIN_TORQUE ** 2:
+            return None
+        return max(0.0, self._sxy / self._sxx)
+
+    def _update_gain(self, now: float, fresh: bool) -> float:
+        c = self.config
+        if fresh:
+            dt = now - self._gain_t if self._gain_t is not None else 0.0
+            if dt > 0.0:
+                w = 1.0 - math.exp(-min(dt, 0.1) / GAIN_WINDOW_S)
+                tot = self._torque + self._driver.value
+                self._sxy += w * (self._vehicle.value * tot - self._sxy)
+                self._sxx += w * (tot * tot - self._sxx)
+        self._gain_t = now
+        g = self.measured_gain()
+        if g is None:  # no excitation: the model's gain (hands off, the largest) stands in
+            g = c.accel_per_torque if c.accel_per_torque > 0.0 else RAMP_GAIN_FALLBACK
+        return g
+
     def _update_lateral(self, now: float) -> None:
         c = self.config
         push = self._torque
-        if not self._fresh(self._vehicle, now, max(c.input_timeout, 0.1)) or self._ay_filt is None:
+        fresh = self._fresh(self._vehicle, now, max(c.input_timeout, 0.1)) and self._ay_filt is not None
+        prev_t = self._gain_t
+        g = self._update_gain(now, fresh)
+        # what the assistance induces through the measured gain, and its low-passed rate
+        a_ind = g * push
+        if self._a_ind is None or prev_t is None or now <= prev_t:
+            self._a_ind, self._j_ind = a_ind, 0.0
+        else:
+            dt = now - prev_t
+            new = self._a_ind + dt / (c.jerk_filter_time + dt) * (a_ind - self._a_ind)
+            self._j_ind = (new - self._a_ind) / dt
+            self._a_ind = new
+        if not fresh:
             ay, jerk = 0.0, 0.0
         else:
-            # the assistance's share of what is measured: ISO 11270 limits the induced a_y
-            share = induced_share(push, self._driver.value)
-            ay, jerk = share * self._vehicle.value, share * self._jerk
+            ay, jerk = a_ind, self._j_ind
         over_a = abs(ay) > c.max_lateral_accel and ay * push > 0.0
-        over_j = abs(jerk) > c.max_lateral_jerk and jerk * push > 0.0
+        over_j = abs(jerk) > c.max_lateral_jerk * (1.0 + JERK_MONITOR_TOLERANCE) and jerk * push > 0.0
         if over_a or over_j:
             self._lateral_ok_since = None
             if not self._lateral:
                 self._lateral = True
                 if over_a:
                     self._event(now, "LATERAL_ACCELERATION",
-                                "ISO 11270: induced lateral acceleration over the limit in the assistance's direction",
-                                value=ay, limit=c.max_lateral_accel, source="vehicle")
+                                f"ISO 11270: induced lateral acceleration over the limit (measured gain "
+                                f"{g:.2f} m/s^2 per N m)", value=ay, limit=c.max_lateral_accel, source="vehicle")
                 else:
                     self._event(now, "LATERAL_JERK",
-                                "ISO 11270: induced lateral jerk over the limit in the assistance's direction",
-                                value=jerk, limit=c.max_lateral_jerk, source="vehicle")
+                                f"ISO 11270: induced lateral jerk over the limit (measured gain "
+                                f"{g:.2f} m/s^2 per N m)", value=jerk, limit=c.max_lateral_jerk, source="vehicle")
         elif self._lateral:
             within = abs(ay) <= c.max_lateral_accel and abs(jerk) <= c.max_lateral_jerk
             if within:
