@@ -46,6 +46,8 @@ class Artefacts:
     seed: int = 0
     stale: tuple[float, float] | None = None   # STALE_INPUT .. RESUMED of the assistance (supervisor)
     applied: Any = None                   # assist/applied torque per sample [N m] (None: no channel)
+    requested: Any = None                 # assist/applied requested torque per sample [N m] (None: = applied)
+    instants: list[tuple[float, str]] = field(default_factory=list)   # (t, kind): TORQUE_LIMIT, RATE_LIMIT
 
 
 def simulate_driver(track, dt: float, duration: float, remnant: float = 0.2, seed: int = 1):
@@ -93,6 +95,7 @@ def write_recording(path, sig: dict, art: Artefacts, rig: str = "rt"):
         events += [(art.estop[0], "estop"), (art.estop[1], "resume")]
     if art.stale is not None:
         events += [(art.stale[0], "stale"), (art.stale[1], "resume_stale")]
+    events += list(art.instants)
     events.sort()
     ev = 0
     seq = 0
@@ -113,9 +116,11 @@ def write_recording(path, sig: dict, art: Artefacts, rig: str = "rt"):
                 w.write(keys.session_control(rig), c.SerializeToString(), ns)
             else:
                 kind = {"estop": safety_pb2.SafetyEvent.EMERGENCY_STOP, "stale": safety_pb2.SafetyEvent.STALE_INPUT,
-                        "resume": safety_pb2.SafetyEvent.RESUMED, "resume_stale": safety_pb2.SafetyEvent.RESUMED}[what]
+                        "resume": safety_pb2.SafetyEvent.RESUMED, "resume_stale": safety_pb2.SafetyEvent.RESUMED,
+                        "TORQUE_LIMIT": safety_pb2.SafetyEvent.TORQUE_LIMIT,
+                        "RATE_LIMIT": safety_pb2.SafetyEvent.RATE_LIMIT}[what]
                 e = safety_pb2.SafetyEvent(kind=kind, reason=what,
-                                           source="assist" if what in ("stale", "resume_stale") else "command")
+                                           source="command" if what in ("estop", "resume") else "assist")
                 e.header.sender = "udp-adapter"
                 w.write(keys.safety_event(rig), e.SerializeToString(), ns)
             ev += 1
@@ -138,6 +143,7 @@ def write_recording(path, sig: dict, art: Artefacts, rig: str = "rt"):
         w.write(kd, di.SerializeToString(), base + int(lat[k, 2] * 1e9))
         if art.applied is not None:
             ap.torque = float(art.applied[k])
+            ap.requested_torque = float((art.requested if art.requested is not None else art.applied)[k])
             ap.header.sim_time = float(sim[k])
             ap.header.seq = seq
             w.write(ka, ap.SerializeToString(), base + int(lat[k, 2] * 1e9))
@@ -282,6 +288,35 @@ def test_intervention_is_excluded_only_when_the_applied_torque_moved(tmp_path, d
     else:
         assert "excluded 1 safety intervention interval(s) (STALE_INPUT)" in notes, notes
         assert len(ds.segments) == 2 and ds.segments[0][1] <= 29.0 + 0.011, ds.segments
+
+
+def test_limit_events_exclude_only_where_the_applied_torque_departed(tmp_path, drive_1khz):
+    """The lab e2e's assisted trials lost nearly all their data: the ISO rise rate (6.3 N m/s)
+    clips a law's bend entries for tens of ms by hundredths of a N m, and every RATE_LIMIT
+    instant took 2 s with it. A clip that leaves the applied torque within 0.1 N m of the
+    request is kept; one held at the cap 0.5 N m below the request is excluded."""
+    from services.identification.recording import read_recording
+
+    t = drive_1khz["t"]
+    req = 0.5 * np.sin(2 * np.pi * 0.2 * t)
+    applied = req.copy()
+    brief = [20.0 + 7.0 * i for i in range(6)]          # 6 brief rate clips, 0.02 N m, 50 ms each
+    for tb in brief:
+        applied[(t >= tb) & (t < tb + 0.05)] -= 0.02
+    held = (t >= 70.0) & (t < 72.0)                      # the cap: 0.5 N m below the request for 2 s
+    applied[held] = req[held] - 0.5
+    art = Artefacts(applied=applied, requested=req,
+                    instants=[(tb, "RATE_LIMIT") for tb in brief] + [(70.0, "TORQUE_LIMIT")])
+    ds = read_recording(write_recording(tmp_path / "limits.mcap", drive_1khz, art), window="trial")
+    notes = " | ".join(ds.notes)
+    assert "7 torque/rate limit event(s): excluded only where the applied torque departed" in notes, notes
+    # one hole, at the held clip (with its 1 s margin): two segments, split around 69..73 s
+    assert len(ds.segments) == 2, ds.segments
+    assert abs(ds.segments[0][1] - 69.0) < 0.02 and abs(ds.segments[1][0] - 73.0) < 0.02, ds.segments
+    # without the assist/applied channel the instants are all the file says: 7 holes of 2 s
+    ds = read_recording(write_recording(tmp_path / "bare.mcap", drive_1khz,
+                                        Artefacts(instants=art.instants)), window="trial")
+    assert len(ds.segments) == 8, ds.segments
 
 
 def test_lockstep_recording_uses_sim_time(tmp_path):

@@ -64,6 +64,11 @@ SAME_CLOCK_TOL_S = 0.1
 
 #: Safety event kinds that open an interval (closed by RESUMED of the same source).
 OPENING_KINDS = ("EMERGENCY_STOP", "STALE_INPUT", "DRIVER_OVERRIDE", "LATERAL_ACCELERATION", "LATERAL_JERK")
+#: Saturation events: with an ``assist/applied`` channel, what is excluded for them is where the
+#: applied torque departed from the request by more than :data:`LIMIT_DEVIATION_NM`.
+LIMIT_KINDS = ("TORQUE_LIMIT", "RATE_LIMIT")
+#: A limited torque closer than this to the request leaves the loop as it was [N m].
+LIMIT_DEVIATION_NM = 0.1
 #: Safety event kinds that are instants.
 POINT_KINDS = ("TORQUE_LIMIT", "RATE_LIMIT", "NON_FINITE_INPUT", "BAD_MESSAGE", "SERVICE_RESTART")
 
@@ -411,6 +416,55 @@ def safety_intervals(path: Path, have: dict[str, int], tb: "TimeBase", margin: f
     return sorted(out, key=lambda d: d["start"])
 
 
+def limit_deviation_intervals(path: Path, have: dict[str, int], tb: "TimeBase", margin: float = SAFETY_MARGIN_S,
+                              tol: float = LIMIT_DEVIATION_NM) -> list[dict] | None:
+    """Intervals where the supervisor's limits changed the loop: ``|applied - requested| > tol``.
+
+    A ``TORQUE_LIMIT`` or ``RATE_LIMIT`` event marks only where a clipping starts; an ISO rise
+    rate of 6.3 N m/s clips a law's bend entry for tens of milliseconds by a few hundredths of a
+    N m, which changes nothing a 4th-order fit sees, while a clip held at the cap does. The
+    ``assist/applied`` samples carry both torques, so the exclusion follows what was applied.
+
+    Parameters
+    ----------
+    path : Path
+        MCAP recording.
+    have : dict of str to int
+        Message count per topic key in the file (from its summary).
+    tb : TimeBase
+        The session time base.
+    margin : float, default SAFETY_MARGIN_S
+        Widening of each interval on both sides [s].
+    tol : float, default LIMIT_DEVIATION_NM
+        Deviation of the applied torque from the requested one that counts [N m].
+
+    Returns
+    -------
+    list of dict or None
+        ``{"kind": "LIMITED", "source": "assist", "start", "stop", "max_deviation_nm"}``, times
+        [s, session time base]; None when the file has no ``assist/applied`` channel.
+    """
+    recs = _messages(path, "assist/applied", have)
+    if not recs:
+        return None
+    t = np.asarray([float(tb.of_log(r.log_time)) for r in recs])
+    dev = np.asarray([abs(r.message.torque - r.message.requested_torque) for r in recs])
+    over = dev > tol
+    out: list[dict] = []
+    k = 0
+    while k < over.size:
+        if not over[k]:
+            k += 1
+            continue
+        j = k
+        while j + 1 < over.size and over[j + 1]:
+            j += 1
+        out.append({"kind": "LIMITED", "source": "assist", "start": float(t[k]) - margin,
+                    "stop": float(t[j]) + margin, "max_deviation_nm": float(dev[k:j + 1].max())})
+        k = j + 1
+    return out
+
+
 def applied_nonzero_times(path: Path, have: dict[str, int], tb: "TimeBase") -> np.ndarray | None:
     """Session times [s] of the ``assist/applied`` samples whose torque is not 0.
 
@@ -711,6 +765,14 @@ def read_recording(path: str | Path, outputs: tuple[str, ...] | None = None, *, 
 
     # exclusions ---------------------------------------------------------------------------
     excl = safety_intervals(p, have, tb, margin, tuple(keep_events))
+    if any(e["kind"] in LIMIT_KINDS for e in excl):
+        dev = limit_deviation_intervals(p, have, tb, margin)
+        if dev is not None:   # the limits' exclusions follow what was applied, not the event instants
+            n_lim = sum(e["kind"] in LIMIT_KINDS for e in excl)
+            excl = sorted([e for e in excl if e["kind"] not in LIMIT_KINDS] + dev, key=lambda d: d["start"])
+            notes.append(f"{n_lim} torque/rate limit event(s): excluded only where the applied torque departed "
+                         f"from the request by more than {LIMIT_DEVIATION_NM:g} N m ({len(dev)} interval(s) "
+                         f"in the file)")
     inside = [e for e in excl if e["stop"] > lo and e["start"] < hi]
     nz = applied_nonzero_times(p, have, tb) if inside else None
     if nz is not None:   # an intervention while the applied torque stayed 0 changed nothing in the loop
