@@ -80,7 +80,9 @@ def test_live_indicators_windows_match_batch():
     y, gd, ga = rng.standard_normal(n), rng.standard_normal(n), rng.standard_normal(n)
     live = LiveIndicators(dt, 1.0)
     windows = []
-    order = rng.permutation(3 * n)  # any arrival order
+    order = np.arange(3 * n)  # reordered within blocks of 60 samples (20 steps, 0.2 s)
+    for b in range(0, 3 * n, 60):
+        order[b:b + 60] = rng.permutation(order[b:b + 60])
     names = ("lateral_offset_cg", "driver_torque", "assist_torque")
     for i in order:
         k, j = divmod(int(i), 3)

@@ -1,7 +1,7 @@
 """Live indicators: samples by step, windows and the trial summary (pure core, no zenoh).
 
-:class:`LiveIndicators` receives the three loop signals as they arrive (any order, possibly
-duplicated, possibly non-finite: those are counted and dropped), joins them by step and,
+:class:`LiveIndicators` receives the three loop signals as they arrive (reordered by less than
+half a window, possibly duplicated, possibly non-finite: those are counted and dropped), joins them by step and,
 whenever a window of ``window`` seconds of simulated time is complete, returns its
 indicators; :meth:`LiveIndicators.summary` gives the indicators over every joined step.
 """
@@ -16,6 +16,8 @@ from ..errors import InputError
 from .indicators import lateral_error, sharing_indicators
 
 FIELDS = ("lateral_offset_cg", "driver_torque", "assist_torque")
+#: Share of a window's steps it must hold to be emitted when later samples show it is over.
+MIN_WINDOW_SHARE = 0.5
 
 
 def indicators(y: np.ndarray, gd: np.ndarray, ga: np.ndarray) -> dict[str, float]:
@@ -44,31 +46,76 @@ class LiveIndicators:
         self.per_window = max(int(round(window / dt)), 1)
         self.partial: dict[int, dict[str, float]] = {}
         self.rows: dict[int, tuple[float, float, float]] = {}
-        self.next_window = 0        # index of the next window to emit
+        self.next_window: int | None = None   # index of the next window to emit (set by the first step)
         self.filled: dict[int, int] = {}   # window index -> joined steps in it
         self.rejected = 0
+        #: windows passed over with less than MIN_WINDOW_SHARE of their steps
+        self.skipped = 0
+        #: samples older than the next window to emit (arrived too late), dropped
+        self.late = 0
+        #: restarts of the step counter (a step far behind the windows already emitted)
+        self.restarts = 0
+        self._offset = 0          # added to every step since the last restart
+        self._max_joined = -1
 
     def add(self, step: int, name: str, value: float) -> list[dict]:
-        """Add one sample; returns the windows completed by it (each a dict, see :meth:`window`)."""
+        """Add one sample; returns the windows completed by it (each a dict, see :meth:`window`).
+
+        Windows lie on the grid of ``window`` seconds of steps (``step // per_window``), from the
+        first step seen on (a trial may start at any step). A window is complete when all its
+        steps are joined, or when a step half a window past its end is: then it is emitted if it
+        holds at least :data:`MIN_WINDOW_SHARE` of its steps (lost samples) and otherwise skipped
+        (counted in :attr:`skipped`). A step more than a window behind the next window to emit is
+        a restarted counter (:attr:`restarts`): the steps that follow are shifted after the last
+        one joined. Samples may arrive reordered by less than half a window.
+        """
         if name not in FIELDS:
             raise InputError(f"name must be one of {FIELDS}, got {name!r}")
         if not math.isfinite(value) or step < 0:
             self.rejected += 1
             return []
-        if step in self.rows:
+        pw = self.per_window
+        k = int(step) + self._offset
+        if self.next_window is not None and k < self.next_window * pw:
+            if k < (self.next_window - 1) * pw:       # far behind: the counter restarted
+                self.restarts += 1
+                self._offset = self._max_joined + 1 - int(step)
+                k = int(step) + self._offset
+                self.partial.clear()
+                self.next_window = k // pw
+            else:
+                self.late += 1
+                return []
+        if k in self.rows:
             return []
-        p = self.partial.setdefault(int(step), {})
+        p = self.partial.setdefault(k, {})
         p[name] = float(value)
-        if len(p) == len(FIELDS):
-            self.rows[int(step)] = tuple(p[f] for f in FIELDS)
-            del self.partial[int(step)]
-            w = int(step) // self.per_window
-            self.filled[w] = self.filled.get(w, 0) + 1
+        if len(p) < len(FIELDS):
+            return []
+        self.rows[k] = tuple(p[f] for f in FIELDS)
+        del self.partial[k]
+        w = k // pw
+        self.filled[w] = self.filled.get(w, 0) + 1
+        self._max_joined = max(self._max_joined, k)
+        if self.next_window is None:
+            self.next_window = w
         out = []
-        while self.filled.get(self.next_window, 0) == self.per_window:
-            lo = self.next_window * self.per_window
-            out.append(self.window(lo, lo + self.per_window))
-            self.next_window += 1
+        while True:
+            nw = self.next_window
+            lo, hi = nw * pw, (nw + 1) * pw
+            n = self.filled.get(nw, 0)
+            if n < pw and self._max_joined < hi + pw // 2:
+                break
+            if n >= MIN_WINDOW_SHARE * pw:
+                out.append(self.window(lo, hi))
+            else:
+                self.skipped += 1
+            self.next_window = nw + 1
+            if not any(self.next_window <= x for x in self.filled) and self._max_joined >= hi + pw:
+                # a long silence: jump over the empty windows at once
+                jump = max(self._max_joined // pw - 1, self.next_window)
+                self.skipped += jump - self.next_window
+                self.next_window = jump
         return out
 
     def _arrays(self, steps) -> tuple[np.ndarray, ...]:
