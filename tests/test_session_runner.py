@@ -88,6 +88,54 @@ def test_gains_file_resolved_with_digest(tmp_path):
         parse_condition({"gains": "nope.json"}).resolved(tmp_path)
 
 
+def _design_file(study, participant="P07", accepted=True):
+    f = study / "personal" / f"{participant}.gains.json"
+    f.parent.mkdir(parents=True, exist_ok=True)
+    f.write_text(json.dumps({"K": [0.0] * 6, "personal": {"participant": participant, "from": "practice",
+                                                        "accepted": accepted}}))
+    return f
+
+
+def test_personal_gains_resolve_to_the_participants_design_with_digest(tmp_path):
+    """``gains = "personal"``: the session resolves each participant's own accepted design (law
+    ``shared``, alpha_ant = sharing unless given); a participant without one, a design not
+    accepted or unreadable, or no participant: one line naming the participant, the condition and
+    the command to run."""
+    import hashlib
+
+    cond = parse_condition({"sharing": 0.5, "gains": "personal"})
+    assert cond.personal and cond.rebuilds_law
+    with pytest.raises(InputError) as ei:
+        cond.resolved(tmp_path, participant="P07", study_dir=tmp_path, where="condition personal50")
+    msg = str(ei.value)
+    assert "\n" not in msg and "participant P07, condition personal50" in msg and "no personal design" in msg
+    assert "ecopilot study design" in msg and "--participant P07" in msg
+    with pytest.raises(InputError, match="resolved per participant"):
+        cond.resolved(tmp_path)
+    f = _design_file(tmp_path, accepted=False)
+    with pytest.raises(InputError, match="P07.gains.json' was not accepted by the verification"):
+        cond.resolved(tmp_path, participant="P07", study_dir=tmp_path)
+    f.write_text("{not json")
+    with pytest.raises(InputError, match="unreadable"):
+        cond.resolved(tmp_path, participant="P07", study_dir=tmp_path)
+    f = _design_file(tmp_path)
+    s = cond.resolved(tmp_path, participant="P07", study_dir=tmp_path)
+    assert s.gains == str(f.resolve()) and s.gains_sha256 == hashlib.sha256(f.read_bytes()).hexdigest()
+    assert (s.law, s.alpha_ant, s.sharing, s.scale) == ("shared", 0.5, 0.5, 1.0)
+    assert s.law_options() == {"alpha_ant": 0.5, "gains": str(f.resolve())}
+    given = parse_condition({"sharing": 0.5, "gains": "personal", "law": "shared_tuned", "alpha_ant": 0.3})
+    s2 = given.resolved(participant="P07", study_dir=tmp_path)
+    assert (s2.law, s2.alpha_ant) == ("shared_tuned", 0.3)
+    with pytest.raises(InputError, match="participant 'P0/7' must be a pseudonym"):
+        cond.resolved(participant="P0/7", study_dir=tmp_path)
+    # the settings START_TRIAL carries are the resolved file, checked again by the receiver
+    from schemas import session_pb2
+
+    m = session_pb2.SessionControl()
+    s.to_message(m.settings)
+    assert from_message(m.settings) == s
+
+
 def test_authority_gate_ramps_and_gives_exact_zero():
     from services.assistance.service_core import AuthorityGate
 
@@ -494,3 +542,103 @@ def test_a_killed_session_leaves_a_finished_file_and_next_resumes(rig):
     prog = _progress(rig)
     assert [(e["trial"], e["status"]) for e in prog["trials"]] == [(1, "interrupted"), (1, "done")]
     assert Path(prog["trials"][1]["path"]) != first and first.is_file()
+
+
+# ---- a personal condition: the participant's own design, from their identified practice -------------
+PRACTICE = """
+[plan]
+name = "practice"
+counterbalance = "none"
+trial_duration = 10.0
+[practice]
+trials = 1
+condition = "manual"
+duration = 40.0
+[[condition]]
+name = "manual"
+assistance = false
+"""
+
+PERSONAL = """
+[plan]
+name = "personal"
+counterbalance = "none"
+trial_duration = 2.0
+[[condition]]
+name = "personal50"
+sharing = 0.5
+gains = "personal"
+[[condition]]
+name = "manual"
+assistance = false
+"""
+
+
+@pytest.mark.slow
+def test_next_runs_a_personal_condition_with_the_participants_identified_design(rig, tmp_path):
+    """A ``gains = "personal"`` condition, live: refused in one line (participant, condition, the
+    command to run) before anything starts while P01 has no design; then P01's practice is
+    simulated, indexed, identified and designed (the study room) in the recordings folder, and
+    ``session --next`` sends that design file and its SHA-256 with START_TRIAL, attaches it and
+    records it (file, digest, provenance) in the trial metadata."""
+    import hashlib
+
+    from schemas import session_pb2
+    from services.recorder.reader import attachments, metadata
+    from services.study.batch import identify_catalogue
+    from services.study.catalog import connect, index
+    from services.study.personal import design_personal
+    from services.study.virtual import simulate_study
+
+    C = session_pb2.SessionControl
+    plan = tmp_path / "personal.toml"
+    plan.write_text(PERSONAL)
+    cmd = rig.session("--next", "--plan", str(plan), "--duration", "1.5")
+    bad = subprocess.run(cmd, capture_output=True, text=True, timeout=60, cwd=REPO, env=_env(),
+                         stdin=subprocess.DEVNULL)
+    assert bad.returncode == 2, bad.stdout + bad.stderr
+    err = bad.stderr.strip()
+    assert "\n" not in err and "Traceback" not in err, err
+    assert "participant P01, condition personal50" in err and "ecopilot study design" in err, err
+    assert not (rig.out / "P01_personal_progress.json").exists() and not list(rig.out.rglob("*personal50*"))
+    assert [m for m in rig.got if m.command == C.START_TRIAL] == []
+
+    (tmp_path / "practice.toml").write_text(PRACTICE)
+    simulate_study(tmp_path / "practice.toml", 1, rig.out, practice_duration=40.0)
+    db = tmp_path / "study.duckdb"
+    index(rig.out, db)
+    identify_catalogue(db, orders="2", starts=2)
+    con = connect(db)
+    try:
+        design = design_personal(con, "P01", "practice", rig.out)
+    finally:
+        con.close()
+    gains = Path(design["gains_file"])
+    assert design["accepted"] and gains == rig.out / "personal" / "P01.gains.json"
+    sha = hashlib.sha256(gains.read_bytes()).hexdigest()
+
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=90, cwd=REPO, env=_env(),
+                       stdin=subprocess.DEVNULL)
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "condition personal50, assistance on, sharing 0.5, torque scale 1, law shared, alpha_ant 0.5, " \
+           "gains P01.gains.json, trial 1" in p.stdout, p.stdout
+    starts = [m for m in rig.got if m.command == C.START_TRIAL]
+    assert len(starts) == 1
+    st = starts[0].settings
+    assert (st.gains, st.gains_sha256, st.law, st.alpha_ant, st.sharing) == (str(gains.resolve()), sha, "shared",
+                                                                             0.5, 0.5)
+    path = Path(_progress_of(rig, "personal")["trials"][0]["path"])
+    att = attachments(path)
+    assert att[next(n for n in att if n.endswith("P01.gains.json"))] == gains.read_bytes()
+    doc = json.loads(next(v for n, v in att.items() if n.endswith(".trial.json")))
+    assert doc["gains"] == str(gains.resolve()) and doc["gains_sha256"] == sha
+    per = doc["personal"]
+    assert (per["design_file"], per["design_sha256"], per["participant"], per["from"]) == (
+        str(gains.resolve()), sha, "P01", "practice")
+    assert per["model"] == design["model"] and per["recording"] == design["recording"] and per["accepted"]
+    note = next(v for v in metadata(path).values() if v.get("command") == "START_TRIAL")["operator_note"]
+    assert f'"gains_sha256":"{sha}"' in note
+
+
+def _progress_of(rig, plan_name):
+    return json.loads((rig.out / f"P01_{plan_name}_progress.json").read_text())

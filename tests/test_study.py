@@ -164,7 +164,7 @@ def test_personal_setting_resolves_to_the_participant_gains_file(tmp_path):
     from services.study.personal import resolve_condition
 
     c = Condition("personal50", ConditionSettings(assistance=True, sharing=0.5, gains="personal"))
-    with pytest.raises(InputError, match="no personal gains file"):
+    with pytest.raises(InputError, match="P07 has no personal design"):
         resolve_condition(c, "P07", tmp_path)
     (tmp_path / "personal").mkdir()
     (tmp_path / "personal" / "P07.gains.json").write_text(json.dumps({"personal": {"accepted": True}}))
@@ -190,6 +190,54 @@ def test_personal_design_is_verified_and_written(catalogue):
     gf = load_gains(r["gains_file"])                        # a gains file the assistance laws read
     assert gf.spec.generator == "model" and Path(gf.spec.model).is_file()
     assert Path(r["gains_file"]) == study / "personal" / "P01.gains.json"
+
+
+def test_the_assistance_runs_the_personal_design_a_session_sends(catalogue):
+    """The settings ``session --next`` sends for a ``gains = "personal"`` condition (resolved by the
+    session room, through START_TRIAL's ConditionSettings) are built and swapped in by the
+    assistance's core: its gain is the participant's design, not the one-size law's."""
+    import logging
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from schemas import session_pb2
+    from services.assistance.design import load_gains
+    from services.assistance.service_core import AssistCore
+    from services.runtime.profile import RunProfile
+    from services.session.conditions import from_message, parse_condition
+    from services.study.catalog import connect
+    from services.study.personal import design_personal
+
+    db, study, _idx, _first = catalogue
+    con = connect(db)
+    try:
+        design_personal(con, "P01", "practice", study)
+    finally:
+        con.close()
+    s = parse_condition({"sharing": 0.5, "gains": "personal"}).resolved(participant="P01", study_dir=study,
+                                                                         where="condition personal50")
+    m = session_pb2.SessionControl(command=session_pb2.SessionControl.START_TRIAL)
+    s.to_message(m.settings)
+    got = from_message(session_pb2.SessionControl.FromString(m.SerializeToString()).settings)
+    prof = RunProfile(rig="core", duration=3.0, law="shared", track="circuit", torque_cap=2.0, torque_slew=40.0,
+                      swap_time=0.1)
+    counts: dict[str, int] = {}
+    events: list = []
+    core = AssistCore(prof, count=lambda n: counts.__setitem__(n, counts.get(n, 0) + 1),
+                      event=lambda *a: events.append(a), log=logging.getLogger("t"), rest=True)
+    one_size = np.array(core.ev.K)
+    gen = core.apply_condition("personal50/t1", got)
+    assert gen is not None
+    core.build_condition(gen, got, "personal50/t1")
+    assert events == [] and "bad_conditions" not in counts
+    state = SimpleNamespace(step=1, speed=18.0, header=SimpleNamespace(sim_time=0.01), slip_angle=0.0, yaw_rate=0.0,
+                            heading_error=0.0, lateral_offset=0.3, steering_angle=0.0, steering_rate=0.0)
+    out = core.step(state)
+    assert counts["condition_laws"] == 1 and core.cond["key"] == got.law_key() and "personal50" in out[3]
+    K = np.asarray(load_gains(got.gains).K)
+    assert np.allclose(core.ev.K, K) and not np.allclose(K, one_size)
+    assert abs(out[0]) <= prof.torque_cap
 
 
 def test_report_renders_in_headless_chromium(catalogue, tmp_path):

@@ -19,7 +19,9 @@
        process session, so the terminal's Ctrl-C reaches only this command, which then stops the
        trial in order; attached: the profile, the plan, the UDP channel map ([adapter]
        channel_map), the condition's gains file and ``<file stem>.trial.json`` (condition
-       settings, software version, git commit, paths and digests); handshake: NOTE messages until
+       settings, software version, git commit, paths and digests; for a ``gains = "personal"``
+       condition, ``personal``: the participant's design file under ``--study`` (default: the
+       recordings directory), its SHA-256 and provenance); handshake: NOTE messages until
        the recorder confirms one (its output: ``<stem>.recorder.log``);
     3. publish ``START_TRIAL`` with the condition's settings (``SessionControl.settings``; the
        assistance applies them at the trial start; also as ``settings=<json>`` in the note, so
@@ -248,7 +250,7 @@ def _session(args: argparse.Namespace) -> int:
     base = Path(args.profile).resolve().parent.parent  # deploy/<file> -> repository root
     plan_path = args.plan or sess.get("plan")
     out_dir = Path(args.out or sess.get("out", "recordings"))
-    plan = progress = trial = None
+    plan = progress = trial = personal = None
     notes: list[str] = []
     if plan_path:
         pp = Path(plan_path)
@@ -256,7 +258,11 @@ def _session(args: argparse.Namespace) -> int:
         progress = Progress(out_dir, participant, plan)
         trial, notes = _choose_trial(args, plan, progress)
         condition, index = trial.condition.name, trial.index
-        settings = trial.condition.settings.resolved(Path(plan.source).resolve().parent)
+        study_dir = Path(args.study) if args.study else out_dir
+        settings = trial.condition.settings.resolved(Path(plan.source).resolve().parent, participant=participant,
+                                                     study_dir=study_dir, where=f"condition {condition}")
+        if trial.condition.settings.personal and settings.assistance:
+            personal = _personal_record(settings, study_dir, participant, condition)
         _check_settings(settings, prof_run=_run_table(profile_data), profile=args.profile)
         duration = args.duration if args.duration is not None else trial.duration
     else:
@@ -280,11 +286,23 @@ def _session(args: argparse.Namespace) -> int:
         if progress is not None:
             with progress.lock():
                 return _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, condition, index,
-                                  settings, duration, operator, router, out_dir, notes, stopper)
+                                  settings, duration, operator, router, out_dir, notes, stopper, personal)
         return _run_trial(args, prof, sess, profile_data, base, plan, None, None, condition, index, settings,
                           duration, operator, router, out_dir, notes, stopper)
     finally:
         stopper.restore()
+
+
+def _personal_record(settings, study_dir: Path, participant: str, condition: str) -> dict:
+    """What the trial metadata says of a ``personal`` condition: the design file used, its
+    SHA-256 (the one START_TRIAL carries) and the design's provenance (model, recording,
+    verification)."""
+    from .conditions import personal_design
+
+    _p, sec = personal_design(study_dir, participant, f"condition {condition}")
+    return {"design_file": settings.gains, "design_sha256": settings.gains_sha256, "study_dir": str(study_dir),
+            **{k: sec.get(k) for k in ("participant", "from", "model", "recording", "model_order",
+                                        "model_mean_fit_percent", "verification", "accepted")}}
 
 
 def _run_table(data: dict) -> dict:
@@ -306,7 +324,7 @@ def _check_settings(settings, prof_run: dict, profile: str) -> None:
 
 
 def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, condition, index, settings, duration,
-               operator, router, out_dir, notes, stopper) -> int:
+               operator, router, out_dir, notes, stopper, personal=None) -> int:
     from services import __version__
     from services.jsonio import write_json
     from services.recorder.writer import recording_path
@@ -352,6 +370,7 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
                 "settings": settings.as_dict() if settings is not None else None,
                 "gains": settings.gains if settings is not None else "",
                 "gains_sha256": settings.gains_sha256 if settings is not None else "",
+                "personal": personal,
                 "channel_map": str(cmap_path) if cmap_path else "", "profile": str(args.profile),
                 "rig": rig, "operator": operator, "note": args.note, **software, "notes": notes,
                 "recording": str(path)}
@@ -501,6 +520,9 @@ def register(subparsers) -> None:
     s.add_argument("--duration", type=float, default=None, help="trial length [s] (default: the plan's)")
     s.add_argument("--router", default=None, help="router endpoint (default: from the profile)")
     s.add_argument("--out", default=None, help="recordings directory (default: [session] out)")
+    s.add_argument("--study", default=None,
+                   help="study directory of the personal designs (<study>/personal/<P>.gains.json, written by "
+                        "`ecopilot study design`) for a gains = \"personal\" condition (default: --out)")
     s.add_argument("--note", default="", help="operator note recorded with the trial")
     s.add_argument("--operator", default=None,
                    help="name put in the e-stop/release SafetyCommand (default: the login name)")

@@ -10,7 +10,8 @@ A condition table of a plan (``deploy/plans/*.toml``) takes exactly these keys::
     law = "shared_tuned"      # a registered law (default: the profile's run.law)
     alpha_ant = 0.5           # law option, feedforward share in [0, 1]
     alpha_comp = 0.5          # law option, compensatory sharing of the design in [0, 1]
-    gains = "gains.json"      # gains file / gain schedule (ecopilot design --gains / schedule)
+    gains = "gains.json"      # gains file / gain schedule (ecopilot design --gains / schedule),
+                              # or "personal": each participant's own design (below)
     # optional limits:
     torque_cap = 2.0          # N m, at most the profile's run.torque_cap
     torque_scale = 0.5        # factor on the law's torque in [0, 1]
@@ -22,6 +23,16 @@ How the sharing level sets the authority (:attr:`ConditionSettings.scale`):
 * with any of them: the assistance rebuilds the law with these options (the law's own alpha
   settings carry the sharing) and ``torque_scale`` defaults to 1;
 * ``assistance = false``: scale 0, the assistance publishes exactly 0.0.
+
+Personal assistance: ``gains = "personal"`` names, for each participant, the accepted gains file
+``<study>/personal/<participant>.gains.json`` that ``ecopilot study design --participant P07``
+writes from that participant's own identified model (the study directory is the recordings
+directory unless ``ecopilot session --study`` says otherwise). This room owns the rule (the
+study room writes where :func:`personal_gains_path` says, the session resolves it with
+:meth:`ConditionSettings.resolved`, without importing the study room): the file must exist and
+say ``personal.accepted = true`` (else an InputError naming the participant, the condition and
+the command to run); the law is ``shared`` unless the condition names one, and ``alpha_ant``
+defaults to the sharing level (as the virtual study runs it).
 
 :func:`parse_condition` validates a table (an unknown or misspelt key is an error naming it and
 the valid ones); :meth:`ConditionSettings.to_message` / :func:`from_message` convert to and from
@@ -43,6 +54,46 @@ from ..errors import InputError
 CONDITION_KEYS = ("name", "assistance", "sharing", "law", "alpha_ant", "alpha_comp", "gains", "torque_cap",
                   "torque_scale")
 _LAW = re.compile(r"^[A-Za-z0-9_-]+$")
+#: the ``gains`` value that names each participant's own accepted personal design
+PERSONAL = "personal"
+#: folder of the personal designs in a study (recordings) directory
+PERSONAL_DIR = "personal"
+
+
+def personal_gains_path(study_dir: str | Path, participant: str) -> Path:
+    """``<study_dir>/personal/<participant>.gains.json`` (the participant checked as a pseudonym)."""
+    if not isinstance(participant, str) or not _LAW.match(participant):
+        raise InputError(f"participant {participant!r} must be a pseudonym of letters, digits, '_' or '-' (e.g. P07)")
+    return Path(study_dir) / PERSONAL_DIR / f"{participant}.gains.json"
+
+
+def personal_design(study_dir: str | Path, participant: str, where: str = "condition") -> tuple[Path, dict]:
+    """The participant's accepted personal gains file and its ``personal`` section (provenance).
+
+    Raises
+    ------
+    InputError
+        One line naming the participant, ``where`` (the condition) and what to run when the file is
+        missing, unreadable or was not accepted by the verification.
+    """
+    import json
+
+    p = personal_gains_path(study_dir, participant)
+    run = (f"run `ecopilot study design --db <study>.duckdb --participant {participant} --from practice` "
+           f"on {participant}'s identified practice trials")
+    if not p.is_file():
+        raise InputError(f"participant {participant}, {where}: gains = 'personal' but {participant} has no personal "
+                         f"design {str(p)!r} ({run})")
+    try:
+        doc = json.loads(p.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputError(f"participant {participant}, {where}: personal design {str(p)!r} unreadable: "
+                         f"{str(exc).splitlines()[0]} ({run})") from None
+    sec = doc.get("personal") if isinstance(doc, dict) else None
+    if not isinstance(sec, dict) or sec.get("accepted") is not True:
+        raise InputError(f"participant {participant}, {where}: personal design {str(p)!r} was not accepted by the "
+                         f"verification ({run})")
+    return p, sec
 
 
 @dataclass(frozen=True)
@@ -78,6 +129,11 @@ class ConditionSettings:
     torque_scale: float | None = None
 
     @property
+    def personal(self) -> bool:
+        """True when ``gains`` names the participant's personal design (not resolved yet)."""
+        return self.gains == PERSONAL
+
+    @property
     def rebuilds_law(self) -> bool:
         """True when the condition changes the law (law, alpha settings or gains)."""
         return self.assistance and (bool(self.law) or bool(self.gains) or self.alpha_ant is not None
@@ -110,10 +166,25 @@ class ConditionSettings:
             out["gains"] = self.gains
         return out
 
-    def resolved(self, base: Path | None = None) -> "ConditionSettings":
+    def resolved(self, base: Path | None = None, *, participant: str | None = None,
+                 study_dir: str | Path | None = None, where: str = "condition") -> "ConditionSettings":
         """With ``gains`` made an absolute existing path (tried as given, then under ``base``)
-        and its SHA-256, and ``torque_scale`` set to :attr:`scale`."""
+        and its SHA-256, and ``torque_scale`` set to :attr:`scale`.
+
+        ``gains = "personal"`` becomes ``participant``'s accepted personal design under
+        ``study_dir`` (:func:`personal_design`; law ``shared`` and ``alpha_ant = sharing``
+        unless the condition gives them); InputError without a participant or study directory.
+        """
         gains, sha = self.gains, self.gains_sha256
+        law, alpha_ant = self.law, self.alpha_ant
+        if self.personal and self.assistance:
+            if participant is None or study_dir is None:
+                raise InputError(f"{where}: gains = 'personal' is resolved per participant (a session or a study "
+                                 "names one)")
+            p, _sec = personal_design(study_dir, participant, where)
+            gains = str(p.resolve())
+            law = law or "shared"
+            alpha_ant = self.sharing if alpha_ant is None else alpha_ant
         if gains:
             p = Path(gains)
             cands = [p] if p.is_absolute() else [p, *( [Path(base) / p] if base is not None else [])]
@@ -123,8 +194,10 @@ class ConditionSettings:
                                  + (f" (also looked in {str(base)!r})" if base is not None else ""))
             gains = str(found.resolve())
             sha = hashlib.sha256(found.read_bytes()).hexdigest()
-        return ConditionSettings(self.assistance, self.sharing, self.law, self.alpha_ant, self.alpha_comp, gains,
-                                 sha, self.torque_cap, self.scale)
+        out = ConditionSettings(self.assistance, self.sharing, law, alpha_ant, self.alpha_comp, gains, sha,
+                                self.torque_cap, self.torque_scale)
+        return ConditionSettings(out.assistance, out.sharing, out.law, out.alpha_ant, out.alpha_comp, out.gains,
+                                 out.gains_sha256, out.torque_cap, out.scale)
 
     def as_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -214,7 +287,7 @@ def parse_condition(table: dict[str, Any], where: str = "condition") -> Conditio
         raise InputError(f"{where}: law = {law!r} must be a registered law name")
     gains = table.get("gains", "")
     if not isinstance(gains, str):
-        raise InputError(f"{where}: gains = {gains!r} must be a file path")
+        raise InputError(f"{where}: gains = {gains!r} must be a file path or 'personal'")
     alpha = {k: (_unit(where, k, table[k]) if k in table else None) for k in ("alpha_ant", "alpha_comp")}
     cap = table.get("torque_cap")
     if cap is not None and (isinstance(cap, bool) or not isinstance(cap, (int, float)) or not math.isfinite(cap)
@@ -238,4 +311,5 @@ def parse_condition(table: dict[str, Any], where: str = "condition") -> Conditio
     return out
 
 
-__all__ = ["CONDITION_KEYS", "ConditionSettings", "from_message", "parse_condition"]
+__all__ = ["CONDITION_KEYS", "PERSONAL", "PERSONAL_DIR", "ConditionSettings", "from_message", "parse_condition",
+           "personal_design", "personal_gains_path"]

@@ -12,9 +12,12 @@ stability and the input modulus margin Mm_i >= ``mm_min``) before the gains file
 model, the recording and the verification).
 
 A plan names it for the later conditions of each participant with ``gains = "personal"`` in a
-``[[condition]]`` table (the file ``<recordings>/personal/<participant>.gains.json``). :func:`resolve_condition` turns a plan condition and a participant
-into the effective settings (assistance on/off, law, alpha, gains file, torque cap): the one
-call the session room needs before START_TRIAL.
+``[[condition]]`` table (the file ``<recordings>/personal/<participant>.gains.json``). The rule
+(where the file is, that it must be accepted) belongs to the session room
+(:func:`services.session.conditions.personal_design`), which resolves it before START_TRIAL
+without importing this room; this module writes where that rule says and
+:func:`resolve_condition` (the virtual study's view of a condition: assistance on/off, law,
+alpha, gains file, torque cap) calls the same rule.
 """
 
 from __future__ import annotations
@@ -24,17 +27,10 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import InputError
+from ..session.conditions import PERSONAL, personal_design, personal_gains_path  # noqa: F401 (the session's rule)
 
 PRESET = Path(__file__).resolve().parents[1] / "assistance" / "presets" / "nominal_tuned.toml"
 SETTINGS = ("one_size", "personal")
-#: the plan's ``gains`` value that names the participant's own accepted personal gains file
-PERSONAL = "personal"
-
-
-def personal_gains_path(study_dir: str | Path, participant: str, personal_dir: str = "personal") -> Path:
-    from ..session.plan import check_participant
-
-    return Path(study_dir) / personal_dir / f"{check_participant(participant)}.gains.json"
 
 
 def resolve_condition(cond, participant: str, study_dir: str | Path = ".") -> dict[str, Any]:
@@ -53,14 +49,7 @@ def resolve_condition(cond, participant: str, study_dir: str | Path = ".") -> di
            else "none", "alpha": float(cond.sharing), "gains_file": None, "torque_cap": float(cap),
            "assistance_setting": setting if cond.assistance else "off"}
     if cond.assistance and setting == "personal":
-        p = personal_gains_path(study_dir, participant)
-        if not p.is_file():
-            raise InputError(f"condition {cond.name}: gains = 'personal' but {participant} has no "
-                             f"personal gains file {str(p)!r} (run `ecopilot study design --participant "
-                             f"{participant}`)")
-        doc = json.loads(p.read_text())
-        if not doc.get("personal", {}).get("accepted"):
-            raise InputError(f"{p}: personal gains file was not accepted by the verification")
+        p, _sec = personal_design(study_dir, participant, f"condition {cond.name}")
         out["gains_file"] = str(p)
         out["law"] = "shared"
     return out
