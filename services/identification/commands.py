@@ -90,19 +90,30 @@ def run_identify(args: argparse.Namespace) -> int:
             raise InputError(f"--{name}: must be a finite number of seconds, got {v!r}")
     if args.start is not None and args.end is not None and not args.start < args.end:
         raise InputError(f"--start {args.start:g} s is not before --end {args.end:g} s")
+    inputs = list(args.input) if isinstance(args.input, (list, tuple)) else [args.input]
     kw = {}
-    if str(args.input).lower().endswith(".mcap"):
+    if any(str(i).lower().endswith(".mcap") for i in inputs):
         kw = {"max_gap": _number("--max-gap", args.max_gap), "margin": _number("--margin", args.margin),
               "keep_events": _events(args.keep_events), "min_segment": _number("--min-segment", args.min_segment)}
     window = "trial" if args.trial else "all" if args.whole else "auto"
-    ds = read_dataset(args.input, resample=args.resample, progress=prog, window=window, start=args.start,
-                      end=args.end, rate=_number("--rate", args.rate, strict=True), **kw)
+    if len(inputs) > 1:
+        _same_trial(inputs)
+    parts = [read_dataset(i, resample=args.resample, progress=prog, window=window, start=args.start, end=args.end,
+                          rate=_number("--rate", args.rate, strict=True), **(kw if str(i).lower().endswith(".mcap")
+                                                                              else {})) for i in inputs]
+    if len(parts) > 1:   # the parts of one trial: segments of one dataset, fitted jointly
+        from .dataset import join_segments
+
+        parts.sort(key=lambda d: float(d.t[0]))
+        ds = join_segments(parts)
+    else:
+        ds = parts[0]
     outputs = args.outputs.split(",") if args.outputs else None
     names = [o for o in (outputs or ds.outputs) if o in ds.outputs]
     outs = {o: ds.outputs[o] for o in names}
     gates, e = data_gates(ds.curvature, outs, ds.dt, ds.segment_bounds, args.split, gamma=args.gamma)
     refused = failed(gates, "refuse")
-    doc: dict = {"input": str(args.input), "samples": ds.samples, "sample_time": ds.dt, "split": args.split,
+    doc: dict = {"input": str(inputs[0]) if len(inputs) == 1 else [str(i) for i in inputs], "samples": ds.samples, "sample_time": ds.dt, "split": args.split,
                  "provenance": ds.provenance(), "data_gates": [g.as_dict() for g in gates]}
     if refused and not args.force:
         doc.update({"refused": True, "reasons": [g.reason for g in refused], "recommended": None})
@@ -177,6 +188,26 @@ def run_identify(args: argparse.Namespace) -> int:
     return 0
 
 
+def _same_trial(inputs) -> None:
+    """Several recordings must be the parts of one trial (same participant, condition and trial in
+    their ``session`` metadata; a CSV has none and is not checked)."""
+    from ..recorder.reader import RecordingError, metadata
+
+    seen = {}
+    for i in inputs:
+        if not str(i).lower().endswith(".mcap"):
+            continue
+        try:
+            sess = metadata(i).get("session", {})
+        except (RecordingError, OSError) as exc:
+            raise InputError(f"INPUT {i}: {exc}") from None
+        seen[str(i)] = tuple(str(sess.get(k, "")) for k in ("participant", "condition", "trial"))
+    if len(set(seen.values())) > 1:
+        raise InputError("INPUT: several files are fitted jointly only as the parts of one trial; these differ in "
+                         "participant/condition/trial: " + ", ".join(f"{Path(k).name} {'/'.join(v)}"
+                                                                     for k, v in seen.items()))
+
+
 class _Note:
     def __init__(self, name: str, reason: str):
         self.name, self.reason = name, reason
@@ -206,7 +237,9 @@ def register(subparsers) -> None:
 
     p = subparsers.add_parser("identify", help="identify the feedforward (curvature -> torque and states) "
                               "from a CSV or MCAP file", description=__doc__)
-    p.add_argument("input", help="data file (.csv with t, curvature, driver_torque, ... columns; or .mcap)")
+    p.add_argument("input", nargs="+",
+                   help="data file (.csv with t, curvature, driver_torque, ... columns; or .mcap); several files "
+                        "are the parts of one trial (recorder restarted): fitted jointly, one segment each")
     p.add_argument("--order", type=int, default=2, help="denominator order 1..6 (default 2)")
     p.add_argument("--json", help="write the results (JSON) here")
     p.add_argument("--model", help="write the versioned model file (JSON) here")

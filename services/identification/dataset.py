@@ -20,7 +20,7 @@ import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Mapping
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -215,6 +215,67 @@ def from_arrays(t, curvature, outputs: Mapping[str, np.ndarray] | None = None, *
         cols = {k: (tu if k == "t" else np.interp(tu, t, v)) for k, v in cols.items()}
     return Dataset(t=cols["t"], curvature=cols["curvature"],
                    outputs={k: cols[k] for k in outs}, source=source, sha256=sha256, notes=notes)
+
+
+def join_segments(datasets: Sequence[Dataset], source: str | None = None, rel_tol: float = 1e-6) -> Dataset:
+    """Several datasets as the segments of one (the parts of one trial, fitted jointly).
+
+    Each input keeps its own segments (one initial state each in the fit); the result has their
+    samples in time order, :attr:`Dataset.bounds` over all of them and the common sample time.
+
+    Parameters
+    ----------
+    datasets : sequence of Dataset
+        At least one; the same outputs and sample time [s] (within ``rel_tol``), each starting
+        after the previous one ends (the session time base: ``t`` [s] keeps increasing).
+    source : str, optional
+        Name of the joined data (default: the sources joined by ``" + "``).
+    rel_tol : float, default 1e-6
+        Relative tolerance on the sample times.
+
+    Returns
+    -------
+    Dataset
+        ``t``, ``curvature`` and every output of shape (sum N_k,); ``sha256`` of the first part
+        (each part's in ``window["parts"]`` and the notes).
+
+    Raises
+    ------
+    DatasetError
+        No dataset, outputs or sample times that differ, parts that overlap in time.
+    """
+    ds = list(datasets)
+    if not ds:
+        raise DatasetError("join: no dataset to join")
+    if len(ds) == 1:
+        return ds[0]
+    first = ds[0]
+    names = sorted(first.outputs)
+    dt = first.dt
+    for d in ds[1:]:
+        if sorted(d.outputs) != names:
+            raise DatasetError(f"join: {d.source} has outputs {', '.join(sorted(d.outputs))}, {first.source} has "
+                               f"{', '.join(names)}")
+        if not abs(d.dt - dt) <= rel_tol * abs(dt):
+            raise DatasetError(f"join: {d.source} is sampled at {d.dt:g} s, {first.source} at {dt:g} s")
+    for a, b in zip(ds, ds[1:]):
+        if not b.t[0] > a.t[-1]:
+            raise DatasetError(f"join: {b.source} starts at t = {float(b.t[0]):.3f} s, before {a.source} ends "
+                               f"({float(a.t[-1]):.3f} s): parts must follow each other in time")
+    bounds, offset = [0], 0
+    for d in ds:
+        bounds += [offset + int(x) for x in d.segment_bounds[1:]]
+        offset += d.samples
+    notes = []
+    for k, d in enumerate(ds, 1):
+        notes.append(f"part {k}: {d.source} ({d.samples} samples, {float(d.t[0]):.3f}..{float(d.t[-1]):.3f} s, "
+                     f"{len(d.segments)} segment(s))")
+        notes += [f"part {k}: {n}" for n in d.notes]
+    parts = [{"source": d.source, "sha256": d.sha256, "samples": d.samples, "window": dict(d.window)} for d in ds]
+    return Dataset(t=np.concatenate([d.t for d in ds]), curvature=np.concatenate([d.curvature for d in ds]),
+                   outputs={o: np.concatenate([d.outputs[o] for d in ds]) for o in first.outputs},
+                   source=source or " + ".join(d.source for d in ds), sha256=first.sha256, notes=notes,
+                   bounds=np.asarray(bounds, int), sample_time=dt, window={"parts": parts})
 
 
 def _sha256(path: Path) -> str:

@@ -133,6 +133,25 @@ def window_dataset(path: str | Path, start_ns: int | None, end_ns: int | None):
     return ds, arrays
 
 
+def parts_dataset(parts: list[dict]):
+    """The Dataset of a trial recorded in several parts (recorder restarted mid-trial): each part's
+    window (:func:`window_dataset`) as the segments of one dataset
+    (:func:`services.identification.dataset.join_segments`: one model, one initial state per
+    segment); returns ``(dataset, arrays)`` with each topic's fields concatenated in part order.
+
+    ``parts``: ``{"abs_path", "path", "start_ns", "end_ns"}`` each, in part order.
+    """
+    from ..identification.dataset import join_segments
+
+    got = [window_dataset(p["abs_path"], p["start_ns"], p["end_ns"]) for p in parts]
+    if len(got) == 1:
+        return got[0]
+    ds = join_segments([g[0] for g in got], source=" + ".join(p["path"] for p in parts))
+    arrays = {s: {k: np.concatenate([a[s][k] for _d, a in got]) for k in got[0][1][s]}
+              for s in got[0][1] if all(s in a for _d, a in got)}
+    return ds, arrays
+
+
 class NoOrder(InputError):
     """No order of the report passes the quality gates (the recording is rejected, with the reason)."""
 
@@ -144,12 +163,13 @@ def fit(ds, orders: list[int], starts: int = 4):
 
     split = 0.7
     outs = {o: ds.outputs[o] for o in ds.outputs}
-    rep = order_report(ds.curvature, outs, ds.dt, orders=orders, split=split, starts=starts)
+    seg = ds.segment_bounds if ds.segment_bounds.size > 2 else None   # the parts of a trial: fitted jointly
+    rep = order_report(ds.curvature, outs, ds.dt, orders=orders, split=split, starts=starts, segments=seg)
     rep.pop("models")
     if rep["recommended"] is None:   # no order passes the identification room's model gates
         raise NoOrder(f"no order recommended: {rep.get('reason')}")
     model = identify(ds.curvature, outs, ds.dt, order=rep["recommended"], split=split, starts=starts,
-                     provenance=ds.provenance())
+                     provenance=ds.provenance(), segments=seg)
     return rep, model
 
 
@@ -200,12 +220,18 @@ def identify_job(job: dict) -> dict:
     out: dict[str, Any] = {"sha256": job["sha256"], "path": job["path"], "status": "failed", "reason": None,
                            "quality": {}, "indicators": {}}
     try:
-        ds, arrays = window_dataset(job["abs_path"], job["start_ns"], job["end_ns"])
         q = out["quality"]
-        q["window_s"] = float(ds.t[-1] - ds.t[0])
+        parts = job.get("parts") or [job]
+        if len(parts) > 1:
+            q["parts"] = [p["path"] for p in parts]
+            q["parts_sha256"] = [p["sha256"] for p in parts]
+        ds, arrays = parts_dataset(parts)
+        q["window_s"] = float(sum(b - a for a, b in ds.segments))   # the parts' windows, without the holes
         q["samples"] = ds.samples
+        q["segments"] = len(ds.segments)
         q["curvature_std"] = float(np.std(ds.curvature))
-        q["gap_ratio"] = float(job.get("gaps") or 0) / max(1, int(job.get("messages") or 1))
+        q["gap_ratio"] = (float(sum(p.get("gaps") or 0 for p in parts))
+                          / max(1, int(sum(p.get("messages") or 0 for p in parts) or 1)))
         q["stopped"] = bool(job.get("stopped"))
         q["assisted"] = bool(job.get("assistance"))
         try:
@@ -237,6 +263,9 @@ def identify_job(job: dict) -> dict:
             model.provenance = {**model.provenance, "recording": job["path"], "window_ns": [job["start_ns"],
                                 job["end_ns"]], "orders": job["orders"], "catalogue": job["db"],
                                 "software_version": __version__, "by": "ecopilot study identify"}
+            if len(parts) > 1:
+                model.provenance["parts"] = [{"recording": p["path"], "sha256": p["sha256"],
+                                              "window_ns": [p["start_ns"], p["end_ns"]]} for p in parts]
             mp = Path(job["models_dir"]) / (Path(job["path"]).stem + f".o{''.join(map(str, job['orders']))}.model.json")
             save_model(model, mp)
             out.update(status="ok", model_path=str(mp))
@@ -281,20 +310,30 @@ def identify_catalogue(db: str | Path, *, orders: str = "2-6", jobs: int = 1, mo
         raise InputError(f"--db {db}: empty catalogue (run `ecopilot study index DIR --db {db}` first)")
     root = Path(root_row[0])
     mdir = Path(models_dir) if models_dir else root / "models"
-    done = {r[0]: r[1] for r in con.execute("SELECT sha256, status FROM identifications WHERE orders = ?",
-                                            [key]).fetchall()}
+    done = {r[0]: (r[1], json.loads(r[2] or "{}")) for r in con.execute(
+        "SELECT sha256, status, quality_json FROM identifications WHERE orders = ?", [key]).fetchall()}
     rows = con.execute("SELECT path, sha256, trial_start_ns, trial_end_ns, gaps, messages, stopped, assistance, "
-                       "participant FROM recordings WHERE status = 'ok' ORDER BY path").fetchall()
+                       "participant, trial_key, coalesce(part, 1) FROM recordings WHERE status = 'ok' "
+                       "ORDER BY path").fetchall()
+    groups: dict[Any, list] = {}
+    for r in rows:   # the parts of one trial (same trial_key, duplicates excluded) are one job
+        groups.setdefault(r[9] if r[9] is not None else ("file", r[0]), []).append(r)
     todo = []
     skipped = 0
-    for path, sha, a, b, gaps, msgs, stopped, assist, part in rows:
-        st = done.get(sha)
-        if st is not None and (st == "ok" or not retry_failed):
+    for grp in sorted(groups.values(), key=lambda g: min(r[0] for r in g)):
+        grp.sort(key=lambda r: (r[10], r[2] if r[2] is not None else 0, r[0]))
+        path, sha, a, b, gaps, msgs, stopped, assist, part = grp[0][:9]
+        parts = [{"path": r[0], "abs_path": str(root / r[0]), "sha256": r[1], "start_ns": r[2], "end_ns": r[3],
+                  "gaps": r[4], "messages": r[5], "part": r[10]} for r in grp]
+        st, q = done.get(sha, (None, {}))
+        same_parts = len(grp) == 1 or q.get("parts_sha256") == [p["sha256"] for p in parts]
+        if st is not None and same_parts and (st == "ok" or not retry_failed):
             skipped += 1
             continue
         todo.append({"path": path, "abs_path": str(root / path), "sha256": sha, "start_ns": a, "end_ns": b,
-                     "gaps": gaps, "messages": msgs, "stopped": stopped, "assistance": assist, "orders": order_list,
-                     "models_dir": str(mdir / (part or "unknown")), "db": str(db), "starts": starts})
+                     "gaps": gaps, "messages": msgs, "stopped": grp[-1][6], "assistance": assist,
+                     "orders": order_list, "models_dir": str(mdir / (part or "unknown")), "db": str(db),
+                     "starts": starts, **({"parts": parts} if len(parts) > 1 else {})})
     if limit is not None:
         todo = todo[:limit]
     t0 = time.perf_counter()
@@ -309,10 +348,18 @@ def identify_catalogue(db: str | Path, *, orders: str = "2-6", jobs: int = 1, mo
                                                           f" order {r.get('order_used')} FIT {r.get('mean_fit', 0):.1f} %")
                  + f"  elapsed {el:.1f} s, ETA {eta:.1f} s")
 
+    def _store_all(r: dict) -> None:
+        _store(con, r, key)
+        parts = r.get("quality", {}).get("parts") or []
+        for path, sha in zip(parts[1:], r["quality"].get("parts_sha256", [])[1:]):   # the later parts
+            _store(con, {"sha256": sha, "path": path, "status": "joined", "quality": {"joined_to": r["sha256"]},
+                         "reason": f"part of the trial of {r['path']}: identified jointly with it "
+                                   f"({len(parts)} parts, {r['status']})"}, key)
+
     if jobs == 1 or n <= 1:
         for k, job in enumerate(todo, 1):
             r = identify_job(job)
-            _store(con, r, key)
+            _store_all(r)
             results[r["status"]] = results.get(r["status"], 0) + 1
             progress(k, r)
     else:
@@ -326,7 +373,7 @@ def identify_catalogue(db: str | Path, *, orders: str = "2-6", jobs: int = 1, mo
                 futs = [ex.submit(identify_job, job) for job in todo]
                 for k, f in enumerate(as_completed(futs), 1):
                     r = f.result()
-                    _store(con, r, key)
+                    _store_all(r)
                     results[r["status"]] = results.get(r["status"], 0) + 1
                     progress(k, r)
         finally:

@@ -255,10 +255,18 @@ def read_recording(path: Path) -> dict[str, Any]:
         if row["status"] == "ok" and not t["stopped"]:
             row.update(reason="trial not stopped (no STOP_TRIAL): window runs to the end of the file")
     else:
-        row.update(trial_start_ns=start, trial_end_ns=rep["end_ns"], trial_duration_s=rep["duration_s"],
-                   stopped=False)
-        if row["status"] == "ok":
-            row.update(reason="no START_TRIAL marker: the whole file is the trial window")
+        stops = [mk["log_time_ns"] for mk in rep["trial_markers"] if mk["command"] == "STOP_TRIAL"]
+        if stops and start is not None:   # a later part of a trial (recorder restarted): its start .. STOP_TRIAL
+            row.update(trial_start_ns=start, trial_end_ns=stops[0], trial_duration_s=(stops[0] - start) / 1e9,
+                       stopped=True)
+            if row["status"] == "ok":
+                row.update(reason="no START_TRIAL marker (a later part of the trial?): the window runs from the "
+                                  "start of the file to its STOP_TRIAL")
+        else:
+            row.update(trial_start_ns=start, trial_end_ns=rep["end_ns"], trial_duration_s=rep["duration_s"],
+                       stopped=False)
+            if row["status"] == "ok":
+                row.update(reason="no START_TRIAL marker: the whole file is the trial window")
     # the START_TRIAL message itself, flattened: new fields (condition settings) become columns
     if start_msg is not None:
         for k, v in flatten(start_msg).items():
