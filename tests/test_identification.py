@@ -218,6 +218,32 @@ def driver_signals():
     return driver_alone("circuit", 18.0)
 
 
+def test_join_segments_keeps_each_parts_segments_in_time_order_and_refuses_overlap():
+    """The parts of one trial as segments of one dataset: bounds over all of them (a part's own
+    segments kept), the common sample time, one-line errors for parts that overlap or differ."""
+    from services.identification.dataset import Dataset, join_segments
+
+    def part(t0, n, bounds=None, dt=0.01, outs=("driver_torque",)):
+        t = t0 + dt * np.arange(n)
+        return Dataset(t=t, curvature=np.sin(t), outputs={o: np.cos(t) for o in outs}, source=f"p{t0:g}",
+                       sha256=f"sha{t0:g}", bounds=None if bounds is None else np.asarray(bounds), sample_time=dt)
+
+    a, b = part(0.0, 300, bounds=[0, 100, 300]), part(5.0, 200)
+    j = join_segments([a, b])
+    assert j.segment_bounds.tolist() == [0, 100, 300, 500] and j.samples == 500 and j.dt == 0.01
+    assert np.array_equal(j.t[300:], b.t) and j.sha256 == "sha0"
+    assert [x["source"] for x in j.window["parts"]] == ["p0", "p5"] and j.source == "p0 + p5"
+    assert join_segments([a]) is a
+    with pytest.raises(DatasetError, match="before p0 ends"):
+        join_segments([a, part(2.0, 100)])
+    with pytest.raises(DatasetError, match="sampled at 0.02 s"):
+        join_segments([a, part(5.0, 100, dt=0.02)])
+    with pytest.raises(DatasetError, match="has outputs"):
+        join_segments([a, part(5.0, 100, outs=("yaw_rate",))])
+    with pytest.raises(DatasetError, match="no dataset"):
+        join_segments([])
+
+
 def test_mcap_recording_reads_into_the_same_dataset(tmp_path, driver_signals):
     sig = driver_signals
     n = 6000

@@ -128,3 +128,33 @@ def test_ecopilot_identify_given_the_parts_of_a_trial_fits_them_jointly(split_tr
                          env=env, capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "Traceback" not in bad.stderr and len(bad.stderr.strip().splitlines()) == 1, \
         bad.stderr
+
+
+def test_a_part_that_arrives_later_gets_the_trial_identified_again_jointly(split_trial, tmp_path):
+    """Part 1 alone indexed and identified; part 2 copied in later (a recorder's second file
+    recovered afterwards): the re-index pairs them and ``study identify`` fits the trial again from
+    both, without --retry-failed."""
+    import shutil
+
+    from services.study.batch import identify_catalogue
+    from services.study.catalog import connect, index
+
+    _db, _study, _src, p1, p2 = split_trial
+    d = tmp_path / "study"
+    (d / "P01").mkdir(parents=True)
+    shutil.copy2(p1, d / "P01" / p1.name)
+    db = tmp_path / "s.duckdb"
+    index(d, db)
+    assert identify_catalogue(db, orders="2", starts=2)["identified"] == 1
+    con = connect(db)
+    first = con.execute("SELECT status, samples, quality_json FROM identifications").fetchall()
+    con.close()
+    assert len(first) == 1 and "parts" not in json.loads(first[0][2])
+    shutil.copy2(p2, d / "P01" / p2.name)
+    assert index(d, db)["new"] == 1
+    assert identify_catalogue(db, orders="2", starts=2)["identified"] == 1
+    con = connect(db)
+    rows = sorted(con.execute("SELECT status, json_extract(quality_json, '$.segments')::INT FROM "
+                              "identifications").fetchall(), key=str)
+    con.close()
+    assert rows == [("joined", None), ("ok", 2)], rows

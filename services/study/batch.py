@@ -17,6 +17,11 @@ For each recording of status ``ok`` (or ``duplicate``: skipped, said so) the wor
 4. computes the trial's indicators (:func:`services.metrics.indicators.run_indicators`: the paper's
    section 5.2, plus SDLP and the steering reversal rate) on the same window.
 
+A trial recorded in several parts (a recorder restarted mid-trial: the catalogue's ``trial_key``
+shared, parts numbered) is one job: each part's window becomes a segment of one dataset
+(:func:`parts_dataset`), fitted jointly (one model, one initial state per segment); the result is
+stored on part 1 (``quality.parts``, ``parts_sha256``, ``segments``), the later parts as ``joined``.
+
 The parent writes each result into the catalogue as it arrives, so a run that is stopped resumes
 where it stopped (a recording already identified with the same orders is skipped); every failure is
 a row with its reason. This module is the adapter to the identification room: only

@@ -16,7 +16,8 @@ Tables (all in ``study.duckdb``):
   one ``start_<field>`` column per field of the START_TRIAL message and one ``meta_<key>`` column
   per ``session`` metadata key that is not one of the standard columns (new fields show up as
   columns when present).
-* ``trials`` (view): the recordings of one trial (parts joined): parts, total duration.
+* ``trials`` (view): the recordings of one trial (parts joined): parts, total duration. A later
+  part (no START_TRIAL, a STOP_TRIAL) has the window from its first message to its STOP_TRIAL.
 * ``identifications``, ``indicators``, ``personal_designs``: filled by ``study identify`` and
   ``study design`` (see :mod:`services.study.batch`, :mod:`services.study.personal`).
 

@@ -150,7 +150,8 @@ def write_report(db: str | Path, out: str | Path, manifest: str | Path | None = 
     versions = con.execute("SELECT coalesce(software_version, '?'), coalesce(host, '?'), count(*) FROM recordings "
                            "WHERE status IN ('ok', 'duplicate') GROUP BY 1, 2 ORDER BY 1").fetchall()
     rows = trial_rows(con)
-    failed = [[r["path"], r["ident_status"], r["ident_reason"]] for r in rows if r["ident_status"] not in (None, "ok")]
+    failed = [[r["path"], r["ident_status"], r["ident_reason"]] for r in rows
+              if r["ident_status"] not in (None, "ok", "joined")]   # joined: a later part, fitted with its first
     not_done = [r["path"] for r in rows if r["ident_status"] is None]
     table = participant_table(rows)
     summary = condition_summary(rows)
