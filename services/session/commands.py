@@ -20,8 +20,9 @@
        trial in order; attached: the profile, the plan, the UDP channel map ([adapter]
        channel_map), the condition's gains file and ``<file stem>.trial.json`` (condition
        settings, software version, git commit, paths and digests; for a ``gains = "personal"``
-       condition, ``personal``: the participant's design file under ``--study`` (default: the
-       recordings directory), its SHA-256 and provenance); handshake: NOTE messages until
+       condition, ``personal``: the participant's design file under ``--study`` (default:
+       ``[session] study``, else the recordings directory), its SHA-256 and provenance);
+       handshake: NOTE messages until
        the recorder confirms one (its output: ``<stem>.recorder.log``);
     3. publish ``START_TRIAL`` with the condition's settings (``SessionControl.settings``; the
        assistance applies them at the trial start; also as ``settings=<json>`` in the note, so
@@ -102,7 +103,7 @@ def _load_profile_tables(path: str) -> tuple[Any, dict[str, Any]]:
     sess = data.get("session", {})
     if not isinstance(sess, dict):
         raise InputError(f"{path}: [session] must be a table")
-    bad = sorted(set(sess) - {"plan", "out", "wait_for", "wait_timeout", "assistance"})
+    bad = sorted(set(sess) - {"plan", "out", "wait_for", "wait_timeout", "assistance", "study"})
     if bad:
         raise InputError(f"{path} [session]: unknown key(s) {', '.join(map(repr, bad))}")
     return prof, sess
@@ -258,7 +259,7 @@ def _session(args: argparse.Namespace) -> int:
         progress = Progress(out_dir, participant, plan)
         trial, notes = _choose_trial(args, plan, progress)
         condition, index = trial.condition.name, trial.index
-        study_dir = Path(args.study) if args.study else out_dir
+        study_dir = Path(args.study or sess.get("study") or out_dir)
         settings = trial.condition.settings.resolved(Path(plan.source).resolve().parent, participant=participant,
                                                      study_dir=study_dir, where=f"condition {condition}")
         if trial.condition.settings.personal and settings.assistance:
@@ -522,7 +523,8 @@ def register(subparsers) -> None:
     s.add_argument("--out", default=None, help="recordings directory (default: [session] out)")
     s.add_argument("--study", default=None,
                    help="study directory of the personal designs (<study>/personal/<P>.gains.json, written by "
-                        "`ecopilot study design`) for a gains = \"personal\" condition (default: --out)")
+                        "`ecopilot study design`) for a gains = \"personal\" condition (default: [session] study, "
+                        "else the recordings directory)")
     s.add_argument("--note", default="", help="operator note recorded with the trial")
     s.add_argument("--operator", default=None,
                    help="name put in the e-stop/release SafetyCommand (default: the login name)")
