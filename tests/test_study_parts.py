@@ -112,6 +112,16 @@ def test_study_identify_fits_the_parts_jointly(split_trial):
     assert identify_catalogue(db, orders="2", starts=2)["identified"] == 0
 
 
+def test_ecopilot_identify_refuses_files_of_different_trials(split_trial, capsys):
+    from services.cli import main
+
+    _db, _study, src, p1, _p2 = split_trial
+    other = next(src.parent.glob("*_t02.mcap"))
+    assert main(["identify", str(p1), str(other), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "differ in participant/condition/trial" in err and other.name in err, err
+
+
 def test_ecopilot_identify_given_the_parts_of_a_trial_fits_them_jointly(split_trial, tmp_path):
     _db, _study, src, p1, p2 = split_trial
     out = tmp_path / "joint.json"
@@ -124,6 +134,7 @@ def test_ecopilot_identify_given_the_parts_of_a_trial_fits_them_jointly(split_tr
     segs = doc["provenance"]["segments"]
     assert len(segs) == 2 and segs[0][1] < 46.0 < segs[1][0]   # in time order, whatever the argument order
     assert doc["samples"] > 8000
+    assert any(n.startswith("part 2: a STOP_TRIAL without a START_TRIAL") for n in doc["provenance"]["notes"])
     bad = subprocess.run([sys.executable, "-m", "services.cli", "identify", str(p1), str(src), "--quiet"], cwd=REPO,
                          env=env, capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "Traceback" not in bad.stderr and len(bad.stderr.strip().splitlines()) == 1, \

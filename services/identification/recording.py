@@ -19,7 +19,8 @@ What a real-time recording holds and what this module does about it (each step i
    time, interpolated on vehicle/state's. A restart always ends a segment (the vehicle state
    may restart too). Without sim_time the receive time is used (said in the notes).
 2. **Window.** ``trial``: from the first ``session/control`` START_TRIAL to the next STOP_TRIAL,
-   the default when the file has a START_TRIAL; ``start``/``end``: seconds of the session time
+   the default when the file has a START_TRIAL (a file with only a STOP_TRIAL, the later part of
+   a trial whose recorder restarted: from its start to the STOP_TRIAL); ``start``/``end``: seconds of the session time
    base (vehicle/state sim_time), intersected with the trial when both are given.
 3. **Safety exclusions.** ``safety/event`` interventions: EMERGENCY_STOP, STALE_INPUT,
    DRIVER_OVERRIDE, LATERAL_ACCELERATION and LATERAL_JERK open an interval closed by the RESUMED
@@ -344,8 +345,9 @@ def trial_window(path: Path, have: dict[str, int], tb: "TimeBase") -> tuple[tupl
     Returns
     -------
     window : (float, float) or None
-        ``(start, stop)`` [s, session time base] (stop = end of file if no STOP_TRIAL follows),
-        None without a START_TRIAL.
+        ``(start, stop)`` [s, session time base] (stop = end of file if no STOP_TRIAL follows;
+        start = ``-inf``, the start of the file, when a STOP_TRIAL has no START_TRIAL before it:
+        a later part of a trial whose recorder restarted), None without either.
     notes : list of str
         What was found (several trials, a missing stop).
     """
@@ -356,7 +358,12 @@ def trial_window(path: Path, have: dict[str, int], tb: "TimeBase") -> tuple[tupl
     notes = []
     starts = [r for r in recs if r.message.command == SC.START_TRIAL]
     if not starts:
-        return None, notes
+        stops = [r for r in recs if r.message.command == SC.STOP_TRIAL]
+        if not stops:
+            return None, notes
+        notes.append("a STOP_TRIAL without a START_TRIAL (a later part of a trial?): the trial window runs from "
+                     "the start of the file")
+        return (-math.inf, float(tb.of_log(stops[0].log_time))), notes
     a = starts[0]
     ta = float(tb.of_log(a.log_time))
     stops = [r for r in recs if r.message.command == SC.STOP_TRIAL and r.log_time > a.log_time]
@@ -694,7 +701,7 @@ def read_recording(path: str | Path, outputs: tuple[str, ...] | None = None, *, 
     lo, hi = t_first, t_last
     if trial is not None and window in ("auto", "trial"):
         lo, hi = max(trial[0], t_first), min(trial[1], t_last)
-        win_doc["trial_s"] = [trial[0], trial[1] if math.isfinite(trial[1]) else None]
+        win_doc["trial_s"] = [x if math.isfinite(x) else None for x in trial]
         notes.append(f"trial window {lo:.3f}..{hi:.3f} s (session/control START_TRIAL..STOP_TRIAL)")
     if start is not None:
         if start >= t_last:
