@@ -122,6 +122,7 @@ def test_ecopilot_identify_refuses_files_of_different_trials(split_trial, capsys
     assert len(err.splitlines()) == 1 and "differ in participant/condition/trial" in err and other.name in err, err
 
 
+@pytest.mark.slow
 def test_ecopilot_identify_given_the_parts_of_a_trial_fits_them_jointly(split_trial, tmp_path):
     _db, _study, src, p1, p2 = split_trial
     out = tmp_path / "joint.json"
