@@ -22,7 +22,7 @@ simulate: $(STAMP)
 	$(BIN)/ecopilot simulate --track circuit --speed 18 --assist none --json out/simulate.json
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=20
 
 # the bench extra: SIPPY (sippy-unipi), the identification baseline of `ecopilot bench`
 bench: $(STAMP)
