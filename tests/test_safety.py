@@ -243,6 +243,25 @@ def test_iso_measured_jerk():
     assert "LATERAL_JERK" in kinds(outs)
 
 
+def test_gain_learnt_from_one_vehicle_incarnation_is_forgotten_at_its_restart():
+    sup = SafetySupervisor(SafetyConfig(accel_per_torque=0.79))
+    veh = _vehicle_gain(1.6)
+    seq = 0
+    for k in range(1500):
+        t = k * DT
+        seq += 1
+        sup.on_driver(1.0, t, seq)
+        sup.on_vehicle(veh(sup, 1.0), t, seq)
+        sup.step(t)
+    assert sup.measured_gain() == pytest.approx(1.6, rel=0.05)
+    t = 1.5
+    sup.on_driver(1.0, t, 1)           # the simulator restarted: its sequence back at 1
+    sup.on_vehicle(0.0, t, 1)
+    out = sup.step(t)
+    assert "SERVICE_RESTART" in [e.kind for e in out.events]
+    assert sup.measured_gain() is None
+
+
 def test_iso_monitor_counts_only_the_assistance_share_of_a_bend():
     """A driver cornering at 4 m/s^2 is not an ISO 11270 fault of a 0.5 N m assistance.
 

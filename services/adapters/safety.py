@@ -186,8 +186,8 @@ class SafetyConfig:
         used to bound the induced acceleration and jerk; 0 disables the model bound
         (see :func:`accel_per_torque_from_vehicle`).
     jerk_filter_time : float
-        Time constant of the low-pass filter on the measured a_y before it is
-        differentiated [s].
+        Time constant of the low-pass filter on the induced lateral acceleration estimate
+        before it is differentiated into the induced jerk [s].
     lateral_hold_time : float
         After a measured ISO limit exceedance, how long the measurements must stay
         within the limits before the assistance re-engages [s].
@@ -380,8 +380,7 @@ class SafetySupervisor:
         self._assist = _Stream()
         self._driver = _Stream()
         self._vehicle = _Stream()
-        self._ay_filt: float | None = None
-        self._jerk = 0.0
+        self._vehicle_seen = False   # a_y received from the current vehicle incarnation
         self._estop = False
         self._estop_reason = ""
         self._override_since: float | None = None
@@ -496,7 +495,8 @@ class SafetySupervisor:
         """A sender restarted: record it; the assistance re-engages through a ramp from zero."""
         self.restarts[name] = self.restarts.get(name, 0) + 1
         if name == "vehicle":
-            self._ay_filt, self._jerk = None, 0.0  # no jerk across two incarnations
+            # nothing learnt from the previous incarnation carries over
+            self._vehicle_seen, self._sxy, self._sxx, self._a_ind = False, 0.0, 0.0, None
         self._arm_ramp()
         self._event(self._now if self._now is not None else math.nan, "SERVICE_RESTART",
                     f"{reason}; torque ramps in from zero{self._ramp_note()}", value=value, limit=limit,
@@ -519,21 +519,10 @@ class SafetySupervisor:
         return self._accept(self._driver, "driver", torque, t, seq)
 
     def on_vehicle(self, lateral_acceleration: Any, t: Any, seq: Any = None) -> bool:
-        """Measured lateral acceleration a_y [m/s^2] stamped ``t`` [s] (updates the jerk estimate)."""
-        prev_t = self._vehicle.t
+        """Measured lateral acceleration a_y [m/s^2] stamped ``t`` [s] (the ISO 11270 monitor's input)."""
         if not self._accept(self._vehicle, "vehicle", lateral_acceleration, t, seq):
             return False
-        a = self._vehicle.value
-        if self._ay_filt is None or not math.isfinite(prev_t):
-            self._ay_filt, self._jerk = a, 0.0
-            return True
-        dt = self._vehicle.t - prev_t
-        if dt <= 0.0:
-            return True
-        alpha = dt / (self.config.jerk_filter_time + dt)
-        new = self._ay_filt + alpha * (a - self._ay_filt)
-        self._jerk = (new - self._ay_filt) / dt
-        self._ay_filt = new
+        self._vehicle_seen = True
         return True
 
     def assist_lost(self, t: Any, reason: str = "assistance liveliness lost") -> None:
@@ -770,7 +759,7 @@ class SafetySupervisor:
     def _update_lateral(self, now: float) -> None:
         c = self.config
         push = self._torque
-        fresh = self._fresh(self._vehicle, now, max(c.input_timeout, 0.1)) and self._ay_filt is not None
+        fresh = self._fresh(self._vehicle, now, max(c.input_timeout, 0.1)) and self._vehicle_seen
         prev_t = self._gain_t
         g = self._update_gain(now, fresh)
         # what the assistance induces through the measured gain, and its low-passed rate
