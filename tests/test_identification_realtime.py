@@ -519,6 +519,8 @@ def test_bad_windows_are_one_line_errors(capsys, tmp_path, drive_1khz, rt_file):
     p = write_recording(tmp_path / "notrial.mcap", {k: v[:20000] for k, v in drive_1khz.items()},
                         Artefacts(start_trial=None, stop_trial=None))
     _one_line_error(capsys, ["identify", str(p), "--trial"], "--trial:", "no session/control START_TRIAL")
+    _one_line_error(capsys, ["identify", str(p), "--order", "9"], "--order", "1..6", "9")
+    _one_line_error(capsys, ["identify", str(tmp_path)], "is a directory", str(tmp_path))
     _one_line_error(capsys, ["identify", str(rt_file), "--start", "50", "--end", "40"],
                     "--start 50 s is not before --end 40 s")
     _one_line_error(capsys, ["identify", str(p), "--start", "500"],

@@ -101,6 +101,8 @@ def _bad_files(tmp_path: Path) -> dict[str, Path]:
     files["empty"].write_bytes(b"")
     files["magic-only"] = tmp_path / "magic.mcap"
     files["magic-only"].write_bytes(data[:8])
+    files["directory"] = tmp_path / "P07"          # a participant's folder given for a file
+    files["directory"].mkdir()
     return files
 
 
@@ -389,3 +391,12 @@ def test_file_of_a_running_recorder_is_refused_then_read_once_finished(tmp_path,
     rep = json.loads(capsys.readouterr().out)
     assert rep["topics"][keys.vehicle_state(rig)]["messages"] == 100 and rep["gaps_total"] == 0
     assert [m["command"] for m in rep["trial_markers"]] == ["NOTE"] and rep["trials"] == []
+
+
+def test_a_misspelt_option_gets_the_sub_commands_usage(capsys):
+    """``ecopilot session ... --nxt`` printed the top level's usage (newcomer trial)."""
+    with pytest.raises(SystemExit) as exc:
+        cli_main(["rec", "info", "--bogus", "x.mcap"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "usage: ecopilot rec info" in err and "ecopilot rec info: error: unrecognized arguments: --bogus" in err

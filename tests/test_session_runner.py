@@ -647,3 +647,16 @@ def test_next_runs_a_personal_condition_with_the_participants_identified_design(
 
 def _progress_of(rig, plan_name):
     return json.loads((rig.out / f"P01_{plan_name}_progress.json").read_text())
+
+
+def test_the_trial_summary_shown_is_this_trials():
+    """A metrics service restarted before the trial summarises what it saw before; the console
+    printed that summary (all zeros) as the trial's (newcomer trial)."""
+    from schemas import metrics_pb2
+    from services.session.console import trial_summary
+
+    other = metrics_pb2.TrialSummary(participant="", condition="", trial=0, samples=10)
+    ours = metrics_pb2.TrialSummary(participant="P07", condition="shared75", trial=4, samples=9000)
+    prev = metrics_pb2.TrialSummary(participant="P07", condition="shared50", trial=3, samples=4500)
+    assert trial_summary([prev, ours, other], "P07", "shared75", 4) is ours
+    assert trial_summary([prev, other], "P07", "shared75", 4) is None

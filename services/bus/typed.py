@@ -365,7 +365,7 @@ class TypedSubscriber(Generic[M]):
     msg_type : protobuf class expected.
     callback : ``callback(msg, key, recv_ns)`` run on zenoh's thread (keep it short); if None,
         messages are queued and read with :meth:`recv`.
-    drop_non_finite : do not deliver messages with NaN/inf float fields (counted either way).
+    drop_non_finite : do not deliver messages with NaN/inf float fields (counted either way; logged only when dropped).
     strict : reject wrong types (no header, unknown fields), see :func:`decode`. Samples whose
         encoding names another type are rejected either way (``stats.wrong_type``).
     maxsize : queue size when ``callback`` is None (0 = unbounded).
@@ -415,8 +415,8 @@ class TypedSubscriber(Generic[M]):
             bad = non_finite_fields(msg)
             st.non_finite += 1
             st.last_error = f"{key}: non-finite {', '.join(bad)}"
-            self._warn(st.non_finite, "%s: non-finite fields %s", key, ", ".join(bad))
-            if self._drop_non_finite:
+            if self._drop_non_finite:   # a subscriber that takes them (undefined ratios) is not warned
+                self._warn(st.non_finite, "%s: non-finite fields %s", key, ", ".join(bad))
                 return
         if self._header:
             h = msg.header

@@ -82,6 +82,8 @@ def run_identify(args: argparse.Namespace) -> int:
     prog = _Progress(not args.quiet)
     if not (0.0 < args.split <= 1.0):
         raise InputError(f"--split must be in (0, 1], got {args.split!r}")
+    if not 1 <= args.order <= 6:
+        raise InputError(f"--order: the denominator order must be in 1..6, got {args.order!r}")
     if args.trial and args.whole:
         raise InputError("--trial and --whole exclude each other")
     for name in ("start", "end"):

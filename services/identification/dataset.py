@@ -470,6 +470,9 @@ def read_dataset(path: str | Path, resample: str = "auto",
     p = Path(path)
     suffix = p.suffix.lower()
     rate = IDENT_RATE_HZ if rate is None else rate
+    if p.is_dir():
+        raise DatasetError(f"{p}: is a directory, not an MCAP recording (give one .mcap file; "
+                           f"`ecopilot study identify` works over a folder's catalogue)")
     if suffix == ".csv":
         if window == "trial":
             raise DatasetError(f"--trial: {p} is a CSV file; only MCAP recordings carry session/control START_TRIAL")

@@ -675,6 +675,9 @@ def read_recording(path: str | Path, outputs: tuple[str, ...] | None = None, *, 
     from .dataset import OUTPUT_UNITS, Dataset, _sha256
 
     p = Path(path)
+    if p.is_dir():
+        raise _err(f"{p}: is a directory, not an MCAP recording (give one .mcap file; "
+                   f"`ecopilot study identify` works over a folder's catalogue)")
     if not p.is_file():
         raise _err(f"{p}: recording does not exist")
     for name, v in (("--max-gap", max_gap), ("--margin", margin), ("--min-segment", min_segment)):

@@ -75,9 +75,10 @@ def run(svc: Service) -> int:
             continue
         C = session_pb2.SessionControl
         if msg.command == C.START_TRIAL:
-            publish_trial()
+            if state.get("started"):   # what came before the first START_TRIAL is no trial
+                publish_trial()
             with lock:
-                state.update(live=LiveIndicators(dt, prof.metrics_window), published=False,
+                state.update(live=LiveIndicators(dt, prof.metrics_window), published=False, started=True,
                              participant=msg.participant, condition=msg.condition, trial=msg.trial)
         elif msg.command in (C.STOP_TRIAL, C.SHUTDOWN):
             want = None

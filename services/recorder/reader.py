@@ -82,6 +82,9 @@ def check_recording(path: str | Path) -> Path:
         No footer or an unreadable summary; the message names ``ecopilot recover``.
     """
     p = Path(path)
+    if p.is_dir():
+        raise NotRecordingError(f"recording: {str(p)!r} is a directory, not an MCAP recording (give one "
+                                f".mcap file; `ecopilot study index DIR` reads a folder)")
     if not p.is_file():
         raise InputError(f"recording: {str(p)!r} does not exist")
     size = p.stat().st_size

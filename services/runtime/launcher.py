@@ -245,7 +245,8 @@ class Launcher:
                 return
             if time.monotonic() > deadline:
                 logs = ", ".join(str(self.profile.log_dir / f"{n}.log") for n in sorted(missing))
-                raise LaunchError(f"services {sorted(missing)} not alive after {timeout:g} s (logs: {logs})")
+                raise LaunchError(f"services {sorted(missing)} not alive after {timeout:g} s (logs: {logs}; a loaded "
+                                  f"machine may need a longer [profile] ready_timeout in {self.profile.source})")
             try:
                 self.monitor.wait(missing, min(0.05, max(0.0, deadline - time.monotonic())))
             except TimeoutError:

@@ -63,7 +63,7 @@ from typing import Any
 from ..errors import InputError
 from ..tomlio import read_toml
 from .client import SENDER, Recorder, TrialBus, recorder_args, start_control, stop_note, trial_status
-from .console import OperatorConsole, fmt_indicators
+from .console import OperatorConsole, fmt_indicators, trial_summary
 from .plan import check_participant, load_plan
 from .progress import Progress
 
@@ -453,10 +453,12 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
             else:
                 print("WARNING: the trial recorder did not confirm the STOP_TRIAL within 10 s", flush=True)
         deadline = time.monotonic() + args.summary_wait
-        while not bus.summary and time.monotonic() < deadline and not (len(stopper.signals) > 1):
+        while trial_summary(bus.summary, **ids) is None and time.monotonic() < deadline \
+                and not (len(stopper.signals) > 1):
             time.sleep(0.05)
-        if bus.summary:
-            print(f"trial summary: {fmt_indicators(bus.summary[-1])}", flush=True)
+        summ = trial_summary(bus.summary, **ids)
+        if summ is not None:
+            print(f"trial summary: {fmt_indicators(summ)}", flush=True)
         ev = console.events_summary()
         if ev:
             print(ev, flush=True)

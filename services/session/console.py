@@ -63,6 +63,19 @@ def fmt_indicators(m) -> str:
             f"|y_CG| max {_f(i.lateral_error_max)} m")
 
 
+def trial_summary(summaries, participant: str, condition: str, trial: int):
+    """The last ``metrics/trial`` summary of this trial, or None.
+
+    Another one may arrive during a trial: a metrics service restarted before it summarises
+    what it saw before (the newcomer trial's console printed such a summary, all zeros, as the
+    trial's).
+    """
+    for m in reversed(list(summaries)):
+        if (m.participant, m.condition, int(m.trial)) == (participant, condition, int(trial)):
+            return m
+    return None
+
+
 class OperatorConsole:
     """See module doc. Times are ``time.monotonic()`` seconds.
 
