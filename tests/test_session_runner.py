@@ -660,3 +660,16 @@ def test_the_trial_summary_shown_is_this_trials():
     prev = metrics_pb2.TrialSummary(participant="P07", condition="shared50", trial=3, samples=4500)
     assert trial_summary([prev, ours, other], "P07", "shared75", 4) is ours
     assert trial_summary([prev, other], "P07", "shared75", 4) is None
+
+
+def test_live_windows_before_the_trial_are_not_shown_as_the_trials():
+    from schemas import metrics_pb2
+    from services.session.console import OperatorConsole, trial_window
+
+    rest = metrics_pb2.MetricsLive(window_start=15.0, window_end=20.0)     # the rest before START at 21 s
+    first = metrics_pb2.MetricsLive(window_start=20.0, window_end=25.0)    # 4 of its 5 s in the trial
+    assert trial_window([rest], 21.0) is None
+    assert trial_window([rest, first], 21.0) is first
+    assert trial_window([rest], None) is rest
+    line = OperatorConsole(0.0).status(6.0, 45.0, first, t_start=21.0)
+    assert "[0-4 s]" in line, line

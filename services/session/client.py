@@ -216,6 +216,8 @@ class TrialBus:
         self.live: list[Any] = []
         self.latency: list[Any] = []
         self.summary: list[Any] = []
+        #: sim_time [s] of the latest driver input (None before the first)
+        self.last_sim_time: float | None = None
         self.console = None
         self._early: list[Any] = []
         self._subs: list[Any] = []
@@ -257,6 +259,7 @@ class TrialBus:
             self._early.append(m)
 
     def _on_driver(self, m, k, n) -> None:  # noqa: ARG002
+        self.last_sim_time = m.header.sim_time
         if self.console is not None:
             self.console.on_driver(time.monotonic())
 

@@ -63,7 +63,7 @@ from typing import Any
 from ..errors import InputError
 from ..tomlio import read_toml
 from .client import SENDER, Recorder, TrialBus, recorder_args, start_control, stop_note, trial_status
-from .console import OperatorConsole, fmt_indicators, trial_summary
+from .console import OperatorConsole, fmt_indicators, trial_summary, trial_window
 from .plan import check_participant, load_plan
 from .progress import Progress
 
@@ -398,6 +398,7 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
                                   needs_assistance=settings is None or settings.assistance,
                                   alive=bus.alive_snapshot())
         bus.attach(console, t0)
+        start_sim = bus.last_sim_time   # the trial's live windows are those after it
         start_seq = bus.put(start)
         what = f", {settings.describe()}" if settings is not None else " (no plan: the condition is a label only)"
         kind = "practice trial" if trial is not None and trial.practice else "trial"
@@ -433,8 +434,10 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
                       flush=True)
                 console.invalid.append(f"trial recorder exited with {rec.proc.returncode}")
             if now >= next_print:
-                print(console.status(now, duration, bus.live[-1] if bus.live else None,
-                                     bus.latency[-1] if bus.latency else None), flush=True)
+                if start_sim is None:
+                    start_sim = bus.last_sim_time
+                print(console.status(now, duration, trial_window(bus.live, start_sim),
+                                     bus.latency[-1] if bus.latency else None, t_start=start_sim), flush=True)
                 next_print += 1.0
         if stopper.event.is_set():
             ended_by = stopper.name or "signal"

@@ -63,6 +63,20 @@ def fmt_indicators(m) -> str:
             f"|y_CG| max {_f(i.lateral_error_max)} m")
 
 
+def trial_window(windows, start_sim: float | None):
+    """The latest ``metrics/live`` window that lies mostly inside the trial, or None.
+
+    The metrics service publishes windows between trials too (the rest); one published just
+    before START_TRIAL reaches the console after it subscribed, and was shown as the trial's
+    first indicators (newcomer trial). ``start_sim`` is the simulated time [s] at START_TRIAL
+    (the latest driver input's); None: not known yet, every window counts.
+    """
+    for m in reversed(list(windows)):
+        if start_sim is None or m.window_end - start_sim > 0.5 * (m.window_end - m.window_start):
+            return m
+    return None
+
+
 def trial_summary(summaries, participant: str, condition: str, trial: int):
     """The last ``metrics/trial`` summary of this trial, or None.
 
@@ -199,12 +213,14 @@ class OperatorConsole:
         t, name, sender, reason = self.latest
         return f"safety {total} ({parts}); latest {name} from {sender} at {t - self.t0:.1f} s: {_clip(reason, 80)}"
 
-    def status(self, t: float, duration: float, live=None, latency=None) -> str:
-        """The once-a-second progress line."""
+    def status(self, t: float, duration: float, live=None, latency=None, t_start: float | None = None) -> str:
+        """The once-a-second progress line; the live window's span is in trial time when
+        ``t_start`` (simulated time [s] at the trial's start) is known, else in simulated time."""
         el = t - self.t0
         bar = "#" * int(20 * min(el / duration, 1.0))
-        ind = fmt_indicators(live) + f" [{live.window_start:.0f}-{live.window_end:.0f} s]" if live is not None \
-            else "no live indicators yet"
+        off = t_start if t_start is not None else 0.0
+        ind = fmt_indicators(live) + f" [{max(live.window_start - off, 0.0):.0f}-{live.window_end - off:.0f} s]" \
+            if live is not None else "no live indicators yet"
         line = f"[{bar:<20s}] {el:6.1f}/{duration:g} s  {ind}"
         if latency is not None and latency.samples:
             line += f"  rtt p50 {latency.p50_ms:.2f} p99 {latency.p99_ms:.2f} ms"
