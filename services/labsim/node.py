@@ -70,6 +70,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--reset-after", type=float, default=0.0, help="restart the lap every S simulated seconds")
     p.add_argument("--log", default=None, help="CSV log of every step (see module doc)")
     p.add_argument("--summary", default=None, help="write the final summary JSON here")
+    p.add_argument("--status-every", type=float, default=10.0,
+                   help="print a status line every S wall seconds (0: never)")
 
 
 class LabSim:
@@ -141,6 +143,8 @@ class LabSim:
         steps = 0
         next_t = time.monotonic()
         next_flush = next_t + 0.1
+        every = getattr(a, "status_every", 0.0) or 0.0
+        next_status = next_t + every if every > 0 else math.inf
         while not self.stop:
             if self.want_restart:
                 self.want_restart = self.want_reset = False
@@ -190,6 +194,11 @@ class LabSim:
                 if now >= next_flush:
                     log.flush()
                     next_flush = now + 0.1
+            if now >= next_status:
+                next_status = now + every
+                age = now - self.wd.t_last if self.wd.t_last is not None else math.inf
+                print(f"labsim t={core.t:.1f} s sent={self.sent} late={self.late} resyncs={self.resyncs} "
+                      f"torque {tq:+.3f} N m (last datagram {age * 1e3:.0f} ms ago) laps={core.laps}", flush=True)
             core.step(tq)
             steps += 1
             if n_end and steps >= n_end:
