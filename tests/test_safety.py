@@ -219,15 +219,15 @@ def test_iso_measured_lateral_acceleration_fades_assistance():
     outs = drive(sup, 0.0, 1.0, assist=2.0, driver=0.0, vehicle=veh)
     assert not {"LATERAL_ACCELERATION", "LATERAL_JERK"} & set(kinds(outs)), kinds(outs)
     veh.state["g"] = 1.75
-    outs = drive(sup, 1.001, 2.0, assist=2.0, driver=0.0, vehicle=veh)
+    outs = drive(sup, 1.001, 4.0, assist=2.0, driver=0.0, vehicle=veh)
     ev = [(t, e) for t, o in outs for e in o.events if e.kind == "LATERAL_ACCELERATION"]
     assert ev, kinds(outs)
     assert ev[0][1].value > 3.0 and "measured gain" in ev[0][1].reason
-    assert ev[0][0] - 1.0 < 0.6                        # detected within 0.6 s
+    assert ev[0][0] - 1.0 < 1.5                        # detected within 1.5 s (the 1 s gain window)
     assert next(t for t, o in outs if t > ev[0][0] and o.torque == 0.0) - ev[0][0] <= 0.061 + 2 * DT
     # the nominal vehicle (gain 0.79: the model's): 3 N m induce 2.4 m/s^2, no intervention
     sup = SafetySupervisor(SafetyConfig(accel_per_torque=0.79))
-    outs = drive(sup, 0.0, 3.0, assist=3.0, driver=0.0, vehicle=_vehicle_gain(0.79))
+    outs = drive(sup, 0.0, 6.0, assist=3.0, driver=0.0, vehicle=_vehicle_gain(0.79))
     assert not {"LATERAL_ACCELERATION", "LATERAL_JERK"} & set(kinds(outs)), kinds(outs)
     assert sup.torque == pytest.approx(3.0)
     assert sup.measured_gain() == pytest.approx(0.79, rel=0.02)
@@ -237,9 +237,9 @@ def test_iso_measured_jerk():
     """The ramp-in at the model's ISO rise rate on a vehicle of twice the gain induces 10 m/s^3."""
     sup = SafetySupervisor(SafetyConfig(accel_per_torque=0.79))
     veh = _vehicle_gain(1.6)
-    drive(sup, 0.0, 1.5, assist=0.0, driver=1.0, vehicle=veh)    # the gain is learnt from the driver
+    drive(sup, 0.0, 5.0, assist=0.0, driver=1.0, vehicle=veh)    # the gain is learnt from the driver
     assert sup.measured_gain() == pytest.approx(1.6, rel=0.05)
-    outs = drive(sup, 1.501, 2.0, assist=1.8, driver=1.0, vehicle=veh)
+    outs = drive(sup, 5.001, 5.6, assist=1.8, driver=1.0, vehicle=veh)
     assert "LATERAL_JERK" in kinds(outs)
 
 
@@ -247,14 +247,14 @@ def test_gain_learnt_from_one_vehicle_incarnation_is_forgotten_at_its_restart():
     sup = SafetySupervisor(SafetyConfig(accel_per_torque=0.79))
     veh = _vehicle_gain(1.6)
     seq = 0
-    for k in range(1500):
+    for k in range(5000):
         t = k * DT
         seq += 1
         sup.on_driver(1.0, t, seq)
         sup.on_vehicle(veh(sup, 1.0), t, seq)
         sup.step(t)
     assert sup.measured_gain() == pytest.approx(1.6, rel=0.05)
-    t = 1.5
+    t = 5.0
     sup.on_driver(1.0, t, 1)           # the simulator restarted: its sequence back at 1
     sup.on_vehicle(0.0, t, 1)
     out = sup.step(t)
@@ -644,7 +644,8 @@ class Checker:
                 for _ in range(n + int(c.override_time / DT)):
                     self.feed(req, driver=-math.copysign(c.override_torque * 1.3, req))
             elif kind == "lateral":
-                for _ in range(n):
+                # at least 1.5 s: the monitor measures the torque-to-a_y gain over a 1 s window
+                for _ in range(max(n, int(1.5 / DT))):
                     self.feed(req, ay=math.copysign(c.max_lateral_accel * 1.2, self.prev or req))
             elif kind == "clock_jump":
                 # a stall in the middle of a rise (a reversal of the request), samples fresh at

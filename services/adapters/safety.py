@@ -35,9 +35,9 @@ Guarantees (whatever the inputs: NaN, inf, huge, stale, reordered, duplicated):
   rate at which it raises it within ``max_lateral_jerk`` (5 m/s^3). A monitor checks
   the model against the vehicle: the gain from column torque (driver's plus
   assistance's) to the measured a_y is estimated online (:meth:`SafetySupervisor.measured_gain`,
-  least squares over ``GAIN_WINDOW_S``), and the acceleration and jerk the assistance
-  induces through it are held to the limits; the assistance fades out while one is
-  exceeded. The driver's own cornering is not the assistance's: a bend at 4 m/s^2
+  least squares over ``GAIN_WINDOW_S``), and the acceleration (gain x torque) and jerk
+  (gain x torque rate) the assistance induces through it are held to the limits; the
+  assistance fades out while one is exceeded. The driver's own cornering is not the assistance's: a bend at 4 m/s^2
   with 0.5 N m of help is within the standard.
 
 Time is the supervisor's own clock in seconds (the adapter's
@@ -325,14 +325,23 @@ def accel_per_torque_from_vehicle(vp: Any = None, speed: float = 18.0) -> float:
 
 
 #: Time constant of the online torque-to-a_y gain estimate of the ISO 11270 monitor [s].
-GAIN_WINDOW_S = 0.3
-#: RMS column torque over the gain window below which the estimate is not trusted [N m]
-#: (the model's gain stands in for it).
-GAIN_MIN_TORQUE = 0.3
+GAIN_WINDOW_S = 1.0
+#: Time constant of the low-pass filter applied alike to a_y and to the column torque before
+#: the gain is estimated [s]: it spans the vehicle's lag from torque to a_y (0.1-0.3 s), so a
+#: transient (a torque crossing zero while the car still turns) does not look like a large gain.
+GAIN_FILTER_S = 0.3
+#: RMS of the filtered column torque over the gain window below which the estimate is not
+#: trusted [N m] (the model's gain stands in for it).
+GAIN_MIN_TORQUE = 0.5
+#: The measured gain is bounded at this multiple of the model's [-]: beyond it the monitor has
+#: long acted (the induced acceleration at the cap is 3 x the model's) and a larger quotient is
+#: the estimate's ill-conditioning, not the vehicle.
+GAIN_MAX_RATIO = 4.0
 #: The induced jerk estimate may exceed ``max_lateral_jerk`` by this share before the monitor
-#: acts: the ramp and the rise rate are sized at the limit with the model's gain, so the
-#: estimate's noise alone would trip it; a gain error beyond this share does.
-JERK_MONITOR_TOLERANCE = 0.2
+#: acts: the ramp and the rise rate are sized at the limit with the model's gain, so a gain
+#: estimate within this share of the model's (its noise in real driving) would trip it; a gain
+#: error beyond this share does.
+JERK_MONITOR_TOLERANCE = 0.5
 
 
 @dataclass
@@ -393,7 +402,9 @@ class SafetySupervisor:
         self._gain_t: float | None = None
         self._sxy = 0.0
         self._sxx = 0.0
-        self._a_ind: float | None = None
+        self._af: float | None = None     # low-passed a_y and column torque (same filter)
+        self._tf = 0.0
+        self._t_ind: float | None = None  # low-passed assistance torque (its rate: the induced jerk)
         self._j_ind = 0.0
         self._mode = "input_stale"
         self._mag_limited = False
@@ -496,7 +507,7 @@ class SafetySupervisor:
         self.restarts[name] = self.restarts.get(name, 0) + 1
         if name == "vehicle":
             # nothing learnt from the previous incarnation carries over
-            self._vehicle_seen, self._sxy, self._sxx, self._a_ind = False, 0.0, 0.0, None
+            self._vehicle_seen, self._sxy, self._sxx, self._af, self._t_ind = False, 0.0, 0.0, None, None
         self._arm_ramp()
         self._event(self._now if self._now is not None else math.nan, "SERVICE_RESTART",
                     f"{reason}; torque ramps in from zero{self._ramp_note()}", value=value, limit=limit,
@@ -728,8 +739,8 @@ class SafetySupervisor:
         """Online estimate of the steady gain from column torque to lateral acceleration.
 
         Least squares of the measured a_y on the total column torque (assistance output plus
-        driver torque; the vehicle-steering system is linear in it), exponentially weighted
-        over :data:`GAIN_WINDOW_S`.
+        driver torque; the vehicle-steering system is linear in it), both low-passed alike
+        (:data:`GAIN_FILTER_S`), exponentially weighted over :data:`GAIN_WINDOW_S`.
 
         Returns
         -------
@@ -743,18 +754,25 @@ class SafetySupervisor:
 
     def _update_gain(self, now: float, fresh: bool) -> float:
         c = self.config
+        model = c.accel_per_torque if c.accel_per_torque > 0.0 else RAMP_GAIN_FALLBACK
         if fresh:
             dt = now - self._gain_t if self._gain_t is not None else 0.0
             if dt > 0.0:
-                w = 1.0 - math.exp(-min(dt, 0.1) / GAIN_WINDOW_S)
+                h = min(dt, 0.1)
                 tot = self._torque + self._driver.value
-                self._sxy += w * (self._vehicle.value * tot - self._sxy)
-                self._sxx += w * (tot * tot - self._sxx)
+                if self._af is None:
+                    self._af, self._tf = self._vehicle.value, tot
+                f = 1.0 - math.exp(-h / GAIN_FILTER_S)
+                self._af += f * (self._vehicle.value - self._af)
+                self._tf += f * (tot - self._tf)
+                w = 1.0 - math.exp(-h / GAIN_WINDOW_S)
+                self._sxy += w * (self._af * self._tf - self._sxy)
+                self._sxx += w * (self._tf * self._tf - self._sxx)
         self._gain_t = now
         g = self.measured_gain()
         if g is None:  # no excitation: the model's gain (hands off, the largest) stands in
-            g = c.accel_per_torque if c.accel_per_torque > 0.0 else RAMP_GAIN_FALLBACK
-        return g
+            return model
+        return min(g, GAIN_MAX_RATIO * model)
 
     def _update_lateral(self, now: float) -> None:
         c = self.config
@@ -762,15 +780,16 @@ class SafetySupervisor:
         fresh = self._fresh(self._vehicle, now, max(c.input_timeout, 0.1)) and self._vehicle_seen
         prev_t = self._gain_t
         g = self._update_gain(now, fresh)
-        # what the assistance induces through the measured gain, and its low-passed rate
+        # what the assistance induces through the measured gain: g T_a, and g times the
+        # low-passed rate of T_a (the estimate's own variations are not the assistance's jerk)
         a_ind = g * push
-        if self._a_ind is None or prev_t is None or now <= prev_t:
-            self._a_ind, self._j_ind = a_ind, 0.0
+        if self._t_ind is None or prev_t is None or now <= prev_t:
+            self._t_ind, self._j_ind = push, 0.0
         else:
             dt = now - prev_t
-            new = self._a_ind + dt / (c.jerk_filter_time + dt) * (a_ind - self._a_ind)
-            self._j_ind = (new - self._a_ind) / dt
-            self._a_ind = new
+            new = self._t_ind + dt / (c.jerk_filter_time + dt) * (push - self._t_ind)
+            self._j_ind = g * (new - self._t_ind) / dt
+            self._t_ind = new
         if not fresh:
             ay, jerk = 0.0, 0.0
         else:
