@@ -18,7 +18,7 @@ from .errors import EcopilotError
 #: (any ``services/<room>/commands.py``) and listed after these, alphabetically.
 HELP_ORDER = (
     "simulation", "identification", "assistance", "recorder", "metrics",
-    "adapters", "labsim", "session", "runtime", "liveview", "tuning", "bench", "results",
+    "adapters", "labsim", "session", "runtime", "demo", "liveview", "tuning", "bench", "results",
 )
 
 

@@ -59,7 +59,7 @@ def test_demo_bad_duration_is_input_error(tmp_path):
 
 
 def test_sigkill_of_a_service_is_restarted_and_recorded(tmp_path):
-    from services.runtime.demo import run_demo
+    from services.demo.core import run_demo
 
     s = run_demo(tmp_path / "kill", duration=6.0, law="none", kill=("driver", 0.3), echo=lambda *_: None)
     assert s["restarts"]["driver"] == 1, s["restarts"]

@@ -25,6 +25,7 @@ def test_flood_and_malformed_payloads_change_nothing_and_lose_nothing(tmp_path):
     from services.bus import keys
     from services.bus.typed import TypedPublisher
     from services.recorder.reader import iter_messages, topics
+    from services.assistance.laws import scenario_of
     from services.simulation import simulate
     from services.laws import law_names
 
@@ -78,7 +79,7 @@ def test_flood_and_malformed_payloads_change_nothing_and_lose_nothing(tmp_path):
     assert np.max(np.abs(a)) <= run.torque_cap + 1e-12
     assert np.max(np.abs(np.diff(a))) <= run.torque_slew * run.dt + 1e-12
     # the run is unchanged: equal to its in-process twin
-    twin = simulate(run.scenario())
+    twin = simulate(scenario_of(run))
     for k in ("lateral_offset_cg", "driver_torque", "assist_torque"):
         np.testing.assert_allclose(got[k], twin[k][:n], atol=1e-9, err_msg=k)
     # nothing lost: every injected message and every loop message is in the recording

@@ -11,7 +11,8 @@ import pytest
 from services.cli import main as cli_main
 from services.errors import InputError
 from services.identification import bench
-from services.identification.dataset import DatasetError, from_arrays, read_csv, read_dataset, write_csv
+from services.identification.dataset import DatasetError, from_arrays, read_csv, write_csv
+from services.identification.recording import read_dataset
 from services.identification.etfe import etfe
 from services.identification.modelfile import ModelFileError, load_model, model_to_dict, save_model
 from services.identification.oe import (IdentificationError, OEModel, coeffs_from_numerators, fit_percent,

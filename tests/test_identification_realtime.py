@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 
 from services.cli import main as cli_main
-from services.identification.dataset import DatasetError, from_arrays, read_dataset, write_csv
+from services.identification.dataset import DatasetError, from_arrays, write_csv
+from services.identification.recording import read_dataset
 from services.identification.oe import identify
 
 OUTS = ("driver_torque", "slip_angle", "yaw_rate", "heading_error", "lateral_offset", "steering_angle",

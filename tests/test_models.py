@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from services.driver.model import driver_vehicle_road, dvr_design_ss, driver_ss
-from services.driver.params import DriverParams, INTEGRAL
+from services.driver.params import DriverParams, INTEGRAL, driver_of
 from services.driver.stepper import DriverStepper, FastDriver
 from services.vehicle.model import INPUTS, OUTPUTS, vehicle_road_ss
-from services.vehicle.params import LS2N, SCANER, ParameterError, VehicleParams
+from services.vehicle.params import LS2N, SCANER, ParameterError, VehicleParams, vehicle_of
 from services.vehicle.stepper import FastVehicle, VehicleStepper
 
 
@@ -131,7 +131,7 @@ def test_fast_steppers_match_numpy_steppers(dt):
     from services.runtime.profile import RunProfile
 
     p = RunProfile()
-    vs, ds = VehicleStepper(p.vehicle_params(), p.speed, dt), DriverStepper(p.driver_params(), p.speed, dt)
+    vs, ds = VehicleStepper(vehicle_of(p), p.speed, dt), DriverStepper(driver_of(p), p.speed, dt)
     fv, fd = FastVehicle(vs), FastDriver(ds)
     rng = np.random.default_rng(3)
     rho = rng.standard_normal(401) * 0.01

@@ -112,6 +112,7 @@ def test_lockstep_loop_across_hosts_reproduces_cosim_under_delay_and_loss(tmp_pa
 
     from services.bench.multihost import run_lockstep
     from services.metrics.recording import loop_signals
+    from services.assistance.laws import scenario_of
     from services.simulation import simulate
 
     out = run_lockstep(tmp_path, REPO)
@@ -119,7 +120,7 @@ def test_lockstep_loop_across_hosts_reproduces_cosim_under_delay_and_loss(tmp_pa
     assert sum(p["dropped_loss"] for p in out["switch"].values()) > 0, "the loss did not act"
     run = out["run"]
     n = run.steps()
-    sim = simulate(run.scenario())
+    sim = simulate(scenario_of(run))
     rec = loop_signals(out["recording"])
     assert rec["step"].size == n and rec["step"][-1] == n - 1
     for name in ("lateral_offset_cg", "driver_torque", "assist_torque"):

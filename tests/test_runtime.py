@@ -18,6 +18,8 @@ from services.metrics.indicators import lateral_error, sharing_indicators
 from services.metrics.live import LiveIndicators
 from services.runtime.harness import RunHarness as Run
 from services.runtime.profile import RunProfile, load_profile
+from services.assistance.laws import law_of, scenario_of
+from services.driver.params import driver_of
 
 
 # ---------------------------------------------------------------- pure parts
@@ -28,8 +30,20 @@ def test_profile_roundtrip(tmp_path):
     q = load_profile(f)
     assert q == p
     assert q.steps() == 300
-    assert q.driver_params().K_a == 3.0
+    assert driver_of(q).K_a == 3.0
 
+
+
+def test_vehicle_far_point_is_the_drivers():
+    """The vehicle node reads the driver's far-point time from the profile (it does not import the
+    driver room); it must be the one the driver node builds, by default and overridden."""
+    from services.vehicle.node import far_point_time
+
+    for over in ({}, {"preview_time": 0.3}, {"K_a": 3.0}):
+        run = RunProfile(driver_overrides=over)
+        assert far_point_time(run) == driver_of(run).preview_time
+    with pytest.raises(InputError, match="preview_time"):
+        far_point_time(RunProfile(driver_overrides={"preview_time": "soon"}))
 
 @pytest.mark.parametrize("changes, field", [
     ({"speed": -1.0}, "speed"), ({"dt": 0.2}, "dt"), ({"mode": "fast"}, "mode"),
@@ -124,14 +138,14 @@ def test_online_evaluator_reproduces_the_precomputed_law_on_exact_curvature():
     from services.vehicle.model import STATES
 
     base = RunProfile(duration=8.0, law="shared_tuned", track="circuit")
-    tuned = base.make_law()
+    tuned = law_of(base)
     two = SharedController(tuned.K, tuned.generator, tuned.alpha_ant, preview=0.7, ref_preview=0.3,
                            cap=base.torque_cap, slew=base.torque_slew, name="two_previews")
     tr = base.track_obj()
     for law in (tuned, two):
         import dataclasses
 
-        sig = simulate(dataclasses.replace(base.scenario(), assist=law)).signals
+        sig = simulate(dataclasses.replace(scenario_of(base), assist=law)).signals
         X = np.column_stack([sig[nm] for nm in STATES])
         lim = Limits(base.torque_cap, base.torque_slew)
         for how in ("exact", "interp"):
@@ -167,7 +181,7 @@ def test_online_swap_warm_starts_the_new_generator():
     from services.assistance.service_core import OnlineEvaluator
 
     run = RunProfile(duration=8.0, law="shared_tuned", track="bend")
-    law = run.make_law()
+    law = law_of(run)
     tr = run.track_obj()
     n = run.steps()
     rng = np.random.default_rng(3)
@@ -216,7 +230,7 @@ def test_lockstep_processes_reproduce_cosim(tmp_path, shared_law):
     finally:
         codes = r.close()
     assert all(c == 0 for c in codes.values()), codes
-    sim = simulate(run.scenario())
+    sim = simulate(scenario_of(run))
     rec = loop_signals(r.rec)
     assert rec["step"].size == n and rec["step"][-1] == n - 1
     for name in ("lateral_offset_cg", "driver_torque", "assist_torque"):
@@ -481,7 +495,7 @@ def test_live_source_in_lockstep_is_close_to_the_precomputed_law(tmp_path):
     ff = np.array([r.col.command[k].feedforward_torque for k in range(n)])
     fb = np.array([r.col.command[k].feedback_torque for k in range(n)])
     tq = np.array([r.col.command[k].torque for k in range(n)])
-    sim = simulate(run.scenario())
+    sim = simulate(scenario_of(run))
     ref = sim["assist_torque"]
     peak = float(np.max(np.abs(ref)))
     err = np.abs(a - ref)

@@ -21,9 +21,9 @@ import logging
 from pathlib import Path
 from typing import Any, Callable
 
-from ..driver.params import NOMINAL
+from ..driver.params import NOMINAL, driver_of
 from ..laws import NoAssist, SharedOptions, law_names, parse_law_options
-from ..vehicle.params import LS2N
+from ..vehicle.params import LS2N, vehicle_of
 from .controller import SharedController
 from .design import DesignSpec, build_generator, cached_design, load_gains
 from .generator import steady_state_generator
@@ -122,4 +122,27 @@ def make_law(name: str, where: str = "law_options", **kwargs: Any):
     return BUILDERS[name](opts, **ctx)
 
 
-__all__ = ["BUILDERS", "CONTEXT_KEYS", "law_names", "make_law"]
+
+def law_of(run):
+    """The law of a run profile (:class:`services.runtime.profile.RunProfile`): ``run.law`` with
+    the run's context and ``run.law_options`` (an unknown option names the profile)."""
+    opts = {"speed": run.speed, "dt": run.dt, "vehicle": vehicle_of(run), "driver": driver_of(run),
+            "torque_cap": run.torque_cap, "torque_slew": run.torque_slew}
+    opts.update(dict(run.law_options))
+    return make_law(run.law, "profile run.law_options", **opts)
+
+
+def scenario_of(run, track=None, scheme: str = "cosim"):
+    """The in-process :class:`services.simulation.Scenario` a run profile reproduces (its driver
+    delay, remnant, wind, limits and law); ``track`` defaults to the profile's."""
+    from ..simulation import Scenario
+
+    track = track if track is not None else run.track_obj()
+    return Scenario(track=track, speed=run.speed, dt=run.dt, duration=run.duration,
+                    vehicle=vehicle_of(run), driver=driver_of(run), assist=law_of(run),
+                    delay=run.delay, scheme=scheme, torque_cap=run.torque_cap,
+                    torque_slew=run.torque_slew, wind=run.wind, remnant_rms=run.remnant_rms,
+                    remnant_cutoff_hz=run.remnant_cutoff_hz, seed=run.seed)
+
+
+__all__ = ["BUILDERS", "CONTEXT_KEYS", "law_names", "law_of", "make_law", "scenario_of"]

@@ -27,7 +27,9 @@ from ..bus import keys
 from ..errors import InputError
 from ..lti import Limits
 from ..laws import LawContext
-from .laws import make_law
+from ..driver.params import driver_of
+from ..vehicle.params import vehicle_of
+from .laws import law_of, make_law
 
 KEEP = 8
 #: [s] curvature history kept in live mode to warm-start a swapped-in generator
@@ -61,8 +63,8 @@ def law_context(prof, track, vehicle=None, driver=None, n: int | None = None) ->
     s = prof.speed * t
     rho = track.curvature_at(s)
     return LawContext(t=t[:n], s=s[:n], curvature=rho[:n], track=track, speed=float(prof.speed),
-                      dt=float(prof.dt), vehicle=vehicle or prof.vehicle_params(),
-                      driver=driver or prof.driver_params())
+                      dt=float(prof.dt), vehicle=vehicle or vehicle_of(prof),
+                      driver=driver or driver_of(prof))
 
 
 class Evaluator:
@@ -264,7 +266,7 @@ class AssistCore:
         self.count, self.log, self.event = count, log or logging.getLogger("assistance"), event
         self._stepwise = SharedController
         source = prof.assist_source
-        law = self.condition_law(cond0) if cond0 is not None and cond0.rebuilds_law else prof.make_law()
+        law = self.condition_law(cond0) if cond0 is not None and cond0.rebuilds_law else law_of(prof)
         self.law = law
         self.online = source == "live" and isinstance(law, SharedController)
         self.track = self.n = None
@@ -305,8 +307,8 @@ class AssistCore:
     # --- laws -----------------------------------------------------------------------------
     def _base_options(self, vehicle=None, driver=None) -> dict:
         p = self.prof
-        return {"speed": p.speed, "dt": self.dt, "vehicle": vehicle or p.vehicle_params(),
-                "driver": driver or p.driver_params(), "torque_cap": p.torque_cap, "torque_slew": p.torque_slew,
+        return {"speed": p.speed, "dt": self.dt, "vehicle": vehicle or vehicle_of(p),
+                "driver": driver or driver_of(p), "torque_cap": p.torque_cap, "torque_slew": p.torque_slew,
                 **dict(p.law_options)}
 
     def condition_law(self, settings):
@@ -513,8 +515,8 @@ class AssistCore:
 
         try:
             prof = self.prof
-            dp = prof.driver_params().replace(**{q.name: q.value for q in msg.driver})
-            vp = prof.vehicle_params().replace(**{q.name: q.value for q in msg.vehicle})
+            dp = driver_of(prof).replace(**{q.name: q.value for q in msg.driver})
+            vp = vehicle_of(prof).replace(**{q.name: q.value for q in msg.vehicle})
             if msg.outputs:      # the model itself: the law's generator (and its gain synthesised for it)
                 opts = {**self._base_options(vp, dp), "model": model_ref(from_message(msg))}
                 new_law = make_law(prof.law, "ident/model law options", **opts)

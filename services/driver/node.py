@@ -20,6 +20,8 @@ from schemas import assist_pb2, driver_pb2, vehicle_pb2
 
 from ..bus import keys
 from ..runtime.service import Service, guarded_main, start
+from ..vehicle.params import vehicle_of
+from .params import driver_of
 from .stepper import DriverStepper, FastDriver, RemnantGenerator
 
 KEEP = 8  # steps of messages kept for late arrivals
@@ -29,8 +31,8 @@ class VirtualDriver:
     """The driver's step logic, independent of the bus (``publish(k, torque, angle, rate)``)."""
 
     def __init__(self, prof, publish) -> None:
-        self.dp = prof.driver_params()
-        self.vp = prof.vehicle_params()
+        self.dp = driver_of(prof)
+        self.vp = vehicle_of(prof)
         self.v, self.dt = prof.speed, prof.dt
         self.stepper = DriverStepper(self.dp, self.v, self.dt, delay=prof.delay)
         self.fast = FastDriver(self.stepper)      # the stepper's update in Python floats

@@ -94,3 +94,9 @@ class DriverParams:
 NOMINAL = DriverParams()
 #: The adaptive driver of REFERENCE section 4 (K_i = 0.5 1/s).
 INTEGRAL = DriverParams(K_i=0.5)
+
+
+def driver_of(run) -> DriverParams:
+    """The driver of a run profile (:class:`services.runtime.profile.RunProfile`): :data:`NOMINAL`
+    with ``run.driver_overrides`` applied."""
+    return NOMINAL.replace(**dict(run.driver_overrides)) if run.driver_overrides else NOMINAL

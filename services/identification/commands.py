@@ -72,7 +72,7 @@ def _number(name: str, v, lo: float = 0.0, strict: bool = False):
 
 
 def run_identify(args: argparse.Namespace) -> int:
-    from .dataset import read_dataset
+    from .recording import read_dataset
     from .modelfile import save_model
     from .oe import identify_dataset
     from .order import order_report

@@ -1,4 +1,4 @@
-"""One dataset type for identification, with a reader per format (arrays, CSV, MCAP).
+"""One dataset type for identification, with its array and CSV readers (MCAP: :mod:`.recording`).
 
 A :class:`Dataset` holds uniformly sampled ``t`` [s], the input ``curvature`` [1/m] and named
 outputs among :data:`OUTPUT_UNITS` (SI, left positive), plus provenance: source path, the
@@ -8,7 +8,8 @@ CSV: a header row with ``t``, ``curvature``, ``driver_torque`` and any of ``slip
 ``yaw_rate``, ``heading_error``, ``lateral_offset``, ``steering_angle``, ``steering_rate``;
 a unit may follow in brackets (``t [s]``) and must then be the SI one. Lines starting with
 ``#`` are comments. MCAP: an ecopilot recording (``vehicle/state``, ``road/preview``,
-``driver/input`` channels), read through :mod:`services.recorder.reader`.
+``driver/input`` channels), read by :mod:`services.identification.recording` (which also holds
+:func:`~services.identification.recording.read_dataset`, either format by extension).
 """
 
 from __future__ import annotations
@@ -400,89 +401,6 @@ def read_csv(path: str | Path, resample: str = "auto",
     ignored = [lab for lab, n in zip(labels, names) if n is None]
     notes = [f"ignored simulator columns not used for identification: {', '.join(ignored)}"] if ignored else None
     return from_arrays(t, u, cols, source=str(p), sha256=_sha256(p), resample=resample, notes=notes)
-
-
-from .recording import MCAP_CHANNELS  # noqa: E402  (re-exported)
-
-
-def read_mcap(path: str | Path, outputs: tuple[str, ...] | None = None, resample: str = "auto",
-              **kw) -> Dataset:
-    """Read an ecopilot MCAP recording into a segmented dataset.
-
-    Reads ``road/preview``, ``driver/input``, ``vehicle/state`` (``session/control`` and
-    ``safety/event`` when present): see :func:`services.identification.recording.read_recording`
-    for the time base, the trial window, the safety exclusions, the gaps and the decimation.
-
-    Parameters
-    ----------
-    path : str or Path
-        MCAP recording.
-    outputs : tuple of str, optional
-        Outputs to read (default: all available of :data:`OUTPUT_UNITS`).
-    resample : str, default "auto"
-        Accepted for the same call as :func:`read_csv`; a recording is put on its own time base.
-    **kw
-        :func:`~services.identification.recording.read_recording` keywords.
-
-    Returns
-    -------
-    Dataset
-
-    Raises
-    ------
-    DatasetError
-        Naming the missing channels or the bad option.
-    """
-    from .recording import read_recording
-
-    return read_recording(path, outputs, **kw)
-
-
-def read_dataset(path: str | Path, resample: str = "auto",
-                 progress: Callable[[str, float], None] | None = None, *, window: str = "auto",
-                 start: float | None = None, end: float | None = None, rate: float | None = None,
-                 **kw) -> Dataset:
-    """Read a ``.csv`` or ``.mcap`` file into a :class:`Dataset` (by extension).
-
-    Parameters
-    ----------
-    path : str or Path
-        ``.csv`` or ``.mcap`` file.
-    resample : {"auto", "reject"}, default "auto"
-        Non-uniform time: ``"auto"`` resamples linearly (with a note), ``"reject"`` raises.
-    progress : callable, optional
-        ``progress(stage, fraction)``.
-    window : {"auto", "trial", "all"}, default "auto"
-        Time window (a CSV has no trial: ``"trial"`` raises).
-    start, end : float, optional
-        Window limits [s].
-    rate : float, optional
-        Decimate to this rate [Hz].
-    **kw
-        Further :func:`~services.identification.recording.read_recording` keywords.
-
-    Returns
-    -------
-    Dataset
-    """
-    from .recording import IDENT_RATE_HZ, decimate_dataset, window_dataset
-
-    p = Path(path)
-    suffix = p.suffix.lower()
-    rate = IDENT_RATE_HZ if rate is None else rate
-    if suffix == ".csv":
-        if window == "trial":
-            raise DatasetError(f"--trial: {p} is a CSV file; only MCAP recordings carry session/control START_TRIAL")
-        ds = read_csv(p, resample=resample, progress=progress)
-        return decimate_dataset(window_dataset(ds, start, end), rate)
-    if suffix == ".mcap":
-        if progress:
-            progress("read", 0.0)
-        ds = read_mcap(p, window=window, start=start, end=end, rate=rate, **kw)
-        if progress:
-            progress("read", 1.0)
-        return ds
-    raise DatasetError(f"{p}: unknown data format {suffix or '(no extension)'!r}; use .csv or .mcap")
 
 
 def write_csv(ds: Dataset, path: str | Path) -> Path:

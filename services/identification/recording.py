@@ -43,10 +43,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
 from ..errors import InputError
+from .dataset import OUTPUT_UNITS, Dataset, DatasetError, _sha256, read_csv
 
 #: Longest gap linearly interpolated [s]; longer gaps split the data into segments.
 MAX_GAP_S = 0.05
@@ -80,12 +82,6 @@ MCAP_CHANNELS = {
     **{k: ("vehicle/state", k) for k in ("slip_angle", "yaw_rate", "heading_error", "lateral_offset",
                                          "steering_angle", "steering_rate")},
 }
-
-
-def _err(msg: str) -> InputError:
-    from .dataset import DatasetError
-
-    return DatasetError(msg)
 
 
 @dataclass
@@ -332,7 +328,7 @@ def _messages(path: Path, suffix: str, have: dict[str, int]) -> list:
     try:
         return list(iter_messages(path, [suffix]))
     except InputError as exc:
-        raise _err(f"{path}: {exc}") from None
+        raise DatasetError(f"{path}: {exc}") from None
 
 
 def trial_window(path: Path, have: dict[str, int], tb: "TimeBase") -> tuple[tuple[float, float] | None, list[str]]:
@@ -622,7 +618,7 @@ def fir_decimate(x: np.ndarray, q: int) -> np.ndarray:
         return x.copy()
     P = 10 * q
     if x.size <= P + 1:
-        raise _err(f"segment of {x.size} samples too short to decimate by {q} (need > {P + 1})")
+        raise DatasetError(f"segment of {x.size} samples too short to decimate by {q} (need > {P + 1})")
     h = firwin(2 * P + 1, 0.8 / q, window="hamming")
     xp = np.concatenate([2 * x[0] - x[P:0:-1], x, 2 * x[-1] - x[-2:-P - 2:-1]])
     y = upfirdn(h, xp, up=1, down=q)
@@ -672,29 +668,28 @@ def read_recording(path: str | Path, outputs: tuple[str, ...] | None = None, *, 
         (naming the option and value), no data left.
     """
     from ..recorder.reader import topic_arrays, topics
-    from .dataset import OUTPUT_UNITS, Dataset, _sha256
 
     p = Path(path)
     if not p.is_file():
-        raise _err(f"{p}: recording does not exist")
+        raise DatasetError(f"{p}: recording does not exist")
     for name, v in (("--max-gap", max_gap), ("--margin", margin), ("--min-segment", min_segment)):
         if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-            raise _err(f"{name}: must be a number >= 0, got {v!r}")
+            raise DatasetError(f"{name}: must be a number >= 0, got {v!r}")
     if rate is not None and not (math.isfinite(rate) and rate > 0):
-        raise _err(f"--rate: must be > 0 Hz, got {rate!r}")
+        raise DatasetError(f"--rate: must be > 0 Hz, got {rate!r}")
     if window not in ("auto", "trial", "all"):
-        raise _err(f"window: must be auto, trial or all, got {window!r}")
+        raise DatasetError(f"window: must be auto, trial or all, got {window!r}")
     if start is not None and end is not None and not start < end:
-        raise _err(f"--start {start:g} s is not before --end {end:g} s")
+        raise DatasetError(f"--start {start:g} s is not before --end {end:g} s")
     try:
         have = topics(p)
     except InputError as exc:
         msg = str(exc)
         if "recover" not in msg:
             msg += f" (torn or in progress? run: ecopilot recover {p})"
-        raise _err(msg) from None
+        raise DatasetError(msg) from None
     except Exception as exc:  # mcap raises its own errors on torn and non-MCAP files
-        raise _err(f"{p}: not a readable MCAP recording ({type(exc).__name__}: {str(exc)[:80]}); "
+        raise DatasetError(f"{p}: not a readable MCAP recording ({type(exc).__name__}: {str(exc)[:80]}); "
                    f"if it is torn or in progress, run: ecopilot recover {p}") from None
     wanted = ("curvature",) + tuple(outputs or OUTPUT_UNITS)
     by_topic: dict[str, list[str]] = {}
@@ -708,7 +703,7 @@ def read_recording(path: str | Path, outputs: tuple[str, ...] | None = None, *, 
 
     missing = [s for s in sorted(by_topic) if not present(s)]
     if missing:
-        raise _err(f"{p}: recording lacks the channel(s) {', '.join(missing)} needed for "
+        raise DatasetError(f"{p}: recording lacks the channel(s) {', '.join(missing)} needed for "
                    f"identification (has {', '.join(sorted(have)) or 'none'})")
     arrays = {}
     try:
@@ -716,16 +711,16 @@ def read_recording(path: str | Path, outputs: tuple[str, ...] | None = None, *, 
         for suffix in by_topic:
             arrays[suffix] = fast[suffix] if fast is not None else topic_arrays(p, suffix)
     except InputError as exc:
-        raise _err(f"{p}: {exc}") from None
+        raise DatasetError(f"{p}: {exc}") from None
     except Exception as exc:
-        raise _err(f"{p}: cannot read the messages ({type(exc).__name__}: {str(exc)[:80]}); "
+        raise DatasetError(f"{p}: cannot read the messages ({type(exc).__name__}: {str(exc)[:80]}); "
                    f"if it is torn or in progress, run: ecopilot recover {p}") from None
     for suffix, cols in by_topic.items():
         for c in cols:
             if MCAP_CHANNELS[c][1] not in arrays[suffix]:
-                raise _err(f"{p}: channel {suffix} has no field {MCAP_CHANNELS[c][1]!r}")
+                raise DatasetError(f"{p}: channel {suffix} has no field {MCAP_CHANNELS[c][1]!r}")
         if arrays[suffix]["log_time"].size < 2:
-            raise _err(f"{p}: channel {suffix} has {arrays[suffix]['log_time'].size} message(s)")
+            raise DatasetError(f"{p}: channel {suffix} has {arrays[suffix]['log_time'].size} message(s)")
     tb = TimeBase(arrays["vehicle/state"], [MCAP_CHANNELS[c][1] for c in by_topic["vehicle/state"]])
     veh = tb.channel
     chans = {"vehicle/state": veh}
@@ -744,14 +739,14 @@ def read_recording(path: str | Path, outputs: tuple[str, ...] | None = None, *, 
         notes.append("sim-time restart(s) split the data: " + ", ".join(f"{s} {k}" for s, k in restarts.items()))
     dt0 = veh.step()
     if not (dt0 > 0):
-        raise _err(f"{p}: vehicle/state has no usable sample step")
+        raise DatasetError(f"{p}: vehicle/state has no usable sample step")
 
     # window -------------------------------------------------------------------------------
     win_doc: dict = {"recording_s": [t_first, t_last], "time_base": veh.base}
     trial, tnotes = trial_window(p, have, tb)
     notes += tnotes
     if window == "trial" and trial is None:
-        raise _err(f"--trial: {p} has no session/control START_TRIAL message (use --start/--end or the whole file)")
+        raise DatasetError(f"--trial: {p} has no session/control START_TRIAL message (use --start/--end or the whole file)")
     lo, hi = t_first, t_last
     if trial is not None and window in ("auto", "trial"):
         lo, hi = max(trial[0], t_first), min(trial[1], t_last)
@@ -759,14 +754,14 @@ def read_recording(path: str | Path, outputs: tuple[str, ...] | None = None, *, 
         notes.append(f"trial window {lo:.3f}..{hi:.3f} s (session/control START_TRIAL..STOP_TRIAL)")
     if start is not None:
         if start >= t_last:
-            raise _err(f"--start {start:g} s is after the end of the recording ({t_last:.3f} s)")
+            raise DatasetError(f"--start {start:g} s is after the end of the recording ({t_last:.3f} s)")
         lo = max(lo, start)
     if end is not None:
         if end <= t_first:
-            raise _err(f"--end {end:g} s is before the start of the recording ({t_first:.3f} s)")
+            raise DatasetError(f"--end {end:g} s is before the start of the recording ({t_first:.3f} s)")
         hi = min(hi, end)
     if not hi > lo:
-        raise _err(f"window {lo:.3f}..{hi:.3f} s is empty (trial {win_doc.get('trial_s')}, --start {start}, --end {end})")
+        raise DatasetError(f"window {lo:.3f}..{hi:.3f} s is empty (trial {win_doc.get('trial_s')}, --start {start}, --end {end})")
     win_doc["window_s"] = [lo, hi]
     allowed = [(lo, hi)]
 
@@ -827,7 +822,7 @@ def read_recording(path: str | Path, outputs: tuple[str, ...] | None = None, *, 
         notes.append(f"dropped {len(dropped)} segment(s) shorter than {min_segment:g} s "
                      f"({sum(b - a for a, b in dropped):.2f} s in all)")
     if not pieces:
-        raise _err(f"{p}: no segment of at least {min_segment:g} s left in the window {lo:.3f}..{hi:.3f} s "
+        raise DatasetError(f"{p}: no segment of at least {min_segment:g} s left in the window {lo:.3f}..{hi:.3f} s "
                    f"after the exclusions and gaps")
 
     # uniform grid, short gaps, decimation ---------------------------------------------------
@@ -876,9 +871,54 @@ def read_recording(path: str | Path, outputs: tuple[str, ...] | None = None, *, 
     for k, v in [("curvature", u)] + list(outs.items()):
         bad = np.flatnonzero(~np.isfinite(v))
         if bad.size:
-            raise _err(f"{p}: {k} = {float(v[bad[0]])!r} at t = {t[bad[0]]:.3f} s is not finite")
+            raise DatasetError(f"{p}: {k} = {float(v[bad[0]])!r} at t = {t[bad[0]]:.3f} s is not finite")
     return Dataset(t=t, curvature=u, outputs=outs, source=str(p), sha256=_sha256(p), notes=notes,
                    bounds=np.array(bounds), sample_time=dt0 * q, window=win_doc)
+
+
+def read_dataset(path: str | Path, resample: str = "auto",
+                 progress: Callable[[str, float], None] | None = None, *, window: str = "auto",
+                 start: float | None = None, end: float | None = None, rate: float | None = None,
+                 **kw) -> Dataset:
+    """Read a ``.csv`` or ``.mcap`` file into a :class:`~services.identification.dataset.Dataset` (by extension).
+
+    Parameters
+    ----------
+    path : str or Path
+        ``.csv`` or ``.mcap`` file.
+    resample : {"auto", "reject"}, default "auto"
+        Non-uniform time: ``"auto"`` resamples linearly (with a note), ``"reject"`` raises.
+    progress : callable, optional
+        ``progress(stage, fraction)``.
+    window : {"auto", "trial", "all"}, default "auto"
+        Time window (a CSV has no trial: ``"trial"`` raises).
+    start, end : float, optional
+        Window limits [s].
+    rate : float, optional
+        Decimate to this rate [Hz].
+    **kw
+        Further :func:`read_recording` keywords.
+
+    Returns
+    -------
+    Dataset
+    """
+    p = Path(path)
+    suffix = p.suffix.lower()
+    rate = IDENT_RATE_HZ if rate is None else rate
+    if suffix == ".csv":
+        if window == "trial":
+            raise DatasetError(f"--trial: {p} is a CSV file; only MCAP recordings carry session/control START_TRIAL")
+        ds = read_csv(p, resample=resample, progress=progress)
+        return decimate_dataset(window_dataset(ds, start, end), rate)
+    if suffix == ".mcap":
+        if progress:
+            progress("read", 0.0)
+        ds = read_recording(p, window=window, start=start, end=end, rate=rate, **kw)
+        if progress:
+            progress("read", 1.0)
+        return ds
+    raise DatasetError(f"{p}: unknown data format {suffix or '(no extension)'!r}; use .csv or .mcap")
 
 
 def window_dataset(ds, start: float | None = None, end: float | None = None):
@@ -901,24 +941,22 @@ def window_dataset(ds, start: float | None = None, end: float | None = None):
     DatasetError
         Naming ``--start``/``--end`` when they are out of order or outside the data.
     """
-    from .dataset import Dataset
-
     if start is None and end is None:
         return ds
     t = ds.t
     if start is not None and end is not None and not start < end:
-        raise _err(f"--start {start:g} s is not before --end {end:g} s")
+        raise DatasetError(f"--start {start:g} s is not before --end {end:g} s")
     if start is not None and start >= t[-1]:
-        raise _err(f"--start {start:g} s is after the end of {ds.source} ({t[-1]:.3f} s)")
+        raise DatasetError(f"--start {start:g} s is after the end of {ds.source} ({t[-1]:.3f} s)")
     if end is not None and end <= t[0]:
-        raise _err(f"--end {end:g} s is before the start of {ds.source} ({t[0]:.3f} s)")
+        raise DatasetError(f"--end {end:g} s is before the start of {ds.source} ({t[0]:.3f} s)")
     sel = np.ones(t.size, bool)
     if start is not None:
         sel &= t >= start
     if end is not None:
         sel &= t <= end
     if sel.sum() < 2:
-        raise _err(f"window --start {start} --end {end} holds {int(sel.sum())} sample(s) of {ds.source}")
+        raise DatasetError(f"window --start {start} --end {end} holds {int(sel.sum())} sample(s) of {ds.source}")
     return Dataset(t=t[sel], curvature=ds.curvature[sel], outputs={k: v[sel] for k, v in ds.outputs.items()},
                    source=ds.source, sha256=ds.sha256, sample_time=ds.dt,
                    notes=ds.notes + [f"window {t[sel][0]:.3f}..{t[sel][-1]:.3f} s"],
@@ -939,8 +977,6 @@ def decimate_dataset(ds, rate: float | None = IDENT_RATE_HZ):
     -------
     Dataset
     """
-    from .dataset import Dataset
-
     if rate is None or not ds.dt < 0.75 / rate:
         return ds
     q = int(round(1.0 / (rate * ds.dt)))

@@ -161,47 +161,19 @@ class RunProfile:
         for w in self.wait_for:
             check_chunk("profile run.wait_for", w)
 
-    # ---- derived objects -------------------------------------------------------------
+    # ---- derived objects (the vehicle, driver, law and scenario of a run are built in their rooms:
+    # services.vehicle.params.vehicle_of, services.driver.params.driver_of,
+    # services.assistance.laws.law_of and scenario_of; this room sits below them)
     def track_obj(self):
         from ..road.tracks import get_track
 
         return get_track(self.track)
-
-    def vehicle_params(self):
-        from ..vehicle.params import vehicle_set
-
-        base = vehicle_set(self.vehicle)
-        return base.replace(**dict(self.vehicle_overrides)) if self.vehicle_overrides else base
-
-    def driver_params(self):
-        from ..driver.params import NOMINAL
-
-        return NOMINAL.replace(**dict(self.driver_overrides)) if self.driver_overrides else NOMINAL
 
     def steps(self, track=None) -> int:
         """Number of loop steps (same rule as :attr:`services.simulation.Scenario.steps`)."""
         track = track if track is not None else self.track_obj()
         duration = self.duration if self.duration is not None else track.length / self.speed
         return max(int(round(duration / self.dt)), 1)
-
-    def make_law(self):
-        from ..assistance.laws import make_law
-
-        opts = {"speed": self.speed, "dt": self.dt, "vehicle": self.vehicle_params(), "driver": self.driver_params(),
-                "torque_cap": self.torque_cap, "torque_slew": self.torque_slew}
-        opts.update(dict(self.law_options))
-        return make_law(self.law, "profile run.law_options", **opts)
-
-    def scenario(self, track=None, scheme: str = "cosim"):
-        """The in-process scenario this run reproduces (driver delay as in the profile)."""
-        from ..simulation import Scenario
-
-        track = track if track is not None else self.track_obj()
-        return Scenario(track=track, speed=self.speed, dt=self.dt, duration=self.duration,
-                        vehicle=self.vehicle_params(), driver=self.driver_params(), assist=self.make_law(),
-                        delay=self.delay, scheme=scheme, torque_cap=self.torque_cap,
-                        torque_slew=self.torque_slew, wind=self.wind, remnant_rms=self.remnant_rms,
-                        remnant_cutoff_hz=self.remnant_cutoff_hz, seed=self.seed)
 
     def replace(self, **changes: Any) -> "RunProfile":
         return from_mapping({**self.to_mapping(), **changes})

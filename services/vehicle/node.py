@@ -40,7 +40,9 @@ from schemas import assist_pb2, driver_pb2, safety_pb2, session_pb2, vehicle_pb2
 
 from ..bus import keys
 from ..runtime.service import Service, guarded_main, start
+from ..errors import InputError
 from ..lti import bound_torque
+from .params import vehicle_of
 from .stepper import FastVehicle, VehicleStepper
 
 SPIN_S = 2e-4
@@ -85,6 +87,15 @@ class _Inbox:
                 d.pop(old, None)
 
 
+def far_point_time(prof) -> float:
+    """The simulated driver's far-point time [s] (``DriverParams.preview_time``, default 0: no far
+    point), read from the profile's driver overrides: the vehicle room sits below the driver's."""
+    v = dict(prof.driver_overrides).get("preview_time", 0.0)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0:
+        raise InputError(f"profile run.driver_overrides.preview_time must be a number >= 0 s, got {v!r}")
+    return float(v)
+
+
 class _Plant:
     """The vehicle's per-step work (limits, stepping, publishing), in Python floats.
 
@@ -94,8 +105,7 @@ class _Plant:
 
     def __init__(self, svc: Service, prof, n: int, t_pub) -> None:
         track = prof.track_obj()
-        vp = prof.vehicle_params()
-        dp = prof.driver_params()
+        vp = vehicle_of(prof)
         self.v, self.dt, self.n = prof.speed, prof.dt, n
         stepper = VehicleStepper(vp, self.v, self.dt)
         self.fast = FastVehicle(stepper)
@@ -103,8 +113,9 @@ class _Plant:
         self.step_lim = prof.torque_slew * self.dt
         self.cap = prof.torque_cap
         self.wind = float(prof.wind)
-        far = self.v * dp.preview_time
-        self.distances = ([far] if dp.preview_time else []) + [d for d in prof.preview_distances if d != far]
+        far_time = far_point_time(prof)
+        far = self.v * far_time
+        self.distances = ([far] if far_time else []) + [d for d in prof.preview_distances if d != far]
         # everything known in advance: curvature at each step (k = 0..n), the preview ahead, the forcing
         t = np.arange(n + 1) * self.dt
         self.s = (self.v * t).tolist()

@@ -168,6 +168,13 @@ def vehicle_set(name: str) -> VehicleParams:
         ) from None
 
 
+def vehicle_of(run) -> VehicleParams:
+    """The vehicle of a run profile (:class:`services.runtime.profile.RunProfile`): its named set
+    (``run.vehicle``) with ``run.vehicle_overrides`` applied."""
+    base = vehicle_set(run.vehicle)
+    return base.replace(**dict(run.vehicle_overrides)) if run.vehicle_overrides else base
+
+
 def check_speed(v: Any) -> float:
     """Validate a longitudinal speed [m/s] (finite, > 0)."""
     return _check_positive("speed", v)

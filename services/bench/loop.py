@@ -18,14 +18,14 @@ from pathlib import Path
 
 import numpy as np
 
-from .harness import launcher_profile
-from .pingpong import summarize
-from .profile import RunProfile
+from ..runtime.harness import launcher_profile
+from ..runtime.pingpong import summarize
+from ..runtime.profile import RunProfile
 
 
 def _launch(run: RunProfile, out: Path, services: list[str], nice: int, extra: dict | None = None):
     from ..bus.config import open_session
-    from .launcher import Launcher
+    from ..runtime.launcher import Launcher
     from ..bus.liveliness import declare_alive
 
     rec_args = ["--path", str(out / "bench.mcap")]
@@ -215,8 +215,9 @@ def lockstep_equivalence(duration: float = 12.0, law: str | None = None, out: st
     torque cap and slew limit active); the signals are read back from the recording.
     """
     from ..metrics.recording import loop_signals
+    from ..assistance.laws import scenario_of
     from ..simulation import simulate
-    from .demo import choose_law
+    from ..demo.core import choose_law
 
     out_dir = Path(out or tempfile.mkdtemp(prefix="ecopilot-equiv-"))
     law = law or choose_law()[0]
@@ -233,7 +234,7 @@ def lockstep_equivalence(duration: float = 12.0, law: str | None = None, out: st
         session.close()
         la.stop()
     rec = loop_signals(out_dir / "bench.mcap")
-    sim = simulate(run.scenario())
+    sim = simulate(scenario_of(run))
     errs = {name: float(np.max(np.abs(rec[name] - sim[name]))) for name in
             ("lateral_offset_cg", "driver_torque", "assist_torque")}
     return {"bench": "lockstep_equivalence", "law": law, "steps": steps, "recorded_steps": int(rec["step"].size),
@@ -245,7 +246,7 @@ if __name__ == "__main__":  # pragma: no cover
     import argparse
     import json
 
-    ap = argparse.ArgumentParser(prog="python -m services.runtime.bench")
+    ap = argparse.ArgumentParser(prog="python -m services.bench.loop")
     ap.add_argument("which", choices=("lockstep", "realtime", "equivalence"))
     ap.add_argument("seconds", type=float, nargs="?", default=None,
                     help="simulated seconds (lockstep, equivalence) or wall seconds (realtime)")

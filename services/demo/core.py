@@ -20,8 +20,8 @@ import time
 from pathlib import Path
 
 from ..jsonio import json_safe
-from .harness import Collector, launcher_profile
-from .profile import RunProfile
+from ..runtime.harness import Collector, launcher_profile
+from ..runtime.profile import RunProfile
 
 #: law preference when ``shared`` is not registered
 FALLBACK_LAWS = ("shared_tuned", "shared", "feedback", "feedforward", "rajamani", "none")
@@ -65,7 +65,7 @@ def run_demo(out: str | Path = "out/demo", *, duration: float | None = None, rea
     import signal
 
     from ..bus.config import open_session
-    from .launcher import Launcher
+    from ..runtime.launcher import Launcher
     from ..bus.liveliness import declare_alive
     from ..errors import InputError
     from ..metrics.recording import metrics_of
@@ -174,10 +174,11 @@ def _in_process_reference(run, got: dict | None) -> dict:
     lockstep run, the largest difference between the distributed run and its in-process twin."""
     import numpy as np
 
+    from ..assistance.laws import scenario_of
     from ..laws import NoAssist
     from ..simulation import simulate
 
-    sc = run.scenario()
+    sc = scenario_of(run)
     alone = simulate(dataclasses.replace(sc, assist=NoAssist())).indicators()
     out: dict = {"driver_alone": {k: alone[k] for k in ("lateral_error_max_m", "lateral_error_mean_m",
                                                          "lateral_error_std_m", "driver_torque_peak_Nm")}}
