@@ -18,18 +18,16 @@ import numpy as np
 import pytest
 
 from services.cli import main as cli_main
-from services.identification.dataset import DatasetError, from_arrays, write_csv
+from services.identification.dataset import OUTPUT_NAMES as OUTS, DatasetError, from_arrays, write_csv
 from services.identification.recording import read_dataset
 from services.identification.oe import identify
 
-OUTS = ("driver_torque", "slip_angle", "yaw_rate", "heading_error", "lateral_offset", "steering_angle",
-        "steering_rate")
 
 # ---------------------------------------------------------------------------------------------
 # recordings
 # ---------------------------------------------------------------------------------------------
 T0_NS = 1_800_000_000_000_000_000
-STATE_FIELDS = ("slip_angle", "yaw_rate", "heading_error", "lateral_offset", "steering_angle", "steering_rate")
+STATE_FIELDS = OUTS[1:]
 
 
 @dataclass

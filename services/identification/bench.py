@@ -12,7 +12,8 @@ import time
 import numpy as np
 from scipy.signal import lfilter
 
-from .oe import OUTPUT_NAMES, identify
+from .dataset import OUTPUT_NAMES
+from .oe import identify
 
 #: True system: the paper's Table 1 simulator-female denominator, (s + 0.78)(s + 4.71).
 TRUE_DEN = np.polymul([1.0, 0.78], [1.0, 4.71])

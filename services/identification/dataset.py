@@ -27,11 +27,13 @@ import numpy as np
 
 from ..errors import InputError
 
-#: Output names and their SI units.
+#: The identified outputs, in the paper's order (the driver's torque, then the six vehicle-road
+#: states), and their SI units: the one definition of these names in the identification room.
 OUTPUT_UNITS = {
     "driver_torque": "N m", "slip_angle": "rad", "yaw_rate": "rad/s", "heading_error": "rad",
     "lateral_offset": "m", "steering_angle": "rad", "steering_rate": "rad/s",
 }
+OUTPUT_NAMES = tuple(OUTPUT_UNITS)
 INPUT_UNITS = {"t": "s", "curvature": "1/m"}
 COLUMN_UNITS = {**INPUT_UNITS, **OUTPUT_UNITS}
 REQUIRED_CSV = ("t", "curvature", "driver_torque")
@@ -279,7 +281,19 @@ def join_segments(datasets: Sequence[Dataset], source: str | None = None, rel_to
                    bounds=np.asarray(bounds, int), sample_time=dt, window={"parts": parts})
 
 
-def _sha256(path: Path) -> str:
+def sha256_file(path: str | Path) -> str:
+    """SHA-256 of a file's bytes, read in 1 MiB blocks: the provenance of a dataset.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file.
+
+    Returns
+    -------
+    str
+        The digest, 64 hex digits.
+    """
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):
@@ -400,7 +414,7 @@ def read_csv(path: str | Path, resample: str = "auto",
     _check_uniform(t, str(p), resample, rows)   # raises with the file line when needed
     ignored = [lab for lab, n in zip(labels, names) if n is None]
     notes = [f"ignored simulator columns not used for identification: {', '.join(ignored)}"] if ignored else None
-    return from_arrays(t, u, cols, source=str(p), sha256=_sha256(p), resample=resample, notes=notes)
+    return from_arrays(t, u, cols, source=str(p), sha256=sha256_file(p), resample=resample, notes=notes)
 
 
 def write_csv(ds: Dataset, path: str | Path) -> Path:

@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 
+from .dataset import OUTPUT_NAMES
 from .oe import identify
 
 #: Paper's Table 1, row "DVR model at 60 km/h".
@@ -21,8 +22,6 @@ PAPER_DVR_60 = {
     "driver_torque": "2358.8(s + 1.07)/(s^2 + 1.05s + 6.62)",
     "steering_angle": "69.66(s + 4.45)/(s^2 + 1.05s + 6.62)",
 }
-ALL_OUTPUTS = ("driver_torque", "slip_angle", "yaw_rate", "heading_error", "lateral_offset",
-               "steering_angle", "steering_rate")
 
 
 def driver_alone(track: str = "circuit", speed: float = 60 / 3.6, dt: float = 0.01, vehicle=None, driver=None,
@@ -47,7 +46,7 @@ def second_experiment(track: str = "circuit", speed: float = 60 / 3.6, orders=(2
     rows = []
     for n in orders:
         t0 = time.perf_counter()
-        m = identify(sig["curvature"], {o: sig[o] for o in ALL_OUTPUTS}, dt, order=n, split=split)
+        m = identify(sig["curvature"], {o: sig[o] for o in OUTPUT_NAMES}, dt, order=n, split=split)
         rows.append({"order": n, "wall_s": time.perf_counter() - t0,
                      "driver_torque": m.zpk_string("driver_torque"), "steering_angle": m.zpk_string("steering_angle"),
                      "poles": [[p.real, p.imag] for p in m.poles],
@@ -63,7 +62,7 @@ def fit_by_order(track: str = "circuit", speed: float = 18.0, orders=range(1, 7)
     out = []
     for n in orders:
         t0 = time.perf_counter()
-        m = identify(sig["curvature"], {o: sig[o] for o in ALL_OUTPUTS}, dt, order=n, split=split, covariance=False)
+        m = identify(sig["curvature"], {o: sig[o] for o in OUTPUT_NAMES}, dt, order=n, split=split, covariance=False)
         out.append({"order": n, "fit_percent": dict(m.fit), "wall_s": time.perf_counter() - t0,
                     "poles": [[p.real, p.imag] for p in m.poles]})
     return out

@@ -17,7 +17,6 @@ a bad request is answered with ``ok = false`` and the error, never a crash.
 
 from __future__ import annotations
 
-import hashlib
 import threading
 from collections import OrderedDict
 from pathlib import Path
@@ -29,10 +28,9 @@ from schemas import driver_pb2, ident_pb2, vehicle_pb2
 from ..bus import keys
 from ..errors import InputError
 from ..runtime.service import Service, guarded_main, start
+from .dataset import OUTPUT_NAMES, sha256_file
 
-OUTPUTS = ("driver_torque", "slip_angle", "yaw_rate", "heading_error", "lateral_offset",
-           "steering_angle", "steering_rate")
-STATE_FIELDS = OUTPUTS[1:]
+STATE_FIELDS = OUTPUT_NAMES[1:]
 
 
 class LiveBuffer:
@@ -56,7 +54,7 @@ class LiveBuffer:
     def arrays(self, seconds: float) -> tuple[np.ndarray, dict[str, np.ndarray], tuple[float, float]]:
         """Curvature (N,), outputs and the time range [s] of the last ``seconds`` of complete,
         consecutive steps."""
-        need = {"curvature", *OUTPUTS}
+        need = {"curvature", *OUTPUT_NAMES}
         with self.lock:
             steps = [k for k, r in self.rows.items() if need <= set(r)]
             if not steps:
@@ -71,7 +69,7 @@ class LiveBuffer:
                     break
             steps = steps[cut:]
             rho = np.array([self.rows[k]["curvature"] for k in steps])
-            outs = {o: np.array([self.rows[k][o] for k in steps]) for o in OUTPUTS}
+            outs = {o: np.array([self.rows[k][o] for k in steps]) for o in OUTPUT_NAMES}
         return rho, outs, (steps[0] * self.dt, steps[-1] * self.dt)
 
 
@@ -99,12 +97,12 @@ def recording_arrays(path: str) -> tuple[np.ndarray, dict[str, np.ndarray], floa
         table.setdefault(int(round(t / dt)), {})["curvature"] = float(c)
     for t, q in zip(dr.get("header.sim_time", []), dr.get("torque", [])):
         table.setdefault(int(round(t / dt)), {})["driver_torque"] = float(q)
-    need = {"curvature", *OUTPUTS}
+    need = {"curvature", *OUTPUT_NAMES}
     steps = sorted(k for k, r in table.items() if need <= set(r))
     if len(steps) < 10:
         raise InputError(f"recording {path!r}: fewer than 10 steps with curvature, state and driver torque")
     rho = np.array([table[k]["curvature"] for k in steps])
-    outs = {o: np.array([table[k][o] for k in steps]) for o in OUTPUTS}
+    outs = {o: np.array([table[k][o] for k in steps]) for o in OUTPUT_NAMES}
     return rho, outs, dt, (steps[0] * dt, steps[-1] * dt)
 
 
@@ -135,7 +133,7 @@ def run(svc: Service) -> int:
                 raise InputError(f"structure: {req.structure!r} is not supported (only 'feedforward')")
             if req.recording:
                 rho, outs, ddt, span = recording_arrays(req.recording)
-                prov = {"source": req.recording, "sha256": hashlib.sha256(Path(req.recording).read_bytes()).hexdigest()}
+                prov = {"source": req.recording, "sha256": sha256_file(req.recording)}
             else:
                 if not (req.last_seconds > 0):
                     raise InputError(f"last_seconds: {req.last_seconds!r} must be > 0 when no recording is given")

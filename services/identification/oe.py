@@ -40,10 +40,7 @@ from scipy.signal import lfilter
 from ..errors import InputError
 from ..lti import c2d_foh
 from ._blas import single_thread_blas
-
-#: Output names the feedforward uses, in the paper's order.
-OUTPUT_NAMES = ("driver_torque", "slip_angle", "yaw_rate", "heading_error", "lateral_offset",
-                "steering_angle", "steering_rate")
+from .dataset import OUTPUT_NAMES
 ORDERS = range(1, 7)
 
 

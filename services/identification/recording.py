@@ -48,7 +48,7 @@ from typing import Callable
 import numpy as np
 
 from ..errors import InputError
-from .dataset import OUTPUT_UNITS, Dataset, DatasetError, _sha256, read_csv
+from .dataset import OUTPUT_NAMES, OUTPUT_UNITS, Dataset, DatasetError, sha256_file, read_csv
 
 #: Longest gap linearly interpolated [s]; longer gaps split the data into segments.
 MAX_GAP_S = 0.05
@@ -79,8 +79,7 @@ POINT_KINDS = ("TORQUE_LIMIT", "RATE_LIMIT", "NON_FINITE_INPUT", "BAD_MESSAGE", 
 MCAP_CHANNELS = {
     "curvature": ("road/preview", "curvature"),
     "driver_torque": ("driver/input", "torque"),
-    **{k: ("vehicle/state", k) for k in ("slip_angle", "yaw_rate", "heading_error", "lateral_offset",
-                                         "steering_angle", "steering_rate")},
+    **{k: ("vehicle/state", k) for k in OUTPUT_NAMES[1:]},
 }
 
 
@@ -872,7 +871,7 @@ def read_recording(path: str | Path, outputs: tuple[str, ...] | None = None, *, 
         bad = np.flatnonzero(~np.isfinite(v))
         if bad.size:
             raise DatasetError(f"{p}: {k} = {float(v[bad[0]])!r} at t = {t[bad[0]]:.3f} s is not finite")
-    return Dataset(t=t, curvature=u, outputs=outs, source=str(p), sha256=_sha256(p), notes=notes,
+    return Dataset(t=t, curvature=u, outputs=outs, source=str(p), sha256=sha256_file(p), notes=notes,
                    bounds=np.array(bounds), sample_time=dt0 * q, window=win_doc)
 
 

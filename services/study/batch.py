@@ -42,10 +42,9 @@ from typing import Any, Callable
 import numpy as np
 
 from ..errors import InputError
+from ..identification.dataset import OUTPUT_NAMES
 
 GATES = {"min_window_s": 20.0, "min_curvature_std": 1e-5, "max_gap_ratio": 0.05, "min_fit_percent": 30.0}
-OUTPUTS = ("driver_torque", "slip_angle", "yaw_rate", "heading_error", "lateral_offset", "steering_angle",
-           "steering_rate")
 
 
 def parse_orders(text: str) -> list[int]:
@@ -64,8 +63,7 @@ def parse_orders(text: str) -> list[int]:
 
 #: topic suffix -> fields read (one pass over the trial window, time-bounded)
 FIELDS = {
-    "vehicle/state": ("step", "slip_angle", "yaw_rate", "heading_error", "lateral_offset", "steering_angle",
-                      "steering_rate", "lateral_offset_cg"),
+    "vehicle/state": ("step", *OUTPUT_NAMES[1:], "lateral_offset_cg"),
     "road/preview": ("curvature",),
     "driver/input": ("torque",),
     "assist/applied": ("step", "torque"),
@@ -112,7 +110,7 @@ def read_window(path: str | Path, start_ns: int | None, end_ns: int | None) -> d
 
 def window_dataset(path: str | Path, start_ns: int | None, end_ns: int | None):
     """The identification Dataset of one trial window; returns ``(dataset, arrays)``."""
-    from ..identification.dataset import _sha256, from_arrays
+    from ..identification.dataset import sha256_file, from_arrays
 
     arrays = read_window(path, start_ns, end_ns)
     base = arrays["vehicle/state"]
@@ -131,9 +129,9 @@ def window_dataset(path: str | Path, start_ns: int | None, end_ns: int | None):
 
     u = col(arrays["road/preview"], "curvature")
     outs = {"driver_torque": col(arrays["driver/input"], "torque")}
-    for o in OUTPUTS[1:]:
+    for o in OUTPUT_NAMES[1:]:
         outs[o] = col(base, o)
-    ds = from_arrays(t, u, outs, source=str(path), sha256=_sha256(Path(path)),
+    ds = from_arrays(t, u, outs, source=str(path), sha256=sha256_file(Path(path)),
                      notes=["trial window read by services.study.batch"])
     return ds, arrays
 

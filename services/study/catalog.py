@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import dataclasses
 
-import hashlib
 import json
 import re
 import time
@@ -38,6 +37,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from ..errors import InputError
+from ..identification.dataset import sha256_file
 
 SCHEMA_VERSION = 1
 _PART = re.compile(r"_part(\d+)(?:-\d+)?\.mcap$")
@@ -94,14 +94,6 @@ def connect(db: str | Path, read_only: bool = False):
             con.execute(stmt)
         con.execute("INSERT OR REPLACE INTO catalogue_info VALUES ('schema_version', ?)", [str(SCHEMA_VERSION)])
     return con
-
-
-def sha256_of(p: Path) -> str:
-    h = hashlib.sha256()
-    with open(p, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _col(prefix: str, name: str) -> str:
@@ -368,7 +360,7 @@ def index(root: str | Path, db: str | Path, *, echo: Callable[[str], None] | Non
         if old is not None and old[1] == st.st_size and old[2] == st.st_mtime_ns:
             counts["unchanged"] += 1
             continue
-        sha = sha256_of(p)
+        sha = sha256_file(p)
         if old is not None and old[0] == sha:
             con.execute("UPDATE recordings SET size = ?, mtime_ns = ? WHERE path = ?", [st.st_size, st.st_mtime_ns, rel])
             counts["unchanged"] += 1
