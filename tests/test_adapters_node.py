@@ -3,130 +3,41 @@ all real processes. Kill the assistance: the torque at the simulator must be zer
 
 from __future__ import annotations
 
-import os
-import re
 import signal
-import subprocess
-import sys
-import threading
 import time
 from pathlib import Path
 
 import pytest
+from _proc import UDP_MAP, UDP_SIM, spawn_assist, spawn_python, spawn_router, stop, torque_log, udp_port, \
+    wait_for, wait_line
 
-REPO = Path(__file__).resolve().parents[1]
-SIM = REPO / "deploy" / "udp_reference_sim.py"
 RIG = "adaptertest"
-
-ASSIST = r"""
-import sys, time, threading
-from schemas import assist_pb2, vehicle_pb2
-from services.bus import keys
-from services.bus.config import open_session
-from services.bus.liveliness import declare_alive, wait_matching
-from services.bus.typed import TypedPublisher, TypedSubscriber
-rig, router, torque = sys.argv[1], sys.argv[2], float(sys.argv[3])
-free = len(sys.argv) > 4 and sys.argv[4] == "free"   # publish at 1 kHz instead of answering states
-s = open_session(router)
-latest = [0]
-def on_state(msg, key, ns):
-    latest[0] = msg.step
-    pub.put(assist_pb2.AssistCommand(torque=torque, step=msg.step))
-pub = TypedPublisher(s, keys.assist_command(rig), assist_pb2.AssistCommand, sender="assistance")
-sub = TypedSubscriber(s, keys.vehicle_state(rig), vehicle_pb2.VehicleState, on_state)
-tok = declare_alive(s, rig, "assistance")
-wait_matching(pub, 20)
-print("READY", flush=True)
-while True:
-    if free:
-        time.sleep(0.001)
-        pub.put(assist_pb2.AssistCommand(torque=torque))
-    else:
-        time.sleep(1)
-"""
-
-
-def _env():
-    return {**os.environ, "PYTHONPATH": str(REPO)}
-
-
-def _readline(proc, prefix, timeout=30.0):
-    out: list[str] = []
-
-    def rd():
-        for line in proc.stdout:
-            if line.startswith(prefix):
-                out.append(line)
-                return
-
-    t = threading.Thread(target=rd, daemon=True)
-    t.start()
-    t.join(timeout)
-    assert out, f"no line starting with {prefix!r} within {timeout} s (exit code {proc.poll()})"
-    return out[0]
-
-
-def _log_rows(path: Path):
-    rows = []
-    if path.exists():
-        for ln in path.read_text().splitlines():
-            parts = ln.split(",")
-            if len(parts) == 2:
-                try:
-                    rows.append((float(parts[0]), float(parts[1])))
-                except ValueError:
-                    pass  # a line being written
-    return rows
 
 
 def _wait_rows(path: Path, pred, timeout=20.0):
-    """Poll the simulator's torque log until ``pred(rows)`` (readiness on data, bounded)."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        rows = _log_rows(path)
-        if pred(rows):
-            return rows
-        time.sleep(0.02)
-    raise AssertionError(f"condition not met within {timeout} s; last rows {_log_rows(path)[-3:]}")
-
-
-def _stop(p):
-    if p is not None and p.poll() is None:
-        p.terminate()
-        try:
-            p.wait(5)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
+    """The simulator's torque log once ``pred(rows)`` holds (readiness on data, bounded)."""
+    return wait_for(lambda: (lambda r: pred(r) and r)(torque_log(path)), timeout, f"the condition on {path}")
 
 
 @pytest.mark.slow
 def test_assistance_kill_fades_torque_within_100ms(tmp_path):
-    from services.runtime.router import spawn_router
-
-    router = spawn_router(rig=RIG, lease_ms=1000)
+    router = spawn_router(RIG)
     ep = router.endpoint
     procs = []
     try:
-        adapter = subprocess.Popen(
-            [sys.executable, "-m", "services.adapters.node", "--rig", RIG, "--router", ep, "--source", "udp",
-             "--udp-listen", "127.0.0.1:0", "--channel-map", str(REPO / "deploy" / "udp_channels.toml")],
-            stdout=subprocess.PIPE, text=True, cwd=REPO, env=_env())
+        adapter = spawn_python("-m", "services.adapters.node", "--rig", RIG, "--router", ep, "--source", "udp",
+                               "--udp-listen", "127.0.0.1:0", "--channel-map", str(UDP_MAP))
         procs.append(adapter)
-        ready = _readline(adapter, "ecopilot-adapter ready")
-        port = int(re.search(r"udp=[\d.]+:(\d+)", ready).group(1))
+        port = udp_port(wait_line(adapter, r"^ecopilot-adapter ready"))
 
         log = tmp_path / "torque.csv"
-        sim = subprocess.Popen([sys.executable, str(SIM), "--adapter", f"127.0.0.1:{port}", "--rate", "1000",
-                                "--duration", "60", "--torque-log", str(log)],
-                               stdout=subprocess.PIPE, text=True, cwd=REPO)
+        sim = spawn_python(str(UDP_SIM), "--adapter", f"127.0.0.1:{port}", "--rate", "1000",
+                           "--duration", "60", "--torque-log", str(log))
         procs.append(sim)
-        _readline(sim, "READY")
+        wait_line(sim, r"^READY")
 
-        assist = subprocess.Popen([sys.executable, "-c", ASSIST, RIG, ep, "2.0"], stdout=subprocess.PIPE,
-                                  text=True, cwd=REPO, env=_env())
+        assist = spawn_assist(RIG, ep, 2.0)
         procs.append(assist)
-        _readline(assist, "READY")
 
         # the assistance torque reaches the simulator through the supervisor (slew-limited ramp)
         _wait_rows(log, lambda r: len(r) > 200 and all(abs(x[1] - 2.0) < 1e-9 for x in r[-100:]))
@@ -145,8 +56,7 @@ def test_assistance_kill_fades_torque_within_100ms(tmp_path):
         rows = _wait_rows(log, lambda r: r[-1][0] > t_zero + 0.2)
         assert all(tq == 0.0 for t, tq in rows if t > t_zero)
     finally:
-        for p in reversed(procs):
-            _stop(p)
+        stop(*reversed(procs))
         router.stop()
 
 
@@ -158,10 +68,9 @@ def test_estop_command_latency_topic_and_events(tmp_path):
     from services.bus import keys
     from services.bus.config import open_session
     from services.bus.liveliness import wait_for_services, wait_matching
-    from services.runtime.router import spawn_router
     from services.bus.typed import TypedPublisher, TypedSubscriber
 
-    router = spawn_router(rig=RIG, lease_ms=1000)
+    router = spawn_router(RIG)
     ep = router.endpoint
     procs = []
     session = open_session(ep)
@@ -171,22 +80,18 @@ def test_estop_command_latency_topic_and_events(tmp_path):
     sub_lat = TypedSubscriber(session, keys.metrics_latency(RIG), metrics_pb2.LatencyStats,
                               lambda m, k, n: latency.append(m))
     try:
-        adapter = subprocess.Popen(
-            [sys.executable, "-m", "services.adapters.node", "--rig", RIG, "--router", ep, "--source", "udp",
-             "--channel-map", str(REPO / "deploy" / "udp_channels.toml")],
-            stdout=subprocess.PIPE, text=True, cwd=REPO, env=_env())
+        adapter = spawn_python("-m", "services.adapters.node", "--rig", RIG, "--router", ep, "--source", "udp",
+                               "--channel-map", str(UDP_MAP))
         procs.append(adapter)
-        port = int(re.search(r"udp=[\d.]+:(\d+)", _readline(adapter, "ecopilot-adapter ready")).group(1))
+        port = udp_port(wait_line(adapter, r"^ecopilot-adapter ready"))
         wait_for_services(session, RIG, ["udp-adapter"], 20)
         log = tmp_path / "torque.csv"
-        sim = subprocess.Popen([sys.executable, str(SIM), "--adapter", f"127.0.0.1:{port}", "--duration", "60",
-                                "--torque-log", str(log)], stdout=subprocess.PIPE, text=True, cwd=REPO)
+        sim = spawn_python(str(UDP_SIM), "--adapter", f"127.0.0.1:{port}", "--duration", "60",
+                           "--torque-log", str(log))
         procs.append(sim)
-        _readline(sim, "READY")
-        assist = subprocess.Popen([sys.executable, "-c", ASSIST, RIG, ep, "-1.5"], stdout=subprocess.PIPE,
-                                  text=True, cwd=REPO, env=_env())
+        wait_line(sim, r"^READY")
+        assist = spawn_assist(RIG, ep, -1.5)
         procs.append(assist)
-        _readline(assist, "READY")
         _wait_rows(log, lambda r: len(r) > 100 and r[-1][1] == -1.5)
 
         # a stop *event* is a report, not an order: published first (same session, same priority,
@@ -243,8 +148,7 @@ def test_estop_command_latency_topic_and_events(tmp_path):
         seqs = [x.header.seq for x in latency]
         assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
     finally:
-        for p in reversed(procs):
-            _stop(p)
+        stop(*reversed(procs))
         sub_ev.undeclare()
         sub_lat.undeclare()
         session.close()
@@ -254,24 +158,19 @@ def test_estop_command_latency_topic_and_events(tmp_path):
 @pytest.mark.slow
 def test_wheel_adapter_node_applies_torque_and_zeroes_on_sigterm(tmp_path):
     """fake-wheel source: the FF level follows the assistance; SIGTERM leaves a zero level, effect erased."""
-    from services.runtime.router import spawn_router
     from services.adapters.wheel import WheelCalibration
 
-    router = spawn_router(rig=RIG, lease_ms=1000)
+    router = spawn_router(RIG)
     ep = router.endpoint
     log = tmp_path / "ff.log"
     procs = []
     try:
-        adapter = subprocess.Popen(
-            [sys.executable, "-m", "services.adapters.node", "--rig", RIG, "--router", ep, "--source", "fake-wheel",
-             "--fake-wheel-log", str(log), "--rate", "500"],
-            stdout=subprocess.PIPE, text=True, cwd=REPO, env=_env())
+        adapter = spawn_python("-m", "services.adapters.node", "--rig", RIG, "--router", ep, "--source",
+                               "fake-wheel", "--fake-wheel-log", str(log), "--rate", "500")
         procs.append(adapter)
-        _readline(adapter, "ecopilot-adapter ready")
-        assist = subprocess.Popen([sys.executable, "-c", ASSIST, RIG, ep, "1.0", "free"], stdout=subprocess.PIPE,
-                                  text=True, cwd=REPO, env=_env())
+        wait_line(adapter, r"^ecopilot-adapter ready")
+        assist = spawn_assist(RIG, ep, 1.0, free=True)
         procs.append(assist)
-        _readline(assist, "READY")
         want = WheelCalibration().level(1.0)
         deadline = time.monotonic() + 20
         while time.monotonic() < deadline:
@@ -289,6 +188,5 @@ def test_wheel_adapter_node_applies_torque_and_zeroes_on_sigterm(tmp_path):
         assert int(ups[-1][2]) == 0 and any(ln.startswith("erase") for ln in lines) and lines[-1] == "close"
         assert ("autocenter 0") in lines
     finally:
-        for p in reversed(procs):
-            _stop(p)
+        stop(*reversed(procs))
         router.stop()

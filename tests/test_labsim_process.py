@@ -17,65 +17,13 @@ import re
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-
-REPO = Path(__file__).resolve().parents[1]
-MAP = REPO / "deploy" / "udp_channels.toml"
-
-ASSIST = r"""
-import sys, time
-from schemas import assist_pb2, vehicle_pb2
-from services.bus import keys
-from services.bus.config import open_session
-from services.bus.liveliness import declare_alive, wait_matching
-from services.bus.typed import TypedPublisher, TypedSubscriber
-rig, router, torque = sys.argv[1], sys.argv[2], float(sys.argv[3])
-s = open_session(router)
-def on_state(msg, key, ns):
-    pub.put(assist_pb2.AssistCommand(torque=torque, step=msg.step))
-pub = TypedPublisher(s, keys.assist_command(rig), assist_pb2.AssistCommand, sender="assistance")
-sub = TypedSubscriber(s, keys.vehicle_state(rig), vehicle_pb2.VehicleState, on_state)
-tok = declare_alive(s, rig, "assistance")
-wait_matching(pub, 20)
-print("READY", flush=True)
-while True:
-    time.sleep(1)
-"""
-
-
-def _env():
-    return {**os.environ, "PYTHONPATH": str(REPO)}
-
-
-def _readline(proc, prefix, timeout=30.0):
-    out: list[str] = []
-
-    def rd():
-        for line in proc.stdout:
-            if line.startswith(prefix):
-                out.append(line)
-                return
-
-    t = threading.Thread(target=rd, daemon=True)
-    t.start()
-    t.join(timeout)
-    assert out, f"no line starting with {prefix!r} within {timeout} s (exit code {proc.poll()})"
-    return out[0]
-
-
-def _stop(p):
-    if p is not None and p.poll() is None:
-        p.terminate()
-        try:
-            p.wait(5)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
+from _proc import REPO, UDP_MAP, UDP_SIM, spawn_assist, spawn_python, spawn_router, stop, udp_port, \
+    wait_for, wait_line
 
 
 def read_log(path: Path) -> dict[str, np.ndarray]:
@@ -88,24 +36,12 @@ def read_log(path: Path) -> dict[str, np.ndarray]:
     return {h: data[:, i] for i, h in enumerate(head)}
 
 
-def _wait(pred, timeout, what):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        v = pred()
-        if v:
-            return v
-        time.sleep(0.02)
-    raise AssertionError(f"{what}: not within {timeout} s")
-
-
 class Rig:
     """Router, adapter node and a bus observer in this process (vehicle/state steps, adapter health)."""
 
     def __init__(self, rig: str) -> None:
-        from services.runtime.router import spawn_router
-
         self.rig = rig
-        self.router = spawn_router(rig=rig, lease_ms=1000)
+        self.router = spawn_router(rig)
         self.procs: list[subprocess.Popen] = []
         self.steps: list[int] = []
         self.last_seq = 0
@@ -113,14 +49,11 @@ class Rig:
         self.session = None
 
     def start_adapter(self) -> int:
-        adapter = subprocess.Popen(
-            [sys.executable, "-m", "services.adapters.node", "--rig", self.rig, "--router", self.router.endpoint,
-             "--source", "udp", "--udp-listen", "127.0.0.1:0", "--channel-map", str(MAP)],
-            stdout=subprocess.PIPE, text=True, cwd=REPO, env=_env())
+        adapter = spawn_python("-m", "services.adapters.node", "--rig", self.rig, "--router", self.router.endpoint,
+                               "--source", "udp", "--udp-listen", "127.0.0.1:0", "--channel-map", str(UDP_MAP))
         self.procs.append(adapter)
         self.adapter = adapter
-        ready = _readline(adapter, "ecopilot-adapter ready")
-        return int(re.search(r"udp=[\d.]+:(\d+)", ready).group(1))
+        return udp_port(wait_line(adapter, r"^ecopilot-adapter ready"))
 
     def observe(self) -> None:
         from schemas import health_pb2, vehicle_pb2
@@ -139,39 +72,35 @@ class Rig:
 
         self._subs = [TypedSubscriber(s, keys.vehicle_state(self.rig), vehicle_pb2.VehicleState, on_state),
                       TypedSubscriber(s, keys.health(self.rig, "udp-adapter"), health_pb2.ServiceHealth, on_health)]
-        _wait(lambda: self.health is not None, 20, "adapter health seen")
+        wait_for(lambda: self.health is not None, 20, "adapter health seen")
 
     def labsim(self, port: int, *extra: str, log: Path | None = None, summary: Path | None = None,
                rate: int = 1000):
-        cmd = [sys.executable, "-m", "services.labsim", "--adapter", f"127.0.0.1:{port}", "--map", str(MAP),
-               "--rate", str(rate), *extra]
+        cmd = ["-m", "services.labsim", "--adapter", f"127.0.0.1:{port}", "--map", str(UDP_MAP), "--rate", str(rate),
+               *extra]
         if log:
             cmd += ["--log", str(log)]
         if summary:
             cmd += ["--summary", str(summary)]
-        p = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, cwd=REPO, env=_env())
+        p = spawn_python(*cmd)
         self.procs.append(p)
-        _readline(p, "labsim ready")
+        wait_line(p, r"^labsim ready")
         return p
 
     def recorder(self, path: Path):
-        p = subprocess.Popen([sys.executable, "-m", "services.recorder.node", "--rig", self.rig, "--router",
-                              self.router.endpoint, "--path", str(path), "--participant", "labsim"],
-                             stdout=subprocess.PIPE, text=True, cwd=REPO, env=_env())
+        p = spawn_python("-m", "services.recorder.node", "--rig", self.rig, "--router", self.router.endpoint,
+                         "--path", str(path), "--participant", "labsim")
         self.procs.append(p)
-        _readline(p, "ecopilot-recorder ready")
+        wait_line(p, r"^ecopilot-recorder ready")
         return p
 
     def assistance(self, torque: float):
-        p = subprocess.Popen([sys.executable, "-c", ASSIST, self.rig, self.router.endpoint, str(torque)],
-                             stdout=subprocess.PIPE, text=True, cwd=REPO, env=_env())
+        p = spawn_assist(self.rig, self.router.endpoint, torque)
         self.procs.append(p)
-        _readline(p, "READY")
         return p
 
     def close(self) -> None:
-        for p in reversed(self.procs):
-            _stop(p)
+        stop(*reversed(self.procs), timeout=5)
         if self.session is not None:
             try:
                 self.session.close()
@@ -196,13 +125,13 @@ def test_labsim_1khz_drives_and_the_adapter_publishes_every_datagram_or_counts_i
     rig.assistance(0.5)
     # first a simulator sending malformed datagrams too (5 of each of 4 kinds), then labsim (a restart:
     # its sequence starts at 1 again): everything is published or counted
-    ref = subprocess.run([sys.executable, str(REPO / "deploy" / "udp_reference_sim.py"), "--adapter",
+    ref = subprocess.run([sys.executable, str(UDP_SIM), "--adapter",
                           f"127.0.0.1:{port}", "--rate", "1000", "--duration", "1", "--malformed", "5"],
                          capture_output=True, text=True, cwd=REPO, timeout=60)
     assert ref.returncode == 0, ref.stderr
     ref_sent = json.loads(ref.stdout.split("DONE ", 1)[1])["sent"]
     assert ref_sent > 500
-    n_ref = _wait(lambda: rig.health.dropped >= 20 and len(rig.steps) + rig.health.dropped == ref_sent
+    n_ref = wait_for(lambda: rig.health.dropped >= 20 and len(rig.steps) + rig.health.dropped == ref_sent
                   and len(rig.steps), 15, "reference simulator's datagrams published or counted")
     log, summ = tmp_path / "labsim.csv", tmp_path / "summary.json"
     sim = rig.labsim(port, "--duration", "10", "--track", "circuit", "--participant",
@@ -217,7 +146,7 @@ def test_labsim_1khz_drives_and_the_adapter_publishes_every_datagram_or_counts_i
         h = rig.health
         return h is not None and len(rig.steps) + h.dropped == total and rig.last_seq == len(rig.steps)
 
-    _wait(balanced, 15, f"published + dropped == sent ({ref_sent} + {sent})")
+    wait_for(balanced, 15, f"published + dropped == sent ({ref_sent} + {sent})")
     published, dropped = len(rig.steps), rig.health.dropped
     lab = rig.steps[n_ref:]
     assert len(set(lab)) == len(lab), "a datagram published twice"
@@ -229,7 +158,7 @@ def test_labsim_1khz_drives_and_the_adapter_publishes_every_datagram_or_counts_i
     # the recording holds the same: every published sample, and the drop count in the adapter's health
     rig.adapter.send_signal(signal.SIGTERM)          # its last health (STOPPING) carries the final count
     assert rig.adapter.wait(10) == 0
-    _wait(lambda: rig.health.state == 4, 10, "adapter's final health seen")
+    wait_for(lambda: rig.health.state == 4, 10, "adapter's final health seen")
     recorder.send_signal(signal.SIGTERM)
     assert recorder.wait(20) == 0
     from mcap.reader import make_reader
@@ -276,11 +205,11 @@ def test_labsim_watchdog_zeroes_the_torque_when_the_adapter_dies(rig, tmp_path):
             return False
         return d["seq"].size > 500 and np.all(np.abs(d["assist_torque"][-200:] - 0.8) < 1e-9)
 
-    _wait(steady, 30, "assistance torque 0.8 N m applied at the simulator")
+    wait_for(steady, 30, "assistance torque 0.8 N m applied at the simulator")
     t_kill = time.monotonic()
     rig.adapter.send_signal(signal.SIGKILL)
     rig.adapter.wait(5)
-    _wait(lambda: np.sum(read_log(log)["t_mono"] > t_kill + 0.1) >= 100, 20,
+    wait_for(lambda: np.sum(read_log(log)["t_mono"] > t_kill + 0.1) >= 100, 20,
           "labsim logging 100 steps from 0.1 s after the kill")
     sim.send_signal(signal.SIGTERM)
     assert sim.wait(10) == 0
@@ -317,22 +246,22 @@ def test_labsim_restart_starts_the_sequence_at_1_and_reset_restarts_the_lap(rig,
             return None
         return d if d["seq"].size > n else None
 
-    d = _wait(lambda: rows(300), 30, "300 steps")
+    d = wait_for(lambda: rows(300), 30, "300 steps")
     n0 = d["seq"].size
     sim.send_signal(signal.SIGUSR1)            # scenario reset: lap restarts, sequence goes on
-    d = _wait(lambda: (r := rows(n0 + 300)) is not None and np.any(np.diff(r["s"][n0:]) < 0) and r, 10,
+    d = wait_for(lambda: (r := rows(n0 + 300)) is not None and np.any(np.diff(r["s"][n0:]) < 0) and r, 10,
               "lap restart")
     seq, s = d["seq"], d["s"]
     i = n0 + int(np.flatnonzero(np.diff(s[n0:]) < 0)[0]) + 1
     assert s[i] == 0.0 and np.all(np.diff(seq) == 1)
     n1 = seq.size
     sim.send_signal(signal.SIGUSR2)            # simulator restart: sequence starts at 1 again
-    d = _wait(lambda: (r := rows(n1 + 300)) is not None and np.any(r["seq"][n1:] == 1) and r, 10,
+    d = wait_for(lambda: (r := rows(n1 + 300)) is not None and np.any(r["seq"][n1:] == 1) and r, 10,
               "sequence restart")
     j = n1 + int(np.flatnonzero(d["seq"][n1:] == 1)[0])
     assert d["seq"][j - 1] > 300 and d["s"][j] == 0.0 and d["t_sim"][j] == 0.0
     assert np.all(np.diff(d["seq"][j:]) == 1)
     assert np.all(np.diff(d["t_sim"][:j]) == pytest.approx(1.0 / rate))   # simulator time: k / rate
-    _wait(lambda: len(rig.steps) > 100, 10, "the adapter publishing labsim's samples")
+    wait_for(lambda: len(rig.steps) > 100, 10, "the adapter publishing labsim's samples")
     sim.send_signal(signal.SIGTERM)
     assert sim.wait(10) == 0

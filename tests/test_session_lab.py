@@ -7,18 +7,15 @@ shared one."""
 from __future__ import annotations
 
 import json
-import os
 import re
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 import pytest
+from _proc import REPO, UDP_SIM, env, spawn_python, spawn_router, stop, torque_log, udp_port, wait_for, wait_line
 
-REPO = Path(__file__).resolve().parents[1]
-SIM = REPO / "deploy" / "udp_reference_sim.py"
 RIG = "labpath"
 
 PLAN = """
@@ -39,58 +36,6 @@ alpha_ant = 0.25
 """
 
 
-def _env():
-    return {**os.environ, "PYTHONPATH": str(REPO)}
-
-
-def _readline(proc, prefix, timeout=60.0):
-    out: list[str] = []
-
-    def rd():
-        for line in proc.stdout:
-            if line.startswith(prefix):
-                out.append(line)
-                return
-
-    t = threading.Thread(target=rd, daemon=True)
-    t.start()
-    t.join(timeout)
-    assert out, f"no line starting with {prefix!r} within {timeout} s (exit code {proc.poll()})"
-    return out[0]
-
-
-def _rows(path: Path):
-    rows = []
-    for ln in path.read_text().splitlines() if path.exists() else []:
-        parts = ln.split(",")
-        if len(parts) == 2:
-            try:
-                rows.append((float(parts[0]), float(parts[1])))
-            except ValueError:
-                pass
-    return rows
-
-
-def _wait(pred, timeout, what):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        v = pred()
-        if v:
-            return v
-        time.sleep(0.02)
-    raise AssertionError(f"{what} not within {timeout} s")
-
-
-def _stop(p):
-    if p is not None and p.poll() is None:
-        p.terminate()
-        try:
-            p.wait(10)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
-
-
 def lab_profile(tmp_path: Path, endpoint: str) -> Path:
     """deploy/lab.toml for this rig: the test's router, a free UDP port, the test plan and out."""
     text = (REPO / "deploy" / "lab.toml").read_text()
@@ -109,47 +54,42 @@ def lab_profile(tmp_path: Path, endpoint: str) -> Path:
 
 @pytest.mark.slow
 def test_manual_trial_is_exactly_zero_at_the_simulator_and_shared_is_not(tmp_path):
-    from services.runtime.router import spawn_router
     from services.recorder.reader import iter_messages
 
-    router = spawn_router(rig=RIG, lease_ms=1000)
+    router = spawn_router(RIG)
     prof = lab_profile(tmp_path, router.endpoint)
     procs = []
     log = tmp_path / "torque.csv"
     try:
-        adapter = subprocess.Popen([sys.executable, "-m", "services.adapters.node", "--rig", RIG, "--router",
-                                    router.endpoint, "--profile", str(prof), "--source", "udp"],
-                                   stdout=subprocess.PIPE, text=True, cwd=REPO, env=_env())
+        adapter = spawn_python("-m", "services.adapters.node", "--rig", RIG, "--router", router.endpoint,
+                               "--profile", str(prof), "--source", "udp")
         procs.append(adapter)
-        port = int(re.search(r"udp=[\d.]+:(\d+)", _readline(adapter, "ecopilot-adapter ready")).group(1))
-        sim = subprocess.Popen([sys.executable, str(SIM), "--adapter", f"127.0.0.1:{port}", "--rate", "1000",
-                                "--duration", "600", "--torque-log", str(log)],
-                               stdout=subprocess.PIPE, text=True, cwd=REPO)
+        port = udp_port(wait_line(adapter, r"^ecopilot-adapter ready", 60))
+        sim = spawn_python(str(UDP_SIM), "--adapter", f"127.0.0.1:{port}", "--rate", "1000",
+                           "--duration", "600", "--torque-log", str(log))
         procs.append(sim)
-        _readline(sim, "READY")
-        assist = subprocess.Popen([sys.executable, "-m", "services.assistance.node", "--rig", RIG, "--router",
-                                   router.endpoint, "--profile", str(prof), "--rest-between-trials"],
-                                  stdout=subprocess.PIPE, stderr=open(tmp_path / "assistance.log", "w"), text=True,
-                                  cwd=REPO, env=_env())
+        wait_line(sim, r"^READY", 60)
+        assist = spawn_python("-m", "services.assistance.node", "--rig", RIG, "--router", router.endpoint,
+                              "--profile", str(prof), "--rest-between-trials",
+                              stderr=open(tmp_path / "assistance.log", "w"))
         procs.append(assist)
-        metrics = subprocess.Popen([sys.executable, "-m", "services.metrics.node", "--rig", RIG, "--router",
-                                    router.endpoint, "--profile", str(prof)], stdout=subprocess.PIPE,
-                                   stderr=subprocess.DEVNULL, text=True, cwd=REPO, env=_env())
+        metrics = spawn_python("-m", "services.metrics.node", "--rig", RIG, "--router", router.endpoint,
+                               "--profile", str(prof), stderr=subprocess.DEVNULL)
         procs.append(metrics)
-        _readline(metrics, "ecopilot-metrics ready")
-        ready = _readline(assist, "ecopilot-assistance ready", timeout=120)
+        wait_line(metrics, r"^ecopilot-metrics ready", 60)
+        ready = wait_line(assist, r"^ecopilot-assistance ready", timeout=120)
         assert "authority=0" in ready and "source=live" in ready, ready
 
         def session_next():
             t_a = time.monotonic()
             p = subprocess.run([sys.executable, "-m", "services.cli", "session", "--participant", "P01", "--next",
                                 "--profile", str(prof), "--summary-wait", "0"],
-                               capture_output=True, text=True, timeout=180, cwd=REPO, env=_env(),
+                               capture_output=True, text=True, timeout=180, cwd=REPO, env=env(),
                                stdin=subprocess.DEVNULL)
             return p, t_a, time.monotonic()
 
         # the simulator is answered (the assistance at rest commands zero) before the first trial
-        _wait(lambda: len(_rows(log)) > 500, 60, "adapter datagrams at the simulator")
+        wait_for(lambda: len(torque_log(log)) > 500, 60, "adapter datagrams at the simulator")
         manual, m_a, m_b = session_next()
         assert manual.returncode == 0, manual.stdout + manual.stderr
         assert "condition manual, assistance off (0 N m), trial 1" in manual.stdout
@@ -167,10 +107,10 @@ def test_manual_trial_is_exactly_zero_at_the_simulator_and_shared_is_not(tmp_pat
         alog = (tmp_path / "assistance.log").read_text()
         assert re.search(r"condition ant25/t3: law law:shared_tuned@ant25/t3 in at step \d+, authority -> 1", alog), \
             alog[-2000:]
-        in_ant = [tq for t, tq in _rows(log) if a_a <= t <= a_b]
+        in_ant = [tq for t, tq in torque_log(log) if a_a <= t <= a_b]
         assert max(abs(x) for x in in_ant) > 0.01
 
-        rows = _rows(log)
+        rows = torque_log(log)
         in_manual = [tq for t, tq in rows if m_a <= t <= m_b]
         in_shared = [tq for t, tq in rows if s_a <= t <= s_b]
         assert len(in_manual) > 1000 and len(in_shared) > 1000, (len(in_manual), len(in_shared))
@@ -191,9 +131,8 @@ def test_manual_trial_is_exactly_zero_at_the_simulator_and_shared_is_not(tmp_pat
                 if r.topic.endswith("assist/command")]
         assert max(abs(x) for x in cmds) > 0.01
         # between trials the assistance rests: the torque at the simulator returns to exactly zero
-        _wait(lambda: (lambda r: len(r) > 200 and all(x == 0.0 for _, x in r[-200:]))(
-            [(t, x) for t, x in _rows(log) if t > a_b]), 30, "zero torque after the last trial")
+        wait_for(lambda: (lambda r: len(r) > 200 and all(x == 0.0 for _, x in r[-200:]))(
+            [(t, x) for t, x in torque_log(log) if t > a_b]), 30, "zero torque after the last trial")
     finally:
-        for p in reversed(procs):
-            _stop(p)
+        stop(*reversed(procs))
         router.stop()
