@@ -32,8 +32,8 @@ from services.bus import keys
 from services.bus.config import open_session
 from services.bus.liveliness import wait_for_services, wait_matching
 from services.runtime.router import spawn_router
-from services.bus.typed import (TypedPublisher, TypedSubscriber, class_of_encoding, decode, encoding_name,
-                                type_name_of_encoding)
+from services.bus.typed import (TypedPublisher, TypedSubscriber, all_finite, class_of_encoding, decode,
+                                encoding_name, non_finite_fields, type_name_of_encoding)
 from services.recorder.writer import RecordingWriter
 
 REPO = Path(__file__).resolve().parents[1]
@@ -51,6 +51,44 @@ def _driver_input(seq: int, torque: float) -> driver_pb2.DriverInput:
     m = driver_pb2.DriverInput(torque=torque, angle=0.3, rate=-0.1)
     m.header.seq, m.header.sender, m.header.stamp_ns = seq, "driver", 1_700_000_000_000_000_000 + seq
     return m
+
+
+# ------------------------------------------------------------------ non-finite fields of a message with maps
+def _map_message_type():
+    """``message Tuned { map<string, double> gains = 1; map<string, Gain> parts = 2; double offset = 3; }``
+    with ``message Gain { double k = 1; }``, built at run time (no shipped schema has a map yet)."""
+    from google.protobuf import descriptor_pb2 as dp, descriptor_pool, message_factory
+
+    F = dp.FieldDescriptorProto
+    f = dp.FileDescriptorProto(name="maptest.proto", package="maptest", syntax="proto3")
+    f.message_type.add(name="Gain").field.add(name="k", number=1, type=F.TYPE_DOUBLE, label=F.LABEL_OPTIONAL)
+    t = f.message_type.add(name="Tuned")
+    for number, (field, value) in enumerate((("gains", {"type": F.TYPE_DOUBLE}),
+                                             ("parts", {"type": F.TYPE_MESSAGE, "type_name": ".maptest.Gain"})), 1):
+        entry = t.nested_type.add(name=field.capitalize() + "Entry")
+        entry.options.map_entry = True
+        entry.field.add(name="key", number=1, type=F.TYPE_STRING, label=F.LABEL_OPTIONAL)
+        entry.field.add(name="value", number=2, label=F.LABEL_OPTIONAL, **value)
+        t.field.add(name=field, number=number, type=F.TYPE_MESSAGE, label=F.LABEL_REPEATED,
+                    type_name=f".maptest.Tuned.{entry.name}")
+    t.field.add(name="offset", number=3, type=F.TYPE_DOUBLE, label=F.LABEL_OPTIONAL)
+    pool = descriptor_pool.DescriptorPool()
+    pool.Add(f)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName("maptest.Tuned"))
+
+
+def test_non_finite_fields_names_map_entries_by_key():
+    tuned = _map_message_type()
+    m = tuned(offset=1.0)
+    m.gains["a"], m.gains["b"] = 1.0, float("nan")
+    m.parts["x"].k, m.parts["y"].k = float("inf"), 2.0
+    assert m.DESCRIPTOR.fields_by_name["gains"].message_type.GetOptions().map_entry   # really a map field
+    assert sorted(non_finite_fields(m)) == ["gains['b']", "parts['x'].k"]
+    assert not all_finite(m)
+    m.gains["b"], m.parts["x"].k, m.offset = 0.5, 0.0, float("-inf")
+    assert non_finite_fields(m) == ["offset"] and not all_finite(m)
+    m.offset = 0.0
+    assert non_finite_fields(m) == [] and all_finite(m)
 
 
 # ------------------------------------------------------------------ the layouts that fooled the strict decode

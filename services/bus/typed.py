@@ -42,9 +42,10 @@ _FLOATS = (FieldDescriptor.TYPE_DOUBLE, FieldDescriptor.TYPE_FLOAT)
 
 
 def non_finite_fields(msg: Message, prefix: str = "") -> list[str]:
-    """Dotted names of the float/double fields of ``msg`` (nested, repeated) that are NaN or inf.
+    """Dotted names of the float/double fields of ``msg`` (nested, repeated, maps) that are NaN or inf.
 
-    Repeated fields are named ``name[i]``. An empty list means every float field is finite.
+    Repeated fields are named ``name[i]``, map entries ``name[key]`` (the key's repr). An empty
+    list means every float field is finite.
     """
     bad: list[str] = []
     for fd, value in msg.ListFields():
@@ -55,7 +56,14 @@ def non_finite_fields(msg: Message, prefix: str = "") -> list[str]:
             elif not math.isfinite(value):
                 bad.append(name)
         elif fd.type == FieldDescriptor.TYPE_MESSAGE:
-            if fd.is_repeated:
+            if fd.message_type.GetOptions().map_entry:   # a map: iterating it gives its keys
+                vt = fd.message_type.fields_by_name["value"].type
+                for k, v in value.items():
+                    if vt in _FLOATS and not math.isfinite(v):
+                        bad.append(f"{name}[{k!r}]")
+                    elif vt == FieldDescriptor.TYPE_MESSAGE:
+                        bad.extend(non_finite_fields(v, f"{name}[{k!r}]."))
+            elif fd.is_repeated:
                 for i, sub in enumerate(value):
                     bad.extend(non_finite_fields(sub, f"{name}[{i}]."))
             else:
