@@ -27,15 +27,15 @@ import json
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from _proc import Lines, env, free_port, free_udp_port, wait_for
 
 REPO = Path(__file__).resolve().parents[1]
 TRACK = "circuit"
@@ -48,56 +48,10 @@ MANUAL_TRIAL_S = 90.0
 pytestmark = [pytest.mark.slow]
 
 
-def _env():
-    return {**os.environ, "PYTHONPATH": str(REPO)}
-
-
-def _free_port(kind=socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as so:
-        so.bind(("127.0.0.1", 0))
-        return so.getsockname()[1]
-
-
-def _wait(pred, timeout, what):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        v = pred()
-        if v:
-            return v
-        time.sleep(0.05)
-    raise AssertionError(f"{what}: not within {timeout} s")
-
-
-class Lines:
-    """A process's text stream read by a thread; ``wait(pattern)`` returns the first matching line."""
-
-    def __init__(self, stream):
-        self.lines: list[str] = []
-        self._t = threading.Thread(target=self._read, args=(stream,), daemon=True)
-        self._t.start()
-
-    def _read(self, stream):
-        for line in stream:
-            self.lines.append(line)
-
-    def wait(self, pattern: str, timeout: float, proc=None) -> str:
-        rx = re.compile(pattern)
-
-        def found():
-            if proc is not None and proc.poll() is not None and not any(rx.search(x) for x in self.lines):
-                raise AssertionError(f"exited {proc.returncode} before {pattern!r}:\n" + "".join(self.lines[-40:]))
-            return next((x for x in list(self.lines) if rx.search(x)), None)
-
-        return _wait(found, timeout, f"{pattern!r} in\n" + "".join(self.lines[-40:]))
-
-    def text(self) -> str:
-        return "".join(self.lines)
-
-
 def lab_profile(tmp: Path, rate: float) -> tuple[Path, int]:
     """deploy/lab.toml with this run's ports, folders and rate; everything else as shipped."""
     text = (REPO / "deploy" / "lab.toml").read_text()
-    port, udp, ws = _free_port(), _free_port(socket.SOCK_DGRAM), _free_port()
+    port, udp, ws = free_port(), free_udp_port(), free_port()
     subs = [
         ('rig = "lab"', 'rig = "e2e"'),
         ('log_dir = "out/logs"', f'log_dir = "{tmp / "logs"}"'),
@@ -141,19 +95,19 @@ class Rig:
     def _start(self):
         self.up = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--profile", str(self.profile)],
                                    stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, cwd=REPO,
-                                   env=_env(), start_new_session=True)
+                                   env=env(), start_new_session=True)
         self.up_lines = Lines(self.up.stderr)
         self.up_lines.wait(r"services up", 180, self.up)
         self.sim = subprocess.Popen(
             [sys.executable, "-m", "services.cli", "labsim", "--adapter", f"127.0.0.1:{self.udp}",
              "--track", TRACK, "--speed", str(SPEED), "--rate", str(self.rate), "--participant",
              str(PARTICIPANT), "--log", str(self.log), "--summary", str(self.summary)],
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO, env=_env(),
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO, env=env(),
             start_new_session=True)
         self.sim_lines = Lines(self.sim.stdout)
         self.sim_lines.wait(r"labsim ready", 60, self.sim)
         # the adapter answers the simulator (the assistance at rest commands exactly zero)
-        _wait(lambda: any(0.0 <= float(r["rx_age"]) < 0.05 for r in self.rows()[-50:]),
+        wait_for(lambda: any(0.0 <= float(r["rx_age"]) < 0.05 for r in self.rows()[-50:]),
               60, "torque datagrams from the adapter at the simulator")
         return self
 
@@ -167,7 +121,7 @@ class Rig:
     def session(self, participant: str, duration: float, **kw) -> subprocess.CompletedProcess:
         return subprocess.run([sys.executable, "-m", "services.cli", "session", "--participant", participant,
                                "--next", "--profile", str(self.profile), "--duration", str(duration)],
-                              capture_output=True, text=True, timeout=duration + 180, cwd=REPO, env=_env(),
+                              capture_output=True, text=True, timeout=duration + 180, cwd=REPO, env=env(),
                               stdin=subprocess.DEVNULL, **kw)
 
     def __exit__(self, *exc):
@@ -189,7 +143,7 @@ def _progress(tmp: Path, participant: str) -> dict:
 
 def _cli_json(args: list[str], out: Path, ok=(0,)) -> dict:
     r = subprocess.run([sys.executable, "-m", "services.cli", *args, "--json", str(out)], capture_output=True,
-                       text=True, timeout=600, cwd=REPO, env=_env())
+                       text=True, timeout=600, cwd=REPO, env=env())
     assert r.returncode in ok, f"{args}: rc {r.returncode}\n{r.stdout}\n{r.stderr}"
     return json.loads(out.read_text())
 
@@ -313,12 +267,12 @@ def test_one_khz_trial_no_uncounted_drop_identifies_and_ctrl_c_keeps_stop_trial(
         # the plan's first practice trial (manual), stopped by Ctrl-C after 55 s of driving
         proc = subprocess.Popen([sys.executable, "-m", "services.cli", "session", "--participant", "P02", "--next",
                                  "--profile", str(rig.profile), "--duration", "120"], stdout=subprocess.PIPE,
-                                stderr=subprocess.STDOUT, text=True, cwd=REPO, env=_env(),
+                                stderr=subprocess.STDOUT, text=True, cwd=REPO, env=env(),
                                 stdin=subprocess.DEVNULL, start_new_session=True)
         lines = Lines(proc.stdout)
         lines.wait(r"condition \S+, assistance", 120, proc)
         n0 = len(rig.rows())
-        _wait(lambda: len(rig.rows()) > n0 + 55_000, 240, "55 s of driving at the simulator")
+        wait_for(lambda: len(rig.rows()) > n0 + 55_000, 240, "55 s of driving at the simulator")
         os.killpg(proc.pid, signal.SIGINT)          # the terminal's Ctrl-C: every process of the group
         rc = proc.wait(60)
         assert rc == 128 + signal.SIGINT, lines.text()
