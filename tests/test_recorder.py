@@ -134,6 +134,62 @@ def test_writer_channels_times_raw_metadata_with_mcap_reader(tmp_path):
     assert len(info["sha"]) == 64
 
 
+def test_out_of_order_arrivals_are_late_not_gaps(tmp_path):
+    """The lab's pattern after a partition healed (tests/test_multihost.py, machine loaded): samples
+    queued on a second route arrive after fresh ones of the direct route. Before, the recorder
+    counted 197 + 206 missing and a reset where none was missing (seq 15500 -> 15698 at 0.0 s
+    silence, 15722 -> 15501, 15516 -> 15723). Now the file states exactly the seqs never received."""
+    path = tmp_path / "r.mcap"
+    key = f"ecopilot/{RIG}/vehicle/state"
+    base = 1_700_000_000_000_000_000
+    order = (list(range(1, 101)) + list(range(198, 223)) + list(range(101, 117)) + list(range(223, 301))
+             + list(range(400, 451)) + list(range(117, 198)) + list(range(350, 380)) + [451, 452]
+             + [1, 2, 3])     # 301-349 and 380-399 never arrive; then the publisher restarts
+    order[order.index(223):order.index(223)] = [115, 116]   # delivered twice (a route change): kept once
+    w = RecordingWriter(path, reorder_window_ns=3_000_000_000)
+    for i, s in enumerate(order):   # 1 ms apart: all within the window; the restarted publisher stamps anew
+        stamp = base + 10**12 + s if i >= len(order) - 3 else None
+        w.write(key, _state(s, stamp=stamp).SerializeToString(), base + i * 1_000_000)
+    st = w.close()
+    assert st.gaps == 49 + 20 and st.topics[key].late == 16 + 81 + 30 and st.topics[key].resets == 1
+    assert st.topics[key].duplicates == 2 and st.messages == len(order) - 2
+    with open(path, "rb") as f:
+        r = make_reader(f)
+        markers = [json.loads(m.data) for _s, _c, m in r.iter_messages(topics=[f"ecopilot/{RIG}/recorder/gap"])]
+        meta = {m.name: dict(m.metadata) for m in r.iter_metadata()}
+    assert [(g["last_seq_before"], g["first_seq_after"], g["missing"], g["late"]) for g in markers] == \
+        [(300, 400, 69, 30)]       # one hole 301-399 seen at 400; 350-379 came late; 69 never came
+    assert meta["recorder"]["gaps"] == "69" and meta["recorder"]["gap_markers"] == "1"
+    from services.recorder.tools import info
+
+    assert info(path)["topics"][key]["gaps"] == 69   # rec info counts by the same rule
+
+
+def test_a_hole_open_longer_than_the_window_is_stated_while_recording(tmp_path):
+    """A real gap is stated once its window passed (flush), with what is missing then; a sample
+    arriving later still is counted late and leaves the stated gap as it is (no reset, no new gap)."""
+    path = tmp_path / "w.mcap"
+    key = f"ecopilot/{RIG}/vehicle/state"
+    base = 1_700_000_000_000_000_000
+    w = RecordingWriter(path, reorder_window_ns=500_000_000)
+    t = 0
+    for s in [1, 2, 3, 10]:
+        t += 10_000_000
+        w.write(key, _state(s).SerializeToString(), base + t)
+    w.flush()
+    assert w.open_holes == 1 and w.stats.gaps == 0            # 4-9 may still come
+    w.write(key, _state(5).SerializeToString(), base + t + 100_000_000)
+    for s in range(11, 80):                                   # 690 ms more of receive time
+        w.write(key, _state(s).SerializeToString(), base + t + 100_000_000 + (s - 10) * 10_000_000)
+    w.flush()
+    assert w.open_holes == 0 and w.stats.gaps == 5 and len(w.gap_markers) == 1
+    assert w.gap_markers[0]["missing"] == 5 and w.gap_markers[0]["late"] == 1
+    w.write(key, _state(7).SerializeToString(), base + 2_000_000_000)      # later than the window
+    w.write(key, _state(80).SerializeToString(), base + 2_001_000_000)
+    st = w.close()
+    assert st.gaps == 5 and st.topics[key].resets == 0 and st.topics[key].late == 2 and len(w.gap_markers) == 1
+
+
 def test_reader_arrays(tmp_path):
     path = tmp_path / "a.mcap"
     info = _write_sample(path, tmp_path)

@@ -30,9 +30,11 @@ def test_read_back_counts_a_missing_message(tmp_path):
     key, end_key = "ecopilot/rb/vehicle/state", "ecopilot/rb/session/control"
     path = tmp_path / "x.mcap"
     w = RecordingWriter(path)
-    for seq in [1, 2, 3, 5, 6, 6, 11]:             # 4 missing, 6 twice, 11 outside 1..n
+    # 4 missing, 6 twice (published again with another stamp: the recorder keeps an identical
+    # duplicate once, services/recorder/gaps.py), 11 outside 1..n
+    for i, seq in enumerate([1, 2, 3, 5, 6, 6, 11]):
         m = vehicle_pb2.VehicleState(step=seq)
-        m.header.seq, m.header.sender, m.header.stamp_ns = seq, "bench", 1_000 + seq
+        m.header.seq, m.header.sender, m.header.stamp_ns = seq, "bench", 1_000 + seq + (i == 5)
         w.write(key, m.SerializeToString(), 1_000_000 + seq * 1000)
     w.close()
     rb = read_back(path, key, end_key, 6)

@@ -35,6 +35,7 @@ from mcap.writer import CompressionType, Writer
 
 from services.errors import InputError
 
+from .gaps import SeqTracker
 from .reader import _READ_ERRORS, _damaged, check_recording, iter_raw, message_classes, resolve_topic
 
 SCHEMA_DIR = Path(__file__).resolve().parents[2] / "schemas"
@@ -187,7 +188,7 @@ def info(path: str | Path) -> dict:
     counts = dict(st.channel_message_counts) if st else {}
     channels = {cid: ch for cid, ch in summary.channels.items()}
     per: dict[str, _Topic] = {ch.topic: _Topic() for ch in channels.values()}
-    last_seq: dict[tuple[str, str], int] = {}
+    seqs = SeqTracker()   # the recorder's own rule: late (out-of-order) arrivals are not gaps
     markers: list[dict] = []
     events: list[dict] = []
     drops: dict[str, dict] = {}
@@ -210,14 +211,13 @@ def info(path: str | Path) -> dict:
                 raise _damaged(p, exc) from None
             h = getattr(m, "header", None)
             if h is not None and h.seq:
-                k = (channel.topic, h.sender)
-                prev = last_seq.get(k)
-                if prev is not None:
-                    if h.seq > prev + 1:
-                        t.gaps += int(h.seq - prev - 1)
-                    elif h.seq <= prev:
-                        t.resets += 1
-                last_seq[k] = h.seq
+                kind, final = seqs.observe(channel.topic, h.sender, h.seq, msg.log_time, 0, h.stamp_ns)
+                if kind == "reset":
+                    t.resets += 1
+                    for g in final:
+                        per[g.topic].gaps += g.missing
+                for g in seqs.settle(msg.log_time):
+                    per[g.topic].gaps += g.missing
                 stream = t.streams.get(h.sender)
                 if stream is None or h.seq <= stream[2]:   # first or restarted stream: start over
                     t.streams[h.sender] = [h.seq, msg.publish_time, h.seq, msg.publish_time]
@@ -234,6 +234,8 @@ def info(path: str | Path) -> dict:
                                "log_time_ns": msg.log_time, "t_s": rel})
             elif isinstance(m, (health_pb2.ServiceHealth, metrics_pb2.LatencyStats)):
                 drops[channel.topic] = _drop_counters(m, h.sender, rel)
+    for g in seqs.settle(None):
+        per[g.topic].gaps += g.missing
     topics_out = {}
     for cid, ch in sorted(channels.items(), key=lambda kv: kv[1].topic):
         t = per[ch.topic]

@@ -11,7 +11,11 @@
 * per topic and sender, sequence gaps (missing ``header.seq``) are counted, and each gap is stated
   where it happened: a metadata record ``gap_<n>`` and a JSON marker message on the channel
   ``ecopilot/<rig>/recorder/gap`` (:data:`GAP_SUFFIX`; topic, sender, last seq before, first seq
-  after, missing count, receive times either side), so a partition is never a silent hole;
+  after, missing count, late count, receive times either side), so a partition is never a silent
+  hole. Messages that arrive out of order (several routes between two hosts) fill their hole
+  late and are not counted missing: a hole is stated once it has been open for
+  ``reorder_window_ns`` of receive time (:mod:`services.recorder.gaps`), or at :meth:`close`;
+  the marker's ``log_time`` is where the hole was seen;
 * session metadata are MCAP metadata records; configuration/model files are attachments;
 * a file is never overwritten (created with ``O_EXCL``).
 
@@ -37,9 +41,10 @@ from google.protobuf.message import Message
 from mcap.writer import CompressionType, Writer
 
 from services.bus import keys
-from services.bus.typed import (UNTYPED_ENCODINGS, DecodeFailure, class_of_encoding, count_gap, decode,
-                                encoding_name)
+from services.bus.typed import UNTYPED_ENCODINGS, DecodeFailure, class_of_encoding, decode, encoding_name
 from services.errors import InputError
+
+from .gaps import REORDER_WINDOW_NS, Gap, SeqTracker
 
 PROFILE = "ecopilot"
 RAW_ENCODING = "application/octet-stream"
@@ -151,7 +156,9 @@ class TopicStats:
     messages: int = 0
     raw: int = 0          # kept on <key>/raw (includes wrong_type)
     wrong_type: int = 0   # the sample's encoding named another type than the key's
-    gaps: int = 0
+    gaps: int = 0         # never received (final when the hole is stated)
+    late: int = 0         # received out of order, filled a hole
+    duplicates: int = 0   # received again (same seq and stamp), not written twice
     resets: int = 0
     bytes: int = 0
     first_log_ns: int = 0
@@ -200,10 +207,12 @@ class RecordingWriter:
         chunk in progress anyway.
     metadata : session metadata, written as an MCAP metadata record named ``session``
         (values converted to ``str``).
+    reorder_window_ns : receive time [ns] a sequence hole waits for late (out-of-order) arrivals
+        before it is stated as a gap (:data:`services.recorder.gaps.REORDER_WINDOW_NS`).
     """
 
     def __init__(self, path: str | Path, *, compression: str = "zstd", chunk_size: int = 1 << 20,
-                 metadata: dict[str, object] | None = None) -> None:
+                 metadata: dict[str, object] | None = None, reorder_window_ns: int = REORDER_WINDOW_NS) -> None:
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
         if compression not in comp:
             raise InputError(f"compression: {compression!r} is not one of zstd, lz4, none")
@@ -220,7 +229,8 @@ class RecordingWriter:
         self._channels: dict[str, int] = {}
         self._types: dict[str, type[Message] | None] = {}
         self._encodings: dict[str, str] = {}
-        self._last_seq: dict[str, dict[str, int]] = {}
+        self._seqs = SeqTracker(reorder_window_ns)
+        self._latest_recv_ns = 0
         self.gap_markers: list[dict] = []
         self.stats = RecordingStats()
         self.closed = False
@@ -275,13 +285,16 @@ class RecordingWriter:
         ``encoding`` is the sample's zenoh encoding as a string (None: not known, decode as the
         key's type). A sample whose encoding names another type goes to ``<key>/raw``.
 
-        Returns True if it went to the typed channel, False if to ``<key>/raw``.
+        Returns True if it went to the typed channel (or was a duplicate of a sample written
+        there already: counted, not written again), False if to ``<key>/raw``.
         """
         st = self.stats.topics.get(key)
         if st is None:
             st = self.stats.topics[key] = TopicStats(first_log_ns=recv_ns)
         prev_log_ns = st.last_log_ns
         st.last_log_ns = recv_ns
+        if recv_ns > self._latest_recv_ns:
+            self._latest_recv_ns = recv_ns
         st.bytes += len(payload)
         msg_type = self._type_of(key)
         if encoding is not None:
@@ -298,23 +311,27 @@ class RecordingWriter:
                                      data=payload, publish_time=recv_ns, sequence=st.raw & 0xFFFFFFFF)
             return False
         h = msg.header
-        last = self._last_seq.setdefault(key, {})
-        prev_seq = last.get(h.sender)
-        gap, reset = count_gap(last, h.sender, h.seq)
-        if gap:
-            self._gap_marker(key, h.sender, prev_seq, h.seq, gap, prev_log_ns, recv_ns)
-        st.gaps += gap
-        st.resets += reset
+        if h.seq:   # 0: not sequenced
+            kind, final = self._seqs.observe(key, h.sender, h.seq, recv_ns, prev_log_ns, h.stamp_ns)
+            if kind == "duplicate":   # the same sample again (delivered on two routes): kept once
+                st.duplicates += 1
+                return True
+            if kind in ("late", "late_after_gap"):
+                st.late += 1
+            elif kind == "reset":
+                st.resets += 1
+                for g in final:
+                    self._gap_marker(g)
         st.messages += 1
         self._writer.add_message(self._channel(key, msg_type), log_time=recv_ns, data=payload,
                                  publish_time=h.stamp_ns or recv_ns, sequence=h.seq & 0xFFFFFFFF)
         return True
 
-    def _gap_marker(self, key: str, sender: str, prev_seq: int, seq: int, missing: int, prev_log_ns: int,
-                    recv_ns: int) -> None:
-        marker = {"topic": key, "sender": sender, "last_seq_before": prev_seq, "first_seq_after": seq,
-                  "missing": missing, "last_log_ns_before": prev_log_ns, "first_log_ns_after": recv_ns,
-                  "silent_s": (recv_ns - prev_log_ns) / 1e9}
+    def _gap_marker(self, gap: Gap) -> None:
+        """State a final gap: count it, a metadata record ``gap_<n>`` and a marker message."""
+        key, recv_ns, prev_log_ns = gap.topic, gap.first_log_ns_after, gap.last_log_ns_before
+        self.stats.topics[key].gaps += gap.missing
+        marker = gap.marker()
         self.gap_markers.append(marker)
         self.add_metadata(f"gap_{len(self.gap_markers)}", marker)
         topic = f"{keys.ROOT}/{keys.split(key)[0]}/{GAP_SUFFIX}"
@@ -357,14 +374,29 @@ class RecordingWriter:
         self.add_attachment(p.name, data, media, create_ns=int(p.stat().st_mtime * 1e9))
         return hashlib.sha256(data).hexdigest()
 
+    def settle_gaps(self, *, everything: bool = False) -> int:
+        """State the holes open for the reorder window at the latest receive time written
+        (``everything``: every open hole, as at the end of the file); returns how many."""
+        gaps = self._seqs.settle(None if everything else self._latest_recv_ns)
+        for g in gaps:
+            self._gap_marker(g)
+        return len(gaps)
+
+    @property
+    def open_holes(self) -> int:
+        """Sequence holes still waiting for late arrivals (not yet counted in ``stats.gaps``)."""
+        return self._seqs.open_holes
+
     def flush(self) -> None:
-        """Close the chunk in progress and push it to the OS (no fsync)."""
+        """State the gaps whose window passed, close the chunk in progress and push it to the OS (no fsync)."""
+        self.settle_gaps()
         self._writer.flush()
 
     def close(self, extra_metadata: dict[str, object] | None = None) -> RecordingStats:
         """Write the recorder statistics as metadata ``recorder``, the summary and footer; close."""
         if self.closed:
             return self.stats
+        self.settle_gaps(everything=True)
         meta = {"stats": json.dumps(self.stats.as_dict()), "messages": self.stats.messages,
                 "raw": self.stats.raw, "wrong_type": self.stats.wrong_type, "gaps": self.stats.gaps,
                 "gap_markers": len(self.gap_markers), "finished_ns": time.time_ns()}
