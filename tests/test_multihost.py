@@ -97,12 +97,48 @@ def test_recording_partition_states_the_gap(lab_run):
 
 
 def test_clock_offsets_measured_at_trial_start(lab_run):
+    """The recording host's recorder measured every host's clock at the trial's START_TRIAL and the
+    trial's file carries them (metadata clock_offsets: an offset and its error bound per host)."""
     _obs, res = lab_run
     clk = res["clock"]
-    assert {"simulator", "control", "recording"} <= set(clk)
+    meta = res["trial"]["clock_meta"]
+    assert set(clk) == {"simulator", "control", "recording"}, meta
+    assert meta["reference_host"] == "recording" and meta["hosts"] == "control,recording,simulator"
+    assert int(meta["measured_ns"]) <= res["trial"]["start_log_ns"] + int(1e9)   # at the trial's start
     for host, e in clk.items():   # the namespaces share one clock: the true offset is 0
-        assert e["samples"] >= 1
+        assert e["samples"] >= 1 and e["error_ns"] >= 0.0 and e["error_ns"] == pytest.approx(e["delay_ns"] / 2, abs=1)
         assert abs(e["offset_ns"]) <= e["error_ns"] + 0.5e6, (host, e)
+
+
+def test_session_on_the_control_host_records_the_trial_on_the_recording_host(lab_run):
+    """ecopilot session on the control host ([session] recorder = "recorder"): the recording host's
+    recorder service wrote the trial's file there, named by recording_path, START_TRIAL to
+    STOP_TRIAL, and confirmed the STOP_TRIAL only once the file was finished."""
+    from services.bench.multihost import TRIAL
+    from services.recorder.writer import recording_path
+
+    obs, res = lab_run
+    tr = res["trial"]
+    rec_dir = Path(obs["workdir"]) / "recording" / "recordings"
+    path = Path(tr["path"])
+    assert tr["recordings"] == [str(path)], "one file: the trial's"
+    assert path.parent == rec_dir / TRIAL["participant"]
+    assert path.name == recording_path(Path("/nonexistent"), TRIAL["participant"], TRIAL["condition"],
+                                       TRIAL["trial"]).name
+    sm = tr["session_meta"]
+    assert (sm["participant"], sm["condition"], sm["trial"]) == (TRIAL["participant"], TRIAL["condition"], "1")
+    assert tr["commands"] == ["START_TRIAL", "STOP_TRIAL"] and tr["stopped_by"] == "STOP_TRIAL"
+    # the file starts at START_TRIAL and ends at STOP_TRIAL (a few ms of receive-thread interleaving)
+    assert tr["first_log_ns"] >= tr["start_log_ns"] - 5_000_000
+    assert tr["last_log_ns"] <= tr["stop_log_ns"] + 5_000_000
+    assert tr["stop_log_ns"] - tr["start_log_ns"] > 8e9    # clean, impaired and both partitions in it
+    log = tr["session_log"]
+    assert f"recording {path.relative_to(Path(obs['workdir']) / 'recording')} (recorder recorder)" in log, log[-2000:]
+    assert "STOP_TRIAL recorded" in log and tr["session_rc"] in (0, 3), log[-2000:]   # 3: driver input cut (valid=false)
+    # the control host keeps the session's own record: the progress-free .trial.json names the file
+    doc = json.loads(next((Path(obs["workdir"]) / "control" / "recordings").rglob("*.trial.json")).read_text())
+    assert doc["recorder"] == "recorder" and doc["stop_recorded"] is True
+    assert doc["recording"] == str(path.relative_to(Path(obs["workdir"]) / "recording"))
 
 
 def test_lockstep_loop_across_hosts_reproduces_cosim_under_delay_and_loss(tmp_path):

@@ -49,8 +49,11 @@ def test_offsets_metadata_strings():
     from services.bus.clock import OffsetEstimate, offsets_metadata
 
     m = offsets_metadata({"control": OffsetEstimate("control", -1.5e6, 5e6, 2.5e6, 8)}, "recording", 42)
-    assert m == {"reference_host": "recording", "measured_ns": "42", "control_offset_ns": "-1500000",
-                 "control_error_ns": "2500000", "control_delay_ns": "5000000", "control_samples": "8"}
+    assert m == {"reference_host": "recording", "measured_ns": "42", "hosts": "control",
+                 "control_offset_ns": "-1500000", "control_error_ns": "2500000", "control_delay_ns": "5000000",
+                 "control_samples": "8"}
+    none = offsets_metadata({}, "recording", 42)
+    assert none["hosts"] == "" and "no offsets measured" in none["note"]
 
 
 def test_clock_key_checks_chunks():

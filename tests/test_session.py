@@ -183,6 +183,10 @@ def test_session_records_trial_with_metadata_and_shows_indicators(tmp_path):
         assert path.is_file() and prog["trials"][0]["status"] == "done"
         meta = json.dumps(metadata(path))
         assert "P07" in meta and "shared50" in meta
+        # one machine, no clock service: the recorder measured at START_TRIAL, nobody answered,
+        # and the file says so (not an error: the trial ran, rc 0 above)
+        clk = metadata(path)["clock_offsets"]
+        assert clk["hosts"] == "" and "no offsets measured" in clk["note"] and clk["reference_host"]
         recs = [r for r in iter_messages(path) if r.topic.endswith("session/control")]
         assert [r.message.command for r in recs if r.message.command != session_pb2.SessionControl.NOTE] == \
             [c[0] for c in cmds]

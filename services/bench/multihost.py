@@ -3,18 +3,21 @@
 :func:`run_lab` builds a :class:`~services.bench.netlab.NetLab` (simulator, control and recording
 host), starts ``ecopilot up --profile deploy/lab/<host>.toml`` in each host's namespace (from a
 per-host directory holding a link to ``deploy/``, as a checkout on that PC would), the simulator
-stand-in ``python -m services.labsim`` on the simulator host, and an observer (the probe below)
-on the recording host. It then runs the phases:
+stand-in ``python -m services.labsim`` on the simulator host, an observer (the probe below)
+on the recording host, and, once the loop is engaged, one trial: ``ecopilot session`` on the
+control host (``[session] recorder``: the recording host's recorder service writes the trial's
+file there, with every host's clock offset measured at its START_TRIAL). It then runs the phases:
 
 1. ``clean``: no impairment;
 2. ``impaired``: every uplink 5 ms +- 2 ms delay and 1 % loss (:func:`NetLab.impair`);
 3. ``control partition``: the control host cut off for 2 s, then healed;
 4. ``recording partition``: the recording host cut off for 2 s, then healed;
 
-stops everything (the recorder finishes its file) and measures from what the processes wrote:
-labsim's per-step log (the torque applied at the simulator, monotonic time, which the namespaces
-share), the MCAP file (read with mcap's reader), the probe's round trips and clock offsets, and
-the switch's counters. Used by ``tests/test_multihost.py`` and ``ecopilot bench`` (part
+ends the trial (``q`` to the session: STOP_TRIAL, confirmed by the recording host once the file
+is finished), stops everything and measures from what the processes wrote: labsim's per-step log
+(the torque applied at the simulator, monotonic time, which the namespaces share), the trial's
+MCAP file (read with mcap's reader; its ``clock_offsets``), the probe's round trips, and the
+switch's counters. Used by ``tests/test_multihost.py`` and ``ecopilot bench`` (part
 ``multihost``).
 """
 
@@ -35,6 +38,8 @@ from .netlab import NetLab
 RIG = "lab"
 PROFILES = {"sim": "simulator", "ctl": "control", "rec": "recording"}
 LOOP_KEYS = ("vehicle/state", "driver/input", "assist/command", "assist/applied", "road/preview")
+#: the trial run_lab runs (ecopilot session on the control host, no plan: labels only)
+TRIAL = {"participant": "lab01", "condition": "faults", "trial": 1}
 
 
 # --------------------------------------------------------------------------------------------
@@ -211,8 +216,16 @@ def run_lab(workdir: str | Path, repo: str | Path, *, rate: float = 1000.0, clea
         # engaged: the torque applied at the simulator is not zero (the whole loop goes round)
         _wait_log(labsim_log, lambda r: abs(r["assist_torque"]) > 1e-6, 60.0)
         say("loop engaged")
-        lines.send("clock")
-        obs["clock"] = lines.wait(lambda o: "clock" in o, 30.0)["clock"]
+        # the trial: a session on the control host, recorded by the recording host's recorder
+        ctl_dir = workdir / "control"
+        session_log = ctl_dir / "session.log"
+        sess = lab.spawn("ctl", [py, "-m", "services.cli", "session", "--participant", TRIAL["participant"],
+                                 "--condition", TRIAL["condition"], "--trial", str(TRIAL["trial"]),
+                                 "--profile", "deploy/lab/control.toml", "--duration", "600", "--operator", "bench",
+                                 "--summary-wait", "0"], cwd=ctl_dir, log=session_log, env=env, stdin=subprocess.PIPE)
+        _wait_file_line(session_log, "(recorder recorder)", 90.0, sess)   # START_TRIAL confirmed, file named
+        obs["session_started"] = time.monotonic()
+        say("trial started")
         t = time.monotonic()
         time.sleep(clean_s)   # the phase's length (what is measured is in the logs), not a readiness wait
         obs["phases"]["clean"] = (t, time.monotonic())
@@ -244,6 +257,14 @@ def run_lab(workdir: str | Path, repo: str | Path, *, rate: float = 1000.0, clea
         n = len(lines.items)
         lines.wait(lambda o: o.get("resumed") == "vehicle/state" and o["t"] > t_heal, 30.0, start=n - 5 if n > 5 else 0)
         say("recording host healed, data back")
+        sess.stdin.write(b"q\n")   # the operator ends the trial
+        sess.stdin.flush()
+        try:
+            sess.wait(60)
+        except subprocess.TimeoutExpired:
+            pass
+        obs["session_rc"] = sess.returncode
+        obs["session_log"] = session_log.read_text(errors="replace")
         obs["probe_lines"] = list(lines.items)
         obs["switch"] = lab.stats()
         # stop: the simulator, then each host (the recorder finishes its file)
@@ -260,7 +281,9 @@ def run_lab(workdir: str | Path, repo: str | Path, *, rate: float = 1000.0, clea
     obs["labsim_log"] = str(labsim_log)
     obs["labsim_summary"] = json.loads((sim_dir / "labsim.json").read_text()) if (sim_dir / "labsim.json").is_file() else None
     recs = sorted((workdir / "recording" / "recordings").rglob("*.mcap"))
+    obs["recordings"] = [str(r) for r in recs]
     obs["recording"] = str(recs[-1]) if recs else None
+    obs["workdir"] = str(workdir)
     return obs
 
 
@@ -341,14 +364,14 @@ def analyse(obs: dict, repo: str | Path) -> dict:
     import numpy as np
     from mcap.reader import make_reader
 
-    from schemas import assist_pb2, metrics_pb2
+    from schemas import assist_pb2, metrics_pb2, session_pb2
 
     cfg = _safety_config(Path(repo))
     rows = _read_log(Path(obs["labsim_log"]))
     t = np.array([r["t_mono"] for r in rows])
     tq = np.array([r["assist_torque"] for r in rows])
     res: dict = {"steps": len(rows), "labsim": obs.get("labsim_summary"), "ramp_rate_nm_s": cfg.ramp_rate,
-                 "torque_cap_nm": cfg.torque_cap, "clock": obs.get("clock")}
+                 "torque_cap_nm": cfg.torque_cap}
     # --- control host partition: torque at the simulator
     cut, heal = obs["phases"]["control_partition"]
     inside = (t >= cut) & (t < heal)
@@ -373,13 +396,19 @@ def analyse(obs: dict, repo: str | Path) -> dict:
     meta: dict = {}
     latency: list[tuple[int, object]] = []
     applied: list[tuple[int, float]] = []
+    control: list[tuple[int, str, object]] = []
+    log_span = [None, None]
     with open(obs["recording"], "rb") as f:
         r = make_reader(f)
         for _sch, ch, m in r.iter_messages():
+            log_span[0] = m.log_time if log_span[0] is None else min(log_span[0], m.log_time)
+            log_span[1] = m.log_time if log_span[1] is None else max(log_span[1], m.log_time)
             if ch.topic.endswith("/recorder/gap"):
                 markers.append(json.loads(m.data))
             elif ch.message_encoding == "protobuf":
                 seqs.setdefault(ch.topic, []).append((m.sequence, m.log_time))
+                if ch.topic.endswith("/session/control"):
+                    control.append((m.log_time, ch.topic, session_pb2.SessionControl.FromString(m.data)))
                 if ch.topic.endswith("/metrics/latency"):
                     latency.append((m.log_time, metrics_pb2.LatencyStats.FromString(m.data)))
                 elif ch.topic.endswith("/assist/applied"):
@@ -428,6 +457,20 @@ def analyse(obs: dict, repo: str | Path) -> dict:
             res["reengage_max_rate_nm_s"] = float(np.max(rates, initial=0.0))
             res["reengage_applied_first_nm"] = float(ta[k0])
             res["reengage_torque_after_0p3s_nm"] = float(ta[win][-1])
+    # --- the trial: START..STOP in the recording host's file, clock offsets at its start
+    C = session_pb2.SessionControl
+    clk = meta.get("clock_offsets", {})
+    res["clock"] = {h: {"offset_ns": float(clk[f"{h}_offset_ns"]), "error_ns": float(clk[f"{h}_error_ns"]),
+                        "delay_ns": float(clk[f"{h}_delay_ns"]), "samples": int(clk[f"{h}_samples"])}
+                    for h in clk.get("hosts", "").split(",") if h}
+    res["trial"] = {
+        "path": obs["recording"], "recordings": obs.get("recordings"), "session_rc": obs.get("session_rc"),
+        "session_log": obs.get("session_log", ""), "session_meta": meta.get("session", {}),
+        "clock_meta": clk, "commands": [C.Command.Name(m.command) for _t, _k, m in control if m.command != C.NOTE],
+        "start_log_ns": next((t for t, _k, m in control if m.command == C.START_TRIAL), None),
+        "stop_log_ns": next((t for t, _k, m in reversed(control) if m.command == C.STOP_TRIAL), None),
+        "first_log_ns": log_span[0], "last_log_ns": log_span[1], "stopped_by": meta.get("recorder", {}).get("stopped_by"),
+    }
     total_holes = sum(holes(k, 0, 1 << 62) for k in seqs)
     rec = meta.get("recorder", {})
     res["recording"] = {"total_missing_by_seq": total_holes, "recorder_gaps": int(rec.get("gaps", -1)),

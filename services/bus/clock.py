@@ -130,9 +130,14 @@ def offsets_metadata(estimates: dict[str, OffsetEstimate], reference: str, measu
     """The offsets as an MCAP metadata record (string values), e.g. ``clock_offsets`` of a trial.
 
     Keys: ``reference_host`` (the measuring host, whose clock ``log_time`` is on), ``measured_ns``,
-    and per host ``<host>_offset_ns``, ``<host>_error_ns``, ``<host>_delay_ns``, ``<host>_samples``.
+    ``hosts`` (the hosts measured, comma-separated; empty when none answered, with a ``note``: a
+    one-machine rig without clock services is not an error), and per host ``<host>_offset_ns``,
+    ``<host>_error_ns``, ``<host>_delay_ns``, ``<host>_samples``.
     """
-    meta = {"reference_host": reference, "measured_ns": str(measured_ns if measured_ns is not None else time.time_ns())}
+    meta = {"reference_host": reference, "measured_ns": str(measured_ns if measured_ns is not None else time.time_ns()),
+            "hosts": ",".join(sorted(estimates))}
+    if not estimates:
+        meta["note"] = "no clock queryable answered: no offsets measured (one machine, or no clock service running)"
     for h, e in sorted(estimates.items()):
         meta.update({f"{h}_offset_ns": f"{e.offset_ns:.0f}", f"{h}_error_ns": f"{e.error_ns:.0f}",
                      f"{h}_delay_ns": f"{e.delay_ns:.0f}", f"{h}_samples": str(e.samples)})

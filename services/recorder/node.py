@@ -13,14 +13,30 @@ Without ``--path`` the file is ``recording_path(--out, --participant, --conditio
 (:func:`services.recorder.writer.recording_path`, the one name scheme:
 ``<out>/<participant>/<YYYY-MM-DD>_<participant>_<condition>_t<NN>.mcap``, see recordings/README.md).
 
-Prints ``ecopilot-recorder ready path=<file>`` once subscribed, and
-``ecopilot-recorder recorded session_control seq=<n> sender=<s> command=<C>`` once a session
-control message is written and flushed (``ecopilot session`` waits for its STOP_TRIAL before it
-stops the recorder, so the end of a trial is never lost); declares
-``ecopilot/<rig>/alive/<name>`` (default ``recorder``) and the queryable
-``ecopilot/<rig>/received/<name>``, which answers (JSON) how many samples per key are written and
-flushed to the file (``ecopilot replay`` waits on it before it exits). A sample whose encoding names
-another type than its key's is kept on ``<key>/raw`` and counted ``wrong_type``.
+``--trials``: one file per trial instead (the recording PC's recorder service,
+``deploy/lab/recording.toml``): nothing is written until a ``START_TRIAL`` on
+``session/control``, which opens ``recording_path(--out, participant, condition, trial)`` of
+that message (metadata ``session`` from it); the ``STOP_TRIAL`` is written, the file finished,
+and only then confirmed. What arrives between trials is counted (``between_trials``), not kept.
+
+At every ``START_TRIAL`` the recorder measures the clock offset of every host that runs a clock
+queryable (:func:`services.bus.clock.measure_offsets`, in a thread; this host, ``--host``, is
+the reference, whose clock ``log_time`` is on) and writes them into the trial's file as the
+metadata record ``clock_offsets`` (:func:`services.bus.clock.offsets_metadata`; ``hosts`` empty
+and a ``note`` when no host answered, e.g. on one machine without clock services).
+
+Prints ``ecopilot-recorder ready path=<file>`` once subscribed (``path=-`` in ``--trials`` mode),
+``ecopilot-recorder trial path=<file>`` when a trial file is opened, and
+``ecopilot-recorder recorded session_control seq=<n> sender=<s> command=<C> path=<file>`` once a
+session control message is written and flushed (a STOP_TRIAL in ``--trials`` mode: once the
+file is finished; ``ecopilot session`` waits for its STOP_TRIAL before it stops the recorder, so
+the end of a trial is never lost); declares ``ecopilot/<rig>/alive/<name>`` (default
+``recorder``) and the queryable ``ecopilot/<rig>/received/<name>``, which answers (JSON) how
+many samples per key are written and flushed to the file (``ecopilot replay`` waits on it before
+it exits), the file being written (``path``, ``null`` between trials) and the last session
+control messages confirmed (``acks``: seq, sender, command, stamp_ns, path; a session on
+another host waits on them). A sample whose encoding names another type than its key's is kept on
+``<key>/raw`` and counted ``wrong_type``.
 """
 
 from __future__ import annotations
@@ -32,6 +48,7 @@ import socket
 import sys
 import threading
 import time
+from collections import deque
 from pathlib import Path
 
 
@@ -44,6 +61,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="recordings",
                    help="directory of recordings (file: <out>/<participant>/<date>_<participant>_<condition>_t<NN>.mcap)")
     p.add_argument("--path", default=None, help="explicit output file (must not exist)")
+    p.add_argument("--trials", action="store_true",
+                   help="one file per trial, START_TRIAL to STOP_TRIAL, named from the START_TRIAL message")
     p.add_argument("--participant", default="anon", help="participant pseudonym (never a real name)")
     p.add_argument("--condition", default="none")
     p.add_argument("--trial", default="1")
@@ -52,8 +71,40 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--compression", default="zstd", choices=["zstd", "lz4", "none"])
     p.add_argument("--flush-ms", type=float, default=50.0, help="write/flush period [ms], <= 100")
     p.add_argument("--lease-ms", type=int, default=1000)
+    p.add_argument("--host", default=None,
+                   help="this host's name, the reference of the clock offsets (default: the host name)")
+    p.add_argument("--clock-rounds", type=int, default=8, help="round trips per host at START_TRIAL (0: none)")
     p.add_argument("--profile", default=None, help="accepted for launcher uniformity; attached if given")
     return p
+
+
+#: s a STOP_TRIAL waits for the clock measurement of its trial before the file is finished
+CLOCK_WAIT_S = 10.0
+#: confirmed session-control messages kept for the ``received`` queryable
+ACKS_KEPT = 64
+
+
+class _Clock:
+    """The clock offsets of one trial, measured in a thread at its START_TRIAL."""
+
+    def __init__(self, session, rig: str, reference: str, rounds: int) -> None:
+        self.reference = reference
+        self.started_ns = time.time_ns()
+        self.result: dict | None = None
+        self.done = threading.Event()
+        self._th = threading.Thread(target=self._run, args=(session, rig, rounds), daemon=True, name="clock")
+        self._th.start()
+
+    def _run(self, session, rig: str, rounds: int) -> None:
+        from services.bus.clock import measure_offsets, offsets_metadata
+
+        try:
+            est = measure_offsets(session, rig, rounds=rounds, timeout=1.0) if rounds > 0 else {}
+            self.result = offsets_metadata(est, self.reference, self.started_ns)
+        except Exception as exc:   # the trial is recorded without offsets; the file says why
+            self.result = offsets_metadata({}, self.reference, self.started_ns)
+            self.result["note"] = f"measurement failed: {exc}"[:300]
+        self.done.set()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -70,22 +121,36 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if not 1.0 <= args.flush_ms <= 100.0:
             raise InputError(f"--flush-ms: {args.flush_ms!r} must be in [1, 100] ms")
+        if args.trials and args.path:
+            raise InputError("--path: not with --trials (each trial's file is named from its START_TRIAL)")
+        if args.clock_rounds < 0:
+            raise InputError(f"--clock-rounds: {args.clock_rounds!r} must be >= 0")
         keys.check_chunk("rig", args.rig)
-        path = Path(args.path) if args.path else recording_path(args.out, args.participant, args.condition, args.trial)
+        reference = args.host or socket.gethostname()
         attach = list(args.attach) + ([args.profile] if args.profile else [])
         for a in attach:
             if not Path(a).is_file():
                 raise InputError(f"--attach: {a!r} does not exist")
         config_hash = hashlib.sha256(b"".join(Path(a).read_bytes() for a in attach)).hexdigest()
-        meta = {"participant": args.participant, "condition": args.condition, "trial": args.trial,
-                "operator_note": args.note, "rig": args.rig, "software_version": __version__,
-                "configuration": ",".join(attach), "configuration_sha256": config_hash,
-                "host": socket.gethostname(), "python": platform.python_version(),
-                "started_ns": time.time_ns()}
-        writer = RecordingWriter(path, compression=args.compression, metadata=meta)
-        for a in attach:
-            writer.attach_file(a)
-        writer.flush()
+        base_meta = {"operator_note": args.note, "rig": args.rig, "software_version": __version__,
+                     "configuration": ",".join(attach), "configuration_sha256": config_hash,
+                     "host": socket.gethostname(), "clock_host": reference, "python": platform.python_version()}
+
+        def open_writer(path: Path, participant: str, condition: str, trial: str, extra: dict) -> RecordingWriter:
+            meta = {"participant": participant, "condition": condition, "trial": trial, **base_meta,
+                    "started_ns": time.time_ns(), **extra}
+            w = RecordingWriter(path, compression=args.compression, metadata=meta)
+            for a in attach:
+                w.attach_file(a)
+            w.flush()
+            return w
+
+        writer = None
+        path = None
+        if not args.trials:
+            path = Path(args.path) if args.path else recording_path(args.out, args.participant, args.condition,
+                                                                     args.trial)
+            writer = open_writer(path, args.participant, args.condition, args.trial, {})
         if not args.router and not args.config:
             raise InputError("--router: missing; give --router tcp/<host>:<port> or --config FILE")
         svc = runtime.Service("recorder", args, RunProfile(rig=args.rig))
@@ -100,6 +165,8 @@ def main(argv: list[str] | None = None) -> int:
     append = queue.append
     flushed: dict[str, int] = {}       # samples per key written and flushed (the replay's confirmation)
     flushed_lock = threading.Lock()
+    acks: deque = deque(maxlen=ACKS_KEPT)   # confirmed session control (a remote session waits on them)
+    current = {"path": str(path) if path else None}
 
     from services.bus.typed import encoding_name, encoding_of
 
@@ -130,7 +197,8 @@ def main(argv: list[str] | None = None) -> int:
         import zenoh
 
         with flushed_lock:
-            doc = {"service": args.name, "path": str(path), "received": dict(flushed)}
+            doc = {"service": args.name, "path": current["path"], "trials": bool(args.trials),
+                   "received": dict(flushed), "acks": list(acks)}
         try:
             query.reply(keys.received(args.rig, args.name), json.dumps(doc).encode(),
                         encoding=zenoh.Encoding.APPLICATION_JSON)
@@ -140,39 +208,96 @@ def main(argv: list[str] | None = None) -> int:
     session_key = keys.session_control(args.rig)
     sub = session.declare_subscriber(keys.all_topics(args.rig), on_sample)
     qable = session.declare_queryable(keys.received(args.rig, args.name), on_query)
-    svc.ready(line=f"ecopilot-recorder ready path={path}", health=False)
+    svc.ready(line=f"ecopilot-recorder ready path={path if path else '-'}", health=False)
 
     period = args.flush_ms / 1000.0
     written = 0
+    between = 0
+    clock: _Clock | None = None
     from schemas import session_pb2
 
+    C = session_pb2.SessionControl
+
+    def write_clock(wait: float = 0.0) -> None:
+        """The trial's clock offsets into its file, once measured (waits up to ``wait`` s)."""
+        nonlocal clock
+        if clock is None or writer is None:
+            return
+        if clock.done.wait(wait):
+            writer.add_metadata("clock_offsets", clock.result)
+            clock = None
+
+    def finish(reason: str) -> None:
+        nonlocal writer
+        write_clock(CLOCK_WAIT_S)
+        st = writer.close({"stopped_by": reason})
+        print(f"ecopilot-recorder finished path={writer.path} messages={st.messages} raw={st.raw} "
+              f"wrong_type={st.wrong_type} gaps={st.gaps}", flush=True)
+        writer = None
+        with flushed_lock:
+            current["path"] = None
+            current["ids"] = None
+
     def drain() -> int:
-        nonlocal queue, append
+        nonlocal queue, append, writer, between, clock
         with lock:
             batch, queue = queue, []
             append = queue.append
-        acks = []
+        confirm = []
         for key, payload, recv, enc in batch:
-            typed = writer.write(key, payload, recv, enc)
-            if key == session_key and typed:  # trial metadata also as a metadata record
+            sc = None
+            if key == session_key:
                 try:
-                    sc = session_pb2.SessionControl.FromString(payload)
-                    writer.add_metadata(f"session_control_{sc.header.seq}", {
-                        "command": session_pb2.SessionControl.Command.Name(sc.command),
-                        "participant": sc.participant, "condition": sc.condition, "trial": sc.trial,
-                        "operator_note": sc.operator_note, "stamp_ns": sc.header.stamp_ns,
-                        "recv_ns": recv})
-                    acks.append(sc)
+                    sc = C.FromString(payload)
                 except Exception:
-                    pass
-        writer.flush()
-        if batch:
-            received = writer.stats.received()
+                    sc = None
+            if sc is not None and sc.command == C.START_TRIAL:
+                ids = (sc.participant, sc.condition, sc.trial, sc.header.sender)
+                if args.trials and writer is not None and ids == current.get("ids"):
+                    writer.skip(key, sc, recv)   # sent again (not confirmed in time): a repeat, one START kept
+                    confirm.append((sc, str(writer.path)))
+                    continue
+                if args.trials:
+                    if writer is not None:   # no STOP_TRIAL came: the next trial ends this one
+                        finish("START_TRIAL of the next trial")
+                    current["ids"] = ids
+                    p = recording_path(args.out, sc.participant or "anon", sc.condition or "none", str(sc.trial))
+                    writer = open_writer(p, sc.participant or "anon", sc.condition or "none", str(sc.trial),
+                                         {"operator_note": sc.operator_note, "started_by": "START_TRIAL"})
+                    with flushed_lock:
+                        current["path"] = str(p)
+                    print(f"ecopilot-recorder trial path={p}", flush=True)
+                if writer is not None:
+                    write_clock()   # a previous trial's measurement never blocks this one
+                    clock = _Clock(session, args.rig, reference, args.clock_rounds)
+            if writer is None:
+                between += 1
+                if sc is not None:   # heard between trials (the session's handshake NOTE): confirmed
+                    confirm.append((sc, None))
+                continue
+            typed = writer.write(key, payload, recv, enc)
+            if sc is not None and typed:  # trial metadata also as a metadata record
+                writer.add_metadata(f"session_control_{sc.header.seq}", {
+                    "command": C.Command.Name(sc.command), "participant": sc.participant,
+                    "condition": sc.condition, "trial": sc.trial, "operator_note": sc.operator_note,
+                    "stamp_ns": sc.header.stamp_ns, "recv_ns": recv})
+                confirm.append((sc, str(writer.path)))
+                if args.trials and sc.command == C.STOP_TRIAL:
+                    finish("STOP_TRIAL")
+        if writer is not None:
+            write_clock()
+            writer.flush()
+            if batch:
+                received = writer.stats.received()
+                with flushed_lock:
+                    flushed.update(received)
+        for sc, p in confirm:   # after the flush: whoever waits for it (ecopilot session) may stop us now
+            cmd = C.Command.Name(sc.command)
             with flushed_lock:
-                flushed.update(received)
-        for sc in acks:   # after the flush: whoever waits for it (ecopilot session) may stop us now
+                acks.append({"seq": sc.header.seq, "sender": sc.header.sender, "command": cmd,
+                             "stamp_ns": sc.header.stamp_ns, "path": p})
             print(f"ecopilot-recorder recorded session_control seq={sc.header.seq} sender={sc.header.sender} "
-                  f"command={session_pb2.SessionControl.Command.Name(sc.command)}", flush=True)
+                  f"command={cmd} path={p or '-'}", flush=True)
         return len(batch)
 
     next_t = time.monotonic() + period
@@ -186,9 +311,10 @@ def main(argv: list[str] | None = None) -> int:
     sub.undeclare()
     written += drain()
     qable.undeclare()
-    stats = writer.close({"stopped_by": "signal"})
-    print(f"ecopilot-recorder finished path={path} messages={stats.messages} raw={stats.raw} "
-          f"wrong_type={stats.wrong_type} gaps={stats.gaps}", flush=True)
+    if writer is not None:
+        finish("signal")
+    if args.trials:
+        print(f"ecopilot-recorder stopped between_trials={between}", flush=True)
     svc.leave(0)
     return 0  # not reached
 

@@ -327,6 +327,13 @@ class RecordingWriter:
                                  publish_time=h.stamp_ns or recv_ns, sequence=h.seq & 0xFFFFFFFF)
         return True
 
+    def skip(self, key: str, msg: Message, recv_ns: int) -> None:
+        """A message received on ``key`` but deliberately not kept (the recorder's repeated
+        START_TRIAL): its sequence number counts as received, so it makes no gap."""
+        h = msg.header
+        if h.seq:
+            self._seqs.observe(key, h.sender, h.seq, recv_ns, recv_ns, h.stamp_ns)
+
     def _gap_marker(self, gap: Gap) -> None:
         """State a final gap: count it, a metadata record ``gap_<n>`` and a marker message."""
         key, recv_ns, prev_log_ns = gap.topic, gap.first_log_ns_after, gap.last_log_ns_before

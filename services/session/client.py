@@ -156,6 +156,14 @@ class Recorder:
     def alive(self) -> bool:
         return self.proc.poll() is None
 
+    def exit_text(self) -> str:
+        """What ended the recorder, for a warning (``exit 1``)."""
+        return f"exit {self.proc.poll()}"
+
+    def ack_path(self, seq: int, sender: str) -> str | None:   # noqa: ARG002
+        """The file the confirmed message went to (this recorder has one file)."""
+        return None
+
     def stop(self, timeout: float = 10.0) -> str:
         """SIGTERM (the recorder finishes its file), wait; the ``finished`` line or the exit code."""
         if self.proc.poll() is None:
@@ -168,6 +176,79 @@ class Recorder:
         self._wait(lambda: False, 2.0)   # until EOF of its stdout
         fin = [ln for ln in self.lines if ln.startswith("ecopilot-recorder finished")]
         return fin[-1] if fin else f"recorder exited with {self.proc.returncode}"
+
+
+class RemoteRecorder:
+    """A recorder service that runs already, e.g. on the recording PC (``python -m
+    services.recorder.node --trials``, ``deploy/lab/recording.toml``): it opens the trial's file on
+    START_TRIAL and finishes it on STOP_TRIAL. Its confirmations come over the bus: its queryable
+    ``ecopilot/<rig>/received/<name>`` lists the session-control messages written and flushed
+    (``acks``), so this class polls it; only messages stamped since this object was made count
+    (another session's seq numbers start at 1 too). Same interface as :class:`Recorder`."""
+
+    def __init__(self, session, rig: str, name: str, alive: Callable[[], set] | None = None,
+                 poll_s: float = 0.05) -> None:
+        from services.bus import keys
+
+        self.session, self.name, self.poll_s = session, name, poll_s
+        self.key = keys.received(rig, name)
+        self.since_ns = time.time_ns()
+        self._alive = alive
+        self.lines: list[str] = []
+        self.acks: dict[tuple[int, str], dict] = {}
+        self.path: str | None = None
+
+    def _query(self, timeout: float = 1.0) -> dict | None:
+        for reply in self.session.get(self.key, timeout=timeout):
+            if reply.ok is None:
+                continue
+            try:
+                doc = json.loads(reply.ok.payload.to_bytes())
+            except ValueError:
+                continue
+            for a in doc.get("acks", []):
+                if int(a.get("stamp_ns", 0)) >= self.since_ns:
+                    self.acks[(int(a["seq"]), str(a["sender"]))] = a
+            return doc
+        return None
+
+    def wait_ready(self, timeout: float) -> str | None:
+        """Its queryable answers (the recorder runs and is reachable), or None after ``timeout`` s."""
+        deadline = time.monotonic() + timeout
+        while True:
+            doc = self._query(min(1.0, max(0.1, deadline - time.monotonic())))
+            if doc is not None:
+                line = f"recorder {self.name} ready (trials={doc.get('trials')}, path={doc.get('path')})"
+                self.lines.append(line)
+                return line
+            if time.monotonic() >= deadline:
+                return None
+            time.sleep(self.poll_s)
+
+    def wait_ack(self, seq: int, sender: str, timeout: float) -> bool:
+        """True once the recorder wrote and flushed our message ``seq`` (a STOP_TRIAL: file finished)."""
+        deadline = time.monotonic() + timeout
+        while (seq, sender) not in self.acks:
+            if time.monotonic() >= deadline:
+                return False
+            self._query(min(1.0, max(0.1, deadline - time.monotonic())))
+            if (seq, sender) not in self.acks:
+                time.sleep(self.poll_s)
+        return True
+
+    def ack_path(self, seq: int, sender: str) -> str | None:
+        a = self.acks.get((seq, sender))
+        return a.get("path") if a else None
+
+    def alive(self) -> bool:
+        return self._alive is None or self.name in self._alive()
+
+    def exit_text(self) -> str:
+        return f"recorder {self.name} lost its liveliness"
+
+    def stop(self, timeout: float = 10.0) -> str:   # noqa: ARG002
+        """Nothing to stop: the service keeps running for the next trial."""
+        return f"recorder {self.name} finished the trial file {self.path or '(unknown)'}; it keeps running"
 
 
 def start_control(*, participant: str, condition: str, trial: int, note: str, settings, software: dict):
@@ -322,7 +403,7 @@ class TrialBus:
                 raise KeyboardInterrupt
             if time.monotonic() > deadline or not rec.alive():
                 raise InputError(f"the trial recorder did not record our session control within "
-                                 f"{timeout:g} s (exit {rec.proc.poll()})")
+                                 f"{timeout:g} s ({rec.exit_text()})")
 
     def safety(self, estop: bool, operator: str) -> str:
         """Send an emergency stop (``estop``) or its release; what to tell the operator."""

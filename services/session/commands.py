@@ -20,7 +20,13 @@
        trial in order; attached: the profile, the plan, the UDP channel map ([adapter]
        channel_map), the condition's gains file and ``<file stem>.trial.json`` (condition
        settings, software version, git commit, paths and digests); handshake: NOTE messages until
-       the recorder confirms one (its output: ``<stem>.recorder.log``);
+       the recorder confirms one (its output: ``<stem>.recorder.log``). With ``[session] recorder =
+       "<name>"`` (a lab whose recording PC runs the recorder service, ``deploy/lab/control.toml``)
+       no recorder is started here: the session waits for that service's liveliness, handshakes
+       with it over its ``received`` queryable (:class:`services.session.client.RemoteRecorder`),
+       and that recorder opens the trial's file on its host at START_TRIAL (same name scheme, its
+       ``--out``) and finishes it before it confirms STOP_TRIAL; the path it confirms is written
+       to the progress file and ``.trial.json`` (kept here, in ``[session] out``);
     3. publish ``START_TRIAL`` with the condition's settings (``SessionControl.settings``; the
        assistance applies them at the trial start; also as ``settings=<json>`` in the note, so
        the recording's metadata has them);
@@ -59,7 +65,7 @@ from typing import Any
 
 from ..errors import InputError
 from ..tomlio import read_toml
-from .client import SENDER, Recorder, TrialBus, recorder_args, start_control, stop_note, trial_status
+from .client import SENDER, Recorder, RemoteRecorder, TrialBus, recorder_args, start_control, stop_note, trial_status
 from .console import OperatorConsole, fmt_indicators
 from .plan import check_participant, load_plan
 from .progress import Progress
@@ -100,9 +106,16 @@ def _load_profile_tables(path: str) -> tuple[Any, dict[str, Any]]:
     sess = data.get("session", {})
     if not isinstance(sess, dict):
         raise InputError(f"{path}: [session] must be a table")
-    bad = sorted(set(sess) - {"plan", "out", "wait_for", "wait_timeout", "assistance"})
+    bad = sorted(set(sess) - {"plan", "out", "wait_for", "wait_timeout", "assistance", "recorder"})
     if bad:
         raise InputError(f"{path} [session]: unknown key(s) {', '.join(map(repr, bad))}")
+    rec = sess.get("recorder")
+    if rec is not None:
+        from services.bus import keys
+
+        if not isinstance(rec, str):
+            raise InputError(f"{path} [session] recorder = {rec!r} must be the name of a recorder service")
+        keys.check_chunk("[session] recorder", rec)
     return prof, sess
 
 
@@ -317,6 +330,9 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
     for n in notes:
         print(f"note: {n}", flush=True)
     wait_for = list(sess.get("wait_for", []))
+    remote = None if args.no_record else (sess.get("recorder") or None)
+    if remote and remote not in wait_for:   # the recorder service of another host (the recording PC)
+        wait_for.append(remote)
     wait_timeout = float(sess.get("wait_timeout", 30.0))
     bus = TrialBus(router, rig)
     rec = None
@@ -334,6 +350,10 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
             path = recording_path(out_dir, participant, condition, index)
             path.parent.mkdir(parents=True, exist_ok=True)
             meta_path = path.with_name(path.stem + ".trial.json")
+            n = 1
+            while remote and meta_path.exists():   # the file is on the recorder's host: only this record here
+                n += 1
+                meta_path = path.with_name(f"{path.stem}-{n}.trial.json")
             attach = [Path(args.profile)]
             if plan is not None:
                 attach.append(Path(plan.source))
@@ -355,13 +375,22 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
                 "channel_map": str(cmap_path) if cmap_path else "", "profile": str(args.profile),
                 "rig": rig, "operator": operator, "note": args.note, **software, "notes": notes,
                 "recording": str(path)}
+            if remote:
+                trial_doc.update(recording="", recorder=remote)   # its path: the START_TRIAL's confirmation
+                path = None
             write_json(meta_path, trial_doc)
             attach.append(meta_path)
-            rec = Recorder(recorder_args(rig=rig, router=router, path=path, note=args.note, attach=attach, **ids),
-                           path.with_name(path.stem + ".recorder.log"))
-            if not rec.wait_ready(wait_timeout):
-                raise InputError(f"trial recorder did not start (exit {rec.proc.poll()}): "
-                                 f"{' | '.join(rec.lines[-3:])!r}")
+            if remote:
+                rec = RemoteRecorder(bus.session, rig, remote, alive=bus.alive_snapshot)
+                if not rec.wait_ready(wait_timeout):
+                    raise InputError(f"[session] recorder = {remote!r}: it does not answer on {rec.key} "
+                                     f"within {wait_timeout:g} s")
+            else:
+                rec = Recorder(recorder_args(rig=rig, router=router, path=path, note=args.note, attach=attach,
+                                             **ids), path.with_name(path.stem + ".recorder.log"))
+                if not rec.wait_ready(wait_timeout):
+                    raise InputError(f"trial recorder did not start (exit {rec.proc.poll()}): "
+                                     f"{' | '.join(rec.lines[-3:])!r}")
             bus.handshake(rec, timeout=wait_timeout, event=stopper.event, **ids)
         else:
             bus.wait_listener(wait_timeout, stopper.event)
@@ -382,9 +411,15 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
         what = f", {settings.describe()}" if settings is not None else " (no plan: the condition is a label only)"
         kind = "practice trial" if trial is not None and trial.practice else "trial"
         print(f"{kind} started: participant {participant}, condition {condition}{what}, trial {index}, "
-              f"{duration:g} s; rig {rig}" + (f"; recording {path}" if path else ""), flush=True)
-        if rec is not None and not rec.wait_ack(start_seq, SENDER, 5.0):
-            print("WARNING: the trial recorder did not confirm START_TRIAL within 5 s", flush=True)
+              f"{duration:g} s; rig {rig}" + (f"; recording {path}" if path else "")
+              + (f"; recording on the recorder {remote}" if remote and rec is not None else ""), flush=True)
+        if rec is not None:
+            got = _confirm(rec, start_seq, lambda: bus.put(start), 5.0, again=bool(remote), what="START_TRIAL")
+            if got is None:
+                print("WARNING: the trial recorder did not confirm START_TRIAL within 5 s", flush=True)
+            elif remote:
+                rec.path = rec.ack_path(got, SENDER)
+                print(f"recording {rec.path} (recorder {remote})", flush=True)
         print("keys (then Enter): e = emergency stop, r = release, q = end trial", flush=True)
         next_print = t0 + 1.0
         ended_by = "duration"
@@ -409,9 +444,8 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
                     bus.note(text=line[:300], **ids)
             if rec is not None and not rec.alive() and not rec_warned:
                 rec_warned = True
-                print(f"WARNING: the trial recorder exited with {rec.proc.returncode}: the file ends here",
-                      flush=True)
-                console.invalid.append(f"trial recorder exited with {rec.proc.returncode}")
+                print(f"WARNING: the trial recorder stopped ({rec.exit_text()}): the file ends here", flush=True)
+                console.invalid.append(f"trial recorder stopped ({rec.exit_text()})")
             if now >= next_print:
                 print(console.status(now, duration, bus.live[-1] if bus.live else None,
                                      bus.latency[-1] if bus.latency else None), flush=True)
@@ -422,12 +456,16 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
         for line in console.tick(time.monotonic()):
             print(line, flush=True)
         valid = not console.invalid
-        stop_seq = bus.stop(note=stop_note(ended_by, console.invalid), **ids)
+        note = stop_note(ended_by, console.invalid)
+        stop_seq = bus.stop(note=note, **ids)
         elapsed = time.monotonic() - t0
         print(f"trial ended ({ended_by}) after {elapsed:.1f} s", flush=True)
         confirmed = True
         if rec is not None:
-            confirmed = rec.wait_ack(stop_seq, SENDER, 10.0)
+            got = _confirm(rec, stop_seq, lambda: bus.stop(note=note, **ids), 10.0, again=bool(remote),
+                           what="STOP_TRIAL")
+            confirmed = got is not None
+            stop_seq = got if got is not None else stop_seq
             if confirmed:
                 print("STOP_TRIAL recorded", flush=True)
             else:
@@ -440,7 +478,11 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
         ev = console.events_summary()
         if ev:
             print(ev, flush=True)
+        recording = str(path) if path else ""
         if rec is not None:
+            if remote:
+                recording = rec.ack_path(stop_seq, SENDER) or rec.path or ""
+                rec.path = recording
             print(rec.stop(), flush=True)
             rec = None
         if not valid:
@@ -448,7 +490,7 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
         if entry is not None:
             status = trial_status(valid, ended_by)
             progress.finish(entry, status, ended_by=ended_by, elapsed_s=round(elapsed, 3), valid=valid,
-                            warnings=list(console.invalid), stop_recorded=confirmed)
+                            warnings=list(console.invalid), stop_recorded=confirmed, path=recording)
             nxt = progress.next_trial()
             print(f"progress: trial {index} {status}; " + (f"next: trial {nxt.index} ({nxt.condition.name})"
                                                            if nxt else "all trials done") + f" ({progress.path})",
@@ -456,7 +498,7 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
         if meta_path is not None:
             doc = json.loads(meta_path.read_text())
             doc.update(ended_by=ended_by, elapsed_s=round(elapsed, 3), valid=valid, invalid=list(console.invalid),
-                       stop_recorded=confirmed)
+                       stop_recorded=confirmed, recording=recording)
             write_json(meta_path, doc)
         if stopper.signals:
             return 128 + stopper.signals[0]
@@ -470,6 +512,31 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
         if rec is not None:
             print(rec.stop(), flush=True)
         bus.close()
+
+
+#: s between two sends of a START/STOP_TRIAL a remote recorder has not confirmed yet
+RESEND_S = 1.0
+
+
+def _confirm(rec, seq: int, send, timeout: float, *, again: bool, what: str) -> int | None:
+    """Wait up to ``timeout`` s for the recorder's confirmation of our message ``seq``; the seq
+    confirmed, or None. ``again`` (a recorder on another host): the message is sent again (same
+    content, next seq) every :data:`RESEND_S` until one is confirmed, since a put made while the
+    route to that host is being re-established after a network fault reaches nobody (the
+    recorder keeps the first STOP_TRIAL; a START_TRIAL of the trial it has open is a repeat)."""
+    if not again:
+        return seq if rec.wait_ack(seq, SENDER, timeout) else None
+    seqs = [seq]
+    deadline = time.monotonic() + timeout
+    while True:
+        rec.wait_ack(seqs[-1], SENDER, max(0.0, min(RESEND_S, deadline - time.monotonic())))
+        hit = next((q for q in seqs if (q, SENDER) in rec.acks), None)
+        if hit is not None:
+            return hit
+        if time.monotonic() >= deadline:
+            return None
+        print(f"{what} not confirmed yet: sent again", flush=True)
+        seqs.append(send())
 
 
 #: exit code of a trial that ran to its end but is invalid (driver input stopped, a restart, ...)
