@@ -120,6 +120,11 @@ class SeqTracker:
     def open_holes(self) -> int:
         return self._open
 
+    def seed(self, topic: str, sender: str, seq: int, stamp_ns: int = 0) -> None:
+        """Start the stream of (``topic``, ``sender``) at ``seq`` as if received (the last one of the
+        trial's previous part: the first message of this part then states what the restart lost)."""
+        self._streams[(topic, sender)] = _Sender(seq, stamp_ns)
+
     def observe(self, topic: str, sender: str, seq: int, recv_ns: int, prev_recv_ns: int,
                 stamp_ns: int = 0) -> tuple[str, list[Gap]]:
         """One message ``seq`` (source stamp ``stamp_ns``) of ``sender`` on ``topic`` received at ``recv_ns``.

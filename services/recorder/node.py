@@ -17,7 +17,10 @@ Without ``--path`` the file is ``recording_path(--out, --participant, --conditio
 ``deploy/lab/recording.toml``): nothing is written until a ``START_TRIAL`` on
 ``session/control``, which opens ``recording_path(--out, participant, condition, trial)`` of
 that message (metadata ``session`` from it); the ``STOP_TRIAL`` is written, the file finished,
-and only then confirmed. What arrives between trials is counted (``between_trials``), not kept.
+and only then confirmed. What arrives between trials is counted (``between_trials``), not kept. Killed mid-trial and
+restarted (by the launcher), it continues the trial into its next part
+(``..._t<NN>_part2.mcap``: the torn part recovered in place, each stream's loss across the
+restart stated as a gap marker; :mod:`services.recorder.parts`).
 
 At every ``START_TRIAL`` the recorder measures the clock offset of every host that runs a clock
 queryable (:func:`services.bus.clock.measure_offsets`, in a thread; this host, ``--host``, is
@@ -147,6 +150,14 @@ def main(argv: list[str] | None = None) -> int:
 
         writer = None
         path = None
+        resume = None
+        from . import parts as trial_parts
+
+        state_file = trial_parts.state_path(args.out, args.name)
+        if args.trials:
+            resume = trial_parts.read_state(state_file)
+            if resume is None:
+                trial_parts.clear_state(state_file)
         if not args.trials:
             path = Path(args.path) if args.path else recording_path(args.out, args.participant, args.condition,
                                                                      args.trial)
@@ -160,6 +171,7 @@ def main(argv: list[str] | None = None) -> int:
         runtime.leave(2)
         return 2
 
+    clock: _Clock | None = None
     lock = threading.Lock()
     queue: list[tuple] = []
     append = queue.append
@@ -208,12 +220,44 @@ def main(argv: list[str] | None = None) -> int:
     session_key = keys.session_control(args.rig)
     sub = session.declare_subscriber(keys.all_topics(args.rig), on_sample)
     qable = session.declare_queryable(keys.received(args.rig, args.name), on_query)
-    svc.ready(line=f"ecopilot-recorder ready path={path if path else '-'}", health=False)
+    state_doc: dict | None = None
+
+    def start_part(p: Path, doc: dict) -> None:
+        nonlocal state_doc
+        state_doc = doc
+        trial_parts.write_state(state_file, doc)
+        with flushed_lock:
+            current["path"] = str(p)
+            current["ids"] = tuple(doc["ids"])
+        print(f"ecopilot-recorder trial path={p} part={doc['part']}", flush=True)
+
+    if resume is not None:   # killed mid-trial: continue the trial into its next part
+        try:
+            prev = Path(resume["path"])
+            rec_rep = trial_parts.recover_in_place(prev) if prev.is_file() else {"recovered": False, "missing": True}
+            last, prev_end = trial_parts.last_messages(prev) if prev.is_file() else ({}, 0)
+            part = int(resume.get("part", 1)) + 1
+            ids = resume["ids"]
+            p2 = recording_path(args.out, ids[0] or "anon", ids[1] or "none", str(ids[2]), part=part)
+            writer = open_writer(p2, ids[0] or "anon", ids[1] or "none", str(ids[2]),
+                                 {"started_by": "recorder restart", "part": part, "previous_part": str(prev)})
+            writer.add_metadata("part", {"part": part, "previous_part": str(prev), "previous_last_log_ns": prev_end,
+                                         "resumed_ns": time.time_ns(), "previous_recovered": rec_rep.get("recovered"),
+                                         "previous_messages_kept": rec_rep.get("messages", "")})
+            writer.continue_from(last)
+            writer.flush()
+            start_part(p2, {**resume, "part": part, "path": str(p2)})
+            clock = _Clock(session, args.rig, reference, args.clock_rounds)
+            print(f"ecopilot-recorder resumed trial part={part} previous={prev} recovered={rec_rep.get('recovered')}",
+                  flush=True)
+        except Exception as exc:   # the trial cannot be continued: say so, record the next one
+            print(f"recorder: could not continue the trial of {state_file}: {exc}", file=sys.stderr, flush=True)
+            trial_parts.clear_state(state_file)
+    svc.ready(line=f"ecopilot-recorder ready path={current['path'] or '-'}", health=False)
 
     period = args.flush_ms / 1000.0
     written = 0
     between = 0
-    clock: _Clock | None = None
     from schemas import session_pb2
 
     C = session_pb2.SessionControl
@@ -237,6 +281,8 @@ def main(argv: list[str] | None = None) -> int:
         with flushed_lock:
             current["path"] = None
             current["ids"] = None
+        if args.trials:   # the trial ended (or we were stopped): nothing to resume
+            trial_parts.clear_state(state_file)
 
     def drain() -> int:
         nonlocal queue, append, writer, between, clock
@@ -260,13 +306,10 @@ def main(argv: list[str] | None = None) -> int:
                 if args.trials:
                     if writer is not None:   # no STOP_TRIAL came: the next trial ends this one
                         finish("START_TRIAL of the next trial")
-                    current["ids"] = ids
                     p = recording_path(args.out, sc.participant or "anon", sc.condition or "none", str(sc.trial))
                     writer = open_writer(p, sc.participant or "anon", sc.condition or "none", str(sc.trial),
                                          {"operator_note": sc.operator_note, "started_by": "START_TRIAL"})
-                    with flushed_lock:
-                        current["path"] = str(p)
-                    print(f"ecopilot-recorder trial path={p}", flush=True)
+                    start_part(p, {"ids": list(ids), "part": 1, "path": str(p)})
                 if writer is not None:
                     write_clock()   # a previous trial's measurement never blocks this one
                     clock = _Clock(session, args.rig, reference, args.clock_rounds)
@@ -301,12 +344,16 @@ def main(argv: list[str] | None = None) -> int:
         return len(batch)
 
     next_t = time.monotonic() + period
+    next_state = time.monotonic() + 1.0
     while not stop.is_set():
         stop.wait(max(0.0, next_t - time.monotonic()))
         next_t += period
         if next_t < time.monotonic():  # fell behind: do not try to catch up with a burst
             next_t = time.monotonic() + period
         written += drain()
+        if writer is not None and args.trials and time.monotonic() >= next_state:
+            next_state = time.monotonic() + 1.0
+            trial_parts.write_state(state_file, state_doc)   # fresh: a restart within a minute resumes
 
     sub.undeclare()
     written += drain()

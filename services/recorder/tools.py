@@ -262,7 +262,63 @@ def info(path: str | Path) -> dict:
         "trial_markers": markers, "trials": pair_trials(markers, end),
         "safety_events": {"count": len(events), "by_kind": _count(e["kind"] for e in events), "events": events},
         "drop_counters": drops, "metadata": meta_names, "attachments": att,
+        **_parts(p, markers, start, end),
     }
+
+
+def _control_markers(p: Path) -> tuple[list[dict], int | None, int | None]:
+    """The session-control markers of another file (for :func:`_parts`), its first and last log time."""
+    from schemas import session_pb2
+
+    out: list[dict] = []
+    with open(p, "rb") as f:
+        try:
+            summary = make_reader(f).get_summary()
+        except _READ_ERRORS as exc:
+            raise _damaged(p, exc) from None
+    st = summary.statistics if summary else None
+    topics = [c.topic for c in summary.channels.values() if c.topic.endswith("/session/control")] if summary else []
+    if topics:
+        with open(p, "rb") as f:
+            for _s, ch, msg in iter_raw(p, f, topics):
+                m = session_pb2.SessionControl.FromString(msg.data)
+                out.append({"command": session_pb2.SessionControl.Command.Name(m.command), "trial": m.trial,
+                            "participant": m.participant, "condition": m.condition, "note": m.operator_note,
+                            "log_time_ns": msg.log_time, "topic": ch.topic})
+    has = st is not None and st.message_count
+    return out, (st.message_start_time if has else None), (st.message_end_time if has else None)
+
+
+def _parts(p: Path, markers: list[dict], start: int | None, end: int | None) -> dict:
+    """``parts`` (every file of the trial ``p`` is a part of, :func:`services.recorder.parts.trial_parts`)
+    and ``trials_across_parts``: the trials paired over all parts in order (a START_TRIAL in part 1
+    and its STOP_TRIAL in part 2 are one trial), with the parts each spans and the receive time
+    lost between consecutive parts (no recorder running)."""
+    from .parts import trial_parts
+
+    found = trial_parts(p)
+    if len(found) <= 1:
+        return {"parts": [], "trials_across_parts": []}
+    parts, every = [], []
+    for k, q in found:
+        if q.resolve() == p.resolve():
+            mk, a, b = markers, start, end
+        else:
+            try:
+                mk, a, b = _control_markers(check_recording(q))
+            except InputError as exc:   # a torn or foreign sibling: named, not fatal for this file
+                parts.append({"part": k, "path": str(q), "error": str(exc)})
+                continue
+        parts.append({"part": k, "path": str(q), "start_ns": a, "end_ns": b})
+        every += [{**m, "part": k} for m in mk]
+    ok = [x for x in parts if "error" not in x]
+    trials = pair_trials(every, ok[-1]["end_ns"] if ok else None)
+    for t in trials:
+        span = [x for x in ok if x["end_ns"] is not None and x["start_ns"] is not None
+                and x["end_ns"] >= t["start_ns"] and (t["end_ns"] is None or x["start_ns"] <= t["end_ns"])]
+        t["parts"] = [x["part"] for x in span]
+        t["lost_between_parts_s"] = sum(max(0, b["start_ns"] - a["end_ns"]) for a, b in zip(span, span[1:])) / 1e9
+    return {"parts": parts, "trials_across_parts": trials}
 
 
 def _drop_counters(m: Message, sender: str, rel: float | None) -> dict:
@@ -338,9 +394,17 @@ def format_info(rep: dict) -> str:
     for t in rep["trials"]:
         end = "stopped" if t["stopped"] else "not stopped (file ends)"
         ln.append(f"  trial {t['trial']} {t['participant']}/{t['condition']}: {t['duration_s']:.3f} s, {end}")
-    if not rep["trials"]:
+    if not rep["trials"] and not rep.get("trials_across_parts"):
         other = ", ".join(f"{m['command']} at {m['t_s']:.3f} s" for m in rep["trial_markers"])
         ln.append("  no trials (no session/control START_TRIAL)" + (f"; markers: {other}" if other else ""))
+    if rep.get("parts"):
+        ln.append("  parts of this trial: " + ", ".join(f"{x['part']}: {Path(x['path']).name}" for x in rep["parts"]))
+    for t in rep.get("trials_across_parts", []):
+        end = "stopped" if t["stopped"] else "not stopped (last part ends)"
+        dur = "?" if t["duration_s"] is None else f"{t['duration_s']:.3f} s"
+        ln.append(f"  trial {t['trial']} {t['participant']}/{t['condition']} over parts "
+                  f"{'+'.join(map(str, t['parts']))}: {dur}, {end}, {t['lost_between_parts_s']:.3f} s "
+                  "without recorder between parts")
     se = rep["safety_events"]
     ln.append(f"  safety events: {se['count']}" + (f" ({', '.join(f'{k} {v}' for k, v in se['by_kind'].items())})"
                                                   if se["count"] else ""))

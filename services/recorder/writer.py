@@ -327,6 +327,18 @@ class RecordingWriter:
                                  publish_time=h.stamp_ns or recv_ns, sequence=h.seq & 0xFFFFFFFF)
         return True
 
+    def continue_from(self, last: dict[tuple[str, str], tuple[int, int, int]]) -> None:
+        """Continue the sequence accounting of a previous part of the same trial: ``last`` maps
+        (key, sender) to (seq, stamp_ns, log_ns) of its last message, so each stream's first
+        message here is stated as a gap (marker, ``silent_s`` from the previous part's last one)
+        if anything was lost in between (:mod:`services.recorder.parts`)."""
+        for (key, sender), (seq, stamp_ns, log_ns) in last.items():
+            self._seqs.seed(key, sender, seq, stamp_ns)
+            st = self.stats.topics.get(key)
+            if st is None:
+                st = self.stats.topics[key] = TopicStats(first_log_ns=0)
+            st.last_log_ns = max(st.last_log_ns, log_ns)
+
     def skip(self, key: str, msg: Message, recv_ns: int) -> None:
         """A message received on ``key`` but deliberately not kept (the recorder's repeated
         START_TRIAL): its sequence number counts as received, so it makes no gap."""

@@ -480,9 +480,12 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
             print(ev, flush=True)
         recording = str(path) if path else ""
         if rec is not None:
-            if remote:
-                recording = rec.ack_path(stop_seq, SENDER) or rec.path or ""
-                rec.path = recording
+            if remote:   # the trial's file (part 1); a recorder restarted mid-trial ended it in a later part
+                last_part = rec.ack_path(stop_seq, SENDER) or ""
+                recording = rec.path or last_part
+                if last_part and last_part != recording:
+                    print(f"the trial continued in {last_part} (the recorder restarted during it)", flush=True)
+                rec.path = last_part or recording
             print(rec.stop(), flush=True)
             rec = None
         if not valid:

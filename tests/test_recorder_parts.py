@@ -1,0 +1,164 @@
+"""A trial recorder (``--trials``) SIGKILLed mid-trial and restarted by the launcher continues the
+trial into its second part (services/recorder/parts.py); ``ecopilot rec info`` shows one trial.
+
+Real parts: ``ecopilot up`` with the recorder service (restart on failure), a publisher of a
+sequenced stream and the session's START/STOP_TRIAL in this process; readiness on the
+recorder's own confirmations (its ``received`` queryable), never on sleeps.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+from schemas import session_pb2, vehicle_pb2
+from services.bus import keys
+from services.bus.config import open_session
+from services.bus.typed import TypedPublisher
+
+REPO = Path(__file__).resolve().parents[1]
+RIG = f"parts{os.getpid() % 10000}"
+
+
+def _profile(tmp_path: Path, out: Path) -> Path:
+    p = tmp_path / "rec.toml"
+    p.write_text(f"""
+[profile]
+name = "rec"
+rig = "{RIG}"
+log_dir = "{tmp_path / 'logs'}"
+ready_timeout = 30.0
+stop_timeout = 5.0
+
+[router]
+embedded = true
+listen = ["tcp/127.0.0.1:0"]
+lease_ms = 1000
+
+[[service]]
+name = "recorder"
+command = ["{{python}}", "-m", "services.recorder.node", "--rig", "{{rig}}", "--router", "{{router}}", "--trials",
+           "--out", "{out}", "--host", "rec", "--flush-ms", "20"]
+restart = "on-failure"
+max_restarts = 3
+restart_delay = 0.2
+""")
+    return p
+
+
+def test_recorder_killed_mid_trial_continues_the_trial_in_part_two(tmp_path, capsys):
+    from services.cli import main as cli_main
+    from services.recorder.reader import metadata
+    from services.recorder.tools import info
+    from services.session.client import RemoteRecorder
+
+    out = tmp_path / "rec"
+    up = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--profile", str(_profile(tmp_path, out))],
+                          stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, cwd=REPO,
+                          env={**os.environ, "PYTHONPATH": str(REPO)})
+    lines: list[str] = []
+
+    def read_until(text: str) -> str:
+        for line in up.stderr:
+            lines.append(line)
+            if text in line:
+                return line
+        raise AssertionError("".join(lines))
+
+    s = None
+    stop = threading.Event()
+    try:
+        endpoint = read_until("router ready on ").split("router ready on ")[1].split(" ")[0]
+        pid = int(read_until("[launcher] started recorder pid").split(" pid ")[1].split(":")[0])
+        read_until("services up")
+        s = open_session(endpoint)
+        C = session_pb2.SessionControl
+        ctl = TypedPublisher(s, keys.session_control(RIG), C, sender="session")
+        vs = TypedPublisher(s, keys.vehicle_state(RIG), vehicle_pb2.VehicleState, sender="vehicle")
+        rec = RemoteRecorder(s, RIG, "recorder")
+        assert rec.wait_ready(30), "".join(lines)
+        ids = dict(participant="P09", condition="shared", trial=4)
+        seq = ctl.put(C(command=C.NOTE, operator_note="handshake", **ids))
+        while not rec.wait_ack(seq, "session", 0.25):      # until its subscription is routed
+            seq = ctl.put(C(command=C.NOTE, operator_note="handshake", **ids))
+        start = ctl.put(C(command=C.START_TRIAL, **ids))
+        assert rec.wait_ack(start, "session", 10)
+        part1 = Path(rec.ack_path(start, "session"))
+
+        def feed():   # a 500 Hz stream through the kill and the restart
+            while not stop.is_set():
+                vs.put(vehicle_pb2.VehicleState(speed=18.0))
+                time.sleep(0.002)
+
+        th = threading.Thread(target=feed, daemon=True)
+        th.start()
+        # the kill lands mid-trial, once the recorder has confirmed a good part of the stream
+        deadline = time.monotonic() + 30
+        while (rec._query() or {}).get("received", {}).get(keys.vehicle_state(RIG), 0) < 200:
+            assert time.monotonic() < deadline, "the recorder did not record the stream"
+        os.kill(pid, signal.SIGKILL)
+        read_until("restarted recorder")
+        read_until("recorder alive")
+        deadline = time.monotonic() + 30
+        while True:   # the restarted recorder writes part 2 and records the stream again
+            doc = rec._query() or {}
+            if doc.get("path") and "_part2" in doc["path"] and doc.get("received", {}).get(keys.vehicle_state(RIG), 0) >= 200:
+                break
+            assert time.monotonic() < deadline, doc
+        stop.set()
+        th.join()
+        stop_seq = ctl.put(C(command=C.STOP_TRIAL, operator_note="ended_by=test", **ids))
+        assert rec.wait_ack(stop_seq, "session", 10)
+        part2 = Path(rec.ack_path(stop_seq, "session"))
+    finally:
+        stop.set()
+        if s is not None:
+            s.close()
+        if up.poll() is None:
+            up.send_signal(signal.SIGTERM)
+        rest = up.stderr.read()
+        up.wait(30)
+    assert up.returncode == 0, rest
+    assert part2 == part1.with_name(part1.stem + "_part2.mcap"), (part1, part2)
+    assert part1.name.endswith("_P09_shared_t04.mcap")
+    # part 1: recovered in place (finished, readable), the torn bytes kept beside it
+    assert part1.with_name(part1.name + ".torn").is_file()
+    m1, m2 = metadata(part1), metadata(part2)
+    assert m1["recovered"]["complete"] == "False"
+    for m in (m1, m2):   # the same trial
+        assert (m["session"]["participant"], m["session"]["condition"], m["session"]["trial"]) == ("P09", "shared", "4")
+    assert m2["session"]["part"] == "2" and m2["part"]["previous_part"] == str(part1)
+    assert m2["part"]["previous_recovered"] == "True"
+    # the restart is stated as a gap of the stream in part 2, continuing part 1's sequence numbers
+    from services.recorder.reader import topic_arrays
+
+    seq1 = [int(x) for x in topic_arrays(part1, "vehicle/state")["header.seq"]]
+    seq2 = [int(x) for x in topic_arrays(part2, "vehicle/state")["header.seq"]]
+    vgap = [v for k, v in sorted(m2.items(), key=lambda kv: kv[0]) if k.startswith("gap_")
+            and v["topic"] == keys.vehicle_state(RIG)]
+    vgap.sort(key=lambda v: int(v["first_log_ns_after"]))
+    g = vgap[0]
+    assert (int(g["last_seq_before"]), int(g["first_seq_after"])) == (max(seq1), min(seq2)), (g, seq1[-3:], seq2[:3])
+    assert int(g["missing"]) == min(seq2) - max(seq1) - 1 >= 1 and float(g["silent_s"]) > 0.0
+    assert int(g["last_log_ns_before"]) <= int(m2["part"]["previous_last_log_ns"])
+    # every loss in part 2 is stated (the restart's and any of the re-routing after it)
+    s2 = sorted(set(seq2) | {max(seq1)})
+    assert sum(int(v["missing"]) for v in vgap) == sum(b - a - 1 for a, b in zip(s2, s2[1:]))
+    assert "clock_offsets" in m2    # measured again for the part (no clock service here: none)
+    # rec info on either part: one trial, START in part 1, STOP in part 2
+    for p in (part1, part2):
+        rep = info(p)
+        assert [x["part"] for x in rep["parts"]] == [1, 2]
+        (t,) = rep["trials_across_parts"]
+        assert (t["trial"], t["participant"], t["condition"], t["stopped"], t["parts"]) == (4, "P09", "shared", True, [1, 2])
+        assert 0.0 < t["lost_between_parts_s"] < t["duration_s"]
+    assert cli_main(["rec", "info", str(part2)]) == 0
+    text = capsys.readouterr().out
+    assert "trial 4 P09/shared over parts 1+2" in text and "stopped" in text
+    json.dumps(rep)   # JSON-ready
