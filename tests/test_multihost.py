@@ -3,8 +3,10 @@
 One run (services.bench.multihost.run_lab, ~40 s): simulator, control and recording host each in a
 namespace with its own router (`ecopilot up --profile deploy/lab/<host>.toml`), labsim on the
 simulator host, joined by an emulated switch (5 ms +- 2 ms delay and 1 % loss per uplink, then a 2 s
-partition of the control host, then of the recording host). The tests below check what the
-processes wrote: labsim's per-step torque log, the MCAP recording, the probe's clock offsets.
+partition of the control host, then of the recording host), all inside one trial run by
+`ecopilot session` on the control host and recorded by the recording host's recorder service.
+The tests below check what the processes wrote: labsim's per-step torque log, the trial's MCAP
+file on the recording host (with the clock offsets measured at its START_TRIAL), the session's log.
 Skips with the reason where namespaces are not permitted.
 """
 
@@ -77,7 +79,14 @@ def test_control_partition_zero_torque_within_100ms_then_ramps_in(lab_run):
     # simulator's router blocked for zenoh's default 5 s on the dead link: 6.8 s here)
     assert res["heal_reengage_ms"] <= 3000.0
     ramp = res["ramp_rate_nm_s"]
-    assert res["reengage_first_torque_nm"] <= ramp * 0.005
+    # the first torque the simulator gets rose at most at the ramp rate since the last zero it got
+    # (plus the supervisor's stall guard: a step after a stall rises by up to RISE_DT_PERIODS periods);
+    # a fixed 5 ms here assumed the simulator steps every 1 ms, which a loaded machine breaks
+    # (0.0324 N m after a 5.4 ms window failed it once in 10 runs)
+    from services.adapters.safety import RISE_DT_PERIODS
+
+    window = res["reengage_first_window_s"] + RISE_DT_PERIODS / _obs["rate"]
+    assert res["reengage_first_torque_nm"] <= ramp * window, (res["reengage_first_torque_nm"], window)
     assert res["reengage_max_rate_nm_s"] <= 1.5 * ramp, "re-engaged without the ramp"
     assert res["reengage_applied_first_nm"] <= ramp * 0.005   # from zero, not a step
 

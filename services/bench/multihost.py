@@ -387,6 +387,12 @@ def analyse(obs: dict, repo: str | Path) -> dict:
         t_eng = t[k0]
         res["heal_reengage_ms"] = float((t_eng - heal) * 1e3)
         res["reengage_first_torque_nm"] = float(abs(tq[k0]))
+        # the simulator sees the torque only when a reply arrives: the supervisor ran for the time
+        # between the arrival of the last zero and of this first torque (rx_age: age of the reply
+        # at the step), longer than one period when a loaded machine delays the simulator's steps
+        age = np.array([r["rx_age"] for r in rows])
+        if k0 > 0:
+            res["reengage_first_window_s"] = float((t[k0] - age[k0]) - (t[k0 - 1] - age[k0 - 1]))
     else:
         res["heal_reengage_ms"] = None
     # --- recording: sequence holes against the recorder's counts and markers
