@@ -342,8 +342,8 @@ def _files(root: Path, db: Path) -> list[Path]:
         if not p.is_file() or p.resolve() in skip or p.name.endswith((".duckdb", ".duckdb.wal")):
             continue
         rel = p.relative_to(root)
-        if rel.parts[0] in ("models", "personal", "exports") or p.name == "virtual_study.json":
-            continue   # the study's own outputs
+        if rel.parts[0] in ("models", "personal", "exports", "distributed") or p.name == "virtual_study.json":
+            continue   # the study's own outputs (distributed: the lab runs' profiles, logs, rig recordings)
         out.append(p)
     return out
 

@@ -1,6 +1,7 @@
 """``ecopilot study ...``: a whole study (see services/study/README.md).
 
-``study simulate --plan PLAN --participants N --out DIR``  virtual study (recordings as sessions write them)
+``study simulate --plan PLAN --participants N --out DIR [--distributed [--rate HZ]]``  virtual study
+    (recordings as sessions write them; in process, or through the lab processes)
 ``study index DIR --db study.duckdb``                      catalogue every file (incremental)
 ``study list --db DB [--participant P] [--condition C] [--status S] [--json|--csv]``
 ``study identify --db DB [--orders 2-6] [--jobs N]``       batch re-identification (resumable)
@@ -25,6 +26,19 @@ def _echo(msg: str) -> None:
 
 
 def _simulate(a) -> int:
+    if a.distributed:
+        from .distributed import simulate_distributed
+
+        m = simulate_distributed(a.plan, a.participants, a.out, seed=a.seed, rate=100.0 if a.rate is None else a.rate,
+                                 trial_duration=a.trial_duration, practice_duration=a.practice_duration,
+                                 only=a.only, echo=None if a.quiet else _echo)
+        print(f"{len(m['recordings'])} recordings of {len(m['participants'])} participants in {a.out} through the "
+              f"lab processes at {m['rate']:g} Hz ({m['wall_s']:.1f} s); manifest {Path(a.out) / 'virtual_study.json'}")
+        return 0
+    if a.rate is not None:
+        from ..errors import InputError
+
+        raise InputError(f"--rate {a.rate!r} is for --distributed only (the in-process path steps at 100 Hz)")
     from .virtual import simulate_study
 
     m = simulate_study(a.plan, a.participants, a.out, seed=a.seed, trial_duration=a.trial_duration,
@@ -131,6 +145,9 @@ def register(subparsers) -> None:
     p.add_argument("--trial-duration", type=float, default=None, help="override the plan's trial duration [s]")
     p.add_argument("--practice-duration", type=float, default=None, help="override the practice duration [s]")
     p.add_argument("--only", nargs="*", default=None, help="only these participants (e.g. P03 P07)")
+    p.add_argument("--distributed", action="store_true",
+                   help="through the real processes: ecopilot up (lab profile), labsim, ecopilot session --next")
+    p.add_argument("--rate", type=float, default=None, help="--distributed: simulator rate [Hz], 100..1000 (100)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_simulate)
 
