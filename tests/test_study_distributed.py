@@ -161,7 +161,13 @@ def test_distributed_study_indexes_like_the_in_process_one(tmp_path):
         assert rb["stopped"] is True and rb["gaps"] == 0
         sa, sb = json.loads(ra["condition_settings"]), json.loads(rb["condition_settings"])
         assert sb["assistance"] == sa["assistance"] and sb["alpha"] == sa["alpha"], (sa, sb)
-        assert rb["start_settings_assistance"] == ra.get("start_settings_assistance", sa["assistance"])
+        start_a = {k: v for k, v in ra.items() if k.startswith("start_")}
+        start_b = {k: v for k, v in rb.items() if k.startswith("start_")}
+        assert sorted(start_b) == sorted(start_a) and "start_settings_assistance" in start_a, (start_a, start_b)
+        for k, v in start_a.items():   # START_TRIAL's fields, condition settings included, as the session sends
+            if k != "start_operator_note":
+                assert start_b[k] == v, (key, k, v, start_b[k])
+        assert start_b["start_settings_assistance"] == sb["assistance"]
         for col in ("participant", "condition", "trial", "condition_settings", "trial_duration_s", "rig",
                     "software_version"):
             assert ra[col] is not None and rb[col] is not None, (key, col)
@@ -193,3 +199,38 @@ def test_distributed_study_indexes_like_the_in_process_one(tmp_path):
         (doc,) = [tomllib.loads(v.decode()) for k, v in profile.items() if k.endswith("lab.toml")]
         vp = doc["virtual_participant"]
         assert {k: vp[k] for k in drv} == drv and vp["participant"] == "P01"
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_the_trial_in_order_and_leaves_nothing_running(tmp_path):
+    import signal
+    import time
+
+    from schemas import session_pb2
+    from services.recorder.reader import iter_messages
+
+    dist = tmp_path / "dist"
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    proc = subprocess.Popen([sys.executable, "-m", "services.cli", "study", "simulate", "--plan", str(PLAN),
+                             "--participants", "1", "--out", str(dist), "--distributed", "--practice-duration", "60"],
+                            cwd=REPO, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    log = dist / "distributed" / "P01" / "session_t01_1.log"
+    try:
+        deadline = time.monotonic() + 300
+        while not (log.exists() and "trial started" in log.read_text()):   # the session's own line
+            assert proc.poll() is None and time.monotonic() < deadline, proc.stdout.read() if proc.poll() else "timeout"
+            time.sleep(0.1)
+        os.killpg(proc.pid, signal.SIGINT)          # the terminal's Ctrl-C
+        out, _ = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, out
+    assert "interrupted" in out, out
+    assert _processes_mentioning(str(dist)) == []
+    (rec,) = (dist / "P01").glob("*_manual_t01.mcap")
+    cmds = [r.message.command for r in iter_messages(rec) if r.topic.endswith("session/control")]
+    assert session_pb2.SessionControl.STOP_TRIAL in cmds, cmds
+    prog = json.loads(next(dist.glob("P01_*progress.json")).read_text())
+    assert prog["trials"][-1]["status"] == "interrupted", prog["trials"]

@@ -185,13 +185,14 @@ class _Proc:
         raise StudyRunError(f"{self.name}: no {needle!r} within {timeout:g} s: {_tail(self.log)}")
 
     def stop(self, sig: int = signal.SIGTERM, timeout: float = STOP_TIMEOUT_S) -> int | None:
-        """Signal the process (then its group with SIGKILL after ``timeout`` s); wait for it."""
+        """Signal the process, wait for it; its group gets SIGKILL after ``timeout`` s or on a second
+        interruption while waiting."""
         try:
             if self.alive():
                 try:
                     self.p.send_signal(sig)
                     self.p.wait(timeout)
-                except subprocess.TimeoutExpired:
+                except (subprocess.TimeoutExpired, KeyboardInterrupt, _Interrupted):   # late, or a 2nd Ctrl-C
                     try:
                         os.killpg(self.p.pid, signal.SIGKILL)
                     except ProcessLookupError:

@@ -15,7 +15,8 @@ Each trial of ``plan.order(participant)`` is one in-process closed-loop run
 the built-in circuit, and is written with :class:`services.recorder.writer.RecordingWriter` in
 the format a session writes: the ``session`` metadata record of the recorder node (participant,
 condition, trial, operator note, rig, software version, configuration and its SHA-256, host,
-python, started_ns), the plan attached, ``session/control`` START_TRIAL and STOP_TRIAL (also as
+python, started_ns), the plan attached, ``session/control`` START_TRIAL (with the condition's
+resolved settings, as a session sends them) and STOP_TRIAL (also as
 ``session_control_<seq>`` metadata records, as the recorder node does), then ``road/preview``,
 ``vehicle/state``, ``driver/input``, ``assist/command``, ``assist/applied`` per step, the file name
 from :func:`services.recorder.writer.recording_path`. The effective condition settings go in a
@@ -105,8 +106,12 @@ def run_trial(driver: dict, cond, participant: str, trial_seed: int, duration: f
 
 
 def write_recording(res, path_dir: Path, participant: str, cond_name: str, trial: int, settings: dict,
-                    plan_path: Path, day: _dt.date, start_ns: int) -> Path:
-    """Write one run as a recording in the session format (see the module doc)."""
+                    plan_path: Path, day: _dt.date, start_ns: int, start_settings=None) -> Path:
+    """Write one run as a recording in the session format (see the module doc).
+
+    ``start_settings``: the condition's resolved :class:`services.session.conditions.ConditionSettings`,
+    carried by START_TRIAL's ``settings`` as a session sends them (None: left empty).
+    """
     from schemas import assist_pb2, driver_pb2, session_pb2, vehicle_pb2
     from services import __version__
     from services.bus import keys
@@ -132,6 +137,8 @@ def write_recording(res, path_dir: Path, participant: str, cond_name: str, trial
         ctl = session_pb2.SessionControl(participant=participant, condition=cond_name, trial=trial,
                                          operator_note="virtual study")
         ctl.command = session_pb2.SessionControl.START_TRIAL
+        if start_settings is not None:
+            start_settings.to_message(ctl.settings)
         ctl.header.seq, ctl.header.stamp_ns, ctl.header.sender = 1, start_ns, "session"
         w.write(k_ctl, ctl.SerializeToString(), start_ns)
         w.add_metadata("session_control_1", {"command": "START_TRIAL", "participant": participant,
@@ -173,6 +180,7 @@ def write_recording(res, path_dir: Path, participant: str, cond_name: str, trial
         w.write_batch(batch)
         end_ns = start_ns + (n + 1) * dtns + 5000
         ctl.command, ctl.operator_note = session_pb2.SessionControl.STOP_TRIAL, "ended by duration"
+        ctl.ClearField("settings")
         ctl.header.seq, ctl.header.stamp_ns = 2, end_ns
         w.write(k_ctl, ctl.SerializeToString(), end_ns)
         w.add_metadata("session_control_2", {"command": "STOP_TRIAL", "participant": participant,
@@ -233,7 +241,10 @@ def simulate_study(plan_path: str | Path, participants: int, out: str | Path, *,
                 dur = trial_duration
             res, settings = run_trial(drv, tr.condition, pid, seed * 100000 + num * 100 + tr.index, dur, out)
             start = base_ns + num * 3_600_000_000_000 + tr.index * 600_000_000_000
-            p = write_recording(res, out, pid, tr.condition.name, tr.index, settings, Path(plan_path), day, start)
+            start_settings = tr.condition.settings.resolved(Path(plan.source).resolve().parent, participant=pid,
+                                                            study_dir=out, where=f"condition {tr.condition.name}")
+            p = write_recording(res, out, pid, tr.condition.name, tr.index, settings, Path(plan_path), day, start,
+                                start_settings)
             recs.append({"path": str(p.relative_to(out)), "participant": pid, "condition": tr.condition.name,
                          "trial": tr.index, "practice": tr.practice, "settings": settings})
             if echo:
