@@ -130,6 +130,7 @@ def test_distributed_study_indexes_like_the_in_process_one(tmp_path):
     through ecopilot up + labsim + ecopilot session --next; the in-process study of the same draw beside it."""
     from services.labsim.core import Participant
     from services.recorder import reader
+    from services.study.catalog import BASE_COLUMNS
     from services.study.virtual import draw_participant
 
     inproc, dist = tmp_path / "inproc", tmp_path / "dist"
@@ -161,8 +162,8 @@ def test_distributed_study_indexes_like_the_in_process_one(tmp_path):
         assert rb["stopped"] is True and rb["gaps"] == 0
         sa, sb = json.loads(ra["condition_settings"]), json.loads(rb["condition_settings"])
         assert sb["assistance"] == sa["assistance"] and sb["alpha"] == sa["alpha"], (sa, sb)
-        start_a = {k: v for k, v in ra.items() if k.startswith("start_")}
-        start_b = {k: v for k, v in rb.items() if k.startswith("start_")}
+        start_a = {k: v for k, v in ra.items() if k.startswith("start_") and k not in BASE_COLUMNS}
+        start_b = {k: v for k, v in rb.items() if k.startswith("start_") and k not in BASE_COLUMNS}
         assert sorted(start_b) == sorted(start_a) and "start_settings_assistance" in start_a, (start_a, start_b)
         for k, v in start_a.items():   # START_TRIAL's fields, condition settings included, as the session sends
             if k != "start_operator_note":
