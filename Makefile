@@ -12,7 +12,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet -e ".[test]"
 	touch $(STAMP)
 
-.PHONY: install demo simulate test bench
+.PHONY: install demo simulate test test-lab bench
 install: $(STAMP)
 
 demo: $(STAMP)
@@ -22,7 +22,12 @@ simulate: $(STAMP)
 	$(BIN)/ecopilot simulate --track circuit --speed 18 --assist none --json out/simulate.json
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q --durations=20
+	$(BIN)/python -m pytest -q -m "not lab" --durations=20
+
+# the long real-time lab runs (the example plan's four conditions in real time, a distributed
+# virtual study): about 8 minutes, kept out of `make test` for its 15-minute CI budget
+test-lab: $(STAMP)
+	$(BIN)/python -m pytest -q -m lab --durations=10
 
 # the bench extra: SIPPY (sippy-unipi), the identification baseline of `ecopilot bench`
 bench: $(STAMP)

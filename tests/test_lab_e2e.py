@@ -188,6 +188,7 @@ def _trial_torques(rows: list[dict], t_a: float, t_b: float) -> list[float]:
     return [float(r["assist_torque"]) for r in rows if t_a <= float(r["t_mono"]) <= t_b]
 
 
+@pytest.mark.lab
 def test_example_plan_in_real_time_conditions_apply_and_every_trial_reidentifies(tmp_path):
     from services.session.plan import load_plan
 

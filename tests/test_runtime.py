@@ -229,7 +229,7 @@ def test_lockstep_processes_reproduce_cosim(tmp_path, shared_law):
         assert r.col.wait_applied(n, 120), f"only {len(r.col.applied)} of {n} steps"
     finally:
         codes = r.close()
-    assert all(c == 0 for c in codes.values()), codes
+    assert all(c == 0 for c in codes.values()), sorted(codes.items())
     sim = simulate(scenario_of(run))
     rec = loop_signals(r.rec)
     assert rec["step"].size == n and rec["step"][-1] == n - 1
@@ -319,7 +319,7 @@ def test_faults_garbage_nan_wrong_type_are_counted_and_torque_stays_bounded(tmp_
         assert s in snap, f"no health from {s}"
         assert snap[s].decode_errors > 0, (s, snap[s])
         assert snap[s].non_finite > 0, (s, snap[s])
-    assert all(c == 0 for c in codes.values()), codes
+    assert all(c == 0 for c in codes.values()), sorted(codes.items())
     applied = np.array([r.col.applied[k].torque for k in range(n)])
     commands = np.array([m.torque for m in r.col.command.values()])
     assert np.all(np.isfinite(applied)) and np.max(np.abs(applied)) <= run.torque_cap
@@ -490,7 +490,7 @@ def test_live_source_in_lockstep_is_close_to_the_precomputed_law(tmp_path):
         assert r.col.wait_applied(n, 120), f"only {len(r.col.applied)} of {n} steps"
     finally:
         codes = r.close()
-    assert all(c == 0 for c in codes.values()), codes
+    assert all(c == 0 for c in codes.values()), sorted(codes.items())
     a = np.array([r.col.applied[k].torque for k in range(n)])
     ff = np.array([r.col.command[k].feedforward_torque for k in range(n)])
     fb = np.array([r.col.command[k].feedback_torque for k in range(n)])
@@ -548,7 +548,7 @@ def test_live_source_model_swap_from_identification(tmp_path):
         hs.undeclare()
     finally:
         codes = r.close()
-    assert all(c == 0 for c in codes.values()), codes
+    assert all(c == 0 for c in codes.values()), sorted(codes.items())
     assert "model_swaps=1" in detail and "bad_models=1" in detail and "preview_clamped=1" in detail, detail
     steps = sorted(r.col.command)
     ver = np.array([r.col.command[k].model_version for k in steps])

@@ -124,6 +124,7 @@ def _applied_torques(path: Path) -> list[float]:
     return out
 
 
+@pytest.mark.lab
 @pytest.mark.slow
 def test_distributed_study_indexes_like_the_in_process_one(tmp_path):
     """1 participant x the example plan (2 practice trials of 5 s, 4 conditions of 10 s) at 100 Hz

@@ -82,9 +82,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 #: s a STOP_TRIAL waits for the clock measurement of its trial before the file is finished
-CLOCK_WAIT_S = 10.0
+CLOCK_WAIT_S = 3.0
 #: confirmed session-control messages kept for the ``received`` queryable
 ACKS_KEPT = 64
+
 
 
 class _Clock:
@@ -102,7 +103,9 @@ class _Clock:
         from services.bus.clock import measure_offsets, offsets_metadata
 
         try:
-            est = measure_offsets(session, rig, rounds=rounds, timeout=1.0) if rounds > 0 else {}
+            # a host that does not answer within 0.25 s is not measured (a LAN answers in < 1 ms):
+            # 8 rounds of 1 s held a stopping recorder until its launcher killed it (torn file)
+            est = measure_offsets(session, rig, rounds=rounds, timeout=0.25) if rounds > 0 else {}
             self.result = offsets_metadata(est, self.reference, self.started_ns)
         except Exception as exc:   # the trial is recorded without offsets; the file says why
             self.result = offsets_metadata({}, self.reference, self.started_ns)
@@ -118,6 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     from services.runtime import service as runtime
     from services.runtime.profile import RunProfile
 
+    from .reader import command_name
     from .writer import RecordingWriter, recording_path
 
     stop = runtime.stop_event()
@@ -262,18 +266,27 @@ def main(argv: list[str] | None = None) -> int:
 
     C = session_pb2.SessionControl
 
-    def write_clock(wait: float = 0.0) -> None:
-        """The trial's clock offsets into its file, once measured (waits up to ``wait`` s)."""
+    def write_clock(wait: float = 0.0, final: bool = False) -> None:
+        """The trial's clock offsets into its file, once measured (waits up to ``wait`` s); at
+        the file's end (``final``) a measurement still running is recorded as not done."""
         nonlocal clock
         if clock is None or writer is None:
             return
         if clock.done.wait(wait):
             writer.add_metadata("clock_offsets", clock.result)
             clock = None
+        elif final:
+            from services.bus.clock import offsets_metadata
+
+            doc = offsets_metadata({}, clock.reference, clock.started_ns)
+            doc["note"] = "not measured: the file was finished before the measurement ended"
+            writer.add_metadata("clock_offsets", doc)
+            clock = None
 
     def finish(reason: str) -> None:
         nonlocal writer
-        write_clock(CLOCK_WAIT_S)
+        # stopped by a signal: finish now (a launcher or a dying session will not wait)
+        write_clock(0.0 if reason == "signal" else CLOCK_WAIT_S, final=True)
         st = writer.close({"stopped_by": reason})
         print(f"ecopilot-recorder finished path={writer.path} messages={st.messages} raw={st.raw} "
               f"wrong_type={st.wrong_type} gaps={st.gaps}", flush=True)
@@ -321,7 +334,7 @@ def main(argv: list[str] | None = None) -> int:
             typed = writer.write(key, payload, recv, enc)
             if sc is not None and typed:  # trial metadata also as a metadata record
                 writer.add_metadata(f"session_control_{sc.header.seq}", {
-                    "command": C.Command.Name(sc.command), "participant": sc.participant,
+                    "command": command_name(sc.command), "participant": sc.participant,
                     "condition": sc.condition, "trial": sc.trial, "operator_note": sc.operator_note,
                     "stamp_ns": sc.header.stamp_ns, "recv_ns": recv})
                 confirm.append((sc, str(writer.path)))
@@ -335,7 +348,7 @@ def main(argv: list[str] | None = None) -> int:
                 with flushed_lock:
                     flushed.update(received)
         for sc, p in confirm:   # after the flush: whoever waits for it (ecopilot session) may stop us now
-            cmd = C.Command.Name(sc.command)
+            cmd = command_name(sc.command)
             with flushed_lock:
                 acks.append({"seq": sc.header.seq, "sender": sc.header.sender, "command": cmd,
                              "stamp_ns": sc.header.stamp_ns, "path": p})

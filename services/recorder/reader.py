@@ -284,3 +284,15 @@ def attachments(path: str | Path) -> dict[str, bytes]:
             return {a.name: bytes(a.data) for a in make_reader(f, validate_crcs=True).iter_attachments()}
         except _READ_ERRORS as exc:
             raise _damaged(p, exc) from None
+
+
+def command_name(value: int) -> str:
+    """A SessionControl command's name; an unknown value (a bad or newer publisher) is
+    ``UNKNOWN_<n>``, never an exception: the recorder records what it gets and does not die of
+    it (a garbage command 99 killed it, its file torn), the tools report it."""
+    from schemas import session_pb2
+
+    try:
+        return session_pb2.SessionControl.Command.Name(value)
+    except ValueError:
+        return f"UNKNOWN_{int(value)}"

@@ -36,7 +36,7 @@ from mcap.writer import CompressionType, Writer
 from services.errors import InputError
 
 from .gaps import SeqTracker
-from .reader import _READ_ERRORS, _damaged, check_recording, iter_raw, message_classes, resolve_topic
+from .reader import _READ_ERRORS, _damaged, check_recording, command_name, iter_raw, message_classes, resolve_topic
 
 SCHEMA_DIR = Path(__file__).resolve().parents[2] / "schemas"
 #: A field of a health or latency message counts drops if its name matches this.
@@ -225,7 +225,7 @@ def info(path: str | Path) -> dict:
                     stream[2], stream[3] = h.seq, msg.publish_time
             rel = (msg.log_time - t0) / 1e9 if t0 is not None else None
             if isinstance(m, session_pb2.SessionControl):
-                markers.append({"command": session_pb2.SessionControl.Command.Name(m.command), "trial": m.trial,
+                markers.append({"command": command_name(m.command), "trial": m.trial,
                                 "participant": m.participant, "condition": m.condition, "note": m.operator_note,
                                 "log_time_ns": msg.log_time, "t_s": rel, "topic": channel.topic})
             elif isinstance(m, safety_pb2.SafetyEvent):
@@ -282,7 +282,7 @@ def _control_markers(p: Path) -> tuple[list[dict], int | None, int | None]:
         with open(p, "rb") as f:
             for _s, ch, msg in iter_raw(p, f, topics):
                 m = session_pb2.SessionControl.FromString(msg.data)
-                out.append({"command": session_pb2.SessionControl.Command.Name(m.command), "trial": m.trial,
+                out.append({"command": command_name(m.command), "trial": m.trial,
                             "participant": m.participant, "condition": m.condition, "note": m.operator_note,
                             "log_time_ns": msg.log_time, "topic": ch.topic})
     has = st is not None and st.message_count

@@ -72,7 +72,7 @@ def trial_window(windows, start_sim: float | None):
     (the latest driver input's); None: not known yet, every window counts.
     """
     for m in reversed(list(windows)):
-        if start_sim is None or m.window_end - start_sim > 0.5 * (m.window_end - m.window_start):
+        if start_sim is None or m.window_end - start_sim >= 0.5 * (m.window_end - m.window_start):
             return m
     return None
 
