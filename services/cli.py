@@ -40,7 +40,18 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for room in rooms():
         importlib.import_module(f"services.{room}.commands").register(sub)
+    _no_abbreviations(parser)
     return parser
+
+
+def _no_abbreviations(parser: argparse.ArgumentParser) -> None:
+    """No option is taken by a prefix: ``study identify --job 2`` was taken as ``--jobs 2`` and,
+    without the other options repeated, re-fitted a whole study (newcomer trial)."""
+    parser.allow_abbrev = False
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for p in action.choices.values():
+                _no_abbreviations(p)
 
 
 def _chosen_parser(parser: argparse.ArgumentParser, argv: list[str]) -> argparse.ArgumentParser:

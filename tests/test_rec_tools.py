@@ -400,3 +400,10 @@ def test_a_misspelt_option_gets_the_sub_commands_usage(capsys):
     assert exc.value.code == 2
     err = capsys.readouterr().err
     assert "usage: ecopilot rec info" in err and "ecopilot rec info: error: unrecognized arguments: --bogus" in err
+
+
+def test_an_option_is_never_taken_by_its_prefix(capsys):
+    """``study identify --job 2`` ran as ``--jobs 2`` (newcomer trial)."""
+    with pytest.raises(SystemExit):
+        cli_main(["rec", "export", "x.mcap", "--form", "csv", "--out", "o"])
+    assert "unrecognized arguments: --form csv" in capsys.readouterr().err
