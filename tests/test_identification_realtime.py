@@ -420,8 +420,10 @@ def test_sample_recording_is_refused_and_has_no_recommendation(tmp_path, capsys)
     assert "refused (duration): identification data last 7.0 s, need >= 30 s" in err
     assert "refused (excitation): too little curvature excitation" in err
     out = tmp_path / "s.json"
+    # the case: the curvature alone (a second input, the sample's assistance torque, lets
+    # the forced fit explain more of these 10 s; the data are refused all the same)
     rc = cli_main(["identify", "recordings/sample/demo_shared_tuned_10s.mcap", "--orders", "1-4", "--order", "4",
-                   "--starts", "3", "--force", "--quiet", "--json", str(out)])
+                   "--starts", "3", "--force", "--quiet", "--json", str(out), "--assist-torque", "ignore"])
     doc = json.loads(out.read_text())
     rep = doc["order_report"]
     assert rc == 0 and rep["recommended"] is None

@@ -10,9 +10,10 @@ virtual participant P01, and ``ecopilot session
 * the manual trial's torque at the simulator (labsim's own log) is exactly 0.000 N m for every sample;
 * P_m (from the recordings, ``ecopilot metrics``) rises with the sharing level 25 < 50 < 75;
 * every recording re-identifies with ``ecopilot identify FILE --trial --order 4``: FIT >= 85 % on the
-  driver torque for the manual trial, >= 70 % for the assisted ones (see the test); the manual trial's (90 s) poles that its data determine within 10 % of the same
-  participant identified from an in-process (lockstep) run of the same simulator core, the
-  undetermined fast real pole within 10 % or its own 3 sd;
+  driver torque (an assisted trial's with the applied assistance torque as a second input, the
+  default ``--assist-torque auto``), and the poles its data determine within 10 % of the same
+  participant identified from an in-process (lockstep) run of the same simulator core, driving
+  alone; the undetermined fast real pole within 10 % or its own 3 sd;
 * at 1 kHz: zero uncounted drops (published + counted dropped == sent by the simulator), identify
   succeeds, and Ctrl-C to the session's process group leaves STOP_TRIAL in the file.
 
@@ -44,9 +45,10 @@ SPEED = 18.0
 #: The manual trial's length [s]: 45 s leave the driver loop's slow real pole 4-39 % off even in
 #: process (lockstep, 45 s windows); 90 s bring it and the complex pair within 10 %.
 MANUAL_TRIAL_S = 90.0
-#: The assisted trials' length [s]: identification's 30 s gate is on the estimation part (70 %)
-#: of what is left after the exclusions (a driver override takes 3-4 s): 45 s left 28.3 s.
-ASSISTED_TRIAL_S = 60.0
+#: The assisted trials' length [s], the manual one's: a FIT on the validation part (the last 30 %)
+#: of a 60 s trial depends on which bends fall in its 18 s (the manual trial's 60 s windows gave
+#: 80.8-96.2 % on the same recording), and the exclusions (driver overrides, limits) shorten it.
+ASSISTED_TRIAL_S = 90.0
 
 pytestmark = [pytest.mark.slow]
 
@@ -113,6 +115,14 @@ class Rig:
         wait_for(lambda: any(0.0 <= float(r["rx_age"]) < 0.05 for r in self.rows()[-50:]),
               60, "torque datagrams from the adapter at the simulator")
         return self
+
+    def reset_scenario(self) -> None:
+        """The operator restarts the scenario (SIGUSR1: the lap restarts at s = 0, the datagram
+        sequence goes on) and the simulator's log shows the lap restarted."""
+        seq = int(self.rows()[-1]["seq"])
+        self.sim.send_signal(signal.SIGUSR1)
+        wait_for(lambda: any(int(r["seq"]) > seq and float(r["s"]) < 5.0 for r in self.rows()[-200:]),
+                 30, "the simulator's lap restarted after SIGUSR1")
 
     def rows(self) -> list[dict]:
         if not self.log.exists():
@@ -198,6 +208,10 @@ def test_example_plan_in_real_time_conditions_apply_and_every_trial_reidentifies
         # practice trials first (the plan's), then the four conditions in P01's counterbalanced order
         windows = {}
         for i, tr in enumerate(order):
+            # every trial drives the same road from the scenario's start, as a lab runs trials:
+            # a FIT on the last 30 % of a trial depends on the road there (a gentle stretch of
+            # the circuit gives 40-65 % in process, lockstep twin of this loop, 90 s windows)
+            rig.reset_scenario()
             t_a = time.monotonic()
             dur = 5.0 if tr.practice else (manual_s if tr.condition.name == "manual" else trial_s)
             r = rig.session("P01", duration=dur)   # the two practice trials short
@@ -230,7 +244,7 @@ def test_example_plan_in_real_time_conditions_apply_and_every_trial_reidentifies
 
     # sharing indicators from the recordings, and re-identification of every recording
     ref = _reference_poles(100.0, 180.0)
-    pm, report, fits, pole_err = {}, {}, {}, None
+    pm, report, fits, pole_err = {}, {}, {}, {}
     for trial, *_ in windows.values():
         if trial["practice"]:
             continue
@@ -246,29 +260,30 @@ def test_example_plan_in_real_time_conditions_apply_and_every_trial_reidentifies
                                   "excluded_s": (ident.get("provenance") or {}).get("window", {}).get("excluded")}
         if trial["condition"].startswith("shared"):
             pm[trial["condition"]] = m["indicators"]["P_m"]
-        if trial["condition"] == "manual" and fit is not None:   # the plan's manual condition
+        report[trial["trial"]]["inputs"] = ident.get("inputs")
+        if fit is not None:
             poles, rel3sd = _poles_sd(ident)
-            pole_err = np.abs(poles - ref) / np.abs(ref)
-            report["manual_pole_errors_pct"] = [round(100 * e, 1) for e in pole_err]
-            report["manual_pole_3sd_pct"] = [round(100 * e, 1) for e in rel3sd]
+            pole_err[trial["trial"]] = (np.abs(poles - ref) / np.abs(ref), rel3sd)
+            report[trial["trial"]]["pole_errors_pct"] = [round(100 * e, 1) for e in pole_err[trial["trial"]][0]]
+            report[trial["trial"]]["pole_3sd_pct"] = [round(100 * e, 1) for e in rel3sd]
     print("\n", json.dumps(report, indent=1, default=str))
-    # every recording re-identifies (order 4, not refused); the manual trial (the driver alone,
-    # what a lab re-identifies) with FIT >= 85 % on the driver torque. An assisted driver's torque
-    # is explained by the curvature less the more authority the feedback has (it answers the
-    # state errors the remnant causes, and the driver answers it): 79-91 % measured at 25-75 %,
-    # order 6 no better (76 % at 75 %); the issue's 85 % for those is not met (closing note)
+    # every recording re-identifies (order 4, not refused) with FIT >= 85 % on the driver torque;
+    # an assisted trial's with the assistance torque as a second input (from the curvature alone
+    # an order-4 model explains 77-80 % at 75 %: the driver answers the assistance too)
     assert all(f is not None for f in fits.values()), report
-    manual_fit = [f for t, f in fits.items() if report[t]["condition"] == "manual"]
-    assert manual_fit and all(f >= 85.0 for f in manual_fit), report
-    assert all(f >= 70.0 for f in fits.values()), report
+    assert all(f >= 85.0 for f in fits.values()), report
+    assert all(report[t]["inputs"] == (["curvature"] if report[t]["condition"] == "manual"
+                                       else ["curvature", "assist_torque"]) for t in fits), report
     # the poles the trial's data determine (3 sd below 10 %: the driver loop's complex pair and
-    # its slow real pole from 90 s) within 10 % of the in-process reference; the fast real pole
-    # (-7.4 rad/s) is not determined by curvature excitation even in process (3 sd 45-100 %
-    # over 90 s windows of the lockstep run, errors up to 23 %): within 10 % or its own 3 sd
-    assert pole_err is not None, report
-    determined = rel3sd < 0.10
-    assert determined.sum() >= 2 and np.all(pole_err[determined] <= 0.10), report
-    assert np.all(pole_err <= np.maximum(0.10, rel3sd)), report
+    # its slow real pole from 90 s) within 10 % of the in-process reference, the driver alone
+    # (an assisted trial's curvature channel is that loop); the fast real pole (-7.4 rad/s) is
+    # not determined by curvature excitation even in process (3 sd 45-100 % over 90 s windows of
+    # the lockstep run, errors up to 23 %): within 10 % or its own 3 sd
+    assert len(pole_err) == len(fits), report
+    for err, rel3sd in pole_err.values():
+        determined = rel3sd < 0.10
+        assert determined.sum() >= 2 and np.all(err[determined] <= 0.10), report
+        assert np.all(err <= np.maximum(0.10, rel3sd)), report
     assert pm["shared25"] < pm["shared50"] < pm["shared75"], pm
 
 

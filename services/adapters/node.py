@@ -190,8 +190,9 @@ class AdapterNode:
                     key, msg.command, msg.header.sender)
 
     def on_alive(self, name: str, up: bool) -> None:
-        """Liveliness of the assistance: gone starts the fade at once; back (after gone) is a
-        restarted process, re-engaged through a ramp from zero (both recorded as SERVICE_RESTART)."""
+        """Liveliness of the assistance: gone starts the fade at once (STALE_INPUT); back (after
+        gone) re-engages through a ramp from zero, recorded as SERVICE_RESTART when its commands
+        number from 1 again (a restarted process), not when they go on (a lapse)."""
         if name != self.assistance:
             return
         with self.lock:

@@ -415,8 +415,16 @@ class SafetySupervisor:
         self._ramp: float | None = 0.0   # the first engagement ramps in from zero
         self._ramp_hold = False
         self._assist_down = False
-        #: restarts detected per stream (sequence drop or liveliness back)
+        # liveliness lost: the last sequence number before, the loss time, the first sequence
+        # number accepted after (a lapse continues the sequence, a restarted process starts again)
+        self._lost_seq: int | None = None
+        self._lost_at = math.nan
+        self._first_seq_after: int | None = None
+        self._back_reason: str | None = None   # token back, waiting for a command to tell which
+        #: restarts detected per stream (sequence drop, or liveliness back with its sequence restarted)
         self.restarts: dict[str, int] = {"assist": 0, "driver": 0, "vehicle": 0}
+        #: liveliness lapses of the assistance: token gone and back, the same process (sequence continued)
+        self.lapses = 0
 
     # ------------------------------------------------------------------ state
     @property
@@ -523,7 +531,12 @@ class SafetySupervisor:
 
     def on_assist(self, torque: Any, t: Any, seq: Any = None) -> bool:
         """Assistance torque command [N m] stamped ``t`` [s]. Returns True when accepted."""
-        return self._accept(self._assist, "assist", torque, t, seq)
+        ok = self._accept(self._assist, "assist", torque, t, seq)
+        if ok and (self._assist_down or self._back_reason is not None) and self._first_seq_after is None:
+            self._first_seq_after = self._assist.seq if self._assist.seq is not None else -1
+        if ok and self._back_reason is not None:
+            self._classify_return(self._back_reason, commands_first=False)
+        return ok
 
     def on_driver(self, torque: Any, t: Any, seq: Any = None) -> bool:
         """Driver/simulator input: driver torque [N m] stamped ``t`` [s] (also the liveness of the input)."""
@@ -537,37 +550,64 @@ class SafetySupervisor:
         return True
 
     def assist_lost(self, t: Any, reason: str = "assistance liveliness lost") -> None:
-        """The assistance process is known dead (liveliness): start the fade now, not at the timeout.
+        """The assistance's liveliness token is gone: start the fade now, not at the timeout.
 
-        Its sequence numbers are forgotten (a new incarnation starts again at 1) and the next
-        engagement ramps in from zero.
+        Recorded as ``STALE_INPUT`` (source ``assist``, closed by the ``RESUMED`` of its fresh
+        commands). Whether the process died or its liveliness only lapsed (a lease missed
+        under load, a link down) is told when it is back (:meth:`assist_alive`): a restarted
+        process numbers its commands from 1 again (``SERVICE_RESTART``), a lapsed one goes on
+        (counted in :attr:`lapses`, no restart reported). Its sequence numbers are forgotten
+        (a new incarnation's 1 is accepted) and the next engagement ramps in from zero either way.
         """
+        if self._assist_down:
+            return
+        self._lost_seq = self._assist.seq
+        self._lost_at = self._now if self._now is not None else math.nan
+        self._first_seq_after = None
+        self._back_reason = None
         self._assist.t = -math.inf
         self._assist.seq = None
         self._assist_down = True
         self._arm_ramp()
-        self._event(self._now if self._now is not None else math.nan, "SERVICE_RESTART", reason,
-                    source="assist")
+        s = self._assist
+        s.stale = s.reported = True      # this is the stale transition: no second event at the step
+        self._event(self._now if self._now is not None else math.nan, "STALE_INPUT",
+                    f"{reason}: the assistance torque fades at once", source="assist")
 
     def assist_alive(self, t: Any = None, reason: str = "assistance liveliness token back") -> None:
-        """The assistance's liveliness is back after :meth:`assist_lost`: a restarted process.
+        """The assistance's liveliness is back after :meth:`assist_lost`.
 
-        Recorded as ``SERVICE_RESTART``; its commands are accepted from any sequence number and
-        the torque ramps in from zero. No effect (and no event) when it was not lost.
+        A restarted process (its first command after the loss numbered 1, or not after the last
+        one before it) is recorded as ``SERVICE_RESTART``; the same process after a lapse (its
+        numbering goes on) only counts in :attr:`lapses`. Decided now when its commands came
+        first, else at its first command. The torque ramps in from zero either way. No effect
+        (and no event) when it was not lost.
         """
         if not self._assist_down:
             return
         self._assist_down = False
-        self.restarts["assist"] += 1
-        if math.isfinite(self._assist.t):
-            # its first commands arrived before its token: already ramping in from zero
-            note = "restarted, its commands already ramp in from zero"
+        if self._first_seq_after is not None:
+            self._classify_return(reason, commands_first=True)
         else:
-            self._assist.seq = None
-            self._arm_ramp()
-            note = "restarted, torque ramps in from zero"
+            self._back_reason = reason
+
+    def _classify_return(self, reason: str, commands_first: bool) -> None:
+        first, last = self._first_seq_after, self._lost_seq
+        self._back_reason = None
+        gone = (self._now - self._lost_at) if self._now is not None and math.isfinite(self._lost_at) else math.nan
+        if first is not None and first > 1 and last is not None and first > last:
+            self.lapses += 1
+            return
+        self.restarts["assist"] += 1
+        # the ramp was armed at the loss: its first commands engage through it
+        note = ("restarted, its commands already ramp in from zero" if commands_first
+                else "restarted, torque ramps in from zero")
+        what = (f"its commands start again at {first} after {last}" if first is not None and first >= 0
+                and last is not None else "no sequence numbers to tell a lapse from a restart")
         self._event(self._now if self._now is not None else math.nan, "SERVICE_RESTART",
-                    f"{reason}: {note}{self._ramp_note()}", source="assist")
+                    f"{reason} ({what}, {gone:.2f} s after the loss): {note}{self._ramp_note()}",
+                    value=float(first) if first is not None else math.nan,
+                    limit=float(last) if last is not None else math.nan, source="assist")
 
     def emergency_stop(self, t: Any = None, reason: str = "emergency stop") -> None:
         """Latch an emergency stop: torque to zero at the full slew rate, held until cleared."""

@@ -406,7 +406,10 @@ def assist_restart_trial(torque: float = 2.0, timeout: float = 30.0) -> dict:
             t_back = next(t for t, q in rows if t > t_first and abs(q - torque) < 1e-9)
             after = [(t, q) for t, q in rows if t_zero <= t <= t_back]
             t_nonzero = next(t for t, q in after if q != 0.0)
-            restarts = events.wait("SERVICE_RESTART", t_kill, lambda e: len(e) >= 2, timeout)
+            # the loss is a stale input (liveliness token gone), the return of a process whose
+            # commands number from 1 again a restart
+            restarts = events.wait("SERVICE_RESTART", t_kill, lambda e: len(e) >= 1, timeout)
+            lost = [x for x in events.of("STALE_INPUT", t_kill) if "liveliness" in x[3]]
             during: dict[str, int] = {}
             for t, k, src, _ in list(events.items):
                 if t_first <= t <= t_back:
@@ -420,7 +423,7 @@ def assist_restart_trial(torque: float = 2.0, timeout: float = 30.0) -> dict:
                 "ramp_excess": _ramp_excess(after, SafetyConfig().ramp_rate),
                 "ramp_rate": SafetyConfig().ramp_rate,
                 "bounded": all(abs(q) <= abs(torque) + 1e-9 for _, q in rows if q is not None),
-                "restart_events": [r for _, _, _, r in restarts],
+                "restart_events": [r for _, _, _, r in lost + restarts],
                 "events_during_resume": during,
             }
         finally:

@@ -101,7 +101,7 @@ def run_identify(args: argparse.Namespace) -> int:
     if len(inputs) > 1:
         _same_trial(inputs)
     parts = [read_dataset(i, resample=args.resample, progress=prog, window=window, start=args.start, end=args.end,
-                          rate=_number("--rate", args.rate, strict=True), **(kw if str(i).lower().endswith(".mcap")
+                          rate=_number("--rate", args.rate, strict=True), assist=args.assist_torque, **(kw if str(i).lower().endswith(".mcap")
                                                                               else {})) for i in inputs]
     if len(parts) > 1:   # the parts of one trial: segments of one dataset, fitted jointly
         from .dataset import join_segments
@@ -144,7 +144,7 @@ def run_identify(args: argparse.Namespace) -> int:
     if args.orders:
         rep = order_report(ds.curvature, outs, ds.dt, orders=_orders(args.orders), split=args.split,
                            starts=args.starts, progress=prog, segments=ds.segment_bounds,
-                           refused=[g.reason for g in refused])
+                           refused=[g.reason for g in refused], inputs=dict(ds.inputs) or None)
         rep.pop("models")
         doc["order_report"] = rep
     if args.model:
@@ -154,16 +154,17 @@ def run_identify(args: argparse.Namespace) -> int:
         from .plots import plot_bode, plot_etfe, plot_polezero, plot_residuals, plot_validation
 
         d = Path(args.plots)
-        doc["plots"] = [str(plot_validation(model, ds.t, ds.curvature, ds.outputs, d / "validation.png", args.split)),
+        doc["plots"] = [str(plot_validation(model, ds.t, ds.curvature, ds.outputs, d / "validation.png", args.split,
+                                            inputs=ds.inputs)),
                         str(plot_bode(model, d / "bode.png", etfe=e)),
                         str(plot_etfe(e, d / "etfe.png")) if e is not None else None,
-                        str(plot_residuals(model, ds.curvature, ds.outputs, d / "residuals.png")),
+                        str(plot_residuals(model, ds.curvature, ds.outputs, d / "residuals.png", inputs=ds.inputs)),
                         str(plot_polezero(model, d / "polezero.png"))]
         doc["plots"] = [x for x in doc["plots"] if x]
         prog("plots", 1.0)
     from .plots import residual_tests
 
-    doc["residual_tests"] = residual_tests(model, ds.curvature, ds.outputs)
+    doc["residual_tests"] = residual_tests(model, ds.curvature, ds.outputs, inputs=ds.inputs)
     dep = [f"{o} {100 * r['cross_outside']:.0f} %" for o, r in doc["residual_tests"]["outputs"].items()
            if not r["independent"]]
     if dep:
@@ -235,6 +236,7 @@ def _write_json(path, doc) -> None:
 
 
 def register(subparsers) -> None:
+    from .dataset import ASSIST_MODES
     from .recording import IDENT_RATE_HZ, MAX_GAP_S, MIN_SEGMENT_S, SAFETY_MARGIN_S
 
     p = subparsers.add_parser("identify", help="identify the feedforward (curvature -> torque and states) "
@@ -267,6 +269,10 @@ def register(subparsers) -> None:
     w.add_argument("--keep-events", help="comma-separated safety event kinds not to exclude (e.g. RATE_LIMIT)")
     w.add_argument("--min-segment", type=float, default=MIN_SEGMENT_S,
                    help=f"shortest segment kept [s] (default {MIN_SEGMENT_S:g})")
+    w.add_argument("--assist-torque", choices=ASSIST_MODES, default="auto",
+                   help="the assistance torque at the wheel (assist/applied, or an assist_torque CSV column) as a "
+                        "second input: auto (when it is not 0: an assisted trial; the curvature channel is then the "
+                        "driver-vehicle-road loop without the assistance), input (always), ignore (never)")
     w.add_argument("--rate", type=float, default=IDENT_RATE_HZ,
                    help=f"identification rate [Hz]: faster data are decimated (anti-aliased) to it "
                    f"(default {IDENT_RATE_HZ:g})")

@@ -35,7 +35,16 @@ OUTPUT_UNITS = {
 }
 OUTPUT_NAMES = tuple(OUTPUT_UNITS)
 INPUT_UNITS = {"t": "s", "curvature": "1/m"}
-COLUMN_UNITS = {**INPUT_UNITS, **OUTPUT_UNITS}
+#: Further inputs a dataset may carry beside the curvature (a MISO identification), SI units:
+#: the assistance's torque at the wheel, which drives the driver-vehicle-road loop in an assisted
+#: trial as the curvature does.
+EXTRA_INPUT_UNITS = {"assist_torque": "N m"}
+#: ``--assist-torque auto``: the assistance torque is an input when it departs from 0 by more than
+#: this anywhere in the data kept [N m].
+ASSIST_INPUT_MIN_NM = 0.01
+#: The ``--assist-torque`` choices (:func:`assist_input`).
+ASSIST_MODES = ("auto", "input", "ignore")
+COLUMN_UNITS = {**INPUT_UNITS, **EXTRA_INPUT_UNITS, **OUTPUT_UNITS}
 REQUIRED_CSV = ("t", "curvature", "driver_torque")
 _UNIT_ALIASES = {"N m": {"n m", "nm", "n.m", "n*m", "n·m"}, "1/m": {"1/m", "m^-1", "m-1", "/m"},
                  "rad/s": {"rad/s", "rad s^-1", "rad.s^-1"}, "rad": {"rad"}, "m": {"m"}, "s": {"s"}}
@@ -69,6 +78,9 @@ class Dataset:
         Sample time [s] (default: from ``t``, for one uniform segment).
     window : dict
         The time window the reader kept (trial, start/end [s]).
+    inputs : dict of str to ndarray, each shape (N,)
+        Further measured inputs beside the curvature, named among :data:`EXTRA_INPUT_UNITS`
+        (SI units): ``assist_torque``, the assistance's torque at the wheel in an assisted trial.
     """
 
     t: np.ndarray
@@ -80,6 +92,7 @@ class Dataset:
     bounds: np.ndarray | None = None
     sample_time: float | None = None
     window: dict = field(default_factory=dict)
+    inputs: dict[str, np.ndarray] = field(default_factory=dict)
 
     @property
     def dt(self) -> float:
@@ -159,7 +172,7 @@ def _check_uniform(t: np.ndarray, where: str, resample: str, rows: np.ndarray | 
 
 def from_arrays(t, curvature, outputs: Mapping[str, np.ndarray] | None = None, *, source: str = "arrays",
                 sha256: str | None = None, resample: str = "auto", notes: list[str] | None = None,
-                **more: np.ndarray) -> Dataset:
+                inputs: Mapping[str, np.ndarray] | None = None, **more: np.ndarray) -> Dataset:
     """Dataset from arrays.
 
     Parameters
@@ -178,6 +191,8 @@ def from_arrays(t, curvature, outputs: Mapping[str, np.ndarray] | None = None, *
         Non-uniform time: ``"auto"`` resamples linearly (with a note), ``"reject"`` raises.
     notes : list of str, optional
         Notes carried into the dataset.
+    inputs : mapping of str to array_like, each shape (N,), optional
+        Further inputs named among :data:`EXTRA_INPUT_UNITS` (SI units).
     **more : array_like, each shape (N,)
         Further outputs by keyword.
 
@@ -202,8 +217,13 @@ def from_arrays(t, curvature, outputs: Mapping[str, np.ndarray] | None = None, *
                            f"known: {', '.join(OUTPUT_UNITS)}")
     if not outs:
         raise DatasetError(f"{source}: no output; give at least one of {', '.join(OUTPUT_UNITS)}")
+    ins = dict(inputs or {})
+    unknown = [k for k in ins if k not in EXTRA_INPUT_UNITS]
+    if unknown:
+        raise DatasetError(f"{source}: unknown input(s) {', '.join(map(repr, unknown))}; "
+                           f"known: curvature, {', '.join(EXTRA_INPUT_UNITS)}")
     cols = {"t": t, "curvature": u}
-    for k, v in outs.items():
+    for k, v in list(ins.items()) + list(outs.items()):
         cols[k] = np.asarray(v, float).ravel()
     for k, v in cols.items():
         if v.size != t.size:
@@ -217,7 +237,50 @@ def from_arrays(t, curvature, outputs: Mapping[str, np.ndarray] | None = None, *
         notes.append(note)
         cols = {k: (tu if k == "t" else np.interp(tu, t, v)) for k, v in cols.items()}
     return Dataset(t=cols["t"], curvature=cols["curvature"],
-                   outputs={k: cols[k] for k in outs}, source=source, sha256=sha256, notes=notes)
+                   outputs={k: cols[k] for k in outs}, source=source, sha256=sha256, notes=notes,
+                   inputs={k: cols[k] for k in ins})
+
+
+def assist_input(ds: Dataset, mode: str = "auto") -> Dataset:
+    """Apply the ``--assist-torque`` rule: keep ``assist_torque`` as an input, or drop it.
+
+    Parameters
+    ----------
+    ds : Dataset
+        The data, with or without an ``assist_torque`` input [N m].
+    mode : {"auto", "input", "ignore"}, default "auto"
+        ``"auto"``: keep it when it departs from 0 by more than :data:`ASSIST_INPUT_MIN_NM`
+        anywhere (an assisted trial; a manual trial's is exactly 0); ``"input"``: keep it (an
+        error when the data have none); ``"ignore"``: drop it.
+
+    Returns
+    -------
+    Dataset
+        ``ds`` with its :attr:`~Dataset.inputs` decided and a note saying so.
+
+    Raises
+    ------
+    DatasetError
+        Naming ``--assist-torque`` for an unknown mode, or ``input`` on data without the torque.
+    """
+    if mode not in ASSIST_MODES:
+        raise DatasetError(f"--assist-torque: must be one of {', '.join(ASSIST_MODES)}, got {mode!r}")
+    tq = ds.inputs.get("assist_torque")
+    if tq is None:
+        if mode == "input":
+            raise DatasetError(f"--assist-torque input: {ds.source} has no assistance torque (an assist/applied "
+                               f"channel, or an assist_torque column)")
+        return ds
+    peak = float(np.max(np.abs(tq))) if tq.size else 0.0
+    if mode == "ignore" or (mode == "auto" and peak <= ASSIST_INPUT_MIN_NM):
+        why = ("--assist-torque ignore" if mode == "ignore"
+               else f"it is {peak:.3g} N m at most (<= {ASSIST_INPUT_MIN_NM:g})")
+        ds.inputs = {k: v for k, v in ds.inputs.items() if k != "assist_torque"}
+        ds.notes.append(f"assistance torque not an input ({why}): the curvature is the only input")
+    else:
+        ds.notes.append(f"assistance torque (up to {peak:.3g} N m) is a second input: the curvature channel is "
+                        f"the driver-vehicle-road loop without the assistance")
+    return ds
 
 
 def join_segments(datasets: Sequence[Dataset], source: str | None = None, rel_tol: float = 1e-6) -> Dataset:
@@ -275,10 +338,18 @@ def join_segments(datasets: Sequence[Dataset], source: str | None = None, rel_to
                      f"{len(d.segments)} segment(s))")
         notes += [f"part {k}: {n}" for n in d.notes]
     parts = [{"source": d.source, "sha256": d.sha256, "samples": d.samples, "window": dict(d.window)} for d in ds]
+    # a part without an input another part has: its torque stayed within ASSIST_INPUT_MIN_NM of 0
+    # (assist_input's rule dropped it), so 0 stands for it
+    ins = sorted({k for d in ds for k in d.inputs})
+    for k in ins:
+        zero = [d.source for d in ds if k not in d.inputs]
+        if zero:
+            notes.append(f"{k}: 0 in {', '.join(zero)} (not an input there)")
+    inputs = {k: np.concatenate([d.inputs.get(k, np.zeros(d.samples)) for d in ds]) for k in ins}
     return Dataset(t=np.concatenate([d.t for d in ds]), curvature=np.concatenate([d.curvature for d in ds]),
                    outputs={o: np.concatenate([d.outputs[o] for d in ds]) for o in first.outputs},
                    source=source or " + ".join(d.source for d in ds), sha256=first.sha256, notes=notes,
-                   bounds=np.asarray(bounds, int), sample_time=dt, window={"parts": parts})
+                   bounds=np.asarray(bounds, int), sample_time=dt, window={"parts": parts}, inputs=inputs)
 
 
 def sha256_file(path: str | Path) -> str:
@@ -411,10 +482,12 @@ def read_csv(path: str | Path, resample: str = "auto",
     cols = {n: arr[:, j] for j, n in enumerate(names) if n is not None}
     t = cols.pop("t")
     u = cols.pop("curvature")
+    ins = {k: cols.pop(k) for k in list(cols) if k in EXTRA_INPUT_UNITS}
     _check_uniform(t, str(p), resample, rows)   # raises with the file line when needed
     ignored = [lab for lab, n in zip(labels, names) if n is None]
     notes = [f"ignored simulator columns not used for identification: {', '.join(ignored)}"] if ignored else None
-    return from_arrays(t, u, cols, source=str(p), sha256=sha256_file(p), resample=resample, notes=notes)
+    return from_arrays(t, u, cols, source=str(p), sha256=sha256_file(p), resample=resample, notes=notes,
+                       inputs=ins)
 
 
 def write_csv(ds: Dataset, path: str | Path) -> Path:
@@ -433,8 +506,8 @@ def write_csv(ds: Dataset, path: str | Path) -> Path:
         The written file.
     """
     p = Path(path)
-    names = ["t", "curvature"] + list(ds.outputs)
+    names = ["t", "curvature"] + list(ds.inputs) + list(ds.outputs)
     head = ",".join(f"{n} [{COLUMN_UNITS[n]}]" for n in names)
-    arr = np.column_stack([ds.t, ds.curvature] + [ds.outputs[k] for k in ds.outputs])
+    arr = np.column_stack([ds.t, ds.curvature] + [ds.inputs[k] for k in ds.inputs] + [ds.outputs[k] for k in ds.outputs])
     np.savetxt(p, arr, delimiter=",", header=head, comments="", fmt="%.10g")
     return p

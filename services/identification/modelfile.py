@@ -5,6 +5,8 @@ Layout (``kind = "ecopilot.feedforward"``, ``schema_version = 1``)::
     {
       "kind": "ecopilot.feedforward", "schema_version": 1,
       "input": "curvature", "outputs": [names...], "order": n, "sample_time": dt [s],
+      "extra_inputs": {input: {"numerators": {name: [...]}, "section_coefficients": {name: [...]}}} | null,
+                                                             # further inputs (assist_torque) of a MISO fit
       "denominator": [1, a_1, ..., a_n],                    # highest power first, s-domain
       "numerators": {name: [b_0, ..., b_(n-1)]},             # highest power first (degree n-1)
       "sections": [[a1, a2] | [c], ...],                     # the same denominator as factors
@@ -66,10 +68,18 @@ def model_to_dict(model: OEModel) -> dict:
     if model.cov is not None:
         cov = {"parameters": model.param_names(), "matrix": model.cov,
                "method": "newey-west (Bartlett) sandwich", "lag": model.info.get("nw_lag")}
+    extra = None
+    if model.extra_inputs:
+        n = model.order
+        extra = {k: {"numerators": {o: model.input_numerators(k)[i] for i, o in enumerate(model.outputs)},
+                     "section_coefficients": {o: np.asarray(model.extra_coeffs)[i, j * n:(j + 1) * n]
+                                              for i, o in enumerate(model.outputs)}}
+                 for j, k in enumerate(model.extra_inputs)}
     return _jsonable({
         "kind": KIND,
         "schema_version": SCHEMA_VERSION,
         "input": "curvature",
+        "extra_inputs": extra,
         "outputs": list(model.outputs),
         "order": model.order,
         "sample_time": model.dt,
@@ -167,9 +177,23 @@ def model_from_dict(doc: Any, where: str = "model") -> OEModel:
             raise ModelFileError(f"{where}: section_coefficients do not match numerators")
     else:
         coeffs = coeffs_from_numerators(secs, nums)
+    extra_names, extra_coeffs = (), None
+    edoc = doc.get("extra_inputs")
+    if edoc is not None:
+        if not isinstance(edoc, dict) or not all(isinstance(k, str) for k in edoc):
+            raise ModelFileError(f"{where}: extra_inputs must be an object name -> coefficients, got {edoc!r:.80}")
+        blocks = []
+        for k, e in edoc.items():
+            sc_k = e.get("section_coefficients") if isinstance(e, dict) else None
+            if not isinstance(sc_k, dict):
+                raise ModelFileError(f"{where}: extra_inputs.{k} has no section_coefficients object")
+            blocks.append(np.array([_vector(sc_k, o, f"{where}: extra_inputs.{k}.section_coefficients", n)
+                                    for o in outputs]))
+        extra_names = tuple(edoc)
+        extra_coeffs = np.hstack(blocks) if blocks else None
     cov = None
     cdoc = doc.get("covariance")
-    P = n + n * len(outputs)
+    P = n + n * len(outputs) * (1 + len(extra_names))
     if cdoc is not None:
         try:
             cov = np.asarray(cdoc["matrix"], float)
@@ -189,6 +213,7 @@ def model_from_dict(doc: Any, where: str = "model") -> OEModel:
                             for k, v in (doc.get("fit_identification_percent") or {}).items()},
         sigma={k: float(v) for k, v in (doc.get("sigma") or {}).items() if v is not None},
         info=dict(doc.get("identification") or {}), provenance=dict(doc.get("provenance") or {}),
+        extra_inputs=extra_names, extra_coeffs=extra_coeffs,
     )
 
 
@@ -248,7 +273,9 @@ def to_message(model: OEModel, model_id: str = "", version: int = 0, source: str
 
     Parameters
     ----------
-    model : the identified model; m outputs, order n.
+    model : the identified model; m outputs, order n. A model with further inputs (the assistance
+        torque) is sent as its curvature channel (:meth:`OEModel.curvature_channel`): the
+        message is what the assistance swaps in as its generator; the model file keeps them.
     model_id, version : identifier and version of the message.
     source : where the data came from (default ``model.provenance["source"]``).
 
@@ -259,6 +286,7 @@ def to_message(model: OEModel, model_id: str = "", version: int = 0, source: str
     """
     from schemas import ident_pb2
 
+    model = model.curvature_channel()   # the message is the feedforward generator: curvature in
     msg = ident_pb2.IdentifiedModel(model_id=model_id, version=int(version), input="curvature",
                                     order=model.order, sample_time=float(model.dt), continuous=True,
                                     source=source or str(model.provenance.get("source", "")))

@@ -324,21 +324,25 @@ def regressors(secs: Sequence[np.ndarray], u: np.ndarray, dt: float) -> tuple[np
     secs : sequence of ndarray, each shape (2,) or (1,)
         Denominator factors: ``[a1, a2]`` for ``s^2 + a1 s + a2`` [1/s, 1/s^2] and ``[c]`` for
         ``s + c`` [1/s]; total order n.
-    u : ndarray, shape (N,)
-        Curvature [1/m], uniformly sampled.
+    u : ndarray, shape (N,) or (N, r)
+        Inputs, uniformly sampled: curvature [1/m] in the first column, then any further
+        inputs (for instance the assistance torque [N m]).
     dt : float
         Sample time [s].
 
     Returns
     -------
-    forced : ndarray, shape (N, n)
-        Responses from rest (exact FOH) of the basis states.
+    forced : ndarray, shape (N, n r)
+        Responses from rest (exact FOH) of the basis states, input j's in columns
+        ``j n:(j + 1) n``.
     free : ndarray, shape (N, n)
         Free responses of the basis states.
     """
-    N = u.size
+    U = np.asarray(u, float)
+    U = U[:, None] if U.ndim == 1 else U
+    N, r = U.shape
     n = sum(len(s) for s in secs)
-    F = np.empty((N, n))
+    F = np.empty((N, n * r))
     H = np.empty((N, n))
     i = 0
     imp = np.zeros(N)
@@ -349,8 +353,10 @@ def regressors(secs: Sequence[np.ndarray], u: np.ndarray, dt: float) -> tuple[np
         Phi, G0, G1 = c2d_foh(Ab, Bb[:, None], dt)
         G0, G1 = G0[:, 0], G1[:, 0]
         # xi = x - G1 u ; xi[k+1] = Phi xi[k] + (Phi G1 + G0) u[k] ; x[0] = 0
-        xi = block_recursion(Phi, Phi @ G1 + G0, u, -G1 * u[0])
-        F[:, i:i + b] = xi + np.outer(u, G1)
+        for j in range(r):
+            uj = U[:, j]
+            xi = block_recursion(Phi, Phi @ G1 + G0, uj, -G1 * uj[0])
+            F[:, j * n + i:j * n + i + b] = xi + np.outer(uj, G1)
         if b == 1:
             H[:, i] = lfilter([1.0], [1.0, -Phi[0, 0]], imp)
         else:
@@ -401,8 +407,8 @@ def seg_regressors(secs: Sequence[np.ndarray], u: np.ndarray, dt: float,
     secs : sequence of ndarray, each shape (2,) or (1,)
         Denominator factors: ``[a1, a2]`` for ``s^2 + a1 s + a2`` [1/s, 1/s^2] and ``[c]`` for
         ``s + c`` [1/s]; total order n.
-    u : ndarray, shape (N,)
-        Curvature [1/m], uniformly sampled.
+    u : ndarray, shape (N,) or (N, r)
+        Inputs (curvature [1/m] first, see :func:`regressors`), uniformly sampled.
     dt : float
         Sample time [s].
     bounds : ndarray of int, shape (S + 1,), optional
@@ -410,19 +416,19 @@ def seg_regressors(secs: Sequence[np.ndarray], u: np.ndarray, dt: float,
 
     Returns
     -------
-    forced : ndarray, shape (N, n)
+    forced : ndarray, shape (N, n r)
         Forced responses, each segment started from rest.
     free : ndarray, shape (N, n S)
         Free responses, segment k's in columns ``k n:(k + 1) n`` and zero outside its rows (one
         initial state per segment).
     """
-    N = u.size
+    N = u.shape[0]
     b = np.array([0, N]) if bounds is None else np.asarray(bounds, int)
     S = b.size - 1
     if S == 1:
         return regressors(secs, u, dt)
     n = sum(len(s) for s in secs)
-    F = np.empty((N, n))
+    F = np.empty((N, n * (1 if u.ndim == 1 else u.shape[1])))
     H = np.zeros((N, n * S))
     for k in range(S):
         a, e = b[k], b[k + 1]
@@ -489,10 +495,11 @@ class OEModel:
         Numerator coefficients in the parallel basis ``{1, s}/F_k`` (output SI units per 1/m).
     dt : float
         Sample time of the data [s].
-    cov : ndarray, shape (n + m n, n + m n), optional
+    cov : ndarray, shape (n + m n r, n + m n r), optional
         Covariance of the monomial parameters ``[a_1..a_n, b_1 (n, highest power first), ...,
-        b_m]`` (Newey-West sandwich).
-    cov_naive : ndarray, shape (n + m n, n + m n), optional
+        b_m]`` (curvature), then the further inputs' numerators in the same layout, input after
+        input (:meth:`param_names`; r = 1 without further input), a Newey-West sandwich.
+    cov_naive : ndarray, shape (n + m n r, n + m n r), optional
         The same from ``(J'WJ)^-1`` (white-noise assumption).
     fit : dict of str to float
         FIT [%] per output on validation data (or identification data if no split).
@@ -502,6 +509,13 @@ class OEModel:
         Residual rms per output (units of the output).
     ic : ndarray, shape (m, n S), optional
         Initial-condition coefficients (free-response regressors) of the fit.
+    extra_inputs : tuple of str, default ()
+        Names of further inputs beside the curvature (for instance ``assist_torque`` [N m]: the
+        assistance's torque at the wheel, an input of the driver-vehicle-road loop), r - 1 of them.
+        The curvature channel is then the loop without them (the driver alone).
+    extra_coeffs : ndarray, shape (m, n (r - 1)), optional
+        Numerator coefficients of the further inputs in the parallel basis, input j's in
+        columns ``j n:(j + 1) n`` (output SI units per input unit).
     info : dict
         Settings and diagnostics (starts, cost, wall time, NW lag, samples, split...).
     provenance : dict
@@ -518,6 +532,8 @@ class OEModel:
     fit_identification: dict[str, float] = field(default_factory=dict)
     sigma: dict[str, float] = field(default_factory=dict)
     ic: np.ndarray | None = None
+    extra_inputs: tuple[str, ...] = ()
+    extra_coeffs: np.ndarray | None = None
     info: dict = field(default_factory=dict)
     provenance: dict = field(default_factory=dict)
 
@@ -536,6 +552,97 @@ class OEModel:
     @property
     def poles(self) -> np.ndarray:
         return np.sort_complex(np.roots(self.denominator))
+
+    @property
+    def inputs(self) -> tuple[str, ...]:
+        """Input names: ``curvature`` then :attr:`extra_inputs`."""
+        return ("curvature",) + tuple(self.extra_inputs)
+
+    def input_numerators(self, name: str) -> np.ndarray:
+        """Numerators of one further input, shape (m, n) (highest power first).
+
+        Parameters
+        ----------
+        name : str
+            One of :attr:`extra_inputs`.
+
+        Returns
+        -------
+        ndarray, shape (m, n)
+
+        Raises
+        ------
+        InputError
+            Naming the model's inputs if ``name`` is not one.
+        """
+        if name not in self.extra_inputs:
+            raise InputError(f"input {name!r} is not in the model; it has {', '.join(self.inputs)}")
+        j = self.extra_inputs.index(name)
+        n = self.order
+        return numerators_from_coeffs(self.sections, np.asarray(self.extra_coeffs)[:, j * n:(j + 1) * n])
+
+    def curvature_channel(self) -> "OEModel":
+        """The model of the curvature input alone (itself when it has no further input).
+
+        For a model identified with the assistance torque as a second input, this is the
+        driver-vehicle-road loop without the assistance: the feedforward generator. Its
+        covariances are the curvature block of the joint ones (the marginal distribution); its
+        FIT, sigma and initial conditions stay those of the joint fit (a simulation of the
+        curvature channel alone does not reproduce an assisted trial's data).
+
+        Returns
+        -------
+        OEModel
+        """
+        if not self.extra_inputs:
+            return self
+        from dataclasses import replace
+
+        P = self.order * (1 + len(self.outputs))
+        cut = (lambda c: None if c is None else np.asarray(c)[:P, :P].copy())
+        info = dict(self.info)
+        info["curvature_channel_of"] = list(self.inputs)
+        return replace(self, extra_inputs=(), extra_coeffs=None, cov=cut(self.cov), cov_naive=cut(self.cov_naive),
+                       info=info)
+
+    def all_coeffs(self) -> np.ndarray:
+        """Basis coefficients of every input, shape (m, n r): curvature's then the further inputs'."""
+        if not self.extra_inputs:
+            return np.asarray(self.coeffs, float)
+        return np.hstack([np.asarray(self.coeffs, float), np.asarray(self.extra_coeffs, float)])
+
+    def input_matrix(self, curvature: np.ndarray, inputs: dict | None = None) -> np.ndarray:
+        """The model's inputs as one array.
+
+        Parameters
+        ----------
+        curvature : ndarray, shape (N,)
+            Road curvature [1/m].
+        inputs : dict of str to ndarray, each shape (N,), optional
+            The further inputs, by name (needed when the model has :attr:`extra_inputs`).
+
+        Returns
+        -------
+        ndarray, shape (N,) or (N, r)
+
+        Raises
+        ------
+        InputError
+            Naming the missing input, or one of another length.
+        """
+        u = np.asarray(curvature, float).ravel()
+        if not self.extra_inputs:
+            return u
+        cols = [u]
+        for k in self.extra_inputs:
+            if inputs is None or k not in inputs:
+                raise InputError(f"the model has the input {k!r} beside the curvature; give its samples "
+                                 f"(data with a {k} column)")
+            v = np.asarray(inputs[k], float).ravel()
+            if v.size != u.size:
+                raise InputError(f"input {k} has {v.size} samples, the curvature {u.size}")
+            cols.append(v)
+        return np.column_stack(cols)
 
     def index(self, output: str) -> int:
         """Position of an output.
@@ -656,7 +763,7 @@ class OEModel:
                           outputs=list(self.outputs), name="feedforward")
 
     def simulate(self, curvature: np.ndarray, ic: np.ndarray | None = None,
-                 bounds: np.ndarray | None = None) -> np.ndarray:
+                 bounds: np.ndarray | None = None, inputs: dict | None = None) -> np.ndarray:
         """Outputs on a curvature sequence sampled at :attr:`dt` (exact FOH).
 
         Parameters
@@ -667,15 +774,17 @@ class OEModel:
             Free-response coefficients (default: from rest).
         bounds : ndarray of int, shape (S + 1,), optional
             Segment start indices then N; each segment restarts with its own initial state.
+        inputs : dict of str to ndarray, each shape (N,), optional
+            The further inputs (:attr:`extra_inputs`), needed when the model has some.
 
         Returns
         -------
         ndarray, shape (N, m)
             Outputs (SI units of each output).
         """
-        u = np.asarray(curvature, float)
+        u = self.input_matrix(curvature, inputs)
         F, H = seg_regressors(self.sections, u, self.dt, bounds)
-        Y = F @ self.coeffs.T
+        Y = F @ self.all_coeffs().T
         if ic is not None:
             Y = Y + H @ np.asarray(ic).T
         return Y
@@ -686,12 +795,16 @@ class OEModel:
         Returns
         -------
         list of str
-            ``a1..an`` then ``<output>.b0..b(n-1)`` for each output.
+            ``a1..an`` then ``<output>.b0..b(n-1)`` for each output (curvature), then
+            ``<input>.<output>.b0..`` for each further input and output.
         """
         n = self.order
         names = [f"a{j}" for j in range(1, n + 1)]
         for o in self.outputs:
             names += [f"{o}.b{j}" for j in range(n)]
+        for k in self.extra_inputs:
+            for o in self.outputs:
+                names += [f"{k}.{o}.b{j}" for j in range(n)]
         return names
 
     def bode(self, omega: np.ndarray, output: str, sd: float = 1.96):
@@ -794,13 +907,21 @@ class OEModel:
                 "sigma": self.sigma.get(o),
                 "zpk": self.zpk_string(o),
             }
-        return {
+        doc = {
             "order": self.order,
             "denominator": [float(v) for v in self.denominator],
             "poles": _cplx_list(self.poles),
+            "inputs": list(self.inputs),
             "outputs": outs,
             "sample_time": self.dt,
         }
+        if self.extra_inputs:
+            den = self.denominator
+            doc["extra_inputs"] = {
+                k: {o: {"numerator": [float(v) for v in nums[i]], "dc_gain": float(nums[i][-1] / den[-1])}
+                    for i, o in enumerate(self.outputs)}
+                for k, nums in ((k, self.input_numerators(k)) for k in self.extra_inputs)}
+        return doc
 
 
 def _cplx_list(z: np.ndarray) -> list:
@@ -880,7 +1001,7 @@ class _Problem:
 
     def __init__(self, u: np.ndarray, Y: np.ndarray, dt: float, n: int, bounds: np.ndarray | None = None):
         self.u, self.Y, self.dt, self.n = u, Y, dt, n
-        self.bounds = np.array([0, u.size]) if bounds is None else np.asarray(bounds, int)
+        self.bounds = np.array([0, u.shape[0]]) if bounds is None else np.asarray(bounds, int)
         self.w = 1.0 / np.std(Y, axis=0)
         self.nfev = 0
 
@@ -930,6 +1051,7 @@ def identify(
     progress: Callable[[str, float], None] | None = None,
     covariance: bool = True,
     segments: Sequence[int] | np.ndarray | None = None,
+    inputs: dict[str, np.ndarray] | None = None,
 ) -> OEModel:
     """Identify the shared-denominator output-error model.
 
@@ -965,6 +1087,10 @@ def identify(
         jointly, one model and one initial state per segment. The split is on the concatenated
         samples; a segment that starts in the validation part gets its initial state estimated
         on its own data with the model fixed (as MATLAB ``compare`` does).
+    inputs : dict of str to ndarray, each shape (N,), optional
+        Further measured inputs beside the curvature, sharing the denominator (a MISO model): the
+        assistance torque [N m] of an assisted trial, which drives the driver-vehicle-road loop
+        as the curvature does. The curvature channel is then the loop without them.
 
     Returns
     -------
@@ -977,11 +1103,11 @@ def identify(
     """
     with single_thread_blas():
         return _identify(curvature, outputs, dt, order, split, starts, seed, nw_lag, output_names,
-                         provenance, progress, covariance, segments)
+                         provenance, progress, covariance, segments, inputs)
 
 
 def _identify(curvature, outputs, dt, order, split, starts, seed, nw_lag, output_names, provenance,
-              progress, covariance, segments=None) -> OEModel:
+              progress, covariance, segments=None, inputs=None) -> OEModel:
     t0 = time.perf_counter()
     if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or order not in ORDERS:
         raise IdentificationError(f"order must be an integer in 1..6, got {order!r}")
@@ -1009,11 +1135,23 @@ def _identify(curvature, outputs, dt, order, split, starts, seed, nw_lag, output
         raise IdentificationError("no output to identify: give at least one of " + ", ".join(OUTPUT_NAMES))
     if Y.shape[0] != u.size:
         raise IdentificationError(f"curvature has {u.size} samples but the outputs have {Y.shape[0]}")
-    for name, col in [("curvature", u)] + [(k, Y[:, i]) for i, k in enumerate(names)]:
+    extra = tuple(inputs or {})
+    X = {}
+    for k in extra:
+        if k == "curvature" or k in names:
+            raise IdentificationError(f"input {k!r} is also the curvature or an output")
+        X[k] = np.asarray(inputs[k], float).ravel()
+        if X[k].size != u.size:
+            raise IdentificationError(f"input {k} has {X[k].size} samples but the curvature has {u.size}")
+    for name, col in [("curvature", u)] + list(X.items()) + [(k, Y[:, i]) for i, k in enumerate(names)]:
         bad = np.flatnonzero(~np.isfinite(col))
         if bad.size:
             raise IdentificationError(f"{name}: non-finite value {float(col[bad[0]])!r} at sample {int(bad[0])}")
     N = u.size
+    n_in = 1 + len(extra)
+    curv = u
+    if extra:
+        u = np.column_stack([curv] + [X[k] for k in extra])
     n_id = int(round(N * float(split)))
     need = max(50, 20 * (3 * n))
     if n_id < need:
@@ -1022,9 +1160,14 @@ def _identify(curvature, outputs, dt, order, split, starts, seed, nw_lag, output
     bounds = check_bounds(segments, N)
     b_id = _clip_bounds(bounds, n_id)
     u_id, Y_id = u[:n_id], Y[:n_id]
-    if np.ptp(u_id) <= 1e-9 * max(1.0, float(np.max(np.abs(u_id)))) or np.max(np.abs(u_id)) == 0:
+    c_id = curv[:n_id]
+    if np.ptp(c_id) <= 1e-9 * max(1.0, float(np.max(np.abs(c_id)))) or np.max(np.abs(c_id)) == 0:
         raise IdentificationError(
-            f"curvature is not persistently exciting: constant {u_id[0]!r} 1/m over the identification part")
+            f"curvature is not persistently exciting: constant {c_id[0]!r} 1/m over the identification part")
+    for k in extra:
+        if np.ptp(X[k][:n_id]) == 0:
+            raise IdentificationError(f"input {k} is constant ({X[k][0]!r}) over the identification part: "
+                                      f"it cannot be an input of the model (leave it out)")
     for i, k in enumerate(names):
         if np.std(Y_id[:, i]) == 0:
             raise IdentificationError(f"output {k} is constant ({Y_id[0, i]!r}) over the identification part")
@@ -1034,8 +1177,9 @@ def _identify(curvature, outputs, dt, order, split, starts, seed, nw_lag, output
     F0, _ = seg_regressors(secs0, u_id, dt, b_id)
     sv = np.linalg.svd(F0 / np.linalg.norm(F0, axis=0), compute_uv=False)
     if sv[-1] < 1e-7 * sv[0]:
+        what = "curvature is" if not extra else "the inputs (" + ", ".join(("curvature",) + extra) + ") are"
         raise IdentificationError(
-            f"curvature is not persistently exciting for order {n} (regressor condition {sv[0] / max(sv[-1], 1e-300):.3g}); "
+            f"{what} not persistently exciting for order {n} (regressor condition {sv[0] / max(sv[-1], 1e-300):.3g}); "
             "use a lower order or richer data")
 
     rng = np.random.default_rng(seed)
@@ -1095,7 +1239,9 @@ def _identify(curvature, outputs, dt, order, split, starts, seed, nw_lag, output
         progress("refine", 1.0)
     secs, R, P, E = prob.solve(theta)
     coeffs = P[:n].T.copy()
-    ic_id = P[n:].T.copy()
+    extra_coeffs = P[n:n * n_in].T.copy() if extra else None
+    call = P[:n * n_in].T
+    ic_id = P[n * n_in:].T.copy()
     sigma = np.sqrt(np.mean(E ** 2, axis=0))
     prob.w = 1.0 / sigma
     # the spread of the best costs over starts tells whether they agree
@@ -1105,17 +1251,17 @@ def _identify(curvature, outputs, dt, order, split, starts, seed, nw_lag, output
     ic[:, :n * S_id] = ic_id
     model = OEModel(outputs=names, sections=secs, coeffs=coeffs, dt=dt, ic=ic,
                     sigma={k: float(sigma[i]) for i, k in enumerate(names)},
-                    provenance=dict(provenance or {}))
+                    extra_inputs=extra, extra_coeffs=extra_coeffs, provenance=dict(provenance or {}))
     # FIT: simulate the whole record with the estimated initial states (segments that start in
     # the validation part: their initial state from their own data, the model fixed)
     Fa, Ha = seg_regressors(secs, u, dt, bounds)
     for k in range(S_id, S):
         a, e = bounds[k], bounds[k + 1]
         Hk = Ha[a:e, k * n:(k + 1) * n]
-        Rk = Y[a:e] - Fa[a:e] @ coeffs.T
+        Rk = Y[a:e] - Fa[a:e] @ call.T
         ic[:, k * n:(k + 1) * n] = np.linalg.lstsq(Hk, Rk, rcond=1e-10)[0].T
     model.ic = ic
-    Yh = Fa @ coeffs.T + Ha @ ic.T
+    Yh = Fa @ call.T + Ha @ ic.T
     model.fit_identification = {k: fit_percent(Y_id[:, i], Yh[:n_id, i]) for i, k in enumerate(names)}
     if n_id < N:
         model.fit = {k: fit_percent(Y[n_id:, i], Yh[n_id:, i]) for i, k in enumerate(names)}
@@ -1155,7 +1301,9 @@ def identify_dataset(ds, order: int = 2, split: float = 0.7, outputs: Sequence[s
     outputs : sequence of str, optional
         Outputs to fit (default: all of the dataset's).
     **kw
-        Further :func:`identify` arguments.
+        Further :func:`identify` arguments (``inputs`` defaults to the dataset's further inputs,
+        :attr:`Dataset.inputs <services.identification.dataset.Dataset.inputs>`; ``inputs={}``
+        fits the curvature alone).
 
     Returns
     -------
@@ -1165,6 +1313,7 @@ def identify_dataset(ds, order: int = 2, split: float = 0.7, outputs: Sequence[s
     missing = [o for o in (outputs or []) if o not in ds.outputs]
     if missing:
         raise IdentificationError(f"{ds.source}: no column {', '.join(missing)} (has {', '.join(ds.outputs)})")
+    kw.setdefault("inputs", dict(ds.inputs) or None)
     return identify(ds.curvature, {o: ds.outputs[o] for o in names}, ds.dt, order=order, split=split,
                     provenance=ds.provenance(), segments=ds.segment_bounds, **kw)
 
@@ -1227,7 +1376,7 @@ def newey_west(G: np.ndarray, L: int) -> np.ndarray:
 
 def _covariance(model: OEModel, prob: _Problem, theta, R, P, E, nw_lag) -> None:
     n, m = model.order, len(model.outputs)
-    N = prob.u.size
+    N = prob.u.shape[0]
     w2 = prob.w ** 2
     # derivative of the regressors w.r.t. theta (central differences of the exact simulation)
     dR = []
@@ -1237,8 +1386,9 @@ def _covariance(model: OEModel, prob: _Problem, theta, R, P, E, nw_lag) -> None:
         tp[j] += h
         tm[j] -= h
         dR.append((prob.regs(tp) - prob.regs(tm)) / (2 * h))
-    pr = R.shape[1]      # n numerator + n S initial-condition coefficients per output
+    pr = R.shape[1]      # n r numerator + n S initial-condition coefficients per output
     Pn = n + pr * m      # [theta, (coeffs_i, ic_i) for each output]
+    r = 1 + len(model.extra_inputs)
     Hm_ = np.zeros((Pn, Pn))
     G = np.zeros((N, Pn))
     for i in range(m):
@@ -1258,11 +1408,14 @@ def _covariance(model: OEModel, prob: _Problem, theta, R, P, E, nw_lag) -> None:
     # map phi -> monomial (a_1..a_n, b_i) by central differences (smooth polynomial map)
     def mono(phi: np.ndarray) -> np.ndarray:
         secs = theta_to_sections(phi[:n], n)
-        co = np.array([phi[n + pr * i: n + pr * i + n] for i in range(m)])
-        return np.concatenate([denominator(secs)[1:], numerators_from_coeffs(secs, co).ravel()])
+        parts = [denominator(secs)[1:]]
+        for j in range(r):   # curvature's numerators, then each further input's (param_names' order)
+            co = np.array([phi[n + pr * i + j * n: n + pr * i + (j + 1) * n] for i in range(m)])
+            parts.append(numerators_from_coeffs(secs, co).ravel())
+        return np.concatenate(parts)
 
     phi0 = np.concatenate([theta] + [P[:, i] for i in range(m)])
-    Q = n + n * m
+    Q = n + n * m * r
     T = np.zeros((Q, Pn))
     for j in range(Pn):
         h = 1e-6 * max(1.0, abs(phi0[j]))

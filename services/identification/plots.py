@@ -33,13 +33,13 @@ def _plt():
 
 
 def plot_validation(model: OEModel, t: np.ndarray, curvature: np.ndarray, outputs: dict[str, np.ndarray],
-                    path: str | Path, split: float | None = None) -> Path:
+                    path: str | Path, split: float | None = None, inputs: dict | None = None) -> Path:
     """Measured vs simulated outputs on the validation samples (the model run from t = 0 with its
-    estimated initial state, as for the FIT)."""
+    estimated initial state, as for the FIT; ``inputs``: the further inputs of a MISO model)."""
     plt = _plt()
     split = model.info.get("split", 0.7) if split is None else split
     n_id = int(round(t.size * split)) if split < 1 else 0
-    Yh = model.simulate(curvature, model.ic, model.info.get("segments"))
+    Yh = model.simulate(curvature, model.ic, model.info.get("segments"), inputs=inputs)
     names = [o for o in model.outputs if o in outputs]
     fig, axes = plt.subplots(len(names), 1, figsize=(10, 1.9 * len(names) + 0.6), sharex=True, squeeze=False)
     b = np.asarray(model.info.get("segments") or [0, t.size])
@@ -163,8 +163,8 @@ def _prewhiten(u: np.ndarray, e: np.ndarray, p: int = 10) -> tuple[np.ndarray, n
     return lfilter(A, [1.0], uc)[p:], (e - e.mean())[p:]
 
 
-def _residuals(model: OEModel, curvature: np.ndarray, outputs: dict[str, np.ndarray]):
-    Yh = model.simulate(curvature, model.ic, model.info.get("segments"))
+def _residuals(model: OEModel, curvature: np.ndarray, outputs: dict[str, np.ndarray], inputs: dict | None = None):
+    Yh = model.simulate(curvature, model.ic, model.info.get("segments"), inputs=inputs)
     N = curvature.size
     n_id = int(model.info.get("identification_samples", N))
     lo = n_id if n_id < N else 0
@@ -174,7 +174,7 @@ def _residuals(model: OEModel, curvature: np.ndarray, outputs: dict[str, np.ndar
 
 
 def residual_tests(model: OEModel, curvature: np.ndarray, outputs: dict[str, np.ndarray],
-                   max_lag_s: float = 5.0, level: float = 2.58) -> dict:
+                   max_lag_s: float = 5.0, level: float = 2.58, inputs: dict | None = None) -> dict:
     """Residual tests on the validation part (identification part if no split), lags up to
     ``max_lag_s``; ``level`` 2.58 is the 99 % two-sided normal quantile.
 
@@ -187,8 +187,12 @@ def residual_tests(model: OEModel, curvature: np.ndarray, outputs: dict[str, np.
       -L..L outside and the largest ratio to the bound. Above 5 % out, the model leaves
       curvature dynamics unexplained. With a track's few bend entries the test has little power:
       a diagnostic, not a gate.
+
+    ``inputs`` are the further inputs of a MISO model (needed to simulate it); the test is on the
+    curvature only (an assistance torque is a feedback of the state: its correlation with the
+    residuals is that of a closed loop, not a defect of the model).
     """
-    u, E, on = _residuals(model, curvature, outputs)
+    u, E, on = _residuals(model, curvature, outputs, inputs)
     L = int(min(max_lag_s / model.dt, max(u.size // 4, 1)))
     out = {"max_lag_s": L * model.dt, "level": level, "on": on, "outputs": {}}
     for o, e in E.items():
@@ -205,12 +209,12 @@ def residual_tests(model: OEModel, curvature: np.ndarray, outputs: dict[str, np.
 
 
 def plot_residuals(model: OEModel, curvature: np.ndarray, outputs: dict[str, np.ndarray], path: str | Path,
-                   max_lag_s: float = 5.0, level: float = 2.58) -> Path:
+                   max_lag_s: float = 5.0, level: float = 2.58, inputs: dict | None = None) -> Path:
     """Residual autocorrelation and input-residual cross-correlation per output with the bounds
     of :func:`residual_tests`."""
     plt = _plt()
-    rt = residual_tests(model, curvature, outputs, max_lag_s, level)
-    u, E, _ = _residuals(model, curvature, outputs)
+    rt = residual_tests(model, curvature, outputs, max_lag_s, level, inputs=inputs)
+    u, E, _ = _residuals(model, curvature, outputs, inputs)
     L = int(round(rt["max_lag_s"] / model.dt))
     lags = np.arange(-L, L + 1) * model.dt
     names = list(model.outputs)

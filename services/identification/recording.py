@@ -48,7 +48,8 @@ from typing import Callable
 import numpy as np
 
 from ..errors import InputError
-from .dataset import OUTPUT_NAMES, OUTPUT_UNITS, Dataset, DatasetError, sha256_file, read_csv
+from .dataset import (ASSIST_MODES, EXTRA_INPUT_UNITS, OUTPUT_NAMES, OUTPUT_UNITS, Dataset, DatasetError,
+                      assist_input, read_csv, sha256_file)
 
 #: Longest gap linearly interpolated [s]; longer gaps split the data into segments.
 MAX_GAP_S = 0.05
@@ -78,6 +79,7 @@ POINT_KINDS = ("TORQUE_LIMIT", "RATE_LIMIT", "NON_FINITE_INPUT", "BAD_MESSAGE", 
 #: MCAP channels (topic suffix, field) for each dataset column.
 MCAP_CHANNELS = {
     "curvature": ("road/preview", "curvature"),
+    "assist_torque": ("assist/applied", "torque"),
     "driver_torque": ("driver/input", "torque"),
     **{k: ("vehicle/state", k) for k in OUTPUT_NAMES[1:]},
 }
@@ -418,14 +420,8 @@ def safety_intervals(path: Path, have: dict[str, int], tb: "TimeBase", margin: f
     return sorted(out, key=lambda d: d["start"])
 
 
-def limit_deviation_intervals(path: Path, have: dict[str, int], tb: "TimeBase", margin: float = SAFETY_MARGIN_S,
-                              tol: float = LIMIT_DEVIATION_NM) -> list[dict] | None:
-    """Intervals where the supervisor's limits changed the loop: ``|applied - requested| > tol``.
-
-    A ``TORQUE_LIMIT`` or ``RATE_LIMIT`` event marks only where a clipping starts; an ISO rise
-    rate of 6.3 N m/s clips a law's bend entry for tens of milliseconds by a few hundredths of a
-    N m, which changes nothing a 4th-order fit sees, while a clip held at the cap does. The
-    ``assist/applied`` samples carry both torques, so the exclusion follows what was applied.
+def applied_samples(path: Path, have: dict[str, int], tb: "TimeBase") -> tuple[np.ndarray, ...] | None:
+    """The ``assist/applied`` samples, read once for the exclusion rules.
 
     Parameters
     ----------
@@ -435,6 +431,34 @@ def limit_deviation_intervals(path: Path, have: dict[str, int], tb: "TimeBase", 
         Message count per topic key in the file (from its summary).
     tb : TimeBase
         The session time base.
+
+    Returns
+    -------
+    (t, torque, requested) : tuple of ndarray, each shape (n,), or None
+        Receive time of each sample [s, session time base], the torque applied and the torque
+        requested [N m]; None when the file has no ``assist/applied`` channel.
+    """
+    recs = _messages(path, "assist/applied", have)
+    if not recs:
+        return None
+    return (np.asarray([float(tb.of_log(r.log_time)) for r in recs]),
+            np.asarray([r.message.torque for r in recs], float),
+            np.asarray([r.message.requested_torque for r in recs], float))
+
+
+def limit_deviation_intervals(applied: tuple[np.ndarray, ...], margin: float = SAFETY_MARGIN_S,
+                              tol: float = LIMIT_DEVIATION_NM) -> list[dict]:
+    """Intervals where the supervisor's limits changed the loop: ``|applied - requested| > tol``.
+
+    A ``TORQUE_LIMIT`` or ``RATE_LIMIT`` event marks only where a clipping starts; an ISO rise
+    rate of 6.3 N m/s clips a law's bend entry for tens of milliseconds by a few hundredths of a
+    N m, which changes nothing a 4th-order fit sees, while a clip held at the cap does. The
+    ``assist/applied`` samples carry both torques, so the exclusion follows what was applied.
+
+    Parameters
+    ----------
+    applied : (t, torque, requested)
+        :func:`applied_samples` ([s], [N m], [N m]).
     margin : float, default SAFETY_MARGIN_S
         Widening of each interval on both sides [s].
     tol : float, default LIMIT_DEVIATION_NM
@@ -442,15 +466,12 @@ def limit_deviation_intervals(path: Path, have: dict[str, int], tb: "TimeBase", 
 
     Returns
     -------
-    list of dict or None
+    list of dict
         ``{"kind": "LIMITED", "source": "assist", "start", "stop", "max_deviation_nm"}``, times
-        [s, session time base]; None when the file has no ``assist/applied`` channel.
+        [s, session time base].
     """
-    recs = _messages(path, "assist/applied", have)
-    if not recs:
-        return None
-    t = np.asarray([float(tb.of_log(r.log_time)) for r in recs])
-    dev = np.asarray([abs(r.message.torque - r.message.requested_torque) for r in recs])
+    t, torque, requested = applied
+    dev = np.abs(torque - requested)
     over = dev > tol
     out: list[dict] = []
     k = 0
@@ -465,30 +486,6 @@ def limit_deviation_intervals(path: Path, have: dict[str, int], tb: "TimeBase", 
                     "stop": float(t[j]) + margin, "max_deviation_nm": float(dev[k:j + 1].max())})
         k = j + 1
     return out
-
-
-def applied_nonzero_times(path: Path, have: dict[str, int], tb: "TimeBase") -> np.ndarray | None:
-    """Session times [s] of the ``assist/applied`` samples whose torque is not 0.
-
-    Parameters
-    ----------
-    path : Path
-        MCAP recording.
-    have : dict of str to int
-        Message count per topic key in the file (from its summary).
-    tb : TimeBase
-        The session time base.
-
-    Returns
-    -------
-    ndarray or None
-        (n,) times [s, session time base] (receive time of each sample); None when the file has no
-        ``assist/applied`` channel (then every intervention counts as a change of the loop).
-    """
-    recs = _messages(path, "assist/applied", have)
-    if not recs:
-        return None
-    return np.asarray([float(tb.of_log(r.log_time)) for r in recs if r.message.torque != 0.0])
 
 
 # ------------------------------------------------------------------------------------------- fast read
@@ -630,7 +627,7 @@ def fir_decimate(x: np.ndarray, q: int) -> np.ndarray:
 def read_recording(path: str | Path, outputs: tuple[str, ...] | None = None, *, window: str = "auto",
                    start: float | None = None, end: float | None = None, max_gap: float = MAX_GAP_S,
                    margin: float = SAFETY_MARGIN_S, keep_events: tuple[str, ...] = (),
-                   rate: float = IDENT_RATE_HZ, min_segment: float = MIN_SEGMENT_S):
+                   rate: float = IDENT_RATE_HZ, min_segment: float = MIN_SEGMENT_S, assist: str = "auto"):
     """Read an ecopilot recording into a segmented :class:`~services.identification.dataset.Dataset`.
 
     Parameters
@@ -654,11 +651,18 @@ def read_recording(path: str | Path, outputs: tuple[str, ...] | None = None, *, 
         Identification rate [Hz]; faster data are decimated to it (None: never).
     min_segment : float, default MIN_SEGMENT_S
         Shortest segment kept [s].
+    assist : {"auto", "input", "ignore"}, default "auto"
+        The assistance torque applied at the wheel (``assist/applied`` torque) as a second input
+        of the model (:attr:`Dataset.inputs <services.identification.dataset.Dataset.inputs>`
+        ``assist_torque``): ``"auto"`` when it is not 0 in the data kept (an assisted trial: the
+        driver answers the assistance as well as the road, and the curvature channel of the fit
+        is then the driver-vehicle-road loop alone), ``"input"`` always (an error without the
+        channel), ``"ignore"`` never (the assisted loop from the curvature alone).
 
     Returns
     -------
     Dataset
-        Curvature [1/m] and outputs (SI units) in segments, with notes and the window.
+        Curvature [1/m], further inputs and outputs (SI units) in segments, with notes and the window.
 
     Raises
     ------
@@ -681,6 +685,8 @@ def read_recording(path: str | Path, outputs: tuple[str, ...] | None = None, *, 
         raise DatasetError(f"--rate: must be > 0 Hz, got {rate!r}")
     if window not in ("auto", "trial", "all"):
         raise DatasetError(f"window: must be auto, trial or all, got {window!r}")
+    if assist not in ASSIST_MODES:
+        raise DatasetError(f"--assist-torque: must be one of {', '.join(ASSIST_MODES)}, got {assist!r}")
     if start is not None and end is not None and not start < end:
         raise DatasetError(f"--start {start:g} s is not before --end {end:g} s")
     try:
@@ -693,20 +699,21 @@ def read_recording(path: str | Path, outputs: tuple[str, ...] | None = None, *, 
     except Exception as exc:  # mcap raises its own errors on torn and non-MCAP files
         raise DatasetError(f"{p}: not a readable MCAP recording ({type(exc).__name__}: {str(exc)[:80]}); "
                    f"if it is torn or in progress, run: ecopilot recover {p}") from None
-    wanted = ("curvature",) + tuple(outputs or OUTPUT_UNITS)
+    def present(suffix: str) -> bool:
+        return any((t == suffix or t.endswith("/" + suffix)) and n > 0 for t, n in have.items())
+
+    with_assist = assist == "input" or (assist == "auto" and present(MCAP_CHANNELS["assist_torque"][0]))
+    wanted = ("curvature",) + (("assist_torque",) if with_assist else ()) + tuple(outputs or OUTPUT_UNITS)
     by_topic: dict[str, list[str]] = {}
     for c in wanted:
         suffix, fld = MCAP_CHANNELS[c]
         by_topic.setdefault(suffix, []).append(c)
     by_topic.setdefault("vehicle/state", [])
-
-    def present(suffix: str) -> bool:
-        return any((t == suffix or t.endswith("/" + suffix)) and n > 0 for t, n in have.items())
-
     missing = [s for s in sorted(by_topic) if not present(s)]
     if missing:
+        why = " (--assist-torque input)" if missing == [MCAP_CHANNELS["assist_torque"][0]] else ""
         raise DatasetError(f"{p}: recording lacks the channel(s) {', '.join(missing)} needed for "
-                   f"identification (has {', '.join(sorted(have)) or 'none'})")
+                   f"identification{why} (has {', '.join(sorted(have)) or 'none'})")
     arrays = {}
     try:
         fast = fast_arrays(p, {sfx: [MCAP_CHANNELS[c][1] for c in cols] for sfx, cols in by_topic.items()})
@@ -769,8 +776,9 @@ def read_recording(path: str | Path, outputs: tuple[str, ...] | None = None, *, 
 
     # exclusions ---------------------------------------------------------------------------
     excl = safety_intervals(p, have, tb, margin, tuple(keep_events))
+    applied = applied_samples(p, have, tb) if excl else None
     if any(e["kind"] in LIMIT_KINDS for e in excl):
-        dev = limit_deviation_intervals(p, have, tb, margin)
+        dev = limit_deviation_intervals(applied, margin) if applied is not None else None
         if dev is not None:   # the limits' exclusions follow what was applied, not the event instants
             n_lim = sum(e["kind"] in LIMIT_KINDS for e in excl)
             excl = sorted([e for e in excl if e["kind"] not in LIMIT_KINDS] + dev, key=lambda d: d["start"])
@@ -778,7 +786,8 @@ def read_recording(path: str | Path, outputs: tuple[str, ...] | None = None, *, 
                          f"from the request by more than {LIMIT_DEVIATION_NM:g} N m ({len(dev)} interval(s) "
                          f"in the file)")
     inside = [e for e in excl if e["stop"] > lo and e["start"] < hi]
-    nz = applied_nonzero_times(p, have, tb) if inside else None
+    # the applied torque's nonzero samples [s]; without the channel every intervention changed the loop
+    nz = applied[0][applied[1] != 0.0] if inside and applied is not None else None
     if nz is not None:   # an intervention while the applied torque stayed 0 changed nothing in the loop
         idle = [e for e in inside if not np.any((nz >= e["start"]) & (nz <= e["stop"]))]
         if idle:
@@ -868,20 +877,21 @@ def read_recording(path: str | Path, outputs: tuple[str, ...] | None = None, *, 
                      + ", ".join(f"{a:.2f}..{b:.2f}" for a, b in pieces) + " s")
     win_doc["segments_s"] = [[a, b] for a, b in pieces]
     t = np.concatenate(ts)
-    outs = {c: np.concatenate(cols[c]) for c in wanted if c != "curvature"}
+    extra = {c: np.concatenate(cols[c]) for c in wanted if c in EXTRA_INPUT_UNITS}
+    outs = {c: np.concatenate(cols[c]) for c in wanted if c != "curvature" and c not in EXTRA_INPUT_UNITS}
     u = np.concatenate(cols["curvature"])
-    for k, v in [("curvature", u)] + list(outs.items()):
+    for k, v in [("curvature", u)] + list(extra.items()) + list(outs.items()):
         bad = np.flatnonzero(~np.isfinite(v))
         if bad.size:
             raise DatasetError(f"{p}: {k} = {float(v[bad[0]])!r} at t = {t[bad[0]]:.3f} s is not finite")
-    return Dataset(t=t, curvature=u, outputs=outs, source=str(p), sha256=sha256_file(p), notes=notes,
-                   bounds=np.array(bounds), sample_time=dt0 * q, window=win_doc)
+    return assist_input(Dataset(t=t, curvature=u, outputs=outs, source=str(p), sha256=sha256_file(p), notes=notes,
+                                bounds=np.array(bounds), sample_time=dt0 * q, window=win_doc, inputs=extra), assist)
 
 
 def read_dataset(path: str | Path, resample: str = "auto",
                  progress: Callable[[str, float], None] | None = None, *, window: str = "auto",
                  start: float | None = None, end: float | None = None, rate: float | None = None,
-                 **kw) -> Dataset:
+                 assist: str = "auto", **kw) -> Dataset:
     """Read a ``.csv`` or ``.mcap`` file into a :class:`~services.identification.dataset.Dataset` (by extension).
 
     Parameters
@@ -898,6 +908,8 @@ def read_dataset(path: str | Path, resample: str = "auto",
         Window limits [s].
     rate : float, optional
         Decimate to this rate [Hz].
+    assist : {"auto", "input", "ignore"}, default "auto"
+        The assistance torque as a second input (:func:`~services.identification.dataset.assist_input`).
     **kw
         Further :func:`read_recording` keywords.
 
@@ -914,12 +926,12 @@ def read_dataset(path: str | Path, resample: str = "auto",
     if suffix == ".csv":
         if window == "trial":
             raise DatasetError(f"--trial: {p} is a CSV file; only MCAP recordings carry session/control START_TRIAL")
-        ds = read_csv(p, resample=resample, progress=progress)
+        ds = assist_input(read_csv(p, resample=resample, progress=progress), assist)
         return decimate_dataset(window_dataset(ds, start, end), rate)
     if suffix == ".mcap":
         if progress:
             progress("read", 0.0)
-        ds = read_recording(p, window=window, start=start, end=end, rate=rate, **kw)
+        ds = read_recording(p, window=window, start=start, end=end, rate=rate, assist=assist, **kw)
         if progress:
             progress("read", 1.0)
         return ds
@@ -965,7 +977,8 @@ def window_dataset(ds, start: float | None = None, end: float | None = None):
     return Dataset(t=t[sel], curvature=ds.curvature[sel], outputs={k: v[sel] for k, v in ds.outputs.items()},
                    source=ds.source, sha256=ds.sha256, sample_time=ds.dt,
                    notes=ds.notes + [f"window {t[sel][0]:.3f}..{t[sel][-1]:.3f} s"],
-                   window={"window_s": [float(t[sel][0]), float(t[sel][-1])]})
+                   window={"window_s": [float(t[sel][0]), float(t[sel][-1])]},
+                   inputs={k: v[sel] for k, v in ds.inputs.items()})
 
 
 def decimate_dataset(ds, rate: float | None = IDENT_RATE_HZ):
@@ -986,11 +999,13 @@ def decimate_dataset(ds, rate: float | None = IDENT_RATE_HZ):
         return ds
     q = int(round(1.0 / (rate * ds.dt)))
     b = ds.segment_bounds
-    ts, cols, nb = [], {k: [] for k in ["curvature", *ds.outputs]}, [0]
+    ts, cols, nb = [], {k: [] for k in ["curvature", *ds.inputs, *ds.outputs]}, [0]
     for k in range(b.size - 1):
         sl = slice(b[k], b[k + 1])
         ts.append(ds.t[sl][::q])
         cols["curvature"].append(fir_decimate(ds.curvature[sl], q))
+        for o in ds.inputs:
+            cols[o].append(fir_decimate(ds.inputs[o][sl], q))
         for o in ds.outputs:
             cols[o].append(fir_decimate(ds.outputs[o][sl], q))
         nb.append(nb[-1] + ts[-1].size)
@@ -998,4 +1013,5 @@ def decimate_dataset(ds, rate: float | None = IDENT_RATE_HZ):
                    outputs={o: np.concatenate(cols[o]) for o in ds.outputs}, source=ds.source, sha256=ds.sha256,
                    notes=ds.notes + [f"decimated {1 / ds.dt:.4g} Hz -> {1 / (ds.dt * q):.4g} Hz (zero-phase FIR, "
                                      f"{20 * q + 1} taps)"],
-                   bounds=np.array(nb), sample_time=ds.dt * q, window=dict(ds.window))
+                   bounds=np.array(nb), sample_time=ds.dt * q, window=dict(ds.window),
+                   inputs={o: np.concatenate(cols[o]) for o in ds.inputs})

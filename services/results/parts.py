@@ -84,6 +84,14 @@ def refresh_ident_second(shared: Path) -> dict:
     return _stamp("python -m services.identification.experiments second", second_experiment(orders=(2, 3, 4)))
 
 
+def refresh_ident_assisted(shared: Path) -> dict:
+    from ..labsim.twin import assisted_identification
+
+    return _stamp("python -c 'from services.labsim.twin import assisted_identification; "
+                  "assisted_identification((0.25, 0.5, 0.75), 90.0, 4)'",
+                  assisted_identification((0.25, 0.5, 0.75), 90.0, 4))
+
+
 def refresh_ident_bench(shared: Path) -> dict:
     from ..identification.bench import bench_identification, covariance_check, scaling
 
@@ -187,6 +195,7 @@ PARTS: dict[str, tuple[str, Callable[[Path], dict], str]] = {
     "ident_orders": ("ident_orders.json", refresh_ident_orders, "1-2 min"),
     "ident_second": ("ident_second.json", refresh_ident_second, "1 min"),
     "ident_bench": ("ident_bench.json", refresh_ident_bench, "1 min"),
+    "ident_assisted": ("ident_assisted.json", refresh_ident_assisted, "30 s"),
     "simulate": ("simulate.json", refresh_simulate, "1 min"),
     "assistance": ("assistance_compare.json", refresh_assistance, "3-5 min"),
     "bench": ("bench.json", refresh_bench, "6-10 min"),

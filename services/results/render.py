@@ -102,6 +102,25 @@ def ident_second(d: dict) -> str:
     return text
 
 
+def ident_assisted(d: dict) -> str:
+    a = d["ident_assisted"]
+    ref = ", ".join(_pole(p) for p in a["reference_poles"])
+    rows = [[f"{100 * r['sharing']:.0f} %", f(r["assist_peak_nm"], ".2f"), f(r["fit_curvature_only"], ".1f"),
+             f(r["fit_with_assist"], ".1f"), ", ".join(f(e, ".1f") for e in r["pole_errors_pct"])] for r in a["runs"]]
+    return (_table(["sharing", "peak assistance N m", "FIT % curvature only", "FIT % with assist_torque",
+                    "poles off the driver alone's, %"], rows)
+            + "\n\n" + f"The lab loop in lockstep (`services.labsim.twin`: labsim's participant {a['participant']} on the "
+              f"{a['track']} at {a['speed']:g} m/s, the assistance core under the plan condition, the adapter's "
+              f"supervisor), {a['duration_s']:g} s per run, order {a['order']}, FIT on the driver torque "
+              f"(validation part); the driver alone's poles: {ref} rad/s. `{a['command']}`, "
+              f"{a['generated_utc'][:10]}.\n")
+
+
+def _pole(p) -> str:
+    re_, im = (p[0], p[1]) if isinstance(p, (list, tuple)) else (p, 0.0)
+    return f"{re_:.3g}" if abs(im) < 1e-12 else f"{re_:.3g}{im:+.3g}j"
+
+
 def _load_text(data: dict) -> str:
     load = data.get("load_average_before")
     return f", load average {load[0]:.1f} at the start" if load else ""
@@ -516,6 +535,7 @@ BLOCKS: dict[str, tuple[tuple[str, ...], Callable[[dict], str]]] = {
     "ident_bench": (("bench", "ident_bench"), ident_bench),
     "ident_orders": (("ident_orders",), ident_orders),
     "ident_second": (("ident_second",), ident_second),
+    "ident_assisted": (("ident_assisted",), ident_assisted),
     "assistance_table_short": (("assistance",), assistance_table_short),
     "assistance_table": (("assistance",), assistance_table),
     "assistance_ablations": (("assistance",), assistance_ablations),

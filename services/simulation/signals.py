@@ -9,4 +9,7 @@ SIGNAL_UNITS = {
     "feedforward_torque": "N m", "feedback_torque": "N m", "aligning_torque": "N m",
     "lateral_offset_cg": "m", "lateral_acceleration": "m/s^2", "theta_near": "rad",
     "theta_far": "rad", "assist_limited": "1",
+    # the references of a law with a trajectory generator (Gamma_ref and the reference state)
+    "gamma_ref": "N m", "ref_slip_angle": "rad", "ref_yaw_rate": "rad/s", "ref_heading_error": "rad",
+    "ref_lateral_offset": "m", "ref_steering_angle": "rad", "ref_steering_rate": "rad/s",
 }
