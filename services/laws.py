@@ -51,13 +51,34 @@ class LawContext:
 
 
 @dataclass(frozen=True)
+class IntegralPart:
+    """The controller state of a law: ``k_I xi[k]`` added to the command, with
+    ``xi[k+1] = xi[k] + dt (x_vr[k][state] - ref[k])`` integrated only while the command is not
+    limited and clamped to ``|k_I xi| <= cap`` (:class:`services.lti.Integrator`, the one
+    implementation); ``xi[0] = 0``.
+
+    Attributes
+    ----------
+    k_I : integral gain [N m / (m s)].
+    ref : (N,) the reference of the integrated state [m] (``y_L_ref``).
+    state : index in ``x_vr`` of the integrated state (3 = ``y_L``).
+    """
+
+    k_I: float
+    ref: np.ndarray
+    state: int = 3
+
+
+@dataclass(frozen=True)
 class AffineLaw:
-    """``command[k] = K @ x_vr[k] + g[k]``; ``parts`` names known signals to record
-    (for instance ``feedforward_torque`` and the references ``ref_<state>``), each (N,)."""
+    """``command[k] = K @ x_vr[k] + g[k]`` (+ ``k_I xi[k]`` with an ``integral`` part); ``parts``
+    names known signals to record (for instance ``feedforward_torque`` and the references
+    ``ref_<state>``), each (N,)."""
 
     K: np.ndarray
     g: np.ndarray
     parts: dict[str, np.ndarray] = field(default_factory=dict)
+    integral: IntegralPart | None = None
 
 
 class AssistanceLaw(Protocol):
@@ -201,5 +222,5 @@ def check_run_law(run: Mapping[str, Any], where: str = "profile") -> None:
     parse_law_options(law, opts, f"{where} run.law_options")
 
 
-__all__ = ["AffineLaw", "AssistanceLaw", "LAW_OPTIONS", "LawContext", "NoAssist", "NoOptions", "SharedOptions",
+__all__ = ["AffineLaw", "IntegralPart", "AssistanceLaw", "LAW_OPTIONS", "LawContext", "NoAssist", "NoOptions", "SharedOptions",
            "TunedOptions", "check_law", "check_run_law", "law_names", "parse_law_options"]

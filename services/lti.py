@@ -163,6 +163,76 @@ class Limits:
         return bound_torque(command, previous, self.cap, self.slew * dt)[0]
 
 
+#: [N m] an applied torque this close to the command counts as unlimited (rounding of a torque
+#: that travelled, e.g. the lockstep co-simulation against a controller fed the applied torque)
+INTEGRATOR_TOL = 1e-9
+
+
+class Integrator:
+    """The assistance's integral action ``xi = int (y_L - y_L_ref) dt``, the one implementation
+    (the in-process simulator's stepwise path, :class:`services.assistance.controller.SharedController`,
+    the assistance service's track-mode evaluator).
+
+    Discrete (forward Euler, the sample ``dt``)::
+
+        torque part     k_I xi[k]
+        xi[k+1]       = xi[k] + dt e[k]     only if the torque applied at k equals the command
+                                            (conditional integration: no windup while the cap, the
+                                            slew, an authority ramp or a condition's cap acts;
+                                            equal: within INTEGRATOR_TOL)
+        |k_I xi[k+1]| <= cap                (clamp: the integral part alone never exceeds the cap)
+
+    A non-finite error, command or applied torque holds ``xi``; :meth:`reset` sets it to 0
+    (every START_TRIAL, a vehicle restart or stale state, a fresh run).
+
+    Parameters
+    ----------
+    k_I : float
+        Integral gain [N m / (m s)] (finite).
+    dt : float
+        Sample time [s] (> 0).
+    cap : float
+        Torque cap [N m] (> 0, may be inf): bound of ``|k_I xi|``.
+    """
+
+    __slots__ = ("k_I", "dt", "cap", "xi", "held", "clamped")
+
+    def __init__(self, k_I: float, dt: float, cap: float) -> None:
+        if not math.isfinite(k_I):
+            raise ValueError(f"k_I must be finite, got {k_I!r}")
+        if not (dt > 0 and math.isfinite(dt)):
+            raise ValueError(f"dt must be > 0, got {dt!r}")
+        if not cap > 0:
+            raise ValueError(f"cap must be > 0, got {cap!r}")
+        self.k_I, self.dt, self.cap = float(k_I), float(dt), float(cap)
+        self.xi = 0.0
+        self.held = 0      # samples not integrated (limited, ramping or non-finite), counted
+        self.clamped = 0   # samples where the clamp acted, counted
+
+    def reset(self) -> None:
+        """``xi = 0`` (bumpless start: the integral part is exactly 0 N m)."""
+        self.xi = 0.0
+
+    @property
+    def torque(self) -> float:
+        """``k_I xi`` [N m], the integral part of the next command."""
+        return self.k_I * self.xi
+
+    def advance(self, error: float, command: float, applied: float) -> bool:
+        """Integrate the error [m] of the sample whose unlimited ``command`` [N m] was answered by
+        ``applied`` [N m] (the torque actually sent); returns True when it integrated."""
+        if not (math.isfinite(error) and math.isfinite(command) and math.isfinite(applied)) \
+                or abs(applied - command) > INTEGRATOR_TOL:
+            self.held += 1
+            return False
+        xi = self.xi + self.dt * error
+        if self.k_I != 0.0 and abs(self.k_I * xi) > self.cap:
+            xi = math.copysign(self.cap / abs(self.k_I), xi)
+            self.clamped += 1
+        self.xi = xi
+        return True
+
+
 # ---------------------------------------------------------------- fast affine maps
 # numpy costs about a microsecond per call on 6-vectors (array creation, dispatch), more than the
 # arithmetic itself; the step matrices of the vehicle (6x6) and the driver (7x7 at 100 Hz, 43x43

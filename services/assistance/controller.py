@@ -25,10 +25,12 @@ import math
 import numpy as np
 
 from ..errors import InputError
-from ..lti import bound_torque
-from ..laws import AffineLaw, LawContext
+from ..lti import Integrator, bound_torque
+from ..laws import AffineLaw, IntegralPart, LawContext
 from ..vehicle.model import STATES
 from .generator import LinearGenerator
+
+Y_L = STATES.index("lateral_offset")
 
 
 class SharedController:
@@ -36,7 +38,11 @@ class SharedController:
 
     Parameters
     ----------
-    K : (6,) feedback gain on ``x_vr - x_ref`` [N m per SI unit of each state].
+    K : (6,) feedback gain on ``x_vr - x_ref`` [N m per SI unit of each state], or (7,): the same
+        and the integral gain ``k_I`` [N m / (m s)] on ``xi = int (y_L - y_L_ref) dt`` (a designed
+        integral action, :func:`.design_model.design_plant` with ``weights.c_int > 0``), run by
+        :class:`services.lti.Integrator` (conditional integration, clamp ``|k_I xi| <= cap``,
+        reset by :meth:`reset` and :meth:`reset_integrator`).
     generator : the trajectory generator (``rho -> [Gamma_ref, x_ref]``).
     alpha_ant : share of ``Gamma_ref`` applied as feedforward, in [0, 1].
     preview : [s] the feedforward generator reads the curvature this far ahead.
@@ -51,13 +57,16 @@ class SharedController:
                  ref_preview: float | None = None, feedforward: bool = True, feedback: bool = True, cap: float = 10.0, slew: float = 100.0,
                  name: str = "shared") -> None:
         K = np.asarray(K, dtype=float).ravel()
-        if K.size != 6 or not np.all(np.isfinite(K)):
-            raise InputError(f"K must be 6 finite numbers, got {K.tolist()!r}")
+        if K.size not in (6, 7) or not np.all(np.isfinite(K)):
+            raise InputError(f"K must be 6 (or 7, with the integral gain) finite numbers, got {K.tolist()!r}")
+        k_I = float(K[6]) if K.size == 7 else 0.0
+        K = K[:6]
         if not (0.0 <= alpha_ant <= 1.0):
             raise InputError(f"alpha_ant must be in [0, 1], got {alpha_ant!r}")
         if not (cap > 0 and slew > 0):
             raise InputError(f"cap and slew must be > 0, got {cap!r}, {slew!r}")
         self.K = K if feedback else np.zeros(6)
+        self.k_I = k_I if feedback else 0.0
         self.generator = generator
         self.alpha_ant = float(alpha_ant) if feedforward else 0.0
         self.preview = float(preview)
@@ -70,6 +79,12 @@ class SharedController:
         self._prev = 0.0
         self._ff = 0.0
         self._ref = None
+        self._integ = None
+        self._pending = None   # (error, unlimited command) of the last step, integrated at the next
+
+    @property
+    def has_integral(self) -> bool:
+        return self.k_I != 0.0
 
     # -- in-process ----------------------------------------------------------------------------
     def generator_curvature(self, ctx: LawContext, preview: float | None = None) -> np.ndarray:
@@ -88,7 +103,8 @@ class SharedController:
         parts = {"feedforward_torque": ff, "gamma_ref": g_ref}
         for i, nm in enumerate(STATES):
             parts[f"ref_{nm}"] = x_ref[:, i]
-        return AffineLaw(K=self.K.copy(), g=g, parts=parts)
+        integral = IntegralPart(k_I=self.k_I, ref=x_ref[:, Y_L].copy(), state=Y_L) if self.has_integral else None
+        return AffineLaw(K=self.K.copy(), g=g, parts=parts, integral=integral)
 
     # -- stepwise ------------------------------------------------------------------------------
     def reset(self, dt: float) -> None:
@@ -101,13 +117,36 @@ class SharedController:
         self._prev = 0.0
         self._ff = 0.0
         self._ref = None
+        self._integ = Integrator(self.k_I, self._dt, self.cap) if self.has_integral else None
+        self._pending = None
+
+    def reset_integrator(self) -> None:
+        """``xi = 0`` and forget the last step's error (a trial start, a vehicle restart or a stale
+        state): the integral part of the next command is exactly 0 N m."""
+        if self._integ is not None:
+            self._integ.reset()
+        self._pending = None
+
+    @property
+    def integral_torque(self) -> float:
+        """``k_I xi`` [N m] the next step adds (0 without integral action)."""
+        return self._integ.torque if self._integ is not None else 0.0
+
+    @property
+    def integrator(self):
+        """The :class:`services.lti.Integrator` (None without integral action or before reset)."""
+        return self._integ
 
     def step(self, x_vr, rho_preview: float, rho_ref: float | None = None) -> float:
         """One sample: ``x_vr`` (6,) measured state [SI], ``rho_preview`` the curvature [1/m]
         ``preview`` s ahead (at the vehicle if the design has no preview) and, when
         ``ref_preview`` differs from ``preview``, ``rho_ref`` the curvature ``ref_preview`` s
         ahead. Returns the bounded torque [N m]. Call :meth:`reset` first. Non-finite
-        inputs command zero (then bounded by the slew limit)."""
+        inputs command zero (then bounded by the slew limit).
+
+        With integral action, the error ``y_L - y_L_ref`` of the previous step is integrated first,
+        only if the torque applied then (:meth:`set_last_torque`, else this controller's own bounded
+        torque) equals that step's unlimited command; a non-finite state is never integrated."""
         if self._stepper is None:
             raise InputError("SharedController.step called before reset(dt)")
         x = np.asarray(x_vr, dtype=float).ravel()
@@ -120,7 +159,15 @@ class SharedController:
                 raise InputError("SharedController.step: rho_ref is required when ref_preview != preview")
             rr = float(rho_ref) if math.isfinite(rho_ref) else 0.0
             _, x_ref = self._stepper_ref.step(rr)
-        cmd = self.alpha_ant * g_ref + float(self.K @ (x - x_ref)) if np.all(np.isfinite(x)) else 0.0
+        finite = bool(np.all(np.isfinite(x)))
+        integ = self._integ
+        if integ is not None and self._pending is not None:
+            integ.advance(self._pending[0], self._pending[1], self._prev)
+        cmd = self.alpha_ant * g_ref + float(self.K @ (x - x_ref)) if finite else 0.0
+        if integ is not None:
+            if finite:
+                cmd += integ.torque
+            self._pending = (float(x[Y_L] - x_ref[Y_L]), cmd) if finite else None
         self._prev = bound_torque(cmd if math.isfinite(cmd) else 0.0, self._prev, self.cap, self.slew * self._dt)[0]
         self._ff = self.alpha_ant * g_ref
         self._ref = (g_ref, x_ref)
@@ -159,6 +206,10 @@ class SharedController:
         self._stepper.blend_from(old._stepper, blend_time)
         if self._stepper_ref is not None:
             self._stepper_ref.blend_from(old._stepper_ref or old._stepper, blend_time)
+        if self._integ is not None:   # keep the integral torque k_I xi (bumpless), within the clamp
+            t = old.integral_torque
+            self._integ.xi = min(max(t, -self.cap), self.cap) / self.k_I
+            self._pending = None
 
     def set_last_torque(self, torque: float) -> None:
         """Set the torque [N m] the slew limit of the next :meth:`step` starts from (bounded by the cap)."""

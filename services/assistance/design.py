@@ -194,7 +194,7 @@ def save_gains(design: Design, path: str | Path) -> None:
 
 @dataclass(frozen=True)
 class GainsFile:
-    """A loaded gains file: ``K`` (6,) and the spec that rebuilds its generator."""
+    """A loaded gains file: ``K`` (6,), or (7,) with integral action, and the spec that rebuilds its generator."""
 
     K: np.ndarray
     spec: DesignSpec
@@ -206,9 +206,12 @@ def load_gains(path: str | Path) -> GainsFile:
     p = Path(path)
     data = load_versioned(p, GAINS_KIND, GAINS_VERSION, "gains file")
     K = np.asarray(data.get("K"), dtype=float).ravel() if data.get("K") is not None else np.zeros(0)
-    if K.size != 6 or not np.all(np.isfinite(K)):
-        raise InputError(f"gains file {p}: K must be 6 finite numbers, got {data.get('K')!r}")
     spec = DesignSpec.from_mapping(data.get("spec", {}), f"gains file {p}")
+    n = 7 if spec.weights.c_int > 0 else 6
+    if K.size != n or not np.all(np.isfinite(K)):
+        raise InputError(f"gains file {p}: K must be {n} finite numbers"
+                         + (" (the integral gain last: weights.c_int > 0)" if n == 7 else "")
+                         + f", got {data.get('K')!r}")
     return GainsFile(K=K, spec=spec, data=data)
 
 

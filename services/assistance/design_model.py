@@ -68,6 +68,11 @@ class Weights:
         Intensity of the wind channel [N per unit of w]; the curvature channel has 1 [1/m].
     rho_filter_hz : float, >= 0
         Corner of a first-order low-pass shaping the curvature channel [Hz]; 0 = white curvature.
+    c_int : float, >= 0
+        Weight on the integrator state ``xi = int (y_L - y_L_ref) dt`` [1/(m s)]. ``c_int > 0``
+        augments the plant with ``xi`` (measured by the controller, so ``K`` has a 7th entry,
+        the integral gain ``k_I``) and adds ``c_int xi`` as a 7th row of ``z``; 0 = no integral
+        action (the paper's 1x6 gain).
     """
 
     c1: float = 200.0
@@ -78,6 +83,7 @@ class Weights:
     c_da: float = -10.0
     wind_scale: float = 1.0
     rho_filter_hz: float = 0.0
+    c_int: float = 0.0
 
     _SIGNED = ("c_da",)
 
@@ -135,8 +141,9 @@ class DesignPlant:
     """Generalised plant for static output feedback ``u = K y``.
 
     ``x' = A x + B1 w + B2 u``, ``z = C1 x + D12 u``, ``y = C2 x`` (no feedthrough from ``w``).
-    ``A_io, B_io, C_io`` is the loop seen from the assistance torque input (DVR only):
-    ``S_input = 1 + K C_io (sI - A_io - B_io K C_io)^-1 B_io``.
+    ``A_io, B_io, C_io`` is the loop seen from the assistance torque input (DVR only, and the
+    integrator with integral action): ``S_input = 1 + K C_io (sI - A_io - B_io K C_io)^-1 B_io``.
+    With integral action (``n_int = 1``) the last state is ``xi``, ``y`` and ``z`` have 7 rows.
     """
 
     A: np.ndarray
@@ -159,10 +166,28 @@ class DesignPlant:
     driver: DriverParams
     vehicle: VehicleParams
     ref_preview: float = 0.0
+    n_int: int = 0
 
     @property
     def n(self) -> int:
         return self.A.shape[0]
+
+    @property
+    def ny(self) -> int:
+        """Measurements (the entries of K): 6, or 7 with the integrator."""
+        return self.C2.shape[0]
+
+    @property
+    def nz(self) -> int:
+        """Performance outputs: 6, or 7 with the integrator's weight."""
+        return self.C1.shape[0]
+
+    def base(self) -> tuple[np.ndarray, ...]:
+        """``(A, B1, B2, C1, D12, C2)`` without the integrator (the plant itself without integral action)."""
+        if not self.n_int:
+            return self.A, self.B1, self.B2, self.C1, self.D12, self.C2
+        k = self.n - self.n_int
+        return (self.A[:k, :k], self.B1[:k], self.B2[:k], self.C1[:-1, :k], self.D12[:-1], self.C2[:-1, :k])
 
     def closed_loop(self, K: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(A_cl, B_cl, C_cl)`` of ``T_zw`` under ``u = K y``."""
@@ -170,13 +195,13 @@ class DesignPlant:
         return self.A + self.B2 @ K @ self.C2, self.B1, self.C1 + self.D12 @ K @ self.C2
 
     def ss(self) -> control.StateSpace:
-        """The plant as a python-control system, inputs ``[rho, F_w, u]``, outputs ``[z (6), y (6)]``."""
+        """The plant as a python-control system, inputs ``[rho, F_w, u]``, outputs ``[z (nz), y (ny)]``."""
         B = np.hstack([self.B1, self.B2])
         C = np.vstack([self.C1, self.C2])
-        D = np.zeros((12, 3))
-        D[:6, 2:] = self.D12
+        D = np.zeros((self.nz + self.ny, 3))
+        D[:self.nz, 2:] = self.D12
         return control.ss(self.A, B, C, D, inputs=["rho", "F_w", "u"],
-                          outputs=[f"z{i+1}" for i in range(6)] + [f"y{i+1}" for i in range(6)],
+                          outputs=[f"z{i+1}" for i in range(self.nz)] + [f"y{i+1}" for i in range(self.ny)],
                           name="design_plant")
 
 
@@ -347,17 +372,75 @@ def design_plant(
     if np.max(ev.real) >= 0:
         raise InputError(f"design model unstable without feedback (spectral abscissa {np.max(ev.real):.4g}); "
                          "check the driver parameters and the generator")
+    n_int = 0
+    if weights.c_int > 0:
+        dc = float(integral_dc_gain(Ad, b_a))
+        if abs(dc) < 1e-6:
+            raise InputError(
+                f"weights.c_int = {weights.c_int:g}: integral action on y_L cannot be designed with this driver: "
+                f"its steady y_L per N m of assistance torque is {dc:.2g} m (the driver's own integral action, "
+                f"K_i = {dp.K_i:g}, removes any steady offset), so the integrator's pole at 0 is uncontrollable; "
+                "use c_int = 0")
+        A, B1, B2, C1, D12, C2, A_io, B_io, C_io = augment_integrator(A, B1, B2, C1, D12, C2, A_io, B_io, C_io,
+                                                                      weights.c_int)
+        states.append("int.xi")
+        n_int = 1
     return DesignPlant(A=A, B1=B1, B2=B2, C1=C1, D12=D12, C2=C2, A_io=A_io, B_io=B_io, C_io=C_io,
                        n_dvr=nd, states=tuple(states), speed=v, alpha_ant=float(alpha_ant),
                        alpha_comp=float(alpha_comp), weights=weights, generator=gen,
-                       preview=float(preview), driver=dp, vehicle=vp, ref_preview=float(t_ref))
+                       preview=float(preview), driver=dp, vehicle=vp, ref_preview=float(t_ref), n_int=n_int)
+
+
+#: index of ``y_L - y_L_ref`` in the measurements ``y = x_vr - x_ref``
+Y_L_ROW = 3
+
+
+def integral_dc_gain(A_dvr: np.ndarray, b_a: np.ndarray) -> float:
+    """Steady ``y_L`` [m] per N m of constant assistance torque of the driver-alone loop
+    ``(A_dvr, b_a)`` (``-e_yL A^-1 b``): the gain the integrator of the integral action acts
+    through at DC (0 with a driver that has integral action itself: the pole at 0 is then
+    uncontrollable). Nominal driver at 18 m/s: 0.40 m per N m (REFERENCE section 4)."""
+    return float(-np.linalg.solve(A_dvr, b_a)[Y_L_ROW])
+
+
+def augment_integrator(A, B1, B2, C1, D12, C2, A_io, B_io, C_io, c_int: float):
+    """Append the integrator ``xi' = y_L - y_L_ref`` (the measurement row :data:`Y_L_ROW` of ``C2``)
+    to a plant and its input loop: ``xi`` becomes a 7th measurement and ``c_int xi`` a 7th
+    performance output. Shapes: ``A`` (n, n) -> (n+1, n+1), ``C2`` (6, n) -> (7, n+1), ``C1``
+    (6, n) -> (7, n+1); ``A_io`` (m, m) -> (m+1, m+1), ``C_io`` (6, m) -> (7, m+1).
+
+    Returns
+    -------
+    The nine augmented matrices, in the order given.
+    """
+    n = A.shape[0]
+    A2 = np.zeros((n + 1, n + 1))
+    A2[:n, :n] = A
+    A2[n, :n] = C2[Y_L_ROW]
+    B1a = np.vstack([B1, np.zeros((1, B1.shape[1]))])
+    B2a = np.vstack([B2, np.zeros((1, B2.shape[1]))])
+    e = np.zeros(n + 1)
+    e[n] = 1.0
+    C1a = np.vstack([np.hstack([C1, np.zeros((C1.shape[0], 1))]), c_int * e])
+    D12a = np.vstack([D12, np.zeros((1, D12.shape[1]))])
+    C2a = np.vstack([np.hstack([C2, np.zeros((C2.shape[0], 1))]), e])
+    m = A_io.shape[0]
+    Aio = np.zeros((m + 1, m + 1))
+    Aio[:m, :m] = A_io
+    Aio[m, :m] = C_io[Y_L_ROW]
+    Bio = np.vstack([B_io, np.zeros((1, B_io.shape[1]))])
+    f = np.zeros(m + 1)
+    f[m] = 1.0
+    Cio = np.vstack([np.hstack([C_io, np.zeros((C_io.shape[0], 1))]), f])
+    return A2, B1a, B2a, C1a, D12a, C2a, Aio, Bio, Cio
 
 
 def s_input_ss(plant: DesignPlant, K: np.ndarray) -> control.StateSpace:
     """Input sensitivity ``S_input`` at the assistance torque for ``u = K y`` (SISO)."""
-    K = np.asarray(K, dtype=float).reshape(1, 6)
+    K = np.asarray(K, dtype=float).reshape(1, plant.ny)
     A = plant.A_io + plant.B_io @ K @ plant.C_io
     return control.ss(A, plant.B_io, K @ plant.C_io, np.ones((1, 1)), name="S_input")
 
 
-__all__ = ["Weights", "WeightsError", "PAPER_WEIGHTS", "DesignPlant", "design_plant", "s_input_ss", "Z_NAMES"]
+__all__ = ["Weights", "WeightsError", "PAPER_WEIGHTS", "DesignPlant", "design_plant", "s_input_ss", "Z_NAMES",
+           "augment_integrator", "integral_dc_gain", "Y_L_ROW"]

@@ -111,7 +111,7 @@ def build_schedule(spec: DesignSpec = DesignSpec(), speeds=DEFAULT_SPEEDS, level
     if np.any(lv < 0) or np.any(lv > 1):
         raise InputError(f"schedule: levels must be in [0, 1], got {lv.tolist()}")
     t0 = time.perf_counter()
-    K = np.zeros((sp.size, lv.size, 6))
+    K = np.zeros((sp.size, lv.size, 7 if spec.weights.c_int > 0 else 6))
     H = np.zeros((sp.size, lv.size))
     M = np.zeros((sp.size, lv.size))
     n_st = spec.starts if starts is None else starts
@@ -141,9 +141,10 @@ def load_schedule(path: str | Path) -> Schedule:
         M = np.asarray(d.get("input_modulus_margin", np.zeros(K.shape[:2])), float)
     except (KeyError, TypeError, ValueError) as exc:
         raise InputError(f"schedule file {p}: bad field ({exc})") from None
-    if K.shape != (sp.size, lv.size, 6) or not np.all(np.isfinite(K)):
-        raise InputError(f"schedule file {p}: K must have shape ({sp.size}, {lv.size}, 6), got {K.shape}")
     spec = DesignSpec.from_mapping(d.get("spec", {}), f"schedule file {p}")
+    ny = 7 if spec.weights.c_int > 0 else 6
+    if K.shape != (sp.size, lv.size, ny) or not np.all(np.isfinite(K)):
+        raise InputError(f"schedule file {p}: K must have shape ({sp.size}, {lv.size}, {ny}), got {K.shape}")
     dp = DriverParams.from_mapping(d["driver"]) if "driver" in d else NOMINAL
     return Schedule(speeds=sp, levels=lv, K=K, h2_norm=H, margin=M, spec=spec, driver=dp,
                     wall_s=float(d.get("wall_s", 0.0)))
@@ -175,7 +176,7 @@ class TunedSchedule:
     """
 
     speeds: np.ndarray         # (n,) [m/s], increasing
-    K: np.ndarray              # (n, 6)
+    K: np.ndarray              # (n, 6), or (n, 7) with integral action (k_I last; 0 at a node without)
     specs: tuple               # n DesignSpec
     driver: DriverParams = NOMINAL
     source: dict = dataclasses.field(default_factory=dict)
@@ -193,9 +194,13 @@ class TunedSchedule:
         return i, i + 1, float((v - sp[i]) / (sp[i + 1] - sp[i]))
 
     def gains(self, speed: float) -> np.ndarray:
-        """``K`` (6,) interpolated linearly at ``speed`` [m/s]."""
+        """``K`` (6,) or (7,) interpolated linearly at ``speed`` [m/s] (with integral action, the
+        integral gain last; the plant of :meth:`check` then carries the integrator)."""
         i, j, t = self._weights(speed)
-        return (1 - t) * self.K[i] + t * self.K[j]
+        K = (1 - t) * self.K[i] + t * self.K[j]
+        if K.size == 7 and K[6] == 0.0:
+            K = K[:6]      # no integral action at this speed
+        return K
 
     def spec_at(self, speed: float) -> DesignSpec:
         """The run-time spec at ``speed``: the nearer node's spec with speed, level and previews interpolated."""
@@ -203,6 +208,10 @@ class TunedSchedule:
         a, b = self.specs[i], self.specs[j]
         base = a if t <= 0.5 else b
         lin = lambda x, y: (1 - t) * float(x) + t * float(y)  # noqa: E731
+        if self.K.shape[1] == 7 and self.gains(speed).size == 7 and base.weights.c_int <= 0:
+            # the plant that verifies an interpolated integral gain carries the integrator
+            other = b if base is a else a
+            base = base.replace(weights=dataclasses.replace(base.weights, c_int=other.weights.c_int))
         rp_a = a.preview if a.ref_preview is None else a.ref_preview
         rp_b = b.preview if b.ref_preview is None else b.ref_preview
         return base.replace(speed=float(speed), alpha_ant=lin(a.alpha_ant, b.alpha_ant),
@@ -247,9 +256,13 @@ def load_tuned_schedule(path: str | Path) -> TunedSchedule:
         K = np.asarray([n["K"] for n in nodes], float)
     except (KeyError, TypeError, ValueError) as exc:
         raise InputError(f"tuned schedule file {p}: bad node ({exc})") from None
-    if K.shape != (sp.size, 6) or not np.all(np.isfinite(K)) or np.any(np.diff(sp) <= 0):
-        raise InputError(f"tuned schedule file {p}: nodes need increasing speeds and 6 finite gains each")
     specs = tuple(DesignSpec.from_mapping(n.get("spec", {}), f"tuned schedule file {p}") for n in nodes)
+    if K.ndim != 2 or K.shape[0] != sp.size or K.shape[1] not in (6, 7) or not np.all(np.isfinite(K)) \
+            or np.any(np.diff(sp) <= 0):
+        raise InputError(f"tuned schedule file {p}: nodes need increasing speeds and 6 finite gains each "
+                         "(7 with integral action, the integral gain last)")
+    if K.shape[1] == 6 and any(s.weights.c_int > 0 for s in specs):
+        raise InputError(f"tuned schedule file {p}: a node has weights.c_int > 0 (integral action) but 6 gains")
     dp = DriverParams.from_mapping(d["driver"]) if "driver" in d else NOMINAL
     return TunedSchedule(speeds=sp, K=K, specs=specs, driver=dp, source=d.get("source", {}))
 

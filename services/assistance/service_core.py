@@ -34,6 +34,8 @@ from .laws import law_of, make_law
 KEEP = 8
 #: [s] curvature history kept in live mode to warm-start a swapped-in generator
 HISTORY_S = 30.0
+#: [s] no vehicle state for longer than this resets the integral action (stale state)
+INTEGRATOR_GAP_S = 0.5
 
 
 def preview_curvature(curvature: float, distances, ahead, distance: float) -> tuple[float, bool]:
@@ -68,9 +70,11 @@ def law_context(prof, track, vehicle=None, driver=None, n: int | None = None) ->
 
 
 class Evaluator:
-    """``(K, g, ff)`` of a law over ``n`` steps, with a bumpless blend to a new one."""
+    """``(K, g, ff)`` of a law over ``n`` steps, with a bumpless blend to a new one, and the law's
+    integral action (``integral = (k_I, ref (n,), state index, dt, cap)`` or None), run by
+    :class:`services.lti.Integrator` exactly as the in-process simulator runs it."""
 
-    def __init__(self, K, g, ff, model_id: str = "builtin", version: int = 0) -> None:
+    def __init__(self, K, g, ff, model_id: str = "builtin", version: int = 0, integral=None) -> None:
         self.K, self.g, self.ff = K, g, ff
         self._fast = self._compile(K, g, ff)
         self.model_id, self.version = model_id, version
@@ -78,9 +82,34 @@ class Evaluator:
         self._old_fast = None
         self.blend_from = 0
         self.blend_steps = 1
+        self.integ = self.i_ref = None
+        self.i_state = 3
+        self._old_itorque = 0.0
+        self._pending = None
+        self._set_integral(integral)
+
+    def _set_integral(self, integral) -> None:
+        from ..lti import Integrator
+
+        if integral is None:
+            self.integ = self.i_ref = None
+            return
+        k_I, ref, state, dt, cap = integral
+        t = self.integ.torque if self.integ is not None else 0.0
+        self.integ = Integrator(float(k_I), float(dt), float(cap))
+        self.integ.xi = min(max(t, -self.integ.cap), self.integ.cap) / self.integ.k_I   # bumpless
+        self.i_ref, self.i_state = list(ref), int(state)
+
+    def reset_integrator(self) -> None:
+        """``xi = 0``: the integral part of the next command is exactly 0 N m."""
+        if self.integ is not None:
+            self.integ.reset()
+        self._old_itorque = 0.0
+        self._pending = None
 
     @staticmethod
-    def from_law(law, ctx):
+    def from_law(law, ctx, cap: float = math.inf):
+        """``(K, g, ff, integral)`` of ``law`` over ``ctx`` (``cap`` [N m] bounds ``|k_I xi|``)."""
         aff = law.affine(ctx)
         n = ctx.t.size
         K = np.asarray(aff.K, dtype=float).reshape(6)
@@ -88,7 +117,13 @@ class Evaluator:
         ff = np.asarray(aff.parts.get("feedforward_torque", np.zeros(n)), dtype=float).reshape(n)
         if not (np.all(np.isfinite(K)) and np.all(np.isfinite(g)) and np.all(np.isfinite(ff))):
             raise InputError(f"law {getattr(law, 'name', law)!r}: non-finite gains or feedforward")
-        return K, g, ff
+        integral = None
+        if aff.integral is not None:
+            ref = np.asarray(aff.integral.ref, dtype=float).reshape(n)
+            if not (math.isfinite(float(aff.integral.k_I)) and np.all(np.isfinite(ref))):
+                raise InputError(f"law {getattr(law, 'name', law)!r}: non-finite integral gain or reference")
+            integral = (float(aff.integral.k_I), ref, int(aff.integral.state), float(ctx.dt), float(cap))
+        return K, g, ff, integral
 
     @staticmethod
     def _compile(K, g, ff):
@@ -99,30 +134,44 @@ class Evaluator:
                      scalar=True, name="assist_gain")
         return dot, np.asarray(g, dtype=float).tolist(), np.asarray(ff, dtype=float).tolist()
 
-    def swap(self, K, g, ff, model_id: str, version: int, at: int, steps: int) -> None:
+    def swap(self, K, g, ff, model_id: str, version: int, at: int, steps: int, integral=None) -> None:
         self.old = (self.K, self.g, self.ff)
         self._old_fast = self._fast
         self._fast = self._compile(K, g, ff)
         self.K, self.g, self.ff = K, g, ff
         self.model_id, self.version = model_id, version
         self.blend_from, self.blend_steps = at, max(int(steps), 1)
+        # a law without integral action after one with it: the old integral torque, frozen, is blended out
+        self._old_itorque = self.integ.torque if (self.integ is not None and integral is None) else 0.0
+        self._set_integral(integral)
+        self._pending = None
 
-    def __call__(self, k: int, x) -> tuple[float, float]:
-        """Unlimited command and its feedforward part at step ``k`` (``x``: 6 floats)."""
+    def __call__(self, k: int, x, prev: float = 0.0) -> tuple[float, float]:
+        """Unlimited command and its feedforward part at step ``k`` (``x``: 6 floats; ``prev`` the
+        torque [N m] applied at the step before, which decides whether its error is integrated)."""
         dot, g, ffs = self._fast
         i = min(k, len(g) - 1)
+        integ = self.integ
+        if integ is not None and self._pending is not None:
+            integ.advance(self._pending[0], self._pending[1], prev)
         c = dot(x) + g[i]
         ff = ffs[i]
+        it = integ.torque if integ is not None else 0.0
         if self.old is not None:
             w = (k - self.blend_from) / self.blend_steps
             if w >= 1.0:
                 self.old = None
                 self._old_fast = None
+                self._old_itorque = 0.0
             else:
                 w = max(w, 0.0)
                 dot_o, go, ffo = self._old_fast
-                c = (1.0 - w) * (dot_o(x) + go[i]) + w * c
+                c = (1.0 - w) * (dot_o(x) + go[i] + self._old_itorque) + w * c
                 ff = (1.0 - w) * ffo[i] + w * ff
+        c += it
+        if integ is not None:
+            e = x[self.i_state] - self.i_ref[i]
+            self._pending = (e, c) if math.isfinite(e) else None
         return c, ff
 
 
@@ -145,6 +194,12 @@ class OnlineEvaluator:
         self.old = None
         self.blend_from = 0
         self.blend_steps = 1
+
+    def reset_integrator(self) -> None:
+        """The integral action of the controller (and of the one being blended out) back to 0."""
+        self.ctrl.reset_integrator()
+        if self.old is not None:
+            self.old.reset_integrator()
 
     def snapshot(self) -> list:
         with self.lock:
@@ -276,8 +331,8 @@ class AssistCore:
                 raise InputError(f"profile run.assist_source = {source!r}: law {law.name!r} has no stepwise path "
                                  f"(not a SharedController) and needs the run's track, which is not known: {why}")
             self.track, self.n = track, prof.steps(track)
-            self.ev = Evaluator(*Evaluator.from_law(law, law_context(prof, track, n=self.n)),
-                                model_id=f"law:{law.name}")
+            K, g, ff, integral = Evaluator.from_law(law, law_context(prof, track, n=self.n), prof.torque_cap)
+            self.ev = Evaluator(K, g, ff, model_id=f"law:{law.name}", integral=integral)
             if source == "live":
                 self.log.warning("assist source 'live' requested, but law %r has no stepwise path: falling back to "
                                  "the law precomputed on track %r by step index (it does not follow road/preview)",
@@ -303,6 +358,14 @@ class AssistCore:
         self.pending: list = []            # a swapped-in model waiting for the next step
         self.previews: dict[int, object] = {}   # step (round(sim_time / dt)) -> RoadPreview (live)
         self.latest_pv = None
+        #: a gap of more states than this resets the integral action (a stale vehicle state)
+        self.gap_steps = max(int(round(INTEGRATOR_GAP_S / self.dt)), 1)
+
+    def _reset_integrator(self, why: str) -> None:
+        """The law's integral action back to 0 (lock held); counted as ``integrator_resets``."""
+        self.ev.reset_integrator()
+        self.count("integrator_resets")
+        self.log.debug("integral action reset: %s", why)
 
     # --- laws -----------------------------------------------------------------------------
     def _base_options(self, vehicle=None, driver=None) -> dict:
@@ -332,7 +395,7 @@ class AssistCore:
                                  f"(not a SharedController), cannot run live")
             return (new_law, self.ev.warm(new_law, self.ev.snapshot()), mid, ver)
         ctx = law_context(self.prof, self.track, vehicle=vehicle, driver=driver, n=self.n)
-        return (*Evaluator.from_law(new_law, ctx), mid, ver)
+        return (*Evaluator.from_law(new_law, ctx, self.prof.torque_cap), mid, ver)
 
     def _swap(self, item, k: int) -> None:
         steps = round(self.prof.swap_time / self.dt)
@@ -340,8 +403,8 @@ class AssistCore:
             ctrl, fed_to, mid, ver = item
             self.ev.swap(ctrl, fed_to, mid, ver, steps=steps)
         else:
-            K, g, ff, mid, ver = item
-            self.ev.swap(K, g, ff, mid, ver, at=k, steps=steps)
+            K, g, ff, integral, mid, ver = item
+            self.ev.swap(K, g, ff, mid, ver, at=k, steps=steps, integral=integral)
 
     # --- the bus inputs ---------------------------------------------------------------------
     def on_preview(self, msg) -> None:
@@ -391,7 +454,10 @@ class AssistCore:
                 return self.sent[k]
             if k < st["last_step"]:
                 self.count("stale_states")
+                self._reset_integrator("stale vehicle state (step %d after %d)" % (k, st["last_step"]))
                 return None
+            if st["last_step"] >= 0 and k - st["last_step"] > self.gap_steps:
+                self._reset_integrator("no vehicle state for %d steps" % (k - st["last_step"]))
             if self.pending:
                 item = self.pending.pop()
                 self.pending.clear()
@@ -422,7 +488,7 @@ class AssistCore:
                 else:
                     c, ff = self.ev(x, rr[0], rr[1], st["prev"])
             else:
-                c, ff = self.ev(k, x)
+                c, ff = self.ev(k, x, st["prev"])
             if not math.isfinite(c):
                 self.count("non_finite_command")
                 c = 0.0
@@ -491,6 +557,7 @@ class AssistCore:
                 self.log.warning("condition %s asks torque_cap %g N m above run.torque_cap %g: kept at %g",
                                  label, settings.torque_cap, prof.torque_cap, prof.torque_cap)
             cond["cap_target"] = cap
+            self._reset_integrator(f"START_TRIAL {label}")
             rebuild = settings.assistance and settings.law_key() != cond["key"]
             if not rebuild:
                 self.gate.target = settings.scale
@@ -505,6 +572,7 @@ class AssistCore:
             self.pending_cond.clear()
             self.gate.target = 0.0
             self.cond["in_trial"] = False
+            self._reset_integrator(f"trial ended ({why})")
         self.log.info("trial ended (%s): authority -> 0 between trials", why)
 
     # --- identified models (ident/model) ----------------------------------------------------

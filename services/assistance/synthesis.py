@@ -4,7 +4,12 @@
     subject to A_cl(K) stable (spectral abscissa <= -``abscissa_margin``)
                ||S_input(K)||_inf <= 1 / Mm_min
 
-over the 1x6 gain ``K`` of ``u = K (x_vr - x_ref)``.
+over the 1x6 gain ``K`` of ``u = K (x_vr - x_ref)``, or with integral action (the plant
+augmented with ``xi = int (y_L - y_L_ref) dt``, ``weights.c_int > 0``) the 1x7 gain of
+``u = K [x_vr - x_ref; xi]``, its last entry the integral gain ``k_I`` [N m / (m s)]: stability,
+the margin and the damping floor are then those of the augmented loop (the integrator's pole
+included). ``K = 0`` leaves that pole at 0, so every start with integral action goes through
+the stabilising phase.
 
 * H2 value and exact gradient from two Lyapunov equations::
 
@@ -50,7 +55,7 @@ class InfeasibleMarginError(InputError):
         The error text (states the best margin found).
     best_margin : float
         Best input modulus margin reached by a verified gain (dimensionless).
-    best_K : ndarray, shape (6,), or None
+    best_K : ndarray, shape (ny,), or None
         The gain reaching it [N m per unit], None if no start gave a stable loop.
     """
 
@@ -69,7 +74,7 @@ def h2_cost(plant: DesignPlant, K: np.ndarray, grad: bool = True) -> tuple[float
     ----------
     plant : DesignPlant
         The partitioned design plant (DVR model, H2 weights, measurements ``x_vr``).
-    K : array_like, shape (6,) or (1, 6)
+    K : array_like, shape (ny,) or (1, ny), ny = plant.ny (6, or 7 with integral action)
         Static gain of ``u = K y`` [N m per unit of each measurement: rad, rad/s, rad, m, rad,
         rad/s].
     grad : bool, default True
@@ -79,7 +84,7 @@ def h2_cost(plant: DesignPlant, K: np.ndarray, grad: bool = True) -> tuple[float
     -------
     J : float
         The cost (``inf`` if the closed loop is unstable).
-    dJ : ndarray, shape (6,), or None
+    dJ : ndarray, shape (ny,), or None
         ``dJ/dK``; None without ``grad`` or when unstable.
     """
     K = np.asarray(K, dtype=float).reshape(1, -1)
@@ -166,7 +171,7 @@ def sinput_norm(plant: DesignPlant, K: np.ndarray, grad: bool = True) -> tuple[f
     ----------
     plant : DesignPlant
         The partitioned design plant (DVR model, H2 weights, measurements ``x_vr``).
-    K : array_like, shape (6,) or (1, 6)
+    K : array_like, shape (ny,) or (1, ny), ny = plant.ny (6, or 7 with integral action)
         Static gain of ``u = K y`` [N m per unit of each measurement: rad, rad/s, rad, m, rad,
         rad/s].
     grad : bool, default True
@@ -176,12 +181,12 @@ def sinput_norm(plant: DesignPlant, K: np.ndarray, grad: bool = True) -> tuple[f
     -------
     norm : float
         ``||S_input||_inf`` (dimensionless; ``inf`` if unstable).
-    grad : ndarray, shape (6,), or None
+    grad : ndarray, shape (ny,), or None
         Gradient at the peak frequency; None without ``grad`` or when unstable.
     w0 : float
         Peak frequency [rad/s] (NaN when unstable).
     """
-    K = np.asarray(K, dtype=float).reshape(1, 6)
+    K = np.asarray(K, dtype=float).reshape(1, plant.ny)
     A = plant.A_io + plant.B_io @ K @ plant.C_io
     if np.max(np.linalg.eigvals(A).real) >= 0:
         return math.inf, None, math.nan
@@ -206,7 +211,7 @@ def spectral_abscissa(plant: DesignPlant, K: np.ndarray) -> tuple[float, np.ndar
     ----------
     plant : DesignPlant
         The partitioned design plant (DVR model, H2 weights, measurements ``x_vr``).
-    K : array_like, shape (6,) or (1, 6)
+    K : array_like, shape (ny,) or (1, ny), ny = plant.ny (6, or 7 with integral action)
         Static gain of ``u = K y`` [N m per unit of each measurement: rad, rad/s, rad, m, rad,
         rad/s].
 
@@ -214,10 +219,10 @@ def spectral_abscissa(plant: DesignPlant, K: np.ndarray) -> tuple[float, np.ndar
     -------
     alpha : float
         Spectral abscissa [1/s].
-    grad : ndarray, shape (6,)
+    grad : ndarray, shape (ny,)
         ``d alpha / dK``.
     """
-    K = np.asarray(K, dtype=float).reshape(1, 6)
+    K = np.asarray(K, dtype=float).reshape(1, plant.ny)
     A = plant.A_io + plant.B_io @ K @ plant.C_io
     w, vl, vr = scipy.linalg.eig(A, left=True, right=True)
     i = int(np.argmax(w.real))
@@ -235,7 +240,7 @@ def damping_margin(plant: DesignPlant, K: np.ndarray, zeta: float) -> tuple[floa
     ----------
     plant : DesignPlant
         The partitioned design plant (DVR model, H2 weights, measurements ``x_vr``).
-    K : array_like, shape (6,) or (1, 6)
+    K : array_like, shape (ny,) or (1, ny), ny = plant.ny (6, or 7 with integral action)
         Static gain of ``u = K y`` [N m per unit of each measurement: rad, rad/s, rad, m, rad,
         rad/s].
     zeta : float
@@ -245,10 +250,10 @@ def damping_margin(plant: DesignPlant, K: np.ndarray, zeta: float) -> tuple[floa
     -------
     margin : float
         [1/s]; >= 0 means every pole has a damping ratio >= ``zeta``.
-    grad : ndarray, shape (6,)
+    grad : ndarray, shape (ny,)
         Gradient at the minimising pole.
     """
-    K = np.asarray(K, dtype=float).reshape(1, 6)
+    K = np.asarray(K, dtype=float).reshape(1, plant.ny)
     A = plant.A_io + plant.B_io @ K @ plant.C_io
     w, vl, vr = scipy.linalg.eig(A, left=True, right=True)
     val = -w.real - zeta * np.abs(w)
@@ -267,7 +272,7 @@ def min_damping(plant: DesignPlant, K: np.ndarray) -> float:
     ----------
     plant : DesignPlant
         The partitioned design plant (DVR model, H2 weights, measurements ``x_vr``).
-    K : array_like, shape (6,) or (1, 6)
+    K : array_like, shape (ny,) or (1, ny), ny = plant.ny (6, or 7 with integral action)
         Static gain of ``u = K y`` [N m per unit of each measurement: rad, rad/s, rad, m, rad,
         rad/s].
 
@@ -276,7 +281,7 @@ def min_damping(plant: DesignPlant, K: np.ndarray) -> float:
     float
         Damping ratio (dimensionless), 1 if all poles are real.
     """
-    K = np.asarray(K, dtype=float).reshape(1, 6)
+    K = np.asarray(K, dtype=float).reshape(1, plant.ny)
     w = np.linalg.eigvals(plant.A_io + plant.B_io @ K @ plant.C_io)
     w = w[np.abs(w.imag) > 1e-9]
     return float(np.min(-w.real / np.abs(w))) if w.size else 1.0
@@ -289,7 +294,7 @@ def closed_loop_poles(plant: DesignPlant, K: np.ndarray) -> np.ndarray:
     ----------
     plant : DesignPlant
         The partitioned design plant (DVR model, H2 weights, measurements ``x_vr``).
-    K : array_like, shape (6,) or (1, 6)
+    K : array_like, shape (ny,) or (1, ny), ny = plant.ny (6, or 7 with integral action)
         Static gain of ``u = K y`` [N m per unit of each measurement: rad, rad/s, rad, m, rad,
         rad/s].
 
@@ -343,7 +348,7 @@ def verify(plant: DesignPlant, K: np.ndarray) -> Verification:
     ----------
     plant : DesignPlant
         The partitioned design plant (DVR model, H2 weights, measurements ``x_vr``).
-    K : array_like, shape (6,) or (1, 6)
+    K : array_like, shape (ny,) or (1, ny), ny = plant.ny (6, or 7 with integral action)
         Static gain of ``u = K y`` [N m per unit of each measurement: rad, rad/s, rad, m, rad,
         rad/s].
 
@@ -351,8 +356,8 @@ def verify(plant: DesignPlant, K: np.ndarray) -> Verification:
     -------
     Verification
     """
-    K = np.asarray(K, dtype=float).reshape(1, 6)
-    cl = _close(plant.ss(), K)
+    K = np.asarray(K, dtype=float).reshape(1, plant.ny)
+    cl = _close(plant.ss(), K, plant.nz)
     ev = np.linalg.eigvals(cl.A)
     stable = bool(np.max(ev.real) < 0)
     if not stable:
@@ -366,13 +371,13 @@ def verify(plant: DesignPlant, K: np.ndarray) -> Verification:
     return Verification(True, h2, sinf, 1.0 / sinf, float(np.max(ev.real)), gap)
 
 
-def _close(P: control.StateSpace, K: np.ndarray) -> control.StateSpace:
-    """Close ``u = K y`` on the partitioned plant ``P`` (inputs [w(2), u], outputs [z(6), y(6)])
+def _close(P: control.StateSpace, K: np.ndarray, nz: int = 6) -> control.StateSpace:
+    """Close ``u = K y`` on the partitioned plant ``P`` (inputs [w(2), u], outputs [z(nz), y])
     by the general lower linear fractional transformation, from ``P``'s own matrices."""
     A, B, C, D = (np.asarray(M) for M in (P.A, P.B, P.C, P.D))
     B1, B2 = B[:, :2], B[:, 2:]
-    C1, C2 = C[:6], C[6:]
-    D11, D12, D21, D22 = D[:6, :2], D[:6, 2:], D[6:, :2], D[6:, 2:]
+    C1, C2 = C[:nz], C[nz:]
+    D11, D12, D21, D22 = D[:nz, :2], D[:nz, 2:], D[nz:, :2], D[nz:, 2:]
     M = np.linalg.inv(np.eye(1) - K @ D22)
     Acl = A + B2 @ M @ K @ C2
     Bcl = B1 + B2 @ M @ K @ D21
@@ -393,7 +398,7 @@ class StartResult:
         Position of the start.
     kind : str
         ``given<i>``, ``zero``, ``lqr`` or ``random``.
-    K : ndarray, shape (6,), or None
+    K : ndarray, shape (ny,), or None
         Gain found [N m per unit], None when the start failed.
     h2_norm : float
         ``||T_zw||_2`` of that gain.
@@ -425,7 +430,7 @@ class SynthesisResult:
 
     Parameters
     ----------
-    K : ndarray, shape (6,)
+    K : ndarray, shape (ny,)
         The gain [N m per unit of rad, rad/s, rad, m, rad, rad/s].
     h2_norm : float
         ``||T_zw||_2`` (verified).
@@ -526,7 +531,7 @@ def lqr_start(plant: DesignPlant) -> np.ndarray:
 
     Returns
     -------
-    ndarray, shape (6,)
+    ndarray, shape (ny,)
         Least-squares ``K`` with ``K C2 ~ -K_lqr`` [N m per unit].
     """
     Q = plant.C1.T @ plant.C1
@@ -551,15 +556,18 @@ def gain_scale(plant: DesignPlant) -> np.ndarray:
 
     Returns
     -------
-    ndarray, shape (6,)
+    ndarray, shape (ny,)
         [N m per unit of each measurement].
     """
-    Acl, Bcl, _ = plant.closed_loop(np.zeros(6))
-    P = scipy.linalg.solve_continuous_lyapunov(Acl, -Bcl @ Bcl.T)
-    std_y = np.sqrt(np.maximum(np.diag(plant.C2 @ P @ plant.C2.T), 1e-300))
-    row = plant.C1[4] / max(plant.weights.c5, 1e-12) if plant.weights.c5 > 0 else plant.C1[4]
+    A, B1, _, C1, _, C2 = plant.base()
+    P = scipy.linalg.solve_continuous_lyapunov(A, -B1 @ B1.T)
+    std_y = np.sqrt(np.maximum(np.diag(C2 @ P @ C2.T), 1e-300))
+    row = C1[4] / max(plant.weights.c5, 1e-12) if plant.weights.c5 > 0 else C1[4]
     std_t = math.sqrt(max(float(row @ P @ row), 1e-300))
-    return std_t / std_y
+    scale = std_t / std_y
+    if plant.n_int:   # xi has no driver-alone variance (a pole at 0): the y_L scale per INTEGRAL_RATE
+        scale = np.append(scale, scale[3] * INTEGRAL_RATE)
+    return scale
 
 
 def lower_bounds(plant: DesignPlant) -> tuple[float | None, float | None]:
@@ -600,13 +608,14 @@ def _h2syn_value(plant: DesignPlant, eps: float) -> float | None:
     h2s = None
     try:
         n = plant.n
-        B = np.hstack([plant.B1, np.zeros((n, 6)), plant.B2])
+        ny, nz = plant.ny, plant.nz
+        B = np.hstack([plant.B1, np.zeros((n, ny)), plant.B2])
         C = np.vstack([plant.C1, plant.C2])
-        D = np.zeros((12, 9))
-        D[:6, 8:] = plant.D12
-        D[6:, 2:8] = eps * np.eye(6)
+        D = np.zeros((nz + ny, 3 + ny))
+        D[:nz, 2 + ny:] = plant.D12
+        D[nz:, 2:2 + ny] = eps * np.eye(ny)
         P = control.ss(plant.A, B, C, D)
-        Kd = control.h2syn(P, 6, 1)
+        Kd = control.h2syn(P, ny, 1)
         Kd = control.ss(Kd.A, Kd.B, Kd.C, Kd.D)
         # close and evaluate on the original w (noise channel excluded)
         nk = Kd.A.shape[0]
@@ -682,7 +691,7 @@ def _best_margin(plant: DesignPlant, starts: list[np.ndarray]) -> tuple[float, n
         def f(k):
             s, g, _ = sinput_norm(plant, k)
             if not math.isfinite(s):
-                return 1e6, np.zeros(6)
+                return 1e6, np.zeros(plant.ny)
             return s, g
         try:
             res = scipy.optimize.minimize(f, K0, jac=True, method="BFGS", options={"maxiter": 200})
@@ -693,6 +702,16 @@ def _best_margin(plant: DesignPlant, starts: list[np.ndarray]) -> tuple[float, n
         if math.isfinite(s) and 1.0 / s > best:
             best, bestK = 1.0 / s, K
     return best, bestK
+
+
+#: [1/s] the natural scale of the integral gain: the y_L gain's scale times this rate
+INTEGRAL_RATE = 0.5
+
+
+def _fit(K0: np.ndarray, ny: int) -> np.ndarray:
+    """A given start (6 or 7 entries) fitted to ``ny`` measurements (the integral gain 0 or dropped)."""
+    K0 = np.asarray(K0, dtype=float).ravel()
+    return np.concatenate([K0[:ny], np.zeros(max(ny - K0.size, 0))])
 
 
 def synthesize(
@@ -728,7 +747,7 @@ def synthesize(
         Lower bound on the damping ratio of the closed-loop DVR poles (0 = none).
     bounds : bool, default True
         Also compute the full-order ``h2syn`` and state-feedback lower bounds.
-    extra_starts : list of ndarray, shape (6,), optional
+    extra_starts : list of ndarray, shape (ny,), optional
         Gains tried first (for instance a previous design, a schedule neighbour) [N m per unit].
 
     Returns
@@ -748,7 +767,9 @@ def synthesize(
     t0 = time.perf_counter()
     smax = 1.0 / mm_min
     rng = np.random.default_rng(seed)
-    J_ol, _ = h2_cost(plant, np.zeros(6), grad=False)
+    ny = plant.ny
+    # the driver alone's cost (K = 0; with integral action its xi, a pole at 0, is not part of it)
+    J_ol = h2_cost_generic(*plant.base(), np.zeros((1, ny - plant.n_int)))[0]
     scale = gain_scale(plant)
     try:
         import warnings
@@ -757,15 +778,16 @@ def synthesize(
             warnings.simplefilter("ignore")
             K_lqr = lqr_start(plant)
         if not np.all(np.isfinite(K_lqr)):
-            K_lqr = np.zeros(6)
+            K_lqr = np.zeros(ny)
     except Exception:  # noqa: BLE001 - an optional start
-        K_lqr = np.zeros(6)
+        K_lqr = np.zeros(ny)
     cand: list[tuple[str, np.ndarray]] = [(f"given{i}", np.asarray(k, float).ravel()) for i, k in enumerate(extra_starts or [])]
-    cand += [("zero", np.zeros(6)), ("lqr", K_lqr)]
+    cand = [(k, _fit(K0, ny)) for k, K0 in cand]
+    cand += [("zero", np.zeros(ny)), ("lqr", K_lqr)]
     while len(cand) < starts + len(extra_starts or []):
         # random directions around zero and around the LQR projection, spread over magnitudes
-        base = np.zeros(6) if len(cand) % 2 == 0 else K_lqr
-        cand.append(("random", base + scale * rng.standard_normal(6) * 10 ** rng.uniform(-1.5, -0.3)))
+        base = np.zeros(ny) if len(cand) % 2 == 0 else K_lqr
+        cand.append(("random", base + scale * rng.standard_normal(ny) * 10 ** rng.uniform(-1.5, -0.3)))
     cand = cand[: starts + len(extra_starts or [])]
     results: list[StartResult] = []
     best: tuple[float, np.ndarray, Verification] | None = None
@@ -795,7 +817,7 @@ def synthesize(
         if ok and (best is None or ver.h2_norm < best[0]):
             best = (ver.h2_norm, K, ver)
     if best is None:
-        mm, Kb = _best_margin(plant, [np.zeros(6), K_lqr] + [r.K for r in results if r.K is not None])
+        mm, Kb = _best_margin(plant, [np.zeros(ny), K_lqr] + [r.K for r in results if r.K is not None])
         raise InfeasibleMarginError(
             f"mm-min: no stabilising gain met Mm_i >= {mm_min:g}"
             + (f" with damping >= {zeta_min:g}" if zeta_min > 0 else "") + f" in {len(cand)} starts; "

@@ -246,8 +246,18 @@ def simulate(sc: Scenario, force_steps: bool = False) -> SimResult:
     if not (np.all(np.isfinite(K)) and np.all(np.isfinite(g))):
         raise InputError(f"assist: law {sc.assist.name!r} produced non-finite gains or feedforward")
     W = U[:n] @ loop.G0.T + U[1:] @ loop.G1.T
+    integral = None
+    if law.integral is not None:
+        ip = law.integral
+        ref = np.asarray(ip.ref, dtype=float).reshape(n)
+        if not (math.isfinite(float(ip.k_I)) and np.all(np.isfinite(ref))):
+            raise InputError(f"assist: law {sc.assist.name!r} produced a non-finite integral gain or reference")
+        c_row = np.zeros(loop.Phi.shape[0])
+        c_row[loop.iv[int(ip.state)]] = 1.0
+        integral = (float(ip.k_I), c_row, ref)
     res = run_loop(loop.Phi, loop.B_a, W, K, g, np.zeros(loop.Phi.shape[0]),
-                   Limits(float(sc.torque_cap), float(sc.torque_slew)), sc.dt, force_steps=force_steps)
+                   Limits(float(sc.torque_cap), float(sc.torque_slew)), sc.dt, force_steps=force_steps,
+                   integral=integral)
     sig = _signals(sc, loop, res, t[:n], s[:n], U[:n], law)
     return SimResult(signals=sig, scenario=sc, wall_s=time.perf_counter() - t0,
                      linear_fraction=res.linear_fraction)
@@ -271,6 +281,8 @@ def _signals(sc, loop, res, t, s, U, law) -> dict[str, np.ndarray]:
     for name, arr in law.parts.items():
         if name != "feedforward_torque":
             sig[name] = np.asarray(arr, dtype=float)
+    if law.integral is not None:
+        sig["integral_torque"] = float(law.integral.k_I) * res.X[:, -1]
     sig["aligning_torque"] = xv @ vm.C_gs
     sig["lateral_offset_cg"] = xv @ vm.C_ycg
     sig["lateral_acceleration"] = xv @ vm.C_ay + vm.D_ay_w * U[:, 0]

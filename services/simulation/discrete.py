@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
-from ..lti import Limits, bound_torque, first_order
+from ..lti import Integrator, Limits, bound_torque, first_order
 
 
 @dataclass
@@ -42,6 +42,7 @@ def run_loop(
     Phi: np.ndarray, B_a: np.ndarray, W: np.ndarray, K: np.ndarray, g: np.ndarray,
     x0: np.ndarray, limits: Limits, dt: float, a0: float = 0.0,
     chunk: int = 2048, idle_steps: int = 25, force_steps: bool = False,
+    integral: tuple[float, np.ndarray, np.ndarray] | None = None,
 ) -> LoopResult:
     """Simulate the closed loop of the module doc for ``N = len(g)`` samples.
 
@@ -54,7 +55,26 @@ def run_loop(
     x0 : (n,) initial state; ``a0`` the torque applied before the start (slew reference).
     limits : cap and slew rate.
     force_steps : step every sample (reference path, used by tests and benchmarks).
+    integral : ``(k_I, c, r)`` a controller state of the law: ``k_I`` [N m / (m s)], ``c`` (n,)
+        the row of the integrated output over ``X``, ``r`` (N,) its reference. The state
+        ``xi[k+1] = xi[k] + dt (c X[k] - r[k])`` (``xi[0] = 0``) is appended as the last column of
+        the result's ``X`` and adds ``k_I xi[k]`` to the command; where a limit acts (or the clamp
+        ``|k_I xi| <= cap``) it is stepped by :class:`services.lti.Integrator` (conditional
+        integration), elsewhere it is part of the linear loop.
     """
+    integ = None
+    if integral is not None:
+        k_I, c_row, r = integral
+        Nw, n0 = W.shape
+        c_row = np.asarray(c_row, dtype=float).reshape(n0)
+        r = np.asarray(r, dtype=float).reshape(Nw)
+        Phi = np.block([[Phi, np.zeros((n0, 1))], [dt * c_row[None, :], np.ones((1, 1))]])
+        B_a = np.append(B_a, 0.0)
+        W = np.column_stack([W, -dt * r])
+        K = np.append(K, float(k_I))
+        x0 = np.append(x0, 0.0)
+        integ = Integrator(float(k_I), dt, limits.cap)
+        e_row = np.append(c_row, 0.0)
     N, n = W.shape
     X = np.empty((N, n))
     a = np.empty(N)
@@ -85,11 +105,15 @@ def run_loop(
                 if i < n - 1:
                     drive += Z[:L, i + 1:] @ T[i, i + 1:]
                 Z[1:, i] = first_order(T[i, i], drive, Z[0, i])
-            Xc = (Z @ Q.T).real
-            u = Xc[:L] @ K + g[k:k + L]
+            with np.errstate(over="ignore", invalid="ignore"):   # a chunk past a limit may diverge: cut below
+                Xc = (Z @ Q.T).real
+                u = Xc[:L] @ K + g[k:k + L]
             if has_limits:
                 du = np.diff(np.concatenate([[prev], u]))
-                bad = np.flatnonzero((np.abs(u) > cap) | (np.abs(du) > step_lim))
+                over = (np.abs(u) > cap) | (np.abs(du) > step_lim) | ~np.isfinite(u)
+                if integ is not None:   # the clamp of the integrator would act in the update of sample i
+                    over |= np.abs(integ.k_I * Xc[1:, -1]) > integ.cap
+                bad = np.flatnonzero(over)
                 m = int(bad[0]) if bad.size else L
             else:
                 m = L
@@ -118,7 +142,16 @@ def run_loop(
                 idle = 0
             else:
                 idle += 1
-            x = Phi @ x + B_a * ak + W[k]
+            if integ is not None:
+                integ.xi = float(x[-1])
+                clamped = integ.clamped
+                integ.advance(float(e_row @ x - r[k]), c, ak)
+                if integ.clamped != clamped:
+                    idle = 0
+                x = Phi @ x + B_a * ak + W[k]
+                x[-1] = integ.xi
+            else:
+                x = Phi @ x + B_a * ak + W[k]
             prev = ak
             k += 1
     return LoopResult(X=X, a=a, command=cmd, limited=limited, linear_fraction=linear_steps / max(N, 1))

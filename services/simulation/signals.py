@@ -8,5 +8,5 @@ SIGNAL_UNITS = {
     "driver_remnant": "N m", "assist_torque": "N m", "assist_command": "N m",
     "feedforward_torque": "N m", "feedback_torque": "N m", "aligning_torque": "N m",
     "lateral_offset_cg": "m", "lateral_acceleration": "m/s^2", "theta_near": "rad",
-    "theta_far": "rad", "assist_limited": "1",
+    "theta_far": "rad", "assist_limited": "1", "integral_torque": "N m",
 }

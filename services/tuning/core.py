@@ -9,7 +9,10 @@ A *tuning spec* (TOML) declares:
                the search and ``report_seeds``, ``remnant`` [N m rms], the rig's ``torque_cap`` [N m]
                and ``torque_slew`` [N m/s];
 ``[space]``    bounds of the searched design levers, each ``[lo, hi]`` (``c2``, ``c4``, ``c_da``,
-               ``preview`` [s], ``zeta_min``, ``level`` = ``alpha_ant = alpha_comp``, ``rho_filter_hz``);
+               ``preview`` [s], ``zeta_min``, ``level`` = ``alpha_ant = alpha_comp``, ``rho_filter_hz``,
+               ``c_int`` [1/(m s)] the H2 weight of the designed integral action on ``y_L - y_L_ref``,
+               log-scaled when its lower bound is > 0, 0 = none; not searched for a driver with
+               which it cannot be designed, see :func:`integral_designable`);
 ``[goal]``     the constraints of every cell (``max_ratio_lt``, ``mean_ratio_le``, ``P_m`` range,
                ``T_cont_le``, ``P_c_ge``, ``mm_min``, ``zeta_floor``);
 ``[search]``   ``trials`` per node, ``batch``, ``jobs`` (processes), ``seed``, ``starts`` (synthesis
@@ -96,8 +99,11 @@ class Space:
     zeta_min: tuple[float, float] = (0.3, 0.4)
     level: tuple[float, float] = (0.2, 0.8)
     rho_filter_hz: tuple[float, float] = (0.1, 1.0)
+    c_int: tuple[float, float] = (0.0, 0.0)
 
     LOG = ("c2", "c4", "rho_filter_hz")
+    #: searched on a log scale when its lower bound is > 0 (linear from 0)
+    LOG_IF_POSITIVE = ("c_int",)
 
 
 @dataclass(frozen=True)
@@ -179,9 +185,16 @@ class TuneSpec:
         if not (m.torque_cap > 0 and m.torque_slew > 0 and m.remnant >= 0):
             raise InputError(f"{source}: [matrix] torque_cap, torque_slew must be > 0 and remnant >= 0")
         for f in dataclasses.fields(Space):
-            lo, hi = getattr(self.space, f.name)
+            rng = getattr(self.space, f.name)
+            if len(rng) != 2:
+                raise InputError(f"{source}: [space] {f.name} = {list(rng)} must be [lo, hi]")
+            lo, hi = rng
             if not (lo <= hi) or (f.name in Space.LOG and lo <= 0):
                 raise InputError(f"{source}: [space] {f.name} = [{lo}, {hi}] is not a valid range")
+        lo, hi = self.space.c_int
+        if lo < 0:
+            raise InputError(f"{source}: [space] c_int = [{lo}, {hi}]: the weight of the integral action must be "
+                             ">= 0 [1/(m s)] (0 = no integral action)")
         if self.space.zeta_min[0] < self.goal.zeta_floor:
             raise InputError(f"{source}: [space] zeta_min lower bound {self.space.zeta_min[0]} is below "
                              f"[goal] zeta_floor {self.goal.zeta_floor}")
@@ -295,13 +308,26 @@ def binding(v: dict[str, float]) -> list[str]:
     return [k for k, x in sorted(v.items(), key=lambda kv: -kv[1]) if x > 0]
 
 
+def integral_designable(driver: str) -> bool:
+    """Whether integral action on ``y_L`` can be designed with this virtual driver: not with the
+    integral one, whose own integrator makes the steady ``y_L`` per N m of assistance 0
+    (:func:`services.assistance.design_model.integral_dc_gain`)."""
+    from ..assistance.design_model import integral_dc_gain
+    from ..driver.model import dvr_design_ss
+    from ..vehicle.params import LS2N
+
+    d = dvr_design_ss(LS2N, driver_params(driver), 18.0)
+    return abs(integral_dc_gain(np.asarray(d.A), np.asarray(d.B)[:, 0])) > 1e-6
+
+
 def design_spec(params: Mapping[str, float], speed: float, starts: int, goal: Goal):
-    """The :class:`DesignSpec` of one trial's parameters at ``speed``."""
+    """The :class:`DesignSpec` of one trial's parameters at ``speed`` (``c_int`` absent = 0)."""
     from ..assistance.design import DesignSpec
     from ..assistance.design_model import Weights
 
     w = Weights(c1=200.0, c2=float(params["c2"]), c3=3.0, c4=float(params["c4"]), c5=1.0,
-                c_da=float(params["c_da"]), rho_filter_hz=float(params["rho_filter_hz"]))
+                c_da=float(params["c_da"]), rho_filter_hz=float(params["rho_filter_hz"]),
+                c_int=float(params.get("c_int", 0.0)))
     lv = float(params["level"])
     return DesignSpec(speed=float(speed), alpha_ant=lv, alpha_comp=lv, weights=w, generator="exact",
                       preview=float(params["preview"]), ref_preview=None, preview_in_design=False,
@@ -355,11 +381,17 @@ def evaluate_node(params: Mapping[str, float], driver: str, speed: float, spec: 
 
 # ----------------------------------------------------------------------------- search
 
-def suggest(trial, space: Space) -> dict[str, float]:
+def suggest(trial, space: Space, driver: str | None = None) -> dict[str, float]:
+    """One trial's parameters; ``c_int`` is 0 (not searched) for a driver with which integral
+    action cannot be designed (:func:`integral_designable`)."""
     out = {}
     for f in dataclasses.fields(Space):
         lo, hi = getattr(space, f.name)
-        out[f.name] = lo if lo == hi else trial.suggest_float(f.name, lo, hi, log=f.name in Space.LOG)
+        if f.name == "c_int" and driver is not None and hi > 0 and not integral_designable(driver):
+            out[f.name] = 0.0
+            continue
+        log = f.name in Space.LOG or (f.name in Space.LOG_IF_POSITIVE and lo > 0)
+        out[f.name] = lo if lo == hi else trial.suggest_float(f.name, lo, hi, log=log)
     return out
 
 
@@ -399,7 +431,7 @@ def _run_batch(job: tuple) -> tuple[str, float, int, float]:
     todo = max(0, min(n, spec.search.trials - _completed(study)))
 
     def objective(trial):
-        p = suggest(trial, spec.space)
+        p = suggest(trial, spec.space, driver)
         r = evaluate_node(p, driver, speed, spec)
         trial.set_user_attr("result", json.loads(json.dumps(r, default=float)))
         return r["objective"]
@@ -494,8 +526,9 @@ def _interp_params(pa: Mapping[str, float], pb: Mapping[str, float], t: float) -
     """Design parameters between two nodes: geometric for the log-scaled ones, linear otherwise."""
     out = {}
     for k in pa:
-        a, b = float(pa[k]), float(pb[k])
-        out[k] = a ** (1 - t) * b ** t if (k in Space.LOG and a > 0 and b > 0) else (1 - t) * a + t * b
+        a, b = float(pa[k]), float(pb.get(k, 0.0))
+        log = k in Space.LOG or k in Space.LOG_IF_POSITIVE
+        out[k] = a ** (1 - t) * b ** t if (log and a > 0 and b > 0) else (1 - t) * a + t * b
     return out
 
 
@@ -684,12 +717,31 @@ def run_tune(spec: TuneSpec, out: str | Path, storage: str | Path | None = None,
                                  "params": dict(bt.params), "result": bt.user_attrs.get("result"),
                                  "front": front(st)}
     result = {"kind": RESULT_KIND, "version": 1, "spec": spec.as_dict(), "optimiser": "optuna TPE (SQLite, per node)",
+              "integral_action": integral_notes(spec, schedules),
               "search_wall_s": t_search, "wall_s": time.perf_counter() - t0, "schedules": paths,
               "schedule_checks": checks, "nodes": nodes, "cells": rows}
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(json_safe(result), indent=1) + "\n")
     echo(f"tune: wrote {out} and {', '.join(paths.values())} ({result['wall_s']:.0f} s)")
     return result
+
+
+def integral_notes(spec: TuneSpec, schedules: Mapping[str, Any]) -> dict[str, str]:
+    """Per driver, what the schedule's integral action is (designed and its gains, or why not)."""
+    lo, hi = spec.space.c_int
+    out = {}
+    for drv, sch in schedules.items():
+        if hi <= 0:
+            out[drv] = "none: [space] c_int = [0, 0]"
+        elif not integral_designable(drv):
+            out[drv] = ("not designable: this driver's own integral action makes the steady y_L per N m of "
+                        "assistance 0, so an integrator on y_L - y_L_ref is uncontrollable at DC (c_int = 0)")
+        else:
+            K = np.asarray(sch.K, float)
+            kI = K[:, 6] if K.shape[1] == 7 else np.zeros(K.shape[0])
+            out[drv] = (f"designed: c_int searched in [{lo:g}, {hi:g}] 1/(m s), k_I {kI.min():.3g} to {kI.max():.3g} "
+                        f"N m/(m s) over the schedule nodes")
+    return out
 
 
 def plot_fronts(result: Mapping[str, Any], outdir: str | Path) -> str:
@@ -765,7 +817,7 @@ def summary(result: Mapping[str, Any]) -> str:
 
     cells = result.get("cells") or []
     laws = list(cells[0]["laws"]) if cells else []
-    out = []
+    out = [f"- integral action, {drv}: {note}" for drv, note in (result.get("integral_action") or {}).items()]
     for law in laws:
         for drv in dict.fromkeys(c["driver"] for c in cells):
             for held in (False, True):
