@@ -33,6 +33,12 @@ def test_spec_errors_name_the_key_and_value(tmp_path):
         TuneSpec.from_mapping({"space": {"zeta_min": [0.2, 0.4]}})
     with pytest.raises(InputError, match="unknown driver 'human'"):
         TuneSpec.from_mapping({"matrix": {"drivers": ["human"]}})
+    with pytest.raises(InputError, match=r"\[space\] c_int = \[-1.0, 10.0\]: the weight of the integral action must be >= 0"):
+        TuneSpec.from_mapping({"space": {"c_int": [-1.0, 10.0]}})
+    with pytest.raises(InputError, match=r"\[space\] c_int = \[10.0, 1.0\] is not a valid range"):
+        TuneSpec.from_mapping({"space": {"c_int": [10.0, 1.0]}})
+    with pytest.raises(InputError, match=r"\[space\] c_int: bad value 'lots'"):
+        TuneSpec.from_mapping({"space": {"c_int": "lots"}})
     p = tmp_path / "s.toml"
     p.write_text('[goal]\nT_cont = 0.1\n')
     with pytest.raises(InputError, match="unknown key 'T_cont' in \\[goal\\]"):
@@ -129,9 +135,45 @@ def test_tuned_law_picks_the_schedule_by_driver_and_speed():
     a = make_law("tuned", speed=21.0, driver=NOMINAL)
     b = make_law("tuned", speed=21.0, driver=INTEGRAL)
     assert a.name == b.name == "tuned"
-    assert np.allclose(a.K, shipped_schedule(NOMINAL).gains(21.0))
-    assert np.allclose(b.K, shipped_schedule(INTEGRAL).gains(21.0))
+    ka = shipped_schedule(NOMINAL).gains(21.0)
+    assert ka.size == 7 and ka[6] < 0 and a.has_integral          # the designed integral action (nominal)
+    assert np.allclose(np.append(a.K, a.k_I), ka)
+    assert np.allclose(b.K, shipped_schedule(INTEGRAL).gains(21.0)) and not b.has_integral
     assert not np.allclose(a.K, b.K)
+
+
+def test_integral_action_is_searched_for_the_nominal_driver_only():
+    """The integral driver's own integrator makes y_L's DC gain from the assistance 0: c_int is not
+    a search dimension for it (the result says so); for the nominal driver it is, and the tiny run's
+    gain has the integral gain as its 7th entry."""
+    from services.tuning.core import integral_designable, suggest, Space
+
+    assert integral_designable("nominal") and not integral_designable("integral")
+
+    class T:
+        def suggest_float(self, name, lo, hi, log=False):
+            self.log = getattr(self, "log", {})
+            self.log[name] = log
+            return lo
+
+    t = T()
+    sp = Space(c_int=(0.5, 300.0))
+    assert suggest(t, sp, "nominal")["c_int"] == 0.5 and t.log["c_int"] is True
+    t2 = T()
+    assert suggest(t2, sp, "integral")["c_int"] == 0.0 and "c_int" not in t2.log
+
+
+def test_tiny_tune_with_integral_action_writes_a_seven_gain_schedule(tmp_path):
+    from services.assistance.schedule import load_tuned_schedule
+
+    spec = TuneSpec.from_mapping({**TINY, "space": {"c_int": [5.0, 50.0]}})
+    res = run_tune(spec, tmp_path / "r.json", storage=tmp_path / "st", before=False, echo=lambda s: None)
+    sch = load_tuned_schedule(tmp_path / "tuned_nominal.json")
+    assert sch.K.shape == (1, 7) and sch.K[0, 6] < 0
+    assert res["integral_action"]["nominal"].startswith("designed: c_int searched in [5, 50]")
+    for chk in res["schedule_checks"]["nominal"]:
+        assert chk["stable"] and chk["input_modulus_margin"] >= 0.5 - 1e-3 and chk["min_damping_ratio"] >= 0.3 - 1e-3
+    assert "integral action, nominal: designed" in table(json.loads((tmp_path / "r.json").read_text()))
 
 
 def _demo_cell(law):
@@ -151,17 +193,20 @@ def test_issue_reproduced_preset_worse_than_driver_alone_on_the_circuit():
     assert before["lateral_error_max_m"] > alone["lateral_error_max_m"]
 
 
-def test_tuned_law_on_the_demo_cell_lowers_max_and_keeps_mean():
-    """Demo cell at the rig's cap: the shipped schedule cuts max |y_CG| by more than 10 % and keeps
-    mean |y_CG| within 1 % of the driver alone (it is not below it on every seed: README, tuning)."""
+def test_tuned_law_on_the_demo_cell_lowers_max_and_mean():
+    """Demo cell at the rig's cap: the shipped schedule (designed integral action, nominal driver)
+    cuts max |y_CG| by more than 5 % and keeps mean |y_CG| no worse than the driver alone; it
+    shares little (P_m about 0.05, below the goal's 0.15: README, tuning)."""
     from services.assistance.laws import make_law
     from services.driver.params import NOMINAL
 
     alone = _demo_cell(None)
-    after = _demo_cell(make_law("tuned", speed=18.0, driver=NOMINAL))
-    assert after["lateral_error_max_m"] < 0.9 * alone["lateral_error_max_m"]
-    assert after["lateral_error_mean_m"] <= 1.01 * alone["lateral_error_mean_m"]
-    assert math.isfinite(after["P_m"]) and after["assist_torque_peak_Nm"] <= 3.0 + 1e-9
+    law = make_law("tuned", speed=18.0, driver=NOMINAL)
+    assert law.has_integral
+    after = _demo_cell(law)
+    assert after["lateral_error_max_m"] < 0.95 * alone["lateral_error_max_m"]
+    assert after["lateral_error_mean_m"] <= alone["lateral_error_mean_m"]
+    assert 0.02 < after["P_m"] < 0.15 and after["assist_torque_peak_Nm"] <= 3.0 + 1e-9
 
 
 def test_compare_matrix_mode_table_and_heatmaps(tmp_path):

@@ -7,7 +7,8 @@ operator at start-up, in the log and the ready line):
 
 ``"track"`` (default; simulated rigs)
     Every law of :mod:`services.laws` is affine in the vehicle-road state,
-    ``command[k] = K @ x_vr[k] + g[k]``; the node precomputes ``(K, g)`` with ``law.affine(ctx)``
+    ``command[k] = K @ x_vr[k] + g[k]`` (+ ``k_I xi[k]``, a law with integral action, run by
+    :class:`services.lti.Integrator` as in the simulator); the node precomputes ``(K, g)`` with ``law.affine(ctx)``
     for the run from the profile's track (the same context the in-process simulator builds), then
     on each ``vehicle/state`` of step ``k`` publishes ``assist/command`` (step ``k``). Exact for
     simulation: the lockstep run reproduces the in-process co-simulation to rounding.

@@ -23,7 +23,7 @@ def register(subparsers) -> None:
     p.add_argument("--realtime", action="store_true", help="wall-clock loop (default lockstep)")
     p.add_argument("--rate", type=float, default=100.0, help="real-time loop rate [Hz], 100..1000")
     p.add_argument("--out", default="out/demo", help="output directory (summary.json, logs, recordings)")
-    p.add_argument("--law", default=None, help="assistance law (default: shared_tuned, the tuned shared controller; else the best registered)")
+    p.add_argument("--law", default=None, help="assistance law (default: tuned, the shipped schedule of ecopilot tune; else the best registered)")
     p.add_argument("--rig", default="demo", help="rig name (key namespace)")
     p.add_argument("--remnant", type=float, default=0.0, help="driver remnant rms [N m]")
     p.set_defaults(func=_demo)

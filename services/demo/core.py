@@ -24,7 +24,7 @@ from ..runtime.harness import Collector, launcher_profile
 from ..runtime.profile import RunProfile
 
 #: law preference when ``shared`` is not registered
-FALLBACK_LAWS = ("shared_tuned", "shared", "feedback", "feedforward", "rajamani", "none")
+FALLBACK_LAWS = ("tuned", "shared_tuned", "shared", "feedback", "feedforward", "rajamani", "none")
 SERVICES = ["recorder", "metrics", "identification", "assistance", "driver", "vehicle"]
 
 
@@ -40,7 +40,7 @@ def choose_law(wanted: str | None = None) -> tuple[str, str]:
         return wanted, "as asked"
     for name in FALLBACK_LAWS:
         if name in names:
-            return name, ("the shared controller" if name.startswith("shared")
+            return name, ("the shared controller" if name.startswith("shared") or name == "tuned"
                           else f"fallback: no shared law registered, used {name!r}")
     return "none", "fallback: no law registered"
 

@@ -154,6 +154,15 @@ def refresh_demo(shared: Path) -> dict:
     return _stamp("ecopilot demo --out out/demo", data)
 
 
+def refresh_tuning(shared: Path) -> dict:
+    """``ecopilot tune`` on the committed spec: it writes the result JSON itself, and the shipped
+    schedules, table and figures (resumes from ``out/tune_studies``)."""
+    t = "docs/results/tuning"
+    _cli("tune", f"{t}/spec.toml", "--json", f"{t}/result.json", "--schedules", "services/assistance/schedules",
+         "--storage", "out/tune_studies", "--table", f"{t}/table.md", "--plots", t, timeout=7200.0)
+    return json.loads((REPO / t / "result.json").read_text())
+
+
 STUDY_SEQUENCE = (
     "ecopilot study simulate --plan deploy/plans/example.toml --participants 12 --out out/study --trial-duration 60",
     "ecopilot study index out/study --db out/study/study.duckdb",
@@ -193,6 +202,7 @@ PARTS: dict[str, tuple[str, Callable[[Path], dict], str]] = {
     "bench_rt": ("bench_rt.json", refresh_bench_rt, "2-3 min"),
     "bench_faults": ("bench_faults.json", refresh_bench_faults, "3-5 min"),
     "demo": ("demo_summary.json", refresh_demo, "1 min"),
+    "tuning": ("tuning/result.json", refresh_tuning, "10-25 min"),
     "study": ("study/virtual_study_12.json", refresh_study, "10-25 min"),
     "study_bench": ("study/bench_study.json", refresh_study_bench, "3-5 min"),
 }

@@ -326,9 +326,55 @@ def demo_summary(d: dict) -> str:
     if ref.get("max_abs_difference"):
         text += f", equal to the co-simulation to {max(ref['max_abs_difference'].values()):.1e}"
     if ref.get("driver_alone"):
+        al = ref["driver_alone"]
         text += (f"; mean |y_CG| {ind['lateral_error_mean_m']:.3f} m against "
-                 f"{ref['driver_alone']['lateral_error_mean_m']:.3f} m for the driver alone")
+                 f"{al['lateral_error_mean_m']:.3f} m for the driver alone")
+        if ind.get("lateral_error_max_m") is not None and al.get("lateral_error_max_m") is not None:
+            text += f", max {ind['lateral_error_max_m']:.3f} m against {al['lateral_error_max_m']:.3f} m"
     return text + "."
+
+
+def tuning_summary(d: dict) -> str:
+    """The committed ``ecopilot tune`` run (docs/results/tuning/result.json): per law and driver the
+    cells meeting the whole goal and the lane, the binding constraints, the integral action, the
+    demo cell and the wall time."""
+    from collections import Counter
+
+    r = d["tuning"]
+    cells = r["cells"]
+    laws = list(cells[0]["laws"])
+    drivers = list(dict.fromkeys(c["driver"] for c in cells))
+    rows = []
+    for law in laws:
+        for drv in drivers:
+            sub = [c for c in cells if c["driver"] == drv]
+            parts = []
+            for held in (False, True):
+                s2 = [c for c in sub if c["heldout"] == held]
+                lane = sum(1 for c in s2 if c["laws"][law]["lateral_error_max_m"] < c["alone"]["lateral_error_max_m"]
+                           and c["laws"][law]["lateral_error_mean_m"] <= c["alone"]["lateral_error_mean_m"])
+                parts.append(f"{lane}/{len(s2)}")
+            met = sum(1 for c in sub if c["laws"][law]["meets_goal"])
+            cnt = Counter(b for c in sub for b in c["laws"][law]["binding"])
+            rows.append([law, drv, " / ".join(parts), f"{met}/{len(sub)}",
+                         ", ".join(f"{k} {n}" for k, n in cnt.most_common()) or "none"])
+    text = _table(["law", "driver", "lane ok (search / held out)", "goal met", "binding (cells)"], rows, "---")
+    notes = r.get("integral_action") or {}
+    if notes:
+        text += "\n\n" + "\n".join(f"- integral action, {k}: {v}" for k, v in notes.items())
+    demo = [c for c in cells if c["driver"] == "nominal" and c["track"] == "circuit" and c["speed"] == 18.0]
+    if demo:
+        c = demo[0]
+        a = c["alone"]
+        text += (f"\n\nDemo cell (circuit, 18 m/s, nominal driver, {r['spec']['matrix']['torque_cap']:g} N m cap, remnant "
+                 f"{r['spec']['matrix']['remnant']:g}, seeds {', '.join(str(s) for s in r['spec']['matrix']['report_seeds'])}): "
+                 f"driver alone max {a['lateral_error_max_m']:.3f} / mean {a['lateral_error_mean_m']:.3f} m; "
+                 + "; ".join(f"`{n}` {x['lateral_error_max_m']:.3f} / {x['lateral_error_mean_m']:.3f} m, P_m "
+                             f"{x['P_m']:.3f}, T_cont {x['T_cont']:.3f}, P_c {x['P_c']:.2f}"
+                             for n, x in c["laws"].items()) + ".")
+    text += (f"\n\nWall time: {r['wall_s']:.0f} s in all ({r['search_wall_s']:.0f} s search, "
+             f"{r['spec']['search']['trials']} trials per node, jobs = {r['spec']['search']['jobs']}).")
+    return text
 
 
 def _b(b: dict, key: str, fmt: str = ".3g", unit: str = "") -> str:
@@ -525,6 +571,7 @@ BLOCKS: dict[str, tuple[tuple[str, ...], Callable[[dict], str]]] = {
     "assistance_levers": (("assistance",), assistance_levers),
     "readme_levers": (("assistance", "simulate"), readme_levers),
     "demo_summary": (("demo",), demo_summary),
+    "tuning_summary": (("tuning",), tuning_summary),
     "bench_machine": (("bench",), bench_machine),
     "bench_table": (("bench",), bench_table),
     "safety_faults": (("bench_faults",), safety_faults),

@@ -33,8 +33,12 @@ def _tune(args: argparse.Namespace) -> int:
                                 jobs=args.jobs if args.jobs is not None else s.jobs)
         spec = dataclasses.replace(spec, search=s)
         spec.validate("command line")
+    import shlex
+    import sys
+
     result = run_tune(spec, args.json, storage=args.storage, schedules_dir=args.schedules, before=not args.no_before,
-                      echo=lambda s: print(s, flush=True))
+                      echo=lambda s: print(s, flush=True),
+                      command="ecopilot " + " ".join(shlex.quote(a) for a in (getattr(args, "argv", None) or sys.argv[1:])))
     if args.table:
         Path(args.table).write_text(table(result))
     if args.plots:

@@ -688,8 +688,9 @@ def preset_law_factory():
 
 
 def run_tune(spec: TuneSpec, out: str | Path, storage: str | Path | None = None, schedules_dir: str | Path | None = None,
-             before: bool = True, echo: Callable[[str], None] = print) -> dict:
-    """Search, build the schedules, verify the whole matrix; writes ``out`` (JSON) and the schedule files."""
+             before: bool = True, echo: Callable[[str], None] = print, command: str = "ecopilot tune") -> dict:
+    """Search, build the schedules, verify the whole matrix; writes ``out`` (JSON, with the ``command``
+    that made it and the UTC time it finished) and the schedule files."""
     from ..jsonio import json_safe
 
     out = Path(out)
@@ -716,7 +717,11 @@ def run_tune(spec: TuneSpec, out: str | Path, storage: str | Path | None = None,
         nodes[f"{drv}@{v:g}"] = {"driver": drv, "speed": v, "best_trial": bt.number, "lane_ok": lane_ok(bt), "objective": bt.value,
                                  "params": dict(bt.params), "result": bt.user_attrs.get("result"),
                                  "front": front(st)}
-    result = {"kind": RESULT_KIND, "version": 1, "spec": spec.as_dict(), "optimiser": "optuna TPE (SQLite, per node)",
+    import datetime as _dt
+
+    result = {"kind": RESULT_KIND, "version": 1, "command": command,
+              "generated_utc": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+              "spec": spec.as_dict(), "optimiser": "optuna TPE (SQLite, per node)",
               "integral_action": integral_notes(spec, schedules),
               "search_wall_s": t_search, "wall_s": time.perf_counter() - t0, "schedules": paths,
               "schedule_checks": checks, "nodes": nodes, "cells": rows}
