@@ -111,6 +111,12 @@ def test_with_the_integrator_the_steady_lateral_offset_error_is_zero_without_it_
         assert not r["assist_limited"].any()
         tails.append(abs(r["lateral_offset"][-1] - r["ref_lateral_offset"][-1]))
     assert tails[0] < 1e-3 and tails[1] > 0.05, tails
+    # and the other side of it (REFERENCE section 4, y_CG = 20.9 rho + 0.40 Gamma_a for this driver):
+    # holding y_L at the driver-alone reference on a constant curve leaves no steady assistance torque
+    sc = Scenario(track=track, speed=18.0, assist=_law(design, cap=50.0, slew=1e3), torque_cap=50.0,
+                  torque_slew=1e3, duration=180.0)
+    r = simulate(sc)
+    assert abs(r["assist_torque"][-1]) < 1e-3 < abs(r["feedforward_torque"][-1])
 
 
 def test_gains_file_round_trip_keeps_the_integral_gain(design, tmp_path):

@@ -34,7 +34,11 @@ its feedforward part (``alpha_ant Gamma_ref``) and the feedback rest (``torque -
 
 Bounded in every path: a non-finite state is dropped by the subscriber, a non-finite law
 value is replaced by zero, and the published torque is always within ``run.torque_cap`` and
-changes by at most ``run.torque_slew * dt`` per step.
+changes by at most ``run.torque_slew * dt`` per step. A law with integral action (a 7-gain
+``tuned`` schedule or gains file) integrates only samples whose published torque equalled the
+command (no windup under the cap, the slew, the authority ramp or a condition's cap), keeps
+``|k_I xi|`` within the cap, and is reset to 0 at every START_TRIAL and trial end, on a stale
+``vehicle/state`` and after 0.5 s without one (``integrator_resets`` counted).
 
 Conditions (``session/control``): a START_TRIAL that carries ``settings``
 (``SessionControl.ConditionSettings``, :mod:`services.session.conditions`) applies that
