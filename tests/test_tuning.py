@@ -93,6 +93,11 @@ def test_tiny_tune_runs_resumes_and_writes_a_verified_schedule(tmp_path):
     assert any("resuming, 2/3 trials" in s for s in lines)
     assert any("3/3 trials" in s and "+1" in s for s in lines)
     assert len(json.loads(out.read_text())["nodes"]["nominal@18"]["front"]) == 3
+    # a changed search space (here: the integral action's weight) does not resume those trials
+    lines.clear()
+    spec4 = TuneSpec.from_mapping({**TINY, "search": {**TINY["search"], "trials": 3}, "space": {"c_int": [1.0, 2.0]}})
+    run_tune(spec4, out, storage=store, before=False, echo=lines.append)
+    assert not any("resuming" in s for s in lines) and any("3/3 trials" in s and "+1" in s for s in lines)
 
 
 def test_tune_cli_errors_are_one_line(tmp_path, capsys):

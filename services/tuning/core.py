@@ -395,11 +395,21 @@ def suggest(trial, space: Space, driver: str | None = None) -> dict[str, float]:
     return out
 
 
-def _study(storage_dir: Path, driver: str, speed: float, seed: int):
+def study_key(spec: "TuneSpec") -> str:
+    """8 hex digits of what a trial's value depends on (``[matrix]``, ``[space]``, ``[goal]``): a
+    study is resumed only under the same key, so a changed search space (a new lever, say) never
+    resumes the trials of another one (the trial count and the jobs may change)."""
+    import hashlib
+
+    d = {k: dataclasses.asdict(getattr(spec, k)) for k in ("matrix", "space", "goal")}
+    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:8]
+
+
+def _study(storage_dir: Path, driver: str, speed: float, seed: int, key: str = ""):
     import optuna
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    db = storage_dir / f"{driver}_{speed:g}.db"
+    db = storage_dir / (f"{driver}_{speed:g}_{key}.db" if key else f"{driver}_{speed:g}.db")
     name = f"{driver}@{speed:g}"
     url = f"sqlite:///{db}"
     # the sampler's seed moves on with the trials already stored, so that a resumed (or batched)
@@ -426,7 +436,7 @@ def _run_batch(job: tuple) -> tuple[str, float, int, float]:
     """Worker: run ``n`` more trials of one node's study (in its own process)."""
     storage_dir, driver, speed, n, spec_dict = job
     spec = TuneSpec.from_mapping(spec_dict)
-    study = _study(Path(storage_dir), driver, speed, spec.search.seed)
+    study = _study(Path(storage_dir), driver, speed, spec.search.seed, study_key(spec))
     t0 = time.perf_counter()
     todo = max(0, min(n, spec.search.trials - _completed(study)))
 
@@ -451,7 +461,8 @@ def search(spec: TuneSpec, storage_dir: str | Path, echo: Callable[[str], None] 
     storage.mkdir(parents=True, exist_ok=True)
     m, s = spec.matrix, spec.search
     nodes = [(d, v) for d in m.drivers for v in m.speeds]
-    done = {n: _completed(_study(storage, *n, s.seed)) for n in nodes}
+    key = study_key(spec)
+    done = {n: _completed(_study(storage, *n, s.seed, key)) for n in nodes}
     total = s.trials * len(nodes)
     already = sum(min(x, s.trials) for x in done.values())
     if already:
@@ -473,7 +484,7 @@ def search(spec: TuneSpec, storage_dir: str | Path, echo: Callable[[str], None] 
                 eta = el / ran * left if ran else math.nan
                 echo(f"tune: {already + ran}/{total} trials ({drv} @ {v:g} m/s +{k}), "
                      f"{el:.0f} s elapsed, ETA {eta:.0f} s")
-    return {n: _study(storage, *n, s.seed) for n in nodes}
+    return {n: _study(storage, *n, s.seed, key) for n in nodes}
 
 
 def lane_ok(trial) -> bool:
