@@ -251,3 +251,20 @@ def test_issue_row_livic_18_at_the_rig_cap():
     assert before["lateral_error_max_m"] == pytest.approx(1.278, abs=5e-4)
     assert before["P_m"] == pytest.approx(0.131, abs=5e-4)
     assert before["lateral_error_mean_m"] > 1.2 * alone["lateral_error_mean_m"]
+
+
+def test_committed_result_names_what_binds_in_every_cell_and_carries_the_integral_action():
+    """docs/results/tuning/result.json (the committed run): a cell that misses the goal names the
+    constraints that bind; the nominal schedule's designed integral action is in its gains."""
+    from services.tuning.core import REPO
+
+    r = json.loads((REPO / "docs" / "results" / "tuning" / "result.json").read_text())
+    assert r["command"].startswith("ecopilot tune docs/results/tuning/spec.toml")
+    assert r["spec"]["space"]["c_int"][1] > 0
+    for c in r["cells"]:
+        for x in c["laws"].values():
+            assert x["meets_goal"] == (not x["binding"]), c
+    assert r["integral_action"]["nominal"].startswith("designed")
+    assert r["integral_action"]["integral"].startswith("not designable")
+    for k, n in r["nodes"].items():
+        assert len(n["result"]["K"]) == (7 if k.startswith("nominal") else 6), k
