@@ -372,6 +372,24 @@ def tuning_summary(d: dict) -> str:
                  + "; ".join(f"`{n}` {x['lateral_error_max_m']:.3f} / {x['lateral_error_mean_m']:.3f} m, P_m "
                              f"{x['P_m']:.3f}, T_cont {x['T_cont']:.3f}, P_c {x['P_c']:.2f}"
                              for n, x in c["laws"].items()) + ".")
+    g = r["spec"]["goal"]
+    fast = [c for c in cells if c["speed"] >= 24.0]
+    if fast and "tuned" in laws:
+        est = [c["alone"].get("P_m_cap_estimate") for c in fast if c["alone"].get("P_m_cap_estimate") is not None]
+        pm = [c["laws"]["tuned"]["P_m"] for c in fast]
+        if est:
+            text += (f"\n\nAt >= 24 m/s even an assistance that took over min(|Gamma_d|, cap) of the driver alone's torque "
+                     f"at every sample would reach P_m {span(est, '.2f')} (`P_m_cap_estimate`); `tuned` gets {span(pm, '.2f')}.")
+    for drv in drivers:
+        slow = [c for c in cells if c["driver"] == drv and c["speed"] <= 18.0 and "tuned" in c["laws"]]
+        if slow:
+            text += (f" {drv.capitalize()} driver at <= 18 m/s: `tuned` P_m {span([c['laws']['tuned']['P_m'] for c in slow], '.2f')}.")
+    for key, n in r.get("nodes", {}).items():
+        pts = [p for p in n.get("front", []) if p["P_m"] >= g["P_m_min"]]
+        if pts and n["speed"] <= 18.0:
+            text += (f" Trials of {key} m/s with P_m >= {g['P_m_min']:g}: {len(pts)} of {len(n['front'])}, worst mean ratio "
+                     f">= {min(p['mean_ratio'] for p in pts):.2f}, T_cont >= {min(p['T_cont'] for p in pts):.3f}, "
+                     f"P_c <= {max(p['P_c'] for p in pts):.2f}.")
     text += (f"\n\nWall time: {r['wall_s']:.0f} s in all ({r['search_wall_s']:.0f} s search, "
              f"{r['spec']['search']['trials']} trials per node, jobs = {r['spec']['search']['jobs']}).")
     return text
