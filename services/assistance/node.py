@@ -7,7 +7,8 @@ operator at start-up, in the log and the ready line):
 
 ``"track"`` (default; simulated rigs)
     Every law of :mod:`services.laws` is affine in the vehicle-road state,
-    ``command[k] = K @ x_vr[k] + g[k]``; the node precomputes ``(K, g)`` with ``law.affine(ctx)``
+    ``command[k] = K @ x_vr[k] + g[k]`` (+ ``k_I xi[k]``, a law with integral action, run by
+    :class:`services.lti.Integrator` as in the simulator); the node precomputes ``(K, g)`` with ``law.affine(ctx)``
     for the run from the profile's track (the same context the in-process simulator builds), then
     on each ``vehicle/state`` of step ``k`` publishes ``assist/command`` (step ``k``). Exact for
     simulation: the lockstep run reproduces the in-process co-simulation to rounding.
@@ -33,7 +34,11 @@ its feedforward part (``alpha_ant Gamma_ref``) and the feedback rest (``torque -
 
 Bounded in every path: a non-finite state is dropped by the subscriber, a non-finite law
 value is replaced by zero, and the published torque is always within ``run.torque_cap`` and
-changes by at most ``run.torque_slew * dt`` per step.
+changes by at most ``run.torque_slew * dt`` per step. A law with integral action (a 7-gain
+``tuned`` schedule or gains file) integrates only samples whose published torque equalled the
+command (no windup under the cap, the slew, the authority ramp or a condition's cap), keeps
+``|k_I xi|`` within the cap, and is reset to 0 at every START_TRIAL and trial end, on a stale
+``vehicle/state`` and after 0.5 s without one (``integrator_resets`` counted).
 
 Conditions (``session/control``): a START_TRIAL that carries ``settings``
 (``SessionControl.ConditionSettings``, :mod:`services.session.conditions`) applies that
