@@ -156,6 +156,7 @@ def run_demo(out: str | Path = "out/demo", *, duration: float | None = None, rea
         "indicators": m["indicators"],
         "in_process": reference,
         "live_trial_indicators": _indicators_msg(live_trial) if live_trial is not None else None,
+        "parts": m["parts"],
         "recorded_steps": m["steps"], "missing_steps": m["missing_steps"],
         "message_counts": m["message_counts"], "messages": m["messages"],
         "sequence_gaps": m["sequence_gaps"], "sequence_gaps_total": m["sequence_gaps_total"],
@@ -209,6 +210,14 @@ def print_summary(s: dict, echo=print) -> None:
          f"assist peak {f(ind['assist_torque_peak_Nm'])} N m")
     echo(f"  recording      {s['recording']} ({s['messages']} messages, {s['sequence_gaps_total']} gaps, "
          f"{s['missing_steps']} missing steps, restarts {sum(s['restarts'].values())})")
+    parts = s.get("parts") or {}
+    if parts.get("count", 1) > 1:
+        lost = ", ".join(f"{x['lost_s']:.2f} s lost before part {x['part']} (from the {x['from']})"
+                         for x in parts["lost"])
+        echo(f"  parts          {parts['count']} parts of one trial (the recorder was restarted): "
+             + ", ".join(Path(f).name for f in parts["files"]))
+        echo(f"                 {lost}; the indicators are over the parts joined, the "
+             f"{s['missing_steps']} steps without recorder left out")
     ref = s.get("in_process") or {}
     if ref.get("driver_alone"):
         a = ref["driver_alone"]

@@ -191,23 +191,11 @@ def run_identify(args: argparse.Namespace) -> int:
 
 
 def _same_trial(inputs) -> None:
-    """Several recordings must be the parts of one trial (same participant, condition and trial in
-    their ``session`` metadata; a CSV has none and is not checked)."""
-    from ..recorder.reader import RecordingError, metadata
+    """Several recordings must be the parts of one trial (the recorder room's rule,
+    :func:`services.recorder.parts.check_same_trial`, also ``ecopilot metrics``'s)."""
+    from ..recorder.parts import check_same_trial
 
-    seen = {}
-    for i in inputs:
-        if not str(i).lower().endswith(".mcap"):
-            continue
-        try:
-            sess = metadata(i).get("session", {})
-        except (RecordingError, OSError) as exc:
-            raise InputError(f"INPUT {i}: {exc}") from None
-        seen[str(i)] = tuple(str(sess.get(k, "")) for k in ("participant", "condition", "trial"))
-    if len(set(seen.values())) > 1:
-        raise InputError("INPUT: several files are fitted jointly only as the parts of one trial; these differ in "
-                         "participant/condition/trial: " + ", ".join(f"{Path(k).name} {'/'.join(v)}"
-                                                                     for k, v in seen.items()))
+    check_same_trial(inputs, "INPUT", "fitted jointly")
 
 
 class _Note:

@@ -168,7 +168,24 @@ def steering_reversal_rate(steering_angle, dt: float, cutoff_hz: float = 0.6, ga
     return reversals / duration_min if duration_min > 0 else 0.0
 
 
-def run_indicators(signals: Mapping[str, np.ndarray], dt: float, deadband: float = 0.0) -> dict[str, float]:
+def _segmented_reversal_rate(steering_angle: np.ndarray, dt: float, bounds, **kw) -> float:
+    """:func:`steering_reversal_rate` of a run in segments: each segment filtered on its own (never
+    across a hole), the reversals summed over the segments' total duration [1/min]."""
+    if bounds is None or len(bounds) <= 2:
+        return steering_reversal_rate(steering_angle, dt, **kw)
+    count = minutes = 0.0
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        seg = steering_angle[int(a):int(b)]
+        if seg.size < 2:
+            continue
+        m = seg.size * dt / 60.0
+        count += steering_reversal_rate(seg, dt, **kw) * m
+        minutes += m
+    return count / minutes if minutes > 0 else 0.0
+
+
+def run_indicators(signals: Mapping[str, np.ndarray], dt: float, deadband: float = 0.0,
+                   bounds=None) -> dict[str, float]:
     """Every indicator of a run from its named signals.
 
     Parameters
@@ -181,6 +198,10 @@ def run_indicators(signals: Mapping[str, np.ndarray], dt: float, deadband: float
     deadband : float, default 0.0
         Dead-band of the ``*_deadband`` time ratios [N m]; 0 means 0.05 N m (T_cont is
         reported both raw and with the dead-band).
+    bounds : array_like of int, shape (S + 1,), optional
+        Segment start indices then N (the parts of one trial joined, a hole between them): the
+        time ratios and lateral error take every sample; the steering reversal rate filters
+        each segment on its own. Default: one segment.
 
     Returns
     -------
@@ -202,7 +223,8 @@ def run_indicators(signals: Mapping[str, np.ndarray], dt: float, deadband: float
     out["T_cont_deadband"] = shared_db["T_cont"]
     out["driver_torque_peak_Nm"] = float(np.max(np.abs(gd)))
     out["assist_torque_peak_Nm"] = float(np.max(np.abs(ga)))
-    out["steering_reversal_rate_per_min"] = steering_reversal_rate(signals["steering_angle"], dt)
-    out["steering_reversal_rate_fine_per_min"] = steering_reversal_rate(
-        signals["steering_angle"], dt, cutoff_hz=min(2.0, 0.45 / dt), gap_rad=math.radians(0.1))
+    sa = _arr("steering_angle", signals["steering_angle"])
+    out["steering_reversal_rate_per_min"] = _segmented_reversal_rate(sa, dt, bounds)
+    out["steering_reversal_rate_fine_per_min"] = _segmented_reversal_rate(
+        sa, dt, bounds, cutoff_hz=min(2.0, 0.45 / dt), gap_rad=math.radians(0.1))
     return out

@@ -74,19 +74,84 @@ def loop_signals(path: str | Path, dt: float | None = None) -> dict[str, np.ndar
             "assist_torque": pick(a_step, a_tq), "assist_command": pick(a_step, a_cmd), "dt": np.asarray(dt)}
 
 
-def recording_report(path: str | Path) -> dict:
-    """Message counts per topic, sequence gaps, raw payloads, restarts and step coverage."""
+def _files(path) -> list[Path]:
+    """The files of the trial ``path`` names: a list of parts, or one file and the parts found
+    beside it (:func:`services.recorder.parts.trial_files`)."""
+    from ..recorder.parts import trial_files
+
+    paths = [path] if isinstance(path, (str, Path)) else list(path)
+    if not paths:
+        raise InputError("FILE: no recording given")
+    return trial_files(paths, "FILE", "joined")
+
+
+def trial_signals(path) -> tuple[dict[str, np.ndarray], np.ndarray, list[Path]]:
+    """:func:`loop_signals` of a trial recorded in one file or in parts (a recorder restarted
+    mid-trial), joined as the identification room joins the parts of a trial
+    (:func:`services.identification.dataset.join_segments`: in time order, the same step dt,
+    each part after the previous one, one segment each; the hole between parts stays a hole).
+
+    Parameters
+    ----------
+    path : str or Path, or a sequence of them
+        One file (its parts found beside it, as ``ecopilot rec info`` finds them) or the parts.
+
+    Returns
+    -------
+    (signals, bounds, files) : :func:`loop_signals`'s dict over the joined steps, the segment
+        bounds (S + 1,) into it, and the files in part order.
+    """
+    from ..identification.dataset import Dataset, join_segments
+
+    from ..recorder.reader import RecordingError
+
+    files = _files(path)
+    if len(files) == 1:
+        sig = loop_signals(files[0])
+        return sig, np.array([0, sig["step"].size]), files
+    sigs, kept = [], []
+    for f in files:
+        try:
+            sigs.append(loop_signals(f))
+            kept.append(f)
+        except RecordingError:   # torn or unreadable: the one-line error naming `ecopilot recover`
+            raise
+        except InputError:   # a part without loop steps (the restart came after the loop ended)
+            continue
+    if not sigs:
+        loop_signals(files[0])   # raises the first part's error
+    if len(sigs) == 1:
+        return sigs[0], np.array([0, sigs[0]["step"].size]), files
+    names = [k for k in sigs[0] if k not in ("step", "t", "dt")]
+    # the loop signals as the segments of one dataset (the step is carried as an output)
+    ds = join_segments([Dataset(t=g["t"], curvature=np.zeros(g["t"].size), source=str(f),
+                                outputs={"step": g["step"].astype(float), **{k: g[k] for k in names}},
+                                sample_time=float(g["dt"]))
+                        for g, f in sorted(zip(sigs, files), key=lambda gf: float(gf[0]["t"][0]))])
+    out = {k: ds.outputs[k] for k in names}
+    out.update(step=ds.outputs["step"].astype(np.int64), t=ds.t, dt=np.asarray(ds.dt))
+    return out, ds.segment_bounds, files
+
+
+def recording_report(path) -> dict:
+    """Message counts per topic, sequence gaps, raw payloads, restarts and step coverage of one
+    recording or of the parts of one trial (sequence numbers followed across the parts, so what
+    was lost while no recorder ran counts as gaps)."""
     from schemas import safety_pb2
 
     from ..recorder.reader import iter_messages, topics
 
-    counts = topics(path)
+    files = [Path(path)] if isinstance(path, (str, Path)) else [Path(p) for p in path]
+    counts: dict[str, int] = {}
+    for f in files:
+        for k, v in topics(f).items():
+            counts[k] = counts.get(k, 0) + v
     last: dict[tuple[str, str], int] = {}
     gaps: dict[str, int] = {}
     resets: dict[str, int] = {}
     restarts: list[dict] = []
     t0 = None
-    for rec in iter_messages(path):
+    for rec in (r for f in files for r in iter_messages(f)):
         h = getattr(rec.message, "header", None)
         if t0 is None:
             t0 = rec.log_time
@@ -104,40 +169,49 @@ def recording_report(path: str | Path) -> dict:
             restarts.append({"service": rec.message.source, "reason": rec.message.reason,
                              "log_time_ns": rec.log_time, "after_s": (rec.log_time - t0) / 1e9})
     raw = {t: c for t, c in counts.items() if t.endswith("/raw")}
-    return {"path": str(path), "message_counts": dict(sorted(counts.items())), "messages": int(sum(counts.values())),
+    return {"path": str(files[0]), "message_counts": dict(sorted(counts.items())), "messages": int(sum(counts.values())),
             "sequence_gaps": dict(sorted(gaps.items())), "sequence_gaps_total": int(sum(gaps.values())),
             "sequence_resets": resets, "raw_payloads": raw, "restarts": restarts}
 
 
-def recording_indicators(path: str | Path, deadband: float = 0.0) -> dict:
-    """Indicators of the loop recorded in ``path`` (same as ``SimResult.indicators``)."""
+def recording_indicators(path, deadband: float = 0.0) -> dict:
+    """Indicators of the loop recorded in ``path`` (same as ``SimResult.indicators``): one file, or
+    the parts of one trial joined (:func:`trial_signals`; the steps while no recorder ran are
+    left out, never filled in: ``missing_steps`` counts them, ``parts`` says which files)."""
+    from ..recorder.parts import lost_between_parts
     from .indicators import run_indicators
 
-    sig = loop_signals(path)
+    sig, bounds, files = trial_signals(path)
     dt = float(sig["dt"])
-    ind = run_indicators(sig, dt, deadband=deadband)
+    ind = run_indicators(sig, dt, deadband=deadband, bounds=bounds)
     steps = sig["step"]
     missing = int(steps[-1] - steps[0] + 1 - steps.size)
+    lost = lost_between_parts(files)
+    parts = {"count": len(files), "files": [str(f.resolve()) for f in files], "lost": lost,
+             "lost_s": float(sum(x["lost_s"] for x in lost)),
+             "segments_steps": [[int(steps[a]), int(steps[b - 1])] for a, b in zip(bounds[:-1], bounds[1:])]}
     return {"indicators": ind, "steps": int(steps.size), "first_step": int(steps[0]), "last_step": int(steps[-1]),
-            "missing_steps": missing, "dt": dt}
+            "missing_steps": missing, "dt": dt, "parts": parts, "files": files}
 
 
-def metrics_of(path: str | Path, deadband: float = 0.0) -> dict:
+def metrics_of(path, deadband: float = 0.0) -> dict:
     """Indicators of the loop recorded in ``path`` plus its bookkeeping.
 
     Parameters
     ----------
-    path : str or Path
-        MCAP recording.
+    path : str or Path, or a sequence of them
+        MCAP recording; a trial recorded in parts (a recorder restarted mid-trial) is one trial:
+        give its parts, or one of them and the others are found beside it.
     deadband : float, default 0.0
         Dead-band of the torque time ratios [N m], >= 0.
 
     Returns
     -------
     dict
-        :func:`recording_indicators` (``indicators``, ``steps``, ``dt`` [s], ...) updated with
-        :func:`recording_report` (message counts, sequence gaps, restarts).
+        :func:`recording_indicators` (``indicators``, ``steps``, ``dt`` [s], ``missing_steps``,
+        ``parts``: count, files, ``lost_s`` [s] between parts from the gap markers, ...) updated
+        with :func:`recording_report` over every part (message counts, sequence gaps, restarts).
     """
     out = recording_indicators(path, deadband=deadband)
-    out.update(recording_report(path))
+    out.update(recording_report(out.pop("files")))
     return out

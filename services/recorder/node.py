@@ -12,6 +12,9 @@ swaps the list out and writes it at least every ``--flush-ms`` (default 50 ms, n
 Without ``--path`` the file is ``recording_path(--out, --participant, --condition, --trial)``
 (:func:`services.recorder.writer.recording_path`, the one name scheme:
 ``<out>/<participant>/<YYYY-MM-DD>_<participant>_<condition>_t<NN>.mcap``, see recordings/README.md).
+SIGKILLed and restarted by its launcher (same command, same parent), it continues that file into
+its next part as a trial recorder does (below): ``ecopilot demo --realtime`` survives a killed
+recorder this way.
 
 ``--trials``: one file per trial instead (the recording PC's recorder service,
 ``deploy/lab/recording.toml``): nothing is written until a ``START_TRIAL`` on
@@ -46,6 +49,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import os
 import platform
 import socket
 import sys
@@ -154,15 +158,21 @@ def main(argv: list[str] | None = None) -> int:
 
         writer = None
         path = None
-        resume = None
         from . import parts as trial_parts
 
-        state_file = trial_parts.state_path(args.out, args.name)
-        if args.trials:
-            resume = trial_parts.read_state(state_file)
-            if resume is None:
-                trial_parts.clear_state(state_file)
-        if not args.trials:
+        # the state of the file being written, to continue it into its next part after a kill
+        # (services/recorder/parts.py): a trial recorder's in --out; a one-file recorder's beside its
+        # file, resumed only by a restart of the same command from the same launcher (parent pid)
+        request = None if args.trials else trial_parts.file_request(args.path, args.out, args.participant,
+                                                                     args.condition, args.trial)
+        state_file = trial_parts.state_path(args.out if args.trials or not args.path else Path(args.path).parent,
+                                            args.name)
+        resume = trial_parts.read_state(state_file)
+        if resume is not None and not trial_parts.same_run(resume, request, os.getppid()):
+            resume = None
+        if resume is None:
+            trial_parts.clear_state(state_file)
+        if not args.trials and resume is None:
             path = Path(args.path) if args.path else recording_path(args.out, args.participant, args.condition,
                                                                      args.trial)
             writer = open_writer(path, args.participant, args.condition, args.trial, {})
@@ -228,12 +238,16 @@ def main(argv: list[str] | None = None) -> int:
 
     def start_part(p: Path, doc: dict) -> None:
         nonlocal state_doc
+        doc = {**doc, "first": doc.get("first") or str(p)}
+        if request is not None:
+            doc.update(mode="file", request=request, ppid=os.getppid())
         state_doc = doc
         trial_parts.write_state(state_file, doc)
         with flushed_lock:
             current["path"] = str(p)
             current["ids"] = tuple(doc["ids"])
-        print(f"ecopilot-recorder trial path={p} part={doc['part']}", flush=True)
+        if args.trials:
+            print(f"ecopilot-recorder trial path={p} part={doc['part']}", flush=True)
 
     if resume is not None:   # killed mid-trial: continue the trial into its next part
         try:
@@ -242,7 +256,9 @@ def main(argv: list[str] | None = None) -> int:
             last, prev_end = trial_parts.last_messages(prev) if prev.is_file() else ({}, 0)
             part = int(resume.get("part", 1)) + 1
             ids = resume["ids"]
-            p2 = recording_path(args.out, ids[0] or "anon", ids[1] or "none", str(ids[2]), part=part)
+            p2 = (trial_parts.part_path(Path(resume["first"]), part) if resume.get("first") else
+                  recording_path(args.out, ids[0] or "anon", ids[1] or "none", str(ids[2]), part=part))
+            part = trial_parts.part_number(p2)
             writer = open_writer(p2, ids[0] or "anon", ids[1] or "none", str(ids[2]),
                                  {"started_by": "recorder restart", "part": part, "previous_part": str(prev)})
             writer.add_metadata("part", {"part": part, "previous_part": str(prev), "previous_last_log_ns": prev_end,
@@ -250,13 +266,35 @@ def main(argv: list[str] | None = None) -> int:
                                          "previous_messages_kept": rec_rep.get("messages", "")})
             writer.continue_from(last)
             writer.flush()
+            path = p2
             start_part(p2, {**resume, "part": part, "path": str(p2)})
-            clock = _Clock(session, args.rig, reference, args.clock_rounds)
+            if args.trials:
+                clock = _Clock(session, args.rig, reference, args.clock_rounds)
             print(f"ecopilot-recorder resumed trial part={part} previous={prev} recovered={rec_rep.get('recovered')}",
                   flush=True)
         except Exception as exc:   # the trial cannot be continued: say so, record the next one
             print(f"recorder: could not continue the trial of {state_file}: {exc}", file=sys.stderr, flush=True)
             trial_parts.clear_state(state_file)
+            if writer is not None and state_doc is None:   # opened but not started: finished empty
+                try:
+                    writer.close({"stopped_by": "resume failed"})
+                except Exception:
+                    pass
+                writer = None
+            resume = None
+            if not args.trials:   # a one-file recorder records on, into a file of its own
+                try:
+                    path = recording_path(args.out, args.participant, args.condition, args.trial) if not args.path \
+                        else trial_parts.part_path(Path(args.path), 2)
+                    writer = open_writer(path, args.participant, args.condition, args.trial,
+                                         {"started_by": "recorder restart (previous part not continued)"})
+                except EcopilotError as exc2:
+                    print(f"recorder: error: {exc2}", file=sys.stderr, flush=True)
+                    runtime.leave(2)
+                    return 2
+    if not args.trials and resume is None and writer is not None:
+        start_part(path, {"ids": [args.participant, args.condition, str(args.trial), ""], "part": 1,
+                          "path": str(path)})
     svc.ready(line=f"ecopilot-recorder ready path={current['path'] or '-'}", health=False)
 
     period = args.flush_ms / 1000.0
@@ -294,7 +332,7 @@ def main(argv: list[str] | None = None) -> int:
         with flushed_lock:
             current["path"] = None
             current["ids"] = None
-        if args.trials:   # the trial ended (or we were stopped): nothing to resume
+        if state_doc is not None:   # the trial ended (or we were stopped): nothing to resume
             trial_parts.clear_state(state_file)
 
     def drain() -> int:
@@ -364,7 +402,7 @@ def main(argv: list[str] | None = None) -> int:
         if next_t < time.monotonic():  # fell behind: do not try to catch up with a burst
             next_t = time.monotonic() + period
         written += drain()
-        if writer is not None and args.trials and time.monotonic() >= next_state:
+        if writer is not None and state_doc is not None and time.monotonic() >= next_state:
             next_state = time.monotonic() + 1.0
             trial_parts.write_state(state_file, state_doc)   # fresh: a restart within a minute resumes
 

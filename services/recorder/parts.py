@@ -11,9 +11,13 @@ restarted by the launcher) continues that trial:
 * the last message of every (topic, sender) stream of that part (:func:`last_messages`) seeds the
   new part's gap accounting, so the first message of each stream in the new part is stated as a
   gap marker with what the restart lost (``silent_s``: the time without recorder);
-* the new part is ``recording_path(out, participant, condition, trial, part=K+1)``
-  (``..._t01_part2.mcap``), with the metadata record ``part`` (number, previous part, its last
-  receive time, whether it was recovered).
+* the new part is :func:`part_path` of part 1 (``..._t01_part2.mcap``, beside it), with the
+  metadata record ``part`` (number, previous part, its last receive time, whether it was
+  recovered).
+
+A one-file recorder (no ``--trials``: ``ecopilot up``, ``ecopilot demo``) keeps the same state
+beside its file (``--path``) or in ``--out``, and continues its file into the next part the same
+way when the launcher restarts it (same command, same parent process: :func:`same_run`).
 
 :func:`trial_parts` finds the parts of the trial a file belongs to (``ecopilot rec info`` shows
 them as one trial).
@@ -57,6 +61,43 @@ def read_state(path: Path, now_ns: int | None = None) -> dict | None:
     if not isinstance(doc, dict) or now_ns - int(doc.get("updated_ns", 0)) > RESUME_WITHIN_S * 1e9:
         return None
     return doc
+
+
+def file_request(path: str | None, out: str, participant: str, condition: str, trial: str) -> dict:
+    """What a one-file recorder (no ``--trials``) was asked to record: its ``--path`` (absolute),
+    or its ``--out`` and trial identifiers. A restart resumes only the same request."""
+    return {"path": str(Path(path).resolve()) if path else None, "out": str(Path(out).resolve()),
+            "ids": [str(participant), str(condition), str(trial)]}
+
+
+def same_run(doc: dict, request: dict | None, ppid: int) -> bool:
+    """Whether the state ``doc`` is the one this recorder continues.
+
+    A trial recorder (``request`` None) continues a trial recorder's state. A one-file recorder
+    continues only a one-file state of the same ``request`` written by a process of the same parent
+    (``ppid``: the launcher that restarted it), so a new run of the same command starts a new file.
+    """
+    if request is None:
+        return doc.get("mode", "trials") == "trials"
+    return doc.get("mode") == "file" and doc.get("request") == request and doc.get("ppid") == ppid
+
+
+def part_number(path: str | Path) -> int:
+    """The part number of a file by its name (``..._part<K>.mcap``: K; otherwise 1)."""
+    m = _PART.match(Path(path).stem)
+    return int(m.group("k") or 1) if m else 1
+
+
+def part_path(first: str | Path, k: int) -> Path:
+    """The file of part ``k`` (>= 2) of the trial whose part 1 is ``first``: ``<first stem>_part<K>.mcap``
+    beside it, the first K >= k that does not exist (never overwrites; :func:`trial_parts` finds it)."""
+    p = Path(first)
+    m = _PART.match(p.stem)
+    base = m.group("base") if m else p.stem
+    k = max(2, int(k))
+    while (q := p.with_name(f"{base}_part{k}.mcap")).exists():
+        k += 1
+    return q
 
 
 def clear_state(path: Path) -> None:
@@ -138,3 +179,89 @@ def trial_parts(path: str | Path) -> list[tuple[int, Path]]:
         out.append((int(mq.group("k") or 1), q))
     out.sort()
     return out or [(1, p)]
+
+
+def check_same_trial(paths, field: str = "INPUT", doing: str = "fitted jointly") -> None:
+    """Several recordings taken together must be the parts of one trial: the same participant,
+    condition and trial in their ``session`` metadata (a CSV has none and is not checked).
+
+    The one rule of ``ecopilot identify A.mcap B.mcap`` and ``ecopilot metrics A.mcap B.mcap``.
+
+    Raises
+    ------
+    InputError
+        Naming ``field``, each file and what differs (or why a file cannot be read).
+    """
+    from ..errors import InputError
+    from .reader import RecordingError, metadata
+
+    seen = {}
+    for i in paths:
+        if not str(i).lower().endswith(".mcap"):
+            continue
+        try:
+            sess = metadata(i).get("session", {})
+        except (RecordingError, OSError) as exc:
+            raise InputError(f"{field} {i}: {exc}") from None
+        seen[str(i)] = tuple(str(sess.get(k, "")) for k in ("participant", "condition", "trial"))
+    if len(set(seen.values())) > 1:
+        raise InputError(f"{field}: several files are {doing} only as the parts of one trial; these differ in "
+                         "participant/condition/trial: " + ", ".join(f"{Path(k).name} {'/'.join(v)}"
+                                                                     for k, v in seen.items()))
+
+
+def trial_files(paths, field: str = "FILE", doing: str = "joined") -> list[Path]:
+    """The files of one trial, in part order.
+
+    One file: every part of its trial found beside it (:func:`trial_parts`, as ``ecopilot rec
+    info`` finds them; the file alone when it has none). Several: they must be the parts of one
+    trial (:func:`check_same_trial`), ordered by part number (:func:`part_number`).
+    """
+    ps = [Path(p) for p in paths]
+    if len(ps) == 1:
+        return [q for _k, q in trial_parts(ps[0])] if ps[0].is_file() else ps
+    check_same_trial(ps, field, doing)
+    return sorted(ps, key=part_number)
+
+
+def lost_between_parts(files: list[Path]) -> list[dict]:
+    """The time without recorder between consecutive parts, from the gap markers of each later part.
+
+    A restarted recorder states, in its part, a gap marker per stream whose last message before
+    the restart was in the previous part (``last_log_ns_before`` at or before the metadata
+    record ``part``'s ``previous_last_log_ns``). The time lost is the loop stream's marker
+    (``vehicle/state``) ``silent_s`` [s]: receive time from its last message in the previous part
+    to its first in this one; without such a marker (a part not written by a restart, or no
+    loop) the receive time between the two files' messages, said so in ``from``.
+
+    Returns
+    -------
+    list of dict, one per later part: ``part``, ``path``, ``lost_s`` [s], ``from`` (``"gap marker
+    <topic>"`` or ``"file times"``), ``markers`` (the restart's gap markers: topic, missing,
+    silent_s).
+    """
+    from mcap.reader import make_reader
+
+    from .reader import metadata
+
+    out = []
+    for a, b in zip(files, files[1:]):
+        meta = metadata(b)
+        prev_end = int(meta.get("part", {}).get("previous_last_log_ns") or 0)
+        markers = [v for k, v in meta.items() if k.startswith("gap_") and prev_end
+                   and int(v.get("last_log_ns_before", 0)) <= prev_end]
+        loop = [v for v in markers if v.get("topic", "").endswith("/vehicle/state")]
+        doc = {"part": part_number(b), "path": str(b),
+               "markers": [{"topic": v["topic"], "missing": int(v["missing"]), "silent_s": float(v["silent_s"])}
+                           for v in markers]}
+        if loop:
+            doc.update(lost_s=float(loop[0]["silent_s"]), **{"from": f"gap marker {loop[0]['topic']}"})
+        else:
+            ends = []
+            for p in (a, b):
+                with open(p, "rb") as f:
+                    st = make_reader(f).get_summary().statistics
+                ends.append((st.message_start_time, st.message_end_time))
+            doc.update(lost_s=max(0, ends[1][0] - ends[0][1]) / 1e9, **{"from": "file times"})
+        out.append(doc)
+    return out
