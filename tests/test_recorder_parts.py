@@ -12,17 +12,17 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
+
+from _proc import lines_of, spawn_python, stop, wait_for, wait_line
 
 from schemas import session_pb2, vehicle_pb2
 from services.bus import keys
 from services.bus.config import open_session
 from services.bus.typed import TypedPublisher
 
-REPO = Path(__file__).resolve().parents[1]
 RIG = f"parts{os.getpid() % 10000}"
 
 
@@ -59,30 +59,25 @@ def test_recorder_killed_mid_trial_continues_the_trial_in_part_two(tmp_path, cap
     from services.session.client import RemoteRecorder
 
     out = tmp_path / "rec"
-    up = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--profile", str(_profile(tmp_path, out))],
-                          stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, cwd=REPO,
-                          env={**os.environ, "PYTHONPATH": str(REPO)})
-    lines: list[str] = []
+    # the launcher's lines (stderr) and anything else on one stream, read by _proc's line reader
+    up = spawn_python("-m", "services.cli", "up", "--profile", str(_profile(tmp_path, out)),
+                      stderr=subprocess.STDOUT)
 
-    def read_until(text: str) -> str:
-        for line in up.stderr:
-            lines.append(line)
-            if text in line:
-                return line
-        raise AssertionError("".join(lines))
+    def log() -> str:
+        return lines_of(up).text()
 
     s = None
-    stop = threading.Event()
+    stop_feed = threading.Event()
     try:
-        endpoint = read_until("router ready on ").split("router ready on ")[1].split(" ")[0]
-        pid = int(read_until("[launcher] started recorder pid").split(" pid ")[1].split(":")[0])
-        read_until("services up")
+        endpoint = wait_line(up, r"router ready on ").split("router ready on ")[1].split(" ")[0]
+        pid = int(wait_line(up, r"\[launcher\] started recorder pid").split(" pid ")[1].split(":")[0])
+        wait_line(up, r"services up")
         s = open_session(endpoint)
         C = session_pb2.SessionControl
         ctl = TypedPublisher(s, keys.session_control(RIG), C, sender="session")
         vs = TypedPublisher(s, keys.vehicle_state(RIG), vehicle_pb2.VehicleState, sender="vehicle")
         rec = RemoteRecorder(s, RIG, "recorder")
-        assert rec.wait_ready(30), "".join(lines)
+        assert rec.wait_ready(30), log()
         ids = dict(participant="P09", condition="shared", trial=4)
         seq = ctl.put(C(command=C.NOTE, operator_note="handshake", **ids))
         while not rec.wait_ack(seq, "session", 0.25):      # until its subscription is routed
@@ -92,39 +87,38 @@ def test_recorder_killed_mid_trial_continues_the_trial_in_part_two(tmp_path, cap
         part1 = Path(rec.ack_path(start, "session"))
 
         def feed():   # a 500 Hz stream through the kill and the restart
-            while not stop.is_set():
+            while not stop_feed.is_set():
                 vs.put(vehicle_pb2.VehicleState(speed=18.0))
                 time.sleep(0.002)
+
+        def recorded(n: int, part2: bool = False):
+            def pred():
+                doc = rec._query() or {}
+                if part2 and "_part2" not in str(doc.get("path")):
+                    return None
+                return doc.get("received", {}).get(keys.vehicle_state(RIG), 0) >= n
+            return pred
 
         th = threading.Thread(target=feed, daemon=True)
         th.start()
         # the kill lands mid-trial, once the recorder has confirmed a good part of the stream
-        deadline = time.monotonic() + 30
-        while (rec._query() or {}).get("received", {}).get(keys.vehicle_state(RIG), 0) < 200:
-            assert time.monotonic() < deadline, "the recorder did not record the stream"
+        wait_for(recorded(200), 30, "the recorder recording the stream")
         os.kill(pid, signal.SIGKILL)
-        read_until("restarted recorder")
-        read_until("recorder alive")
-        deadline = time.monotonic() + 30
-        while True:   # the restarted recorder writes part 2 and records the stream again
-            doc = rec._query() or {}
-            if doc.get("path") and "_part2" in doc["path"] and doc.get("received", {}).get(keys.vehicle_state(RIG), 0) >= 200:
-                break
-            assert time.monotonic() < deadline, doc
-        stop.set()
+        wait_line(up, r"restarted recorder")
+        wait_for(lambda: log().count("[launcher] recorder alive") >= 2, 30, "the restarted recorder alive")
+        # the restarted recorder writes part 2 and records the stream again
+        wait_for(recorded(200, part2=True), 30, "the restarted recorder recording part 2")
+        stop_feed.set()
         th.join()
         stop_seq = ctl.put(C(command=C.STOP_TRIAL, operator_note="ended_by=test", **ids))
         assert rec.wait_ack(stop_seq, "session", 10)
         part2 = Path(rec.ack_path(stop_seq, "session"))
     finally:
-        stop.set()
+        stop_feed.set()
         if s is not None:
             s.close()
-        if up.poll() is None:
-            up.send_signal(signal.SIGTERM)
-        rest = up.stderr.read()
-        up.wait(30)
-    assert up.returncode == 0, rest
+        stop(up, timeout=30)
+    assert up.returncode == 0, log()
     assert part2 == part1.with_name(part1.stem + "_part2.mcap"), (part1, part2)
     assert part1.name.endswith("_P09_shared_t04.mcap")
     # part 1: recovered in place (finished, readable), the torn bytes kept beside it
