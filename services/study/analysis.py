@@ -73,6 +73,66 @@ def participant_table(rows: list[dict]) -> list[dict]:
     return out
 
 
+def format_p(p) -> str:
+    """A p-value as the report prints it: ``p < 1e-3`` below 1e-3 (never ``p 0``: a p-value is never
+    exactly zero, an asymptotic one only underflows), else two significant digits (``p 0.083``);
+    ``p n/a`` when undefined."""
+    if p is None or not math.isfinite(p):
+        return "p n/a"
+    return "p < 1e-3" if p < 1e-3 else f"p {p:.2g}"
+
+
+class _Quiet:
+    """Run scipy.stats calls with their warnings caught (never shown to the user), kept as text."""
+
+    def __init__(self) -> None:
+        self.messages: list[str] = []
+
+    def __call__(self, fn, *args, **kw):
+        import warnings
+
+        with warnings.catch_warnings(record=True) as got:
+            warnings.simplefilter("always")
+            out = fn(*args, **kw)
+        self.messages += [str(w.message).split("\n")[0] for w in got]
+        return out
+
+
+#: exact permutation p-values up to this many participants (n! orderings: 40320 at 8)
+EXACT_SPEARMAN_MAX_N = 8
+
+
+def spearman(x, y) -> dict:
+    """Spearman's rank correlation of ``x`` and ``y`` (each shape (n,)) with a p-value that holds for a
+    small n: exact over the n! pairings up to :data:`EXACT_SPEARMAN_MAX_N` participants, else scipy's
+    t approximation.
+
+    Returns
+    -------
+    dict
+        ``n``, ``spearman`` (rho), ``p`` (two-sided), ``p_method``; or ``n``, ``spearman`` None and
+        ``not_testable`` (the reason: fewer than 3 pairs, a constant input).
+    """
+    from scipy import stats
+
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    n = int(x.size)
+    if n < 3:
+        return {"n": n, "spearman": None, "p": None, "not_testable": f"n = {n} < 3 pairs"}
+    for name, v in (("the true values", x), ("the model values", y)):
+        if np.all(v == v[0]):
+            return {"n": n, "spearman": None, "p": None, "not_testable": f"{name} are all equal: no ranks"}
+    q = _Quiet()
+    rho = float(q(stats.spearmanr, x, y).statistic)
+    if n <= EXACT_SPEARMAN_MAX_N:
+        res = q(stats.permutation_test, (y,), lambda yy: stats.spearmanr(x, yy).statistic,
+                permutation_type="pairings", n_resamples=np.inf, alternative="two-sided")
+        p, how = float(res.pvalue), f"exact, over the {math.factorial(n)} pairings"
+    else:
+        p, how = float(q(stats.spearmanr, x, y).pvalue), "t approximation"
+    return {"n": n, "spearman": rho, "p": p, "p_method": how}
+
+
 def _holm(ps: list[float]) -> list[float]:
     order = np.argsort(ps)
     m = len(ps)
@@ -111,31 +171,54 @@ def condition_summary(rows: list[dict], indicators=INDICATORS, seed: int = 0) ->
                 desc[c] = {"n": int(x.size), "mean": float(np.mean(x)), "sd": sd, "ci95": [float(np.mean(x)) - half,
                                                                                           float(np.mean(x)) + half]}
         res: dict = {"by_condition": desc}
-        # within-subject tests over the conditions where the indicator is defined for every participant
+        # within-subject tests over the conditions where the indicator is defined for every participant;
+        # degenerate data are "not testable" with the reason, scipy's warnings never reach the user
+        q = _Quiet()
+        untestable: dict = {}
         cols = [j for j in range(len(names)) if np.isfinite(M[:, j]).sum() >= 3]
         full = M[:, cols]
         full = full[np.all(np.isfinite(full), axis=1)]
-        if len(cols) >= 3 and full.shape[0] >= 3:
-            chi2, p = stats.friedmanchisquare(*[full[:, k] for k in range(full.shape[1])])
+        if len(cols) < 3 or full.shape[0] < 3:
+            if len(names) >= 3:
+                untestable["friedman"] = (f"{full.shape[0]} participant(s) with {len(cols)} condition(s) where it "
+                                          "is defined (needs 3 and 3)")
+        elif np.all(np.ptp(full, axis=1) == 0):
+            untestable["friedman"] = "every participant's values are equal across the conditions: no ranks"
+        else:
+            chi2, p = q(stats.friedmanchisquare, *[full[:, k] for k in range(full.shape[1])])
             n, k = full.shape
-            res["friedman"] = {"conditions": [names[j] for j in cols], "n": int(n), "chi2": float(chi2),
-                               "p": float(p), "kendall_w": float(chi2 / (n * (k - 1))) if n and k > 1 else None}
-        pairs = []
+            if not (math.isfinite(chi2) and math.isfinite(p)):
+                untestable["friedman"] = "; ".join(q.messages) or "the statistic is undefined"
+            else:
+                res["friedman"] = {"conditions": [names[j] for j in cols], "n": int(n), "chi2": float(chi2),
+                                   "p": float(p), "kendall_w": float(chi2 / (n * (k - 1))) if n and k > 1 else None}
+        pairs, skipped = [], []
         for a, b in zip(cols, cols[1:]):
             ok = np.isfinite(M[:, a]) & np.isfinite(M[:, b])
             if ok.sum() < 3:
+                skipped.append({"a": names[a], "b": names[b], "not_testable": f"n = {int(ok.sum())} < 3 pairs"})
                 continue
             d = M[ok, b] - M[ok, a]
             if np.allclose(d, 0):
+                skipped.append({"a": names[a], "b": names[b], "not_testable": "every paired difference is 0"})
                 continue
-            w = stats.wilcoxon(M[ok, b], M[ok, a])
+            w = q(stats.wilcoxon, M[ok, b], M[ok, a])
             r_ = stats.rankdata(np.abs(d))
             rbc = float((r_[d > 0].sum() - r_[d < 0].sum()) / r_.sum())
-            bs = stats.bootstrap((d,), np.mean, confidence_level=0.95, n_resamples=2000, method="percentile",
-                                 random_state=np.random.default_rng(seed))
+            if np.all(d == d[0]):   # one value: the bootstrap has nothing to resample
+                lo = hi = float(d[0])
+            else:
+                bs = q(stats.bootstrap, (d,), np.mean, confidence_level=0.95, n_resamples=2000, method="percentile",
+                       random_state=np.random.default_rng(seed))
+                lo, hi = float(bs.confidence_interval.low), float(bs.confidence_interval.high)
             pairs.append({"a": names[a], "b": names[b], "n": int(ok.sum()), "mean_diff": float(np.mean(d)),
-                          "ci95_mean_diff": [float(bs.confidence_interval.low), float(bs.confidence_interval.high)],
+                          "ci95_mean_diff": [lo, hi],
                           "wilcoxon_W": float(w.statistic), "p": float(w.pvalue), "rank_biserial": rbc})
+        if skipped:
+            untestable["pairwise"] = skipped
+        if q.messages:
+            res["notes"] = sorted(set(q.messages))
+        res["not_testable"] = untestable
         for pr, adj in zip(pairs, _holm([pr["p"] for pr in pairs])):
             pr["p_holm"] = adj
         res["pairwise"] = pairs

@@ -67,6 +67,11 @@ def design_personal(con, participant: str, source: str = "practice", study_dir: 
     from ..driver.params import NOMINAL
     from ..identification.modelfile import load_model
 
+    known = [r[0] for r in con.execute("SELECT DISTINCT participant FROM recordings WHERE participant IS NOT NULL "
+                                       "ORDER BY participant").fetchall()]
+    if participant not in known:
+        raise InputError(f"--participant {participant}: not in the study (no recording of {participant} in the "
+                         f"catalogue); known: {', '.join(known) if known else 'none (run `ecopilot study index` first)'}")
     where = "practice" if source == "practice" else "condition"
     sql = ("SELECT r.path, i.model_path, i.mean_fit, i.order_used FROM identifications i JOIN recordings r "
            "ON r.sha256 = i.sha256 WHERE r.participant = ? AND i.status = 'ok' AND r.status = 'ok' AND "

@@ -97,7 +97,10 @@ def bode_figure(rows: list[dict], output: str = "driver_torque"):
 
 
 def ranking(rows: list[dict], manifest: dict, table: list[dict]) -> dict:
-    from scipy import stats
+    """Spearman's rho of each identified measure against the participants' true parameter
+    (:func:`services.study.analysis.spearman`: exact p for a small n); a measure that cannot be
+    tested is under ``not_testable`` with the reason."""
+    from .analysis import spearman
 
     truth = manifest["participants"]
     par = manifest.get("varied_parameter", "K_a")
@@ -108,9 +111,11 @@ def ranking(rows: list[dict], manifest: dict, table: list[dict]) -> dict:
                                                     and t.get("models")]),
                        ("dominant_pole_real", [t["dominant_pole_real"] for t in table if t["participant"] in ps
                                                and t.get("models")])):
-        if len(ps) >= 3:
-            rho, p = stats.spearmanr(x, vals)
-            out[name] = {"values": vals, "spearman": float(rho), "p": float(p)}
+        r = spearman(x, vals)
+        if "not_testable" in r:
+            out.setdefault("not_testable", {})[name] = r["not_testable"]
+        else:
+            out[name] = {"values": vals, **r}
     return out
 
 
@@ -138,7 +143,7 @@ def write_report(db: str | Path, out: str | Path, manifest: str | Path | None = 
 
     from services import __version__
 
-    from .analysis import INDICATORS, condition_summary, participant_table, trial_rows
+    from .analysis import INDICATORS, condition_summary, format_p, participant_table, trial_rows
     from .catalog import connect
 
     t0 = time.perf_counter()
@@ -204,17 +209,25 @@ def write_report(db: str | Path, out: str | Path, manifest: str | Path | None = 
     for ind in INDICATORS:
         s = summary["indicators"][ind]
         f = s.get("friedman")
-        trows.append([ind, "Friedman", None if not f else f"chi2 {f['chi2']:.3g}, p {f['p']:.3g}, W {f['kendall_w']:.3g}"
-                      f" (n {f['n']})", None])
+        nt = s.get("not_testable", {})
+        if f:
+            trows.append([ind, "Friedman", f"chi2 {f['chi2']:.3g}, {format_p(f['p'])}, W {f['kendall_w']:.3g}"
+                          f" (n {f['n']})", None])
+        elif nt.get("friedman"):
+            trows.append([ind, "Friedman", f"not testable ({nt['friedman']})", None])
         for pr in s["pairwise"]:
             trows.append([ind, f"{pr['a']} -> {pr['b']}", f"diff {pr['mean_diff']:.3g} [{pr['ci95_mean_diff'][0]:.3g}, "
-                          f"{pr['ci95_mean_diff'][1]:.3g}], p_holm {pr['p_holm']:.3g}", pr["rank_biserial"]])
+                          f"{pr['ci95_mean_diff'][1]:.3g}], {format_p(pr['p_holm'])} (Holm)", pr["rank_biserial"]])
+        for pr in nt.get("pairwise", []):
+            trows.append([ind, f"{pr['a']} -> {pr['b']}", f"not testable ({pr['not_testable']})", None])
     parts.append(_table(["indicator", "test", "result", "rank-biserial r"], trows))
     if man:
         rk = data["ranking"]
         parts.append(f"<h2>Do the models tell the participants apart? (virtual study, true {rk['parameter']})</h2>")
-        parts.append(_table(["measure", "Spearman rho", "p"], [[k, rk[k]["spearman"], rk[k]["p"]] for k in
-                                                                ("dc_gain_lateral_offset", "dominant_pole_real") if k in rk]))
+        parts.append(_table(["measure", "Spearman rho", "p"],
+                            [[k, rk[k]["spearman"], f"{format_p(rk[k]['p'])} ({rk[k]['p_method']}, n {rk[k]['n']})"]
+                             for k in ("dc_gain_lateral_offset", "dominant_pole_real") if k in rk]
+                            + [[k, None, f"not testable ({why})"] for k, why in rk.get("not_testable", {}).items()]))
         if "personal" in data:
             parts.append("<h2>Personal design against the one-size design (farthest participants, sharing 0.5)</h2>")
             pr_rows = []
