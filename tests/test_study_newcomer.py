@@ -106,3 +106,19 @@ def test_report_ranking_of_degenerate_models_is_not_testable():
         rk = ranking([], manifest, table)
     assert rk["dc_gain_lateral_offset"]["p"] == pytest.approx(1 / 12)
     assert "dominant_pole_real" not in rk and "equal" in rk["not_testable"]["dominant_pole_real"]
+
+
+def test_a_recorders_state_file_is_not_indexed(tmp_path):
+    """A recorder writing a trial keeps ``.<name>.trial.json`` beside it (services/recorder/parts.py):
+    an index run meanwhile does not list it as a bad file."""
+    from services.study.catalog import connect, index
+
+    (tmp_path / "rec" / "P01").mkdir(parents=True)
+    (tmp_path / "rec" / "P01" / ".recorder-P01.trial.json").write_text("{}")
+    (tmp_path / "rec" / "P01" / "notes.txt").write_text("operator notes")
+    db = tmp_path / "study.duckdb"
+    index(tmp_path / "rec", db)
+    con = connect(db)
+    paths = [r[0] for r in con.execute("SELECT path FROM recordings").fetchall()]
+    con.close()
+    assert [Path(p).name for p in paths] == ["notes.txt"], paths

@@ -333,6 +333,8 @@ def _files(root: Path, db: Path) -> list[Path]:
     for p in sorted(root.rglob("*")):
         if not p.is_file() or p.resolve() in skip or p.name.endswith((".duckdb", ".duckdb.wal")):
             continue
+        if p.name.startswith(".") and p.name.endswith(".trial.json"):
+            continue   # a recorder's state while it writes (services/recorder/parts.py), not data
         rel = p.relative_to(root)
         if rel.parts[0] in ("models", "personal", "exports", "distributed") or p.name == "virtual_study.json":
             continue   # the study's own outputs (distributed: the lab runs' profiles, logs, rig recordings)
