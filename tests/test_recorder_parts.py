@@ -156,3 +156,25 @@ def test_recorder_killed_mid_trial_continues_the_trial_in_part_two(tmp_path, cap
     text = capsys.readouterr().out
     assert "trial 4 P09/shared over parts 1+2" in text and "stopped" in text
     json.dumps(rep)   # JSON-ready
+
+
+def test_a_one_file_recorder_resumes_only_its_own_run(tmp_path):
+    """The state a one-file recorder (ecopilot up / demo, no --trials) leaves is continued only by the
+    same command restarted by the same launcher: another command, another parent or a trial
+    recorder starts afresh (services/recorder/parts.same_run)."""
+    from services.recorder.parts import file_request, part_path, same_run
+
+    req = file_request(str(tmp_path / "a.mcap"), "recordings", "demo", "none", "1")
+    doc = {"mode": "file", "request": req, "ppid": 4242}
+    assert same_run(doc, file_request(str(tmp_path / "a.mcap"), "recordings", "demo", "none", "1"), 4242)
+    assert not same_run(doc, req, 4343)                                                   # another launcher
+    assert not same_run(doc, file_request(str(tmp_path / "b.mcap"), "recordings", "demo", "none", "1"), 4242)
+    assert not same_run(doc, None, 4242)                                                  # a trial recorder
+    assert same_run({"ids": ["P09", "shared", 4, "session"]}, None, 1)                   # a trial's state (no mode)
+    assert not same_run({"ids": ["P09", "shared", 4, "session"]}, req, 4242)
+    # the next part's name: beside part 1, never over an existing file
+    first = tmp_path / "2026-12-15T101010_demo_none_t01.mcap"
+    assert part_path(first, 2).name == "2026-12-15T101010_demo_none_t01_part2.mcap"
+    part_path(first, 2).write_bytes(b"x")
+    assert part_path(first, 2).name == "2026-12-15T101010_demo_none_t01_part3.mcap"
+    assert part_path(first.with_name(first.stem + "_part2.mcap"), 3).name.endswith("_t01_part3.mcap")
