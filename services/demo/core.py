@@ -147,6 +147,15 @@ def run_demo(out: str | Path = "out/demo", *, duration: float | None = None, rea
     if not ok:
         raise InputError(f"demo: the run did not finish within the time limit; see {out / 'logs'} "
                          f"(steps applied: {len(col.applied) if col else 0} of {n})")
+    from ..recorder.parts import is_finished, recover_in_place, trial_parts
+
+    recovered = []
+    for _k, part in trial_parts(rec):   # a recorder that died for good left its last part torn
+        if part.is_file() and not is_finished(part):
+            r = recover_in_place(part)
+            recovered.append({"path": str(part), "messages_kept": r.get("messages")})
+            echo(f"demo: {part.name} was left torn by its recorder: recovered in place "
+                 f"({r.get('messages')} messages kept, the torn bytes in {part.name}.torn)")
     m = metrics_of(rec)
     reference = _in_process_reference(run, got)
     restarts = {name: s["restarts"] for name, s in status.items()}
@@ -156,7 +165,7 @@ def run_demo(out: str | Path = "out/demo", *, duration: float | None = None, rea
         "indicators": m["indicators"],
         "in_process": reference,
         "live_trial_indicators": _indicators_msg(live_trial) if live_trial is not None else None,
-        "parts": m["parts"],
+        "parts": {**m["parts"], "recovered_by_demo": recovered},
         "recorded_steps": m["steps"], "missing_steps": m["missing_steps"],
         "message_counts": m["message_counts"], "messages": m["messages"],
         "sequence_gaps": m["sequence_gaps"], "sequence_gaps_total": m["sequence_gaps_total"],
@@ -209,7 +218,8 @@ def print_summary(s: dict, echo=print) -> None:
     echo(f"  torques        driver peak {f(ind['driver_torque_peak_Nm'])} N m  "
          f"assist peak {f(ind['assist_torque_peak_Nm'])} N m")
     echo(f"  recording      {s['recording']} ({s['messages']} messages, {s['sequence_gaps_total']} gaps, "
-         f"{s['missing_steps']} missing steps, restarts {sum(s['restarts'].values())})")
+         f"{s['recorded_steps']} of {s['steps']} steps recorded, {s['missing_steps']} missing within, "
+         f"restarts {sum(s['restarts'].values())})")
     parts = s.get("parts") or {}
     if parts.get("count", 1) > 1:
         lost = ", ".join(f"{x['lost_s']:.2f} s lost before part {x['part']} (from the {x['from']})"
