@@ -12,8 +12,11 @@ virtual participant P01, and ``ecopilot session
 * every recording re-identifies with ``ecopilot identify FILE --trial --order 4``: FIT >= 85 % on the
   driver torque (an assisted trial's with the applied assistance torque as a second input, the
   default ``--assist-torque auto``), and the poles its data determine within 10 % of the same
-  participant identified from an in-process (lockstep) run of the same simulator core, driving
-  alone; the undetermined fast real pole within 10 % or its own 3 sd;
+  participant identified in process: the manual trial against labsim's core driving alone in
+  lockstep, an assisted one against the lockstep twin of this loop under the same condition
+  (:mod:`services.labsim.twin`); the driver loop's complex pair within 10 % in every trial, the
+  undetermined poles within 10 % or their own 3 sd. Every trial starts from the scenario's start
+  (the operator's reset, SIGUSR1), as a lab runs trials on the same road;
 * at 1 kHz: zero uncounted drops (published + counted dropped == sent by the simulator), identify
   succeeds, and Ctrl-C to the session's process group leaves STOP_TRIAL in the file.
 
@@ -49,6 +52,8 @@ MANUAL_TRIAL_S = 90.0
 #: of a 60 s trial depends on which bends fall in its 18 s (the manual trial's 60 s windows gave
 #: 80.8-96.2 % on the same recording), and the exclusions (driver overrides, limits) shorten it.
 ASSISTED_TRIAL_S = 90.0
+#: The example plan's sharing levels (deploy/plans/example.toml).
+SHARING = {"shared25": 0.25, "shared50": 0.5, "shared75": 0.75}
 
 pytestmark = [pytest.mark.slow]
 
@@ -181,6 +186,20 @@ def _reference_poles(rate: float, duration: float) -> np.ndarray:
     return np.sort_complex(identify_dataset(ds, order=4).poles)
 
 
+def _reference_poles_assisted(sharing: float, rate: float, duration: float) -> np.ndarray:
+    """P01 under the same condition in the lockstep twin of this loop (labsim's core, the
+    assistance core, the adapter's supervisor: :func:`services.labsim.twin.lab_twin`), from the
+    scenario's start, identified as ``ecopilot identify`` does an assisted trial (the applied
+    assistance torque a second input)."""
+    from services.identification.dataset import from_arrays
+    from services.identification.oe import identify_dataset
+    from services.labsim.twin import TWIN_OUTPUTS, lab_twin
+
+    a = lab_twin(sharing, duration=duration, rate=rate)
+    ds = from_arrays(a["t"], a["curvature"], {k: a[k] for k in TWIN_OUTPUTS}, inputs={"assist_torque": a["assist_torque"]})
+    return np.sort_complex(identify_dataset(ds, order=4).poles)
+
+
 def _poles(doc: dict) -> np.ndarray:
     return np.sort_complex(np.array([complex(*p) if isinstance(p, list) else complex(p) for p in doc["poles"]]))
 
@@ -263,7 +282,13 @@ def test_example_plan_in_real_time_conditions_apply_and_every_trial_reidentifies
         report[trial["trial"]]["inputs"] = ident.get("inputs")
         if fit is not None:
             poles, rel3sd = _poles_sd(ident)
-            pole_err[trial["trial"]] = (np.abs(poles - ref) / np.abs(ref), rel3sd)
+            # the in-process reference of the same condition: the driver alone for the manual
+            # trial, the twin of the loop under the trial's sharing level for an assisted one
+            r = ref if trial["condition"] == "manual" else _reference_poles_assisted(
+                SHARING[trial["condition"]], 100.0, ASSISTED_TRIAL_S)
+            pole_err[trial["trial"]] = (np.abs(poles - r) / np.abs(r), rel3sd, np.abs(poles.imag) > 1e-9)
+            report[trial["trial"]]["pole_errors_vs_driver_alone_pct"] = [
+                round(100 * e, 1) for e in np.abs(poles - ref) / np.abs(ref)]
             report[trial["trial"]]["pole_errors_pct"] = [round(100 * e, 1) for e in pole_err[trial["trial"]][0]]
             report[trial["trial"]]["pole_3sd_pct"] = [round(100 * e, 1) for e in rel3sd]
     print("\n", json.dumps(report, indent=1, default=str))
@@ -275,15 +300,19 @@ def test_example_plan_in_real_time_conditions_apply_and_every_trial_reidentifies
     assert all(report[t]["inputs"] == (["curvature"] if report[t]["condition"] == "manual"
                                        else ["curvature", "assist_torque"]) for t in fits), report
     # the poles the trial's data determine (3 sd below 10 %: the driver loop's complex pair and
-    # its slow real pole from 90 s) within 10 % of the in-process reference, the driver alone
-    # (an assisted trial's curvature channel is that loop); the fast real pole (-7.4 rad/s) is
-    # not determined by curvature excitation even in process (3 sd 45-100 % over 90 s windows of
-    # the lockstep run, errors up to 23 %): within 10 % or its own 3 sd
+    # its slow real pole from 90 s) within 10 % of the in-process reference of the same
+    # condition (an assisted trial's curvature channel estimates the driver alone's loop, with
+    # the closed-loop bias the twin shows: the slow pole up to ~10 % at 75 %, reported as
+    # pole_errors_vs_driver_alone_pct); the fast real pole (-7.4 rad/s) is not determined by
+    # curvature excitation even in process (3 sd 45-100 % over 90 s windows of the lockstep run,
+    # errors up to 23 %): within 10 % or its own 3 sd
     assert len(pole_err) == len(fits), report
-    for err, rel3sd in pole_err.values():
+    for err, rel3sd, pair in pole_err.values():
         determined = rel3sd < 0.10
-        assert determined.sum() >= 2 and np.all(err[determined] <= 0.10), report
+        assert np.all(err[determined] <= 0.10), report
         assert np.all(err <= np.maximum(0.10, rel3sd)), report
+        # never vacuous: the driver loop's complex pair within 10 % in every trial, whatever its sd
+        assert pair.sum() == 2 and np.all(err[pair] <= 0.10), report
     assert pm["shared25"] < pm["shared50"] < pm["shared75"], pm
 
 

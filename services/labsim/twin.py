@@ -145,7 +145,9 @@ def assisted_identification(sharings=(0.25, 0.5, 0.75), duration: float = 90.0, 
     dict
         ``reference_poles`` (manual run) and per sharing level ``assist_peak_nm``,
         ``fit_curvature_only``, ``fit_with_assist`` (FIT [%] on the driver torque, validation
-        part), ``pole_errors_pct`` (curvature channel against the reference, nearest-sorted).
+        part), ``pole_errors_pct`` (curvature channel against the reference, nearest-sorted);
+        ``windows_driver_alone``: the driver alone's FIT on windows of ``duration`` starting every
+        15 s from the scenario's start (0-180 s) of one run.
     """
     from ..identification.oe import identify
 
@@ -164,5 +166,14 @@ def assisted_identification(sharings=(0.25, 0.5, 0.75), duration: float = 90.0, 
                      "fit_curvature_only": alone.fit["driver_torque"], "fit_with_assist": miso.fit["driver_torque"],
                      "poles_with_assist": [[z.real, z.imag] for z in p],
                      "pole_errors_pct": [float(100 * abs(a - b) / abs(b)) for a, b in zip(p, ref)]})
+    # where a trial of this length starts on the circuit: the driver alone, one long run cut in
+    # windows (the FIT is on each window's last 30 %, which falls on a different stretch)
+    long = lab_twin(0.0, duration + 180.0)
+    windows = []
+    for t0 in np.arange(0.0, 180.0 + 1e-9, 15.0):
+        sel = (long["t"] >= t0) & (long["t"] < t0 + duration)
+        w = identify(long["curvature"][sel], {o: long[o][sel] for o in TWIN_OUTPUTS}, 1.0 / 100.0, order=order,
+                     covariance=False)
+        windows.append({"start_s": float(t0), "fit_driver_torque": w.fit["driver_torque"]})
     return {"duration_s": duration, "order": order, "participant": "P01", "track": "circuit", "speed": 18.0,
-            "reference_poles": [[z.real, z.imag] for z in ref], "runs": rows}
+            "reference_poles": [[z.real, z.imag] for z in ref], "runs": rows, "windows_driver_alone": windows}

@@ -112,8 +112,20 @@ def ident_assisted(d: dict) -> str:
             + "\n\n" + f"The lab loop in lockstep (`services.labsim.twin`: labsim's participant {a['participant']} on the "
               f"{a['track']} at {a['speed']:g} m/s, the assistance core under the plan condition, the adapter's "
               f"supervisor), {a['duration_s']:g} s per run, order {a['order']}, FIT on the driver torque "
-              f"(validation part); the driver alone's poles: {ref} rad/s. `{a['command']}`, "
-              f"{a['generated_utc'][:10]}.\n")
+              f"(validation part); the driver alone's poles: {ref} rad/s."
+            + _windows_text(a) + f" `{a['command']}`, {a['generated_utc'][:10]}.\n")
+
+
+def _windows_text(a: dict) -> str:
+    w = a.get("windows_driver_alone") or []
+    if not w:
+        return ""
+    fits = [x["fit_driver_torque"] for x in w]
+    low = [x for x in w if x["fit_driver_torque"] < 85.0]
+    return (f" Where a trial starts matters: the driver alone's FIT on {a['duration_s']:g} s windows starting every "
+            f"15 s from the scenario's start ranges {min(fits):.1f}-{max(fits):.1f} % (from the start "
+            f"{w[0]['fit_driver_torque']:.1f} %); {len(low)} of {len(w)} windows are below 85 % (their last 30 % on a "
+            f"gentle stretch: starts " + ", ".join(f"{x['start_s']:g}" for x in low) + " s).")
 
 
 def _pole(p) -> str:
