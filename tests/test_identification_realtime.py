@@ -279,7 +279,9 @@ def test_intervention_is_excluded_only_when_the_applied_torque_moved(tmp_path, d
         torque[(t >= 30.0) & (t < 32.0)] = 0.8
     p = write_recording(tmp_path / f"{applied}.mcap", drive_1khz,
                         Artefacts(stale=(30.0, 36.0), applied=torque))
-    ds = read_recording(p, window="trial")
+    # the curvature alone (with the applied torque an input, such an interval is always kept:
+    # test_assistance_side_interventions_kept_when_the_applied_torque_is_an_input)
+    ds = read_recording(p, window="trial", assist="ignore")
     notes = " | ".join(ds.notes)
     if applied == "zero":
         assert "kept 1 safety intervention" in notes and "excluded" not in notes, notes
@@ -287,6 +289,28 @@ def test_intervention_is_excluded_only_when_the_applied_torque_moved(tmp_path, d
     else:
         assert "excluded 1 safety intervention interval(s) (STALE_INPUT)" in notes, notes
         assert len(ds.segments) == 2 and ds.segments[0][1] <= 29.0 + 0.011, ds.segments
+
+
+def test_assistance_side_interventions_kept_when_the_applied_torque_is_an_input(tmp_path, drive_1khz):
+    """A newcomer's 90 s shared50 trial on a loaded machine had 97 STALE_INPUT events of the
+    assistance: each took 2 s with it and identify refused the trial. With the applied torque an
+    input of the model, what the supervisor did to it (a fade for a stale assistance, a limit) is
+    in the input: kept. Without the torque as an input, or for an emergency stop, excluded."""
+    from services.identification.recording import read_recording
+
+    t = drive_1khz["t"]
+    applied = 0.3 * np.sin(2 * np.pi * 0.1 * t)
+    applied[(t >= 30.0) & (t < 31.0)] = 0.0                  # faded while the assistance was stale
+    art = Artefacts(stale=(30.0, 31.0), applied=applied, estop=(60.0, 62.0))
+    p = write_recording(tmp_path / "a.mcap", drive_1khz, art)
+    ds = read_recording(p, window="trial")
+    notes = " | ".join(ds.notes)
+    assert "assist_torque" in ds.inputs, notes
+    assert "kept 1 intervention interval(s) on the assistance torque alone (STALE_INPUT)" in notes, notes
+    assert "excluded 1 safety intervention interval(s) (EMERGENCY_STOP)" in notes, notes
+    assert len(ds.segments) == 2 and ds.segments[0][1] <= 59.0 + 0.011, ds.segments
+    ds = read_recording(p, window="trial", assist="ignore")
+    assert ds.inputs == {} and len(ds.segments) == 3, (ds.segments, ds.notes)
 
 
 def test_limit_events_exclude_only_where_the_applied_torque_departed(tmp_path, drive_1khz):
@@ -306,12 +330,16 @@ def test_limit_events_exclude_only_where_the_applied_torque_departed(tmp_path, d
     applied[held] = req[held] - 0.5
     art = Artefacts(applied=applied, requested=req,
                     instants=[(tb, "RATE_LIMIT") for tb in brief] + [(70.0, "TORQUE_LIMIT")])
-    ds = read_recording(write_recording(tmp_path / "limits.mcap", drive_1khz, art), window="trial")
+    lim = write_recording(tmp_path / "limits.mcap", drive_1khz, art)
+    ds = read_recording(lim, window="trial", assist="ignore")     # the curvature alone
     notes = " | ".join(ds.notes)
     assert "7 torque/rate limit event(s): excluded only where the applied torque departed" in notes, notes
     # one hole, at the held clip (with its 1 s margin): two segments, split around 69..73 s
     assert len(ds.segments) == 2, ds.segments
     assert abs(ds.segments[0][1] - 69.0) < 0.02 and abs(ds.segments[1][0] - 73.0) < 0.02, ds.segments
+    # with the applied torque an input (the default) even the held clip is in the input: kept
+    ds = read_recording(lim, window="trial")
+    assert "assist_torque" in ds.inputs and len(ds.segments) == 1, ds.notes
     # without the assist/applied channel the instants are all the file says: 7 holes of 2 s
     ds = read_recording(write_recording(tmp_path / "bare.mcap", drive_1khz,
                                         Artefacts(instants=art.instants)), window="trial")

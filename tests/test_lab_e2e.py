@@ -94,6 +94,7 @@ class Rig:
         self.log = tmp / "labsim.csv"
         self.summary = tmp / "labsim.json"
         self.up = self.sim = None
+        self.resets = 0
 
     def __enter__(self):
         try:
@@ -123,9 +124,11 @@ class Rig:
 
     def reset_scenario(self) -> None:
         """The operator restarts the scenario (SIGUSR1: the lap restarts at s = 0, the datagram
-        sequence goes on) and the simulator's log shows the lap restarted."""
+        sequence goes on); the simulator says it took effect, and its log shows the new lap."""
+        self.resets += 1
         seq = int(self.rows()[-1]["seq"])
         self.sim.send_signal(signal.SIGUSR1)
+        self.sim_lines.wait(rf"labsim scenario reset {self.resets} at t_sim", 30, self.sim)
         wait_for(lambda: any(int(r["seq"]) > seq and float(r["s"]) < 5.0 for r in self.rows()[-200:]),
                  30, "the simulator's lap restarted after SIGUSR1")
 

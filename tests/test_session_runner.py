@@ -204,6 +204,29 @@ def test_console_warns_within_a_second_when_driver_input_stops():
     assert c.invalid and "driver input stopped at 2.0 s" in c.invalid[0]
 
 
+def test_console_manual_condition_counts_the_assistance_stale_without_printing_it():
+    """A newcomer's manual trial opened with "safety STALE_INPUT from udp-adapter: assist input
+    silent for more than 40 ms": its assistance commands exactly 0 N m, a late 0 changes nothing.
+    Counted in the status line; a stale simulator input is still printed at once."""
+    from schemas import safety_pb2
+    from services.session.console import OperatorConsole
+
+    K = safety_pb2.SafetyEvent
+    c = OperatorConsole(0.0, watched=("assistance",), alive={"assistance"}, needs_assistance=False)
+    c.on_driver(0.0)
+    c.on_event(_ev(K.STALE_INPUT, "assist input silent for more than 40 ms", source="assist"), 0.0)
+    c.on_event(_ev(K.RESUMED, "assist input fresh again", source="assist"), 0.05)
+    assert not any("STALE_INPUT" in ln for ln in c.tick(0.1))
+    assert "STALE_INPUT 1" in c.events_summary()
+    c.on_event(_ev(K.STALE_INPUT, "driver input silent for more than 50 ms", source="driver"), 0.2)
+    assert any("STALE_INPUT" in ln for ln in c.tick(0.3))
+    # an assisted condition prints the assistance's too
+    a = OperatorConsole(0.0, watched=("assistance",), alive={"assistance"}, needs_assistance=True)
+    a.on_driver(0.0)
+    a.on_event(_ev(K.STALE_INPUT, "assist input silent for more than 40 ms", source="assist"), 0.0)
+    assert any("STALE_INPUT" in ln for ln in a.tick(0.1))
+
+
 def test_console_summarises_an_event_flood_and_flags_a_restart():
     from schemas import safety_pb2
     from services.session.console import MAX_IMMEDIATE, OperatorConsole

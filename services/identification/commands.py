@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -178,6 +179,13 @@ def run_identify(args: argparse.Namespace) -> int:
         _head(ds, model, doc)
         for o in model.outputs:
             print(f"  {o:15s} FIT {model.fit[o]:6.1f} %   {model.zpk_string(o)}")
+        sd = model.pole_sd()
+        print("  poles [1/s] (+- 1 sd): " + ", ".join(
+            (f"{p.real:.4g}" if abs(p.imag) < 1e-12 else f"{p.real:.4g}{p.imag:+.4g}j")
+            + f" (+-{math.hypot(*sd[k]):.2g})" for k, p in enumerate(model.poles)))
+        if model.extra_inputs:
+            print(f"  inputs: {', '.join(model.inputs)} (the FIT with the measured {', '.join(model.extra_inputs)}; "
+                  f"the model file's numerators are the curvature channel)")
         for g in warnings:
             print(f"  warning ({g.name}): {g.reason}")
         if args.orders:

@@ -606,7 +606,13 @@ class OEModel:
                        info=info)
 
     def all_coeffs(self) -> np.ndarray:
-        """Basis coefficients of every input, shape (m, n r): curvature's then the further inputs'."""
+        """Basis coefficients of every input.
+
+        Returns
+        -------
+        ndarray, shape (m, n r)
+            The curvature's (:attr:`coeffs`) then the further inputs' (:attr:`extra_coeffs`).
+        """
         if not self.extra_inputs:
             return np.asarray(self.coeffs, float)
         return np.hstack([np.asarray(self.coeffs, float), np.asarray(self.extra_coeffs, float)])
@@ -1166,8 +1172,9 @@ def _identify(curvature, outputs, dt, order, split, starts, seed, nw_lag, output
             f"curvature is not persistently exciting: constant {c_id[0]!r} 1/m over the identification part")
     for k in extra:
         if np.ptp(X[k][:n_id]) == 0:
-            raise IdentificationError(f"input {k} is constant ({X[k][0]!r}) over the identification part: "
-                                      f"it cannot be an input of the model (leave it out)")
+            raise IdentificationError(f"input {k} is constant ({float(X[k][0]):g}) over the identification part: "
+                                      f"it cannot be an input of the model (leave it out: --assist-torque auto "
+                                      f"or ignore)")
     for i, k in enumerate(names):
         if np.std(Y_id[:, i]) == 0:
             raise IdentificationError(f"output {k} is constant ({Y_id[0, i]!r}) over the identification part")

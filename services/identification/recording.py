@@ -48,7 +48,7 @@ from typing import Callable
 import numpy as np
 
 from ..errors import InputError
-from .dataset import (ASSIST_MODES, EXTRA_INPUT_UNITS, OUTPUT_NAMES, OUTPUT_UNITS, Dataset, DatasetError,
+from .dataset import (ASSIST_INPUT_MIN_NM, ASSIST_MODES, EXTRA_INPUT_UNITS, OUTPUT_NAMES, OUTPUT_UNITS, Dataset, DatasetError,
                       assist_input, read_csv, sha256_file)
 
 #: Longest gap linearly interpolated [s]; longer gaps split the data into segments.
@@ -420,6 +420,30 @@ def safety_intervals(path: Path, have: dict[str, int], tb: "TimeBase", margin: f
     return sorted(out, key=lambda d: d["start"])
 
 
+#: Interventions that change only the assistance torque (the supervisor's limits and fades); with
+#: ``STALE_INPUT`` and ``SERVICE_RESTART`` of the source ``assist``: kept when that torque is an input.
+ASSIST_TORQUE_KINDS = ("TORQUE_LIMIT", "RATE_LIMIT", "DRIVER_OVERRIDE", "LATERAL_ACCELERATION", "LATERAL_JERK")
+
+
+def on_assistance_torque(event: dict) -> bool:
+    """True for an exclusion interval whose intervention acted on the assistance torque alone.
+
+    Parameters
+    ----------
+    event : dict
+        ``{"kind", "source", ...}`` of :func:`safety_intervals`.
+
+    Returns
+    -------
+    bool
+        The supervisor's limits and fades (:data:`ASSIST_TORQUE_KINDS`), and a stale or
+        restarted assistance (``STALE_INPUT``/``SERVICE_RESTART`` of source ``assist``); not an
+        emergency stop (the wheel is held), a silent or restarted simulator, or a bad message.
+    """
+    return event["kind"] in ASSIST_TORQUE_KINDS or (
+        event["kind"] in ("STALE_INPUT", "SERVICE_RESTART") and event.get("source") == "assist")
+
+
 def applied_samples(path: Path, have: dict[str, int], tb: "TimeBase") -> tuple[np.ndarray, ...] | None:
     """The ``assist/applied`` samples, read once for the exclusion rules.
 
@@ -777,6 +801,22 @@ def read_recording(path: str | Path, outputs: tuple[str, ...] | None = None, *, 
     # exclusions ---------------------------------------------------------------------------
     excl = safety_intervals(p, have, tb, margin, tuple(keep_events))
     applied = applied_samples(p, have, tb) if excl else None
+    # the applied assistance torque an input of the model: what the supervisor did to that torque
+    # (limits, fades for an override or the lateral monitor, a stale or restarted assistance) is
+    # measured in the input, not a change of the loop, so those interventions are kept
+    assist_in = False
+    if excl and with_assist and applied is not None and assist != "ignore":
+        w = (applied[0] >= lo) & (applied[0] <= hi)
+        assist_in = assist == "input" or bool(w.any() and np.max(np.abs(applied[1][w])) > ASSIST_INPUT_MIN_NM)
+    if assist_in:
+        mine = [e for e in excl if on_assistance_torque(e)]
+        if mine:
+            excl = [e for e in excl if not on_assistance_torque(e)]
+            n_in = sum(e["stop"] > lo and e["start"] < hi for e in mine)
+            if n_in:
+                notes.append(f"kept {n_in} intervention interval(s) on the assistance torque alone "
+                             f"({', '.join(sorted({e['kind'] for e in mine}))}): the applied torque is an input of "
+                             f"the model")
     if any(e["kind"] in LIMIT_KINDS for e in excl):
         dev = limit_deviation_intervals(applied, margin) if applied is not None else None
         if dev is not None:   # the limits' exclusions follow what was applied, not the event instants
@@ -885,7 +925,8 @@ def read_recording(path: str | Path, outputs: tuple[str, ...] | None = None, *, 
         if bad.size:
             raise DatasetError(f"{p}: {k} = {float(v[bad[0]])!r} at t = {t[bad[0]]:.3f} s is not finite")
     return assist_input(Dataset(t=t, curvature=u, outputs=outs, source=str(p), sha256=sha256_file(p), notes=notes,
-                                bounds=np.array(bounds), sample_time=dt0 * q, window=win_doc, inputs=extra), assist)
+                                bounds=np.array(bounds), sample_time=dt0 * q, window=win_doc, inputs=extra),
+                        "input" if assist_in else assist)
 
 
 def read_dataset(path: str | Path, resample: str = "auto",

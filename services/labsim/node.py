@@ -153,9 +153,13 @@ class LabSim:
                 self.wd.reset()
                 self.restarts += 1
             if self.want_reset or (n_reset and self.core.k >= n_reset):
+                asked = self.want_reset
                 self.want_reset = False
                 self.core.reset()
                 self.resets += 1
+                if asked:   # the operator's reset (SIGUSR1): say it took effect
+                    print(f"labsim scenario reset {self.resets} at t_sim {self.core.t:.2f} s: the lap restarts at "
+                          f"s = 0", flush=True)
             core = self.core
             o = core.outputs()
             data = codec.encode(o)

@@ -113,6 +113,7 @@ class OperatorConsole:
         self.input_stall = float(input_stall)
         self.watched = tuple(watched)
         self.needs_assistance = needs_assistance
+        self._printed: set[str] = set()    # event kinds printed at once already (the rest: counts)
         self.last_driver: float | None = None
         self.driver_samples = 0
         self.driver_state = "waiting"        # waiting | ok | stopped | never
@@ -149,7 +150,10 @@ class OperatorConsole:
             if self.restarts == 1:
                 self.invalid.append(f"restart reported by {sender} at {t - self.t0:.1f} s: {ev.reason}"[:200])
             return
-        if self.counts[name] == 1 and self._may_print(t):
+        if not self.needs_assistance and ev.source == "assist" and name in ("STALE_INPUT", "RESUMED"):
+            return   # a manual condition: the assistance's 0 N m late changes nothing (counted only)
+        if name not in self._printed and self._may_print(t):
+            self._printed.add(name)
             self.pending.append(f"  safety {name} from {sender}: {ev.reason}")
 
     def on_alive(self, name: str, up: bool, t: float) -> None:
