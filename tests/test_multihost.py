@@ -98,7 +98,7 @@ def test_recording_partition_states_the_gap(lab_run):
     for g in gap["markers"]:
         by_topic[g["topic"].split("/", 2)[2]] = by_topic.get(g["topic"].split("/", 2)[2], 0) + g["missing"]
     assert by_topic.get("vehicle/state", 0) > 0, "no gap marker for the partition"
-    assert any(g["silent_s"] >= 1.0 for g in gap["markers"])
+    assert any(g["silent_s"] >= 1.0 for g in gap["markers"]), gap   # 1 in 20 runs: see the markers
     # the partition (2 s) plus the reconnection, not a router stalled on the dead link
     assert max(g["silent_s"] for g in gap["markers"]) <= _obs["partition_s"] + 3.0
     for topic, missing in gap["missing"].items():
@@ -136,7 +136,8 @@ def test_session_on_the_control_host_records_the_trial_on_the_recording_host(lab
                                        TRIAL["trial"]).name
     sm = tr["session_meta"]
     assert (sm["participant"], sm["condition"], sm["trial"]) == (TRIAL["participant"], TRIAL["condition"], "1")
-    assert tr["commands"] == ["START_TRIAL", "STOP_TRIAL"] and tr["stopped_by"] == "STOP_TRIAL"
+    assert tr["commands"] == ["START_TRIAL", "STOP_TRIAL"] and tr["stopped_by"] == "STOP_TRIAL", (
+        tr["commands"], tr["stopped_by"], tr["session_rc"], tr["session_log"][-3000:])   # 1 in 20 runs: see the log
     # the file starts at START_TRIAL and ends at STOP_TRIAL (a few ms of receive-thread interleaving)
     assert tr["first_log_ns"] >= tr["start_log_ns"] - 5_000_000
     assert tr["last_log_ns"] <= tr["stop_log_ns"] + 5_000_000
