@@ -21,7 +21,7 @@ from services.bench.netlab import namespaces_permitted
 
 REPO = Path(__file__).resolve().parents[1]
 OK, WHY = namespaces_permitted()
-# marker lab (make test-lab, not make test): these tests fail about 1 run in 8 on this 2-core
+# marker lab (make test-lab, not make test): these tests fail 4 of 34 runs (about 1 in 8) on this 2-core
 # machine, idle, on three different assertions (the recording partition's gap markers, 299 of 300
 # lockstep steps, a STOP_TRIAL missing from the recording host's file); the landed code of the
 # previous session (9d1c9a0) fails them as often (3 of 8 runs). A known defect (issue 15), kept
