@@ -323,7 +323,9 @@ def test_one_khz_trial_no_uncounted_drop_identifies_and_ctrl_c_keeps_stop_trial(
     from services.recorder.reader import iter_messages
 
     with Rig(tmp_path, rate=1000.0) as rig:
-        # the plan's first practice trial (manual), stopped by Ctrl-C after 55 s of driving
+        # the plan's first practice trial (manual), from the scenario's start (where a trial ends
+        # on the circuit decides its validation FIT), stopped by Ctrl-C after 55 s of driving
+        rig.reset_scenario()
         proc = subprocess.Popen([sys.executable, "-m", "services.cli", "session", "--participant", "P02", "--next",
                                  "--profile", str(rig.profile), "--duration", "120"], stdout=subprocess.PIPE,
                                 stderr=subprocess.STDOUT, text=True, cwd=REPO, env=env(),
