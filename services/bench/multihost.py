@@ -47,8 +47,10 @@ TRIAL = {"participant": "lab01", "condition": "faults", "trial": 1}
 def probe_main(router: str, rig: str, echo: tuple = ()) -> int:
     """Subscribe to the rig; print ``{"seen": key}`` on the first sample of each key,
     ``{"resumed": key, "silent_s": s}`` when a loop key comes back after > 0.3 s of silence;
-    answer stdin commands ``rtt N`` (N zenoh get round trips to every clock queryable, ms) and
-    ``clock`` (offsets of every host's clock, :func:`services.bus.clock.measure_offsets`)."""
+    answer stdin commands ``rtt N`` (N zenoh get round trips to every clock queryable, ms),
+    ``received`` (samples per key each recorder wrote and flushed,
+    :func:`services.recorder.replay.received_counts`) and ``clock`` (offsets of every host's clock,
+    :func:`services.bus.clock.measure_offsets`)."""
     from services.bus import clock, keys
     from services.bus.config import open_session
 
@@ -94,6 +96,10 @@ def probe_main(router: str, rig: str, echo: tuple = ()) -> int:
                         host = json.loads(reply.ok.payload.to_bytes())["host"]
                         rtts.setdefault(host, []).append((t - t0) / 1e6)
             say({"rtt_ms": rtts})
+        elif words[0] == "received":   # what the rig's recorders wrote and flushed, per key
+            from services.recorder.replay import received_counts
+
+            say({"received": received_counts(session, {rig})})
         elif words[0] == "clock":
             res = clock.measure_offsets(session, rig, rounds=8)
             say({"clock": {h: e.as_dict() for h, e in res.items()}})
@@ -173,7 +179,7 @@ def _wait_log(path: Path, pred, timeout: float) -> dict:
     raise TimeoutError(f"{path}: no step matching within {timeout:g} s")
 
 
-def run_lab(workdir: str | Path, repo: str | Path, *, rate: float = 1000.0, clean_s: float = 2.0,
+def run_lab(workdir: str | Path, repo: str | Path, *, rate: float = 200.0, clean_s: float = 2.0,
             impaired_s: float = 4.0, partition_s: float = 2.0, delay_ms: float = 5.0, jitter_ms: float = 2.0,
             loss: float = 0.01, seed: int = 1, say=None) -> dict:
     """Run the three-host lab through its phases; returns the raw observations (see :func:`analyse`).
@@ -328,6 +334,29 @@ def run_lockstep(workdir: str | Path, repo: str | Path, run=None, *, delay_ms: f
         t0 = time.monotonic()
         _wait_file_line(dirs["rec"] / "recorder.log", "command=STOP_TRIAL", timeout, rec)
         wall = time.monotonic() - t0
+        # the STOP_TRIAL comes from the vehicle (simulator host); the last step's driver input and
+        # assistance command come from the control host by another route and may arrive after it
+        # (1 run in 34 lost the last driver input that way): stop the recorder only once it says
+        # it has written every step of every loop topic (its received queryable, asked from the
+        # recording host)
+        probe = lab.spawn("rec", [py, "-m", "services.bench.multihost", "probe", "--router", "tcp/127.0.0.1:7447",
+                                  "--rig", RIG], cwd=dirs["rec"], env=env, stdout=subprocess.PIPE,
+                          stdin=subprocess.PIPE)
+        lines = _Lines(probe)
+        lines.wait(lambda o: o.get("ready"), 30.0)
+        need = {f"{RIG}/{k}" for k in ("vehicle/state", "driver/input", "assist/command", "assist/applied")}
+        deadline = time.monotonic() + 30.0
+        while True:
+            got = lines.wait(lambda o: "received" in o, 30.0, start=lines.send("received"))["received"]
+            counts = {k.split("/", 1)[1]: v for per in got.values() for k, v in per.items()}
+            short = {k: counts.get(k, 0) for k in need if counts.get(k, 0) < run.steps()}
+            if not short:
+                break
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"the recorder has not written every step ({run.steps()}) within 30 s: {short}")
+            time.sleep(0.05)
+        lines.send("quit")
+        probe.wait(10)
         for p in list(procs.values()) + [rec]:
             p.send_signal(signal.SIGTERM)
         for p in list(procs.values()) + [rec]:
