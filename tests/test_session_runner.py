@@ -307,9 +307,11 @@ class FakeRig:
             if self.driving.is_set():
                 self.drv.put(driver_pb2.DriverInput(torque=0.1), sim_time=k * 0.01)
             k += 1
-            if k % 10 == 0:
+            if k % 10 == 0:   # the last second of the fed simulated time (a fixed [0, 5] s window lay
+                # before the trial whenever the session started more than 2.5 s after the rig, as
+                # under load, and the console rightly never showed it)
                 self.live.put(metrics_pb2.MetricsLive(indicators=metrics_pb2.Indicators(t_co=0.625, p_m=float("nan")),
-                                                      window_start=0.0, window_end=5.0))
+                                                      window_start=max(0.0, k * 0.01 - 1.0), window_end=k * 0.01))
 
     def session(self, *extra, **kw):
         cmd = [sys.executable, "-m", "services.cli", "session", "--participant", "P01", "--profile",
@@ -528,7 +530,6 @@ def test_p_m_rises_with_the_sharing_level_and_manual_applies_zero(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.lab   # known defect, out of the CI gate: failed 1 of 3 clean-clone rehearsals (the recorder did not finish the file in 30 s)
 def test_a_killed_session_leaves_a_finished_file_and_next_resumes(rig):
     """SIGKILL the session mid-trial: its recorder (own process session) gets SIGTERM from the
     kernel (parent-death signal) and finishes the file; the progress file says ``running``, and
@@ -562,8 +563,13 @@ def test_a_killed_session_leaves_a_finished_file_and_next_resumes(rig):
                 raise
             time.sleep(0.1)
     assert n > 0
-    # (known defect: that recorder finishes its file but may not exit; the test does not leave it behind)
-    subprocess.run(["pkill", "-KILL", "-f", f"--path {first}"], check=False)
+    # and it exits on its own (pgrep's pattern after "--": it starts with a dash)
+    gone = time.monotonic() + 10
+    while subprocess.run(["pgrep", "-f", "--", f"--path {first}"], capture_output=True).returncode == 0:
+        if time.monotonic() > gone:
+            subprocess.run(["pkill", "-KILL", "-f", "--", f"--path {first}"], check=False)
+            raise AssertionError("the killed session's recorder finished its file but did not exit within 10 s")
+        time.sleep(0.1)
     p = subprocess.run(rig.session("--next", "--duration", "1"), capture_output=True, text=True, timeout=90, cwd=REPO,
                        env=_env(), stdin=subprocess.DEVNULL)
     assert p.returncode == 0, p.stdout + p.stderr

@@ -209,7 +209,11 @@ def main(argv: list[str] | None = None) -> int:
             return exp[1]
         return str(enc)
 
+    closing = threading.Event()
+
     def on_sample(sample) -> None:
+        if closing.is_set():
+            return
         recv = time.time_ns()
         key = str(sample.key_expr)
         # the encoding as a str now: no zenoh object (and the buffers it may share) is kept queued
@@ -406,14 +410,17 @@ def main(argv: list[str] | None = None) -> int:
             next_state = time.monotonic() + 1.0
             trial_parts.write_state(state_file, state_doc)   # fresh: a restart within a minute resumes
 
-    sub.undeclare()
+    # stopped: what is queued is written and the file finished BEFORE any zenoh object is torn
+    # down; an undeclare waits for the callbacks that are running, so the file never depends on
+    # it (a killed session's recorder once left its file torn for over 30 s). Samples arriving
+    # from now on are not written.
+    closing.set()
     written += drain()
-    qable.undeclare()
     if writer is not None:
         finish("signal")
     if args.trials:
         print(f"ecopilot-recorder stopped between_trials={between}", flush=True)
-    svc.leave(0)
+    svc.leave(0, sub, qable)
     return 0  # not reached
 
 

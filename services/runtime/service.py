@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import os
 import signal
 import sys
@@ -52,11 +53,16 @@ def leave(code: int = 0, *closables) -> None:
     """Close ``closables`` (sessions, tokens; errors ignored), flush stdio, ``os._exit(code)``.
 
     Closing a zenoh session can hang (REFERENCE section 7); a timer leaves with the same code
-    after :data:`LEAVE_TIMEOUT_S`, so a stop never needs the supervisor's SIGKILL.
+    after :data:`LEAVE_TIMEOUT_S`, so a stop never needs the supervisor's SIGKILL. A close that
+    blocks while holding the GIL would stop that timer too: SIGALRM, default action (the kernel
+    ends the process, no Python code runs), one second later, is the last resort.
     """
     timer = threading.Timer(LEAVE_TIMEOUT_S, os._exit, args=(code,))
     timer.daemon = True
     timer.start()
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGALRM, signal.SIG_DFL)
+        signal.alarm(int(math.ceil(LEAVE_TIMEOUT_S)) + 1)
     for c in closables:
         try:
             c.close() if hasattr(c, "close") else c.undeclare()
@@ -213,12 +219,12 @@ class Service:
             line = f"ecopilot-{self.name} {READY_SUFFIX} rig={self.rig} pid={os.getpid()} sched={self.sched} {detail}"
         print(line.rstrip(), flush=True)
 
-    def leave(self, code: int = 0) -> None:
-        """Log the counters, close the token and session, ``os._exit(code)``."""
+    def leave(self, code: int = 0, *closables) -> None:
+        """Log the counters; undeclare ``closables``, close the token and session; ``os._exit(code)``."""
         self.log.info("exit counters %s", self.totals())
         if self.health is not None:
             self.health.stop()
-        leave(code, *([self.token] if self.token is not None else []), self.session)
+        leave(code, *closables, *([self.token] if self.token is not None else []), self.session)
 
 
 def start(name: str, argv: list[str] | None, description: str,
