@@ -47,6 +47,7 @@ class Artefacts:
     applied: Any = None                   # assist/applied torque per sample [N m] (None: no channel)
     requested: Any = None                 # assist/applied requested torque per sample [N m] (None: = applied)
     instants: list[tuple[float, str]] = field(default_factory=list)   # (t, kind): TORQUE_LIMIT, RATE_LIMIT
+    condition: str = "manual"             # the session/control messages' condition
 
 
 def simulate_driver(track, dt: float, duration: float, remnant: float = 0.2, seed: int = 1):
@@ -58,8 +59,9 @@ def simulate_driver(track, dt: float, duration: float, remnant: float = 0.2, see
     return simulate(sc).signals
 
 
-def write_recording(path, sig: dict, art: Artefacts, rig: str = "rt"):
-    """Write ``sig`` (simulation signals) as the recorder would receive them in real time."""
+def write_recording(path, sig: dict, art: Artefacts, rig: str = "rt", metadata: dict | None = None):
+    """Write ``sig`` (simulation signals) as the recorder would receive them in real time;
+    ``metadata``: the ``session`` record a session's recorder writes (participant, condition, trial)."""
     from schemas import assist_pb2, driver_pb2, safety_pb2, session_pb2, vehicle_pb2
     from services.bus import keys
     from services.recorder.writer import RecordingWriter
@@ -83,7 +85,7 @@ def write_recording(path, sig: dict, art: Artefacts, rig: str = "rt"):
     if art.after_stop_garbage and art.stop_trial is not None:
         curv[t > art.stop_trial] = 0.0
     kv, kr, kd = keys.vehicle_state(rig), keys.road_preview(rig), keys.driver_input(rig)
-    w = RecordingWriter(path, compression="lz4")
+    w = RecordingWriter(path, compression="lz4", metadata=metadata)
     lat = rng.uniform(0.0, art.jitter_s, (n, 3))
     events = []
     if art.start_trial is not None:
@@ -110,7 +112,7 @@ def write_recording(path, sig: dict, art: Artefacts, rig: str = "rt"):
             if what in ("start", "stop"):
                 c = session_pb2.SessionControl(
                     command=session_pb2.SessionControl.START_TRIAL if what == "start"
-                    else session_pb2.SessionControl.STOP_TRIAL, participant="P01", condition="manual", trial=1)
+                    else session_pb2.SessionControl.STOP_TRIAL, participant="P01", condition=art.condition, trial=1)
                 c.header.sender = "session"
                 w.write(keys.session_control(rig), c.SerializeToString(), ns)
             else:
@@ -131,6 +133,7 @@ def write_recording(path, sig: dict, art: Artefacts, rig: str = "rt"):
             setattr(vs, f, float(sig[f][k]))
         vs.header.sim_time = float(sim[k])
         vs.header.seq = seq
+        vs.step = k
         w.write(kv, vs.SerializeToString(), base + int(lat[k, 0] * 1e9))
         rp.curvature = float(curv[k])
         rp.header.sim_time = float(sim[k])
@@ -145,6 +148,7 @@ def write_recording(path, sig: dict, art: Artefacts, rig: str = "rt"):
             ap.requested_torque = float((art.requested if art.requested is not None else art.applied)[k])
             ap.header.sim_time = float(sim[k])
             ap.header.seq = seq
+            ap.step = k
             w.write(ka, ap.SerializeToString(), base + int(lat[k, 2] * 1e9))
     w.close()
     return path
