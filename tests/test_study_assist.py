@@ -21,7 +21,6 @@ from test_identification_realtime import Artefacts, write_recording
 
 from services.cli import main as cli_main
 
-ORDER = "4"
 STARTS = "2"
 
 
@@ -54,40 +53,43 @@ def assisted(tmp_path_factory):
     return db, rec
 
 
-def _study_model(db):
+def _study_model(db, order: str):
     from services.identification.modelfile import load_model
     from services.study.catalog import connect
 
     con = connect(db)
     status, reason, q, path = con.execute("SELECT status, reason, quality_json, model_path FROM identifications "
-                                          "WHERE orders = ?", [ORDER]).fetchone()
+                                          "WHERE orders = ?", [order]).fetchone()
     con.close()
     assert status == "ok", (status, reason)
     return load_model(path), json.loads(q)
 
 
-@pytest.mark.parametrize("assist", ["auto", "ignore"])
-def test_study_identify_gives_the_model_of_ecopilot_identify_trial(assisted, tmp_path, assist, capsys):
+@pytest.mark.parametrize("assist, order", [("auto", "4"), ("ignore", "2")])
+def test_study_identify_gives_the_model_of_ecopilot_identify_trial(assisted, tmp_path, assist, order, capsys):
     """Same inputs, same coefficients, same exclusions and segments as ``ecopilot identify --trial``
     on the same file; ``auto`` fits the assisted trial with the assistance torque as an input,
-    ``ignore`` from the curvature alone (the assistance's interventions then excluded)."""
+    ``ignore`` from the curvature alone (the assistance's interventions then excluded: 3 segments,
+    which ``identify``'s coherence gate refuses, hence ``--force``; the study has its own gates; and
+    order 2: at order 4 the curvature alone puts a pole beyond Nyquist, the study rejects it)."""
     from services.identification.modelfile import load_model
 
     db, rec = assisted
     mode = [] if assist == "auto" else ["--assist-torque", assist]     # auto: the default
-    assert cli_main(["study", "identify", "--db", str(db), "--orders", ORDER, "--starts", STARTS, *mode,
+    assert cli_main(["study", "identify", "--db", str(db), "--orders", order, "--starts", STARTS, *mode,
                      "--quiet"]) == 0
-    study, q = _study_model(db)
-    assert cli_main(["identify", str(rec), "--trial", "--order", ORDER, "--starts", STARTS, "--assist-torque", assist,
+    study, q = _study_model(db, order)
+    assert cli_main(["identify", str(rec), "--trial", "--order", order, "--starts", STARTS, "--assist-torque", assist,
                      "--model", str(tmp_path / "ref.model.json"), "--json", str(tmp_path / "ref.json"),
-                     "--quiet"]) == 0
+                     "--quiet"] + (["--force"] if assist == "ignore" else [])) == 0
     capsys.readouterr()
     ref = load_model(tmp_path / "ref.model.json")
     want = ("assist_torque",) if assist == "auto" else ()
     assert ref.extra_inputs == want and study.extra_inputs == want, (ref.extra_inputs, study.extra_inputs)
     assert study.dt == pytest.approx(0.01) and study.info["samples"] == ref.info["samples"]
     np.testing.assert_allclose(study.denominator, ref.denominator, rtol=1e-6)
-    np.testing.assert_allclose(study.all_coeffs(), ref.all_coeffs(), rtol=1e-6, atol=1e-9 * np.abs(ref.all_coeffs()).max())
+    np.testing.assert_allclose(study.all_coeffs(), ref.all_coeffs(), rtol=1e-6,
+                               atol=1e-9 * np.abs(ref.all_coeffs()).max())
     sw, rw = study.provenance["window"], ref.provenance["window"]
     assert sw["excluded"] == rw["excluded"] and sw["segments_s"] == rw["segments_s"], (sw, rw)
     kinds = sorted(e["kind"] for e in rw["excluded"])
@@ -95,6 +97,12 @@ def test_study_identify_gives_the_model_of_ecopilot_identify_trial(assisted, tmp
     assert kinds == (["EMERGENCY_STOP"] if assist == "auto" else ["EMERGENCY_STOP", "LIMITED", "STALE_INPUT"]), kinds
     assert q["assist_torque"] == assist and q["inputs"] == list(want) and q["excluded"] == kinds, q
     assert q["segments"] == len(rw["segments_s"])
+    if assist == "ignore":   # resumable per --assist-torque: the same choice skipped, another one fitted again
+        from services.study.batch import identify_catalogue
+
+        assert identify_catalogue(db, orders=order, starts=int(STARTS), assist="ignore")["identified"] == 0
+        assert identify_catalogue(db, orders=order, starts=int(STARTS))["identified"] == 1
+        assert _study_model(db, order)[1]["assist_torque"] == "auto"
 
 
 def test_study_assist_torque_bad_value_is_one_line(assisted, capsys):

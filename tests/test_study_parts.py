@@ -71,19 +71,16 @@ def test_study_identify_fits_the_parts_jointly(split_trial):
     """One model from both parts (samples of both, 2 segments, each with its own initial state),
     its mean validation FIT no worse than the best part fitted alone (order 2 forced)."""
     from services.identification.modelfile import load_model
-    from services.identification.oe import identify
-    from services.study.batch import identify_catalogue, window_dataset
+    from services.identification.oe import identify_dataset
+    from services.identification.recording import read_recording
+    from services.study.batch import identify_catalogue
     from services.study.catalog import connect
 
     db, study, _src, p1, p2 = split_trial
-    con = connect(db)
-    wins = dict(((Path(p).name), (a, b)) for p, a, b in con.execute(
-        "SELECT path, trial_start_ns, trial_end_ns FROM recordings").fetchall())
-    con.close()
     singles = {}
-    for p in (p1, p2):
-        ds, _ = window_dataset(p, *wins[p.name])
-        m = identify(ds.curvature, dict(ds.outputs), ds.dt, order=2, split=0.7, starts=2)
+    for p in (p1, p2):   # each part alone, read as `ecopilot identify` reads it (its trial window)
+        ds = read_recording(p)
+        m = identify_dataset(ds, order=2, split=0.7, starts=2)
         singles[p.name] = (ds.samples, float(np.nanmean(list(m.fit.values()))))
     res = identify_catalogue(db, orders="2", starts=2)
     assert res["identified"] == 1, res                       # one job for the trial, not one per part

@@ -77,10 +77,12 @@ def run_identify(args: argparse.Namespace) -> int:
     from .modelfile import save_model
     from .oe import identify_dataset
     from .order import order_report
+    from .dataset import assist_mode
     from .quality import data_gates, failed, model_gates
 
     t0 = time.perf_counter()
     prog = _Progress(not args.quiet)
+    assist_mode(args.assist_torque)
     if not (0.0 < args.split <= 1.0):
         raise InputError(f"--split must be in (0, 1], got {args.split!r}")
     if not 1 <= args.order <= 6:
@@ -231,8 +233,20 @@ def _write_json(path, doc) -> None:
     Path(path).write_text(json.dumps(_jsonable(doc), indent=1, allow_nan=False))
 
 
-def register(subparsers) -> None:
+def add_assist_option(parser) -> None:
+    """``--assist-torque`` of ``identify`` and ``study identify``: any value is parsed and checked
+    by :func:`~services.identification.dataset.assist_mode` (one line naming the field and the value,
+    not argparse's usage)."""
     from .dataset import ASSIST_MODES
+
+    parser.add_argument("--assist-torque", default="auto", metavar="{" + ",".join(ASSIST_MODES) + "}",
+                        help="the assistance torque at the wheel (assist/applied, or an assist_torque CSV column) "
+                             "as a second input: auto (when it is not 0: an assisted trial; the curvature channel "
+                             "is then the driver-vehicle-road loop without the assistance), input (always), "
+                             "ignore (never)")
+
+
+def register(subparsers) -> None:
     from .recording import IDENT_RATE_HZ, MAX_GAP_S, MIN_SEGMENT_S, SAFETY_MARGIN_S
 
     p = subparsers.add_parser("identify", help="identify the feedforward (curvature -> torque and states) "
@@ -265,10 +279,7 @@ def register(subparsers) -> None:
     w.add_argument("--keep-events", help="comma-separated safety event kinds not to exclude (e.g. RATE_LIMIT)")
     w.add_argument("--min-segment", type=float, default=MIN_SEGMENT_S,
                    help=f"shortest segment kept [s] (default {MIN_SEGMENT_S:g})")
-    w.add_argument("--assist-torque", choices=ASSIST_MODES, default="auto",
-                   help="the assistance torque at the wheel (assist/applied, or an assist_torque CSV column) as a "
-                        "second input: auto (when it is not 0: an assisted trial; the curvature channel is then the "
-                        "driver-vehicle-road loop without the assistance), input (always), ignore (never)")
+    add_assist_option(w)
     w.add_argument("--rate", type=float, default=IDENT_RATE_HZ,
                    help=f"identification rate [Hz]: faster data are decimated (anti-aliased) to it "
                    f"(default {IDENT_RATE_HZ:g})")

@@ -241,6 +241,29 @@ def from_arrays(t, curvature, outputs: Mapping[str, np.ndarray] | None = None, *
                    inputs={k: cols[k] for k in ins})
 
 
+def assist_mode(mode: str) -> str:
+    """The ``--assist-torque`` choice, checked.
+
+    Parameters
+    ----------
+    mode : str
+        One of :data:`ASSIST_MODES`.
+
+    Returns
+    -------
+    str
+        ``mode``.
+
+    Raises
+    ------
+    DatasetError
+        One line naming ``--assist-torque``, the value and the choices.
+    """
+    if mode not in ASSIST_MODES:
+        raise DatasetError(f"--assist-torque: must be one of {', '.join(ASSIST_MODES)}, got {mode!r}")
+    return mode
+
+
 def assist_input(ds: Dataset, mode: str = "auto") -> Dataset:
     """Apply the ``--assist-torque`` rule: keep ``assist_torque`` as an input, or drop it.
 
@@ -263,8 +286,7 @@ def assist_input(ds: Dataset, mode: str = "auto") -> Dataset:
     DatasetError
         Naming ``--assist-torque`` for an unknown mode, or ``input`` on data without the torque.
     """
-    if mode not in ASSIST_MODES:
-        raise DatasetError(f"--assist-torque: must be one of {', '.join(ASSIST_MODES)}, got {mode!r}")
+    assist_mode(mode)
     tq = ds.inputs.get("assist_torque")
     if tq is None:
         if mode == "input":

@@ -481,6 +481,43 @@ def fit_percent(y: np.ndarray, yhat: np.ndarray) -> float:
     return float((1.0 - np.linalg.norm(y - yhat) / d) * 100.0)
 
 
+def stack_inputs(curvature: np.ndarray, inputs: dict | None, names: Sequence[str]) -> np.ndarray:
+    """The curvature and the further inputs as one array (the input of a MISO model).
+
+    Parameters
+    ----------
+    curvature : ndarray, shape (N,)
+        Road curvature [1/m].
+    inputs : dict of str to ndarray, each shape (N,), or None
+        Further inputs by name (SI units, e.g. ``assist_torque`` [N m]).
+    names : sequence of str
+        The further inputs taken, in this order (r - 1 of them).
+
+    Returns
+    -------
+    ndarray, shape (N,) or (N, r)
+        The curvature alone when ``names`` is empty, else the curvature then each input as columns.
+
+    Raises
+    ------
+    IdentificationError
+        Naming an input that is missing or whose length is not the curvature's.
+    """
+    u = np.asarray(curvature, float).ravel()
+    if not names:
+        return u
+    cols = [u]
+    for k in names:
+        if inputs is None or k not in inputs:
+            raise IdentificationError(f"the model has the input {k!r} beside the curvature; give its samples "
+                                      f"(data with a {k} column)")
+        v = np.asarray(inputs[k], float).ravel()
+        if v.size != u.size:
+            raise IdentificationError(f"input {k} has {v.size} samples but the curvature has {u.size}")
+        cols.append(v)
+    return np.column_stack(cols)
+
+
 @dataclass
 class OEModel:
     """An identified (or loaded) curvature-to-outputs model with a shared denominator.
@@ -636,19 +673,7 @@ class OEModel:
         InputError
             Naming the missing input, or one of another length.
         """
-        u = np.asarray(curvature, float).ravel()
-        if not self.extra_inputs:
-            return u
-        cols = [u]
-        for k in self.extra_inputs:
-            if inputs is None or k not in inputs:
-                raise InputError(f"the model has the input {k!r} beside the curvature; give its samples "
-                                 f"(data with a {k} column)")
-            v = np.asarray(inputs[k], float).ravel()
-            if v.size != u.size:
-                raise InputError(f"input {k} has {v.size} samples, the curvature {u.size}")
-            cols.append(v)
-        return np.column_stack(cols)
+        return stack_inputs(curvature, inputs, self.extra_inputs)
 
     def index(self, output: str) -> int:
         """Position of an output.
@@ -1142,22 +1167,18 @@ def _identify(curvature, outputs, dt, order, split, starts, seed, nw_lag, output
     if Y.shape[0] != u.size:
         raise IdentificationError(f"curvature has {u.size} samples but the outputs have {Y.shape[0]}")
     extra = tuple(inputs or {})
-    X = {}
     for k in extra:
         if k == "curvature" or k in names:
             raise IdentificationError(f"input {k!r} is also the curvature or an output")
-        X[k] = np.asarray(inputs[k], float).ravel()
-        if X[k].size != u.size:
-            raise IdentificationError(f"input {k} has {X[k].size} samples but the curvature has {u.size}")
-    for name, col in [("curvature", u)] + list(X.items()) + [(k, Y[:, i]) for i, k in enumerate(names)]:
+    curv = u
+    u = stack_inputs(curv, inputs, extra)
+    X = {k: u[:, 1 + j] for j, k in enumerate(extra)}
+    for name, col in [("curvature", curv)] + list(X.items()) + [(k, Y[:, i]) for i, k in enumerate(names)]:
         bad = np.flatnonzero(~np.isfinite(col))
         if bad.size:
             raise IdentificationError(f"{name}: non-finite value {float(col[bad[0]])!r} at sample {int(bad[0])}")
-    N = u.size
+    N = curv.size
     n_in = 1 + len(extra)
-    curv = u
-    if extra:
-        u = np.column_stack([curv] + [X[k] for k in extra])
     n_id = int(round(N * float(split)))
     need = max(50, 20 * (3 * n))
     if n_id < need:

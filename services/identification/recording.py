@@ -48,8 +48,8 @@ from typing import Callable
 import numpy as np
 
 from ..errors import InputError
-from .dataset import (ASSIST_INPUT_MIN_NM, ASSIST_MODES, EXTRA_INPUT_UNITS, OUTPUT_NAMES, OUTPUT_UNITS, Dataset, DatasetError,
-                      assist_input, read_csv, sha256_file)
+from .dataset import (ASSIST_INPUT_MIN_NM, EXTRA_INPUT_UNITS, OUTPUT_NAMES, OUTPUT_UNITS, Dataset, DatasetError,
+                      assist_input, assist_mode, read_csv, sha256_file)
 
 #: Longest gap linearly interpolated [s]; longer gaps split the data into segments.
 MAX_GAP_S = 0.05
@@ -610,6 +610,46 @@ def fast_arrays(path: Path, wanted: dict[str, list[str]]) -> dict[str, dict[str,
     return out
 
 
+def read_columns(path: str | Path, wanted: dict[str, list[str]]) -> dict[str, dict[str, np.ndarray]]:
+    """Columns of a recording's topics: :func:`fast_arrays`, else the recorder room's
+    :func:`~services.recorder.reader.topic_arrays` (a file without a chunk index).
+
+    Parameters
+    ----------
+    path : str or Path
+        MCAP recording.
+    wanted : dict of str to list of str
+        Topic suffix -> message fields.
+
+    Returns
+    -------
+    dict of str to dict of str to ndarray
+        Per topic suffix: ``log_time`` (int64, Unix ns), ``header.sim_time`` [s] and the wanted
+        fields, each shape (K,), in log-time order.
+
+    Raises
+    ------
+    DatasetError
+        A missing topic or field, or unreadable messages (naming ``ecopilot recover``).
+    """
+    from ..recorder.reader import topic_arrays
+
+    p = Path(path)
+    try:
+        fast = fast_arrays(p, wanted)
+        arrays = {suffix: fast[suffix] if fast is not None else topic_arrays(p, suffix) for suffix in wanted}
+    except InputError as exc:
+        raise DatasetError(f"{p}: {exc}") from None
+    except Exception as exc:
+        raise DatasetError(f"{p}: cannot read the messages ({type(exc).__name__}: {str(exc)[:80]}); "
+                           f"if it is torn or in progress, run: ecopilot recover {p}") from None
+    for suffix, fields in wanted.items():
+        for fld in fields:
+            if fld not in arrays[suffix]:
+                raise DatasetError(f"{p}: channel {suffix} has no field {fld!r}")
+    return arrays
+
+
 # ------------------------------------------------------------------------------------------- decimation
 
 def fir_decimate(x: np.ndarray, q: int) -> np.ndarray:
@@ -694,7 +734,7 @@ def read_recording(path: str | Path, outputs: tuple[str, ...] | None = None, *, 
         Torn or unreadable file (naming ``ecopilot recover``), missing channel, bad window
         (naming the option and value), no data left.
     """
-    from ..recorder.reader import topic_arrays, topics
+    from ..recorder.reader import topics
 
     p = Path(path)
     if p.is_dir():
@@ -709,8 +749,7 @@ def read_recording(path: str | Path, outputs: tuple[str, ...] | None = None, *, 
         raise DatasetError(f"--rate: must be > 0 Hz, got {rate!r}")
     if window not in ("auto", "trial", "all"):
         raise DatasetError(f"window: must be auto, trial or all, got {window!r}")
-    if assist not in ASSIST_MODES:
-        raise DatasetError(f"--assist-torque: must be one of {', '.join(ASSIST_MODES)}, got {assist!r}")
+    assist_mode(assist)
     if start is not None and end is not None and not start < end:
         raise DatasetError(f"--start {start:g} s is not before --end {end:g} s")
     try:
@@ -738,20 +777,8 @@ def read_recording(path: str | Path, outputs: tuple[str, ...] | None = None, *, 
         why = " (--assist-torque input)" if missing == [MCAP_CHANNELS["assist_torque"][0]] else ""
         raise DatasetError(f"{p}: recording lacks the channel(s) {', '.join(missing)} needed for "
                    f"identification{why} (has {', '.join(sorted(have)) or 'none'})")
-    arrays = {}
-    try:
-        fast = fast_arrays(p, {sfx: [MCAP_CHANNELS[c][1] for c in cols] for sfx, cols in by_topic.items()})
-        for suffix in by_topic:
-            arrays[suffix] = fast[suffix] if fast is not None else topic_arrays(p, suffix)
-    except InputError as exc:
-        raise DatasetError(f"{p}: {exc}") from None
-    except Exception as exc:
-        raise DatasetError(f"{p}: cannot read the messages ({type(exc).__name__}: {str(exc)[:80]}); "
-                   f"if it is torn or in progress, run: ecopilot recover {p}") from None
-    for suffix, cols in by_topic.items():
-        for c in cols:
-            if MCAP_CHANNELS[c][1] not in arrays[suffix]:
-                raise DatasetError(f"{p}: channel {suffix} has no field {MCAP_CHANNELS[c][1]!r}")
+    arrays = read_columns(p, {sfx: [MCAP_CHANNELS[c][1] for c in cols] for sfx, cols in by_topic.items()})
+    for suffix in by_topic:
         if arrays[suffix]["log_time"].size < 2:
             raise DatasetError(f"{p}: channel {suffix} has {arrays[suffix]['log_time'].size} message(s)")
     tb = TimeBase(arrays["vehicle/state"], [MCAP_CHANNELS[c][1] for c in by_topic["vehicle/state"]])

@@ -2,11 +2,13 @@
 
 For each recording of status ``ok`` (or ``duplicate``: skipped, said so) the worker
 
-1. reads the trial window (START_TRIAL .. STOP_TRIAL, the catalogue's ``trial_start_ns`` /
-   ``trial_end_ns``) of ``road/preview``, ``driver/input`` and ``vehicle/state`` through
-   :mod:`services.recorder.reader`, on the ``header.sim_time`` base, interpolated onto the
-   ``vehicle/state`` times, as a :class:`services.identification.dataset.Dataset`
-   (:func:`from_arrays`, uniform sampling checked there);
+1. reads the trial as ``ecopilot identify`` reads it: one reader,
+   :func:`services.identification.recording.read_recording` (:func:`parts_dataset`): the trial
+   window (START_TRIAL .. STOP_TRIAL, the catalogue's ``trial_start_ns`` / ``trial_end_ns``), the
+   applied assistance torque as a second input (``--assist-torque auto|input|ignore``), the
+   safety interventions excluded with their margin, short gaps interpolated and long ones
+   segmented, decimation to the identification rate; the quality row says which inputs and which
+   exclusions (``inputs``, ``excluded``, ``assist_torque``);
 2. applies the quality gates (:data:`GATES`): window long enough, input exciting, few sequence
    gaps, the trial stopped (a flag, not a failure);
 3. fits every order of ``--orders`` (:func:`services.identification.order.order_report`), refits the
@@ -23,9 +25,10 @@ shared, parts numbered) is one job: each part's window becomes a segment of one 
 stored on part 1 (``quality.parts``, ``parts_sha256``, ``segments``), the later parts as ``joined``.
 
 The parent writes each result into the catalogue as it arrives, so a run that is stopped resumes
-where it stopped (a recording already identified with the same orders is skipped); every failure is
-a row with its reason. This module is the adapter to the identification room: only
-:func:`window_dataset` and :func:`fit` touch its API.
+where it stopped (a recording already identified with the same orders and ``--assist-torque`` is
+skipped); every failure is a row with its reason. This module is the adapter to the identification
+room: only :func:`parts_dataset`, :func:`loop_arrays` and :func:`fit` touch its API. The indicators
+are computed on the loop signals of the trial window (:func:`loop_arrays`, at the recorded rate).
 """
 
 from __future__ import annotations
@@ -42,7 +45,6 @@ from typing import Any, Callable
 import numpy as np
 
 from ..errors import InputError
-from ..identification.dataset import OUTPUT_NAMES
 
 GATES = {"min_window_s": 20.0, "min_curvature_std": 1e-5, "max_gap_ratio": 0.05, "min_fit_percent": 30.0}
 
@@ -61,98 +63,70 @@ def parse_orders(text: str) -> list[int]:
     return orders
 
 
-#: topic suffix -> fields read (one pass over the trial window, time-bounded)
-FIELDS = {
-    "vehicle/state": ("step", *OUTPUT_NAMES[1:], "lateral_offset_cg"),
-    "road/preview": ("curvature",),
-    "driver/input": ("torque",),
-    "assist/applied": ("step", "torque"),
+#: The loop signals of the indicators: topic suffix -> fields (``assist/applied`` read when present).
+LOOP_FIELDS = {
+    "vehicle/state": ["step", "lateral_offset_cg", "steering_angle"],
+    "driver/input": ["torque"],
+    "assist/applied": ["step", "torque"],
 }
 
 
-def read_window(path: str | Path, start_ns: int | None, end_ns: int | None) -> dict[str, dict[str, np.ndarray]]:
-    """The fields of :data:`FIELDS` (and ``header.sim_time``, ``log_time``) of the messages with log time
-    in ``[start_ns, end_ns]``, in one pass (the recorder room's reader, chunks outside the window
-    skipped). Raises InputError naming a missing topic."""
-    from ..recorder.reader import check_recording, iter_raw, message_classes, topics
+def parts_dataset(parts: list[dict], assist: str = "auto"):
+    """The identification Dataset of a trial, read as ``ecopilot identify`` reads it.
 
-    p = check_recording(path)
-    have = topics(p)
-    full = {}
-    for suffix in FIELDS:
-        m = [t for t in have if t.endswith("/" + suffix) and not t.endswith("/raw")]
-        if len(m) != 1:
-            if suffix == "assist/applied":
-                continue
-            raise InputError(f"{p}: {suffix} is {'missing' if not m else 'on several rigs'} "
-                             f"(has {', '.join(sorted(have)) or 'none'})")
-        full[m[0]] = suffix
-    classes = message_classes()
-    cols: dict[str, dict[str, list]] = {s: {f: [] for f in FIELDS[s] + ("header.sim_time", "log_time")}
-                                        for s in full.values()}
-    with open(p, "rb") as f:
-        for schema, channel, msg in iter_raw(p, f, list(full), start_ns, None if end_ns is None else end_ns + 1):
-            suffix = full[channel.topic]
-            m = classes[schema.name].FromString(msg.data)
-            c = cols[suffix]
-            c["log_time"].append(msg.log_time)
-            c["header.sim_time"].append(m.header.sim_time)
-            for fld in FIELDS[suffix]:
-                c[fld].append(getattr(m, fld))
-    out = {s: {k: np.asarray(v, np.int64 if k in ("log_time", "step") else float) for k, v in c.items()}
-           for s, c in cols.items()}
-    for s in ("vehicle/state", "road/preview", "driver/input"):
-        n = out[s]["log_time"].size
-        if n < 2:
-            raise InputError(f"{p}: {s} has {n} message(s) in the trial window")
-    return out
+    Each part through :func:`services.identification.recording.read_recording` (its trial window:
+    START_TRIAL..STOP_TRIAL, a later part from its start to its STOP_TRIAL, a file without markers
+    whole, as the catalogue's ``trial_start_ns``/``trial_end_ns``; the assistance torque as an input,
+    the safety exclusions, gaps and decimation of that reader), the parts of a trial recorded in
+    several files (recorder restarted) as the segments of one dataset
+    (:func:`services.identification.dataset.join_segments`: one model, one initial state per segment).
 
+    Parameters
+    ----------
+    parts : list of dict
+        ``{"abs_path", "path", ...}`` each, in part order.
+    assist : {"auto", "input", "ignore"}, default "auto"
+        ``--assist-torque``: the applied assistance torque as a second input.
 
-def window_dataset(path: str | Path, start_ns: int | None, end_ns: int | None):
-    """The identification Dataset of one trial window; returns ``(dataset, arrays)``."""
-    from ..identification.dataset import sha256_file, from_arrays
-
-    arrays = read_window(path, start_ns, end_ns)
-    base = arrays["vehicle/state"]
-    t = np.asarray(base["header.sim_time"], float)
-    order = np.argsort(t, kind="stable")
-    t = t[order]
-    keep = np.concatenate([[True], np.diff(t) > 0])
-    t = t[keep]
-
-    def col(a: dict, fld: str) -> np.ndarray:
-        tc = np.asarray(a["header.sim_time"], float)
-        o = np.argsort(tc, kind="stable")
-        tc, v = tc[o], np.asarray(a[fld], float)[o]
-        k = np.concatenate([[True], np.diff(tc) > 0])
-        return np.interp(t, tc[k], v[k])
-
-    u = col(arrays["road/preview"], "curvature")
-    outs = {"driver_torque": col(arrays["driver/input"], "torque")}
-    for o in OUTPUT_NAMES[1:]:
-        outs[o] = col(base, o)
-    ds = from_arrays(t, u, outs, source=str(path), sha256=sha256_file(Path(path)),
-                     notes=["trial window read by services.study.batch"])
-    return ds, arrays
-
-
-def parts_dataset(parts: list[dict]):
-    """The Dataset of a trial recorded in several parts (recorder restarted mid-trial): each part's
-    window (:func:`window_dataset`) as the segments of one dataset
-    (:func:`services.identification.dataset.join_segments`: one model, one initial state per
-    segment); returns ``(dataset, arrays)`` with each topic's fields concatenated in part order.
-
-    ``parts``: ``{"abs_path", "path", "start_ns", "end_ns"}`` each, in part order.
+    Returns
+    -------
+    Dataset
     """
     from ..identification.dataset import join_segments
+    from ..identification.recording import read_recording
 
-    got = [window_dataset(p["abs_path"], p["start_ns"], p["end_ns"]) for p in parts]
+    got = [read_recording(p["abs_path"], window="auto", assist=assist) for p in parts]
     if len(got) == 1:
         return got[0]
-    ds = join_segments([g[0] for g in got], source=" + ".join(p["path"] for p in parts))
-    arrays = {s: {k: np.concatenate([a[s][k] for _d, a in got]) for k in got[0][1][s]}
-              for s in got[0][1] if all(s in a for _d, a in got)}
-    return ds, arrays
+    return join_segments(got, source=" + ".join(p["path"] for p in parts))
+
+
+def loop_arrays(parts: list[dict]) -> dict[str, dict[str, np.ndarray]]:
+    """The :data:`LOOP_FIELDS` of each part's trial window (log time in ``[start_ns, end_ns]``), the
+    parts concatenated in order; read by the identification room's column reader
+    (:func:`services.identification.recording.read_columns`). ``step`` as int64."""
+    from ..identification.recording import read_columns
+    from ..recorder.reader import topics
+
+    got = []
+    for p in parts:
+        have = topics(p["abs_path"])
+        wanted = {s: f for s, f in LOOP_FIELDS.items()
+                  if s != "assist/applied" or any(t.endswith("/" + s) and n > 0 for t, n in have.items())}
+        cols = read_columns(p["abs_path"], wanted)
+        a, b = p.get("start_ns"), p.get("end_ns")
+        win = {}
+        for s, c in cols.items():
+            lt = c["log_time"]
+            sel = np.ones(lt.size, bool)
+            if a is not None:
+                sel &= lt >= a
+            if b is not None:
+                sel &= lt <= b
+            win[s] = {k: v[sel].astype(np.int64) if k in ("log_time", "step") else v[sel] for k, v in c.items()}
+        got.append(win)
+    return {s: {k: np.concatenate([g[s][k] for g in got]) for k in got[0][s]}
+            for s in got[0] if all(s in g for g in got)}
 
 
 class NoOrder(InputError):
@@ -160,20 +134,26 @@ class NoOrder(InputError):
 
 
 def fit(ds, orders: list[int], starts: int = 4):
-    """``(order report without models, model of the recommended order with covariance)``."""
-    from ..identification.oe import identify
+    """``(order report without models, model of the recommended order with covariance)``, the
+    further inputs of ``ds`` (the assistance torque) inputs of every fit, as ``ecopilot identify``
+    fits them."""
+    from ..identification.oe import identify_dataset
     from ..identification.order import order_report
 
     split = 0.7
-    outs = {o: ds.outputs[o] for o in ds.outputs}
-    seg = ds.segment_bounds if ds.segment_bounds.size > 2 else None   # the parts of a trial: fitted jointly
-    rep = order_report(ds.curvature, outs, ds.dt, orders=orders, split=split, starts=starts, segments=seg)
+    rep = order_report(ds.curvature, dict(ds.outputs), ds.dt, orders=orders, split=split, starts=starts,
+                       segments=ds.segment_bounds, inputs=dict(ds.inputs) or None)
     rep.pop("models")
     if rep["recommended"] is None:   # no order passes the identification room's model gates
         raise NoOrder(f"no order recommended: {rep.get('reason')}")
-    model = identify(ds.curvature, outs, ds.dt, order=rep["recommended"], split=split, starts=starts,
-                     provenance=ds.provenance(), segments=seg)
+    model = identify_dataset(ds, order=rep["recommended"], split=split, starts=starts)
     return rep, model
+
+
+def _excluded(ds) -> list[str]:
+    """Kinds of the safety intervals the reader excluded from ``ds`` (every part's), sorted."""
+    wins = [pt["window"] for pt in ds.window["parts"]] if "parts" in ds.window else [ds.window]
+    return sorted(e["kind"] for w in wins for e in w.get("excluded", []))
 
 
 def _last_by_step(steps: np.ndarray, *cols: np.ndarray):
@@ -184,7 +164,7 @@ def _last_by_step(steps: np.ndarray, *cols: np.ndarray):
     return (st[last],) + tuple(c[o][last] for c in cols)
 
 
-def _indicators(path: str, arrays: dict, start_ns, end_ns) -> dict[str, float]:
+def _indicators(path: str, arrays: dict) -> dict[str, float]:
     """Indicators of the trial window, the loop aligned by step as ``services.metrics.recording.loop_signals``
     aligns it (state and applied carry ``step``; the driver input's step is ``round(sim_time / dt)``)."""
     from ..metrics.indicators import run_indicators
@@ -228,8 +208,11 @@ def identify_job(job: dict) -> dict:
         if len(parts) > 1:
             q["parts"] = [p["path"] for p in parts]
             q["parts_sha256"] = [p["sha256"] for p in parts]
-        ds, arrays = parts_dataset(parts)
-        q["window_s"] = float(sum(b - a for a, b in ds.segments))   # the parts' windows, without the holes
+        q["assist_torque"] = job.get("assist", "auto")
+        ds = parts_dataset(parts, q["assist_torque"])
+        q["inputs"] = sorted(ds.inputs)
+        q["excluded"] = _excluded(ds)
+        q["window_s"] = float(sum(b - a for a, b in ds.segments))   # the data kept: segments, without holes
         q["samples"] = ds.samples
         q["segments"] = len(ds.segments)
         q["curvature_std"] = float(np.std(ds.curvature))
@@ -238,7 +221,7 @@ def identify_job(job: dict) -> dict:
         q["stopped"] = bool(job.get("stopped"))
         q["assisted"] = bool(job.get("assistance"))
         try:
-            out["indicators"] = _indicators(job["abs_path"], arrays, job["start_ns"], job["end_ns"])
+            out["indicators"] = _indicators(job["abs_path"], loop_arrays(parts))
         except InputError as exc:
             q["indicators_error"] = str(exc)
         if q["window_s"] < GATES["min_window_s"]:
@@ -298,12 +281,16 @@ def _store(con, r: dict, orders_key: str) -> None:
 
 def identify_catalogue(db: str | Path, *, orders: str = "2-6", jobs: int = 1, models_dir: str | Path | None = None,
                        retry_failed: bool = False, limit: int | None = None, starts: int = 4,
-                       echo: Callable[[str], None] | None = None) -> dict:
-    """Identify every recording of the catalogue not yet identified with ``orders``."""
+                       assist: str = "auto", echo: Callable[[str], None] | None = None) -> dict:
+    """Identify every recording of the catalogue not yet identified with ``orders`` and ``assist``
+    (``--assist-torque``: a recording identified with another choice, or before the choice was
+    recorded, is identified again)."""
+    from ..identification.dataset import assist_mode
     from .catalog import connect
 
     if isinstance(jobs, bool) or not isinstance(jobs, int) or not 1 <= jobs <= 64:
         raise InputError(f"--jobs {jobs!r} must be an integer in 1..64")
+    assist_mode(assist)
     order_list = parse_orders(orders)
     key = ",".join(map(str, order_list))
     con = connect(db)
@@ -325,18 +312,19 @@ def identify_catalogue(db: str | Path, *, orders: str = "2-6", jobs: int = 1, mo
     skipped = 0
     for grp in sorted(groups.values(), key=lambda g: min(r[0] for r in g)):
         grp.sort(key=lambda r: (r[10], r[2] if r[2] is not None else 0, r[0]))
-        path, sha, a, b, gaps, msgs, stopped, assist, part = grp[0][:9]
+        path, sha, a, b, gaps, msgs, stopped, assisted, part = grp[0][:9]
         parts = [{"path": r[0], "abs_path": str(root / r[0]), "sha256": r[1], "start_ns": r[2], "end_ns": r[3],
                   "gaps": r[4], "messages": r[5], "part": r[10]} for r in grp]
         st, q = done.get(sha, (None, {}))
         same_parts = len(grp) == 1 or q.get("parts_sha256") == [p["sha256"] for p in parts]
-        if st is not None and same_parts and (st == "ok" or not retry_failed):
+        same = same_parts and q.get("assist_torque") == assist
+        if st is not None and same and (st == "ok" or not retry_failed):
             skipped += 1
             continue
         todo.append({"path": path, "abs_path": str(root / path), "sha256": sha, "start_ns": a, "end_ns": b,
-                     "gaps": gaps, "messages": msgs, "stopped": grp[-1][6], "assistance": assist,
+                     "gaps": gaps, "messages": msgs, "stopped": grp[-1][6], "assistance": assisted,
                      "orders": order_list, "models_dir": str(mdir / (part or "unknown")), "db": str(db),
-                     "starts": starts, **({"parts": parts} if len(parts) > 1 else {})})
+                     "starts": starts, "assist": assist, **({"parts": parts} if len(parts) > 1 else {})})
     if limit is not None:
         todo = todo[:limit]
     t0 = time.perf_counter()
@@ -387,7 +375,7 @@ def identify_catalogue(db: str | Path, *, orders: str = "2-6", jobs: int = 1, mo
                     os.environ[v] = old
     wall = time.perf_counter() - t0
     con.close()
-    return {"orders": key, "jobs": jobs, "identified": n, "skipped_already_done": skipped, "by_status": results,
+    return {"orders": key, "assist_torque": assist, "jobs": jobs, "identified": n, "skipped_already_done": skipped, "by_status": results,
             "wall_s": wall, "recordings_per_s": n / wall if n and wall > 0 else None}
 
 

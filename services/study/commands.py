@@ -4,7 +4,8 @@
     (recordings as sessions write them; in process, or through the lab processes)
 ``study index DIR --db study.duckdb``                      catalogue every file (incremental)
 ``study list --db DB [--participant P] [--condition C] [--status S] [--json|--csv]``
-``study identify --db DB [--orders 2-6] [--jobs N]``       batch re-identification (resumable)
+``study identify --db DB [--orders 2-6] [--jobs N] [--assist-torque auto|input|ignore]``  batch
+    re-identification (resumable), each trial read as ``ecopilot identify`` reads it
 ``study design --db DB --participant P07 [--from practice]``  personal assistance gains file
 ``study export --db DB --out DIR``                         long-format tables (CSV and Parquet)
 ``study report --db DB --out report.html``                 one self-contained HTML report
@@ -87,9 +88,10 @@ def _identify(a) -> int:
     from .batch import identify_catalogue
 
     r = identify_catalogue(a.db, orders=a.orders, jobs=a.jobs, retry_failed=a.retry_failed, limit=a.limit,
-                           starts=a.starts, echo=None if a.quiet else _echo)
+                           starts=a.starts, assist=a.assist_torque, echo=None if a.quiet else _echo)
     print(f"identified {r['identified']} recordings ({', '.join(f'{k} {v}' for k, v in r['by_status'].items()) or 'none'}),"
-          f" {r['skipped_already_done']} already done; orders {r['orders']}, --jobs {r['jobs']}, {r['wall_s']:.1f} s"
+          f" {r['skipped_already_done']} already done; orders {r['orders']}, --assist-torque {r['assist_torque']}, "
+          f"--jobs {r['jobs']}, {r['wall_s']:.1f} s"
           + (f", {r['recordings_per_s']:.3f} recordings/s" if r["recordings_per_s"] else ""))
     if a.json:
         Path(a.json).write_text(json.dumps(r, indent=1) + "\n")
@@ -131,6 +133,8 @@ def _report(a) -> int:
 
 
 def register(subparsers) -> None:
+    from ..identification.commands import add_assist_option
+
     s = subparsers.add_parser("study", help="a whole study: catalogue, batch identification, report",
                               description="Catalogue recordings (DuckDB), identify them in batch, personal "
                                           "assistance designs, per-participant/condition results and a report.")
@@ -175,6 +179,7 @@ def register(subparsers) -> None:
     p.add_argument("--starts", type=int, default=4, help="starting points per fit")
     p.add_argument("--limit", type=int, default=None, help="at most this many recordings")
     p.add_argument("--retry-failed", action="store_true")
+    add_assist_option(p)
     p.add_argument("--json", default=None)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_identify)
