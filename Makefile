@@ -25,8 +25,7 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q -m "not lab" --durations=20
 
 # the long real-time lab runs (the example plan's four conditions in real time, a distributed
-# virtual study): about 8 minutes, kept out of `make test` for its 15-minute CI budget; and the
-# multi-host namespace tests, out of the CI gate while they fail about 1 run in 8 (a known defect)
+# virtual study): about 8 minutes, kept out of `make test` for its 15-minute CI budget
 test-lab: $(STAMP)
 	$(BIN)/python -m pytest -q -m lab --durations=10
 

@@ -21,12 +21,11 @@ from services.bench.netlab import namespaces_permitted
 
 REPO = Path(__file__).resolve().parents[1]
 OK, WHY = namespaces_permitted()
-# marker lab (make test-lab, not make test): these tests fail 4 of 34 runs (about 1 in 8) on this 2-core
-# machine, idle, on three different assertions (the recording partition's gap markers, 299 of 300
-# lockstep steps, a STOP_TRIAL missing from the recording host's file); the landed code of the
-# previous session (9d1c9a0) fails them as often (3 of 8 runs). A known defect (issue 15), kept
-# out of the CI gate until it is mended; see the closing note.
-pytestmark = [pytest.mark.skipif(not OK, reason=f"network namespaces not permitted here: {WHY}"), pytest.mark.lab]
+# In the CI gate. The lab ran labsim at 1 kHz until this session and then failed 4 of 34 runs on
+# this 2-core machine (three routers, the user-space switch and every service saturated it: the
+# loop fell to half rate under any other load); at 200 Hz (run_lab's default) it passed 10 of 10
+# at load 4-10 and the 20-run check of the closing note.
+pytestmark = pytest.mark.skipif(not OK, reason=f"network namespaces not permitted here: {WHY}")
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,8 @@ Figures: resident memory of every service process sampled each 10 s (``/proc/<pi
 VmRSS), its growth from the end of the first minute (warm-up) to the end (``soak_rss_growth_pct``,
 summed over the processes, and per process); per minute the adapter's loop round trip (median of
 its p50 and the largest p99 of the ``metrics/latency`` messages recorded that minute) and the late
-commands at the simulator (labsim steps whose last torque is older than 2 periods); messages lost,
+commands at the simulator (labsim steps whose last torque is older than 2 periods) and the largest 1-minute
+load average sampled (the machine is shared); messages lost,
 by sequence number, in the recording (``soak_lost``, equal to the recorder's own gap count).
 """
 
@@ -95,6 +96,7 @@ def run_soak(minutes: float, workdir: str | Path | None = None, rate: float = 10
     labsim_log = work / "labsim.csv"
     labsim = None
     rss: list[tuple[float, dict[str, int]]] = []
+    loads: list[tuple[float, float]] = []
     try:
         la.start()
         la.wait_ready(60)
@@ -109,6 +111,7 @@ def run_soak(minutes: float, workdir: str | Path | None = None, rate: float = 10
             now = time.monotonic()
             rss.append((now - t0, {c.spec.name: _rss_kb(c.proc.pid) for c in la.children if c.proc}
                         | {"labsim": _rss_kb(labsim.pid)}))
+            loads.append((now - t0, os.getloadavg()[0]))   # the machine is shared: say how loaded
             if now >= end or labsim.poll() is not None:
                 break
             la.supervise_once()
@@ -156,7 +159,8 @@ def run_soak(minutes: float, workdir: str | Path | None = None, rate: float = 10
         ls = [m for lt, m in lat if (lt - t0_ns) // 60_000_000_000 == k]
         per_min.append({"minute": k, "steps": int(sel.sum()), "late_commands": int(np.sum(late & sel)),
                         "rtt_p50_ms": float(np.median([m.p50_ms for m in ls])) if ls else None,
-                        "rtt_p99_ms": float(max(m.p99_ms for m in ls)) if ls else None})
+                        "rtt_p99_ms": float(max(m.p99_ms for m in ls)) if ls else None,
+                        "load_1min": max((x for tt, x in loads if k * 60 <= tt < (k + 1) * 60), default=None)})
     out["soak_per_minute"] = per_min
     out["soak_late_commands"] = int(np.sum(late))
     out["soak_steps"] = int(len(rows))

@@ -154,6 +154,13 @@ def refresh_bench_faults(shared: Path) -> dict:
     return _stamp("ecopilot bench --only bench_faults --json out/bench_faults.json", _bench("--only", "bench_faults"), load)
 
 
+def refresh_bench_lab(shared: Path) -> dict:
+    """The lab parts of the bench: the three-host namespace lab and a 30-minute 1 kHz soak."""
+    load = _load()
+    cmd = "ecopilot bench --only bench_multihost bench_soak --soak 30 --json out/bench_lab.json"
+    return _stamp(cmd, _bench(*cmd.split()[2:-2]), load)
+
+
 def refresh_demo(shared: Path) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         _cli("demo", "--out", tmp)
@@ -210,6 +217,7 @@ PARTS: dict[str, tuple[str, Callable[[Path], dict], str]] = {
     "bench": ("bench.json", refresh_bench, "6-10 min"),
     "bench_rt": ("bench_rt.json", refresh_bench_rt, "2-3 min"),
     "bench_faults": ("bench_faults.json", refresh_bench_faults, "3-5 min"),
+    "bench_lab": ("bench_lab.json", refresh_bench_lab, "32-35 min"),
     "demo": ("demo_summary.json", refresh_demo, "1 min"),
     "tuning": ("tuning/result.json", refresh_tuning, "10-25 min"),
     "study": ("study/virtual_study_12.json", refresh_study, "10-25 min"),

@@ -22,7 +22,7 @@ from ..errors import InputError
 from .parts import REPO, load
 
 #: Markdown files that may hold blocks (relative to the repository root).
-DOC_GLOBS = ("README.md", "services/*/README.md", "docs/*.md")
+DOC_GLOBS = ("README.md", "services/*/README.md", "docs/*.md", "deploy/*/README.md")
 
 #: markers stand alone on their line (a marker quoted in prose or indented code is not one)
 BLOCK_RE = re.compile(r"^<!-- results:([A-Za-z0-9_]+) -->\n(.*?)^<!-- /results -->$", re.S | re.M)
@@ -471,6 +471,46 @@ def safety_faults(d: dict) -> str:
     return head + _table(["bench key", "what", "measured"], rows, align="---")
 
 
+def lab_bench(d: dict) -> str:
+    """deploy/lab/README.md: the three-host namespace lab and the 1 kHz soak (``bench_lab.json``)."""
+    b = d["bench_lab"]
+    per = b.get("soak_per_minute") or []
+
+    def worst(key: str) -> float | None:
+        v = [m[key] for m in per if m.get(key) is not None]
+        return max(v) if v else None
+
+    p50 = [m["rtt_p50_ms"] for m in per if m.get("rtt_p50_ms") is not None]
+    rows = [
+        ["`multihost_partition_zero_torque_ms`", "control PC cut off -> torque at the simulator 0",
+         _b(b, "multihost_partition_zero_torque_ms", ".1f", " ms")],
+        ["`multihost_heal_reengage_ms`", "heal -> torque again (then the ramp)", _b(b, "multihost_heal_reengage_ms", ".0f", " ms")],
+        ["`multihost_reengage_max_rate_nm_s`", "steepest rise after the heal (ramp: "
+         + _b(b, "multihost_ramp_rate_nm_s", ".2f", " N m/s") + ")", _b(b, "multihost_reengage_max_rate_nm_s", ".2f", " N m/s")],
+        ["`multihost_rtt_p99_ms`", "adapter's loop round trip p99 under 5 +- 2 ms, 1 % loss, emulated "
+         + _b(b, "multihost_emulated_rtt_ms", ".0f", " ms") + " subtracted", _b(b, "multihost_rtt_p99_ms", ".1f", " ms")],
+        ["`multihost_switch_frames_dropped`", "frames the 1 % loss dropped", _b(b, "multihost_switch_frames_dropped", ".0f", "")],
+        ["`multihost_impaired_missing` / `_marked`", "messages missing in the recording under loss / counted and marked",
+         _b(b, "multihost_impaired_missing", ".0f", "") + " / " + _b(b, "multihost_impaired_marked", ".0f", "")],
+        ["`multihost_recording_gap_markers`", "gap markers of the recording PC's 2 s partition (longest silence "
+         + _b(b, "multihost_recording_gap_max_silent_s", ".2f", " s") + ")", _b(b, "multihost_recording_gap_markers", ".0f", "")],
+        ["`soak_rss_growth_pct`", f"resident memory growth of every process, minute 1 to {b.get('soak_minutes', 0):g}",
+         _b(b, "soak_rss_growth_pct", ".2f", " %")],
+        ["`soak_lost`", "messages lost in the soak's recording (recorder's own count: "
+         + _b(b, "soak_recorder_gaps", ".0f", "") + ")", _b(b, "soak_lost", ".0f", "")],
+        ["`soak_late_commands`", f"simulator steps whose torque was older than 2 periods, of "
+         + _b(b, "soak_steps", ".0f", ""), _b(b, "soak_late_commands", ".0f", "")],
+        ["loop round trip per minute", "median of the minutes' p50 / worst minute's p99",
+         (f"{sorted(p50)[len(p50) // 2]:.2f}" if p50 else "n/a") + " / " + _b(b, "soak_rtt_p99_ms_worst_minute", ".2f", " ms")],
+        ["load average during the soak", "largest 1-minute load sampled (2 shared cores)",
+         (f"{worst('load_1min'):.1f}" if worst("load_1min") is not None else "not recorded")],
+    ]
+    head = (f"`{b['command']}` (`docs/results/bench_lab.json`, {b['generated_utc'][:10]}, revision "
+            f"{b.get('revision')}{_load_text(b)}; the soak at {b.get('soak_rate_hz', 0):g} Hz for "
+            f"{b.get('soak_minutes', 0):g} min):\n\n")
+    return head + _table(["bench key", "what", "measured"], rows, align="---")
+
+
 def bench_table(d: dict) -> str:
     b = d["bench"]
     rt = d.get("bench_rt")
@@ -625,6 +665,7 @@ BLOCKS: dict[str, tuple[tuple[str, ...], Callable[[dict], str]]] = {
     "bench_machine": (("bench",), bench_machine),
     "bench_table": (("bench",), bench_table),
     "safety_faults": (("bench_faults",), safety_faults),
+    "lab_bench": (("bench_lab",), lab_bench),
     "study_virtual": (("study",), study_virtual),
     "study_bench": (("study_bench",), study_bench),
 }
