@@ -70,3 +70,38 @@ def test_nearly_ordered_arrival_and_a_restarted_counter():
     assert len(out) >= 4 and all(w["samples"] >= 99 for w in out[1:])
     assert live.summary()["samples"] == 1_000 + 499
     assert live.restarts == 1
+
+
+def test_memory_is_bounded_by_the_open_windows_and_the_summary_is_unchanged():
+    """An hour-long stream must not grow the join table: the steps of passed windows leave it
+    (kept compactly for the summary, or not at all once the trial was summarised); a topic
+    that lost steps leaves no half-joined entries behind. The 30-minute soak grew the metrics
+    service from 133 to 514 MB when every step stayed in the join table."""
+    import numpy as np
+
+    from services.metrics.live import LiveIndicators, indicators
+
+    rng = np.random.default_rng(0)
+    n, dt = 60_000, 0.01
+    y, gd, ga = rng.normal(0, 0.3, n), rng.normal(0, 2.0, n), rng.normal(0, 0.8, n)
+    live = LiveIndicators(dt, 5.0)
+    most = 0
+    for k in range(n):
+        live.add(k, "lateral_offset_cg", y[k])
+        if k % 97:                          # the driver topic lost 1 step in 97
+            live.add(k, "driver_torque", gd[k])
+        live.add(k, "assist_torque", ga[k])
+        most = max(most, len(live.rows) + len(live.partial) + len(live.filled))
+    assert most <= 3 * live.per_window, most          # never more than the windows still open
+    keep = np.array([k % 97 != 0 for k in range(n)])
+    s = live.summary()
+    assert s["samples"] == int(keep.sum()) == live.joined
+    ref = indicators(y[keep], gd[keep], ga[keep])
+    for name, v in ref.items():
+        assert s["indicators"][name] == pytest.approx(v, rel=1e-12, abs=1e-15), name
+    live.drop_summary()
+    assert live.summary() is None and not live._done
+    for k in range(n, n + 2000):                    # the rest after the trial: nothing kept
+        for f, v in (("lateral_offset_cg", 0.1), ("driver_torque", 1.0), ("assist_torque", 0.2)):
+            live.add(k, f, v)
+    assert not live._done and len(live.rows) <= 2 * live.per_window

@@ -32,12 +32,20 @@ def indicators(y: np.ndarray, gd: np.ndarray, ga: np.ndarray) -> dict[str, float
 class LiveIndicators:
     """Join loop samples by step and cut them into windows.
 
+    Memory is bounded by the windows still open: the steps of a window that is emitted or
+    skipped leave the join table; with ``keep_summary`` they are kept for :meth:`summary` in
+    compact arrays (24 bytes a step, 43 MB for 30 minutes at 1 kHz), without it not at all (the
+    rig between trials: a 30-minute soak grew the service's memory by 380 MB when every step was
+    kept in the join table). Half-joined steps older than the next window (a topic that lost
+    the step) are dropped.
+
     Parameters
     ----------
     dt : loop step [s]; ``window`` : window length [s] (>= dt).
+    keep_summary : keep the joined steps for :meth:`summary` (default True).
     """
 
-    def __init__(self, dt: float, window: float) -> None:
+    def __init__(self, dt: float, window: float, keep_summary: bool = True) -> None:
         if not (dt > 0 and math.isfinite(dt)):
             raise InputError(f"dt must be > 0, got {dt!r}")
         if not (window >= dt and math.isfinite(window)):
@@ -57,6 +65,12 @@ class LiveIndicators:
         self.restarts = 0
         self._offset = 0          # added to every step since the last restart
         self._max_joined = -1
+        self.keep_summary = bool(keep_summary)
+        self._done: list[np.ndarray] = []   # (n, 3) arrays of the steps of windows passed, in order
+        self._first_step: int | None = None
+        self._last_step = -1
+        #: steps joined so far (in the join table or passed)
+        self.joined = 0
 
     def add(self, step: int, name: str, value: float) -> list[dict]:
         """Add one sample; returns the windows completed by it (each a dict, see :meth:`window`).
@@ -94,6 +108,9 @@ class LiveIndicators:
             return []
         self.rows[k] = tuple(p[f] for f in FIELDS)
         del self.partial[k]
+        self.joined += 1
+        self._first_step = k if self._first_step is None else min(self._first_step, k)
+        self._last_step = max(self._last_step, k)
         w = k // pw
         self.filled[w] = self.filled.get(w, 0) + 1
         self._max_joined = max(self._max_joined, k)
@@ -116,7 +133,24 @@ class LiveIndicators:
                 jump = max(self._max_joined // pw - 1, self.next_window)
                 self.skipped += jump - self.next_window
                 self.next_window = jump
+        if out or self.filled.get(self.next_window - 1) is not None:
+            self._retire(self.next_window * pw)
         return out
+
+    def _retire(self, below: int) -> None:
+        """Move the joined steps below ``below`` out of the join table (into the summary arrays
+        when kept); drop half-joined steps and window counts that can no longer complete."""
+        old = sorted(k for k in self.rows if k < below)
+        if old:
+            if self.keep_summary:
+                self._done.append(np.array([self.rows[k] for k in old], dtype=float).reshape(-1, 3))
+            for k in old:
+                del self.rows[k]
+        for k in [k for k in self.partial if k < below]:
+            del self.partial[k]
+        lim = below // self.per_window
+        for w in [w for w in self.filled if w < lim]:
+            del self.filled[w]
 
     def _arrays(self, steps) -> tuple[np.ndarray, ...]:
         a = np.array([self.rows[k] for k in steps], dtype=float).reshape(-1, 3)
@@ -130,17 +164,24 @@ class LiveIndicators:
                 "samples": len(steps)}
 
     def summary(self) -> dict | None:
-        """Indicators over every joined step (None if there is none)."""
-        if not self.rows:
+        """Indicators over every joined step (None if there is none, or if the steps are not kept)."""
+        if not self.joined or not self.keep_summary:
             return None
-        steps = sorted(self.rows)
-        y, gd, ga = self._arrays(steps)
-        return {"indicators": indicators(y, gd, ga), "start": steps[0] * self.dt, "end": (steps[-1] + 1) * self.dt,
-                "samples": len(steps)}
+        y, gd, ga = self._arrays(sorted(self.rows))
+        if self._done:
+            a = np.concatenate(self._done + [np.column_stack([y, gd, ga])])
+            y, gd, ga = a[:, 0], a[:, 1], a[:, 2]
+        return {"indicators": indicators(y, gd, ga), "start": self._first_step * self.dt,
+                "end": (self._last_step + 1) * self.dt, "samples": int(y.size)}
+
+    def drop_summary(self) -> None:
+        """Stop keeping steps for :meth:`summary` and free those kept (the trial was summarised)."""
+        self.keep_summary = False
+        self._done.clear()
 
     @property
     def last_step(self) -> int:
-        return max(self.rows) if self.rows else -1
+        return self._last_step
 
 
 def fill(msg_indicators, ind: dict[str, float]) -> None:

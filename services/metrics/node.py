@@ -48,6 +48,7 @@ def run(svc: Service) -> int:
             if summ is None or state["published"]:
                 return
             state["published"] = True
+            state["live"].drop_summary()   # the rest until the next START_TRIAL is no trial
         m = metrics_pb2.TrialSummary(start_time=summ["start"], end_time=summ["end"], samples=summ["samples"],
                                      participant=state["participant"], condition=state["condition"],
                                      trial=int(state["trial"]))
@@ -88,7 +89,7 @@ def run(svc: Service) -> int:
             deadline = time.monotonic() + 2.0
             while want is not None and time.monotonic() < deadline:
                 with lock:
-                    if len(state["live"].rows) >= want:
+                    if state["live"].joined >= want:
                         break
                 time.sleep(0.005)   # bounded wait for the last in-flight samples
             publish_trial()
