@@ -426,6 +426,16 @@ def tuning_summary(d: dict) -> str:
     return text
 
 
+def _tuning_bounds(r: dict) -> str:
+    """services/tuning/README.md: what binds per speed band (:func:`services.tuning.report.bounds_markdown`)."""
+    from ..tuning.report import bounds_markdown
+
+    if not r.get("cells") or "bounds" not in r["cells"][0]:
+        raise InputError("docs/results/tuning/result.json has no per-cell bounds; run `ecopilot tune --report "
+                         "docs/results/tuning/result.json --refresh --json docs/results/tuning/result.json`")
+    return bounds_markdown(r)
+
+
 def _b(b: dict, key: str, fmt: str = ".3g", unit: str = "") -> str:
     v = b.get(key)
     if v is None:
@@ -622,6 +632,7 @@ BLOCKS: dict[str, tuple[tuple[str, ...], Callable[[dict], str]]] = {
     "readme_levers": (("assistance", "simulate"), readme_levers),
     "demo_summary": (("demo",), demo_summary),
     "tuning_summary": (("tuning",), tuning_summary),
+    "tuning_bounds": (("tuning",), lambda d: _tuning_bounds(d["tuning"])),
     "bench_machine": (("bench",), bench_machine),
     "bench_table": (("bench",), bench_table),
     "safety_faults": (("bench_faults",), safety_faults),

@@ -11,11 +11,35 @@ def _tune(args: argparse.Namespace) -> int:
     from ..errors import InputError
     from .core import TuneSpec, run_tune, table
 
+    if args.refresh and not args.report:
+        raise InputError("--refresh: give --report RESULT.json (the result whose cells to re-verify)")
     if args.report:
         try:
             result = json.loads(Path(args.report).read_text())
         except (OSError, ValueError) as exc:
             raise InputError(f"--report: cannot read {args.report}: {exc}") from None
+        if not isinstance(result, dict) or result.get("kind") != "ecopilot.tuning.result":
+            raise InputError(f"--report: {args.report} is not a tuning result (kind ecopilot.tuning.result)")
+        if args.refresh:
+            import shlex
+
+            from ..jsonio import json_safe
+            from .core import refresh_result
+
+            if not args.json:
+                raise InputError("--refresh: give --json OUT (it may be the --report file itself)")
+            argv = ["tune", "--report", args.report, "--refresh", "--json", args.json]
+            argv += ["--table", args.table] if args.table else []
+            argv += ["--plots", args.plots] if args.plots else []
+            result = refresh_result(result, echo=lambda s: print(s, flush=True),
+                                    command="ecopilot " + " ".join(shlex.quote(a) for a in argv))
+            result = json.loads(json.dumps(json_safe(result)))
+            Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+            Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
+            print(f"tune: wrote {args.json} (re-verified in {result['refresh']['wall_s']:.0f} s, largest change of "
+                  f"a cell figure {result['refresh']['max_abs_change']:.3g})", flush=True)
+        if args.table:
+            Path(args.table).write_text(table(result))
         print(table(result), end="")
         if args.plots:
             from .core import plot_fronts
@@ -66,5 +90,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-before", action="store_true", help="do not evaluate the previous law (shared_tuned)")
     p.add_argument("--table", default=None, help="also write the per-cell markdown table here")
     p.add_argument("--plots", default=None, help="directory for the trade-off chart of every node (tuning_fronts.png)")
-    p.add_argument("--report", default=None, help="print the per-cell table of a result JSON and exit")
+    p.add_argument("--report", default=None, help="print the per-cell table of a result JSON and exit "
+                                                   "(with --table, also write it there)")
+    p.add_argument("--refresh", action="store_true",
+                   help="with --report R --json OUT: re-verify every cell of R from its spec and shipped schedules "
+                        "(no search; adds the per-cell P_m ceiling at the cap and the steady offset) and write OUT")
     p.set_defaults(func=_tune)

@@ -266,10 +266,10 @@ def run_cell(law, driver: str, track: str, speed: float, seed: int, m: Matrix) -
     out["driver_torque_rms_Nm"] = float(np.sqrt(np.mean(gd ** 2)))
     if law is None:
         # the P_m an assistance could reach at the cap if it took over min(|Gd|, cap) of the driver
-        # alone's torque at every sample, with the same sign (an estimate: the driver adapts)
-        take = np.minimum(gd, m.torque_cap)
-        rest = float(np.sum((gd - take) ** 2))
-        out["P_m_cap_estimate"] = float(np.sum(take ** 2) / rest) if rest > 0 else math.inf
+        # alone's torque at every sample, with the same sign (services.tuning.bounds.pm_ceiling)
+        from .bounds import pm_ceiling
+
+        out["P_m_cap_estimate"] = pm_ceiling(gd, m.torque_cap)
     return out
 
 
@@ -631,7 +631,7 @@ def verify_matrix(spec: TuneSpec, laws: Mapping[str, Callable], verify: Callable
     for i, cell in enumerate(cells):
         drv, tr, v = cell["driver"], cell["track"], cell["speed"]
         refs = [alone(drv, tr, v, s, m) for s in m.report_seeds]
-        row = {**cell, "alone": _avg(refs), "laws": {}}
+        row = {**cell, "alone": _avg(refs), "bounds": cell_bounds(refs, drv, v, spec), "laws": {}}
         for name, factory in laws.items():
             law, mm, zeta = factory(drv, v)
             runs = [run_cell(law, drv, tr, v, s, m) for s in m.report_seeds]
@@ -648,6 +648,20 @@ def verify_matrix(spec: TuneSpec, laws: Mapping[str, Callable], verify: Callable
             el = time.perf_counter() - t0
             echo(f"tune: verified {i + 1}/{len(cells)} cells, {el:.0f} s, ETA {el / (i + 1) * (len(cells) - i - 1):.0f} s")
     return rows
+
+
+def cell_bounds(refs: list[dict], driver: str, speed: float, spec: TuneSpec) -> dict:
+    """The cell's bounds (:mod:`services.tuning.bounds`) from its driver-alone runs ``refs`` (one per
+    report seed): ``P_m_ceiling`` at the cap (the smallest over the seeds, since the goal holds
+    per seed; ``None`` = inf, the cap covers every sample) and per seed, whether it is below the
+    goal's ``P_m_min`` (``cap_binds``), and the steady ``y_CG`` per N m of steady assistance."""
+    from .bounds import steady_ycg_per_assist
+
+    per_seed = [float(r["P_m_cap_estimate"]) for r in refs]
+    ceiling = min(per_seed)
+    return {"P_m_ceiling": ceiling, "P_m_ceiling_per_seed": per_seed,
+            "cap_binds": bool(ceiling < spec.goal.P_m_min),
+            "steady_ycg_per_Nm": steady_ycg_per_assist(driver, speed)}
 
 
 def _avg(runs: list[dict]) -> dict:
@@ -703,6 +717,7 @@ def run_tune(spec: TuneSpec, out: str | Path, storage: str | Path | None = None,
     """Search, build the schedules, verify the whole matrix; writes ``out`` (JSON, with the ``command``
     that made it and the UTC time it finished) and the schedule files."""
     from ..jsonio import json_safe
+    from .bounds import front_bounds
 
     out = Path(out)
     storage = Path(storage) if storage else out.with_suffix(".studies")
@@ -728,6 +743,7 @@ def run_tune(spec: TuneSpec, out: str | Path, storage: str | Path | None = None,
         nodes[f"{drv}@{v:g}"] = {"driver": drv, "speed": v, "best_trial": bt.number, "lane_ok": lane_ok(bt), "objective": bt.value,
                                  "params": dict(bt.params), "result": bt.user_attrs.get("result"),
                                  "front": front(st)}
+        nodes[f"{drv}@{v:g}"]["bounds"] = front_bounds(nodes[f"{drv}@{v:g}"]["front"], dataclasses.asdict(spec.goal))
     import datetime as _dt
 
     result = {"kind": RESULT_KIND, "version": 1, "command": command,
@@ -740,6 +756,72 @@ def run_tune(spec: TuneSpec, out: str | Path, storage: str | Path | None = None,
     out.write_text(json.dumps(json_safe(result), indent=1) + "\n")
     echo(f"tune: wrote {out} and {', '.join(paths.values())} ({result['wall_s']:.0f} s)")
     return result
+
+
+def refresh_result(result: Mapping[str, Any], echo: Callable[[str], None] = print,
+                   command: str = "ecopilot tune --report") -> dict:
+    """Re-verify a result's whole matrix from its spec and its shipped schedules, without searching.
+
+    The search's nodes and fronts are kept; the cells (driver alone, every law of the result, the
+    per-cell bounds of :func:`cell_bounds`) and the schedule checks are recomputed, every node gets
+    :func:`services.tuning.bounds.front_bounds`, and ``refresh`` records the command, the time and
+    the largest change of any cell figure against the result it started from (0 when the code that
+    simulates has not changed since the search)."""
+    from ..assistance.schedule import load_tuned_schedule
+    from .bounds import front_bounds
+
+    try:
+        spec = TuneSpec.from_mapping(result["spec"], "result spec")
+        paths = dict(result["schedules"])
+        old_cells = list(result["cells"])
+    except (KeyError, TypeError) as exc:
+        raise InputError(f"--report: not a tuning result (missing {exc})") from None
+    schedules = {}
+    for drv, path in paths.items():
+        p = Path(path) if Path(path).is_absolute() else REPO / path
+        sch = load_tuned_schedule(p)
+        if sch.source.get("spec") != json.loads(json.dumps(spec.as_dict())):
+            raise InputError(f"--report: schedule {path} was not written by this result's spec "
+                             "(re-run `ecopilot tune` rather than refresh)")
+        schedules[drv] = sch
+    t0 = time.perf_counter()
+    laws_before = list(old_cells[0]["laws"]) if old_cells else ["tuned"]
+    laws: dict[str, Callable] = {}
+    for name in laws_before:
+        if name == "tuned":
+            laws[name] = schedule_law_factory(schedules)
+        elif name.startswith("shared_tuned"):
+            laws[name] = preset_law_factory()
+        else:
+            raise InputError(f"--report: cannot re-verify law {name!r} of the result")
+    rows = verify_matrix(spec, laws, echo=echo)
+    change = 0.0
+    keys = ("lateral_error_max_m", "lateral_error_mean_m", "T_cont", "P_m", "P_c")
+    for new, old in zip(rows, old_cells):
+        if (new["driver"], new["track"], new["speed"]) != (old["driver"], old["track"], old["speed"]):
+            change = math.inf
+            continue
+        pairs = [(new["alone"], old["alone"])] + [(new["laws"][n], old["laws"][n]) for n in laws]
+        for a, b in pairs:
+            for k in keys:
+                x, y = a.get(k), b.get(k)
+                if x is not None and y is not None and math.isfinite(x) and math.isfinite(y):
+                    change = max(change, abs(x - y))
+    out = dict(result)
+    out["cells"] = rows
+    out["schedule_checks"] = {drv: [sch.check(v) for v in sorted(spec.matrix.speeds + spec.matrix.heldout_speeds)]
+                              for drv, sch in schedules.items()}
+    out["nodes"] = {k: {**n, "bounds": front_bounds(n.get("front", []), dataclasses.asdict(spec.goal))}
+                    for k, n in result.get("nodes", {}).items()}
+    import datetime as _dt
+
+    out["refresh"] = {"command": command,
+                      "generated_utc": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+                      "wall_s": time.perf_counter() - t0, "max_abs_change": change,
+                      "note": "cells re-verified from the spec and the shipped schedules, no search; "
+                              "max_abs_change = the largest change of a cell's max/mean |y_CG|, T_cont, P_m "
+                              "or P_c against the result refreshed"}
+    return out
 
 
 def integral_notes(spec: TuneSpec, schedules: Mapping[str, Any]) -> dict[str, str]:
@@ -810,13 +892,13 @@ def plot_fronts(result: Mapping[str, Any], outdir: str | Path) -> str:
 def table(result: Mapping[str, Any]) -> str:
     """Markdown table of a result JSON's cells: driver alone, then each law (before/after)."""
     laws = list(result["cells"][0]["laws"]) if result.get("cells") else []
-    head = "| driver | track | v m/s | held out | alone max / mean | " + " | ".join(
+    head = "| driver | track | v m/s | held out | alone max / mean | P_m ceiling at cap | " + " | ".join(
         f"{n}: max / mean / T_cont / P_m / P_c / Mm_i / goal" for n in laws) + " |"
-    lines = [head, "|" + "---|" * (5 + len(laws))]
+    lines = [head, "|" + "---|" * (6 + len(laws))]
     for r in result["cells"]:
         a = r["alone"]
         parts = [r["driver"], r["track"], f"{r['speed']:g}", "yes" if r["heldout"] else "",
-                 f"{a['lateral_error_max_m']:.3f} / {a['lateral_error_mean_m']:.3f}"]
+                 f"{a['lateral_error_max_m']:.3f} / {a['lateral_error_mean_m']:.3f}", _ceiling_text(r)]
         for n in laws:
             x = r["laws"][n]
             verdict = "met" if x["meets_goal"] else "no: " + ", ".join(x["binding"])
@@ -824,6 +906,17 @@ def table(result: Mapping[str, Any]) -> str:
                          f"{x['P_m']:.3f} / {x['P_c']:.2f} / {x['input_modulus_margin']:.3f} / {verdict}")
         lines.append("| " + " | ".join(parts) + " |")
     return "\n".join(lines) + "\n" + "\n" + summary(result)
+
+
+def _ceiling_text(cell: Mapping[str, Any]) -> str:
+    """The table's "P_m ceiling at cap" entry: the smallest over the report seeds, "inf" when the
+    cap covers every sample, marked "(cap binds)" when below the goal's P_m_min; "n/a" for a
+    result written before the bounds existed (``ecopilot tune --report R --refresh`` adds them)."""
+    b = cell.get("bounds")
+    if not b:
+        return "n/a"
+    c = b.get("P_m_ceiling")
+    return ("inf" if c is None or not math.isfinite(c) else f"{c:.3f}") + (" (cap binds)" if b.get("cap_binds") else "")
 
 
 def summary(result: Mapping[str, Any]) -> str:
@@ -834,6 +927,19 @@ def summary(result: Mapping[str, Any]) -> str:
     cells = result.get("cells") or []
     laws = list(cells[0]["laws"]) if cells else []
     out = [f"- integral action, {drv}: {note}" for drv, note in (result.get("integral_action") or {}).items()]
+    p_min = (result.get("spec") or {}).get("goal", {}).get("P_m_min")
+    for drv in dict.fromkeys(c["driver"] for c in cells):
+        sub = [c for c in cells if c["driver"] == drv and c.get("bounds")]
+        if not sub:
+            continue
+        capped = [c for c in sub if c["bounds"]["cap_binds"]]
+        speeds = sorted({c["speed"] for c in capped})
+        gains = sorted({(c["speed"], 0.0 if abs(c["bounds"]["steady_ycg_per_Nm"]) < 1e-9 else
+                         c["bounds"]["steady_ycg_per_Nm"]) for c in sub})
+        out.append(f"- {drv}: P_m ceiling at the cap below P_m_min = {p_min:g} in {len(capped)}/{len(sub)} cells"
+                   + (f" (speeds {', '.join(f'{v:g}' for v in speeds)} m/s)" if speeds else "")
+                   + f"; steady y_CG per N m of steady assistance {gains[0][1]:.3f} to {gains[-1][1]:.3f} m "
+                     f"({gains[0][0]:g} to {gains[-1][0]:g} m/s)")
     for law in laws:
         for drv in dict.fromkeys(c["driver"] for c in cells):
             for held in (False, True):
@@ -852,4 +958,4 @@ def summary(result: Mapping[str, Any]) -> str:
 
 
 __all__ = ["TuneSpec", "Matrix", "Space", "Goal", "Search", "violations", "binding", "evaluate_node", "search",
-           "build_schedules", "verify_matrix", "run_tune", "table", "matrix_cells", "track_path"]
+           "build_schedules", "verify_matrix", "run_tune", "refresh_result", "cell_bounds", "table", "matrix_cells", "track_path"]
