@@ -32,6 +32,7 @@ sharing = 0.5
 [[condition]]
 name = "ant25"
 sharing = 0.25
+law = "shared_tuned"
 alpha_ant = 0.25
 """
 
@@ -42,7 +43,8 @@ def lab_profile(tmp_path: Path, endpoint: str) -> Path:
     text = text.replace('rig = "lab"', f'rig = "{RIG}"')
     text = re.sub(r"\[router\]\n(.*\n)*?\n", f'[router]\nembedded = false\nendpoint = "{endpoint}"\n\n', text, count=1)
     text = text.replace('udp_listen = "127.0.0.1:8192"', 'udp_listen = "127.0.0.1:0"')
-    text = text.replace('law = "shared_tuned"', 'law = "shared_tuned"\nmetrics_window = 1.0', 1)
+    assert 'law = "tuned"' in text, "deploy/lab.toml's law changed: update this test's substitution"
+    text = text.replace('law = "tuned"', 'law = "tuned"\nmetrics_window = 1.0', 1)
     plan = tmp_path / "plan.toml"
     plan.write_text(PLAN)
     text = re.sub(r'\[session\]\n(.*\n)*', f'[session]\nplan = "{plan}"\nout = "{tmp_path / "rec"}"\n'
