@@ -105,7 +105,8 @@ def test_manual_trial_is_exactly_zero_at_the_simulator_and_shared_is_not(tmp_pat
         # a condition that changes the law's own alpha: rebuilt in the background, swapped in bumplessly
         ant, a_a, a_b = session_next()
         assert ant.returncode == 0, ant.stdout + ant.stderr
-        assert "condition ant25, assistance on, sharing 0.25, torque scale 1, alpha_ant 0.25, trial 3" in ant.stdout
+        assert ("condition ant25, assistance on, sharing 0.25, torque scale 1, law shared_tuned, alpha_ant 0.25, trial 3"
+                in ant.stdout)
         alog = (tmp_path / "assistance.log").read_text()
         assert re.search(r"condition ant25/t3: law law:shared_tuned@ant25/t3 in at step \d+, authority -> 1", alog), \
             alog[-2000:]
