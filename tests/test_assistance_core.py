@@ -132,3 +132,38 @@ def test_an_identified_model_message_becomes_the_law_generator_in_memory(prof, t
 
     law = make_law("shared", **{**core._base_options(), "model": model_ref(from_message(msg))})
     assert law.generator.name == f"identified:{model_ref(model)}"
+
+
+def test_resting_core_runs_the_profiles_law_for_a_trial_without_settings_and_rests_after():
+    """``rest``: exactly 0 N m before the first trial; a START_TRIAL that carries no condition
+    (a session with no plan) ramps the profile's law in; STOP_TRIAL ramps it back to exactly 0."""
+    import logging
+    from types import SimpleNamespace
+
+    from services.assistance.service_core import AssistCore
+    from services.runtime.profile import RunProfile
+
+    prof = RunProfile(rig="core", duration=3.0, law="shared", track="circuit", torque_cap=2.0, torque_slew=40.0,
+                      swap_time=0.1)
+    core = AssistCore(prof, count=lambda n: None, event=lambda *a: None, log=logging.getLogger("t"), rest=True)
+
+    def state(k):
+        return SimpleNamespace(step=k, speed=18.0, header=SimpleNamespace(sim_time=k * prof.dt), slip_angle=0.0,
+                               yaw_rate=0.0, heading_error=0.0, lateral_offset=0.3, steering_angle=0.0,
+                               steering_rate=0.0)
+
+    k = 0
+    for _ in range(50):
+        k += 1
+        assert core.step(state(k))[0] == 0.0             # resting: exactly zero
+    core.start_trial("label/t1")
+    torques = []
+    for _ in range(int(0.5 / prof.dt)):
+        k += 1
+        torques.append(core.step(state(k))[0])
+    assert max(abs(x) for x in torques) > 0.01 and all(abs(x) <= prof.torque_cap for x in torques)
+    core.end_trial("STOP_TRIAL")
+    for _ in range(int(0.5 / prof.dt)):
+        k += 1
+        last = core.step(state(k))[0]
+    assert last == 0.0

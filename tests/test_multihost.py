@@ -73,6 +73,14 @@ def test_impaired_loop_keeps_running_and_every_lost_message_is_counted(lab_run):
     assert rec["total_missing_by_seq"] == rec["recorder_gaps"] == rec["markers_missing_sum"]
 
 
+def test_no_torque_at_the_simulator_before_the_first_trial(lab_run):
+    """The loop runs (the adapter applies the assistance's commands) before any START_TRIAL: the
+    assistance rests at exactly 0 N m (deploy/lab/control.toml, --rest-between-trials)."""
+    _obs, res = lab_run
+    assert res["before_trial_steps"] > 0, "the loop did not run before the trial"
+    assert res["before_trial_max_torque_nm"] == 0.0
+
+
 def test_control_partition_zero_torque_within_100ms_then_ramps_in(lab_run):
     _obs, res = lab_run
     assert res["partition_torque_before_nm"] > 0.0, "the assistance was not engaged before the cut"

@@ -50,7 +50,8 @@ once there, exactly 0.0 N m is published), the condition's ``torque_cap`` (never
 an identified model (blended over ``run.swap_time``; the authority ramps up once it is in). Bad
 settings are logged, counted (``bad_conditions``), reported on ``safety/event`` and give
 authority 0. ``--rest-between-trials`` (lab rigs): authority 0 until the first START_TRIAL and
-ramp to 0 after each STOP_TRIAL. ``--condition-file FILE`` (a JSON condition table) applies a
+ramp to 0 after each STOP_TRIAL; a START_TRIAL without settings (no plan) then runs the
+profile's law at full authority for that trial. ``--condition-file FILE`` (a JSON condition table) applies a
 condition from the start (simulated runs without a session). Without either, and without
 settings in START_TRIAL, the profile's law runs at full authority as before.
 
@@ -140,6 +141,8 @@ def run(svc: Service) -> int:
             gen = core.apply_condition(label, settings)
             if gen is not None:
                 worker(core.build_condition, gen, settings, label)
+        elif msg.command == C.START_TRIAL and rest:   # no settings: the condition is a label only
+            core.start_trial(f"{msg.condition or '?'}/t{msg.trial}")
         elif msg.command in (C.STOP_TRIAL, C.SHUTDOWN) and rest:
             core.end_trial(C.Command.Name(msg.command))
 

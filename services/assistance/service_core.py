@@ -565,6 +565,19 @@ class AssistCore:
         self.log.info("condition %s: %s%s", label, settings.describe(), " (building its law)" if rebuild else "")
         return gen if rebuild else None
 
+    def start_trial(self, label: str) -> None:
+        """A START_TRIAL without condition settings (a session with no plan: the condition is a
+        label) while resting between trials: the profile's own law at full authority (what it
+        runs without ``rest``), ramped in over ``run.swap_time``, until the trial ends."""
+        with self.lock:
+            self.cond["gen"] += 1
+            self.pending_cond.clear()
+            self.cond["label"], self.cond["in_trial"] = label, True
+            self.cond["cap_target"] = self.prof.torque_cap
+            self._reset_integrator(f"START_TRIAL {label}")
+            self.gate.target = 1.0
+        self.log.info("trial %s without condition settings: the profile's law at full authority", label)
+
     def end_trial(self, why: str) -> None:
         """STOP_TRIAL / SHUTDOWN with ``rest``: authority ramps to 0 between trials."""
         with self.lock:

@@ -196,13 +196,15 @@ def run_lab(workdir: str | Path, repo: str | Path, *, rate: float = 200.0, clean
     py = sys.executable
     obs: dict = {"rate": rate, "delay_ms": delay_ms, "jitter_ms": jitter_ms, "loss": loss,
                  "partition_s": partition_s, "phases": {}}
+    profiles = {prof: f"deploy/lab/{prof}.toml" for prof in PROFILES.values()}
     with NetLab(seed=seed) as lab:
         ups = {}
         for h, prof in PROFILES.items():
             d = workdir / prof
             d.mkdir(parents=True)
             (d / "deploy").symlink_to(repo / "deploy")
-            ups[h] = lab.spawn(h, [py, "-m", "services.cli", "up", "--profile", f"deploy/lab/{prof}.toml"],
+            profiles[prof] = _rate_profile(repo, d, prof, rate)
+            ups[h] = lab.spawn(h, [py, "-m", "services.cli", "up", "--profile", profiles[prof]],
                                cwd=d, log=d / "up.log", env=env)
         for h, prof in PROFILES.items():
             _wait_file_line(workdir / prof / "up.log", "services up on rig", 150.0, ups[h])
@@ -219,19 +221,24 @@ def run_lab(workdir: str | Path, repo: str | Path, *, rate: float = 200.0, clean
         lines = _Lines(probe)
         lines.wait(lambda o: o.get("ready"), 30.0)
         lines.wait(lambda o: o.get("seen") == "assist/applied", 60.0)
-        # engaged: the torque applied at the simulator is not zero (the whole loop goes round)
-        _wait_log(labsim_log, lambda r: abs(r["assist_torque"]) > 1e-6, 60.0)
-        say("loop engaged")
+        # the loop goes round (the adapter applies the assistance's commands) with no trial yet:
+        # the assistance rests at 0 N m (--rest-between-trials), checked on labsim's log
+        _wait_log(labsim_log, lambda r: r["t_mono"] > time.monotonic() - 60.0 and r["rx_age"] >= 0.0, 30.0)
+        obs["before_trial"] = (0.0, time.monotonic())
+        say("loop running, no trial")
         # the trial: a session on the control host, recorded by the recording host's recorder
         ctl_dir = workdir / "control"
         session_log = ctl_dir / "session.log"
         sess = lab.spawn("ctl", [py, "-m", "services.cli", "session", "--participant", TRIAL["participant"],
                                  "--condition", TRIAL["condition"], "--trial", str(TRIAL["trial"]),
-                                 "--profile", "deploy/lab/control.toml", "--duration", "600", "--operator", "bench",
+                                 "--profile", profiles["control"], "--duration", "600", "--operator", "bench",
                                  "--summary-wait", "0"], cwd=ctl_dir, log=session_log, env=env, stdin=subprocess.PIPE)
         _wait_file_line(session_log, "(recorder recorder)", 90.0, sess)   # START_TRIAL confirmed, file named
         obs["session_started"] = time.monotonic()
         say("trial started")
+        # engaged: the torque applied at the simulator is not zero (the whole loop goes round)
+        _wait_log(labsim_log, lambda r: abs(r["assist_torque"]) > 1e-6, 60.0)
+        say("loop engaged")
         t = time.monotonic()
         time.sleep(clean_s)   # the phase's length (what is measured is in the logs), not a readiness wait
         obs["phases"]["clean"] = (t, time.monotonic())
@@ -291,6 +298,30 @@ def run_lab(workdir: str | Path, repo: str | Path, *, rate: float = 200.0, clean
     obs["recording"] = str(recs[-1]) if recs else None
     obs["workdir"] = str(workdir)
     return obs
+
+
+#: the rate deploy/lab/ is written for [Hz]
+SHIPPED_RATE = 1000.0
+
+
+def _rate_profile(repo: Path, host_dir: Path, prof: str, rate: float) -> str:
+    """The host's profile as shipped, for a simulator at ``rate`` Hz: at the shipped rate the file
+    itself; else a copy in ``host_dir`` with only the step (control: ``[run] dt``), the adapter's
+    rate and its assistance timeout (3 command periods at least, as deploy/lab.toml advises)
+    changed, the way a lab sets them for its simulator."""
+    shipped = f"deploy/lab/{prof}.toml"
+    if rate == SHIPPED_RATE or prof == "recording":
+        return shipped
+    text = (repo / shipped).read_text()
+    swaps = {"control": [("dt = 0.001 ", f"dt = {1.0 / rate!r} ")],
+             "simulator": [("rate = 1000.0 ", f"rate = {rate!r} "),
+                           ("assist_timeout = 0.020 ", f"assist_timeout = {max(0.020, round(4.0 / rate, 3))!r} ")]}[prof]
+    for old, new in swaps:
+        if old not in text:
+            raise RuntimeError(f"{shipped}: no {old.strip()!r} to set for {rate:g} Hz")
+        text = text.replace(old, new, 1)
+    (host_dir / f"{prof}-{rate:g}hz.toml").write_text(text)
+    return f"{prof}-{rate:g}hz.toml"
 
 
 def run_lockstep(workdir: str | Path, repo: str | Path, run=None, *, delay_ms: float = 5.0, jitter_ms: float = 2.0,
@@ -401,6 +432,11 @@ def analyse(obs: dict, repo: str | Path) -> dict:
     tq = np.array([r["assist_torque"] for r in rows])
     res: dict = {"steps": len(rows), "labsim": obs.get("labsim_summary"), "ramp_rate_nm_s": cfg.ramp_rate,
                  "torque_cap_nm": cfg.torque_cap}
+    # --- before the first trial: the loop ran, the assistance rested at exactly 0 N m
+    b0, b1 = obs.get("before_trial", (0.0, 0.0))
+    before = (t >= b0) & (t < b1)
+    res["before_trial_steps"] = int(np.sum(before))
+    res["before_trial_max_torque_nm"] = float(np.max(np.abs(tq[before]), initial=0.0))
     # --- control host partition: torque at the simulator
     cut, heal = obs["phases"]["control_partition"]
     inside = (t >= cut) & (t < heal)
