@@ -60,9 +60,11 @@ def leave(code: int = 0, *closables) -> None:
     timer = threading.Timer(LEAVE_TIMEOUT_S, os._exit, args=(code,))
     timer.daemon = True
     timer.start()
-    if threading.current_thread() is threading.main_thread():
+    last = math.ceil(LEAVE_TIMEOUT_S) + 1.0
+    armed = signal.getitimer(signal.ITIMER_REAL)[0]
+    if threading.current_thread() is threading.main_thread() and not 0.0 < armed <= last:   # never later
         signal.signal(signal.SIGALRM, signal.SIG_DFL)
-        signal.alarm(int(math.ceil(LEAVE_TIMEOUT_S)) + 1)
+        signal.setitimer(signal.ITIMER_REAL, last)
     for c in closables:
         try:
             c.close() if hasattr(c, "close") else c.undeclare()
