@@ -100,7 +100,10 @@ def test_control_partition_zero_torque_within_100ms_then_ramps_in(lab_run):
     window = res["reengage_first_window_s"] + RISE_DT_PERIODS / _obs["rate"]
     assert res["reengage_first_torque_nm"] <= ramp * window, (res["reengage_first_torque_nm"], window)
     assert res["reengage_max_rate_nm_s"] <= 1.5 * ramp, "re-engaged without the ramp"
-    assert res["reengage_applied_first_nm"] <= ramp * 0.005   # from zero, not a step
+    # from zero, not a step: the supervisor's first rise after a zero is at most the ramp over
+    # RISE_DT_PERIODS control periods (a fixed 5 ms assumed 1 kHz: 0.056 N m at 200 Hz failed it once,
+    # within the supervisor's own 0.063 N m)
+    assert res["reengage_applied_first_nm"] <= ramp * RISE_DT_PERIODS / _obs["rate"] * (1 + 1e-9)
 
 
 def test_recording_partition_states_the_gap(lab_run):
