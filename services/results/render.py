@@ -515,10 +515,12 @@ def lab_bench(d: dict) -> str:
         ["load average during the soak", "largest 1-minute load sampled (2 shared cores)",
          (f"{worst('load_1min'):.1f}" if worst("load_1min") is not None else "not recorded")],
     ]
+    failed = "".join(f"\n\nThe part `{k}` of this run failed: {v}" for k, v in (b.get("notes") or {}).items()
+                     if k in ("bench_multihost", "bench_soak"))
     head = (f"`{b['command']}` (`docs/results/bench_lab.json`, {b['generated_utc'][:10]}, revision "
             f"{b.get('revision')}{_load_text(b)}; the soak at {b.get('soak_rate_hz', 0):g} Hz for "
             f"{b.get('soak_minutes', 0):g} min):\n\n")
-    return head + _table(["bench key", "what", "measured"], rows, align="---")
+    return head + _table(["bench key", "what", "measured"], rows, align="---") + failed
 
 
 def bench_table(d: dict) -> str:
