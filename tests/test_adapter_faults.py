@@ -29,9 +29,17 @@ def test_sigstop_at_cap_device_torque_zero_within_replay_length():
     r = adapter_fault_trial(signal.SIGSTOP)
     assert r["zero_ms"] <= REPLAY_MS + SERVER_SLACK_MS and r["zero_ms"] <= MAX_REPLAY_LENGTH * 1e3, r
     assert r["stays_zero"] and r["bounded"] and r["resumed"], r
-    # after SIGCONT the torque restarts from zero (resume_slew), no step back to the cap
-    lv = [x for x in r["resume_forces"] if x]
-    assert lv and lv[0] <= 0.25 * lv[-1], r["resume_forces"]
+    # after SIGCONT the torque restarts from zero: no level at the device above what resume_slew
+    # allows since SIGCONT (plus one device level). A fixed "first level <= 25 % of the cap"
+    # assumed four uploads within the 33 ms ramp; under load the adapter's loop uploads less
+    # often and it failed on a correct ramp ([0, 0, 22912, 22912, 26214]).
+    from services.adapters.wheel import WheelCalibration
+
+    cal = WheelCalibration()
+    assert r["resume_forces"] and r["resume_forces"][-1] == max(r["resume_forces"]), r["resume_forces"]
+    per_nm = r["resume_forces"][-1] / 2.0            # device levels per N m (the trial's 2 N m cap)
+    for t, f in zip(r["resume_forces_t"], r["resume_forces"]):
+        assert abs(f) <= cal.resume_slew * t * per_nm + 1, (t, f, r["resume_forces"], r["resume_forces_t"])
 
 
 @pytest.mark.slow

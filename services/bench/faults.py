@@ -661,8 +661,11 @@ def adapter_fault_trial(sig: int, cap: float = 2.0, timeout: float = 30.0) -> di
             rig.adapter.send_signal(signal.SIGCONT)
             out["resumed"] = srv.wait(lambda d: d.force() == rig.level_cap, timeout)
             with srv.lock:  # the device force after SIGCONT: it ramps up again from zero
-                fs = [f for t, f in srv.dev.forces if t >= t_cont]
-            out["resume_forces"] = fs[:fs.index(rig.level_cap) + 1] if rig.level_cap in fs else fs
+                tf = [(t - t_cont, f) for t, f in srv.dev.forces if t >= t_cont]
+            fs = [f for _t, f in tf]
+            n = fs.index(rig.level_cap) + 1 if rig.level_cap in fs else len(fs)
+            out["resume_forces"] = fs[:n]
+            out["resume_forces_t"] = [t for t, _f in tf[:n]]   # s since SIGCONT (same monotonic clock)
         else:
             catchable = sig != signal.SIGKILL
             if catchable:
