@@ -22,6 +22,9 @@ from test_identification_realtime import Artefacts, write_recording
 from services.cli import main as cli_main
 
 STARTS = "2"
+# marker lab (make test-lab): a 70 s trial at 1 kHz identified four times takes 2-3 minutes on this
+# 2-core machine, which the CI budget (15 minutes) has no room for
+pytestmark = pytest.mark.lab
 
 
 @pytest.fixture(scope="module")
