@@ -319,6 +319,7 @@ def test_example_plan_in_real_time_conditions_apply_and_every_trial_reidentifies
     assert pm["shared25"] < pm["shared50"] < pm["shared75"], pm
 
 
+@pytest.mark.lab   # 2.5 minutes in this session's clean-clone rehearsal: out of the 15-minute CI gate, in make test-lab
 def test_one_khz_trial_no_uncounted_drop_identifies_and_ctrl_c_keeps_stop_trial(tmp_path):
     from services.recorder.reader import iter_messages
 
