@@ -55,12 +55,12 @@ def leave(code: int = 0, *closables) -> None:
     Closing a zenoh session can hang (REFERENCE section 7); a timer leaves with the same code
     after :data:`LEAVE_TIMEOUT_S`, so a stop never needs the supervisor's SIGKILL. A close that
     blocks while holding the GIL would stop that timer too: SIGALRM, default action (the kernel
-    ends the process, no Python code runs), one second later, is the last resort.
+    ends the process, no Python code runs), five seconds later, is the last resort.
     """
     timer = threading.Timer(LEAVE_TIMEOUT_S, os._exit, args=(code,))
     timer.daemon = True
     timer.start()
-    last = math.ceil(LEAVE_TIMEOUT_S) + 1.0
+    last = math.ceil(LEAVE_TIMEOUT_S) + 5.0   # well after the timer: a loaded machine delays its thread
     armed = signal.getitimer(signal.ITIMER_REAL)[0]
     if threading.current_thread() is threading.main_thread() and not 0.0 < armed <= last:   # never later
         signal.signal(signal.SIGALRM, signal.SIG_DFL)
