@@ -167,3 +167,22 @@ def test_resting_core_runs_the_profiles_law_for_a_trial_without_settings_and_res
         k += 1
         last = core.step(state(k))[0]
     assert last == 0.0
+
+
+def test_a_simulator_stepping_at_another_period_than_run_dt_is_warned_once_and_reported(prof, caplog):
+    """The lab profile's ``[run] dt`` must be the simulator's step: a 200 Hz simulator against
+    dt = 10 ms (vehicle/state sim_time advancing 5 ms per step) is logged once as a warning that
+    names ``run.dt`` and both periods, counted (``dt_mismatch``) and reported on safety/event; a
+    simulator at dt (also with dropped steps) is not."""
+    core, spy = _core(prof)
+    for k in range(200):
+        core.step(SimpleNamespace(**{**vars(_state(k)), "header": SimpleNamespace(sim_time=0.01 * k)}))
+    assert "dt_mismatch" not in spy.counts and not spy.events
+    core, spy = _core(prof)
+    with caplog.at_level(logging.WARNING, logger="t"):
+        for k in list(range(0, 120)) + list(range(130, 200, 3)):   # with gaps: the period is per step
+            core.step(SimpleNamespace(**{**vars(_state(k)), "header": SimpleNamespace(sim_time=0.005 * k)}))
+    assert spy.counts.get("dt_mismatch") == 1
+    msgs = [r.getMessage() for r in caplog.records if "run.dt" in r.getMessage()]
+    assert len(msgs) == 1 and "0.01 s" in msgs[0] and "0.005 s" in msgs[0], msgs
+    assert len(spy.events) == 1 and "run.dt" in spy.events[0][1]

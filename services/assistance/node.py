@@ -28,6 +28,11 @@ operator at start-up, in the log and the ready line):
     the car's position) if ``run.track`` loads, else start-up fails with an error naming
     ``run.assist_source``.
 
+Step period: the node steps by ``run.dt``; over the first 50 ``vehicle/state`` steps it compares
+the simulator's period (sim_time per step) with it and, beyond 5 %, warns once in the log (naming
+``run.dt``, both periods and the value to set), counts ``dt_mismatch`` and reports it on
+``safety/event`` (a lab whose ``[run] dt`` is not its simulator's step).
+
 The logic is :class:`services.assistance.service_core.AssistCore` (no bus); this module wires it
 to zenoh. Both publish ``assist/command`` with the torque after the cap and slew limit (:class:`Limits`),
 its feedforward part (``alpha_ant Gamma_ref``) and the feedback rest (``torque - feedforward``).

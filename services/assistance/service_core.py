@@ -15,6 +15,7 @@ import copy
 import hashlib
 import logging
 import math
+import statistics
 import threading
 import time
 from collections import deque
@@ -36,6 +37,9 @@ KEEP = 8
 HISTORY_S = 30.0
 #: [s] no vehicle state for longer than this resets the integral action (stale state)
 INTEGRATOR_GAP_S = 0.5
+#: steps whose sim_time the step-period check compares with ``run.dt``, and its relative tolerance
+PERIOD_SAMPLES = 50
+PERIOD_TOL = 0.05
 
 
 def preview_curvature(curvature: float, distances, ahead, distance: float) -> tuple[float, bool]:
@@ -360,6 +364,8 @@ class AssistCore:
         self.latest_pv = None
         #: a gap of more states than this resets the integral action (a stale vehicle state)
         self.gap_steps = max(int(round(INTEGRATOR_GAP_S / self.dt)), 1)
+        #: the simulator's step period seen so far: (last step, last sim_time), periods [s]; None once checked
+        self.period: dict | None = {"last": None, "seen": []}
 
     def _reset_integrator(self, why: str) -> None:
         """The law's integral action back to 0 (lock held); counted as ``integrator_resets``."""
@@ -443,6 +449,31 @@ class AssistCore:
             out.append(rho)
         return out[0], out[1]
 
+    def _check_period(self, msg, k: int) -> None:
+        """Compare the simulator's step period (``vehicle/state`` sim_time per step, median over
+        :data:`PERIOD_SAMPLES` steps) with ``run.dt`` once; a mismatch beyond :data:`PERIOD_TOL` is
+        logged as a warning naming ``run.dt``, counted (``dt_mismatch``) and reported on
+        ``safety/event``: the live generator and the slew limit step by ``run.dt``."""
+        per = self.period
+        t = float(msg.header.sim_time)
+        last = per["last"]
+        per["last"] = (k, t)
+        if last is None or not math.isfinite(t) or not (0 < k - last[0] <= 10) or t <= last[1]:
+            return
+        per["seen"].append((t - last[1]) / (k - last[0]))
+        if len(per["seen"]) < PERIOD_SAMPLES:
+            return
+        sim_dt = statistics.median(per["seen"])
+        self.period = None
+        if abs(sim_dt / self.dt - 1.0) > PERIOD_TOL:
+            self.count("dt_mismatch")
+            why = (f"run.dt = {self.dt:g} s but the simulator steps every {sim_dt:.6g} s (vehicle/state sim_time "
+                   f"per step): set [run] dt = {sim_dt:.6g} in the profile")
+            r = sim_dt / self.dt
+            self.log.warning("%s; the live generator and the slew limit run %.3gx too %s", why,
+                             max(r, 1.0 / r), "slow" if r > 1.0 else "fast")
+            self.event(keys.vehicle_state(self.rig), why[:200])
+
     def step(self, msg) -> tuple | None:
         """The ``assist/command`` fields ``(torque, feedforward, feedback, model_id, model_version)``
         for a ``vehicle/state`` (the same fields again for a re-published step), or None for a stale one."""
@@ -456,6 +487,8 @@ class AssistCore:
                 self.count("stale_states")
                 self._reset_integrator("stale vehicle state (step %d after %d)" % (k, st["last_step"]))
                 return None
+            if self.period is not None:
+                self._check_period(msg, k)
             if st["last_step"] >= 0 and k - st["last_step"] > self.gap_steps:
                 self._reset_integrator("no vehicle state for %d steps" % (k - st["last_step"]))
             if self.pending:

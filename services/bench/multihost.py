@@ -103,10 +103,36 @@ def probe_main(router: str, rig: str, echo: tuple = ()) -> int:
         elif words[0] == "clock":
             res = clock.measure_offsets(session, rig, rounds=8)
             say({"clock": {h: e.as_dict() for h, e in res.items()}})
+        elif words[0] == "links":   # every router's sessions (peer, kind, links): zenoh's admin space
+            say({"links": router_links(session)})
         elif words[0] == "quit":
             break
     sub.undeclare()
     os._exit(0)
+
+
+def router_links(session) -> dict:
+    """Each reachable router's transports, from zenoh's admin space (``@/<zid>/router``).
+
+    Returns
+    -------
+    dict : router zid -> {"locators": [...], "sessions": [{"peer", "whatami", "links"}, ...]}; a
+    router missing from it did not answer within 2 s.
+    """
+    out: dict = {}
+    for reply in session.get("@/*/router", timeout=2.0):
+        if reply.ok is None:
+            continue
+        try:
+            d = json.loads(reply.ok.payload.to_bytes())
+        except ValueError:
+            continue
+        out[d.get("zid", str(reply.ok.key_expr))] = {
+            "locators": d.get("locators"),
+            "sessions": [{"peer": x.get("peer"), "whatami": x.get("whatami"),
+                          "links": [f"{ln.get('src')}->{ln.get('dst')}" for ln in x.get("links", [])]}
+                         for x in d.get("sessions", [])]}
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -156,6 +182,31 @@ def _wait_file_line(path: Path, text: str, timeout: float, proc: subprocess.Pope
         time.sleep(0.05)
     raise TimeoutError(f"{path}: no {text!r} within {timeout:g} s:\n" + (path.read_text(errors="replace")[-3000:]
                                                                            if path.is_file() else "(no file)"))
+
+
+def _tail(path: Path, n: int = 4000) -> str:
+    return path.read_text(errors="replace")[-n:] if path.is_file() else "(no file)"
+
+
+def _keep_failure(workdir: Path, exc: BaseException, lines: "_Lines", sess) -> Path:
+    """Write what explains a failed wait to ``workdir/failure.json`` and return its path: the
+    probe's last lines, every router's links as the recording host's probe sees them (zenoh's admin
+    space), the tails of every host's ``up.log``, labsim's output and the session's log."""
+    diag: dict = {"error": str(exc), "t_mono": time.monotonic(), "probe_lines": lines.items[-60:]}
+    if lines.proc.poll() is None:
+        try:
+            n = lines.send("links")
+            diag["links"] = lines.wait(lambda o: "links" in o, 10.0, start=n)["links"]
+        except (TimeoutError, OSError) as e:
+            diag["links"] = f"no answer: {e}"
+    for prof in PROFILES.values():
+        diag[f"{prof}_up_log"] = _tail(workdir / prof / "up.log")
+    diag["labsim_out"] = _tail(workdir / "simulator" / "labsim.out")
+    diag["session_log"] = _tail(workdir / "control" / "session.log")
+    diag["session_rc"] = None if sess is None else sess.poll()
+    path = workdir / "failure.json"
+    path.write_text(json.dumps(diag, indent=1, default=str))
+    return path
 
 
 def _read_log(path: Path) -> list[dict]:
@@ -219,65 +270,69 @@ def run_lab(workdir: str | Path, repo: str | Path, *, rate: float = 200.0, clean
                                   "--rig", RIG], cwd=workdir / "recording", env=env, stdout=subprocess.PIPE,
                           stdin=subprocess.PIPE)
         lines = _Lines(probe)
-        lines.wait(lambda o: o.get("ready"), 30.0)
-        lines.wait(lambda o: o.get("seen") == "assist/applied", 60.0)
-        # the loop goes round (the adapter applies the assistance's commands) with no trial yet:
-        # the assistance rests at 0 N m (--rest-between-trials), checked on labsim's log
-        _wait_log(labsim_log, lambda r: r["t_mono"] > time.monotonic() - 60.0 and r["rx_age"] >= 0.0, 30.0)
-        obs["before_trial"] = (0.0, time.monotonic())
-        say("loop running, no trial")
-        # the trial: a session on the control host, recorded by the recording host's recorder
-        ctl_dir = workdir / "control"
-        session_log = ctl_dir / "session.log"
-        sess = lab.spawn("ctl", [py, "-m", "services.cli", "session", "--participant", TRIAL["participant"],
-                                 "--condition", TRIAL["condition"], "--trial", str(TRIAL["trial"]),
-                                 "--profile", profiles["control"], "--duration", "600", "--operator", "bench",
-                                 "--summary-wait", "0"], cwd=ctl_dir, log=session_log, env=env, stdin=subprocess.PIPE)
-        _wait_file_line(session_log, "(recorder recorder)", 90.0, sess)   # START_TRIAL confirmed, file named
-        obs["session_started"] = time.monotonic()
-        say("trial started")
-        # engaged: the torque applied at the simulator is not zero (the whole loop goes round)
-        _wait_log(labsim_log, lambda r: abs(r["assist_torque"]) > 1e-6, 60.0)
-        say("loop engaged")
-        t = time.monotonic()
-        time.sleep(clean_s)   # the phase's length (what is measured is in the logs), not a readiness wait
-        obs["phases"]["clean"] = (t, time.monotonic())
-        t = time.monotonic()
-        for h in lab.hosts:
-            lab.impair(h, delay_ms, jitter_ms, loss)
-        time.sleep(impaired_s / 2)
-        n = lines.send("rtt 50")
-        obs["rtt_impaired_ms"] = lines.wait(lambda o: "rtt_ms" in o, 30.0, start=n)["rtt_ms"]
-        time.sleep(max(0.0, impaired_s - (time.monotonic() - t)))
-        for h in lab.hosts:
-            lab.impair(h, 0.0, 0.0, 0.0)
-        obs["phases"]["impaired"] = (t, time.monotonic())
-        obs["switch_impaired"] = lab.stats()
-        say("impaired phase done")
-        # control host partition
-        n = len(lines.items)
-        t_cut = lab.partition("ctl")
-        time.sleep(partition_s)
-        t_heal = lab.heal("ctl")
-        obs["phases"]["control_partition"] = (t_cut, t_heal)
-        _wait_log(labsim_log, lambda r: r["t_mono"] > t_heal and abs(r["assist_torque"]) > 1e-6, 30.0)
-        say("control host healed, torque back")
-        # recording host partition
-        t_cut = lab.partition("rec")
-        time.sleep(partition_s)
-        t_heal = lab.heal("rec")
-        obs["phases"]["recording_partition"] = (t_cut, t_heal)
-        n = len(lines.items)
-        lines.wait(lambda o: o.get("resumed") == "vehicle/state" and o["t"] > t_heal, 30.0, start=n - 5 if n > 5 else 0)
-        say("recording host healed, data back")
-        sess.stdin.write(b"q\n")   # the operator ends the trial
-        sess.stdin.flush()
         try:
-            sess.wait(60)
-        except subprocess.TimeoutExpired:
-            pass
-        obs["session_rc"] = sess.returncode
-        obs["session_log"] = session_log.read_text(errors="replace")
+            lines.wait(lambda o: o.get("ready"), 30.0)
+            lines.wait(lambda o: o.get("seen") == "assist/applied", 60.0)
+            # the loop goes round (the adapter applies the assistance's commands) with no trial yet:
+            # the assistance rests at 0 N m (--rest-between-trials), checked on labsim's log
+            _wait_log(labsim_log, lambda r: r["t_mono"] > time.monotonic() - 60.0 and r["rx_age"] >= 0.0, 30.0)
+            obs["before_trial"] = (0.0, time.monotonic())
+            say("loop running, no trial")
+            # the trial: a session on the control host, recorded by the recording host's recorder
+            ctl_dir = workdir / "control"
+            session_log = ctl_dir / "session.log"
+            sess = lab.spawn("ctl", [py, "-m", "services.cli", "session", "--participant", TRIAL["participant"],
+                                     "--condition", TRIAL["condition"], "--trial", str(TRIAL["trial"]),
+                                     "--profile", profiles["control"], "--duration", "600", "--operator", "bench",
+                                     "--summary-wait", "0"], cwd=ctl_dir, log=session_log, env=env, stdin=subprocess.PIPE)
+            _wait_file_line(session_log, "(recorder recorder)", 90.0, sess)   # START_TRIAL confirmed, file named
+            obs["session_started"] = time.monotonic()
+            say("trial started")
+            # engaged: the torque applied at the simulator is not zero (the whole loop goes round)
+            _wait_log(labsim_log, lambda r: abs(r["assist_torque"]) > 1e-6, 60.0)
+            say("loop engaged")
+            t = time.monotonic()
+            time.sleep(clean_s)   # the phase's length (what is measured is in the logs), not a readiness wait
+            obs["phases"]["clean"] = (t, time.monotonic())
+            t = time.monotonic()
+            for h in lab.hosts:
+                lab.impair(h, delay_ms, jitter_ms, loss)
+            time.sleep(impaired_s / 2)
+            n = lines.send("rtt 50")
+            obs["rtt_impaired_ms"] = lines.wait(lambda o: "rtt_ms" in o, 30.0, start=n)["rtt_ms"]
+            time.sleep(max(0.0, impaired_s - (time.monotonic() - t)))
+            for h in lab.hosts:
+                lab.impair(h, 0.0, 0.0, 0.0)
+            obs["phases"]["impaired"] = (t, time.monotonic())
+            obs["switch_impaired"] = lab.stats()
+            say("impaired phase done")
+            # control host partition
+            n = len(lines.items)
+            t_cut = lab.partition("ctl")
+            time.sleep(partition_s)
+            t_heal = lab.heal("ctl")
+            obs["phases"]["control_partition"] = (t_cut, t_heal)
+            _wait_log(labsim_log, lambda r: r["t_mono"] > t_heal and abs(r["assist_torque"]) > 1e-6, 30.0)
+            say("control host healed, torque back")
+            # recording host partition
+            t_cut = lab.partition("rec")
+            time.sleep(partition_s)
+            t_heal = lab.heal("rec")
+            obs["phases"]["recording_partition"] = (t_cut, t_heal)
+            n = len(lines.items)
+            lines.wait(lambda o: o.get("resumed") == "vehicle/state" and o["t"] > t_heal, 30.0, start=n - 5 if n > 5 else 0)
+            say("recording host healed, data back")
+            sess.stdin.write(b"q\n")   # the operator ends the trial
+            sess.stdin.flush()
+            try:
+                sess.wait(60)
+            except subprocess.TimeoutExpired:
+                pass
+            obs["session_rc"] = sess.returncode
+            obs["session_log"] = session_log.read_text(errors="replace")
+        except (TimeoutError, RuntimeError) as exc:   # keep what explains it, then fail
+            where = _keep_failure(workdir, exc, lines, sess if "sess" in locals() else None)
+            raise type(exc)(f"{exc} (diagnostics: {where})") from exc
         obs["probe_lines"] = list(lines.items)
         obs["switch"] = lab.stats()
         # stop: the simulator, then each host (the recorder finishes its file)
