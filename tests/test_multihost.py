@@ -159,12 +159,15 @@ def test_session_on_the_control_host_records_the_trial_on_the_recording_host(lab
     assert tr["last_log_ns"] <= tr["stop_log_ns"] + 5_000_000
     assert tr["stop_log_ns"] - tr["start_log_ns"] > 8e9    # clean, impaired and both partitions in it
     log = tr["session_log"]
-    assert f"recording {path.relative_to(Path(obs['workdir']) / 'recording')} (recorder recorder)" in log, log[-2000:]
+    rel = path.relative_to(Path(obs["workdir"]) / "recording")
+    # named with the recording host and its full path there: not read as a path on the control PC
+    assert f"recording {rel} on host recording ({path}, recorder service 'recorder')" in log, log[-2000:]
     assert "STOP_TRIAL recorded" in log and tr["session_rc"] in (0, 3), log[-2000:]   # 3: driver input cut (valid=false)
     # the control host keeps the session's own record: the progress-free .trial.json names the file
     doc = json.loads(next((Path(obs["workdir"]) / "control" / "recordings").rglob("*.trial.json")).read_text())
     assert doc["recorder"] == "recorder" and doc["stop_recorded"] is True
     assert doc["recording"] == str(path.relative_to(Path(obs["workdir"]) / "recording"))
+    assert doc["recording_host"] == "recording" and Path(doc["recording_dir"]) / doc["recording"] == path
 
 
 def test_lockstep_loop_across_hosts_reproduces_cosim_under_delay_and_loss(tmp_path):

@@ -407,3 +407,31 @@ def test_an_option_is_never_taken_by_its_prefix(capsys):
     with pytest.raises(SystemExit):
         cli_main(["rec", "export", "x.mcap", "--form", "csv", "--out", "o"])
     assert "unrecognized arguments: --form csv" in capsys.readouterr().err
+
+
+def test_rec_info_states_the_gap_markers_and_the_clock_offsets(tmp_path, capsys):
+    """What a lab of several hosts needs from ``rec info``: each gap as the recorder stated it
+    (topic, messages missing, receive silence, where), the messages missing by sequence number
+    named as such, and the clock offsets measured at the trial's start (host, offset, bound)."""
+    from services.bus.clock import OffsetEstimate, offsets_metadata
+    from services.recorder.tools import info
+
+    w = write_session(tmp_path / "lab.mcap", close=False)
+    est = {"simulator": OffsetEstimate("simulator", -1_600_000.0, 900_000.0, 450_000.0, 8),
+           "control": OffsetEstimate("control", 400_000.0, 700_000.0, 350_000.0, 8)}
+    w.add_metadata("clock_offsets", offsets_metadata(est, "recording", BASE))
+    w.close()
+    rep = info(tmp_path / "lab.mcap")
+    gaps = rep["gap_markers"]
+    assert [(g["topic"], g["missing"]) for g in gaps] == [(_key("vehicle/state"), 3), (_key("driver/input"), 2)]
+    assert gaps[0]["silent_s"] == pytest.approx(0.04) and gaps[0]["t_s"] == pytest.approx(0.530)
+    assert rep["missing_stated"] == rep["gaps_total"] == 5
+    clk = rep["clock_offsets"]
+    assert clk["reference_host"] == "recording" and set(clk["hosts"]) == {"simulator", "control"}
+    assert clk["hosts"]["simulator"] == {"offset_ms": -1.6, "error_ms": 0.45, "samples": 8}
+    assert cli_main(["rec", "info", str(tmp_path / "lab.mcap")]) == 0
+    text = capsys.readouterr().out
+    assert "5 messages missing by sequence number (5 stated by gap markers)" in text, text
+    assert "sequence gaps" not in text
+    assert f"gap: {_key('vehicle/state')} 3 missing, silent 0.040 s, at 0.530 s" in text, text
+    assert "clock offsets to recording: control +0.400 ms (+- 0.350), simulator -1.600 ms (+- 0.450)" in text, text

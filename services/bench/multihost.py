@@ -285,7 +285,7 @@ def run_lab(workdir: str | Path, repo: str | Path, *, rate: float = 200.0, clean
                                      "--condition", TRIAL["condition"], "--trial", str(TRIAL["trial"]),
                                      "--profile", profiles["control"], "--duration", "600", "--operator", "bench",
                                      "--summary-wait", "0"], cwd=ctl_dir, log=session_log, env=env, stdin=subprocess.PIPE)
-            _wait_file_line(session_log, "(recorder recorder)", 90.0, sess)   # START_TRIAL confirmed, file named
+            _wait_file_line(session_log, "recorder service 'recorder')", 90.0, sess)   # START_TRIAL confirmed, file named
             obs["session_started"] = time.monotonic()
             say("trial started")
             # engaged: the torque applied at the simulator is not zero (the whole loop goes round)

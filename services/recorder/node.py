@@ -138,6 +138,7 @@ def main(argv: list[str] | None = None) -> int:
             raise InputError(f"--clock-rounds: {args.clock_rounds!r} must be >= 0")
         keys.check_chunk("rig", args.rig)
         reference = args.host or socket.gethostname()
+        here = str(Path.cwd())   # what a relative trial path is relative to (told to a remote session)
         attach = list(args.attach) + ([args.profile] if args.profile else [])
         for a in attach:
             if not Path(a).is_file():
@@ -227,7 +228,8 @@ def main(argv: list[str] | None = None) -> int:
         import zenoh
 
         with flushed_lock:
-            doc = {"service": args.name, "path": current["path"], "trials": bool(args.trials),
+            doc = {"service": args.name, "host": reference, "dir": here, "path": current["path"],
+                   "trials": bool(args.trials),
                    "received": dict(flushed), "acks": list(acks)}
         try:
             query.reply(keys.received(args.rig, args.name), json.dumps(doc).encode(),

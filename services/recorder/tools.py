@@ -6,11 +6,14 @@ naming ``ecopilot recover`` before anything is written.
 
 * :func:`info`: duration, topics with message counts, rates (``rate_hz``: publications per
   second from ``header.seq`` over the source stamps, so lost messages count; ``receive_rate_hz``:
-  messages recorded per second of receive time), sequence gaps per (topic, sender) from ``header.seq``, the drop counters the
+  messages recorded per second of receive time), messages missing by sequence number per (topic, sender) from ``header.seq``, the drop counters the
   services report in their health and latency messages (every ``ServiceHealth``/``LatencyStats``
   field whose name says it counts drops or losses; ``None`` when the schema has none), trial
   markers (``session/control`` START_TRIAL / STOP_TRIAL, paired into trials), safety events,
-  metadata and attachments.
+  metadata and attachments; the recorder's own gap markers (``gap_markers``: topic, messages
+  missing, receive silence ``silent_s`` [s], where ``t_s`` [s from the first message]; their sum
+  ``missing_stated``) and the clock offsets measured at the trial's start (``clock_offsets``: the
+  reference host and, per host, ``offset_ms`` and its bound ``error_ms``), or None.
 * :func:`export`: one table per topic, or one table on the time base of one topic (as-of join:
   each other topic's latest sample at or before the row, never a later one), as CSV or Parquet
   (pyarrow). Protobuf fields are flattened (``header.sim_time``, ``curvatures_ahead.3``), enums
@@ -22,6 +25,7 @@ naming ``ecopilot recover`` before anything is written.
 from __future__ import annotations
 
 import csv
+import json
 import math
 import re
 import shutil
@@ -37,6 +41,7 @@ from services.errors import InputError
 
 from .gaps import SeqTracker
 from .reader import _READ_ERRORS, _damaged, check_recording, command_name, iter_raw, message_classes, resolve_topic
+from .writer import GAP_SUFFIX
 
 SCHEMA_DIR = Path(__file__).resolve().parents[2] / "schemas"
 #: A field of a health or latency message counts drops if its name matches this.
@@ -44,6 +49,8 @@ DROP_FIELD = re.compile(r"(drop|lost|overrun|discard)", re.IGNORECASE)
 _UNIT = re.compile(r"\[([^\[\]]+)\]")
 _FIELD = re.compile(r"^\s*(?:repeated\s+|optional\s+)?[\w.]+\s+(\w+)\s*=\s*\d+\s*;")
 _UNITS: dict[str, dict[str, str]] = {}
+#: gap markers ``rec info`` prints one per line (``--json`` has them all)
+GAPS_SHOWN = 10
 
 
 # ---------------------------------------------------------------------------- units from the .proto files
@@ -180,7 +187,8 @@ def info(path: str | Path) -> dict:
             r = make_reader(f, validate_crcs=True)
             header = r.get_header()
             summary = r.get_summary()
-            meta_names = [m.name for m in r.iter_metadata()]
+            meta_recs = list(r.iter_metadata())
+            meta_names = [m.name for m in meta_recs]
             att = [{"name": a.name, "media_type": a.media_type, "bytes": len(a.data)} for a in r.iter_attachments()]
         except _READ_ERRORS as exc:
             raise _damaged(p, exc) from None
@@ -190,6 +198,7 @@ def info(path: str | Path) -> dict:
     per: dict[str, _Topic] = {ch.topic: _Topic() for ch in channels.values()}
     seqs = SeqTracker()   # the recorder's own rule: late (out-of-order) arrivals are not gaps
     markers: list[dict] = []
+    gaps: list[dict] = []
     events: list[dict] = []
     drops: dict[str, dict] = {}
     t0 = st.message_start_time if st and st.message_count else None
@@ -202,6 +211,15 @@ def info(path: str | Path) -> dict:
             t.last_log = msg.log_time
             t.first_pub = min(t.first_pub, msg.publish_time)
             t.last_pub = max(t.last_pub or 0, msg.publish_time)
+            if channel.topic.endswith("/" + GAP_SUFFIX):   # the recorder's own statement of a gap
+                try:
+                    g = json.loads(msg.data)
+                    gaps.append({"topic": str(g["topic"]), "sender": str(g.get("sender", "")),
+                                 "missing": int(g["missing"]), "silent_s": float(g["silent_s"]),
+                                 "t_s": ((int(g["first_log_ns_after"]) - t0) / 1e9 if t0 is not None else None)})
+                except (ValueError, KeyError, TypeError) as exc:
+                    raise _damaged(p, exc) from None
+                continue
             cls = classes.get(schema.name) if schema is not None and schema.encoding == "protobuf" else None
             if cls is None:
                 continue
@@ -262,8 +280,27 @@ def info(path: str | Path) -> dict:
         "trial_markers": markers, "trials": pair_trials(markers, end),
         "safety_events": {"count": len(events), "by_kind": _count(e["kind"] for e in events), "events": events},
         "drop_counters": drops, "metadata": meta_names, "attachments": att,
+        "gap_markers": gaps, "missing_stated": sum(g["missing"] for g in gaps),
+        "clock_offsets": _clock_offsets(meta_recs),
         **_parts(p, markers, start, end),
     }
+
+
+def _clock_offsets(records) -> dict | None:
+    """The ``clock_offsets`` metadata (:func:`services.bus.clock.offsets_metadata`) in ms, or None."""
+    rec = next((m for m in records if m.name == "clock_offsets"), None)
+    if rec is None:
+        return None
+    md = dict(rec.metadata)
+    hosts = {}
+    for h in filter(None, md.get("hosts", "").split(",")):
+        try:
+            hosts[h] = {"offset_ms": float(md[f"{h}_offset_ns"]) / 1e6, "error_ms": float(md[f"{h}_error_ns"]) / 1e6,
+                        "samples": int(md.get(f"{h}_samples", 0))}
+        except (KeyError, ValueError):
+            hosts[h] = None   # a record written by something else: named, not guessed
+    return {"reference_host": md.get("reference_host"), "measured_ns": md.get("measured_ns"), "hosts": hosts,
+            "note": md.get("note")}
 
 
 def _control_markers(p: Path) -> tuple[list[dict], int | None, int | None]:
@@ -382,12 +419,24 @@ def pair_trials(markers: list[dict], end_ns: int | None) -> list[dict]:
 def format_info(rep: dict) -> str:
     """Human-readable :func:`info` (one screen)."""
     ln = [f"{rep['path']}: {rep['messages']} messages, {rep['duration_s']:.3f} s, {rep['bytes']} bytes, "
-          f"finished (not torn), {rep['gaps_total']} sequence gaps"]
-    ln.append(f"  {'topic':40s} {'msgs':>8s} {'rate Hz':>9s} {'recv Hz':>9s} {'gaps':>6s}  schema")
+          f"finished (not torn), {rep['gaps_total']} messages missing by sequence number "
+          f"({rep['missing_stated']} stated by gap markers)"]
+    ln.append(f"  {'topic':40s} {'msgs':>8s} {'rate Hz':>9s} {'recv Hz':>9s} {'missing':>7s}  schema")
     for topic, t in rep["topics"].items():
         f = (lambda v: "-" if v is None else f"{v:.2f}")
         ln.append(f"  {topic:40s} {t['messages']:8d} {f(t['rate_hz']):>9s} {f(t['receive_rate_hz']):>9s} "
-                  f"{t['gaps']:6d}  {t['schema'] or t['encoding']}")
+                  f"{t['gaps']:7d}  {t['schema'] or t['encoding']}")
+    shown = rep["gap_markers"][:GAPS_SHOWN]
+    for g in shown:
+        at = "?" if g["t_s"] is None else f"{g['t_s']:.3f} s"
+        ln.append(f"  gap: {g['topic']} {g['missing']} missing, silent {g['silent_s']:.3f} s, at {at}")
+    if len(rep["gap_markers"]) > len(shown):
+        ln.append(f"  ... and {len(rep['gap_markers']) - len(shown)} more gap markers (--json - lists them all)")
+    clk = rep.get("clock_offsets")
+    if clk is not None:
+        parts = [f"{h} {v['offset_ms']:+.3f} ms (+- {v['error_ms']:.3f})" if v else f"{h} unreadable"
+                 for h, v in sorted(clk["hosts"].items())]
+        ln.append(f"  clock offsets to {clk['reference_host']}: " + (", ".join(parts) or clk.get("note") or "none"))
     for topic, d in sorted(rep["drop_counters"].items()):
         vals = ", ".join(f"{k}={'null' if v is None else v}" for k, v in d.items() if k not in ("schema", "sender", "at_s"))
         ln.append(f"  drops reported on {topic} ({d['schema']}, last report): {vals}")

@@ -197,6 +197,8 @@ class RemoteRecorder:
         self.lines: list[str] = []
         self.acks: dict[tuple[int, str], dict] = {}
         self.path: str | None = None
+        self.host: str | None = None   # the recorder's host and working directory (its ready answer)
+        self.dir: str | None = None
 
     def _query(self, timeout: float = 1.0) -> dict | None:
         for reply in self.session.get(self.key, timeout=timeout):
@@ -218,7 +220,9 @@ class RemoteRecorder:
         while True:
             doc = self._query(min(1.0, max(0.1, deadline - time.monotonic())))
             if doc is not None:
-                line = f"recorder {self.name} ready (trials={doc.get('trials')}, path={doc.get('path')})"
+                self.host, self.dir = doc.get("host"), doc.get("dir")
+                line = (f"recorder service {self.name!r} on host {self.host or '?'} ready "
+                        f"(trials={doc.get('trials')}, path={doc.get('path')})")
                 self.lines.append(line)
                 return line
             if time.monotonic() >= deadline:
@@ -244,11 +248,12 @@ class RemoteRecorder:
         return self._alive is None or self.name in self._alive()
 
     def exit_text(self) -> str:
-        return f"recorder {self.name} lost its liveliness"
+        return f"recorder service {self.name!r} lost its liveliness"
 
     def stop(self, timeout: float = 10.0) -> str:   # noqa: ARG002
         """Nothing to stop: the service keeps running for the next trial."""
-        return f"recorder {self.name} finished the trial file {self.path or '(unknown)'}; it keeps running"
+        return (f"recorder service {self.name!r} finished the trial file {self.path or '(unknown)'} on host "
+                f"{self.host or '?'}; it keeps running")
 
 
 def start_control(*, participant: str, condition: str, trial: int, note: str, settings, software: dict):

@@ -433,14 +433,16 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
         kind = "practice trial" if trial is not None and trial.practice else "trial"
         print(f"{kind} started: participant {participant}, condition {condition}{what}, trial {index}, "
               f"{duration:g} s; rig {rig}" + (f"; recording {path}" if path else "")
-              + (f"; recording on the recorder {remote}" if remote and rec is not None else ""), flush=True)
+              + (f"; recording on recorder service {remote!r}" if remote and rec is not None else ""), flush=True)
         if rec is not None:
             got = _confirm(rec, start_seq, lambda: bus.put(start), 5.0, again=bool(remote), what="START_TRIAL")
             if got is None:
                 print("WARNING: the trial recorder did not confirm START_TRIAL within 5 s", flush=True)
             elif remote:
                 rec.path = rec.ack_path(got, SENDER)
-                print(f"recording {rec.path} (recorder {remote})", flush=True)
+                where = f"{rec.dir}/" if rec.dir and rec.path and not rec.path.startswith("/") else ""
+                print(f"recording {rec.path} on host {rec.host or '?'} ({where}{rec.path}, recorder service "
+                      f"{remote!r})", flush=True)
         print("keys (then Enter): e = emergency stop, r = release, q = end trial", flush=True)
         next_print = t0 + 1.0
         ended_by = "duration"
@@ -504,6 +506,7 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
         if ev:
             print(ev, flush=True)
         recording = str(path) if path else ""
+        remote_host = None
         if rec is not None:
             if remote:   # the trial's file (part 1); a recorder restarted mid-trial ended it in a later part
                 last_part = rec.ack_path(stop_seq, SENDER) or ""
@@ -511,6 +514,7 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
                 if last_part and last_part != recording:
                     print(f"the trial continued in {last_part} (the recorder restarted during it)", flush=True)
                 rec.path = last_part or recording
+                remote_host = (rec.host, rec.dir)
             print(rec.stop(), flush=True)
             rec = None
         if not valid:
@@ -527,6 +531,8 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
             doc = json.loads(meta_path.read_text())
             doc.update(ended_by=ended_by, elapsed_s=round(elapsed, 3), valid=valid, invalid=list(console.invalid),
                        stop_recorded=confirmed, recording=recording)
+            if remote_host is not None:   # where that path is: the recorder service's host and directory
+                doc.update(recording_host=remote_host[0], recording_dir=remote_host[1])
             write_json(meta_path, doc)
         if stopper.signals:
             return 128 + stopper.signals[0]
