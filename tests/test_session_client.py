@@ -184,3 +184,60 @@ def test_trial_bus_on_a_real_router():
         bus.close()
         other.close()
         router.stop()
+
+
+class _Rec:
+    """A recorder as the watcher sees it: alive or not, and what its queryable says it records."""
+
+    def __init__(self, remote: bool):
+        self.up, self.now_path, self.name, self.host, self.path = True, "P1/a.mcap", "recorder", "recording", "P1/a.mcap"
+        self.remote = remote
+
+    def alive(self):
+        return self.up
+
+    def current_path(self):
+        return self.now_path
+
+    def exit_text(self):
+        return "exited with -9"
+
+
+def test_a_remote_recorder_cut_off_and_back_still_recording_keeps_the_trial_valid():
+    """A recording host cut off for 1.3 s (its recorder service's liveliness gone, then back,
+    still recording the trial): warned, then told how long and where it records; the trial stays
+    valid and the outage is kept. Not back by the trial's end, or back without the trial: invalid.
+    A local recorder process that exits: invalid at once (its file ends there)."""
+    from services.session.client import RecorderWatch
+
+    rec = _Rec(remote=True)
+    w = RecorderWatch(rec, remote=True, t0=100.0)
+    assert w.tick(100.5) == []
+    rec.up = False
+    (line,) = w.tick(101.0)
+    assert line.startswith("WARNING: recorder service 'recorder' on host recording unreachable") and w.invalid is None
+    assert w.tick(101.5) == []                                   # once
+    rec.up, rec.now_path = True, "P1/a-part2.mcap"               # restarted meanwhile: a later part
+    (line,) = w.tick(102.3)
+    assert "back after 1.30 s" in line and "P1/a-part2.mcap" in line and "gap markers" in line
+    assert w.invalid is None and w.outages == [(1.0, 2.3)] and w.end(110.0) is None
+
+    rec = _Rec(remote=True)
+    w = RecorderWatch(rec, remote=True, t0=0.0)
+    rec.up = False
+    w.tick(1.0)
+    assert "unreachable since 1.0 s" in w.end(5.0) and w.invalid
+    rec = _Rec(remote=True)
+    w = RecorderWatch(rec, remote=True, t0=0.0)
+    rec.up = False
+    w.tick(1.0)
+    rec.up, rec.now_path = True, None
+    (line,) = w.tick(2.0)
+    assert line.startswith("WARNING") and "not recording the trial" in w.invalid
+
+    rec = _Rec(remote=False)
+    w = RecorderWatch(rec, remote=False, t0=0.0)
+    rec.up = False
+    (line,) = w.tick(1.0)
+    assert line == "WARNING: the trial recorder stopped (exited with -9): the file ends here"
+    assert w.invalid == "trial recorder stopped (exited with -9)" and w.tick(2.0) == []

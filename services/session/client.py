@@ -247,6 +247,11 @@ class RemoteRecorder:
     def alive(self) -> bool:
         return self._alive is None or self.name in self._alive()
 
+    def current_path(self) -> str | None:
+        """The trial file the service writes now (its queryable), or None (no trial, no answer)."""
+        doc = self._query(1.0)
+        return doc.get("path") if doc else None
+
     def exit_text(self) -> str:
         return f"recorder service {self.name!r} lost its liveliness"
 
@@ -254,6 +259,67 @@ class RemoteRecorder:
         """Nothing to stop: the service keeps running for the next trial."""
         return (f"recorder service {self.name!r} finished the trial file {self.path or '(unknown)'} on host "
                 f"{self.host or '?'}; it keeps running")
+
+
+class RecorderWatch:
+    """The trial recorder followed during a trial, by :meth:`tick` (each loop turn of the session).
+
+    A local recorder (:class:`Recorder`, a child process) that stops ends the trial's file: the
+    trial is invalid at once. A remote recorder service (:class:`RemoteRecorder`, on the recording
+    PC) whose liveliness goes is *unreachable*, which a network cut and a stopped recorder both
+    look like: warned, and the trial stays valid if it comes back, by the trial's end, still
+    recording it (its queryable names a trial file: the same, or a later part if it restarted);
+    what it missed meanwhile is stated in the file by its gap markers. The outages are kept
+    (``outages``: ``(lost, back)`` [s from ``t0``]); ``invalid`` says why the trial is invalid, or None.
+
+    Parameters
+    ----------
+    rec : Recorder or RemoteRecorder
+        ``alive()``, ``exit_text()``, and for a remote one ``current_path()``, ``name``, ``host``.
+    remote : bool
+        A recorder service (True) or a child process (False).
+    t0 : float
+        The trial's start [s, monotonic].
+    """
+
+    def __init__(self, rec, remote: bool, t0: float) -> None:
+        self.rec, self.remote, self.t0 = rec, remote, t0
+        self.lost_at: float | None = None
+        self.outages: list[tuple[float, float]] = []
+        self.invalid: str | None = None
+
+    def _who(self) -> str:
+        return f"recorder service {self.rec.name!r} on host {self.rec.host or '?'}"
+
+    def tick(self, now: float) -> list[str]:
+        """Lines for the operator (``WARNING: ...`` for what needs attention) at time ``now`` [s]."""
+        if self.invalid is not None and not self.remote:
+            return []
+        alive = self.rec.alive()
+        if self.lost_at is None and not alive:
+            self.lost_at = now
+            if not self.remote:
+                self.invalid = f"trial recorder stopped ({self.rec.exit_text()})"
+                return [f"WARNING: the trial recorder stopped ({self.rec.exit_text()}): the file ends here"]
+            return [f"WARNING: {self._who()} unreachable (its liveliness is gone: a network cut or a stopped "
+                    "recorder); the trial stays valid if it comes back recording it"]
+        if self.lost_at is not None and alive and self.remote:
+            lost, self.lost_at = self.lost_at, None
+            self.outages.append((round(lost - self.t0, 3), round(now - self.t0, 3)))
+            path = self.rec.current_path()
+            if path is None:
+                self.invalid = f"{self._who()} came back after {now - lost:.2f} s not recording the trial"
+                return [f"WARNING: {self.invalid}"]
+            return [f"{self._who()} back after {now - lost:.2f} s, recording {path}; what it missed is "
+                    "stated in the file's gap markers"]
+        return []
+
+    def end(self, now: float) -> str | None:
+        """At the trial's end: why the trial is invalid (a remote recorder still unreachable), or None."""
+        if self.remote and self.lost_at is not None and self.invalid is None:
+            self.invalid = (f"{self._who()} unreachable since {self.lost_at - self.t0:.1f} s into the trial "
+                            f"({now - self.lost_at:.1f} s before its end)")
+        return self.invalid
 
 
 def start_control(*, participant: str, condition: str, trial: int, note: str, settings, software: dict):

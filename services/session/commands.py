@@ -29,7 +29,12 @@
        with it over its ``received`` queryable (:class:`services.session.client.RemoteRecorder`),
        and that recorder opens the trial's file on its host at START_TRIAL (same name scheme, its
        ``--out``) and finishes it before it confirms STOP_TRIAL; the path it confirms is written
-       to the progress file and ``.trial.json`` (kept here, in ``[session] out``);
+       to the progress file and ``.trial.json`` (kept here, in ``[session] out``, with
+       ``recording_host``, ``recording_dir``). If that service becomes unreachable during the trial
+       (a network cut and a stopped recorder look alike) the operator is warned, and the trial
+       stays valid if it comes back before the end still recording it
+       (:class:`services.session.client.RecorderWatch`; the outages in ``.trial.json``
+       ``recorder_outages``, what it missed in the file's gap markers);
     3. publish ``START_TRIAL`` with the condition's settings (``SessionControl.settings``; the
        assistance applies them at the trial start; also as ``settings=<json>`` in the note, so
        the recording's metadata has them);
@@ -47,7 +52,7 @@
 
     Exit status: 0 the trial ran and is valid; 3 the trial ran but is INVALID (driver input
     stopped or never came, a restart, the assistance absent in an assisted condition, the
-    recorder died): marked ``invalid`` in the progress file (``--next`` runs it again), in the
+    recorder died, a remote recorder unreachable at the trial's end or back without the trial): marked ``invalid`` in the progress file (``--next`` runs it again), in the
     STOP_TRIAL note and in ``.trial.json``; 128+signal when stopped by a signal (trial
     ``interrupted``, run again by ``--next``); 2 bad input (nothing started).
 """
@@ -68,7 +73,8 @@ from typing import Any
 
 from ..errors import InputError
 from ..tomlio import read_toml
-from .client import SENDER, Recorder, RemoteRecorder, TrialBus, recorder_args, start_control, stop_note, trial_status
+from .client import (SENDER, Recorder, RecorderWatch, RemoteRecorder, TrialBus, recorder_args, start_control, stop_note,
+                     trial_status)
 from .console import OperatorConsole, fmt_indicators, trial_summary, trial_window
 from .plan import check_participant, load_plan
 from .progress import Progress
@@ -446,7 +452,7 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
         print("keys (then Enter): e = emergency stop, r = release, q = end trial", flush=True)
         next_print = t0 + 1.0
         ended_by = "duration"
-        rec_warned = False
+        watch = RecorderWatch(rec, remote=bool(remote), t0=t0) if rec is not None else None
         while not stopper.event.is_set():
             now = time.monotonic()
             if now - t0 >= duration:
@@ -465,10 +471,10 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
                 print(line, flush=True)
                 if line.startswith("WARNING"):
                     bus.note(text=line[:300], **ids)
-            if rec is not None and not rec.alive() and not rec_warned:
-                rec_warned = True
-                print(f"WARNING: the trial recorder stopped ({rec.exit_text()}): the file ends here", flush=True)
-                console.invalid.append(f"trial recorder stopped ({rec.exit_text()})")
+            if watch is not None:
+                for line in watch.tick(now):
+                    print(line, flush=True)
+                    bus.note(text=line[:300], **ids)
             if now >= next_print:
                 if start_sim is None:
                     start_sim = bus.last_sim_time
@@ -480,6 +486,8 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
             print(f"{ended_by}: stopping the trial", flush=True)
         for line in console.tick(time.monotonic()):
             print(line, flush=True)
+        if watch is not None and watch.end(time.monotonic()) is not None:
+            console.invalid.append(watch.invalid)
         valid = not console.invalid
         note = stop_note(ended_by, console.invalid)
         stop_seq = bus.stop(note=note, **ids)
@@ -533,6 +541,8 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
                        stop_recorded=confirmed, recording=recording)
             if remote_host is not None:   # where that path is: the recorder service's host and directory
                 doc.update(recording_host=remote_host[0], recording_dir=remote_host[1])
+            if watch is not None and watch.outages:   # [s from the trial's start]: lost, back
+                doc.update(recorder_outages=[list(o) for o in watch.outages])
             write_json(meta_path, doc)
         if stopper.signals:
             return 128 + stopper.signals[0]
