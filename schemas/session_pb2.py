@@ -25,7 +25,7 @@ _sym_db = _symbol_database.Default()
 from schemas import header_pb2 as schemas_dot_header__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x15schemas/session.proto\x12\x0b\x65\x63opilot.v1\x1a\x14schemas/header.proto\"\xd0\x04\n\x0eSessionControl\x12#\n\x06header\x18\x01 \x01(\x0b\x32\x13.ecopilot.v1.Header\x12\x34\n\x07\x63ommand\x18\x02 \x01(\x0e\x32#.ecopilot.v1.SessionControl.Command\x12\x13\n\x0bparticipant\x18\x03 \x01(\t\x12\x11\n\tcondition\x18\x04 \x01(\t\x12\r\n\x05trial\x18\x05 \x01(\r\x12\x15\n\roperator_note\x18\x06 \x01(\t\x12?\n\x08settings\x18\x07 \x01(\x0b\x32-.ecopilot.v1.SessionControl.ConditionSettings\x1a\xf6\x01\n\x11\x43onditionSettings\x12\x12\n\nassistance\x18\x01 \x01(\x08\x12\x0f\n\x07sharing\x18\x02 \x01(\x01\x12\x0b\n\x03law\x18\x03 \x01(\t\x12\x16\n\talpha_ant\x18\x04 \x01(\x01H\x00\x88\x01\x01\x12\x17\n\nalpha_comp\x18\x05 \x01(\x01H\x01\x88\x01\x01\x12\r\n\x05gains\x18\x06 \x01(\t\x12\x14\n\x0cgains_sha256\x18\x07 \x01(\t\x12\x17\n\ntorque_cap\x18\x08 \x01(\x01H\x02\x88\x01\x01\x12\x14\n\x0ctorque_scale\x18\t \x01(\x01\x42\x0c\n\n_alpha_antB\r\n\x0b_alpha_compB\r\n\x0b_torque_cap\"[\n\x07\x43ommand\x12\x17\n\x13\x43OMMAND_UNSPECIFIED\x10\x00\x12\x0f\n\x0bSTART_TRIAL\x10\x01\x12\x0e\n\nSTOP_TRIAL\x10\x02\x12\x08\n\x04NOTE\x10\x03\x12\x0c\n\x08SHUTDOWN\x10\x04\x62\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x15schemas/session.proto\x12\x0b\x65\x63opilot.v1\x1a\x14schemas/header.proto\"\xfe\x04\n\x0eSessionControl\x12#\n\x06header\x18\x01 \x01(\x0b\x32\x13.ecopilot.v1.Header\x12\x34\n\x07\x63ommand\x18\x02 \x01(\x0e\x32#.ecopilot.v1.SessionControl.Command\x12\x13\n\x0bparticipant\x18\x03 \x01(\t\x12\x11\n\tcondition\x18\x04 \x01(\t\x12\r\n\x05trial\x18\x05 \x01(\r\x12\x15\n\roperator_note\x18\x06 \x01(\t\x12?\n\x08settings\x18\x07 \x01(\x0b\x32-.ecopilot.v1.SessionControl.ConditionSettings\x12\x18\n\x10software_version\x18\x08 \x01(\t\x12\x12\n\ngit_commit\x18\t \x01(\t\x1a\xf6\x01\n\x11\x43onditionSettings\x12\x12\n\nassistance\x18\x01 \x01(\x08\x12\x0f\n\x07sharing\x18\x02 \x01(\x01\x12\x0b\n\x03law\x18\x03 \x01(\t\x12\x16\n\talpha_ant\x18\x04 \x01(\x01H\x00\x88\x01\x01\x12\x17\n\nalpha_comp\x18\x05 \x01(\x01H\x01\x88\x01\x01\x12\r\n\x05gains\x18\x06 \x01(\t\x12\x14\n\x0cgains_sha256\x18\x07 \x01(\t\x12\x17\n\ntorque_cap\x18\x08 \x01(\x01H\x02\x88\x01\x01\x12\x14\n\x0ctorque_scale\x18\t \x01(\x01\x42\x0c\n\n_alpha_antB\r\n\x0b_alpha_compB\r\n\x0b_torque_cap\"[\n\x07\x43ommand\x12\x17\n\x13\x43OMMAND_UNSPECIFIED\x10\x00\x12\x0f\n\x0bSTART_TRIAL\x10\x01\x12\x0e\n\nSTOP_TRIAL\x10\x02\x12\x08\n\x04NOTE\x10\x03\x12\x0c\n\x08SHUTDOWN\x10\x04\x62\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -33,9 +33,9 @@ _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'schemas.session_pb2', _glob
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
   _globals['_SESSIONCONTROL']._serialized_start=61
-  _globals['_SESSIONCONTROL']._serialized_end=653
-  _globals['_SESSIONCONTROL_CONDITIONSETTINGS']._serialized_start=314
-  _globals['_SESSIONCONTROL_CONDITIONSETTINGS']._serialized_end=560
-  _globals['_SESSIONCONTROL_COMMAND']._serialized_start=562
-  _globals['_SESSIONCONTROL_COMMAND']._serialized_end=653
+  _globals['_SESSIONCONTROL']._serialized_end=699
+  _globals['_SESSIONCONTROL_CONDITIONSETTINGS']._serialized_start=360
+  _globals['_SESSIONCONTROL_CONDITIONSETTINGS']._serialized_end=606
+  _globals['_SESSIONCONTROL_COMMAND']._serialized_start=608
+  _globals['_SESSIONCONTROL_COMMAND']._serialized_end=699
 # @@protoc_insertion_point(module_scope)

@@ -8,7 +8,7 @@ from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 DESCRIPTOR: _descriptor.FileDescriptor
 
 class SessionControl(_message.Message):
-    __slots__ = ("header", "command", "participant", "condition", "trial", "operator_note", "settings")
+    __slots__ = ("header", "command", "participant", "condition", "trial", "operator_note", "settings", "software_version", "git_commit")
     class Command(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
         __slots__ = ()
         COMMAND_UNSPECIFIED: _ClassVar[SessionControl.Command]
@@ -49,6 +49,8 @@ class SessionControl(_message.Message):
     TRIAL_FIELD_NUMBER: _ClassVar[int]
     OPERATOR_NOTE_FIELD_NUMBER: _ClassVar[int]
     SETTINGS_FIELD_NUMBER: _ClassVar[int]
+    SOFTWARE_VERSION_FIELD_NUMBER: _ClassVar[int]
+    GIT_COMMIT_FIELD_NUMBER: _ClassVar[int]
     header: _header_pb2.Header
     command: SessionControl.Command
     participant: str
@@ -56,4 +58,6 @@ class SessionControl(_message.Message):
     trial: int
     operator_note: str
     settings: SessionControl.ConditionSettings
-    def __init__(self, header: _Optional[_Union[_header_pb2.Header, _Mapping]] = ..., command: _Optional[_Union[SessionControl.Command, str]] = ..., participant: _Optional[str] = ..., condition: _Optional[str] = ..., trial: _Optional[int] = ..., operator_note: _Optional[str] = ..., settings: _Optional[_Union[SessionControl.ConditionSettings, _Mapping]] = ...) -> None: ...
+    software_version: str
+    git_commit: str
+    def __init__(self, header: _Optional[_Union[_header_pb2.Header, _Mapping]] = ..., command: _Optional[_Union[SessionControl.Command, str]] = ..., participant: _Optional[str] = ..., condition: _Optional[str] = ..., trial: _Optional[int] = ..., operator_note: _Optional[str] = ..., settings: _Optional[_Union[SessionControl.ConditionSettings, _Mapping]] = ..., software_version: _Optional[str] = ..., git_commit: _Optional[str] = ...) -> None: ...

@@ -82,7 +82,11 @@ def test_recorder_killed_mid_trial_continues_the_trial_in_part_two(tmp_path, cap
         seq = ctl.put(C(command=C.NOTE, operator_note="handshake", **ids))
         while not rec.wait_ack(seq, "session", 0.25):      # until its subscription is routed
             seq = ctl.put(C(command=C.NOTE, operator_note="handshake", **ids))
-        start = ctl.put(C(command=C.START_TRIAL, **ids))
+        from services.session.client import start_control
+        from services.session.conditions import parse_condition
+
+        start = ctl.put(start_control(note="first try", settings=parse_condition({"sharing": 0.5}).resolved(),
+                                      software={"software_version": "9.9", "git_commit": "abc123"}, **ids))
         assert rec.wait_ack(start, "session", 10)
         part1 = Path(rec.ack_path(start, "session"))
 
@@ -128,6 +132,10 @@ def test_recorder_killed_mid_trial_continues_the_trial_in_part_two(tmp_path, cap
     for m in (m1, m2):   # the same trial
         assert (m["session"]["participant"], m["session"]["condition"], m["session"]["trial"]) == ("P09", "shared", "4")
     assert m2["session"]["part"] == "2" and m2["part"]["previous_part"] == str(part1)
+    # the START_TRIAL's fields in their own metadata keys: the operator's note is only the note
+    sm = m1["session"]
+    assert sm["operator_note"] == "first try" and sm["session_software_version"] == "9.9"
+    assert sm["session_git_commit"] == "abc123" and json.loads(sm["settings"])["sharing"] == 0.5
     assert m2["part"]["previous_recovered"] == "True"
     # the restart is stated as a gap of the stream in part 2, continuing part 1's sequence numbers
     from services.recorder.reader import topic_arrays

@@ -76,18 +76,17 @@ def test_recorder_args_attach_each_file_once_in_order():
     assert cmd[cmd.index("--attach"):] == ["--attach", "a.toml", "--attach", "b.toml"]
 
 
-def test_start_trial_carries_settings_in_the_message_and_the_note():
+def test_start_trial_carries_settings_and_software_in_their_fields_not_the_note():
     from schemas import session_pb2
 
     s = parse_condition({"sharing": 0.25, "torque_cap": 2.0}).resolved()
     m = start_control(participant="P07", condition="c", trial=2, note="hello", settings=s, software=SOFTWARE)
     assert m.command == session_pb2.SessionControl.START_TRIAL and (m.participant, m.trial) == ("P07", 2)
     assert from_message(m.settings) == s
-    head, rest = m.operator_note.split(" settings=", 1)
-    js, sw = rest.split(" software_version=", 1)
-    assert head == "hello" and json.loads(js) == s.as_dict() and sw == "9.9 git_commit=abc123"
+    # the operator's note is the operator's words; the software is in its own fields
+    assert m.operator_note == "hello" and (m.software_version, m.git_commit) == ("9.9", "abc123")
     bare = start_control(participant="P07", condition="c", trial=2, note="", settings=None, software=SOFTWARE)
-    assert not bare.HasField("settings") and bare.operator_note == "software_version=9.9 git_commit=abc123"
+    assert not bare.HasField("settings") and bare.operator_note == "" and bare.software_version == "9.9"
 
 
 def test_stop_note_and_status():

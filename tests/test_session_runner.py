@@ -703,3 +703,18 @@ def test_live_windows_before_the_trial_are_not_shown_as_the_trials():
     assert trial_window([rest], None) is rest
     line = OperatorConsole(0.0).status(6.0, 45.0, first, t_start=21.0)
     assert "[0-4 s]" in line, line
+
+
+def test_safety_event_times_say_their_time_base_and_events_after_the_end_say_so():
+    """The summary's latest event is timed in trial time on the session's clock; an event received
+    after the STOP_TRIAL is timed from the trial's end, not as a time past the duration."""
+    from schemas import safety_pb2
+    from services.session.console import OperatorConsole
+
+    c = OperatorConsole(100.0)
+    c.on_event(_ev(safety_pb2.SafetyEvent.TORQUE_LIMIT, "cap"), 112.3)
+    assert "latest TORQUE_LIMIT from udp-adapter at 12.3 s into the trial (received, session clock): cap" in \
+        c.events_summary(), c.events_summary()
+    c.end(160.0)
+    c.on_event(_ev(safety_pb2.SafetyEvent.STALE_INPUT, "late"), 160.4)
+    assert "at 0.4 s after the trial's end (received, session clock): late" in c.events_summary()

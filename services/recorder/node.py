@@ -59,6 +59,22 @@ from collections import deque
 from pathlib import Path
 
 
+def _start_fields(sc) -> dict:
+    """A START_TRIAL's typed extras as ``session`` metadata: the session's software (its version and
+    git commit, ``session_software_version``, ``session_git_commit``) and the condition's
+    ``settings`` (JSON, proto field names), where set."""
+    import json
+
+    from google.protobuf import json_format
+
+    out = {k: v for k, v in (("session_software_version", sc.software_version),
+                             ("session_git_commit", sc.git_commit)) if v}
+    if sc.HasField("settings"):
+        out["settings"] = json.dumps(json_format.MessageToDict(sc.settings, preserving_proto_field_name=True),
+                                     sort_keys=True, separators=(",", ":"))
+    return out
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m services.recorder.node", description=__doc__.splitlines()[0])
     p.add_argument("--rig", required=True)
@@ -365,7 +381,8 @@ def main(argv: list[str] | None = None) -> int:
                         finish("START_TRIAL of the next trial")
                     p = recording_path(args.out, sc.participant or "anon", sc.condition or "none", str(sc.trial))
                     writer = open_writer(p, sc.participant or "anon", sc.condition or "none", str(sc.trial),
-                                         {"operator_note": sc.operator_note, "started_by": "START_TRIAL"})
+                                         {"operator_note": sc.operator_note, "started_by": "START_TRIAL",
+                                          **_start_fields(sc)})
                     start_part(p, {"ids": list(ids), "part": 1, "path": str(p)})
                 if writer is not None:
                     write_clock()   # a previous trial's measurement never blocks this one

@@ -323,18 +323,17 @@ class RecorderWatch:
 
 
 def start_control(*, participant: str, condition: str, trial: int, note: str, settings, software: dict):
-    """The ``START_TRIAL`` message: the condition's settings (also as ``settings=<json>`` in the note,
-    so the recording's metadata has them) and the software version and commit in the note."""
+    """The ``START_TRIAL`` message: the operator's ``note`` as ``operator_note`` (nothing else), the
+    condition's settings (``settings``, typed) and the software version and git commit of this
+    session (``software_version``, ``git_commit``); the recorder writes them into the trial's
+    ``session`` metadata (``settings`` as JSON, ``session_software_version``, ``session_git_commit``)."""
     from schemas import session_pb2
 
     C = session_pb2.SessionControl
-    msg = C(command=C.START_TRIAL, participant=participant, condition=condition, trial=trial, operator_note=note)
+    msg = C(command=C.START_TRIAL, participant=participant, condition=condition, trial=trial, operator_note=note,
+            software_version=str(software["software_version"]), git_commit=str(software["git_commit"]))
     if settings is not None:
         settings.to_message(msg.settings)
-        msg.operator_note = (note + " " if note else "") + "settings=" + json.dumps(
-            settings.as_dict(), separators=(",", ":"), sort_keys=True)
-    msg.operator_note = (msg.operator_note + f" software_version={software['software_version']} "
-                         f"git_commit={software['git_commit']}").strip()
     return msg
 
 

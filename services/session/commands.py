@@ -36,8 +36,8 @@
        (:class:`services.session.client.RecorderWatch`; the outages in ``.trial.json``
        ``recorder_outages``, what it missed in the file's gap markers);
     3. publish ``START_TRIAL`` with the condition's settings (``SessionControl.settings``; the
-       assistance applies them at the trial start; also as ``settings=<json>`` in the note, so
-       the recording's metadata has them);
+       assistance applies them at the trial start) and this software's version and git commit
+       (``software_version``, ``git_commit``; the recording's ``session`` metadata has all three);
     4. the operator console (:mod:`services.session.console`): progress and live indicators
        (``metrics/live``) once a second, round trip (``metrics/latency``), safety events
        summarised (first of each kind at once, then counts and the latest), warnings within 1 s
@@ -491,6 +491,7 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
         valid = not console.invalid
         note = stop_note(ended_by, console.invalid)
         stop_seq = bus.stop(note=note, **ids)
+        console.end(time.monotonic())
         elapsed = time.monotonic() - t0
         print(f"trial ended ({ended_by}) after {elapsed:.1f} s", flush=True)
         confirmed = True

@@ -110,6 +110,7 @@ class OperatorConsole:
     def __init__(self, t0: float, input_stall: float = 0.5, watched=("assistance",), needs_assistance: bool = True,
                  alive=()) -> None:
         self.t0 = float(t0)
+        self.t_end: float | None = None
         self.input_stall = float(input_stall)
         self.watched = tuple(watched)
         self.needs_assistance = needs_assistance
@@ -215,7 +216,18 @@ class OperatorConsole:
         total = sum(self.counts.values())
         parts = ", ".join(f"{k} {n}" for k, n in self.counts.most_common())
         t, name, sender, reason = self.latest
-        return f"safety {total} ({parts}); latest {name} from {sender} at {t - self.t0:.1f} s: {_clip(reason, 80)}"
+        return (f"safety {total} ({parts}); latest {name} from {sender} at {self.when(t)} (received, session "
+                f"clock): {_clip(reason, 80)}")
+
+    def end(self, t: float) -> None:
+        """The trial ended at ``t`` [s, monotonic]: later events are timed from its end."""
+        self.t_end = float(t)
+
+    def when(self, t: float) -> str:
+        """``t`` [s, monotonic] in trial time: ``12.3 s into the trial`` or ``0.4 s after its end``."""
+        if self.t_end is not None and t > self.t_end:
+            return f"{t - self.t_end:.1f} s after the trial's end"
+        return f"{t - self.t0:.1f} s into the trial"
 
     def status(self, t: float, duration: float, live=None, latency=None, t_start: float | None = None) -> str:
         """The once-a-second progress line; the live window's span is in trial time when
