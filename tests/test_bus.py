@@ -466,3 +466,22 @@ command = {_PROBE}
     assert [(e.kind, e.source) for e in events] == [(safety_pb2.SafetyEvent.SERVICE_RESTART, "pa")]
     assert events[0].value == -signal.SIGKILL
     assert "p.toml" in atts
+
+
+def test_launcher_names_a_service_it_did_not_start_as_another_launchers(tmp_path):
+    """A lab of several hosts: one launcher hears every host's liveliness on the rig; a service it
+    did not start is said to be another launcher's, its own are not."""
+    import io
+    from types import SimpleNamespace
+
+    from services.runtime.launcher import Child, Launcher
+
+    out = io.StringIO()
+    la = Launcher(load_profile(_profile(tmp_path, "", "hosts")), out=out)
+    la.children.append(Child(spec=SimpleNamespace(name="recorder", alive=True), argv=[]))
+    la.started = True
+    la._on_alive("recorder", True)
+    la._on_alive("assistance", False)
+    assert out.getvalue().splitlines() == [
+        "[launcher] recorder alive",
+        "[launcher] assistance gone (not started here: another launcher, e.g. on another host)"]

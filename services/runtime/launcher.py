@@ -216,14 +216,17 @@ class Launcher:
         self.started = True
 
     def _on_alive(self, name: str, up: bool) -> None:
+        own = False
         for c in self.children:
             if c.spec.name == name:
+                own = True
                 if up:
                     c.seen_alive, c.gone_since = True, None
                 elif c.seen_alive:
                     c.gone_since = time.monotonic()
-        if self.started:
-            self.say(f"{name} {'alive' if up else 'gone'}")
+        if self.started:   # a lab of several hosts: the other launchers' services are on this rig too
+            self.say(f"{name} {'alive' if up else 'gone'}" + ("" if own else " (not started here: another launcher, "
+                                                                             "e.g. on another host)"))
 
     def wait_ready(self, timeout: float | None = None) -> None:
         """Wait until every ``alive = true`` service (and the router) has its liveliness token.
