@@ -165,3 +165,31 @@ def test_mutual_tls_refuses_a_foreign_certificate_and_plain_tcp(secure_lab):
     assert any("error" in o for o in plain.items), f"plain tcp was accepted on the lab network: {plain.items}"
     at_sim.wait(lambda o: o.get("payload") == "good-19", 30)
     assert not [p for p in at_sim.payloads("metrics/live") if not p.startswith("good")]
+
+
+def test_up_tls_runs_each_host_profile_on_its_tested_tls_config(tmp_path, monkeypatch):
+    """``ecopilot up --profile deploy/lab/<host>.toml --tls``: the router takes the host's
+    ``zenoh-<host>-tls.json5`` (the config the tests above run) and listens for the other PCs on
+    ``tls/<address>:7447`` as that config does; without certificates it is a one-line error naming
+    the missing file and make-certs.sh, before anything starts."""
+    import zenoh
+
+    from services.errors import InputError
+    from services.runtime.profile import load_launch_profile, with_tls
+
+    d = _host_dir(tmp_path, "host", tmp_path / "certs")
+    monkeypatch.chdir(d)
+    for name in HOSTS.values():
+        prof = load_launch_profile(f"deploy/lab/{name}.toml")
+        with pytest.raises(InputError, match=r"--tls: .*certs/ca\.pem.* does not exist.*make-certs\.sh"):
+            with_tls(prof)
+    subprocess.run([str(REPO / "deploy/lab/make-certs.sh"), str(tmp_path / "certs")], check=True, capture_output=True)
+    for name in HOSTS.values():
+        prof = load_launch_profile(f"deploy/lab/{name}.toml")
+        tls = with_tls(prof)
+        assert tls.router.config == f"deploy/lab/zenoh-{name}-tls.json5"
+        cfg = json.loads(zenoh.Config.from_file(tls.router.config).get_json("listen/endpoints"))
+        assert sorted(tls.router.listen) == sorted(cfg) and any(e.startswith("tls/") for e in cfg)
+        assert "tcp/127.0.0.1:7447" in tls.router.listen       # this host's services stay on loopback
+    with pytest.raises(InputError, match=r"--tls: .*\[router\] config"):
+        with_tls(load_launch_profile(REPO / "deploy/sim.toml"))

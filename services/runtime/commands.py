@@ -15,6 +15,10 @@ def _up(args: argparse.Namespace) -> int:
     from ..tomlio import read_toml
 
     check_run_law(read_toml(args.profile, "profile").get("run", {}), str(args.profile))
+    if args.tls:
+        from .profile import with_tls
+
+        profile = with_tls(profile)
     if args.log_dir:
         from dataclasses import replace
 
@@ -48,6 +52,9 @@ def register(subparsers) -> None:
     p.add_argument("--profile", required=True, help="TOML profile, e.g. deploy/sim.toml")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--log-dir", default=None, help="override the profile's log_dir")
+    p.add_argument("--tls", action="store_true",
+                   help="the router on its config's -tls twin (mutual TLS, access control; deploy/lab/ host "
+                        "profiles), listening on tls/ for other hosts")
     p.set_defaults(func=_up)
 
     r = subparsers.add_parser("router", help="run an embedded zenoh router (foreground)")

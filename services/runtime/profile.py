@@ -38,7 +38,7 @@ import dataclasses
 import math
 import re
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -384,6 +384,41 @@ def parse_profile(data: dict[str, Any], source: str = "<dict>") -> Profile:
         services.append(ServiceSpec(sname, tuple(cmd), restart, max_restarts, delay,
                                     _get(svc, "alive", bool, True, where), dict(env), nice, health_timeout))
     return Profile(name, rig, log_dir, ready_timeout, stop_timeout, router, tuple(services), source)
+
+
+_CERT_FILE = re.compile(r'"([^"\s]+\.(?:pem|key))"')
+
+
+def with_tls(profile: Profile, where: str = "--tls") -> Profile:
+    """The profile on its router config's TLS twin (``ecopilot up --tls``, ``deploy/lab/``).
+
+    ``[router] config = "X.json5"`` becomes ``X-tls.json5`` (mutual TLS and access control,
+    ``deploy/lab/zenoh-<host>-tls.json5``), and each ``tcp/`` listen endpoint other than loopback
+    becomes ``tls/`` on the same address and port (this host's services stay on
+    ``tcp/127.0.0.1``). Paths are relative to the working directory, as the launcher reads them.
+
+    Raises
+    ------
+    InputError
+        The profile has no json5 router config, its TLS twin does not exist, or a certificate or key
+        it names does not exist (naming the file and ``deploy/lab/make-certs.sh``).
+    """
+    cfg = profile.router.config
+    if not cfg or not cfg.endswith(".json5"):
+        raise InputError(f"{where}: the profile's [router] config is {cfg!r}, not a zenoh json5 file with a -tls twin "
+                         "(the host profiles of deploy/lab/ have one)")
+    tls = cfg[: -len(".json5")] + "-tls.json5"
+    if not Path(tls).is_file():
+        raise InputError(f"{where}: {tls!r}, the TLS twin of [router] config {cfg!r}, does not exist (in {Path.cwd()}:"
+                         " run ecopilot up from the checkout, as the profile's paths are relative)")
+    for f in dict.fromkeys(_CERT_FILE.findall(Path(tls).read_text())):
+        if not Path(f).is_file():
+            raise InputError(f"{where}: {f!r} (named by {tls}) does not exist: make the lab's certificates with "
+                             "deploy/lab/make-certs.sh and copy this host's to deploy/lab/certs/ (see deploy/lab/README.md)")
+    local = ("tcp/127.0.0.1:", "tcp/localhost:", "tcp/[::1]:")
+    listen = tuple("tls/" + e[len("tcp/"):] if e.startswith("tcp/") and not e.startswith(local) else e
+                   for e in profile.router.listen)
+    return replace(profile, router=replace(profile.router, config=tls, listen=listen))
 
 
 def load_launch_profile(path: str | Path) -> Profile:
