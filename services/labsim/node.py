@@ -68,7 +68,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="no torque datagram for this long [s]: apply 0 (default 0.05)")
     p.add_argument("--max-torque", type=float, default=5.0, help="simulator's bound on the applied torque [N m]")
     p.add_argument("--reset-after", type=float, default=0.0, help="restart the lap every S simulated seconds")
-    p.add_argument("--log", default=None, help="CSV log of every step (see module doc)")
+    p.add_argument("--log", default=None,
+                   help="CSV log, one row per step: seq, t_sim [s], t_mono (step end, monotonic) [s], "
+                        "assist_torque (applied, after watchdog and bound) [N m], assist_received (last "
+                        "received) [N m], rx_age (since it arrived; -1: none yet) [s], driver_torque [N m], "
+                        "y_cg [m], curvature [1/m], s [m], late (1: sent more than half a period after its deadline)")
     p.add_argument("--summary", default=None, help="write the final summary JSON here")
     p.add_argument("--status-every", type=float, default=10.0,
                    help="print a status line every S wall seconds (0: never)")
