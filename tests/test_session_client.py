@@ -201,6 +201,11 @@ class _Rec:
     def exit_text(self):
         return "exited with -9"
 
+    acks: dict = {}
+
+    def refresh(self):
+        pass
+
 
 def test_a_remote_recorder_cut_off_and_back_still_recording_keeps_the_trial_valid():
     """A recording host cut off for 1.3 s (its recorder service's liveliness gone, then back,
@@ -240,3 +245,38 @@ def test_a_remote_recorder_cut_off_and_back_still_recording_keeps_the_trial_vali
     (line,) = w.tick(1.0)
     assert line == "WARNING: the trial recorder stopped (exited with -9): the file ends here"
     assert w.invalid == "trial recorder stopped (exited with -9)" and w.tick(2.0) == []
+
+
+def test_a_note_the_remote_recorder_never_confirmed_is_sent_again_once_it_answers():
+    """A NOTE sent while the recording host is cut off never reaches its recorder (zenoh keeps
+    nothing for a lost route): the watcher re-sends every note not confirmed after 1 s, once the
+    recorder answers, marked as re-sent with its first time, until confirmed (at most 5 times)."""
+    from services.session.client import RecorderWatch
+
+    rec = _Rec(remote=True)
+    rec.acks = {}
+    rec.refresh = lambda: None
+    sent: list[tuple[int, str]] = []
+
+    def resend(text):
+        sent.append((100 + len(sent), text))
+        return sent[-1][0]
+
+    w = RecorderWatch(rec, remote=True, t0=0.0, resend=resend)
+    w.sent(1, "WARNING: driver input stopped", 2.0)     # lost: never confirmed
+    w.sent(2, "a note that arrived", 2.1)
+    rec.acks[(2, "session")] = {}
+    assert w.tick(2.5) == [] and sent == []              # younger than 1 s: not yet
+    rec.up = False
+    w.tick(3.5)                                           # unreachable: nothing re-sent
+    assert sent == []
+    rec.up = True
+    w.tick(4.0)
+    assert [t for _, t in sent] == ["WARNING: driver input stopped (re-sent: first sent at 2.0 s into the trial)"]
+    rec.acks[(100, "session")] = {}                       # the re-sent one is confirmed
+    w.tick(6.0)
+    assert len(sent) == 1 and w.pending() == []
+    w.sent(3, "never confirmed", 7.0)
+    for t in range(8, 30):
+        w.tick(float(t))
+    assert len(sent) == 1 + 5 and w.pending() == [(3, "never confirmed")]

@@ -12,6 +12,7 @@ the services' liveliness).
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import signal
@@ -247,6 +248,10 @@ class RemoteRecorder:
     def alive(self) -> bool:
         return self._alive is None or self.name in self._alive()
 
+    def refresh(self) -> None:
+        """Ask the service once for the messages it confirmed (``acks``)."""
+        self._query(0.5)
+
     def current_path(self) -> str | None:
         """The trial file the service writes now (its queryable), or None (no trial, no answer)."""
         doc = self._query(1.0)
@@ -272,21 +277,67 @@ class RecorderWatch:
     what it missed meanwhile is stated in the file by its gap markers. The outages are kept
     (``outages``: ``(lost, back)`` [s from ``t0``]); ``invalid`` says why the trial is invalid, or None.
 
+    A NOTE (:meth:`sent`) that a remote recorder has not confirmed :data:`RESEND_AFTER_S` after it
+    was sent never reached it (zenoh keeps nothing for a route that is down): while the recorder
+    answers it is sent again (``resend``), marked ``(re-sent: first sent at T s into the trial)``,
+    up to :data:`RESEND_TRIES` times; :meth:`unconfirmed` lists what never arrived.
+
     Parameters
     ----------
     rec : Recorder or RemoteRecorder
-        ``alive()``, ``exit_text()``, and for a remote one ``current_path()``, ``name``, ``host``.
+        ``alive()``, ``exit_text()``, and for a remote one ``current_path()``, ``refresh()``,
+        ``acks``, ``name``, ``host``.
     remote : bool
         A recorder service (True) or a child process (False).
     t0 : float
         The trial's start [s, monotonic].
+    resend : callable, optional
+        ``resend(text) -> seq``: publish a NOTE again (remote recorders only).
     """
 
-    def __init__(self, rec, remote: bool, t0: float) -> None:
-        self.rec, self.remote, self.t0 = rec, remote, t0
+    #: a note not confirmed this long after it was sent is sent again [s]; at most this many times
+    RESEND_AFTER_S = 1.0
+    RESEND_TRIES = 5
+
+    def __init__(self, rec, remote: bool, t0: float, resend: Callable[[str], int] | None = None) -> None:
+        self.rec, self.remote, self.t0, self.resend = rec, remote, t0, resend
         self.lost_at: float | None = None
         self.outages: list[tuple[float, float]] = []
         self.invalid: str | None = None
+        self.notes: dict[int, dict] = {}   # seq as sent last -> the note, until the recorder confirms it
+        self._checked = -math.inf
+
+    def sent(self, seq: int, text: str, now: float) -> None:
+        """A NOTE the session sent (``seq``) at ``now`` [s]: followed until the recorder confirms it."""
+        if self.remote and self.resend is not None:
+            self.notes[seq] = {"seq0": seq, "text": text, "first": now, "last": now, "tries": 0}
+
+    def unconfirmed(self) -> list[tuple[int, str]]:
+        """Once the recorder confirmed the STOP_TRIAL: the notes it never confirmed (``(seq, text)``)."""
+        if self.notes:
+            self.rec.refresh()
+            for seq in [q for q in self.notes if (q, SENDER) in self.rec.acks]:
+                del self.notes[seq]
+        return self.pending()
+
+    def pending(self) -> list[tuple[int, str]]:
+        """The notes not confirmed yet: ``(first seq, text)``."""
+        return [(n["seq0"], n["text"]) for n in self.notes.values()]
+
+    def _resend_unconfirmed(self, now: float) -> None:
+        if not self.notes or now - self._checked < self.RESEND_AFTER_S:
+            return
+        self._checked = now
+        self.rec.refresh()
+        for seq in list(self.notes):
+            n = self.notes[seq]
+            if (seq, SENDER) in self.rec.acks:
+                del self.notes[seq]
+            elif now - n["last"] >= self.RESEND_AFTER_S and n["tries"] < self.RESEND_TRIES:
+                del self.notes[seq]
+                new = self.resend(f"{n['text']} (re-sent: first sent at {n['first'] - self.t0:.1f} s into the trial)")
+                n.update(last=now, tries=n["tries"] + 1)
+                self.notes[new] = n
 
     def _who(self) -> str:
         return f"recorder service {self.rec.name!r} on host {self.rec.host or '?'}"
@@ -310,8 +361,13 @@ class RecorderWatch:
             if path is None:
                 self.invalid = f"{self._who()} came back after {now - lost:.2f} s not recording the trial"
                 return [f"WARNING: {self.invalid}"]
+            if self.resend is not None:
+                self._checked = -math.inf   # back: the notes it missed go again now
+                self._resend_unconfirmed(now)
             return [f"{self._who()} back after {now - lost:.2f} s, recording {path}; what it missed is "
-                    "stated in the file's gap markers"]
+                    "stated in the file's gap markers, the notes it missed are sent again"]
+        if self.remote and alive and self.resend is not None:
+            self._resend_unconfirmed(now)
         return []
 
     def end(self, now: float) -> str | None:

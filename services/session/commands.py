@@ -452,7 +452,8 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
         print("keys (then Enter): e = emergency stop, r = release, q = end trial", flush=True)
         next_print = t0 + 1.0
         ended_by = "duration"
-        watch = RecorderWatch(rec, remote=bool(remote), t0=t0) if rec is not None else None
+        watch = (RecorderWatch(rec, remote=bool(remote), t0=t0, resend=lambda text: bus.note(text=text[:300], **ids))
+                 if rec is not None else None)
         while not stopper.event.is_set():
             now = time.monotonic()
             if now - t0 >= duration:
@@ -470,11 +471,13 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
             for line in console.tick(now):
                 print(line, flush=True)
                 if line.startswith("WARNING"):
-                    bus.note(text=line[:300], **ids)
+                    note_seq = bus.note(text=line[:300], **ids)
+                    if watch is not None:
+                        watch.sent(note_seq, line[:300], now)
             if watch is not None:
                 for line in watch.tick(now):
                     print(line, flush=True)
-                    bus.note(text=line[:300], **ids)
+                    watch.sent(bus.note(text=line[:300], **ids), line[:300], now)
             if now >= next_print:
                 if start_sim is None:
                     start_sim = bus.last_sim_time
@@ -488,6 +491,7 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
             print(line, flush=True)
         if watch is not None and watch.end(time.monotonic()) is not None:
             console.invalid.append(watch.invalid)
+
         valid = not console.invalid
         note = stop_note(ended_by, console.invalid)
         stop_seq = bus.stop(note=note, **ids)
@@ -502,6 +506,10 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
             stop_seq = got if got is not None else stop_seq
             if confirmed:
                 print("STOP_TRIAL recorded", flush=True)
+            missed = watch.unconfirmed() if watch is not None else []
+            if missed:   # the recorder wrote the STOP_TRIAL: what it did not confirm before it, it never got
+                print(f"WARNING: {len(missed)} note(s) never confirmed by the recorder (not in the file): "
+                      + "; ".join(t for _, t in missed)[:300], flush=True)
             else:
                 print("WARNING: the trial recorder did not confirm the STOP_TRIAL within 10 s", flush=True)
         deadline = time.monotonic() + args.summary_wait
