@@ -201,6 +201,7 @@ def _keep_failure(workdir: Path, exc: BaseException, lines: "_Lines", sess) -> P
             diag["links"] = f"no answer: {e}"
     for prof in PROFILES.values():
         diag[f"{prof}_up_log"] = _tail(workdir / prof / "up.log")
+        diag[f"{prof}_router_log"] = _tail(workdir / prof / "out" / "logs" / "router.log", 8000)
     diag["labsim_out"] = _tail(workdir / "simulator" / "labsim.out")
     diag["session_log"] = _tail(workdir / "control" / "session.log")
     diag["session_rc"] = None if sess is None else sess.poll()

@@ -48,6 +48,11 @@ def main(argv: list[str] | None = None) -> int:
     from ..bus.liveliness import declare_alive
 
     stop = runtime.stop_event()
+    import zenoh
+
+    # zenoh's own warnings and errors (links lost, reconnection failures) to stderr, the router's
+    # log file under the launcher (RUST_LOG overrides the level)
+    zenoh.init_log_from_env_or("warn")
     try:
         if args.config:
             import zenoh
