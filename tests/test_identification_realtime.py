@@ -171,6 +171,16 @@ def drive_1khz():
 
 
 @pytest.fixture(scope="module")
+def drive_200hz():
+    """The same drive at 200 Hz: the tests of intervals and segments (what is kept, excluded or
+    split, to a sample) need no 1 kHz, and write 5x fewer messages (the 1 kHz path and its FIR
+    decimation are :func:`rt_file`'s)."""
+    from services.road.tracks import get_track
+
+    return simulate_driver(get_track("circuit"), 0.005, 115.0)
+
+
+@pytest.fixture(scope="module")
 def rt_file(tmp_path_factory, drive_1khz):
     """1 kHz, receive jitter, gaps of 11 ms / 30 ms / 0.5 s, a sim-time restart at 70 s, an e-stop
     40..44 s (torque garbage inside), START_TRIAL 5 s, STOP_TRIAL 100 s, curvature garbage after."""
@@ -255,12 +265,12 @@ def test_receive_jitter_does_not_enter_the_sample_times(rt_file, drive_1khz):
     assert fir_decimate(sig, 10).size == (t.size + 9) // 10
 
 
-def test_restart_alone_splits_without_a_gap(tmp_path, drive_1khz):
+def test_restart_alone_splits_without_a_gap(tmp_path, drive_200hz):
     """A restart with no outage still ends the segment (the states may jump); sim_time alone
     would say 't is not after the previous sample'."""
     from services.identification.recording import read_recording
 
-    p = write_recording(tmp_path / "restart.mcap", drive_1khz,
+    p = write_recording(tmp_path / "restart.mcap", drive_200hz,
                         Artefacts(start_trial=None, stop_trial=None, restart_at=60.0, restart_outage=0.0))
     ds = read_recording(p)
     assert len(ds.segments) == 2
@@ -270,18 +280,18 @@ def test_restart_alone_splits_without_a_gap(tmp_path, drive_1khz):
 
 
 @pytest.mark.parametrize("applied", ["zero", "active"])
-def test_intervention_is_excluded_only_when_the_applied_torque_moved(tmp_path, drive_1khz, applied):
+def test_intervention_is_excluded_only_when_the_applied_torque_moved(tmp_path, drive_200hz, applied):
     """A manual trial's assistance at rest is reported STALE_INPUT by the supervisor while the
     torque it applies stays exactly 0: the loop is the driver's alone, so the interval is kept
     (the newcomer trial lost most of a manual trial to it). With a torque applied inside the
     same interval the loop changed, and the interval is excluded with its margin."""
     from services.identification.recording import read_recording
 
-    t = drive_1khz["t"]
+    t = drive_200hz["t"]
     torque = np.zeros(t.size)
     if applied == "active":
         torque[(t >= 30.0) & (t < 32.0)] = 0.8
-    p = write_recording(tmp_path / f"{applied}.mcap", drive_1khz,
+    p = write_recording(tmp_path / f"{applied}.mcap", drive_200hz,
                         Artefacts(stale=(30.0, 36.0), applied=torque))
     # the curvature alone (with the applied torque an input, such an interval is always kept:
     # test_assistance_side_interventions_kept_when_the_applied_torque_is_an_input)
@@ -295,18 +305,18 @@ def test_intervention_is_excluded_only_when_the_applied_torque_moved(tmp_path, d
         assert len(ds.segments) == 2 and ds.segments[0][1] <= 29.0 + 0.011, ds.segments
 
 
-def test_assistance_side_interventions_kept_when_the_applied_torque_is_an_input(tmp_path, drive_1khz):
+def test_assistance_side_interventions_kept_when_the_applied_torque_is_an_input(tmp_path, drive_200hz):
     """A newcomer's 90 s shared50 trial on a loaded machine had 97 STALE_INPUT events of the
     assistance: each took 2 s with it and identify refused the trial. With the applied torque an
     input of the model, what the supervisor did to it (a fade for a stale assistance, a limit) is
     in the input: kept. Without the torque as an input, or for an emergency stop, excluded."""
     from services.identification.recording import read_recording
 
-    t = drive_1khz["t"]
+    t = drive_200hz["t"]
     applied = 0.3 * np.sin(2 * np.pi * 0.1 * t)
     applied[(t >= 30.0) & (t < 31.0)] = 0.0                  # faded while the assistance was stale
     art = Artefacts(stale=(30.0, 31.0), applied=applied, estop=(60.0, 62.0))
-    p = write_recording(tmp_path / "a.mcap", drive_1khz, art)
+    p = write_recording(tmp_path / "a.mcap", drive_200hz, art)
     ds = read_recording(p, window="trial")
     notes = " | ".join(ds.notes)
     assert "assist_torque" in ds.inputs, notes
@@ -317,14 +327,14 @@ def test_assistance_side_interventions_kept_when_the_applied_torque_is_an_input(
     assert ds.inputs == {} and len(ds.segments) == 3, (ds.segments, ds.notes)
 
 
-def test_limit_events_exclude_only_where_the_applied_torque_departed(tmp_path, drive_1khz):
+def test_limit_events_exclude_only_where_the_applied_torque_departed(tmp_path, drive_200hz):
     """The lab e2e's assisted trials lost nearly all their data: the ISO rise rate (6.3 N m/s)
     clips a law's bend entries for tens of ms by hundredths of a N m, and every RATE_LIMIT
     instant took 2 s with it. A clip that leaves the applied torque within 0.1 N m of the
     request is kept; one held at the cap 0.5 N m below the request is excluded."""
     from services.identification.recording import read_recording
 
-    t = drive_1khz["t"]
+    t = drive_200hz["t"]
     req = 0.5 * np.sin(2 * np.pi * 0.2 * t)
     applied = req.copy()
     brief = [20.0 + 7.0 * i for i in range(6)]          # 6 brief rate clips, 0.02 N m, 50 ms each
@@ -334,7 +344,7 @@ def test_limit_events_exclude_only_where_the_applied_torque_departed(tmp_path, d
     applied[held] = req[held] - 0.5
     art = Artefacts(applied=applied, requested=req,
                     instants=[(tb, "RATE_LIMIT") for tb in brief] + [(70.0, "TORQUE_LIMIT")])
-    lim = write_recording(tmp_path / "limits.mcap", drive_1khz, art)
+    lim = write_recording(tmp_path / "limits.mcap", drive_200hz, art)
     ds = read_recording(lim, window="trial", assist="ignore")     # the curvature alone
     notes = " | ".join(ds.notes)
     assert "7 torque/rate limit event(s): excluded only where the applied torque departed" in notes, notes
@@ -345,7 +355,7 @@ def test_limit_events_exclude_only_where_the_applied_torque_departed(tmp_path, d
     ds = read_recording(lim, window="trial")
     assert "assist_torque" in ds.inputs and len(ds.segments) == 1, ds.notes
     # without the assist/applied channel the instants are all the file says: 7 holes of 2 s
-    ds = read_recording(write_recording(tmp_path / "bare.mcap", drive_1khz,
+    ds = read_recording(write_recording(tmp_path / "bare.mcap", drive_200hz,
                                         Artefacts(instants=art.instants)), window="trial")
     assert len(ds.segments) == 8, ds.segments
 
@@ -583,7 +593,7 @@ def test_livic_session_file_identifies(tmp_path, livic_path):
     """The same on the real LIVIC track (skips without ../shared)."""
     from services.road.tracks import load_track
 
-    sig = simulate_driver(load_track(livic_path), 0.001, 110.0)
+    sig = simulate_driver(load_track(livic_path), 0.005, 110.0)   # 200 Hz: the 1 kHz path is rt_file's
     p = write_recording(tmp_path / "livic.mcap", sig, Artefacts(start_trial=5.0, stop_trial=100.0, dropped=DROPS,
                                                                 restart_at=70.0, estop=(40.0, 44.0)))
     out = tmp_path / "l.json"
