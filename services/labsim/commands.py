@@ -15,7 +15,7 @@ def _labsim(args: argparse.Namespace) -> int:
 
 
 def register(subparsers) -> None:
-    from .node import add_arguments
+    from .options import add_arguments
 
     p = subparsers.add_parser("labsim", help="simulator stand-in on the UDP path (vehicle + virtual participant)",
                               description="Run labsim: a vehicle on a track driven by a virtual participant, "
