@@ -21,7 +21,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
-from scipy.signal import lfilter
 
 
 def c2d_zoh(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -127,6 +126,8 @@ def first_order(pole: complex, drive: np.ndarray, x0: complex) -> np.ndarray:
 
     One :func:`scipy.signal.lfilter` call (exact up to rounding); real or complex.
     """
+    from scipy.signal import lfilter   # here: scipy.signal takes 1 s to import
+
     return lfilter([1.0], [1.0, -pole], drive, zi=[pole * x0])[0]
 
 

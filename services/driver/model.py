@@ -24,14 +24,17 @@ Two forms of the delay:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import control
 import numpy as np
 
 from ..vehicle.model import STATES as VEHICLE_STATES
 from ..vehicle.model import vehicle_road_matrices
 from ..vehicle.params import LS2N, ParameterError, VehicleParams, check_speed
 from .params import NOMINAL, DriverParams
+
+if TYPE_CHECKING:   # python-control, imported where a StateSpace is built (1 s of import)
+    import control
 
 DRIVER_INPUTS = ("theta_far", "theta_near", "steering_angle", "aligning_minus_assist")
 DELAYS = ("pade", "split")
@@ -170,6 +173,8 @@ def driver_ss(dp: DriverParams = NOMINAL, speed: float = 18.0, delay: str = "pad
         Continuous time; outputs ``driver_torque`` [N m], ``command`` and ``steering_command`` [rad].
     """
     m = driver_matrices(dp, speed, delay)
+    import control
+
     return control.ss(m.A, m.B, m.C, m.D, inputs=list(m.inputs), outputs=list(m.outputs),
                       states=list(m.states), name="driver")
 
@@ -218,6 +223,8 @@ class DVRModel:
         control.StateSpace
             Continuous time, named ``dvr``.
         """
+        import control
+
         return control.ss(self.A, self.B, self.C, self.D, inputs=list(self.inputs),
                           outputs=list(self.outputs), states=list(self.states), name="dvr")
 
@@ -352,5 +359,7 @@ def dvr_design_ss(vp: VehicleParams = LS2N, dp: DriverParams = NOMINAL, speed: f
     B[:, 1] += m.B[:, 3]
     D = m.D[:, [0, 2, 1]].copy()
     D[:, 1] += m.D[:, 3]
+    import control
+
     return control.ss(m.A, B, m.C, D, inputs=["assist_torque", "curvature", "wind_force"],
                       outputs=list(m.outputs), states=list(m.states), name="dvr_design")

@@ -23,7 +23,6 @@ import math
 from typing import Mapping
 
 import numpy as np
-from scipy.signal import butter, filtfilt
 
 from ..errors import InputError
 
@@ -140,6 +139,8 @@ def steering_reversal_rate(steering_angle, dt: float, cutoff_hz: float = 0.6, ga
     fs = 1.0 / dt
     if cutoff_hz >= fs / 2:
         raise InputError(f"cutoff_hz {cutoff_hz} must be below the Nyquist frequency {fs / 2}")
+    from scipy.signal import butter, filtfilt   # here: scipy.signal takes 1 s to import
+
     b, a = butter(2, cutoff_hz / (fs / 2))
     xf = filtfilt(b, a, x) if x.size > 3 * max(len(a), len(b)) else x
     d = np.diff(xf)

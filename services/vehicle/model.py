@@ -8,11 +8,14 @@ and the road curvature ``rho`` [1/m]. Left is positive throughout.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import control
 import numpy as np
 
 from .params import LS2N, VehicleParams, check_speed
+
+if TYPE_CHECKING:   # python-control, imported where a StateSpace is built (1 s of import)
+    import control
 
 #: State names, in order (SI units: rad, rad/s, rad, m, rad, rad/s).
 STATES = ("slip_angle", "yaw_rate", "heading_error", "lateral_offset", "steering_angle", "steering_rate")
@@ -140,5 +143,7 @@ def vehicle_road_ss(p: VehicleParams = LS2N, speed: float = 18.0) -> control.Sta
     C = np.vstack([np.eye(6), m.C_gs, m.C_ycg, m.C_ay])
     D = np.zeros((9, 3))
     D[8, 1] = m.D_ay_w
+    import control
+
     return control.ss(m.A, B, C, D, inputs=list(INPUTS), outputs=list(OUTPUTS),
                       states=list(STATES), name="vehicle_road")
