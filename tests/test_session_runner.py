@@ -558,9 +558,13 @@ def test_a_killed_session_leaves_a_finished_file_and_next_resumes(rig):
         try:
             n = sum(1 for _ in iter_messages(first))
             break
-        except Exception:
-            if time.monotonic() > _deadline:
-                raise
+        except Exception as exc:
+            if time.monotonic() > _deadline:   # what the recorder said and whether it runs: the diagnosis
+                log = first.with_name(first.stem + ".recorder.log")
+                ps = subprocess.run(["ps", "-o", "pid,stat,etime,args", "-C", "python3", "-C", "python"],
+                                    capture_output=True, text=True).stdout
+                raise AssertionError(f"{exc}\nrecorder log:\n{log.read_text()[-3000:] if log.is_file() else '(none)'}"
+                                     f"\nps:\n{ps[-3000:]}") from None
             time.sleep(0.1)
     assert n > 0
     # and it exits on its own (pgrep's pattern after "--": it starts with a dash)
