@@ -186,3 +186,82 @@ def test_a_one_file_recorder_resumes_only_its_own_run(tmp_path):
     part_path(first, 2).write_bytes(b"x")
     assert part_path(first, 2).name == "2026-12-15T101010_demo_none_t01_part3.mcap"
     assert part_path(first.with_name(first.stem + "_part2.mcap"), 3).name.endswith("_t01_part3.mcap")
+
+
+def test_a_session_keeps_its_trial_valid_through_an_outage_of_the_remote_recorder(tmp_path):
+    """A lab's recording PC off the network for ~2.5 s mid-trial (here: its recorder service
+    SIGSTOPped past its 1 s lease, so its liveliness goes, then SIGCONT): ``ecopilot session``
+    with ``[session] recorder = "recorder"`` warns that it is unreachable, says when it is back
+    and where it records, re-sends the notes it missed, and the trial ends valid (rc 0) with the
+    outage in ``.trial.json``; the file states the gap in its markers and holds the re-sent notes."""
+    from services.bus.liveliness import declare_alive
+    from services.recorder.reader import iter_messages, metadata
+
+    out = tmp_path / "rec"
+    up = spawn_python("-m", "services.cli", "up", "--profile", str(_profile(tmp_path, out)), stderr=subprocess.STDOUT)
+    s = sess = None
+    stop_feed = threading.Event()
+    try:
+        endpoint = wait_line(up, r"router ready on ").split("router ready on ")[1].split(" ")[0]
+        pid = int(wait_line(up, r"\[launcher\] started recorder pid").split(" pid ")[1].split(":")[0])
+        wait_line(up, r"services up")
+        s = open_session(endpoint)
+        token = declare_alive(s, RIG, "assistance")   # the session watches for an assistance
+        vs = TypedPublisher(s, keys.vehicle_state(RIG), vehicle_pb2.VehicleState, sender="vehicle")
+        from schemas import driver_pb2
+
+        di = TypedPublisher(s, keys.driver_input(RIG), driver_pb2.DriverInput, sender="driver")
+
+        def feed():   # the loop's stream at 200 Hz: driver input keeps the trial valid
+            k = 0
+            while not stop_feed.is_set():
+                vs.put(vehicle_pb2.VehicleState(speed=18.0, step=k))
+                di.put(driver_pb2.DriverInput(torque=0.1))
+                k += 1
+                time.sleep(0.005)
+
+        threading.Thread(target=feed, daemon=True).start()
+        prof = tmp_path / "control.toml"
+        prof.write_text(f'[profile]\nrig = "{RIG}"\n[router]\nembedded = false\nendpoint = "{endpoint}"\n'
+                        f'[run]\nrig = "{RIG}"\n[session]\nrecorder = "recorder"\nout = "{tmp_path / "ctl"}"\n'
+                        'wait_timeout = 30.0\n')
+        sess = spawn_python("-m", "services.cli", "session", "--participant", "P3", "--condition", "cut",
+                            "--trial", "1", "--profile", str(prof), "--duration", "10", "--summary-wait", "0",
+                            stdin=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+        rec_line = wait_line(sess, r"^recording .* on host rec ", 60)
+        os.kill(pid, signal.SIGSTOP)
+        try:
+            wait_line(sess, r"WARNING: recorder service 'recorder' on host rec unreachable", 20)
+            time.sleep(1.0)   # the outage's length (the phase, not a readiness wait)
+        finally:
+            os.kill(pid, signal.SIGCONT)
+        back = wait_line(sess, r"recorder service 'recorder' on host rec back after", 30)
+        assert sess.wait(60) == 0, lines_of(sess).text()
+        token.undeclare()
+    finally:
+        stop_feed.set()
+        if sess is not None and sess.poll() is None:
+            stop(sess)
+        if s is not None:
+            s.close()
+        stop(up, timeout=30)
+    text = lines_of(sess).text()
+    assert "INVALID" not in text and "STOP_TRIAL recorded" in text, text
+    assert "never confirmed" not in text, text
+    path = Path(rec_line.split(" (")[1].split(",")[0])   # the full path on the recording host
+    assert path.is_file() and path.parent == out / "P3", rec_line
+    doc = json.loads(next((tmp_path / "ctl").rglob("*.trial.json")).read_text())
+    assert doc["valid"] is True and doc["recording_host"] == "rec" and len(doc["recorder_outages"]) == 1, doc
+    lost, back_at = doc["recorder_outages"][0]
+    assert 0.0 < lost < back_at < 10.0, doc
+    # the file: finished, the gap stated, the warning sent during the outage there (re-sent)
+    meta = metadata(path)
+    gaps = [v for k, v in meta.items() if k.startswith("gap_") and v["topic"] == keys.vehicle_state(RIG)]
+    # (a stopped process gets what its socket held at once when it resumes: counted, not timed as silence)
+    missing = sum(int(g["missing"]) for g in gaps)
+    assert missing >= 100, gaps    # >= 0.5 s of the 200 Hz stream, stated
+    notes = [r.message.operator_note for r in iter_messages(path) if r.topic.endswith("session/control")]
+    assert any("unreachable" in n and "(re-sent: first sent at" in n for n in notes), notes
+    assert any("back after" in n for n in notes), notes
+    print(f"\n{back.strip()}; outage {lost:.2f}-{back_at:.2f} s of the trial; {len(gaps)} vehicle/state gap "
+          f"marker(s), {missing} missing")

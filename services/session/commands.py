@@ -366,7 +366,8 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
         if wait_for:
             print(f"waiting for {', '.join(wait_for)} on rig {rig} ...", flush=True)
             bus.wait_for(wait_for, wait_timeout, stopper.event)
-        watched = list(dict.fromkeys([*wait_for, str(sess.get("assistance", "assistance"))]))
+        # a remote recorder is followed by RecorderWatch (unreachable is not stopped), not the console
+        watched = [w for w in dict.fromkeys([*wait_for, str(sess.get("assistance", "assistance"))]) if w != remote]
 
         path = None
         meta_path = None
@@ -506,10 +507,10 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
             stop_seq = got if got is not None else stop_seq
             if confirmed:
                 print("STOP_TRIAL recorded", flush=True)
-            missed = watch.unconfirmed() if watch is not None else []
-            if missed:   # the recorder wrote the STOP_TRIAL: what it did not confirm before it, it never got
-                print(f"WARNING: {len(missed)} note(s) never confirmed by the recorder (not in the file): "
-                      + "; ".join(t for _, t in missed)[:300], flush=True)
+                missed = watch.unconfirmed() if watch is not None else []
+                if missed:   # the recorder wrote the STOP_TRIAL: what it did not confirm before, it never got
+                    print(f"WARNING: {len(missed)} note(s) never confirmed by the recorder (not in the file): "
+                          + "; ".join(t for _, t in missed)[:300], flush=True)
             else:
                 print("WARNING: the trial recorder did not confirm the STOP_TRIAL within 10 s", flush=True)
         deadline = time.monotonic() + args.summary_wait
