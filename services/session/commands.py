@@ -64,7 +64,6 @@ import getpass
 import json
 import queue
 import signal
-import subprocess
 import sys
 import threading
 import time
@@ -193,20 +192,6 @@ def _default_operator() -> str:
         return getpass.getuser()
     except (OSError, KeyError):
         return "operator"
-
-
-def _git_commit(root: Path) -> str:
-    """``<sha>`` (``+dirty`` if tracked files changed) of the software's tree, or ``unknown``."""
-    try:
-        sha = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
-                             timeout=10)
-        if sha.returncode != 0:
-            return "unknown"
-        st = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                            capture_output=True, text=True, timeout=10)
-        return sha.stdout.strip() + ("+dirty" if st.returncode == 0 and st.stdout.strip() else "")
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
 
 
 def _resolve(path: str, *bases: Path) -> Path | None:
@@ -345,7 +330,6 @@ def _check_settings(settings, prof_run: dict, profile: str) -> None:
 
 def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, condition, index, settings, duration,
                operator, router, out_dir, notes, stopper, personal=None) -> int:
-    from services import __version__
     from services.jsonio import write_json
     from services.recorder.writer import recording_path
 
@@ -371,7 +355,9 @@ def _run_trial(args, prof, sess, profile_data, base, plan, progress, trial, cond
 
         path = None
         meta_path = None
-        software = {"software_version": __version__, "git_commit": _git_commit(Path(__file__).resolve().parents[2])}
+        from ..provenance import software as _software
+
+        software = _software()
         if not args.no_record:
             path = recording_path(out_dir, participant, condition, index)
             path.parent.mkdir(parents=True, exist_ok=True)

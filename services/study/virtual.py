@@ -139,6 +139,10 @@ def write_recording(res, path_dir: Path, participant: str, cond_name: str, trial
         ctl.command = session_pb2.SessionControl.START_TRIAL
         if start_settings is not None:
             start_settings.to_message(ctl.settings)
+        from services.provenance import software
+
+        sw = software()
+        ctl.software_version, ctl.git_commit = sw["software_version"], sw["git_commit"]
         ctl.header.seq, ctl.header.stamp_ns, ctl.header.sender = 1, start_ns, "session"
         w.write(k_ctl, ctl.SerializeToString(), start_ns)
         w.add_metadata("session_control_1", {"command": "START_TRIAL", "participant": participant,
