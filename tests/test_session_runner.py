@@ -7,6 +7,7 @@ import json
 import os
 import signal
 import subprocess
+import shutil
 import sys
 import threading
 import time
@@ -377,7 +378,8 @@ def test_next_runs_the_plan_in_order_with_settings_metadata_and_progress(rig):
     assert path.is_file() and rig.out in path.parents and "shared50" in path.name
     meta = metadata(path)
     starts_meta = [v for v in meta.values() if v.get("command") == "START_TRIAL"]
-    assert len(starts_meta) == 1 and '"torque_scale":0.5' in starts_meta[0]["operator_note"]
+    assert len(starts_meta) == 1 and json.loads(starts_meta[0]["settings"])["torque_scale"] == 0.5
+    assert starts_meta[0]["operator_note"] == "" and starts_meta[0]["session_software_version"]   # own keys
     stops = [v for v in meta.values() if v.get("command") == "STOP_TRIAL"]
     assert len(stops) == 1 and "valid=true" in stops[0]["operator_note"]
     att = attachments(path)
@@ -563,6 +565,13 @@ def test_a_killed_session_leaves_a_finished_file_and_next_resumes(rig):
                 log = first.with_name(first.stem + ".recorder.log")
                 ps = subprocess.run(["ps", "-o", "pid,stat,etime,args", "-C", "python3", "-C", "python"],
                                     capture_output=True, text=True).stdout
+                pids = subprocess.run(["pgrep", "-f", "--", f"--path {first}"], capture_output=True,
+                                      text=True).stdout.split()
+                spy = shutil.which("py-spy") or str(Path(sys.executable).with_name("py-spy"))
+                for pid in pids:   # where its threads are (py-spy, when installed: a diagnosis tool only)
+                    if Path(spy).is_file():
+                        ps += subprocess.run([spy, "dump", "--pid", pid], capture_output=True, text=True,
+                                             timeout=30).stdout[-6000:]
                 raise AssertionError(f"{exc}\nrecorder log:\n{log.read_text()[-3000:] if log.is_file() else '(none)'}"
                                      f"\nps:\n{ps[-3000:]}") from None
             time.sleep(0.1)
@@ -675,8 +684,8 @@ def test_next_runs_a_personal_condition_with_the_participants_identified_design(
     assert (per["design_file"], per["design_sha256"], per["participant"], per["from"]) == (
         str(gains.resolve()), sha, "P01", "practice")
     assert per["model"] == design["model"] and per["recording"] == design["recording"] and per["accepted"]
-    note = next(v for v in metadata(path).values() if v.get("command") == "START_TRIAL")["operator_note"]
-    assert f'"gains_sha256":"{sha}"' in note
+    start = next(v for v in metadata(path).values() if v.get("command") == "START_TRIAL")
+    assert json.loads(start["settings"])["gains_sha256"] == sha
 
 
 def _progress_of(rig, plan_name):

@@ -70,7 +70,8 @@ def _start_fields(sc) -> dict:
     out = {k: v for k, v in (("session_software_version", sc.software_version),
                              ("session_git_commit", sc.git_commit)) if v}
     if sc.HasField("settings"):
-        out["settings"] = json.dumps(json_format.MessageToDict(sc.settings, preserving_proto_field_name=True),
+        out["settings"] = json.dumps(json_format.MessageToDict(sc.settings, preserving_proto_field_name=True,
+                                                               always_print_fields_with_no_presence=True),
                                      sort_keys=True, separators=(",", ":"))
     return out
 
@@ -397,7 +398,8 @@ def main(argv: list[str] | None = None) -> int:
                 writer.add_metadata(f"session_control_{sc.header.seq}", {
                     "command": command_name(sc.command), "participant": sc.participant,
                     "condition": sc.condition, "trial": sc.trial, "operator_note": sc.operator_note,
-                    "stamp_ns": sc.header.stamp_ns, "recv_ns": recv})
+                    "stamp_ns": sc.header.stamp_ns, "recv_ns": recv,
+                    **(_start_fields(sc) if sc.command == C.START_TRIAL else {})})
                 confirm.append((sc, str(writer.path)))
                 if args.trials and sc.command == C.STOP_TRIAL:
                     finish("STOP_TRIAL")
