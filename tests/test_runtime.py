@@ -601,3 +601,50 @@ def test_harness_builds_the_process_graph_from_the_profile_file(tmp_path):
     cmd = service_command("recorder", "r1", "tcp/127.0.0.1:1", "--path", "x.mcap")
     assert cmd[1:3] == ["-m", "services.recorder.node"] and cmd[-2:] == ["--path", "x.mcap"]
     assert len(cmd) == len(sim["recorder"]) + 2 and "{" not in " ".join(cmd)
+
+
+_HANDLER_UNDER_LOCK = r"""
+import os, signal, sys, threading
+from services.runtime.service import StopFlag
+ev = threading.Event() if sys.argv[1] == "event" else StopFlag()
+signal.signal(signal.SIGTERM, lambda s, f: ev.set())
+signal.signal(signal.SIGALRM, lambda s, f: os._exit(7))   # still blocked after 2 s: deadlocked
+signal.setitimer(signal.ITIMER_REAL, 2.0)
+lock = getattr(ev, "_cond", threading.Lock())   # what Event.wait holds while it enters and leaves
+with lock:
+    os.kill(os.getpid(), signal.SIGTERM)
+    x = [i for i in range(10)]                  # the handler runs here, in this thread
+os._exit(0 if ev.is_set() and ev.wait(0.5) else 3)
+"""
+
+
+def test_a_stop_set_by_a_signal_handler_cannot_deadlock_the_process():
+    """The stop event of every process is set from SIGTERM/SIGINT handlers. A threading.Event
+    there deadlocks when the handler runs while the main thread holds the event's condition lock
+    (inside Event.wait): the process then ignores SIGTERM for good (shown here: exit 7 from the
+    alarm). services.runtime.service.StopFlag takes no lock: the same sequence exits 0."""
+    import subprocess
+    import sys
+
+    from _proc import env
+
+    ev = subprocess.run([sys.executable, "-c", _HANDLER_UNDER_LOCK, "event"], env=env(), timeout=30)
+    assert ev.returncode == 7, "threading.Event no longer deadlocks here: the hazard this guards against changed"
+    flag = subprocess.run([sys.executable, "-c", _HANDLER_UNDER_LOCK, "flag"], env=env(), timeout=30)
+    assert flag.returncode == 0
+
+
+def test_stop_flag_wait_returns_within_a_poll_slice_of_a_set_from_another_thread():
+    import threading
+    import time
+
+    from services.runtime.service import StopFlag
+
+    f = StopFlag()
+    t0 = time.monotonic()
+    assert f.wait(0.05) is False and time.monotonic() - t0 >= 0.05
+    threading.Timer(0.1, f.set).start()
+    t0 = time.monotonic()
+    assert f.wait(10.0) is True and time.monotonic() - t0 < 5.0
+    f.clear()
+    assert not f.is_set()

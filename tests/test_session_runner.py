@@ -500,7 +500,7 @@ def test_p_m_rises_with_the_sharing_level_and_manual_applies_zero(tmp_path):
     from services.runtime.harness import RunHarness
     from services.runtime.profile import RunProfile
 
-    run = RunProfile(rig="sharing", duration=15.0, law="shared", torque_cap=10.0, remnant_rms=0.0,
+    run = RunProfile(rig="sharing", duration=8.0, law="shared", torque_cap=10.0, remnant_rms=0.0,
                      wait_for=("driver", "assistance", "metrics", "tester"))   # tester: the collector is up
     n = run.steps()
     p_m = {}

@@ -98,6 +98,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default=None,
                    help="this host's name, the reference of the clock offsets (default: the host name)")
     p.add_argument("--clock-rounds", type=int, default=8, help="round trips per host at START_TRIAL (0: none)")
+    p.add_argument("--exit-with-parent", type=int, default=0, metavar="PID",
+                   help="finish the file and exit once this process's parent is no longer PID (the session that "
+                        "started it died; besides its parent-death SIGTERM)")
     p.add_argument("--profile", default=None, help="accepted for launcher uniformity; attached if given")
     return p
 
@@ -423,6 +426,9 @@ def main(argv: list[str] | None = None) -> int:
     next_state = time.monotonic() + 1.0
     while not stop.is_set():
         stop.wait(max(0.0, next_t - time.monotonic()))
+        if args.exit_with_parent and os.getppid() != args.exit_with_parent:
+            print(f"ecopilot-recorder parent {args.exit_with_parent} gone: finishing the file", flush=True)
+            break
         next_t += period
         if next_t < time.monotonic():  # fell behind: do not try to catch up with a burst
             next_t = time.monotonic() + period

@@ -370,7 +370,9 @@ def up(profile: Profile, *, duration: float | None = None, out=None) -> int:
 
     Returns 0 on a clean run, 1 if a service failed for good or never became ready.
     """
-    stop = threading.Event()
+    from .service import StopFlag
+
+    stop = StopFlag()   # set by a signal handler: no lock taken there (services.runtime.service.StopFlag)
 
     def handler(signum, frame) -> None:  # noqa: ARG001
         stop.set()

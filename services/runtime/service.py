@@ -32,14 +32,52 @@ from typing import Any, Callable
 from ..errors import EcopilotError, InputError
 from .profile import RunProfile, load_profile
 
-_STOP = threading.Event()
+class StopFlag:
+    """A stop event that a signal handler may set: a plain flag, polled by :meth:`wait`.
+
+    ``threading.Event.set()`` in a signal handler deadlocks when the handler runs while the main
+    thread holds that event's condition lock (inside ``Event.wait``, entering or leaving it): the
+    handler blocks on a lock its own thread holds, for good, and the process ignores SIGTERM (a
+    recorder that never finishes its file). Setting this flag takes no lock; :meth:`wait` sleeps
+    in slices of :data:`POLL_S` and returns within one slice of a :meth:`set` from any thread or
+    handler. Same methods as ``threading.Event``: ``set``, ``is_set``, ``clear``, ``wait``.
+    """
+
+    #: longest a waiter sleeps before it looks at the flag again [s]
+    POLL_S = 0.02
+
+    def __init__(self) -> None:
+        self._flag = False
+
+    def set(self) -> None:
+        self._flag = True
+
+    def is_set(self) -> bool:
+        return self._flag
+
+    def clear(self) -> None:
+        self._flag = False
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Until set or ``timeout`` [s] (None: no limit); True if set."""
+        end = None if timeout is None else time.monotonic() + timeout
+        while not self._flag:
+            left = self.POLL_S if end is None else min(self.POLL_S, end - time.monotonic())
+            if left <= 0.0:
+                break
+            time.sleep(left)
+        return self._flag
+
+
+_STOP = StopFlag()
 
 #: Longest a process spends closing its zenoh objects on the way out [s].
 LEAVE_TIMEOUT_S = 3.0
 
 
-def stop_event() -> threading.Event:
-    """Install SIGTERM/SIGINT handlers (main thread only) that set and return the stop event."""
+def stop_event() -> StopFlag:
+    """Install SIGTERM/SIGINT handlers (main thread only) that set and return the stop flag
+    (:class:`StopFlag`: a handler takes no lock)."""
 
     def handler(signum, frame) -> None:  # noqa: ARG001
         _STOP.set()

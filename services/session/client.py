@@ -67,7 +67,8 @@ RECORDER_SHIM = (
     "    pass\n"
     "if os.getppid() != int(sys.argv[1]):\n"
     "    sys.exit(3)  # the session is gone already\n"
-    "os.execv(sys.executable, [sys.executable, '-m', 'services.recorder.node', *sys.argv[2:]])\n"
+    "os.execv(sys.executable, [sys.executable, '-m', 'services.recorder.node', '--exit-with-parent', sys.argv[1],\n"
+    "                          *sys.argv[2:]])\n"
 )
 
 

@@ -164,7 +164,9 @@ class _Stopper:
                                 getattr(signal, "SIGHUP", None)) if s is not None)
 
     def __init__(self) -> None:
-        self.event = threading.Event()
+        from ..runtime.service import StopFlag
+
+        self.event = StopFlag()   # set in a signal handler: takes no lock (an Event's set can deadlock there)
         self.signals: list[int] = []
         self._prev: dict[int, Any] = {}
 
