@@ -26,8 +26,7 @@ test: $(STAMP)
 
 # the long real-time lab runs (the example plan's four conditions in real time, a distributed
 # virtual study, the 1 kHz trial, the study's one-reader test on a 1 kHz trial): 15-20 minutes, kept out of
-# `make test` for its 15-minute CI budget; and the multi-host namespace tests, out of the CI gate
-# while they fail in some runs (a known defect of issue 15)
+# `make test` for its 15-minute CI budget
 test-lab: $(STAMP)
 	$(BIN)/python -m pytest -q -m lab --durations=10
 

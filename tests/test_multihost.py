@@ -21,12 +21,8 @@ from services.bench.netlab import namespaces_permitted
 
 REPO = Path(__file__).resolve().parents[1]
 OK, WHY = namespaces_permitted()
-# Marker lab (make test-lab, out of the CI gate): at 200 Hz the earlier code passed 17 of 17 runs at
-# load 4-17, but the final code of this session (rest between trials, metrics and live view on the
-# control host) failed 2 of its first 4 fresh-clone runs at load 6-13: one a test bound (mended),
-# one not diagnosed (no vehicle/state resume seen after the recording host's partition). Issue 15
-# stays open on it; see the closing note.
-pytestmark = [pytest.mark.skipif(not OK, reason=f"network namespaces not permitted here: {WHY}"), pytest.mark.lab]
+# In the CI gate: 41-42 s for the module here (three hosts' `ecopilot up`, five phases, the lockstep run)
+pytestmark = pytest.mark.skipif(not OK, reason=f"network namespaces not permitted here: {WHY}")
 
 
 @pytest.fixture(scope="module")
