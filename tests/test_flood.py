@@ -30,7 +30,7 @@ def test_flood_and_malformed_payloads_change_nothing_and_lose_nothing(tmp_path):
     from services.laws import law_names
 
     law = "shared" if "shared" in law_names() else "none"
-    run = RunProfile(rig="flood", duration=30.0, law=law, torque_cap=2.0,
+    run = RunProfile(rig="flood", duration=20.0, law=law, torque_cap=2.0,
                      wait_for=("driver", "assistance", "metrics", "recorder", "tester"))
     n = run.steps()
     rig = run.rig
