@@ -202,9 +202,10 @@ class _Rec:
         return "exited with -9"
 
     acks: dict = {}
+    answered_at = float("-inf")
 
-    def refresh(self):
-        pass
+    def refresh(self):   # the real one asks without waiting; this one's answer is there at once
+        self.answered_at = float("inf")
 
 
 def test_a_remote_recorder_cut_off_and_back_still_recording_keeps_the_trial_valid():
@@ -255,7 +256,6 @@ def test_a_note_the_remote_recorder_never_confirmed_is_sent_again_once_it_answer
 
     rec = _Rec(remote=True)
     rec.acks = {}
-    rec.refresh = lambda: None
     sent: list[tuple[int, str]] = []
 
     def resend(text):

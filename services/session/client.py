@@ -201,19 +201,29 @@ class RemoteRecorder:
         self.path: str | None = None
         self.host: str | None = None   # the recorder's host and working directory (its ready answer)
         self.dir: str | None = None
+        self.last_doc: dict | None = None   # its latest answer, and when it came [s, monotonic]
+        self.answered_at = -math.inf
+        self._lock = threading.Lock()
 
-    def _query(self, timeout: float = 1.0) -> dict | None:
-        for reply in self.session.get(self.key, timeout=timeout):
-            if reply.ok is None:
-                continue
-            try:
-                doc = json.loads(reply.ok.payload.to_bytes())
-            except ValueError:
-                continue
+    def _take(self, reply) -> dict | None:
+        if reply.ok is None:
+            return None
+        try:
+            doc = json.loads(reply.ok.payload.to_bytes())
+        except ValueError:
+            return None
+        with self._lock:
             for a in doc.get("acks", []):
                 if int(a.get("stamp_ns", 0)) >= self.since_ns:
                     self.acks[(int(a["seq"]), str(a["sender"]))] = a
-            return doc
+            self.last_doc, self.answered_at = doc, time.monotonic()
+        return doc
+
+    def _query(self, timeout: float = 1.0) -> dict | None:
+        for reply in self.session.get(self.key, timeout=timeout):
+            doc = self._take(reply)
+            if doc is not None:
+                return doc
         return None
 
     def wait_ready(self, timeout: float) -> str | None:
@@ -250,12 +260,16 @@ class RemoteRecorder:
         return self._alive is None or self.name in self._alive()
 
     def refresh(self) -> None:
-        """Ask the service once for the messages it confirmed (``acks``)."""
-        self._query(0.5)
+        """Ask the service for its state without waiting (the session's loop never blocks on the
+        network): its answer, when it comes, updates ``acks``, ``last_doc`` and ``answered_at``."""
+        try:
+            self.session.get(self.key, self._take, timeout=2.0)
+        except Exception:   # a closing session: the next refresh asks again
+            pass
 
     def current_path(self) -> str | None:
-        """The trial file the service writes now (its queryable), or None (no trial, no answer)."""
-        doc = self._query(1.0)
+        """The trial file the service wrote at its latest answer (``last_doc``), or None."""
+        doc = self.last_doc
         return doc.get("path") if doc else None
 
     def exit_text(self) -> str:
@@ -306,6 +320,7 @@ class RecorderWatch:
         self.outages: list[tuple[float, float]] = []
         self.invalid: str | None = None
         self.notes: dict[int, dict] = {}   # seq as sent last -> the note, until the recorder confirms it
+        self.back: tuple[float, float] | None = None   # (lost, back) [s]: back, its answer awaited
         self._checked = -math.inf
 
     def sent(self, seq: int, text: str, now: float) -> None:
@@ -314,11 +329,10 @@ class RecorderWatch:
             self.notes[seq] = {"seq0": seq, "text": text, "first": now, "last": now, "tries": 0}
 
     def unconfirmed(self) -> list[tuple[int, str]]:
-        """Once the recorder confirmed the STOP_TRIAL: the notes it never confirmed (``(seq, text)``)."""
-        if self.notes:
-            self.rec.refresh()
-            for seq in [q for q in self.notes if (q, SENDER) in self.rec.acks]:
-                del self.notes[seq]
+        """Once the recorder confirmed the STOP_TRIAL (its acks then hold every earlier message it
+        wrote): the notes it never confirmed (``(seq, text)``)."""
+        for seq in [q for q in self.notes if (q, SENDER) in self.rec.acks]:
+            del self.notes[seq]
         return self.pending()
 
     def pending(self) -> list[tuple[int, str]]:
@@ -326,15 +340,20 @@ class RecorderWatch:
         return [(n["seq0"], n["text"]) for n in self.notes.values()]
 
     def _resend_unconfirmed(self, now: float) -> None:
-        if not self.notes or now - self._checked < self.RESEND_AFTER_S:
+        """Ask the recorder (no wait) every :data:`RESEND_AFTER_S`; a note its answer, given at least
+        half that after the note went out, does not confirm never reached it: sent again."""
+        if not self.notes:
             return
-        self._checked = now
-        self.rec.refresh()
+        if now - self._checked >= self.RESEND_AFTER_S:
+            self._checked = now
+            self.rec.refresh()
+        answered = self.rec.answered_at
         for seq in list(self.notes):
             n = self.notes[seq]
             if (seq, SENDER) in self.rec.acks:
                 del self.notes[seq]
-            elif now - n["last"] >= self.RESEND_AFTER_S and n["tries"] < self.RESEND_TRIES:
+            elif (now - n["last"] >= self.RESEND_AFTER_S and answered >= n["last"] + self.RESEND_AFTER_S / 2
+                  and n["tries"] < self.RESEND_TRIES):
                 del self.notes[seq]
                 new = self.resend(f"{n['text']} (re-sent: first sent at {n['first'] - self.t0:.1f} s into the trial)")
                 n.update(last=now, tries=n["tries"] + 1)
@@ -355,27 +374,33 @@ class RecorderWatch:
                 return [f"WARNING: the trial recorder stopped ({self.rec.exit_text()}): the file ends here"]
             return [f"WARNING: {self._who()} unreachable (its liveliness is gone: a network cut or a stopped "
                     "recorder); the trial stays valid if it comes back recording it"]
-        if self.lost_at is not None and alive and self.remote:
+        if self.lost_at is not None and alive and self.remote:   # back: ask what it records (no wait)
             lost, self.lost_at = self.lost_at, None
             self.outages.append((round(lost - self.t0, 3), round(now - self.t0, 3)))
+            self.back = (lost, now)
+            self.rec.refresh()
+            self._checked = now
+        out: list[str] = []
+        if self.back is not None and self.rec.answered_at >= self.back[1]:
+            lost, back = self.back
+            self.back = None
             path = self.rec.current_path()
             if path is None:
-                self.invalid = f"{self._who()} came back after {now - lost:.2f} s not recording the trial"
+                self.invalid = f"{self._who()} came back after {back - lost:.2f} s not recording the trial"
                 return [f"WARNING: {self.invalid}"]
-            if self.resend is not None:
-                self._checked = -math.inf   # back: the notes it missed go again now
-                self._resend_unconfirmed(now)
-            return [f"{self._who()} back after {now - lost:.2f} s, recording {path}; what it missed is "
-                    "stated in the file's gap markers, the notes it missed are sent again"]
+            out.append(f"{self._who()} back after {back - lost:.2f} s, recording {path}; what it missed is "
+                       "stated in the file's gap markers, the notes it missed are sent again")
         if self.remote and alive and self.resend is not None:
             self._resend_unconfirmed(now)
-        return []
+        return out
 
     def end(self, now: float) -> str | None:
         """At the trial's end: why the trial is invalid (a remote recorder still unreachable), or None."""
         if self.remote and self.lost_at is not None and self.invalid is None:
             self.invalid = (f"{self._who()} unreachable since {self.lost_at - self.t0:.1f} s into the trial "
                             f"({now - self.lost_at:.1f} s before its end)")
+        elif self.remote and self.back is not None and self.invalid is None:
+            self.invalid = f"{self._who()} came back {self.back[1] - self.t0:.1f} s into the trial but never answered"
         return self.invalid
 
 
