@@ -52,8 +52,9 @@
 
     Exit status: 0 the trial ran and is valid; 3 the trial ran but is INVALID (driver input
     stopped or never came, a restart, the assistance absent in an assisted condition, the
-    recorder died, a remote recorder unreachable at the trial's end or back without the trial): marked ``invalid`` in the progress file (``--next`` runs it again), in the
-    STOP_TRIAL note and in ``.trial.json``; 128+signal when stopped by a signal (trial
+    recorder died, a remote recorder unreachable at the trial's end or back without the trial):
+    marked ``invalid`` in the progress file (``--next`` runs it again), in the STOP_TRIAL note
+    and in ``.trial.json``; 128+signal when stopped by a signal (trial
     ``interrupted``, run again by ``--next``); 2 bad input (nothing started).
 """
 
