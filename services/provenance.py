@@ -6,6 +6,7 @@ in-process virtual study, so both say the same of the same checkout.
 
 from __future__ import annotations
 
+import functools
 import subprocess
 from pathlib import Path
 
@@ -37,11 +38,18 @@ def git_commit(root: Path = ROOT) -> str:
         return "unknown"
 
 
+@functools.lru_cache(maxsize=1)
+def _software() -> tuple[str, str]:
+    return __version__, git_commit()
+
+
 def software() -> dict:
-    """``{"software_version": ..., "git_commit": ...}`` of this software.
+    """``{"software_version": ..., "git_commit": ...}`` of this software, asked of git once per
+    process (a virtual study writes many trials).
 
     Returns
     -------
     dict : ecopilot's version string and :func:`git_commit`.
     """
-    return {"software_version": __version__, "git_commit": git_commit()}
+    version, commit = _software()
+    return {"software_version": version, "git_commit": commit}

@@ -52,6 +52,14 @@ restart_delay = 0.2
     return p
 
 
+def _launched_recorder(up) -> tuple[str, int]:
+    """The router endpoint and the recorder's pid that ``ecopilot up`` reports, once all is up."""
+    endpoint = wait_line(up, r"router ready on ").split("router ready on ")[1].split(" ")[0]
+    pid = int(wait_line(up, r"\[launcher\] started recorder pid").split(" pid ")[1].split(":")[0])
+    wait_line(up, r"services up")
+    return endpoint, pid
+
+
 def test_recorder_killed_mid_trial_continues_the_trial_in_part_two(tmp_path, capsys):
     from services.cli import main as cli_main
     from services.recorder.reader import metadata
@@ -69,9 +77,7 @@ def test_recorder_killed_mid_trial_continues_the_trial_in_part_two(tmp_path, cap
     s = None
     stop_feed = threading.Event()
     try:
-        endpoint = wait_line(up, r"router ready on ").split("router ready on ")[1].split(" ")[0]
-        pid = int(wait_line(up, r"\[launcher\] started recorder pid").split(" pid ")[1].split(":")[0])
-        wait_line(up, r"services up")
+        endpoint, pid = _launched_recorder(up)
         s = open_session(endpoint)
         C = session_pb2.SessionControl
         ctl = TypedPublisher(s, keys.session_control(RIG), C, sender="session")
@@ -202,9 +208,7 @@ def test_a_session_keeps_its_trial_valid_through_an_outage_of_the_remote_recorde
     s = sess = None
     stop_feed = threading.Event()
     try:
-        endpoint = wait_line(up, r"router ready on ").split("router ready on ")[1].split(" ")[0]
-        pid = int(wait_line(up, r"\[launcher\] started recorder pid").split(" pid ")[1].split(":")[0])
-        wait_line(up, r"services up")
+        endpoint, pid = _launched_recorder(up)
         s = open_session(endpoint)
         token = declare_alive(s, RIG, "assistance")   # the session watches for an assistance
         vs = TypedPublisher(s, keys.vehicle_state(RIG), vehicle_pb2.VehicleState, sender="vehicle")
