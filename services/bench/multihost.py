@@ -586,10 +586,11 @@ def analyse(obs: dict, repo: str | Path) -> dict:
             res["reengage_torque_after_0p3s_nm"] = float(ta[win][-1])
     # --- the trial: START..STOP in the recording host's file, clock offsets at its start
     C = session_pb2.SessionControl
+    from services.bus.clock import estimates_of_metadata
+
     clk = meta.get("clock_offsets", {})
-    res["clock"] = {h: {"offset_ns": float(clk[f"{h}_offset_ns"]), "error_ns": float(clk[f"{h}_error_ns"]),
-                        "delay_ns": float(clk[f"{h}_delay_ns"]), "samples": int(clk[f"{h}_samples"])}
-                    for h in clk.get("hosts", "").split(",") if h}
+    res["clock"] = {h: {k: v for k, v in e.as_dict().items() if k != "host"}
+                    for h, e in estimates_of_metadata(clk).items() if e is not None}
     res["trial"] = {
         "path": obs["recording"], "recordings": obs.get("recordings"), "session_rc": obs.get("session_rc"),
         "session_log": obs.get("session_log", ""), "session_meta": meta.get("session", {}),

@@ -142,3 +142,25 @@ def offsets_metadata(estimates: dict[str, OffsetEstimate], reference: str, measu
         meta.update({f"{h}_offset_ns": f"{e.offset_ns:.0f}", f"{h}_error_ns": f"{e.error_ns:.0f}",
                      f"{h}_delay_ns": f"{e.delay_ns:.0f}", f"{h}_samples": str(e.samples)})
     return meta
+
+
+def estimates_of_metadata(meta: dict) -> dict[str, OffsetEstimate | None]:
+    """The inverse of :func:`offsets_metadata`: per host of ``hosts``, its :class:`OffsetEstimate`
+    (None for a host whose keys are missing or not numbers: named, not guessed).
+
+    Parameters
+    ----------
+    meta : the ``clock_offsets`` metadata record (string values).
+
+    Returns
+    -------
+    dict : host name -> OffsetEstimate (offset, delay and error in ns) or None.
+    """
+    out: dict[str, OffsetEstimate | None] = {}
+    for h in filter(None, str(meta.get("hosts", "")).split(",")):
+        try:
+            out[h] = OffsetEstimate(h, float(meta[f"{h}_offset_ns"]), float(meta[f"{h}_delay_ns"]),
+                                    float(meta[f"{h}_error_ns"]), int(meta[f"{h}_samples"]))
+        except (KeyError, ValueError):
+            out[h] = None
+    return out

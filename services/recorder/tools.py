@@ -291,14 +291,12 @@ def _clock_offsets(records) -> dict | None:
     rec = next((m for m in records if m.name == "clock_offsets"), None)
     if rec is None:
         return None
+    from services.bus.clock import estimates_of_metadata
+
     md = dict(rec.metadata)
-    hosts = {}
-    for h in filter(None, md.get("hosts", "").split(",")):
-        try:
-            hosts[h] = {"offset_ms": float(md[f"{h}_offset_ns"]) / 1e6, "error_ms": float(md[f"{h}_error_ns"]) / 1e6,
-                        "samples": int(md.get(f"{h}_samples", 0))}
-        except (KeyError, ValueError):
-            hosts[h] = None   # a record written by something else: named, not guessed
+    hosts = {h: None if e is None else {"offset_ms": e.offset_ns / 1e6, "error_ms": e.error_ns / 1e6,
+                                        "samples": e.samples}
+             for h, e in estimates_of_metadata(md).items()}
     return {"reference_host": md.get("reference_host"), "measured_ns": md.get("measured_ns"), "hosts": hosts,
             "note": md.get("note")}
 
