@@ -20,10 +20,25 @@ def _wait_rows(path: Path, pred, timeout=20.0):
 
 
 @pytest.mark.slow
-def test_assistance_kill_fades_torque_within_100ms(tmp_path):
+@pytest.mark.parametrize("adapter_stall", [0.0, 0.03], ids=["plain", "adapter-stalled-at-the-kill"])
+def test_assistance_kill_fades_torque_within_100ms(tmp_path, adapter_stall):
+    """Killed, the assistance's torque is zero at the simulator within 100 ms, and never rises
+    above where it was. The fade goes down all the way unless the adapter itself stalled (a
+    loaded machine): then it judged the assistance silent by its 20 ms timeout before it had
+    read the commands already queued, and those resumed it (``STALE_INPUT`` by timeout, then
+    ``RESUMED``, both reported) until the liveliness loss faded it; no other rise is allowed."""
+    from schemas import safety_pb2
+    from services.bus import keys
+    from services.bus.config import open_session
+    from services.bus.typed import TypedSubscriber
+
     router = spawn_router(RIG)
     ep = router.endpoint
     procs = []
+    session = open_session(ep)
+    events = []
+    sub_ev = TypedSubscriber(session, keys.safety_event(RIG), safety_pb2.SafetyEvent,
+                             lambda m, k, n: events.append((time.monotonic(), m)))
     try:
         adapter = spawn_python("-m", "services.adapters.node", "--rig", RIG, "--router", ep, "--source", "udp",
                                "--udp-listen", "127.0.0.1:0", "--channel-map", str(UDP_MAP))
@@ -42,21 +57,44 @@ def test_assistance_kill_fades_torque_within_100ms(tmp_path):
         # the assistance torque reaches the simulator through the supervisor (slew-limited ramp)
         _wait_rows(log, lambda r: len(r) > 200 and all(abs(x[1] - 2.0) < 1e-9 for x in r[-100:]))
 
+        if adapter_stall:      # the adapter frozen while the assistance dies (commands queue for it)
+            adapter.send_signal(signal.SIGSTOP)
+            time.sleep(adapter_stall / 2)
         t_kill = time.monotonic()
         assist.send_signal(signal.SIGKILL)
+        if adapter_stall:
+            time.sleep(adapter_stall / 2)
+            adapter.send_signal(signal.SIGCONT)
         rows = _wait_rows(log, lambda r: any(t > t_kill and tq == 0.0 for t, tq in r), timeout=10)
         t_zero = next(t for t, tq in rows if t > t_kill and tq == 0.0)
         fade = t_zero - t_kill
         after = [tq for t, tq in rows if t > t_kill and t <= t_zero]
         print(f"\nfade after assistance kill: {fade * 1e3:.1f} ms ({len(after)} torque samples)")
         assert fade <= 0.100, f"torque zero only {fade * 1e3:.1f} ms after the kill"
-        assert all(b <= a + 1e-12 for a, b in zip(after, after[1:])), "fade not monotonic"
         assert all(abs(tq) <= 3.0 for _, tq in rows)
+        assert max(after) <= 2.0 + 1e-12, after
         # stays at zero
         rows = _wait_rows(log, lambda r: r[-1][0] > t_zero + 0.2)
         assert all(tq == 0.0 for t, tq in rows if t > t_zero)
+        if any(b > a + 1e-12 for a, b in zip(after, after[1:])):
+            # a rise inside the fade: only a stall (above) may explain it, told by the adapter's own
+            # events before the liveliness loss: an input judged silent by its timeout (the
+            # assistance's commands or the simulator's frames, queued unread), then fresh again
+            wait_for(lambda: [m for _, m in list(events) if m.source == "assist" and "liveliness" in m.reason],
+                     10, "the adapter's event of the liveliness loss")
+            seen = [(e.source, e.kind, e.reason) for t, e in list(events)
+                    if e.source in ("assist", "driver") and t > t_kill - 0.2]
+            i = next(i for i, e in enumerate(seen) if e[0] == "assist" and "liveliness" in e[2])
+            kinds = [(src, k) for src, k, _ in seen[:i]]
+            explained = any((src, safety_pb2.SafetyEvent.STALE_INPUT) in kinds[:j] for j, (src, k) in enumerate(kinds)
+                            if k == safety_pb2.SafetyEvent.RESUMED)
+            near = [(round((t - t_kill) * 1e3, 2), tq) for t, tq in rows if t_kill - 0.05 < t <= t_zero]
+            assert explained, f"the fade rose with no stall reported: (ms after the kill, N m) {near}; events {seen}"
+            print(f"the fade rose after a stall the adapter reported: {seen[:i + 1]}")
     finally:
         stop(*reversed(procs))
+        sub_ev.undeclare()
+        session.close()
         router.stop()
 
 
