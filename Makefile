@@ -21,8 +21,14 @@ demo: $(STAMP)
 simulate: $(STAMP)
 	$(BIN)/ecopilot simulate --track circuit --speed 18 --assist none --json out/simulate.json
 
+# two phases: what asserts no wall-clock deadline on two workers (pytest-xdist, a file per worker),
+# then the `realtime` tests alone (a deadline measured beside another test would measure the
+# neighbour); both always run, the exit status is the first failure's
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -m "not lab" --durations=20
+	@rc=0; \
+	$(BIN)/python -m pytest -q -m "not lab and not realtime" -n 2 --dist loadfile --durations=10 || rc=$$?; \
+	$(BIN)/python -m pytest -q -m "realtime and not lab" --durations=15 || { r=$$?; [ $$rc -ne 0 ] || rc=$$r; }; \
+	exit $$rc
 
 # the long real-time lab runs (the example plan's four conditions in real time, a distributed
 # virtual study, the 1 kHz trial, the study's one-reader test on a 1 kHz trial): 15-20 minutes, kept out of

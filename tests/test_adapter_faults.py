@@ -18,6 +18,8 @@ from services.adapters.node import LOOP_STALL_S, SESSION_LEASE_MS
 from services.adapters.wheel import MAX_REPLAY_LENGTH, WheelCalibration
 from services.bench.faults import WheelFaultRig, adapter_fault_trial
 
+pytestmark = pytest.mark.realtime   # wall-clock deadlines or rates: run alone (make test)
+
 REPLAY_MS = WheelCalibration().replay_length * 1e3
 # the fake device is served by a thread of this (busy) process: a refresh the adapter sent just
 # before its SIGSTOP may be applied a little later than a kernel ioctl would be

@@ -11,6 +11,8 @@ import pytest
 from _proc import UDP_MAP, UDP_SIM, spawn_assist, spawn_python, spawn_router, stop, torque_log, udp_port, \
     wait_for, wait_line
 
+pytestmark = pytest.mark.realtime   # wall-clock deadlines or rates: run alone (make test)
+
 RIG = "adaptertest"
 
 

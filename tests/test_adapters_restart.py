@@ -19,6 +19,8 @@ from services.bench.faults import (
     assist_restart_trial, bench_restarts, clean_run_trial, sim_restart_trial,
 )
 
+pytestmark = pytest.mark.realtime   # wall-clock deadlines or rates: run alone (make test)
+
 PERIOD = 1e-3  # the adapter's default rate, 1 kHz
 RAMP = SafetyConfig().ramp_rate
 SLEW = SafetyConfig().slew_rate

@@ -17,6 +17,8 @@ from services.adapters.udp import (
 )
 from services.errors import InputError
 
+pytestmark = pytest.mark.realtime   # wall-clock deadlines or rates: run alone (make test)
+
 REPO = Path(__file__).resolve().parents[1]
 MAP = REPO / "deploy" / "udp_channels.toml"
 SIM = REPO / "deploy" / "udp_reference_sim.py"

@@ -18,6 +18,8 @@ from services.adapters.wheel import (
 from services.adapters.wheel_fake import FakeFFDevice
 from services.errors import InputError
 
+pytestmark = pytest.mark.realtime   # wall-clock deadlines or rates: run alone (make test)
+
 REPO = Path(__file__).resolve().parents[1]
 
 

@@ -23,6 +23,8 @@ from services.runtime.router import spawn_router
 from services.bus.typed import TypedPublisher, TypedSubscriber, count_gap, decode, DecodeFailure, non_finite_fields
 from services.errors import InputError
 
+pytestmark = pytest.mark.realtime   # wall-clock deadlines or rates: run alone (make test)
+
 REPO = Path(__file__).resolve().parents[1]
 RIG = f"t{os.getpid()}"
 

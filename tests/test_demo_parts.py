@@ -17,7 +17,11 @@ import signal
 import subprocess
 from pathlib import Path
 
+import pytest
+
 from _proc import spawn_python, stop, wait_for
+
+pytestmark = pytest.mark.realtime   # wall-clock deadlines or rates: run alone (make test)
 
 RIG = f"dkill{os.getpid() % 10000}"
 DURATION = 12.0   # simulated = wall seconds of the loop: the restart (~1-5 s) lands well inside it

@@ -7,6 +7,8 @@ import pytest
 
 from services.bench.faults import assist_fault_trial, bench_faults, recorder_kill_trial
 
+pytestmark = pytest.mark.realtime   # wall-clock deadlines or rates: run alone (make test)
+
 
 @pytest.mark.slow
 def test_recorder_killed_five_times_at_random_moments_loses_at_most_100ms(tmp_path):

@@ -18,6 +18,8 @@ import pytest
 from services.runtime.harness import RunHarness
 from services.runtime.profile import RunProfile
 
+pytestmark = pytest.mark.realtime   # wall-clock deadlines or rates: run alone (make test)
+
 
 @pytest.mark.slow
 def test_flood_and_malformed_payloads_change_nothing_and_lose_nothing(tmp_path):

@@ -55,7 +55,7 @@ ASSISTED_TRIAL_S = 90.0
 #: The example plan's sharing levels (deploy/plans/example.toml).
 SHARING = {"shared25": 0.25, "shared50": 0.5, "shared75": 0.75}
 
-pytestmark = [pytest.mark.slow]
+pytestmark = [pytest.mark.slow, pytest.mark.realtime]
 
 
 def lab_profile(tmp: Path, rate: float) -> tuple[Path, int]:

@@ -15,6 +15,8 @@ import pytest
 from services.adapters.contract import OutputFrame
 from services.adapters.udp import ADAPTER_TO_SIM, ChannelMap, UdpCodec, UdpSource, encode
 
+pytestmark = pytest.mark.realtime   # wall-clock deadlines or rates: run alone (make test)
+
 REPO = Path(__file__).resolve().parents[1]
 SRC = REPO / "deploy" / "udp_example.c"
 MAP = REPO / "deploy" / "udp_channels.toml"

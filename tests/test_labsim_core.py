@@ -17,6 +17,8 @@ from services.labsim.core import LabSimCore, Participant, SimCodec, TorqueWatchd
 from services.road.tracks import get_track
 from services.simulation.core import Scenario, simulate
 
+pytestmark = pytest.mark.realtime   # wall-clock deadlines or rates: run alone (make test)
+
 REPO = Path(__file__).resolve().parents[1]
 MAP = REPO / "deploy" / "udp_channels.toml"
 PARTICIPANTS = sorted((REPO / "deploy" / "participants").glob("P*.toml"))

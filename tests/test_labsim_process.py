@@ -25,6 +25,8 @@ import pytest
 from _proc import REPO, UDP_MAP, UDP_SIM, spawn_assist, spawn_python, spawn_router, stop, udp_port, \
     wait_for, wait_line
 
+pytestmark = pytest.mark.realtime   # wall-clock deadlines or rates: run alone (make test)
+
 
 def read_log(path: Path) -> dict[str, np.ndarray]:
     """labsim's step log as columns (a last line being written is skipped)."""

@@ -8,6 +8,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
+pytestmark = pytest.mark.realtime   # wall-clock deadlines or rates: run alone (make test)
+
 REPO = Path(__file__).resolve().parents[1]
 
 

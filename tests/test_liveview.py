@@ -32,6 +32,8 @@ from services.runtime.router import spawn_router
 from services.bus.typed import TypedPublisher
 from services.liveview.wsclient import FoxgloveWSClient, MessageData
 
+pytestmark = pytest.mark.realtime   # wall-clock deadlines or rates: run alone (make test)
+
 RIG = f"lv{os.getpid()}"
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

@@ -22,7 +22,7 @@ from services.bench.netlab import namespaces_permitted
 REPO = Path(__file__).resolve().parents[1]
 OK, WHY = namespaces_permitted()
 # In the CI gate: 41-42 s for the module here (three hosts' `ecopilot up`, five phases, the lockstep run)
-pytestmark = pytest.mark.skipif(not OK, reason=f"network namespaces not permitted here: {WHY}")
+pytestmark = [pytest.mark.skipif(not OK, reason=f"network namespaces not permitted here: {WHY}"), pytest.mark.realtime]
 
 
 @pytest.fixture(scope="module")

@@ -9,6 +9,8 @@ import pytest
 from services.bus.clock import best_offset, clock_key, ntp_offset
 from services.errors import InputError
 
+pytestmark = pytest.mark.realtime   # wall-clock deadlines or rates: run alone (make test)
+
 
 def _exchange(rng, offset_ns, out_ns, back_ns, serve_ns, t0):
     """One round trip against a host whose clock reads ours + offset; one-way delays given."""

@@ -26,8 +26,8 @@ from services.bench.netlab import namespaces_permitted
 
 REPO = Path(__file__).resolve().parents[1]
 OK, WHY = namespaces_permitted()
-pytestmark = pytest.mark.skipif(not OK or shutil.which("openssl") is None,
-                                reason=f"network namespaces or openssl not available here: {WHY or 'no openssl'}")
+pytestmark = [pytest.mark.skipif(not OK or shutil.which("openssl") is None,
+                                reason=f"network namespaces or openssl not available here: {WHY or 'no openssl'}"), pytest.mark.realtime]
 HOSTS = {"sim": "simulator", "ctl": "control", "rec": "recording"}
 PY = sys.executable
 

@@ -21,6 +21,8 @@ from services.errors import InputError
 from services.recorder import reader
 from services.recorder.writer import RecordingWriter
 
+pytestmark = pytest.mark.realtime   # wall-clock deadlines or rates: run alone (make test)
+
 RIG = "t1"
 BASE = 1_700_000_000_000_000_000
 MS = 1_000_000

@@ -32,6 +32,8 @@ from services.recorder.recover import recover
 from services.recorder.replay import parse_rate, replay
 from services.recorder.writer import RecordingWriter, recording_path, sanitize
 
+pytestmark = pytest.mark.realtime   # wall-clock deadlines or rates: run alone (make test)
+
 RIG = f"r{os.getpid()}"
 
 

@@ -5,9 +5,13 @@ from __future__ import annotations
 
 import math
 
+import pytest
+
 from schemas import session_pb2, vehicle_pb2
 from services.recorder.bench import bench_recorder, read_back
 from services.recorder.writer import RecordingWriter
+
+pytestmark = pytest.mark.realtime   # wall-clock deadlines or rates: run alone (make test)
 
 KEYS = ("recorder_msgs_per_s", "recorder_lost", "mcap_read_msgs_per_s", "mcap_decode_msgs_per_s",
         "recorder_publisher_msgs_per_s", "recorder_receive_msgs_per_s", "recorder_published")

@@ -16,12 +16,16 @@ import threading
 import time
 from pathlib import Path
 
+import pytest
+
 from _proc import lines_of, spawn_python, stop, wait_for, wait_line
 
 from schemas import session_pb2, vehicle_pb2
 from services.bus import keys
 from services.bus.config import open_session
 from services.bus.typed import TypedPublisher
+
+pytestmark = pytest.mark.realtime   # wall-clock deadlines or rates: run alone (make test)
 
 RIG = f"parts{os.getpid() % 10000}"
 

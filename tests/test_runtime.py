@@ -333,6 +333,7 @@ def test_faults_garbage_nan_wrong_type_are_counted_and_torque_stays_bounded(tmp_
     assert any("driver/input" in t for t in raw), raw
 
 
+@pytest.mark.realtime
 def test_identification_queryable_and_model_swap(tmp_path, shared_law):
     """ident/run answers (errors named), and a model on ident/model is swapped in bumplessly."""
     from schemas import health_pb2, ident_pb2
@@ -509,6 +510,7 @@ def test_live_source_in_lockstep_is_close_to_the_precomputed_law(tmp_path):
     assert {r.col.command[k].model_id for k in range(n)} == {"law:shared_tuned"}
 
 
+@pytest.mark.realtime
 def test_live_source_model_swap_from_identification(tmp_path):
     """assist_source = "live": an identified feedforward model (typed IdentifiedModel) on
     ident/model replaces the generator (and the law's gain synthesised for it) bumplessly: the torque
@@ -618,6 +620,7 @@ os._exit(0 if ev.is_set() and ev.wait(0.5) else 3)
 """
 
 
+@pytest.mark.realtime
 def test_a_stop_set_by_a_signal_handler_cannot_deadlock_the_process():
     """The stop event of every process is set from SIGTERM/SIGINT handlers. A threading.Event
     there deadlocks when the handler runs while the main thread holds the event's condition lock
@@ -634,6 +637,7 @@ def test_a_stop_set_by_a_signal_handler_cannot_deadlock_the_process():
     assert flag.returncode == 0
 
 
+@pytest.mark.realtime
 def test_stop_flag_wait_returns_within_a_poll_slice_of_a_set_from_another_thread():
     import threading
     import time

@@ -21,6 +21,8 @@ SOFTWARE = {"software_version": "9.9", "git_commit": "abc123"}
 #: step, a partial last line, ``finished`` on SIGTERM
 FAKE = r"""
 import signal, sys, time
+
+pytestmark = pytest.mark.realtime   # wall-clock deadlines or rates: run alone (make test)
 done = []
 signal.signal(signal.SIGTERM, lambda *a: done.append(1))
 print("ecopilot-recorder ready path=x.mcap args=" + " ".join(sys.argv[1:]), flush=True)

@@ -16,6 +16,8 @@ from pathlib import Path
 import pytest
 from _proc import REPO, UDP_SIM, env, spawn_python, spawn_router, stop, torque_log, udp_port, wait_for, wait_line
 
+pytestmark = pytest.mark.realtime   # wall-clock deadlines or rates: run alone (make test)
+
 RIG = "labpath"
 
 PLAN = """

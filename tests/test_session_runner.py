@@ -394,6 +394,7 @@ def test_next_runs_the_plan_in_order_with_settings_metadata_and_progress(rig):
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_ctrl_c_of_the_process_group_stops_the_trial_cleanly(rig):
     """SIGINT to every process of the group (the terminal's Ctrl-C): STOP_TRIAL recorded and
     confirmed, the file finished, the trial marked interrupted and run again by --next."""
@@ -437,6 +438,7 @@ def test_ctrl_c_of_the_process_group_stops_the_trial_cleanly(rig):
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_driver_input_stopping_is_warned_recorded_and_not_rc0(rig):
     from services.recorder.reader import metadata
 
@@ -532,6 +534,7 @@ def test_p_m_rises_with_the_sharing_level_and_manual_applies_zero(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_a_killed_session_leaves_a_finished_file_and_next_resumes(rig):
     """SIGKILL the session mid-trial: its recorder (own process session) gets SIGTERM from the
     kernel (parent-death signal) and finishes the file; the progress file says ``running``, and

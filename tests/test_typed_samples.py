@@ -36,6 +36,8 @@ from services.bus.typed import (TypedPublisher, TypedSubscriber, all_finite, cla
                                 encoding_name, non_finite_fields, type_name_of_encoding)
 from services.recorder.writer import RecordingWriter
 
+pytestmark = pytest.mark.realtime   # wall-clock deadlines or rates: run alone (make test)
+
 REPO = Path(__file__).resolve().parents[1]
 RIG = f"ty{os.getpid()}"
 
