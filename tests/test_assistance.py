@@ -190,3 +190,32 @@ def test_compare_row_and_table():
     assert out["driver_torque_hf_rms_Nm"] > 0
     table = markdown_table([("x", out), ("alone", alone)])
     assert table.count("\n") == 3 and "| x |" in table
+
+
+def test_design_gain_is_the_designs_k_kept_on_disk_and_remade_when_unreadable(tmp_path):
+    """The assistance starts from the cached gain of its spec: the same K as the design itself,
+    a second process reads it without python-control, a torn or foreign file is designed again,
+    and another spec gets another file."""
+    import subprocess
+    import sys
+
+    from _proc import REPO, env
+    from services.assistance.design import DesignSpec, cached_design, design_gain
+
+    spec = DesignSpec(starts=2)
+    K = design_gain(spec, cache_dir=tmp_path)
+    files = list(tmp_path.glob("design-*.json"))
+    assert len(files) == 1 and np.array_equal(K, cached_design(spec).K)
+    code = ("import sys; from services.assistance.design import DesignSpec, design_gain; "
+            f"K = design_gain(DesignSpec(starts=2), cache_dir={str(tmp_path)!r}); "
+            "print([float(k) for k in K], 'control' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, env=env(),
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == f"{[float(k) for k in K]} False"
+    for bad in ("{torn", '{"key": "another", "K": [1, 2, 3, 4, 5, 6]}'):
+        files[0].write_text(bad)
+        assert np.array_equal(design_gain(spec, cache_dir=tmp_path), K)
+        assert json.loads(files[0].read_text())["key"] != "another"
+    design_gain(spec.replace(alpha_ant=0.3), cache_dir=tmp_path)
+    assert len(list(tmp_path.glob("design-*.json"))) == 2

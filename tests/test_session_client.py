@@ -15,14 +15,14 @@ from services.session.client import (SENDER, Recorder, TrialBus, parse_ack, reco
                                      trial_status)
 from services.session.conditions import from_message, parse_condition
 
+pytestmark = pytest.mark.realtime   # wall-clock deadlines or rates: run alone (make test)
+
 SOFTWARE = {"software_version": "9.9", "git_commit": "abc123"}
 
 #: a stand-in recorder speaking the real one's protocol: ready, one confirmation per stdin-free
 #: step, a partial last line, ``finished`` on SIGTERM
 FAKE = r"""
 import signal, sys, time
-
-pytestmark = pytest.mark.realtime   # wall-clock deadlines or rates: run alone (make test)
 done = []
 signal.signal(signal.SIGTERM, lambda *a: done.append(1))
 print("ecopilot-recorder ready path=x.mcap args=" + " ".join(sys.argv[1:]), flush=True)

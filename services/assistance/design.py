@@ -10,11 +10,13 @@ at run time.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
+import os
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any, Mapping
 
 import numpy as np
 
@@ -27,7 +29,8 @@ from ..vehicle.model import STATES
 from .design_model import PAPER_WEIGHTS, DesignPlant, Weights, design_plant
 from .generator import (LinearGenerator, consistent_references, default_model, exact_generator, from_oe,
                         steady_state_generator)
-from .synthesis import SynthesisResult, synthesize
+if TYPE_CHECKING:
+    from .synthesis import SynthesisResult
 
 GAINS_KIND = "ecopilot.assistance.gains"
 GAINS_VERSION = 1
@@ -170,6 +173,8 @@ class Design:
 def run_design(spec: DesignSpec, vp: VehicleParams = LS2N, dp: DriverParams = NOMINAL,
                bounds: bool = True) -> Design:
     """Build the generator and plant of ``spec`` and synthesise the gain."""
+    from .synthesis import synthesize   # python-control and slycot: imported when a design is made
+
     gen = build_generator(spec, vp, dp)
     plant = design_plant(vp, dp, spec.speed, gen, spec.weights, spec.alpha_ant, spec.alpha_comp,
                          *plant_previews(spec))
@@ -186,6 +191,74 @@ def _cached(spec: DesignSpec, vp: VehicleParams, dp: DriverParams) -> Design:
 def cached_design(spec: DesignSpec, vp: VehicleParams = LS2N, dp: DriverParams = NOMINAL) -> Design:
     """:func:`run_design` memoised in-process (same spec and parameters -> same object)."""
     return _cached(spec, vp, dp)
+
+
+#: bump when a change of the design changes its gain (the sources below are hashed as well)
+_DESIGN_CACHE_VERSION = 1
+#: the sources a designed gain depends on (with the default identified model it is made from)
+_DESIGN_SOURCES = ("assistance/design.py", "assistance/design_model.py", "assistance/synthesis.py",
+                   "assistance/generator.py", "lti.py", "laws.py", "vehicle", "driver", "road",
+                   "simulation", "identification/oe.py")
+
+
+@lru_cache(maxsize=1)
+def _sources_digest() -> str:
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for name in _DESIGN_SOURCES:
+        p = root / name
+        for f in sorted(p.rglob("*.py")) if p.is_dir() else [p]:
+            h.update(str(f.relative_to(root)).encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+def design_gain(spec: DesignSpec, vp: VehicleParams = LS2N, dp: DriverParams = NOMINAL,
+                cache_dir: str | Path | None = None) -> np.ndarray:
+    """The gain ``K`` of :func:`cached_design`, kept on disk between processes.
+
+    A process that starts the assistance needs only ``K``: the synthesis (about a second, and
+    python-control's 3 s of imports) runs once per spec, parameters and code, and is cached as
+    ``design-<key>.json`` under ``$ECOPILOT_CACHE/designs`` (or ``~/.cache/ecopilot/designs``, or
+    the temp dir). The key is a SHA-256 of the spec, the vehicle and driver parameters, the model
+    file's bytes (when the spec names one) and the sources of the design (a code change makes a
+    new design). An unreadable or mismatching cache file is designed again and rewritten.
+
+    Returns
+    -------
+    ndarray, shape (6,) or (7,)
+        As :attr:`Design.K`.
+    """
+    from .generator import _cache_dir
+
+    doc = {"v": _DESIGN_CACHE_VERSION, "spec": spec.as_dict(), "vehicle": dataclasses.asdict(vp),
+           "driver": dataclasses.asdict(dp), "code": _sources_digest()}
+    if spec.model:
+        try:
+            doc["model_sha256"] = hashlib.sha256(Path(spec.model).read_bytes()).hexdigest()
+        except OSError:
+            return cached_design(spec, vp, dp).K          # the design names the unreadable file
+    key = hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
+    path = _cache_dir(cache_dir, "designs") / f"design-{key[:24]}.json"
+    try:
+        got = json.loads(path.read_text())
+        K = np.asarray(got["K"], float)
+        if got.get("key") == key and K.ndim == 1 and K.size in (6, 7) and np.all(np.isfinite(K)):
+            return K
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    d = cached_design(spec, vp, dp)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps({"kind": "ecopilot.assistance.design-cache", "key": key,
+                                   "K": [float(k) for k in d.K], "h2_norm": d.result.h2_norm,
+                                   "input_modulus_margin": d.result.input_modulus_margin,
+                                   "spec": spec.as_dict()}, default=str))
+        os.replace(tmp, path)                             # atomic: a concurrent reader sees all or nothing
+    except OSError:
+        pass                                              # no cache: designed again next time
+    return d.K
 
 
 def save_gains(design: Design, path: str | Path) -> None:
@@ -215,5 +288,5 @@ def load_gains(path: str | Path) -> GainsFile:
     return GainsFile(K=K, spec=spec, data=data)
 
 
-__all__ = ["DesignSpec", "Design", "GainsFile", "build_generator", "run_design", "cached_design",
+__all__ = ["DesignSpec", "Design", "GainsFile", "build_generator", "run_design", "cached_design", "design_gain",
            "save_gains", "load_gains", "GAINS_KIND", "GAINS_VERSION"]

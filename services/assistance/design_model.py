@@ -33,7 +33,6 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Mapping
 
-import control
 import numpy as np
 
 from ..driver.model import dvr_design_ss
@@ -194,8 +193,10 @@ class DesignPlant:
         K = np.asarray(K, dtype=float).reshape(1, -1)
         return self.A + self.B2 @ K @ self.C2, self.B1, self.C1 + self.D12 @ K @ self.C2
 
-    def ss(self) -> control.StateSpace:
+    def ss(self) -> "control.StateSpace":
         """The plant as a python-control system, inputs ``[rho, F_w, u]``, outputs ``[z (nz), y (ny)]``."""
+        import control
+
         B = np.hstack([self.B1, self.B2])
         C = np.vstack([self.C1, self.C2])
         D = np.zeros((self.nz + self.ny, 3))
@@ -206,6 +207,8 @@ class DesignPlant:
 
 
 def _pade_ss(T: float, order: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    import control
+
     num, den = control.pade(T, order)
     sys = control.ss(control.tf(num, den))
     return np.asarray(sys.A), np.asarray(sys.B)[:, 0], np.asarray(sys.C)[0], float(np.asarray(sys.D)[0, 0])
@@ -435,8 +438,10 @@ def augment_integrator(A, B1, B2, C1, D12, C2, A_io, B_io, C_io, c_int: float):
     return A2, B1a, B2a, C1a, D12a, C2a, Aio, Bio, Cio
 
 
-def s_input_ss(plant: DesignPlant, K: np.ndarray) -> control.StateSpace:
+def s_input_ss(plant: DesignPlant, K: np.ndarray) -> "control.StateSpace":
     """Input sensitivity ``S_input`` at the assistance torque for ``u = K y`` (SISO)."""
+    import control
+
     K = np.asarray(K, dtype=float).reshape(1, plant.ny)
     A = plant.A_io + plant.B_io @ K @ plant.C_io
     return control.ss(A, plant.B_io, K @ plant.C_io, np.ones((1, 1)), name="S_input")

@@ -33,7 +33,6 @@ import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import control
 import numpy as np
 
 from ..errors import InputError
@@ -83,7 +82,9 @@ class LinearGenerator:
     def is_stable(self) -> bool:
         return self.order == 0 or bool(np.max(np.linalg.eigvals(self.A).real) < 0)
 
-    def ss(self) -> control.StateSpace:
+    def ss(self) -> "control.StateSpace":
+        import control          # lazy: the assistance's step needs no python-control (3 s of imports)
+
         return control.ss(self.A, self.B[:, None], self.C, self.D[:, None], inputs=["curvature"],
                           outputs=list(OUTPUTS), name=self.name)
 
@@ -286,15 +287,15 @@ def exact_generator(vp=None, dp=None, speed: float = 18.0) -> LinearGenerator:
     ``vp`` :class:`~services.vehicle.params.VehicleParams` (default LS2N), ``dp``
     :class:`~services.driver.params.DriverParams` (default NOMINAL), ``speed`` [m/s].
     """
-    from ..driver.model import dvr_design_ss
+    from ..driver.model import dvr_design_matrices
     from ..driver.params import NOMINAL
     from ..vehicle.params import LS2N
 
     dp = NOMINAL if dp is None else dp
-    sys = dvr_design_ss(LS2N if vp is None else vp, dp, speed)
-    outs = list(sys.output_labels)
+    m, B, D = dvr_design_matrices(LS2N if vp is None else vp, dp, speed)
+    outs = list(m.outputs)
     rows = [outs.index(nm) for nm in OUTPUTS]
-    return LinearGenerator(A=sys.A, B=sys.B[:, 1], C=sys.C[rows], D=sys.D[rows, 1],
+    return LinearGenerator(A=np.asarray(m.A, float), B=B[:, 1], C=np.asarray(m.C, float)[rows], D=D[rows, 1],
                            name=f"exact_dvr_{'integral' if dp.integral else 'nominal'}",
                            meta={"kind": "exact", "speed": float(speed), "driver_K_i": dp.K_i})
 
@@ -345,9 +346,7 @@ def from_oe(model, consistent: bool = False, source: str = "model") -> LinearGen
     ``consistent`` (they are then derived by :func:`consistent_references`, which the caller applies).
     ``source`` names the model in errors and in the generator's name.
     """
-    sys = model.ss()
-    A, B = np.asarray(sys.A, float), np.asarray(sys.B, float).ravel()
-    Cm, Dm = np.asarray(sys.C, float), np.asarray(sys.D, float).ravel()
+    A, B, Cm, Dm = model.matrices()
     names = list(model.outputs)
     C, D = np.zeros((7, A.shape[0])), np.zeros(7)
     for i, nm in enumerate(OUTPUTS):
@@ -367,20 +366,22 @@ def from_oe(model, consistent: bool = False, source: str = "model") -> LinearGen
 _DEFAULT_VERSION = 1   # bump when the identification changes, to invalidate caches
 
 
-def _cache_dir(cache_dir: str | Path | None) -> Path:
+def _cache_dir(cache_dir: str | Path | None, kind: str = "feedforward") -> Path:
+    """``cache_dir``, else ``$ECOPILOT_CACHE/<kind>``, else ``~/.cache/ecopilot/<kind>`` when
+    writable, else ``<tmp>/ecopilot-<kind>``."""
     if cache_dir is not None:
         return Path(cache_dir)
     env = os.environ.get("ECOPILOT_CACHE")
     if env:
-        return Path(env) / "feedforward"
-    home = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "ecopilot" / "feedforward"
+        return Path(env) / kind
+    home = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "ecopilot" / kind
     try:
         home.mkdir(parents=True, exist_ok=True)
         if os.access(home, os.W_OK):
             return home
     except OSError:
         pass
-    return Path(tempfile.gettempdir()) / "ecopilot-feedforward"
+    return Path(tempfile.gettempdir()) / f"ecopilot-{kind}"
 
 
 def default_model(speed: float = 18.0, vehicle=None, driver=None, order: int = 2, track: str = "circuit",

@@ -25,7 +25,7 @@ from ..driver.params import NOMINAL, driver_of
 from ..laws import NoAssist, SharedOptions, law_names, parse_law_options
 from ..vehicle.params import LS2N, vehicle_of
 from .controller import SharedController
-from .design import DesignSpec, build_generator, cached_design, load_gains
+from .design import DesignSpec, build_generator, design_gain, load_gains
 from .generator import steady_state_generator
 from .schedule import SCHEDULE_KIND, load_schedule, tuned_law
 
@@ -59,7 +59,7 @@ def _spec_and_K(o: SharedOptions, speed, vp, dp):
     changes = {k: v for k, v in (("speed", speed), ("alpha_ant", o.alpha_ant), ("alpha_comp", o.alpha_comp))
                if v is not None}
     spec = spec.replace(**{k: float(v) for k, v in changes.items()}, **model)
-    return spec, cached_design(spec, vp, dp).K
+    return spec, design_gain(spec, vp, dp)
 
 
 def _shared(kind: str, o: SharedOptions, speed=None, vehicle=None, driver=None, torque_cap=None,

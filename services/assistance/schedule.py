@@ -29,7 +29,6 @@ from ..jsonio import load_versioned
 from ..vehicle.params import LS2N, VehicleParams
 from .design import DesignSpec, build_generator, plant_previews
 from .design_model import design_plant
-from .synthesis import synthesize, verify
 
 SCHEDULE_KIND = "ecopilot.assistance.schedule"
 SCHEDULE_VERSION = 1
@@ -78,6 +77,8 @@ class Schedule:
 
     def check(self, speed: float, level: float, vp: VehicleParams = LS2N) -> dict:
         """Verify the interpolated gain on the design plant at ``(speed, level)``."""
+        from .synthesis import verify
+
         spec = self.spec_at(speed, level)
         gen = build_generator(spec, vp, self.driver)
         plant = design_plant(vp, self.driver, spec.speed, gen, spec.weights, spec.alpha_ant, spec.alpha_comp,
@@ -102,6 +103,8 @@ class Schedule:
 def build_schedule(spec: DesignSpec = DesignSpec(), speeds=DEFAULT_SPEEDS, levels=DEFAULT_LEVELS,
                    vp: VehicleParams = LS2N, dp: DriverParams = NOMINAL, starts: int | None = None) -> Schedule:
     """Design every grid node (see module doc); raises if a node cannot meet the margin."""
+    from .synthesis import synthesize
+
     sp = np.asarray(sorted(float(v) for v in speeds))
     lv = np.asarray(sorted(float(a) for a in levels))
     if sp.size == 0 or lv.size == 0:
@@ -221,7 +224,7 @@ class TunedSchedule:
     def check(self, speed: float, vp: VehicleParams = LS2N) -> dict:
         """Re-verify the interpolated gain on the design plant at ``speed``: stability, ``Mm_i``,
         smallest closed-loop damping ratio of the K-dependent poles."""
-        from .synthesis import min_damping
+        from .synthesis import min_damping, verify
 
         spec = self.spec_at(speed)
         gen = build_generator(spec, vp, self.driver)

@@ -354,12 +354,36 @@ def dvr_design_ss(vp: VehicleParams = LS2N, dp: DriverParams = NOMINAL, speed: f
         Inputs ``[assist_torque [N m], curvature [1/m], wind_force [N]]`` (theta_far from the
         curvature at the vehicle, no remnant), all :data:`DVR_OUTPUTS`.
     """
+    import control
+
+    m, B, D = dvr_design_matrices(vp, dp, speed)
+    return control.ss(m.A, B, m.C, D, inputs=["assist_torque", "curvature", "wind_force"],
+                      outputs=list(m.outputs), states=list(m.states), name="dvr_design")
+
+
+def dvr_design_matrices(vp: VehicleParams = LS2N, dp: DriverParams = NOMINAL, speed: float = 18.0):
+    """The arrays of :func:`dvr_design_ss` without python-control.
+
+    Parameters
+    ----------
+    vp : VehicleParams, default LS2N
+        Vehicle parameters (SI units).
+    dp : DriverParams, default NOMINAL
+        Driver parameters.
+    speed : float, default 18.0
+        Longitudinal speed [m/s], > 0.
+
+    Returns
+    -------
+    m : the :func:`driver_vehicle_road` model (``"pade"``): ``m.A``, ``m.C``, ``m.outputs``, ``m.states``
+    B : ndarray, shape (n, 3)
+        From ``[assist_torque, curvature, wind_force]`` (the far point's curvature folded into
+        the curvature column).
+    D : ndarray, shape (len(m.outputs), 3)
+    """
     m = driver_vehicle_road(vp, dp, speed, "pade")
     B = m.B[:, [0, 2, 1]].copy()
     B[:, 1] += m.B[:, 3]
     D = m.D[:, [0, 2, 1]].copy()
     D[:, 1] += m.D[:, 3]
-    import control
-
-    return control.ss(m.A, B, m.C, D, inputs=["assist_torque", "curvature", "wind_force"],
-                      outputs=list(m.outputs), states=list(m.states), name="dvr_design")
+    return m, B, D

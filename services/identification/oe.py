@@ -788,10 +788,27 @@ class OEModel:
         """
         import control
 
-        A, B = block_matrices(self.sections)
-        C = np.asarray(self.coeffs, float)
-        return control.ss(A, B.reshape(-1, 1), C, np.zeros((len(self.outputs), 1)), inputs=["curvature"],
+        A, B, C, D = self.matrices()
+        return control.ss(A, B.reshape(-1, 1), C, D.reshape(-1, 1), inputs=["curvature"],
                           outputs=list(self.outputs), name="feedforward")
+
+    def matrices(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The arrays of :meth:`ss` without python-control (the assistance builds its generator
+        from them at start-up).
+
+        Returns
+        -------
+        A : ndarray, shape (n, n)
+        B : ndarray, shape (n,)
+            From the curvature [1/m].
+        C : ndarray, shape (m, n)
+            To the outputs (:attr:`outputs`, SI units).
+        D : ndarray, shape (m,)
+            Zero (strictly proper).
+        """
+        A, B = block_matrices(self.sections)
+        return (np.asarray(A, float), np.asarray(B, float).ravel(), np.asarray(self.coeffs, float),
+                np.zeros(len(self.outputs)))
 
     def simulate(self, curvature: np.ndarray, ic: np.ndarray | None = None,
                  bounds: np.ndarray | None = None, inputs: dict | None = None) -> np.ndarray:
