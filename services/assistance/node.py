@@ -152,6 +152,10 @@ def run(svc: Service) -> int:
             core.end_trial(C.Command.Name(msg.command))
 
     core.prebuilt.update(prebuild_laws(getattr(args, "profile", None), core.condition_law, svc.log))
+    # what a condition's law needs to warm its generator (services.lti.first_order), imported now:
+    # imported by the build thread at a trial's start, beside the 1 kHz steps holding the GIL, it
+    # took longer than a 3 s trial and the condition's law never came in
+    import scipy.signal  # noqa: F401
     svc.sub(keys.ident_model(rig), ident_pb2.IdentifiedModel, lambda msg, *_: worker(core.build_model, msg))
     svc.sub(keys.session_control(rig), session_pb2.SessionControl, on_session)
     if core.online:

@@ -394,6 +394,7 @@ class TypedSubscriber(Generic[M]):
         self._encoding = encoding_of(msg_type)
         self._encoding_name = encoding_name(msg_type)
         self._gap_keys: dict[tuple[str, str], str] = {}
+        self._closing = False
         self.subscriber = session.declare_subscriber(key, self._on_sample)
 
     def _on_sample(self, sample) -> None:
@@ -443,7 +444,10 @@ class TypedSubscriber(Generic[M]):
             try:
                 self._callback(msg, key, recv_ns)
             except Exception:  # a callback bug must not kill zenoh's thread silently
-                log.exception("%s: subscriber callback failed", key)
+                if self._closing:   # a sample in flight at shutdown, answered on a closing session
+                    log.debug("%s: callback of a sample in flight at undeclare failed", key, exc_info=True)
+                else:
+                    log.exception("%s: subscriber callback failed", key)
         else:
             assert self._queue is not None
             try:
@@ -464,6 +468,7 @@ class TypedSubscriber(Generic[M]):
         return self._queue.get(timeout=timeout)
 
     def undeclare(self) -> None:
+        self._closing = True
         self.subscriber.undeclare()
 
 

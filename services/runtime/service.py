@@ -260,11 +260,12 @@ class Service:
         print(line.rstrip(), flush=True)
 
     def leave(self, code: int = 0, *closables) -> None:
-        """Log the counters; undeclare ``closables``, close the token and session; ``os._exit(code)``."""
+        """Log the counters; undeclare ``closables`` and the subscribers (no callback then
+        publishes on a closing session), close the token and session; ``os._exit(code)``."""
         self.log.info("exit counters %s", self.totals())
         if self.health is not None:
             self.health.stop()
-        leave(code, *closables, *([self.token] if self.token is not None else []), self.session)
+        leave(code, *closables, *self.subs, *([self.token] if self.token is not None else []), self.session)
 
 
 def start(name: str, argv: list[str] | None, description: str,
