@@ -6,10 +6,12 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
+# uv (Astral's installer, from PyPI) resolves and installs the same packages as pip in seconds
+# instead of a minute; pip alone is the fallback where no uv wheel exists
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
-	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e ".[test]"
+	$(BIN)/pip install --quiet uv && $(BIN)/uv pip install --quiet --python $(BIN)/python -e ".[test]" \
+	  || { $(BIN)/pip install --quiet --upgrade pip && $(BIN)/pip install --quiet -e ".[test]"; }
 	touch $(STAMP)
 
 .PHONY: install demo simulate test test-lab bench
@@ -38,5 +40,5 @@ test-lab: $(STAMP)
 
 # the bench extra: SIPPY (sippy-unipi), the identification baseline of `ecopilot bench`
 bench: $(STAMP)
-	$(BIN)/pip install --quiet -e ".[test,bench]"
+	$(BIN)/uv pip install --quiet --python $(BIN)/python -e ".[test,bench]" || $(BIN)/pip install --quiet -e ".[test,bench]"
 	$(BIN)/ecopilot bench --json out/bench.json

@@ -10,8 +10,6 @@ import sys
 
 import pytest
 
-pytestmark = pytest.mark.realtime   # wall-clock deadlines or rates: run alone (make test)
-
 
 def test_demo_end_to_end_and_metrics_command(tmp_path):
     out = tmp_path / "demo"
