@@ -23,20 +23,13 @@ demo: $(STAMP)
 simulate: $(STAMP)
 	$(BIN)/ecopilot simulate --track circuit --speed 18 --assist none --json out/simulate.json
 
-# Three groups. The `realtime` tests (wall-clock deadlines of real processes) one at a time, with
-# the `numeric` ones (in-process numerics: nothing they wait on can time out) beside them at
-# nice 19 on the core the real-time loops leave idle; then the rest on two workers (pytest-xdist,
-# a file per worker: its module fixtures are made once). Every group runs; the exit status is the
-# first failure's.
+# two phases: what asserts no wall-clock deadline on two workers (pytest-xdist, a file per worker),
+# then the `realtime` tests alone (a deadline measured beside another test would measure the
+# neighbour); both always run, the exit status is the first failure's
 test: $(STAMP)
 	@rc=0; \
-	nice -n 19 $(BIN)/python -m pytest -q -p no:cacheprovider -m "numeric and not lab" --durations=5 \
-	  --basetemp=$(VENV)/pytest-numeric > $(VENV)/numeric.log 2>&1 & npid=$$!; \
-	$(BIN)/python -m pytest -q -m "realtime and not lab" --durations=15 || rc=$$?; \
-	wait $$npid || { r=$$?; [ $$rc -ne 0 ] || rc=$$r; }; \
-	echo "--- the numeric tests (run beside the realtime ones):"; cat $(VENV)/numeric.log; \
-	$(BIN)/python -m pytest -q -m "not lab and not realtime and not numeric" -n 2 --dist loadfile --durations=10 \
-	  || { r=$$?; [ $$rc -ne 0 ] || rc=$$r; }; \
+	$(BIN)/python -m pytest -q -m "not lab and not realtime" -n 2 --dist loadfile --durations=10 || rc=$$?; \
+	$(BIN)/python -m pytest -q -m "realtime and not lab" --durations=15 || { r=$$?; [ $$rc -ne 0 ] || rc=$$r; }; \
 	exit $$rc
 
 # the long real-time lab runs (the example plan's four conditions in real time, a distributed

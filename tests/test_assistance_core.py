@@ -15,8 +15,6 @@ from services.errors import InputError
 from services.runtime.profile import RunProfile
 from services.session.conditions import parse_condition
 
-pytestmark = pytest.mark.numeric   # in-process numerics, no process or deadline: beside the realtime tests
-
 P = ident_pb2.IdentifiedModel.Parameter
 FIELDS = ("slip_angle", "yaw_rate", "heading_error", "lateral_offset", "steering_angle", "steering_rate")
 

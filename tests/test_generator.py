@@ -15,8 +15,6 @@ from services.identification.oe import OEModel, coeffs_from_numerators, sections
 from services.road.tracks import get_track
 from services.vehicle.model import STATES
 
-pytestmark = pytest.mark.numeric   # in-process numerics, no process or deadline: beside the realtime tests
-
 DT = 0.01
 
 

@@ -20,8 +20,6 @@ from services.identification.oe import (IdentificationError, OEModel, coeffs_fro
                                         sections_from_denominator)
 from services.identification.order import order_report
 
-pytestmark = pytest.mark.numeric   # in-process numerics, no process or deadline: beside the realtime tests
-
 
 @pytest.fixture(scope="module")
 def case():

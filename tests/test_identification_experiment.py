@@ -5,11 +5,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import pytest
 
 from services.identification.experiments import second_experiment
-
-pytestmark = pytest.mark.numeric   # in-process numerics, no process or deadline: beside the realtime tests
 
 
 def test_second_experiment_against_table_1():

@@ -24,8 +24,6 @@ from services.identification.modelfile import load_model, save_model, to_message
 from services.identification.oe import (IdentificationError, OEModel, coeffs_from_numerators, identify,
                                         sections_from_denominator)
 
-pytestmark = pytest.mark.numeric   # in-process numerics, no process or deadline: beside the realtime tests
-
 REPO = Path(__file__).resolve().parents[1]
 OUTS = ("driver_torque", "slip_angle", "yaw_rate", "heading_error", "lateral_offset", "steering_angle")
 

@@ -22,8 +22,6 @@ from services.identification.dataset import OUTPUT_NAMES as OUTS, DatasetError, 
 from services.identification.recording import read_dataset
 from services.identification.oe import identify
 
-pytestmark = pytest.mark.numeric   # in-process numerics, no process or deadline: beside the realtime tests
-
 
 # ---------------------------------------------------------------------------------------------
 # recordings

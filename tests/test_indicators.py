@@ -8,8 +8,6 @@ import pytest
 from services.errors import InputError
 from services.metrics.indicators import lateral_error, run_indicators, sharing_indicators, steering_reversal_rate
 
-pytestmark = pytest.mark.numeric   # in-process numerics, no process or deadline: beside the realtime tests
-
 GA = [1.0, -1.0, 2.0, -3.0, 0.0, 1.0]
 GD = [2.0, 2.0, -1.0, 1.0, 1.0, 1.0]
 

@@ -27,8 +27,6 @@ from services.road.tracks import get_track, track_from_segments
 from services.simulation import Scenario, simulate
 from services.vehicle.params import LS2N
 
-pytestmark = pytest.mark.numeric   # in-process numerics, no process or deadline: beside the realtime tests
-
 W_INT = Weights(c2=50.0, c4=25.0, c_da=-8.0, rho_filter_hz=0.2, c_int=50.0)
 SPEC = DesignSpec(speed=18.0, alpha_ant=0.5, alpha_comp=0.5, weights=W_INT, preview=0.6, preview_in_design=False,
                   zeta_min=0.35, starts=4)

@@ -14,8 +14,6 @@ import pytest
 from services.metrics.indicators import sharing_indicators
 from services.metrics.live import MIN_WINDOW_SHARE, LiveIndicators
 
-pytestmark = pytest.mark.numeric   # in-process numerics, no process or deadline: beside the realtime tests
-
 NAMES = ("lateral_offset_cg", "driver_torque", "assist_torque")
 
 

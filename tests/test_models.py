@@ -12,8 +12,6 @@ from services.vehicle.model import INPUTS, OUTPUTS, vehicle_road_ss
 from services.vehicle.params import LS2N, SCANER, ParameterError, VehicleParams, vehicle_of
 from services.vehicle.stepper import FastVehicle, VehicleStepper
 
-pytestmark = pytest.mark.numeric   # in-process numerics, no process or deadline: beside the realtime tests
-
 
 def steady_state(model, rho=0.01):
     u = np.zeros(model.B.shape[1])

@@ -18,8 +18,6 @@ from services.errors import InputError
 from services.results import render
 from services.results.parts import PARTS, REPO
 
-pytestmark = pytest.mark.numeric   # in-process numerics, no process or deadline: beside the realtime tests
-
 
 def _copy_tree(tmp_path: Path) -> Path:
     root = tmp_path / "repo"

@@ -14,8 +14,6 @@ from services.adapters.safety import (
 )
 from services.errors import InputError
 
-pytestmark = pytest.mark.numeric   # in-process numerics, no process or deadline: beside the realtime tests
-
 DT = 0.001
 
 

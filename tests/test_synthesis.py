@@ -16,8 +16,6 @@ from services.assistance.synthesis import (
 from services.driver.params import DriverParams
 from services.errors import InputError
 
-pytestmark = pytest.mark.numeric   # in-process numerics, no process or deadline: beside the realtime tests
-
 
 def _small_plant(seed: int = 3):
     """A well-conditioned 4-state plant with 2 measurements, 1 control, 2 disturbances."""

@@ -13,8 +13,6 @@ from services.tuning.core import (
     Goal, Matrix, TuneSpec, binding, matrix_cells, run_cell, run_tune, table, violations,
 )
 
-pytestmark = pytest.mark.numeric   # in-process numerics, no process or deadline: beside the realtime tests
-
 TINY = {
     "matrix": {"search_tracks": ["circuit"], "heldout_tracks": [], "speeds": [18.0], "heldout_speeds": [20.0],
                "drivers": ["nominal"], "seeds": [1], "report_seeds": [1]},

@@ -11,8 +11,6 @@ import pytest
 
 from services.tuning.bounds import front_bounds, pm_ceiling, steady_gains, steady_ycg_per_assist
 
-pytestmark = pytest.mark.numeric   # in-process numerics, no process or deadline: beside the realtime tests
-
 
 # ----------------------------------------------------------------------------- P_m ceiling at the cap
 
