@@ -143,6 +143,25 @@ def spawn_router(rig: str, lease_ms: int = 1000, **kw):
     return spawn(rig=rig, lease_ms=lease_ms, **kw)
 
 
+#: The adapter as a lab PC runs it (``deploy/lab/simulator.toml``, ``adapter.rt_priority``): SCHED_FIFO,
+#: so that the other processes of a test on 2 cores cannot delay its fades. Refused (no permission),
+#: the adapter says so in its ready line and runs with the default policy.
+ADAPTER_RT = ("--rt-priority", "50")
+
+
+def simulator_fifo(proc: subprocess.Popen, priority: int = 40) -> str:
+    """Give the reference simulator (a stand-in for a simulator on its own PC) SCHED_FIFO
+    ``priority``, below the adapter's; returns ``fifo:<priority>`` or why it was refused."""
+    import os
+
+    try:
+        for tid in os.listdir(f"/proc/{proc.pid}/task"):
+            os.sched_setscheduler(int(tid), os.SCHED_FIFO, os.sched_param(priority))
+        return f"fifo:{priority}"
+    except (OSError, AttributeError) as exc:
+        return f"fifo-refused({exc.__class__.__name__})"
+
+
 def udp_port(ready_line: str) -> int:
     """The UDP port in an adapter's ``ecopilot-adapter ready ... udp=HOST:PORT`` line."""
     m = re.search(r"udp=[\d.]+:(\d+)", ready_line)

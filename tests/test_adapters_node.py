@@ -8,8 +8,8 @@ import time
 from pathlib import Path
 
 import pytest
-from _proc import UDP_MAP, UDP_SIM, spawn_assist, spawn_python, spawn_router, stop, torque_log, udp_port, \
-    wait_for, wait_line
+from _proc import ADAPTER_RT, UDP_MAP, UDP_SIM, simulator_fifo, spawn_assist, spawn_python, spawn_router, stop, \
+    torque_log, udp_port, wait_for, wait_line
 
 pytestmark = pytest.mark.realtime   # wall-clock deadlines or rates: run alone (make test)
 
@@ -42,15 +42,17 @@ def test_assistance_kill_fades_torque_within_100ms(tmp_path):
                              lambda m, k, n: events.append((time.monotonic(), m)))
     try:
         adapter = spawn_python("-m", "services.adapters.node", "--rig", RIG, "--router", ep, "--source", "udp",
-                               "--udp-listen", "127.0.0.1:0", "--channel-map", str(UDP_MAP))
+                               "--udp-listen", "127.0.0.1:0", "--channel-map", str(UDP_MAP), *ADAPTER_RT)
         procs.append(adapter)
-        port = udp_port(wait_line(adapter, r"^ecopilot-adapter ready"))
+        ready = wait_line(adapter, r"^ecopilot-adapter ready")
+        port = udp_port(ready)
 
         log = tmp_path / "torque.csv"
         sim = spawn_python(str(UDP_SIM), "--adapter", f"127.0.0.1:{port}", "--rate", "1000",
                            "--duration", "60", "--torque-log", str(log))
         procs.append(sim)
         wait_line(sim, r"^READY")
+        print(f"\n{ready.strip()}; simulator {simulator_fifo(sim)}")
 
         assist = spawn_assist(RIG, ep, 2.0)
         procs.append(assist)
@@ -114,15 +116,17 @@ def test_estop_command_latency_topic_and_events(tmp_path):
                               lambda m, k, n: latency.append(m))
     try:
         adapter = spawn_python("-m", "services.adapters.node", "--rig", RIG, "--router", ep, "--source", "udp",
-                               "--channel-map", str(UDP_MAP))
+                               "--channel-map", str(UDP_MAP), *ADAPTER_RT)
         procs.append(adapter)
-        port = udp_port(wait_line(adapter, r"^ecopilot-adapter ready"))
+        ready = wait_line(adapter, r"^ecopilot-adapter ready")
+        port = udp_port(ready)
         wait_for_services(session, RIG, ["udp-adapter"], 20)
         log = tmp_path / "torque.csv"
         sim = spawn_python(str(UDP_SIM), "--adapter", f"127.0.0.1:{port}", "--duration", "60",
                            "--torque-log", str(log))
         procs.append(sim)
         wait_line(sim, r"^READY")
+        print(f"\n{ready.strip()}; simulator {simulator_fifo(sim)}")
         assist = spawn_assist(RIG, ep, -1.5)
         procs.append(assist)
         _wait_rows(log, lambda r: len(r) > 100 and r[-1][1] == -1.5)
@@ -141,6 +145,7 @@ def test_estop_command_latency_topic_and_events(tmp_path):
                                          operator="alice"))
         rows = _wait_rows(log, lambda r: any(t > t_stop and tq == 0.0 for t, tq in r))
         t_zero = next(t for t, tq in rows if t > t_stop and tq == 0.0)
+        print(f"e-stop command to zero torque at the simulator: {(t_zero - t_stop) * 1e3:.1f} ms")
         assert t_zero - t_stop < 0.1
         rows = _wait_rows(log, lambda r: r[-1][0] > t_zero + 0.3)
         assert all(tq == 0.0 for t, tq in rows if t > t_zero)  # latched although the assistance still asks

@@ -31,7 +31,7 @@ liveliness token ``alive/<service>`` and publishes ``DEGRADED`` (``detail`` star
 deadlock), and declares the token again when the loop beats again. A stopped process (SIGSTOP)
 publishes nothing and its token goes with the session lease (:data:`SESSION_LEASE_MS`).
 
-Prints ``ecopilot-adapter ready service=<name> source=<kind> [udp=<host>:<port>]`` once the
+Prints ``ecopilot-adapter ready service=<name> source=<kind> [udp=<host>:<port>] sched=<report>`` once the
 source is open and the bus declared. Stops on SIGTERM/SIGINT with zero torque; a wheel source also
 zeroes and erases its effect on SIGHUP/SIGQUIT (:func:`~services.adapters.wheel.install_exit_guards`).
 Configuration tables read from ``--profile`` (e.g. ``deploy/lab.toml``): ``[adapter]``,
@@ -69,6 +69,32 @@ def load_tables(profile: str | None) -> dict[str, Any]:
         return {}
     data = read_toml(profile, "--profile")
     return {k: data.get(k, {}) for k in ("adapter", "safety", "wheel")}
+
+
+def apply_sched(args: argparse.Namespace, ad: dict[str, Any]) -> str:
+    """Apply ``--rt-priority``/``--cpus`` (else ``adapter.rt_priority``/``adapter.cpus``) to this process.
+
+    Called before the session opens, so zenoh's threads inherit it. The adapter is the process whose
+    output reaches the wheel: on a lab PC it should run ``SCHED_FIFO`` so that a busy neighbour cannot
+    delay a fade (REFERENCE section 7: p99 2.0-2.5 ms untuned, 0.6-0.7 ms with SCHED_FIFO). What
+    the OS refuses is reported (``fifo-refused(PermissionError)``), never fatal: the supervisor's
+    bounds do not depend on it, only how late a fade can be.
+
+    Returns
+    -------
+    str
+        The report of :func:`services.runtime.sched.apply` (``"default"``, ``"fifo:50"``, ...).
+    """
+    from services.runtime.sched import apply, parse_cpus
+
+    prio = args.rt_priority if args.rt_priority is not None else ad.get("rt_priority", 0)
+    field = "--rt-priority" if args.rt_priority is not None else "adapter.rt_priority"
+    if isinstance(prio, bool) or not isinstance(prio, int) or not (prio == 0 or 1 <= prio <= 99):
+        raise InputError(f"{field} must be an integer in 1..99 (or 0: default scheduling), got {prio!r}")
+    cpus = args.cpus if args.cpus is not None else ad.get("cpus")
+    if cpus is not None and not isinstance(cpus, str):
+        cpus = ",".join(str(c) for c in cpus) if isinstance(cpus, list) else str(cpus)
+    return apply(prio, parse_cpus(cpus), 0)
 
 
 def build_source(kind: str, args: argparse.Namespace, tables: dict[str, Any]):
@@ -430,6 +456,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--replay-speed", type=float, default=1.0)
     p.add_argument("--replay-loop", action="store_true")
     p.add_argument("--torque-cap", type=float, default=None, help="override safety.torque_cap [N m]")
+    p.add_argument("--rt-priority", type=int, default=None,
+                   help="SCHED_FIFO priority 1..99 for the adapter (default adapter.rt_priority, else 0 = "
+                        "default scheduling); refused = reported in the ready line, not fatal")
+    p.add_argument("--cpus", default=None, help="pin the adapter to these CPUs, e.g. 1 (default adapter.cpus)")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -453,6 +483,7 @@ def run(args: argparse.Namespace) -> int:
         rate = float(args.rate or ad.get("rate", 1000.0))
         if not 1.0 <= rate <= 2000.0:
             raise InputError(f"adapter.rate must be in [1, 2000] Hz, got {rate!r}")
+        sched = apply_sched(args, ad)
         # stamps are taken with time.monotonic() on receipt: the future check reads the same clock
         sup = SafetySupervisor(SafetyConfig.from_mapping(safety), period=1.0 / rate, clock=time.monotonic)
         src = build_source(kind, args, tables)
@@ -475,7 +506,7 @@ def run(args: argparse.Namespace) -> int:
     if kind == "udp":
         h, pt = src.address
         extra = f" udp={h}:{pt}"
-    print(f"ecopilot-adapter ready service={node.service} source={kind}{extra}", flush=True)
+    print(f"ecopilot-adapter ready service={node.service} source={kind}{extra} sched={sched}", flush=True)
     try:
         node.run(stop)
     finally:

@@ -33,18 +33,41 @@ def parse_cpus(value: str | None) -> list[int] | None:
     return sorted(cpus)
 
 
+def _threads() -> list[int]:
+    """Every thread of this process (Linux: ``/proc/self/task``), else just the caller (0).
+
+    Linux applies a policy, an affinity and a nice value per thread: the threads already started
+    when :func:`apply` runs (one an import started, say) would otherwise keep the default.
+    """
+    try:
+        return [int(t) for t in os.listdir("/proc/self/task")]
+    except (OSError, ValueError):
+        return [0]
+
+
+def _each_thread(fn) -> None:
+    """``fn(tid)`` for every thread of this process; a thread that ended meanwhile is skipped."""
+    for tid in _threads():
+        try:
+            fn(tid)
+        except ProcessLookupError:
+            pass
+
+
 def apply(rt_priority: int = 0, cpus: list[int] | None = None, nice: int = 0) -> str:
-    """Apply what is asked to the calling process; returns a report like ``fifo:20,cpus=0``."""
+    """Apply what is asked to the calling process, every thread it already has included; returns a
+    report like ``fifo:20,cpus=0``."""
     done: list[str] = []
     if cpus:
         try:
-            os.sched_setaffinity(0, cpus)
+            _each_thread(lambda tid: os.sched_setaffinity(tid, cpus))
             done.append("cpus=" + "+".join(map(str, cpus)))
         except (OSError, ValueError) as exc:
             done.append(f"cpus-refused({exc.__class__.__name__})")
     if nice:
         try:
-            os.nice(int(nice))
+            _each_thread(lambda tid: os.setpriority(os.PRIO_PROCESS, tid,
+                                                    os.getpriority(os.PRIO_PROCESS, tid) + int(nice)))
             done.append(f"nice={int(nice)}")
         except OSError as exc:
             done.append(f"nice-refused({exc.__class__.__name__})")
@@ -52,7 +75,7 @@ def apply(rt_priority: int = 0, cpus: list[int] | None = None, nice: int = 0) ->
         if not 1 <= int(rt_priority) <= 99:
             raise InputError(f"--rt-priority: {rt_priority!r} is not in 1..99")
         try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(rt_priority)))
+            _each_thread(lambda tid: os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(int(rt_priority))))
             done.append(f"fifo:{int(rt_priority)}")
         except (OSError, AttributeError) as exc:
             done.append(f"fifo-refused({exc.__class__.__name__})")
