@@ -104,17 +104,31 @@ def test_control_partition_zero_torque_within_100ms_then_ramps_in(lab_run):
 
 
 def test_recording_partition_states_the_gap(lab_run):
+    """The recording host cut off for 3 s: never a silent hole. Every message missing by sequence
+    number is stated by a gap marker, and each host's loop topic shows the cut: a gap marker; or a
+    silence marker, when the trial ended before that host's link was back (no later message shows
+    a hole: the control host's assist/command, 2 runs of 10, unmarked before the recorder stated
+    silences); or, with nothing lost, a pause of about the cut in receive time (a link kept
+    through the cut, TCP retransmitting)."""
     _obs, res = lab_run
     gap = res["recording_gap"]
     by_topic: dict[str, int] = {}
     for g in gap["markers"]:
         by_topic[g["topic"].split("/", 2)[2]] = by_topic.get(g["topic"].split("/", 2)[2], 0) + g["missing"]
-    assert by_topic.get("vehicle/state", 0) > 0, "no gap marker for the partition"
-    assert any(g["silent_s"] >= 1.0 for g in gap["markers"]), gap   # 1 in 20 runs: see the markers
-    # the partition (2 s) plus the reconnection, not a router stalled on the dead link
-    assert max(g["silent_s"] for g in gap["markers"]) <= _obs["partition_s"] + 3.0
+    cut = _obs["recording_partition_s"]
+    assert by_topic, f"no gap marker for the partition: missing by sequence {gap['missing']}, silences {gap['silence_s']}"
+    assert any(g["silent_s"] >= 1.0 for g in gap["markers"]), gap
+    # the partition plus the reconnection, not a router stalled on the dead link
+    assert max(g["silent_s"] for g in gap["markers"]) <= cut + 3.0
     for topic, missing in gap["missing"].items():
         assert by_topic.get(topic, 0) == missing, f"{topic}: {missing} missing, {by_topic.get(topic, 0)} marked"
+    silent = {g["topic"].split("/", 2)[2]: g["silent_s"] for g in gap["silences"]}
+    for topic in ("vehicle/state", "assist/command"):
+        if not by_topic.get(topic):
+            assert silent.get(topic, 0.0) >= 0.8 * cut or gap["silence_s"][topic] >= 0.8 * cut, (
+                f"{topic}: no gap marker, no silence marker, no pause of the cut in receive time: {gap}")
+    print("recording partition, marked by topic:", by_topic, "silent until the end:", silent,
+          "pauses [s]:", gap["silence_s"])
 
 
 def test_clock_offsets_measured_at_trial_start(lab_run):

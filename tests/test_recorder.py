@@ -167,6 +167,54 @@ def test_out_of_order_arrivals_are_late_not_gaps(tmp_path):
     assert info(path)["topics"][key]["gaps"] == 69   # rec info counts by the same rule
 
 
+def test_a_step_stream_silent_until_the_end_is_stated_as_a_silence(tmp_path):
+    """The lab's recording-host partition when the trial ends before one host's link is back
+    (tests/test_multihost.py, 2 runs of 10): the control host's assist/command stopped at the cut
+    and nothing after it showed a hole, so the file said nothing. Now a step topic's stream silent
+    for 1 s or more at the end is stated; one silent less long, or a topic that is not published
+    every step (health), is not."""
+    from schemas import assist_pb2, health_pb2
+    from services.recorder.tools import format_info, info
+
+    path = tmp_path / "s.mcap"
+    base = 1_700_000_000_000_000_000
+    w = RecordingWriter(path)
+    vs, cmd, app = (f"ecopilot/{RIG}/{k}" for k in ("vehicle/state", "assist/command", "assist/applied"))
+    health = f"ecopilot/{RIG}/health/liveview"
+    for i in range(1, 601):                       # 6 s at 100 Hz
+        t = base + i * 10_000_000
+        w.write(vs, _state(i, sender="udp-adapter").SerializeToString(), t)
+        if i <= 300:                              # the control host cut off at 3 s, never back
+            c = assist_pb2.AssistCommand(torque=0.5)
+            c.header.seq, c.header.sender, c.header.stamp_ns = i, "assistance", t
+            w.write(cmd, c.SerializeToString(), t + 1000)
+        if i <= 550:                              # silent for the last 0.5 s only: not stated
+            a = assist_pb2.AssistApplied(torque=0.5)
+            a.header.seq, a.header.sender, a.header.stamp_ns = i, "udp-adapter", t
+            w.write(app, a.SerializeToString(), t + 2000)
+        if i % 100 == 0 and i <= 200:             # 1 Hz, stops at 2 s: not a step topic
+            h = health_pb2.ServiceHealth()
+            h.header.seq, h.header.sender, h.header.stamp_ns = i // 100, "liveview", t
+            w.write(health, h.SerializeToString(), t + 3000)
+    st = w.close()
+    assert st.gaps == 0
+    end = base + 600 * 10_000_000
+    assert w.silences == [{"topic": cmd, "sender": "assistance", "last_seq": 300,
+                           "last_log_ns": base + 300 * 10_000_000 + 1000, "end_log_ns": end,
+                           "silent_s": (end - base - 300 * 10_000_000 - 1000) / 1e9}]
+    with open(path, "rb") as f:
+        r = make_reader(f)
+        msgs = [json.loads(m.data) for _s, _c, m in r.iter_messages(topics=[f"ecopilot/{RIG}/recorder/silence"])]
+        meta = {m.name: dict(m.metadata) for m in r.iter_metadata()}
+    assert msgs == w.silences
+    assert meta["recorder"]["silences"] == "1" and meta["silence_1"]["topic"] == cmd
+    rep = info(path)
+    assert [(g["topic"], g["last_seq"]) for g in rep["silences"]] == [(cmd, 300)]
+    assert rep["silences"][0]["silent_s"] == pytest.approx(3.0, abs=1e-3)
+    line = [ln for ln in format_info(rep).splitlines() if "silent until the end" in ln]
+    assert len(line) == 1 and "assist/command from assistance after seq 300" in line[0], line
+
+
 def test_a_hole_open_longer_than_the_window_is_stated_while_recording(tmp_path):
     """A real gap is stated once its window passed (flush), with what is missing then; a sample
     arriving later still is counted late and leaves the stated gap as it is (no reset, no new gap)."""

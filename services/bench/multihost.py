@@ -11,7 +11,10 @@ file there, with every host's clock offset measured at its START_TRIAL). It then
 1. ``clean``: no impairment;
 2. ``impaired``: every uplink 5 ms +- 2 ms delay and 1 % loss (:func:`NetLab.impair`);
 3. ``control partition``: the control host cut off for 2 s, then healed;
-4. ``recording partition``: the recording host cut off for 2 s, then healed;
+4. ``recording partition``: the recording host cut off for 3 s (``recording_partition_s``), then
+   healed: longer than two leases (1 s), so that every link to it is declared dead and the
+   recording has holes to state (a cut of 2 s was sometimes ridden out by TCP: nothing lost on
+   one host's link, so no marker for its topics);
 
 ends the trial (``q`` to the session: STOP_TRIAL, confirmed by the recording host once the file
 is finished), stops everything and measures from what the processes wrote: labsim's per-step log
@@ -232,7 +235,8 @@ def _wait_log(path: Path, pred, timeout: float) -> dict:
 
 
 def run_lab(workdir: str | Path, repo: str | Path, *, rate: float = 200.0, clean_s: float = 2.0,
-            impaired_s: float = 4.0, partition_s: float = 2.0, delay_ms: float = 5.0, jitter_ms: float = 2.0,
+            impaired_s: float = 4.0, partition_s: float = 2.0, recording_partition_s: float = 3.0,
+            delay_ms: float = 5.0, jitter_ms: float = 2.0,
             loss: float = 0.01, seed: int = 1, say=None) -> dict:
     """Run the three-host lab through its phases; returns the raw observations (see :func:`analyse`).
 
@@ -240,14 +244,16 @@ def run_lab(workdir: str | Path, repo: str | Path, *, rate: float = 200.0, clean
     ----------
     workdir : a new directory for the hosts' checkouts, logs and files.
     repo : the repository root (its ``deploy/`` is linked into each host directory).
-    rate : simulator rate [Hz]; durations in s; ``delay_ms``, ``jitter_ms`` per uplink; ``loss`` in [0, 1].
+    rate : simulator rate [Hz]; durations in s (``partition_s``: the control host's cut,
+        ``recording_partition_s``: the recording host's); ``delay_ms``, ``jitter_ms`` per uplink;
+        ``loss`` in [0, 1].
     """
     say = say or (lambda s: None)
     workdir, repo = Path(workdir), Path(repo).resolve()
     env = {"PYTHONPATH": str(repo)}
     py = sys.executable
     obs: dict = {"rate": rate, "delay_ms": delay_ms, "jitter_ms": jitter_ms, "loss": loss,
-                 "partition_s": partition_s, "phases": {}}
+                 "partition_s": partition_s, "recording_partition_s": recording_partition_s, "phases": {}}
     profiles = {prof: f"deploy/lab/{prof}.toml" for prof in PROFILES.values()}
     with NetLab(seed=seed) as lab:
         ups = {}
@@ -315,13 +321,18 @@ def run_lab(workdir: str | Path, repo: str | Path, *, rate: float = 200.0, clean
             obs["phases"]["control_partition"] = (t_cut, t_heal)
             _wait_log(labsim_log, lambda r: r["t_mono"] > t_heal and abs(r["assist_torque"]) > 1e-6, 30.0)
             say("control host healed, torque back")
+            # and its data at the recording host again (the control-to-recording link may come back
+            # later than the control-to-simulator one): else the next cut merges with this one
+            lines.wait(lambda o: o.get("resumed") == "assist/command" and o["t"] > t_heal, 30.0, start=n)
+            say("control host's data back at the recording host")
             # recording host partition
+            n = len(lines.items)
             t_cut = lab.partition("rec")
-            time.sleep(partition_s)
+            time.sleep(recording_partition_s)
             t_heal = lab.heal("rec")
             obs["phases"]["recording_partition"] = (t_cut, t_heal)
-            n = len(lines.items)
-            lines.wait(lambda o: o.get("resumed") == "vehicle/state" and o["t"] > t_heal, 30.0, start=n - 5 if n > 5 else 0)
+            for topic in ("vehicle/state", "assist/command"):   # both hosts' data back before the trial ends
+                lines.wait(lambda o, k=topic: o.get("resumed") == k and o["t"] > t_heal, 30.0, start=n)
             say("recording host healed, data back")
             sess.stdin.write(b"q\n")   # the operator ends the trial
             sess.stdin.flush()
@@ -520,6 +531,7 @@ def analyse(obs: dict, repo: str | Path) -> dict:
     to_wall = obs["mono_to_wall_ns"]
     seqs: dict[str, list[tuple[int, int]]] = {}
     markers: list[dict] = []
+    silences: list[dict] = []
     meta: dict = {}
     latency: list[tuple[int, object]] = []
     applied: list[tuple[int, float]] = []
@@ -532,6 +544,8 @@ def analyse(obs: dict, repo: str | Path) -> dict:
             log_span[1] = m.log_time if log_span[1] is None else max(log_span[1], m.log_time)
             if ch.topic.endswith("/recorder/gap"):
                 markers.append(json.loads(m.data))
+            elif ch.topic.endswith("/recorder/silence"):
+                silences.append(json.loads(m.data))
             elif ch.message_encoding == "protobuf":
                 seqs.setdefault(ch.topic, []).append((m.sequence, m.log_time))
                 if ch.topic.endswith("/session/control"):
@@ -545,6 +559,10 @@ def analyse(obs: dict, repo: str | Path) -> dict:
     def holes(topic: str, lo_ns: int, hi_ns: int) -> int:
         s = sorted(seqs.get(topic, []))
         return int(sum(b[0] - a[0] - 1 for a, b in zip(s, s[1:]) if b[0] > a[0] + 1 and lo_ns <= b[1] < hi_ns))
+
+    def silence(topic: str, lo_ns: int, hi_ns: int) -> float:
+        lt = sorted(t for _s, t in seqs.get(topic, []) if lo_ns <= t < hi_ns)
+        return float(max((b - a for a, b in zip(lt, lt[1:])), default=0) / 1e9)
 
     def marked(topic: str, lo_ns: int, hi_ns: int) -> int:
         return int(sum(g["missing"] for g in markers if g["topic"] == topic and lo_ns <= g["first_log_ns_after"] < hi_ns))
@@ -562,9 +580,16 @@ def analyse(obs: dict, repo: str | Path) -> dict:
     }
     rc, rh = obs["phases"]["recording_partition"]
     lo, hi = int(rc * 1e9) + to_wall, int(rh * 1e9) + to_wall + int(30e9)
+    res["recording_partition_s"] = float(obs.get("recording_partition_s", obs["partition_s"]))
     res["recording_gap"] = {
         "markers": [g for g in markers if lo <= g["first_log_ns_after"] < hi and g["topic"].split("/", 2)[2] in LOOP_KEYS],
         "missing": {k.split("/", 2)[2]: holes(k, lo, hi) for k in seqs if k.split("/", 2)[2] in LOOP_KEYS},
+        # streams silent from the cut to the end of the trial (the trial ended before their link was back)
+        "silences": [g for g in silences if lo - int(1e9) <= g["last_log_ns"] < hi
+                     and g["topic"].split("/", 2)[2] in LOOP_KEYS],
+        # longest pause in receive time per topic around the cut: a link that rode the cut out
+        # (TCP retransmitted, nothing lost, no marker) shows the cut here, delivered late
+        "silence_s": {k.split("/", 2)[2]: silence(k, lo - int(1e9), hi) for k in seqs if k.split("/", 2)[2] in LOOP_KEYS},
     }
     # the ramp, on the supervisor's own output (assist/applied, stamped on the adapter's clock, free
     # of the simulator's step jitter): steepest rise of |T| from the first non-zero torque after the

@@ -201,6 +201,7 @@ def bench_multihost(quick: bool = False) -> dict:
         "multihost_impaired_missing": int(sum(t["missing"] for t in imp.values())),
         "multihost_impaired_marked": int(sum(t["marked"] for t in imp.values())),
         "multihost_switch_frames_dropped": res["impaired"]["switch_frames_dropped"],
+        "multihost_recording_partition_s": res["recording_partition_s"],
         "multihost_recording_gap_markers": len(res["recording_gap"]["markers"]),
         "multihost_recording_gap_max_silent_s": max((g["silent_s"] for g in res["recording_gap"]["markers"]), default=None),
         "multihost_reengage_max_rate_nm_s": res.get("reengage_max_rate_nm_s"),

@@ -44,6 +44,9 @@ TOPICS: dict[str, type[Message]] = {
     "session/control": session_pb2.SessionControl,
     "clock/tick": clock_pb2.ClockTick,
 }
+#: Topics published once per loop step while a loop runs: a stream of one of them that stops
+#: before a recording ends lost what it published since (the recorder states it as a silence).
+STEP_TOPICS = frozenset({"road/preview", "vehicle/state", "driver/input", "assist/command", "assist/applied"})
 #: Per-service topic prefixes (``ecopilot/<rig>/<prefix>/<service>``) -> message class.
 SERVICE_TOPICS: dict[str, type[Message]] = {"health": health_pb2.ServiceHealth}
 #: Suffix of the raw channel a recorder uses for undecodable payloads.

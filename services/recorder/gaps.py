@@ -80,10 +80,11 @@ _SETTLED_KEPT = 16
 
 
 class _Sender:
-    __slots__ = ("hi", "open", "settled", "recent", "order")
+    __slots__ = ("hi", "open", "settled", "recent", "order", "last_ns")
 
-    def __init__(self, seq: int, stamp_ns: int) -> None:
+    def __init__(self, seq: int, stamp_ns: int, recv_ns: int = 0) -> None:
         self.hi = seq
+        self.last_ns = recv_ns   # receive time of its latest message (0: seeded, none received)
         self.open: list[Gap] = []
         self.settled: list[Gap] = []
         self.recent: dict[int, int] = {}
@@ -141,8 +142,9 @@ class SeqTracker:
         k = (topic, sender)
         s = self._streams.get(k)
         if s is None:
-            self._streams[k] = _Sender(seq, stamp_ns)
+            self._streams[k] = _Sender(seq, stamp_ns, recv_ns)
             return "first", []
+        s.last_ns = max(s.last_ns, recv_ns)
         if seq == s.hi + 1:
             s.hi = seq
             s.remember(seq, stamp_ns)
@@ -170,9 +172,31 @@ class SeqTracker:
         # at or below the highest, in no open hole: the publisher started over
         final = s.open
         self._open -= len(final)
-        self._streams[k] = _Sender(seq, stamp_ns)
+        self._streams[k] = _Sender(seq, stamp_ns, recv_ns)
         self.resets[topic] = self.resets.get(topic, 0) + 1
         return "reset", [g for g in final if g.missing > 0]
+
+    def silent_at_end(self, end_ns: int, min_silence_ns: int, is_step) -> list[dict]:
+        """The streams of the topics ``is_step(topic)`` accepts, silent for at least
+        ``min_silence_ns`` before ``end_ns``.
+
+        A hole is seen only when a later message arrives: what a sender published after its last
+        message received, until the file ends (a partition the trial's end came into), leaves no
+        hole. A stream of a topic that is published every step and stops that long before the end
+        is stated instead, as a silence (its count is unknown: nothing after it says how many).
+
+        Returns
+        -------
+        list of dict
+            ``topic``, ``sender``, ``last_seq``, ``last_log_ns``, ``end_log_ns``, ``silent_s``,
+            ordered by ``last_log_ns``.
+        """
+        out = []
+        for (topic, sender), s in self._streams.items():
+            if s.last_ns and end_ns - s.last_ns >= min_silence_ns and is_step(topic):
+                out.append({"topic": topic, "sender": sender, "last_seq": s.hi, "last_log_ns": s.last_ns,
+                            "end_log_ns": int(end_ns), "silent_s": (end_ns - s.last_ns) / 1e9})
+        return sorted(out, key=lambda x: x["last_log_ns"])
 
     def settle(self, now_ns: int | None = None) -> list[Gap]:
         """The holes open for at least the window at ``now_ns`` (all of them if None), now final.

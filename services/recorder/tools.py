@@ -41,7 +41,7 @@ from services.errors import InputError
 
 from .gaps import SeqTracker
 from .reader import _READ_ERRORS, _damaged, check_recording, command_name, iter_raw, message_classes, resolve_topic
-from .writer import GAP_SUFFIX
+from .writer import GAP_SUFFIX, SILENCE_SUFFIX
 
 SCHEMA_DIR = Path(__file__).resolve().parents[2] / "schemas"
 #: A field of a health or latency message counts drops if its name matches this.
@@ -199,6 +199,7 @@ def info(path: str | Path) -> dict:
     seqs = SeqTracker()   # the recorder's own rule: late (out-of-order) arrivals are not gaps
     markers: list[dict] = []
     gaps: list[dict] = []
+    silences: list[dict] = []
     events: list[dict] = []
     drops: dict[str, dict] = {}
     t0 = st.message_start_time if st and st.message_count else None
@@ -217,6 +218,15 @@ def info(path: str | Path) -> dict:
                     gaps.append({"topic": str(g["topic"]), "sender": str(g.get("sender", "")),
                                  "missing": int(g["missing"]), "silent_s": float(g["silent_s"]),
                                  "t_s": ((int(g["first_log_ns_after"]) - t0) / 1e9 if t0 is not None else None)})
+                except (ValueError, KeyError, TypeError) as exc:
+                    raise _damaged(p, exc) from None
+                continue
+            if channel.topic.endswith("/" + SILENCE_SUFFIX):   # a stream silent until the end
+                try:
+                    g = json.loads(msg.data)
+                    silences.append({"topic": str(g["topic"]), "sender": str(g.get("sender", "")),
+                                     "last_seq": int(g["last_seq"]), "silent_s": float(g["silent_s"]),
+                                     "t_s": ((int(g["last_log_ns"]) - t0) / 1e9 if t0 is not None else None)})
                 except (ValueError, KeyError, TypeError) as exc:
                     raise _damaged(p, exc) from None
                 continue
@@ -280,7 +290,7 @@ def info(path: str | Path) -> dict:
         "trial_markers": markers, "trials": pair_trials(markers, end),
         "safety_events": {"count": len(events), "by_kind": _count(e["kind"] for e in events), "events": events},
         "drop_counters": drops, "metadata": meta_names, "attachments": att,
-        "gap_markers": gaps, "missing_stated": sum(g["missing"] for g in gaps),
+        "gap_markers": gaps, "missing_stated": sum(g["missing"] for g in gaps), "silences": silences,
         "clock_offsets": _clock_offsets(meta_recs),
         **_parts(p, markers, start, end),
     }
@@ -430,6 +440,10 @@ def format_info(rep: dict) -> str:
         ln.append(f"  gap: {g['topic']} {g['missing']} missing, silent {g['silent_s']:.3f} s, at {at}")
     if len(rep["gap_markers"]) > len(shown):
         ln.append(f"  ... and {len(rep['gap_markers']) - len(shown)} more gap markers (--json - lists them all)")
+    for g in rep.get("silences", []):
+        at = "?" if g["t_s"] is None else f"{g['t_s']:.3f} s"
+        ln.append(f"  silent until the end: {g['topic']} from {g['sender']} after seq {g['last_seq']} at {at}, "
+                  f"{g['silent_s']:.3f} s (what it published then is not in this file)")
     clk = rep.get("clock_offsets")
     if clk is not None:
         parts = [f"{h} {v['offset_ms']:+.3f} ms (+- {v['error_ms']:.3f})" if v else f"{h} unreadable"

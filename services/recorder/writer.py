@@ -16,6 +16,11 @@
   late and are not counted missing: a hole is stated once it has been open for
   ``reorder_window_ns`` of receive time (:mod:`services.recorder.gaps`), or at :meth:`close`;
   the marker's ``log_time`` is where the hole was seen;
+* a stream of a step topic (:data:`services.bus.keys.STEP_TOPICS`) silent for
+  :data:`TRAILING_SILENCE_NS` or more when the file is closed (a partition the trial's end came
+  into: no later message shows a hole) is stated as a **silence**: metadata ``silence_<n>`` and
+  a JSON message on ``ecopilot/<rig>/recorder/silence`` (:data:`SILENCE_SUFFIX`; topic, sender,
+  last seq, its receive time, the end, ``silent_s``), counted ``silences`` in ``recorder``;
 * session metadata are MCAP metadata records; configuration/model files are attachments;
 * a file is never overwritten (created with ``O_EXCL``).
 
@@ -51,6 +56,10 @@ RAW_ENCODING = "application/octet-stream"
 _UNSAFE = re.compile(r"[^A-Za-z0-9-]+")
 #: channel (``ecopilot/<rig>/<GAP_SUFFIX>``) of the JSON gap markers
 GAP_SUFFIX = "recorder/gap"
+#: channel (``ecopilot/<rig>/<SILENCE_SUFFIX>``) of the JSON silence markers
+SILENCE_SUFFIX = "recorder/silence"
+#: a step topic's stream silent this long [ns] at the end of a file is stated as a silence
+TRAILING_SILENCE_NS = 1_000_000_000
 
 
 def sanitize(field_name: str, value: object, max_len: int = 40) -> str:
@@ -232,6 +241,7 @@ class RecordingWriter:
         self._seqs = SeqTracker(reorder_window_ns)
         self._latest_recv_ns = 0
         self.gap_markers: list[dict] = []
+        self.silences: list[dict] = []
         self.stats = RecordingStats()
         self.closed = False
         if metadata:
@@ -353,15 +363,37 @@ class RecordingWriter:
         marker = gap.marker()
         self.gap_markers.append(marker)
         self.add_metadata(f"gap_{len(self.gap_markers)}", marker)
-        topic = f"{keys.ROOT}/{keys.split(key)[0]}/{GAP_SUFFIX}"
+        cid = self._json_channel(f"{keys.ROOT}/{keys.split(key)[0]}/{GAP_SUFFIX}", "ecopilot.RecordingGap")
+        self._writer.add_message(cid, log_time=recv_ns, publish_time=prev_log_ns or recv_ns,
+                                 data=json.dumps(marker).encode(), sequence=len(self.gap_markers))
+
+    def _json_channel(self, topic: str, schema: str) -> int:
         cid = self._channels.get(topic)
         if cid is None:
-            sid = self._writer.register_schema(name="ecopilot.RecordingGap", encoding="jsonschema",
+            sid = self._writer.register_schema(name=schema, encoding="jsonschema",
                                                data=json.dumps({"type": "object"}).encode())
             cid = self._channels[topic] = self._writer.register_channel(topic=topic, message_encoding="json",
                                                                         schema_id=sid)
-        self._writer.add_message(cid, log_time=recv_ns, publish_time=prev_log_ns or recv_ns,
-                                 data=json.dumps(marker).encode(), sequence=len(self.gap_markers))
+        return cid
+
+    def state_silences(self) -> int:
+        """State every step topic's stream silent for :data:`TRAILING_SILENCE_NS` at the latest
+        receive time written (as at the end of the file); returns how many (called by :meth:`close`)."""
+        def is_step(key: str) -> bool:
+            try:
+                return keys.split(key)[1] in keys.STEP_TOPICS
+            except InputError:
+                return False
+
+        found = self._seqs.silent_at_end(self._latest_recv_ns, TRAILING_SILENCE_NS, is_step)
+        for sil in found:
+            self.silences.append(sil)
+            self.add_metadata(f"silence_{len(self.silences)}", sil)
+            cid = self._json_channel(f"{keys.ROOT}/{keys.split(sil['topic'])[0]}/{SILENCE_SUFFIX}",
+                                     "ecopilot.RecordingSilence")
+            self._writer.add_message(cid, log_time=sil["end_log_ns"], publish_time=sil["last_log_ns"],
+                                     data=json.dumps(sil).encode(), sequence=len(self.silences))
+        return len(found)
 
     def write_batch(self, batch: Iterable[tuple]) -> int:
         """Record ``(key, payload, recv_ns[, encoding])`` tuples in order; returns how many."""
@@ -416,9 +448,11 @@ class RecordingWriter:
         if self.closed:
             return self.stats
         self.settle_gaps(everything=True)
+        self.state_silences()
         meta = {"stats": json.dumps(self.stats.as_dict()), "messages": self.stats.messages,
                 "raw": self.stats.raw, "wrong_type": self.stats.wrong_type, "gaps": self.stats.gaps,
-                "gap_markers": len(self.gap_markers), "finished_ns": time.time_ns()}
+                "gap_markers": len(self.gap_markers), "silences": len(self.silences),
+                "finished_ns": time.time_ns()}
         meta.update(extra_metadata or {})
         self.add_metadata("recorder", meta)
         self._writer.finish()

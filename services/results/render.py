@@ -502,7 +502,9 @@ def lab_bench(d: dict) -> str:
         ["`multihost_switch_frames_dropped`", "frames the 1 % loss dropped", _b(b, "multihost_switch_frames_dropped", ".0f", "")],
         ["`multihost_impaired_missing` / `_marked`", "messages missing in the recording under loss / counted and marked",
          _b(b, "multihost_impaired_missing", ".0f", "") + " / " + _b(b, "multihost_impaired_marked", ".0f", "")],
-        ["`multihost_recording_gap_markers`", "gap markers of the recording PC's 2 s partition (longest silence "
+        ["`multihost_recording_gap_markers`", "gap markers of the recording PC's partition"
+         + (f" of {b['multihost_recording_partition_s']:g} s" if b.get("multihost_recording_partition_s") else "")
+         + " (longest silence "
          + _b(b, "multihost_recording_gap_max_silent_s", ".2f", " s") + ")", _b(b, "multihost_recording_gap_markers", ".0f", "")],
         ["`soak_rss_growth_pct`", f"resident memory growth of every process, minute 1 to {b.get('soak_minutes', 0):g}",
          _b(b, "soak_rss_growth_pct", ".2f", " %")],
