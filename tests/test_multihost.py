@@ -34,7 +34,7 @@ def lab_run(tmp_path_factory):
     res = analyse(obs, REPO)
     (d / "figures.json").write_text(json.dumps(res, indent=1, default=str))
     print("\nmultihost figures:", json.dumps({k: res.get(k) for k in (
-        "partition_zero_torque_ms", "heal_reengage_ms", "reengage_max_rate_nm_s", "ramp_rate_nm_s",
+        "partition_torque_before_nm", "partition_zero_torque_ms", "heal_reengage_ms", "reengage_max_rate_nm_s", "ramp_rate_nm_s",
         "rtt_p99_ms", "recording")}, default=str))
     print("impaired:", json.dumps(res["impaired"]))
     print("recording gap markers:", json.dumps([(g["topic"], g["missing"], round(g["silent_s"], 3))
@@ -80,7 +80,11 @@ def test_no_torque_at_the_simulator_before_the_first_trial(lab_run):
 
 def test_control_partition_zero_torque_within_100ms_then_ramps_in(lab_run):
     _obs, res = lab_run
-    assert res["partition_torque_before_nm"] > 0.0, "the assistance was not engaged before the cut"
+    # cut while the assistance applied a torque (CUT_TORQUE_NM at the simulator, read from its log up
+    # to 0.15 s before the cut): 0.0155 N m in a run before, when the cut came at any moment
+    from services.bench.multihost import CUT_TORQUE_NM
+
+    assert res["partition_torque_before_nm"] >= CUT_TORQUE_NM / 2, res["partition_torque_before_nm"]
     assert res["partition_zero_torque_ms"] is not None and res["partition_zero_torque_ms"] <= 100.0
     assert res["partition_max_torque_after_cut_nm"] <= res["torque_cap_nm"]   # bounded meanwhile
     assert res["heal_reengage_ms"] is not None, "no torque after the heal"
@@ -129,6 +133,23 @@ def test_recording_partition_states_the_gap(lab_run):
                 f"{topic}: no gap marker, no silence marker, no pause of the cut in receive time: {gap}")
     print("recording partition, marked by topic:", by_topic, "silent until the end:", silent,
           "pauses [s]:", gap["silence_s"])
+
+
+def test_the_recording_host_cut_cuts_nothing_else_and_leaves_the_trial_valid(lab_run):
+    """The session on the control host: the control host's own cut invalidates the trial (the
+    simulator's adapter and input lost), the recording host's does not. It loses nothing but the
+    recorder, which comes back recording the trial. Before the run waited for the control
+    host's own link to the simulator host after the first heal, the loop still went through the
+    recording host, and its cut took the adapter away from the session a second time."""
+    obs, _res = lab_run
+    log = obs["session_log"]
+    assert log.count("udp-adapter is gone") == 1, [ln for ln in log.splitlines() if "udp-adapter" in ln]
+    assert log.count("on host recording unreachable (its liveliness") >= 1, "the recording cut was not seen"
+    assert log.count("on host recording back after") == log.count("on host recording unreachable (its liveliness")
+    invalid = [ln for ln in log.splitlines() if "trial INVALID" in ln]
+    assert invalid and "unreachable since" not in invalid[-1] and "udp-adapter lost" in invalid[-1], invalid
+    assert obs["session_rc"] == 3, obs["session_rc"]   # invalid: the control host's cut
+    print(f"control-simulator link back {obs['control_sim_link_back_s']:.2f} s after the control heal; {invalid[-1]}")
 
 
 def test_clock_offsets_measured_at_trial_start(lab_run):

@@ -41,6 +41,11 @@ from .netlab import NetLab
 RIG = "lab"
 PROFILES = {"sim": "simulator", "ctl": "control", "rec": "recording"}
 LOOP_KEYS = ("vehicle/state", "driver/input", "assist/command", "assist/applied", "road/preview")
+#: the control host is cut once the torque applied at the simulator is at least this [N m]
+#: (the assistance's torque on the circuit at 200 Hz is small; above this in its bends)
+CUT_TORQUE_NM = 0.15
+#: the lab addresses of deploy/lab/ (README)
+HOST_ADDR = {"simulator": "10.10.0.10", "control": "10.10.0.20", "recording": "10.10.0.30"}
 #: the trial run_lab runs (ecopilot session on the control host, no plan: labels only)
 TRIAL = {"participant": "lab01", "condition": "faults", "trial": 1}
 
@@ -171,6 +176,40 @@ class _Lines:
         self.proc.stdin.write(line + "\n")
         self.proc.stdin.flush()
         return n
+
+
+def _direct_link(links: dict, a: str, b: str) -> bool:
+    """True if the router listening on address ``a`` has a session with the router on ``b``
+    (``links``: :func:`router_links`; routers told apart by the addresses of their locators)."""
+    zid_of = {}
+    for zid, r in links.items():
+        for loc in r.get("locators") or []:
+            for addr in (a, b):
+                if f"/{addr}:" in str(loc):
+                    zid_of[addr] = zid
+    za, zb = zid_of.get(a), zid_of.get(b)
+    return za is not None and zb is not None and any(
+        x.get("peer") == zb and x.get("whatami") == "router" for x in links[za]["sessions"])
+
+
+def _wait_direct_link(lines: "_Lines", a: str, b: str, timeout: float) -> dict:
+    """Ask the probe for the routers' links until ``a`` has its own link to ``b`` again."""
+    deadline = time.monotonic() + timeout
+    links: dict = {}
+    while time.monotonic() < deadline:
+        n = lines.send("links")
+        links = lines.wait(lambda o: "links" in o, 10.0, start=n)["links"]
+        if _direct_link(links, a, b):
+            return links
+        time.sleep(0.2)
+    raise TimeoutError(f"no direct link {a} -> {b} within {timeout:g} s: {links}")
+
+
+def _count_in_file(path: Path, text: str) -> int:
+    try:
+        return path.read_text(errors="replace").count(text)
+    except OSError:
+        return 0
 
 
 def _wait_file_line(path: Path, text: str, timeout: float, proc: subprocess.Popen | None = None) -> None:
@@ -313,7 +352,10 @@ def run_lab(workdir: str | Path, repo: str | Path, *, rate: float = 200.0, clean
             obs["phases"]["impaired"] = (t, time.monotonic())
             obs["switch_impaired"] = lab.stats()
             say("impaired phase done")
-            # control host partition
+            # control host partition, cut while the assistance applies a torque: a fade from
+            # (almost) zero would prove only the watchdog (the fade from 2 N m: test_adapters_node)
+            _wait_log(labsim_log, lambda r: r["t_mono"] > obs["phases"]["impaired"][1]
+                      and abs(r["assist_torque"]) >= CUT_TORQUE_NM, 60.0)
             n = len(lines.items)
             t_cut = lab.partition("ctl")
             time.sleep(partition_s)
@@ -325,6 +367,13 @@ def run_lab(workdir: str | Path, repo: str | Path, *, rate: float = 200.0, clean
             # later than the control-to-simulator one): else the next cut merges with this one
             lines.wait(lambda o: o.get("resumed") == "assist/command" and o["t"] > t_heal, 30.0, start=n)
             say("control host's data back at the recording host")
+            # and the control host's own link to the simulator host: until it is back the loop goes
+            # through the recording host, whose cut would then cut the loop too
+            t = time.monotonic()
+            _wait_direct_link(lines, HOST_ADDR["control"], HOST_ADDR["simulator"], 30.0)
+            obs["control_sim_link_back_s"] = time.monotonic() - t_heal
+            say(f"control-simulator link back {obs['control_sim_link_back_s']:.2f} s after the heal "
+                f"(waited {time.monotonic() - t:.2f} s)")
             # recording host partition
             n = len(lines.items)
             t_cut = lab.partition("rec")
@@ -334,6 +383,13 @@ def run_lab(workdir: str | Path, repo: str | Path, *, rate: float = 200.0, clean
             for topic in ("vehicle/state", "assist/command"):   # both hosts' data back before the trial ends
                 lines.wait(lambda o, k=topic: o.get("resumed") == k and o["t"] > t_heal, 30.0, start=n)
             say("recording host healed, data back")
+            # and the session has the recorder back (else the trial ends with it unreachable: invalid)
+            lost_text, back_text = "on host recording unreachable (its liveliness", "on host recording back after"
+            deadline = time.monotonic() + 30.0
+            while (_count_in_file(session_log, back_text) < _count_in_file(session_log, lost_text)
+                   and time.monotonic() < deadline):
+                time.sleep(0.1)
+            say("the session has the recorder back")
             sess.stdin.write(b"q\n")   # the operator ends the trial
             sess.stdin.flush()
             try:

@@ -194,6 +194,7 @@ def bench_multihost(quick: bool = False) -> dict:
     res = analyse(run_lab(work / "hosts", REPO), REPO)
     imp = res["impaired"]["topics"]
     return {
+        "multihost_partition_torque_before_nm": res["partition_torque_before_nm"],
         "multihost_partition_zero_torque_ms": res["partition_zero_torque_ms"],
         "multihost_heal_reengage_ms": res["heal_reengage_ms"],
         "multihost_rtt_p99_ms": res.get("rtt_p99_ms"),
