@@ -435,5 +435,7 @@ def test_rec_info_states_the_gap_markers_and_the_clock_offsets(tmp_path, capsys)
     text = capsys.readouterr().out
     assert "5 messages missing by sequence number (5 stated by gap markers)" in text, text
     assert "sequence gaps" not in text
-    assert f"gap: {_key('vehicle/state')} 3 missing, silent 0.040 s, at 0.530 s" in text, text
+    # at: where the messages resumed (the marker's log time); from: the last message before the hole
+    assert f"gap: {_key('vehicle/state')} 3 missing, silent 0.040 s, at 0.530 s (from 0.490 s)" in text, text
+    assert gaps[0]["from_s"] == pytest.approx(0.490) and gaps[0]["last_seq_before"] < gaps[0]["first_seq_after"]
     assert "clock offsets to recording: control +0.400 ms (+- 0.350), simulator -1.600 ms (+- 0.450)" in text, text

@@ -215,9 +215,10 @@ def info(path: str | Path) -> dict:
             if channel.topic.endswith("/" + GAP_SUFFIX):   # the recorder's own statement of a gap
                 try:
                     g = json.loads(msg.data)
-                    gaps.append({"topic": str(g["topic"]), "sender": str(g.get("sender", "")),
+                    rel = (lambda ns: (int(ns) - t0) / 1e9 if t0 is not None and ns is not None else None)
+                    gaps.append({**g, "topic": str(g["topic"]), "sender": str(g.get("sender", "")),
                                  "missing": int(g["missing"]), "silent_s": float(g["silent_s"]),
-                                 "t_s": ((int(g["first_log_ns_after"]) - t0) / 1e9 if t0 is not None else None)})
+                                 "t_s": rel(g["first_log_ns_after"]), "from_s": rel(g.get("last_log_ns_before"))})
                 except (ValueError, KeyError, TypeError) as exc:
                     raise _damaged(p, exc) from None
                 continue
@@ -437,13 +438,14 @@ def format_info(rep: dict) -> str:
     shown = rep["gap_markers"][:GAPS_SHOWN]
     for g in shown:
         at = "?" if g["t_s"] is None else f"{g['t_s']:.3f} s"
-        ln.append(f"  gap: {g['topic']} {g['missing']} missing, silent {g['silent_s']:.3f} s, at {at}")
+        since = "" if g.get("from_s") is None else f" (from {g['from_s']:.3f} s)"
+        ln.append(f"  gap: {g['topic']} {g['missing']} missing, silent {g['silent_s']:.3f} s, at {at}{since}")
     if len(rep["gap_markers"]) > len(shown):
         ln.append(f"  ... and {len(rep['gap_markers']) - len(shown)} more gap markers (--json - lists them all)")
     for g in rep.get("silences", []):
         at = "?" if g["t_s"] is None else f"{g['t_s']:.3f} s"
         ln.append(f"  silent until the end: {g['topic']} from {g['sender']} after seq {g['last_seq']} at {at}, "
-                  f"{g['silent_s']:.3f} s (what it published then is not in this file)")
+                  f"{g['silent_s']:.3f} s (lost, if it went on publishing)")
     clk = rep.get("clock_offsets")
     if clk is not None:
         parts = [f"{h} {v['offset_ms']:+.3f} ms (+- {v['error_ms']:.3f})" if v else f"{h} unreadable"
