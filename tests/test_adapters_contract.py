@@ -48,6 +48,44 @@ def test_latency_probe_exact_and_fallback():
         LatencyProbe(window=0)
 
 
+def test_latency_probe_forgets_round_trips_older_than_max_age():
+    """A lab PC at 1 kHz on a loaded machine (newcomer run): the commands stopped answering the
+    samples and the console showed the same p50/p99 for 18 s, the last 2000 round trips it had.
+    With max_age the statistics hold only what was answered lately, and none when nothing was."""
+    p = LatencyProbe(max_age=2.0)
+    for k in range(1, 101):                       # 1 s of answers, 0.4 ms each
+        p.sent(k, k * 0.01)
+        p.received(k, k * 0.01 + 0.0004)
+    assert p.stats(1.5).count == 100
+    for k in range(101, 201):                     # then 1 s of answers 0.8 s late
+        p.sent(k, k * 0.01)
+        p.received(k, k * 0.01 + 0.8)
+    st = p.stats(3.6)                             # the first second's answers are older than 2 s
+    assert st.count == 100 and st.p50 == pytest.approx(0.8)
+    for k in range(201, 301):                     # then nothing answered
+        p.sent(k, k * 0.01)
+    st = p.stats(6.0)
+    assert st.count == 0 and math.isnan(st.p50) and st.unanswered == 0   # still pending, not yet lost
+    from services.adapters.node import latency_message
+    from services.session.console import OperatorConsole
+
+    msg = latency_message(st)
+    assert msg.samples == 0 and msg.p50_ms == 0.0
+    line = OperatorConsole(0.0).status(6.0, 45.0, None, latency=msg)
+    assert "rtt: no command answered lately" in line and "rtt p50" not in line, line
+    late = LatencyProbe(max_age=2.0)
+    late.sent(1, 0.0)
+    late.received(1, 0.8)
+    assert "rtt p50 800.00" in OperatorConsole(0.0).status(6.0, 45.0, None, latency=latency_message(late.stats(1.0)))
+    assert LatencyProbe().stats(100.0).count == 0
+    p2 = LatencyProbe()                           # no max_age: the last window, however old
+    p2.sent(1, 0.0)
+    p2.received(1, 0.001)
+    assert p2.stats(100.0).count == 1
+    with pytest.raises(InputError, match="max_age"):
+        LatencyProbe(max_age=0)
+
+
 def test_event_message_kinds():
     from schemas import safety_pb2
     from services.adapters.node import event_message

@@ -7,7 +7,8 @@ command carries the key it answers (``AssistCommand.step``), the match is
 exact; otherwise ``received(None, t)`` pairs the command with the oldest
 publication not yet answered (an upper bound of the round trip).
 Statistics (p50, p99, max, mean, and the time the window spans) are over the last ``window``
-round trips; the adapter node publishes them about once a second as ``ecopilot.v1.LatencyStats``
+round trips answered within ``max_age`` seconds (when given): a loop whose answers stopped
+coming shows no round trip, not the last ones it had; the adapter node publishes them about once a second as ``ecopilot.v1.LatencyStats``
 on ``ecopilot/<rig>/metrics/latency``.
 """
 
@@ -61,13 +62,19 @@ class LatencyProbe:
         Number of most recent round trips kept for the statistics.
     max_pending : int
         Publications kept waiting for an answer; older ones count as unanswered.
+    max_age : float or None
+        Round trips answered longer ago than this [s] before :meth:`stats`'s ``now`` are left out
+        (None: the last ``window`` ones, however old).
     """
 
-    def __init__(self, window: int = 2000, max_pending: int = 1000) -> None:
+    def __init__(self, window: int = 2000, max_pending: int = 1000, max_age: float | None = None) -> None:
         if not isinstance(window, int) or window < 1:
             raise InputError(f"latency window must be an integer >= 1, got {window!r}")
         if not isinstance(max_pending, int) or max_pending < 1:
             raise InputError(f"latency max_pending must be an integer >= 1, got {max_pending!r}")
+        if max_age is not None and not (isinstance(max_age, (int, float)) and max_age > 0):
+            raise InputError(f"latency max_age must be > 0 s or None, got {max_age!r}")
+        self.max_age = max_age
         self._rtts: deque[float] = deque(maxlen=window)
         self._answered_at: deque[float] = deque(maxlen=window)
         self._pending: OrderedDict[int, float] = OrderedDict()
@@ -106,8 +113,13 @@ class LatencyProbe:
         self._answered_at.append(t)
         return rtt
 
-    def stats(self) -> LatencyStats:
-        """p50, p99, max, mean and time span of the round trips in the window."""
+    def stats(self, now: float | None = None) -> LatencyStats:
+        """p50, p99, max, mean and time span of the round trips in the window (those answered
+        within ``max_age`` before ``now`` [s, the clock of :meth:`received`] when both are given)."""
+        if now is not None and self.max_age is not None:
+            while self._answered_at and self._answered_at[0] < now - self.max_age:
+                self._answered_at.popleft()
+                self._rtts.popleft()
         if not self._rtts:
             return LatencyStats(0, math.nan, math.nan, math.nan, self.unanswered)
         a = np.fromiter(self._rtts, float)

@@ -61,6 +61,9 @@ SOURCES = ("udp", "wheel", "fake-wheel", "replay")
 LOOP_STALL_S = 0.2
 #: zenoh session lease of the adapter [ms]: a stopped (SIGSTOP) adapter's token goes within it.
 SESSION_LEASE_MS = 1000
+#: the latency probe's statistics cover the round trips answered in the last this many seconds:
+#: a loop whose commands stopped answering shows none (the console says so), not its last ones
+LATENCY_MAX_AGE_S = 2.0
 
 
 def load_tables(profile: str | None) -> dict[str, Any]:
@@ -176,7 +179,7 @@ class AdapterNode:
         self.sup = supervisor
         self.rig, self.service, self.assistance = rig, service, assistance
         self.period = 1.0 / rate
-        self.probe = LatencyProbe()
+        self.probe = LatencyProbe(max_age=LATENCY_MAX_AGE_S)
         self.lock = threading.Lock()
         self.steps = 0
         self.frames = 0
@@ -303,7 +306,7 @@ class AdapterNode:
     def publish_latency(self) -> None:
         """Publish the latency probe's statistics on ``metrics/latency``."""
         with self.lock:
-            st = self.probe.stats()
+            st = self.probe.stats(time.monotonic())
         f = self.last_frame
         self.pub_latency.put(latency_message(st), sim_time=f.t if f is not None else 0.0)
 

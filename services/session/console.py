@@ -240,6 +240,8 @@ class OperatorConsole:
         line = f"[{bar:<20s}] {el:6.1f}/{duration:g} s  {ind}"
         if latency is not None and latency.samples:
             line += f"  rtt p50 {latency.p50_ms:.2f} p99 {latency.p99_ms:.2f} ms"
+        elif latency is not None:   # the adapter's probe: no command answered lately
+            line += f"  rtt: no command answered lately (unanswered {latency.lost})"
         if self.driver_state in ("stopped", "never"):
             line += "  DRIVER INPUT STOPPED"
         gone = sorted(self._gone)
