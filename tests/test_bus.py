@@ -486,4 +486,5 @@ def test_launcher_names_a_service_it_did_not_start_as_another_launchers(tmp_path
     la._on_alive("assistance", False)
     assert out.getvalue().splitlines() == [
         "[launcher] recorder alive",
-        "[launcher] assistance gone (not started here: another launcher, e.g. on another host)"]
+        "[launcher] assistance gone (not started by this launcher: another launcher, on this host or another, "
+        "or `ecopilot session`'s trial recorder)"]

@@ -225,8 +225,9 @@ class Launcher:
                 elif c.seen_alive:
                     c.gone_since = time.monotonic()
         if self.started:   # a lab of several hosts: the other launchers' services are on this rig too
-            self.say(f"{name} {'alive' if up else 'gone'}" + ("" if own else " (not started here: another launcher, "
-                                                                             "e.g. on another host)"))
+            self.say(f"{name} {'alive' if up else 'gone'}" + ("" if own else " (not started by this launcher: another "
+                                                                             "launcher, on this host or another, or "
+                                                                             "`ecopilot session`'s trial recorder)"))
 
     def wait_ready(self, timeout: float | None = None) -> None:
         """Wait until every ``alive = true`` service (and the router) has its liveliness token.
