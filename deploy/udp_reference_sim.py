@@ -26,6 +26,7 @@ Example::
 
 Test options: ``--malformed N`` first sends N datagrams of each malformed kind (short, long,
 version, nan); ``--torque-log FILE`` writes ``monotonic_s,torque`` for each received datagram;
+``--send-log FILE`` writes ``monotonic_s`` for each datagram sent (when this loop itself ran);
 ``--stop-after-received N`` ends once N adapter datagrams arrived.
 """
 
@@ -106,6 +107,7 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=5.0, help="seconds to run")
     ap.add_argument("--malformed", type=int, default=0, help="send N malformed datagrams of each kind first")
     ap.add_argument("--torque-log", default=None, help="write monotonic_s,torque per received datagram")
+    ap.add_argument("--send-log", default=None, help="write monotonic_s per datagram sent")
     ap.add_argument("--stop-after-received", type=int, default=0)
     a = ap.parse_args(argv)
     ins, outs = load_map(Path(a.map))
@@ -146,6 +148,7 @@ def main(argv=None) -> int:
             sock.sendto(encode(seq, [math.nan] + good[1:]), adapter)          # NaN
 
     log = open(a.torque_log, "w") if a.torque_log else None
+    send_log = open(a.send_log, "w", buffering=1) if a.send_log else None   # line by line: read live
     received = rejected = 0
     last_torque, max_torque = 0.0, 0.0
     period = 1.0 / min(max(a.rate, 1.0), 1000.0)
@@ -158,6 +161,8 @@ def main(argv=None) -> int:
             sock.sendto(encode(seq, raw_values()), adapter)
         except OSError:
             pass
+        if send_log:
+            send_log.write(f"{time.monotonic():.6f}\n")
         next_t += period
         while True:
             left = next_t - time.monotonic()
@@ -193,6 +198,8 @@ def main(argv=None) -> int:
             break
     if log:
         log.close()
+    if send_log:
+        send_log.close()
     print("DONE " + json.dumps({"sent": seq, "received": received, "rejected": rejected,
                                 "last_torque": last_torque, "max_abs_torque": max_torque,
                                 "channels": n_in}), flush=True)

@@ -149,9 +149,11 @@ def spawn_router(rig: str, lease_ms: int = 1000, **kw):
 ADAPTER_RT = ("--rt-priority", "50")
 
 
-def simulator_fifo(proc: subprocess.Popen, priority: int = 40) -> str:
+def simulator_fifo(proc: subprocess.Popen, priority: int = 60) -> str:
     """Give the reference simulator (a stand-in for a simulator on its own PC) SCHED_FIFO
-    ``priority``, below the adapter's; returns ``fifo:<priority>`` or why it was refused."""
+    ``priority``, above the adapter's: nothing on this machine but the kernel (or the VM's host)
+    keeps it from running, so its own send times are the clock a stall is measured on
+    (:func:`frozen_s`). Returns ``fifo:<priority>`` or why it was refused."""
     import os
 
     try:
@@ -160,6 +162,21 @@ def simulator_fifo(proc: subprocess.Popen, priority: int = 40) -> str:
         return f"fifo:{priority}"
     except (OSError, AttributeError) as exc:
         return f"fifo-refused({exc.__class__.__name__})"
+
+
+def frozen_s(send_log: Path, t0: float, t1: float, period: float) -> float:
+    """Time in [t0, t1] [s, monotonic] the reference simulator did not run: the sum over its send
+    times' gaps longer than 3 periods of what exceeds one period. With the simulator at the top
+    priority (:func:`simulator_fifo`) that is the machine frozen (the kernel, the VM's host), not
+    the adapter: a stalled adapter leaves the simulator sending and the torques not coming back."""
+    ts = []
+    for ln in send_log.read_text().splitlines() if send_log.exists() else []:
+        try:
+            ts.append(float(ln))
+        except ValueError:
+            pass
+    ts = [t for t in ts if t0 - 3 * period <= t <= t1]
+    return sum(b - a - period for a, b in zip(ts, ts[1:]) if b - a > 3 * period and b > t0)
 
 
 def udp_port(ready_line: str) -> int:

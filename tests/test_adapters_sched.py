@@ -90,3 +90,17 @@ def test_the_priority_asked_is_the_one_the_running_adapter_has_or_its_refusal_is
     finally:
         p.terminate()
         p.wait(30)
+
+
+def test_frozen_time_is_what_the_simulators_send_gaps_exceed_one_period(tmp_path):
+    """The deadline tests of tests/test_adapters_node.py take out the time the simulator (at the
+    top priority) did not run; a normal jitter of up to 3 periods is not counted."""
+    from _proc import frozen_s
+
+    log = tmp_path / "sent.csv"
+    ts = [1.000 + 0.001 * k for k in range(50)] + [1.100 + 0.001 * k for k in range(50)]   # 51 ms stopped
+    ts.insert(10, 1.0095)                                                                  # jitter: ignored
+    log.write_text("".join(f"{t:.6f}\n" for t in sorted(ts)) + "torn")
+    assert frozen_s(log, 1.0, 1.2, 1e-3) == pytest.approx(0.100 - 0.049 - 0.001, abs=1e-9)
+    assert frozen_s(log, 1.0, 1.04, 1e-3) == 0.0        # before the stop
+    assert frozen_s(tmp_path / "none.csv", 0.0, 9.0, 1e-3) == 0.0
