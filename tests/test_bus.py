@@ -488,3 +488,34 @@ def test_launcher_names_a_service_it_did_not_start_as_another_launchers(tmp_path
         "[launcher] recorder alive",
         "[launcher] assistance gone (not started by this launcher: another launcher, on this host or another, "
         "or `ecopilot session`'s trial recorder)"]
+
+
+def test_a_service_that_exits_before_it_is_alive_fails_the_start_at_once(tmp_path):
+    """A newcomer's adapter died at start with a traceback and the launcher waited out its 30 s
+    ready_timeout before saying the service was "not alive". Now the start fails as soon as the
+    process has exited without a restart, naming it, its exit code and its log's last lines."""
+    from services.runtime.launcher import LaunchError
+
+    rig = f"exit{os.getpid()}"
+    services = f"""
+[[service]]
+name = "ok"
+command = {_PROBE}
+restart = "no"
+
+[[service]]
+name = "dies"
+command = ["{{python}}", "-c", "import sys; print('NameError: boom', file=sys.stderr); sys.exit(1)"]
+restart = "no"
+"""
+    la = Launcher(load_profile(_profile(tmp_path, services, rig)), out=sys.stderr)
+    la.start()
+    try:
+        t = time.monotonic()
+        with pytest.raises(LaunchError) as e:
+            la.wait_ready(30)
+        assert time.monotonic() - t < 15, "waited out the ready timeout"
+        msg = str(e.value)
+        assert msg.startswith("dies exited with 1 before it was alive (log: ") and "NameError: boom" in msg, msg
+    finally:
+        la.stop()

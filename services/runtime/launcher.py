@@ -247,6 +247,17 @@ class Launcher:
             missing = set(names) - self.monitor.snapshot()
             if not missing:
                 return
+            dead = [c for c in self.children if c.spec.name in missing and c.proc is None and c.restart_at is None
+                    and c.exits]
+            if dead:   # exited, not restarted: waiting on would only wait out ready_timeout
+                c = dead[0]
+                logf = self.profile.log_dir / f"{c.spec.name}.log"
+                try:
+                    tail = [ln for ln in logf.read_text(errors="replace").splitlines() if ln.strip()][-3:]
+                except OSError:
+                    tail = []
+                raise LaunchError(f"{c.spec.name} exited with {c.exits[-1]} before it was alive (log: {logf}"
+                                  + (": ... " + " | ".join(tail) if tail else "") + ")")
             if time.monotonic() > deadline:
                 logs = ", ".join(str(self.profile.log_dir / f"{n}.log") for n in sorted(missing))
                 raise LaunchError(f"services {sorted(missing)} not alive after {timeout:g} s (logs: {logs}; a loaded "
