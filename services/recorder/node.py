@@ -59,6 +59,10 @@ from collections import deque
 from pathlib import Path
 
 
+#: a main loop that did not run for this many leases re-declares its subscriber
+FROZEN_LEASES = 1.0
+
+
 def _start_fields(sc) -> dict:
     """A START_TRIAL's typed extras as ``session`` metadata: the session's software (its version and
     git commit, ``session_software_version``, ``session_git_commit``) and the condition's
@@ -424,11 +428,26 @@ def main(argv: list[str] | None = None) -> int:
 
     next_t = time.monotonic() + period
     next_state = time.monotonic() + 1.0
+    frozen_after = (args.lease_ms or 10_000) / 1000.0 * FROZEN_LEASES
+    woke = time.monotonic()
     while not stop.is_set():
         stop.wait(max(0.0, next_t - time.monotonic()))
         if args.exit_with_parent and os.getppid() != args.exit_with_parent:
             print(f"ecopilot-recorder parent {args.exit_with_parent} gone: finishing the file", flush=True)
             break
+        now, last = time.monotonic(), woke
+        woke = now
+        if now - last > frozen_after:
+            # this process did not run past its lease (SIGSTOP, a paused VM): its peers closed their
+            # transports to it, and a peer that dials back into the one this side kept never gets
+            # its subscriber again (zenoh #2806: 2 of 8 runs of test_recorder_parts' outage lost the
+            # stream for good). Declared anew, the subscriber reaches them; one sample heard on both
+            # meanwhile is a duplicate, kept once
+            new = session.declare_subscriber(keys.all_topics(args.rig), on_sample)
+            sub.undeclare()
+            sub = new
+            print(f"ecopilot-recorder was frozen {now - last:.2f} s (lease {frozen_after / FROZEN_LEASES:g} s): "
+                  "subscriber declared again", flush=True)
         next_t += period
         if next_t < time.monotonic():  # fell behind: do not try to catch up with a burst
             next_t = time.monotonic() + period
