@@ -250,6 +250,37 @@ def test_a_remote_recorder_cut_off_and_back_still_recording_keeps_the_trial_vali
     assert w.invalid == "trial recorder stopped (exited with -9)" and w.tick(2.0) == []
 
 
+def test_a_remote_recorder_back_but_not_receiving_the_loop_invalidates_the_trial():
+    """A recorder frozen past its lease came back answering, recording the trial, but never heard
+    vehicle/state again (tests/test_recorder_parts.py, 4 of 14 runs before the recorder declared
+    its subscriber again): the session called the trial valid. Now, 2 s after it is back, its
+    counts of the step topics must have grown; a topic that did not is named and the trial is
+    invalid. Counts that grew keep it valid; topics that are not step topics are not asked."""
+    from services.session.client import RecorderWatch
+
+    vs, di, ev = "ecopilot/r/vehicle/state", "ecopilot/r/driver/input", "ecopilot/r/safety/event"
+    for grows, invalid in ((True, False), (False, True)):
+        rec = _Rec(remote=True)
+        rec.last_doc = {"path": "P1/a.mcap", "received": {vs: 100, di: 100, ev: 3}}
+        w = RecorderWatch(rec, remote=True, t0=0.0)
+        rec.up = False
+        w.tick(1.0)
+        rec.up = True
+        (line,) = w.tick(2.3)
+        assert "back after" in line
+        rec.answered_at = float("-inf")   # the next answer comes only when asked
+        assert w.tick(3.0) == [] and w.tick(4.0) == []          # before the check
+        assert w.tick(4.4) == [] and rec.answered_at == float("inf")   # asked (once), answered
+        rec.last_doc = {"path": "P1/a.mcap", "received": {vs: 500 if grows else 100, di: 500, ev: 3}}
+        out = w.tick(4.5)
+        if invalid:
+            assert out == [f"WARNING: {w.invalid}"] and vs in w.invalid and di not in w.invalid, out
+            assert "came back but recorded nothing of" in w.invalid
+        else:
+            assert out == [] and w.invalid is None and w.end(10.0) is None
+        assert w.tick(5.5) == []                                  # checked once
+
+
 def test_a_note_the_remote_recorder_never_confirmed_is_sent_again_once_it_answers():
     """A NOTE sent while the recording host is cut off never reaches its recorder (zenoh keeps
     nothing for a lost route): the watcher re-sends every note not confirmed after 1 s, once the

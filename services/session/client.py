@@ -289,7 +289,9 @@ class RecorderWatch:
     PC) whose liveliness goes is *unreachable*, which a network cut and a stopped recorder both
     look like: warned, and the trial stays valid if it comes back, by the trial's end, still
     recording it (its queryable names a trial file: the same, or a later part if it restarted);
-    what it missed meanwhile is stated in the file by its gap markers. The outages are kept
+    what it missed meanwhile is stated in the file by its gap markers. Back, it must also be
+    receiving: :data:`RECEIVING_AFTER_S` later its counts of the loop's step topics (its
+    queryable's ``received``) must have grown, else the trial is invalid. The outages are kept
     (``outages``: ``(lost, back)`` [s from ``t0``]); ``invalid`` says why the trial is invalid, or None.
 
     A NOTE (:meth:`sent`) that a remote recorder has not confirmed :data:`RESEND_AFTER_S` after it
@@ -313,6 +315,10 @@ class RecorderWatch:
     #: a note not confirmed this long after it was sent is sent again [s]; at most this many times
     RESEND_AFTER_S = 1.0
     RESEND_TRIES = 5
+    #: this long after a remote recorder came back, its counts of the loop's step topics must have
+    #: grown, else it is not receiving them (a recorder frozen past its lease once never heard
+    #: vehicle/state again while it answered, recording the trial) [s]
+    RECEIVING_AFTER_S = 2.0
 
     def __init__(self, rec, remote: bool, t0: float, resend: Callable[[str], int] | None = None) -> None:
         self.rec, self.remote, self.t0, self.resend = rec, remote, t0, resend
@@ -322,6 +328,7 @@ class RecorderWatch:
         self.notes: dict[int, dict] = {}   # seq as sent last -> the note, until the recorder confirms it
         self.back: tuple[float, float] | None = None   # (lost, back) [s]: back, its answer awaited
         self._checked = -math.inf
+        self._data_check: tuple[float, dict[str, int], bool] | None = None   # (at, counts then, asked)
 
     def sent(self, seq: int, text: str, now: float) -> None:
         """A NOTE the session sent (``seq``) at ``now`` [s]: followed until the recorder confirms it."""
@@ -359,6 +366,20 @@ class RecorderWatch:
                 n.update(last=now, tries=n["tries"] + 1)
                 self.notes[new] = n
 
+    def _step_counts(self) -> dict[str, int]:
+        """The recorder's latest answer: messages written per key of the loop's step topics."""
+        from services.bus import keys
+
+        doc = getattr(self.rec, "last_doc", None) or {}
+        out = {}
+        for k, n in (doc.get("received") or {}).items():
+            try:
+                if keys.split(k)[1] in keys.STEP_TOPICS:
+                    out[k] = int(n)
+            except (InputError, TypeError, ValueError):
+                continue
+        return out
+
     def _who(self) -> str:
         return f"recorder service {self.rec.name!r} on host {self.rec.host or '?'}"
 
@@ -390,6 +411,21 @@ class RecorderWatch:
                 return [f"WARNING: {self.invalid}"]
             out.append(f"{self._who()} back after {back - lost:.2f} s, recording {path}; what it missed is "
                        "stated in the file's gap markers, the notes it missed are sent again")
+            self._data_check = (now + self.RECEIVING_AFTER_S, self._step_counts(), False)
+        if self._data_check is not None and now >= self._data_check[0]:
+            at, before, asked = self._data_check
+            if self.rec.answered_at < at:   # ask once, then wait for the answer (no blocking)
+                if not asked:
+                    self.rec.refresh()
+                    self._data_check = (at, before, True)
+            else:
+                self._data_check = None
+                after = self._step_counts()
+                stalled = sorted(k for k, n in before.items() if after.get(k, n) <= n)
+                if stalled:
+                    self.invalid = (f"{self._who()} came back but recorded nothing of {', '.join(stalled)} in the "
+                                    f"{now - at + self.RECEIVING_AFTER_S:.1f} s since")
+                    out.append(f"WARNING: {self.invalid}")
         if self.remote and alive and self.resend is not None:
             self._resend_unconfirmed(now)
         return out
