@@ -59,10 +59,6 @@ from collections import deque
 from pathlib import Path
 
 
-#: a main loop that did not run for this many leases re-declares its subscriber
-FROZEN_LEASES = 1.0
-
-
 def _start_fields(sc) -> dict:
     """A START_TRIAL's typed extras as ``session`` metadata: the session's software (its version and
     git commit, ``session_software_version``, ``session_git_commit``) and the condition's
@@ -203,7 +199,12 @@ def main(argv: list[str] | None = None) -> int:
             writer = open_writer(path, args.participant, args.condition, args.trial, {})
         if not args.router and not args.config:
             raise InputError("--router: missing; give --router tcp/<host>:<port> or --config FILE")
-        svc = runtime.Service("recorder", args, RunProfile(rig=args.rig))
+        # a client of its router, never a peer: after a freeze past its lease (SIGSTOP, a paused VM)
+        # the peers that had dialed it and that it had dialed rejoined a transport one side still
+        # kept, and it never heard vehicle/state again (tests/test_recorder_parts.py: 4 of 14 runs,
+        # and once more with the subscriber declared again; zenoh #2806 describes that split). A
+        # client has one transport, to the router, which a lapse closes and it opens anew
+        svc = runtime.Service("recorder", args, RunProfile(rig=args.rig), mode="client")
         session = svc.session
     except EcopilotError as exc:
         print(f"recorder: error: {exc}", file=sys.stderr, flush=True)
@@ -428,26 +429,11 @@ def main(argv: list[str] | None = None) -> int:
 
     next_t = time.monotonic() + period
     next_state = time.monotonic() + 1.0
-    frozen_after = (args.lease_ms or 10_000) / 1000.0 * FROZEN_LEASES
-    woke = time.monotonic()
     while not stop.is_set():
         stop.wait(max(0.0, next_t - time.monotonic()))
         if args.exit_with_parent and os.getppid() != args.exit_with_parent:
             print(f"ecopilot-recorder parent {args.exit_with_parent} gone: finishing the file", flush=True)
             break
-        now, last = time.monotonic(), woke
-        woke = now
-        if now - last > frozen_after:
-            # this process did not run past its lease (SIGSTOP, a paused VM): its peers closed their
-            # transports to it, and a peer that dials back into the one this side kept never gets
-            # its subscriber again (zenoh #2806: 2 of 8 runs of test_recorder_parts' outage lost the
-            # stream for good). Declared anew, the subscriber reaches them; one sample heard on both
-            # meanwhile is a duplicate, kept once
-            new = session.declare_subscriber(keys.all_topics(args.rig), on_sample)
-            sub.undeclare()
-            sub = new
-            print(f"ecopilot-recorder was frozen {now - last:.2f} s (lease {frozen_after / FROZEN_LEASES:g} s): "
-                  "subscriber declared again", flush=True)
         next_t += period
         if next_t < time.monotonic():  # fell behind: do not try to catch up with a burst
             next_t = time.monotonic() + period

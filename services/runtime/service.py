@@ -178,7 +178,7 @@ class Service:
     command line (the recorder) build ``args`` themselves and construct a Service directly.
     """
 
-    def __init__(self, name: str, args: argparse.Namespace, profile: RunProfile) -> None:
+    def __init__(self, name: str, args: argparse.Namespace, profile: RunProfile, mode: str = "peer") -> None:
         from ..bus.config import open_session
 
         self.name = args.name or name
@@ -191,7 +191,10 @@ class Service:
         check_chunk("name", self.name)
         self.log = logging.getLogger(f"ecopilot.{self.name}")
         self.stop = stop_event()
-        self.session = open_session(args.router, lease_ms=args.lease_ms, config_file=getattr(args, "config", None))
+        cfg_file = getattr(args, "config", None)
+        # a lab's json5 file (config_file) sets its own mode; otherwise ``mode`` (a peer: the fast wiring)
+        self.session = open_session(args.router, lease_ms=args.lease_ms, config_file=cfg_file,
+                                    **({} if cfg_file else {"mode": mode}))
         self.subs: list[Any] = []
         self.pubs: list[Any] = []
         self.extra: dict[str, int] = {}     # node-specific counters (logged at exit)
