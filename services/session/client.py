@@ -390,6 +390,7 @@ class RecorderWatch:
         alive = self.rec.alive()
         if self.lost_at is None and not alive:
             self.lost_at = now
+            self._data_check = None   # lost again before its check: checked after it is back again
             if not self.remote:
                 self.invalid = f"trial recorder stopped ({self.rec.exit_text()})"
                 return [f"WARNING: the trial recorder stopped ({self.rec.exit_text()}): the file ends here"]
