@@ -12,9 +12,9 @@ file there, with every host's clock offset measured at its START_TRIAL). It then
 2. ``impaired``: every uplink 5 ms +- 2 ms delay and 1 % loss (:func:`NetLab.impair`);
 3. ``control partition``: the control host cut off for 2 s, then healed;
 4. ``recording partition``: the recording host cut off for 3 s (``recording_partition_s``), then
-   healed: longer than two leases (1 s), so that every link to it is declared dead and the
-   recording has holes to state (a cut of 2 s was sometimes ridden out by TCP: nothing lost on
-   one host's link, so no marker for its topics);
+   healed: longer than two leases (1 s), so that each host's links to it are lost for certain and
+   the recording has holes to state; the run waits, between the phases and before the trial
+   ends, until the data of both other hosts is back at the recording host;
 
 ends the trial (``q`` to the session: STOP_TRIAL, confirmed by the recording host once the file
 is finished), stops everything and measures from what the processes wrote: labsim's per-step log
