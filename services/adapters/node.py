@@ -285,11 +285,14 @@ class AdapterNode:
                 ay = frame.vehicle.get("lateral_acceleration")
                 if ay is not None:
                     self.sup.on_vehicle(ay, now, frame.seq)
-            self.publish_frame(frame, now)
         with self.lock:
             out = self.sup.step(now)
         self.out_seq += 1
+        # the wheel first, then the bus: a put that waits (blocking congestion control towards a
+        # peer that stopped reading) never delays the torque of this step
         self.src.write(OutputFrame(torque=out.torque, t=now, mode=out.mode, seq=self.out_seq))
+        if frame is not None:
+            self.publish_frame(frame, now)
         self.steps += 1
         # one AssistApplied per source sample (the torque applied after it); a step without a new
         # sample publishes only when the supervisor acted, stamped with the last sample it follows
